@@ -1,0 +1,314 @@
+"""Versioned model artifacts: ``<root>/<name>/<version>/{model.joblib, card.json}``.
+
+Why this shape: a trained model is only trustworthy together with what made it (dataset id and
+checksum, parameters, library versions) and proof that the bytes are the ones written (sha256 in
+the card). Versions (``v0001``, ``v0002``, ...) are never overwritten: each is assembled in a temp
+directory next to its siblings and ``os.rename``-d into place, which is atomic and fails if the
+target exists, so a reader sees either a complete version or none. ``load`` checks the sha256
+*before* unpickling, because unpickling runs code: a tampered file must never be deserialised.
+
+The root is ``$HULLFORGE_ARTIFACTS`` if set, else ``./artifacts``, unless passed explicitly.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import platform
+import re
+import shutil
+import tempfile
+import warnings
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import joblib
+
+from models.io_utils import sha256_file, write_json_atomic
+
+__all__ = [
+    "ArtifactError",
+    "ArtifactIntegrityError",
+    "ArtifactNotFoundError",
+    "LibraryVersionWarning",
+    "MODEL_FILE",
+    "CARD_FILE",
+    "save",
+    "load",
+    "list_artifacts",
+    "resolve_root",
+    "library_versions",
+]
+
+MODEL_FILE = "model.joblib"
+CARD_FILE = "card.json"
+CARD_FORMAT = 1
+ENV_ROOT = "HULLFORGE_ARTIFACTS"
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_VERSION_RE = re.compile(r"^v(\d{4,})$")
+# A mismatch in these changes how pickled estimators behave; others (joblib, python) rarely do.
+_CHECKED_LIBS = ("numpy", "scipy", "sklearn")
+
+
+class ArtifactError(Exception):
+    """Base class: an artifact is missing, malformed or untrustworthy."""
+
+
+class ArtifactNotFoundError(ArtifactError, FileNotFoundError):
+    """No such artifact name or version (or no valid version)."""
+
+
+class ArtifactIntegrityError(ArtifactError):
+    """The model file's sha256 differs from the card's; the file was not unpickled."""
+
+
+class LibraryVersionWarning(UserWarning):
+    """The artifact was written with other numpy / scipy / scikit-learn versions than are running."""
+
+
+def resolve_root(root: str | os.PathLike | None = None) -> Path:
+    """``root`` if given, else ``$HULLFORGE_ARTIFACTS``, else ``./artifacts``."""
+    if root is None:
+        root = os.environ.get(ENV_ROOT) or "artifacts"
+    return Path(root)
+
+
+def _pkg_version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def library_versions() -> dict[str, str]:
+    """Versions recorded in every card: python, numpy, scipy, sklearn, joblib, hullforge."""
+    import numpy
+    import scipy
+    import sklearn
+
+    return {
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "sklearn": sklearn.__version__,
+        "joblib": joblib.__version__,
+        "hullforge": _pkg_version("hullforge"),
+    }
+
+
+def _jsonable(obj: Any) -> Any:
+    """Best-effort conversion to JSON: numpy scalars/arrays to Python, unknown objects to repr."""
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, float):
+        return obj if obj == obj and abs(obj) != float("inf") else repr(obj)
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if hasattr(obj, "tolist") and callable(obj.tolist):  # numpy scalar or array
+        return _jsonable(obj.tolist())
+    return repr(obj)
+
+
+def _check_name(name: str) -> None:
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ValueError(f"artifact name {name!r}: expected letters, digits, '.', '_' or '-' (no slashes)")
+
+
+def _format_version(number: int) -> str:
+    return f"v{number:04d}"
+
+
+def _parse_version(version: str | int) -> str:
+    if isinstance(version, int) and not isinstance(version, bool):
+        if version < 1:
+            raise ValueError(f"artifact version {version}: expected >= 1")
+        return _format_version(version)
+    text = str(version)
+    if text.isdigit():
+        return _parse_version(int(text))
+    if _VERSION_RE.match(text):
+        return text
+    raise ValueError(f"artifact version {version!r}: expected 'latest', an integer or 'vNNNN'")
+
+
+def _version_dirs(name_dir: Path) -> list[tuple[int, Path]]:
+    """All ``vNNNN`` directories (valid or not), highest first."""
+    if not name_dir.is_dir():
+        return []
+    out = []
+    for p in name_dir.iterdir():
+        m = _VERSION_RE.match(p.name)
+        if m and p.is_dir():
+            out.append((int(m.group(1)), p))
+    return sorted(out, reverse=True)
+
+
+def _read_card(version_dir: Path) -> dict:
+    """The card of one version; raises ArtifactError naming the file and the problem."""
+    path = version_dir / CARD_FILE
+    try:
+        card = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ArtifactNotFoundError(f"{path}: card missing") from None
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{path}: unreadable card ({exc})") from exc
+    if not isinstance(card, dict):
+        raise ArtifactError(f"{path}: expected a JSON object")
+    for key in ("name", "version", "sha256", "model_file"):
+        if not isinstance(card.get(key), str):
+            raise ArtifactError(f"{path}: field {key!r} missing or not a string")
+    if card["version"] != version_dir.name or card["name"] != version_dir.parent.name:
+        raise ArtifactError(
+            f"{path}: card says {card['name']}/{card['version']}, "
+            f"directory is {version_dir.parent.name}/{version_dir.name}"
+        )
+    if Path(card["model_file"]).name != card["model_file"]:
+        raise ArtifactError(f"{path}: 'model_file' must be a plain file name, got {card['model_file']!r}")
+    if not (version_dir / card["model_file"]).is_file():
+        raise ArtifactError(f"{path}: model file {card['model_file']!r} missing")
+    return card
+
+
+def _valid_cards(name_dir: Path) -> list[dict]:
+    cards = []
+    for _, vdir in _version_dirs(name_dir):
+        try:
+            cards.append(_read_card(vdir))
+        except ArtifactError:
+            continue
+    return cards
+
+
+def save(
+    model: Any,
+    name: str,
+    root: str | os.PathLike | None = None,
+    *,
+    dataset: dict | None = None,
+    params: dict | None = None,
+    metrics: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
+    """Write a new version of artifact ``name``; return its directory ``<root>/<name>/vNNNN``.
+
+    dataset: ``{"id": ..., "checksum": ...}`` of the training data. params: defaults to
+    ``model.get_params(deep=False)`` when the model has it. metrics: held-out scores.
+    The version is one more than the highest existing ``vNNNN`` directory (valid or not), so nothing
+    is ever overwritten; a concurrent writer that wins the rename pushes us to the next number.
+    """
+    _check_name(name)
+    if dataset is not None and not isinstance(dataset, dict):
+        raise TypeError(f"dataset: expected a dict with 'id' and 'checksum', got {type(dataset).__name__}")
+    if params is None and hasattr(model, "get_params"):
+        params = model.get_params(deep=False)
+    name_dir = resolve_root(root) / name
+    name_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=name_dir))
+    try:
+        joblib.dump(model, tmp / MODEL_FILE)
+        card = {
+            "format": CARD_FORMAT,
+            "name": name,
+            "version": None,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "model_class": f"{type(model).__module__}.{type(model).__qualname__}",
+            "model_file": MODEL_FILE,
+            "sha256": sha256_file(tmp / MODEL_FILE),
+            "dataset": {
+                "id": None if dataset is None else _jsonable(dataset.get("id")),
+                "checksum": None if dataset is None else _jsonable(dataset.get("checksum")),
+            },
+            "params": _jsonable(params or {}),
+            "metrics": _jsonable(metrics or {}),
+            "extra": _jsonable(extra or {}),
+            "libraries": library_versions(),
+        }
+        for _attempt in range(1000):
+            existing = _version_dirs(name_dir)
+            version = _format_version(existing[0][0] + 1 if existing else 1)
+            card["version"] = version
+            write_json_atomic(tmp / CARD_FILE, card)
+            try:
+                os.rename(tmp, name_dir / version)  # atomic; fails if a non-empty target exists
+            except OSError:
+                if (name_dir / version).exists():
+                    continue  # lost a race: take the next number
+                raise
+            return name_dir / version
+        raise ArtifactError(f"{name_dir}: could not allocate a new version")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _find_version_dir(name: str, version: str | int, root: Path) -> Path:
+    name_dir = root / name
+    if version == "latest":
+        cards = _valid_cards(name_dir)
+        if not cards:
+            raise ArtifactNotFoundError(f"{name_dir}: no valid version of artifact {name!r}")
+        return name_dir / cards[0]["version"]
+    vdir = name_dir / _parse_version(version)
+    if not vdir.is_dir():
+        raise ArtifactNotFoundError(f"{vdir}: no such artifact version")
+    return vdir
+
+
+def load(name: str, version: str | int = "latest", root: str | os.PathLike | None = None) -> tuple[Any, dict]:
+    """Return ``(model, card)``; verify the sha256 before unpickling.
+
+    version: ``"latest"`` (highest version whose card is valid), an integer, or ``"vNNNN"``.
+    Raises ArtifactIntegrityError on hash mismatch (the file is not unpickled) and warns with
+    LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
+    """
+    _check_name(name)
+    vdir = _find_version_dir(name, version, resolve_root(root))
+    card = _read_card(vdir)
+    model_path = vdir / card["model_file"]
+    actual = sha256_file(model_path)
+    if actual != card["sha256"]:
+        raise ArtifactIntegrityError(
+            f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}; refusing to unpickle"
+        )
+    recorded = card.get("libraries") or {}
+    current = library_versions()
+    diffs = [
+        f"{lib} {recorded.get(lib)} (artifact) vs {current[lib]} (running)"
+        for lib in _CHECKED_LIBS
+        if recorded.get(lib) != current[lib]
+    ]
+    if diffs:
+        warnings.warn(
+            LibraryVersionWarning(f"{vdir}: library versions differ: " + "; ".join(diffs)), stacklevel=2
+        )
+    return joblib.load(model_path), card
+
+
+def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:
+    """Every valid version under ``root``, sorted by name then version.
+
+    Each item: ``{"name", "version", "created", "metrics", "dataset_id", "path"}``.
+    """
+    root = resolve_root(root)
+    if not root.is_dir():
+        return []
+    rows = []
+    for name_dir in sorted(p for p in root.iterdir() if p.is_dir() and _NAME_RE.match(p.name)):
+        for card in reversed(_valid_cards(name_dir)):
+            rows.append(
+                {
+                    "name": card["name"],
+                    "version": card["version"],
+                    "created": card.get("created"),
+                    "metrics": card.get("metrics", {}),
+                    "dataset_id": (card.get("dataset") or {}).get("id"),
+                    "path": str(name_dir / card["version"]),
+                }
+            )
+    return rows
