@@ -1,0 +1,236 @@
+"""Pinhole camera with OpenCV distortion, and the project's rig JSON format.
+
+Conventions (project-wide): world frame Z up, metres. Camera frame is OpenCV's (x right, y down,
+z forward); world -> camera is ``x_c = R @ x_w + t``. Pixel ``(u, v)`` = (column, row) with integer
+pixel centres, so pixel (0, 0) is centred at u = v = 0 and covers [-0.5, 0.5)^2.
+
+This is the one camera model of the project: datagen renders with it and the runtime carves with it,
+so a convention fixed here is fixed everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+RIG_FORMAT = "hullforge-rig/1"
+
+
+def _as_array(value, shape: tuple[int, ...], name: str, cam: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Camera {cam!r}: field {name!r} is not numeric: {exc}") from None
+    if arr.shape != shape:
+        if arr.size == int(np.prod(shape)):
+            arr = arr.reshape(shape)
+        else:
+            raise ValueError(f"Camera {cam!r}: field {name!r} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"Camera {cam!r}: field {name!r} contains NaN or inf")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated view.
+
+    K: (3, 3) float64 intrinsics in pixels (fx, fy > 0, K[2] = [0, 0, 1]).
+    R: (3, 3) float64 world -> camera rotation (orthonormal, det +1).
+    t: (3,) float64 world -> camera translation, metres.
+    dist: (5,) float64 OpenCV distortion k1, k2, p1, p2, k3 (zeros = pinhole).
+    width, height: image size in pixels; masks for this camera are (height, width).
+    """
+
+    name: str
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    width: int = 640
+    height: int = 480
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"Camera: field 'name' must be a non-empty string, got {self.name!r}")
+        n = self.name
+        K = _as_array(self.K, (3, 3), "K", n)
+        R = _as_array(self.R, (3, 3), "R", n)
+        t = _as_array(self.t, (3,), "t", n)
+        dist = _as_array(self.dist, (5,), "dist", n)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"Camera {n!r}: field 'K' needs fx, fy > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-12:
+            raise ValueError(f"Camera {n!r}: field 'K' last row must be [0, 0, 1] and K[1,0] = 0, got {K}")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+            raise ValueError(f"Camera {n!r}: field 'R' must be a rotation (orthonormal, det +1)")
+        for fname in ("width", "height"):
+            v = getattr(self, fname)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+                raise ValueError(f"Camera {n!r}: field {fname!r} must be a positive integer, got {v!r}")
+            object.__setattr__(self, fname, int(v))
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "dist", dist)
+
+    # ---------------------------------------------------------------- geometry
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates, metres: C = -R^T t."""
+        return -self.R.T @ self.t
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.width, self.height
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points, metres -> (N, 3) camera-frame points, metres."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return pts @ self.R.T + self.t
+
+    def project(self, points: np.ndarray, return_depth: bool = False):
+        """Project (N, 3) world points (metres) to (N, 2) pixels (u = column, v = row), with distortion.
+
+        Points at or behind the camera plane (z <= 0) get NaN pixels; ``return_depth`` also returns
+        the (N,) camera-frame depth z so callers can tell them apart.
+        """
+        pc = self.to_camera(points)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = pc[:, 0] / z
+            y = pc[:, 1] / z
+        if np.any(self.dist):
+            k1, k2, p1, p2, k3 = self.dist
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            x, y = xd, yd
+        K = self.K
+        uv = np.empty((pc.shape[0], 2))
+        uv[:, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+        uv[:, 1] = K[1, 1] * y + K[1, 2]
+        uv[z <= 0] = np.nan
+        return (uv, z) if return_depth else uv
+
+    # ---------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "K": self.K.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "dist": self.dist.tolist(),
+            "width": self.width,
+            "height": self.height,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Camera:
+        if not isinstance(d, dict):
+            raise ValueError(f"camera entry must be an object, got {type(d).__name__}")
+        missing = [k for k in ("name", "K", "R", "t", "width", "height") if k not in d]
+        if missing:
+            raise ValueError(f"camera {d.get('name', '?')!r}: missing field(s) {missing}")
+        return cls(
+            name=d["name"],
+            K=d["K"],
+            R=d["R"],
+            t=d["t"],
+            dist=d.get("dist", [0.0] * 5),
+            width=d["width"],
+            height=d["height"],
+        )
+
+    def __repr__(self) -> str:
+        c = np.round(self.center, 3).tolist()
+        return f"Camera({self.name!r}, {self.width}x{self.height}, f={self.K[0, 0]:.1f}, centre={c})"
+
+
+def intrinsics(f: float, width: int, height: int, fy: float | None = None) -> np.ndarray:
+    """(3, 3) K with the principal point at the image centre ((W-1)/2, (H-1)/2 in pixel-centre terms)."""
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f if fy is None else fy, (height - 1) / 2.0],
+                     [0.0, 0.0, 1.0]])
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0), K=None, size=(640, 480), name="cam", dist=None) -> Camera:
+    """Camera at ``eye`` (3,) metres looking at ``target`` (3,), image 'up' towards world ``up``.
+
+    ``K`` defaults to a 60-degree horizontal field of view centred on the image; ``size`` = (W, H).
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    up = np.asarray(up, dtype=np.float64)
+    z = target - eye
+    if np.linalg.norm(z) < 1e-12:
+        raise ValueError(f"look_at {name!r}: eye and target coincide ({eye})")
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)  # OpenCV: y is down, so x = forward x up points right
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError(f"look_at {name!r}: 'up' {up} is parallel to the viewing direction")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    t = -R @ eye
+    W, H = int(size[0]), int(size[1])
+    if K is None:
+        K = intrinsics(W / (2.0 * np.tan(np.radians(30.0))), W, H)
+    return Camera(name=name, K=K, R=R, t=t, dist=np.zeros(5) if dist is None else dist, width=W, height=H)
+
+
+# -------------------------------------------------------------------- rig files
+def save_rig(path, cameras: list[Camera]) -> Path:
+    """Write ``cameras`` as hullforge-rig/1 JSON, atomically (temp file in the same folder + os.replace)."""
+    path = Path(path)
+    names = [c.name for c in cameras]
+    if len(set(names)) != len(names):
+        raise ValueError(f"save_rig {path}: camera names must be unique, got {names}")
+    doc = {"format": RIG_FORMAT, "cameras": [c.to_dict() for c in cameras]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(doc, fh, indent=1)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_rig(path) -> list[Camera]:
+    """Read a hullforge-rig/1 JSON file; errors name the file, the camera and the field."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"rig file {path}: not found") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"rig file {path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != RIG_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise ValueError(f"rig file {path}: field 'format' must be {RIG_FORMAT!r}, got {got!r}")
+    cams = doc.get("cameras")
+    if not isinstance(cams, list) or not cams:
+        raise ValueError(f"rig file {path}: field 'cameras' must be a non-empty list")
+    out = []
+    for i, entry in enumerate(cams):
+        try:
+            out.append(Camera.from_dict(entry))
+        except ValueError as exc:
+            raise ValueError(f"rig file {path}: cameras[{i}]: {exc}") from None
+    names = [c.name for c in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"rig file {path}: camera names must be unique, got {names}")
+    return out

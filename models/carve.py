@@ -1,0 +1,220 @@
+"""Space carving: silhouettes + calibrated cameras -> visual hull voxels.
+
+`carve` is the octree carver of DESIGN.md; `carve_dense` projects every leaf centre and is the
+reference it is tested against. Both return the same lattice (origin = bounds low corner,
+cell = leaf_size), so their outputs compare index for index.
+
+A voxel is in the hull iff its centre projects into the silhouette of every view (the dense rule).
+The octree reaches the same answer faster: a cube whose footprint (bounding box of its 8 projected
+corners, widened to every pixel it touches) holds no silhouette pixel in some view cannot contain a
+kept centre, and one whose footprint is all silhouette in every view contains only kept centres.
+For pinhole cameras the two are therefore identical; with lens distortion the corner bounding box is
+an approximation and results may differ in cells next to the surface.
+
+Outside the image counts as "not silhouette": a voxel a camera does not see is carved. That makes
+the hull the part of the volume every camera sees, which is what a person half out of frame in one
+view should give (rather than an unbounded cone). Choose ``bounds`` so that all cameras see the
+capture volume.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+
+from .camera import Camera
+from .voxels import VoxelGrid
+
+#: Default carving volume (metres, world frame): the ~3 x 3 m capture area, floor to 2.2 m.
+DEFAULT_BOUNDS = (np.array([-1.5, -1.5, 0.0]), np.array([1.5, 1.5, 2.2]))
+#: Most leaf cells per axis we accept (a guard against a leaf size in mm passed as metres).
+MAX_CELLS_PER_AXIS = 4096
+
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
+
+
+def _validate(masks, cameras, bounds, leaf_size):
+    """Check inputs once at the edge; return (bool masks, lo, hi, n cells per axis) or raise ValueError."""
+    cameras = list(cameras)
+    if not cameras:
+        raise ValueError("carve: need at least one camera")
+    if not all(isinstance(c, Camera) for c in cameras):
+        raise ValueError("carve: 'cameras' must be models.camera.Camera instances")
+    if isinstance(masks, np.ndarray) and masks.ndim == 3:
+        masks = list(masks)
+    masks = list(masks)
+    if len(masks) != len(cameras):
+        raise ValueError(f"carve: got {len(masks)} masks for {len(cameras)} cameras; need one per camera")
+    out = []
+    for m, cam in zip(masks, cameras, strict=True):
+        m = np.asarray(m)
+        if m.shape != (cam.height, cam.width):
+            raise ValueError(f"carve: mask for camera {cam.name!r} has shape {m.shape}, expected "
+                             f"(height, width) = ({cam.height}, {cam.width})")
+        if m.dtype != bool:
+            if not np.issubdtype(m.dtype, np.number):
+                raise ValueError(f"carve: mask for camera {cam.name!r} must be bool or numeric, "
+                                 f"got {m.dtype}")
+            if np.issubdtype(m.dtype, np.floating) and not np.all(np.isfinite(m)):
+                raise ValueError(f"carve: mask for camera {cam.name!r} contains NaN or inf")
+            m = m != 0
+        out.append(m)
+    lo, hi = DEFAULT_BOUNDS if bounds is None else bounds
+    lo = np.asarray(lo, dtype=np.float64).reshape(-1)
+    hi = np.asarray(hi, dtype=np.float64).reshape(-1)
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"carve: 'bounds' must be two finite (3,) points (lo, hi) in metres, got {bounds!r}")
+    if np.any(hi <= lo):
+        raise ValueError(f"carve: 'bounds' needs hi > lo on every axis, got lo={lo}, hi={hi}")
+    leaf_size = float(leaf_size)
+    if not np.isfinite(leaf_size) or leaf_size <= 0:
+        raise ValueError(f"carve: 'leaf_size' must be a positive number of metres, got {leaf_size!r}")
+    n = np.maximum(np.ceil((hi - lo) / leaf_size - 1e-9), 1).astype(np.int64)
+    if np.any(n > MAX_CELLS_PER_AXIS):
+        raise ValueError(f"carve: leaf_size {leaf_size} m gives {n.tolist()} cells per axis "
+                         f"(max {MAX_CELLS_PER_AXIS}); is it in metres?")
+    box = lo + _CORNERS * (hi - lo)
+    for cam in cameras:
+        uv, z = cam.project(box, return_depth=True)
+        if np.all(z <= 0):
+            raise ValueError(f"carve: camera {cam.name!r} has the whole carving volume {lo}..{hi} behind it")
+        if np.all(z > 0):
+            umin, vmin = uv.min(axis=0)
+            umax, vmax = uv.max(axis=0)
+            if umax < -0.5 or vmax < -0.5 or umin > cam.width - 0.5 or vmin > cam.height - 0.5:
+                raise ValueError(f"carve: camera {cam.name!r} sees none of the carving volume {lo}..{hi} "
+                                 f"(it projects to u in [{umin:.0f}, {umax:.0f}], "
+                                 f"v in [{vmin:.0f}, {vmax:.0f}], "
+                                 f"image is {cam.width}x{cam.height})")
+    return out, cameras, lo, hi, leaf_size, n
+
+
+def _empty(lo, leaf_size, why: str) -> VoxelGrid:
+    warnings.warn(f"carve: {why}; returning an empty hull", stacklevel=3)
+    return VoxelGrid(lo, leaf_size, np.zeros((0, 3), dtype=np.int32))
+
+
+def _centres_inside(points: np.ndarray, cam: Camera, mask: np.ndarray) -> np.ndarray:
+    """(N,) bool: point projects in front of the camera onto a silhouette pixel (nearest pixel centre)."""
+    uv, z = cam.project(points, return_depth=True)
+    ok = z > 0
+    uv = np.where(ok[:, None], uv, -1.0)
+    col = np.floor(uv[:, 0] + 0.5)
+    row = np.floor(uv[:, 1] + 0.5)
+    ok &= (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+    res = np.zeros(len(points), dtype=bool)
+    res[ok] = mask[row[ok].astype(np.intp), col[ok].astype(np.intp)]
+    return res
+
+
+def _integral(mask: np.ndarray) -> np.ndarray:
+    """(H+1, W+1) int32 summed-area table: S[r, c] = number of silhouette pixels in rows < r, cols < c."""
+    S = np.zeros((mask.shape[0] + 1, mask.shape[1] + 1), dtype=np.int32)
+    np.cumsum(np.cumsum(mask, axis=0, dtype=np.int32), axis=1, out=S[1:, 1:])
+    return S
+
+
+def _cube_states(corners: np.ndarray, cam: Camera, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For M cubes given by (M, 8, 3) corners: (empty, full) (M,) bool in this view.
+
+    Footprint = every pixel whose square meets the bounding box of the projected corners. Cubes with a
+    corner at or behind the camera plane are neither (undecided from this view), unless all are.
+    """
+    M = corners.shape[0]
+    uv, z = cam.project(corners.reshape(-1, 3), return_depth=True)
+    z = z.reshape(M, 8)
+    behind_any = np.any(z <= 0, axis=1)
+    behind_all = np.all(z <= 0, axis=1)
+    uv = np.nan_to_num(uv.reshape(M, 8, 2), nan=0.0, posinf=0.0, neginf=0.0)
+    uv = np.clip(uv, -1e7, 1e7)
+    c0 = np.floor(uv[..., 0].min(axis=1) + 0.5).astype(np.int64)
+    c1 = np.floor(uv[..., 0].max(axis=1) + 0.5).astype(np.int64)
+    r0 = np.floor(uv[..., 1].min(axis=1) + 0.5).astype(np.int64)
+    r1 = np.floor(uv[..., 1].max(axis=1) + 0.5).astype(np.int64)
+    area = (c1 - c0 + 1) * (r1 - r0 + 1)
+    W, H = cam.width, cam.height
+    cc0, cc1 = np.clip(c0, 0, W), np.clip(c1 + 1, 0, W)  # half-open clipped column range
+    rr0, rr1 = np.clip(r0, 0, H), np.clip(r1 + 1, 0, H)
+    count = S[rr1, cc1].astype(np.int64) - S[rr0, cc1] - S[rr1, cc0] + S[rr0, cc0]
+    empty = ((count == 0) & ~behind_any) | behind_all
+    full = (count == area) & ~behind_any
+    return empty, full
+
+
+def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
+          leaf_size: float = 0.015) -> VoxelGrid:
+    """Octree visual hull. masks: per camera (H, W) bool, row 0 at top; bounds: (lo, hi) (3,) metres
+    or None for `DEFAULT_BOUNDS`; leaf_size: metres. Returns the hull on the lattice anchored at lo.
+
+    Starts from one cube of 2^L leaves per side enclosing the bounds and refines level by level, every
+    level vectorised over all its cubes: carve if the footprint is empty in any view, keep whole if
+    full in all views, else split in 8. Cubes still undecided at leaf size are kept iff their centre
+    projects into every silhouette (the `carve_dense` rule). Outside the image is "not silhouette"
+    (see module docstring). An all-empty silhouette gives an empty hull and a warning.
+    """
+    masks, cameras, lo, hi, leaf, n = _validate(masks, cameras, bounds, leaf_size)
+    for m, cam in zip(masks, cameras, strict=True):
+        if not m.any():
+            return _empty(lo, leaf, f"silhouette of camera {cam.name!r} is empty")
+    tables = [_integral(m) for m in masks]
+    L = int(np.ceil(np.log2(n.max()))) if n.max() > 1 else 0
+    cubes = np.zeros((1, 3), dtype=np.int64)
+    kept = []
+    for level in range(L, -1, -1):
+        s = 1 << level
+        lo_idx = cubes * s
+        cubes = cubes[np.all(lo_idx < n, axis=1)]  # cubes wholly past the bounds hold no leaf
+        lo_idx = cubes * s
+        if len(cubes) == 0:
+            break
+        hi_idx = np.minimum(lo_idx + s, n)
+        corner_idx = np.where(_CORNERS[None].astype(bool), hi_idx[:, None, :], lo_idx[:, None, :])
+        corners = lo + corner_idx * leaf  # (M, 8, 3) metres
+        undecided = np.ones(len(cubes), dtype=bool)
+        full_all = np.ones(len(cubes), dtype=bool)
+        for cam, S in zip(cameras, tables, strict=True):
+            idx = np.flatnonzero(undecided)
+            empty, full = _cube_states(corners[idx], cam, S)
+            undecided[idx[empty]] = False
+            full_all[idx[empty]] = False
+            full_all[idx[~full]] = False
+        full_all &= undecided
+        if full_all.any():
+            off = np.stack(np.meshgrid(*(np.arange(s),) * 3, indexing="ij"), -1).reshape(-1, 3)
+            leaves = (lo_idx[full_all][:, None, :] + off[None]).reshape(-1, 3)
+            kept.append(leaves[np.all(leaves < n, axis=1)])
+        mixed = cubes[undecided & ~full_all]
+        if level == 0:
+            centres = lo + (mixed + 0.5) * leaf
+            inside = np.ones(len(mixed), dtype=bool)
+            for cam, m in zip(cameras, masks, strict=True):
+                idx = np.flatnonzero(inside)
+                inside[idx] = _centres_inside(centres[idx], cam, m)
+            kept.append(mixed[inside])
+        else:
+            cubes = (mixed[:, None, :] * 2 + _CORNERS[None]).reshape(-1, 3)
+    ijk = np.concatenate(kept).astype(np.int32) if kept else np.zeros((0, 3), dtype=np.int32)
+    return VoxelGrid(lo, leaf, ijk).sorted()
+
+
+def carve_dense(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
+                leaf_size: float = 0.015, chunk: int = 1 << 20) -> VoxelGrid:
+    """Reference carver: project every leaf centre into every view; same inputs/outputs as `carve`."""
+    masks, cameras, lo, hi, leaf, n = _validate(masks, cameras, bounds, leaf_size)
+    for m, cam in zip(masks, cameras, strict=True):
+        if not m.any():
+            return _empty(lo, leaf, f"silhouette of camera {cam.name!r} is empty")
+    total = int(np.prod(n))
+    kept = []
+    for start in range(0, total, chunk):
+        flat = np.arange(start, min(start + chunk, total))
+        ijk = np.stack(np.unravel_index(flat, tuple(n)), axis=1)
+        centres = lo + (ijk + 0.5) * leaf
+        inside = np.ones(len(flat), dtype=bool)
+        for cam, m in zip(cameras, masks, strict=True):
+            idx = np.flatnonzero(inside)
+            inside[idx] = _centres_inside(centres[idx], cam, m)
+        kept.append(ijk[inside])
+    return VoxelGrid(lo, leaf, np.concatenate(kept).astype(np.int32))
