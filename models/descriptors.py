@@ -1,0 +1,241 @@
+"""Hull descriptors: the cylindrical descriptor (orientation input) and the 3D shape context (per voxel).
+
+Both are used at data time and at inference time, so their settings travel inside trained models as a
+`DescriptorConfig`. Points are (N, 3) world coordinates in metres (e.g. `VoxelGrid.centres()`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+__all__ = ["DescriptorConfig", "cylindrical_descriptor", "sample_voxels", "shape_context", "yaw_matrix"]
+
+
+@dataclass(frozen=True)
+class DescriptorConfig:
+    """Bin layout of both descriptors.
+
+    Cylindrical: ``cyl_axial x cyl_radial x cyl_angular`` bins (400 by default), flattened in that
+    order (axial slowest). Shape context: ``sc_radial x sc_elevation x sc_azimuth`` (1600), flattened
+    the same way, radii log-spaced from ``r_min`` to ``r_max`` in units of the mean pairwise distance of
+    the sampled voxels; ``n_samples`` voxels per frame.
+    """
+
+    cyl_axial: int = 10
+    cyl_radial: int = 5
+    cyl_angular: int = 8
+    sc_radial: int = 10
+    sc_elevation: int = 10
+    sc_azimuth: int = 16
+    r_min: float = 1.0 / 16.0
+    r_max: float = 4.0
+    n_samples: int = 2000
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int", int):
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                    raise ValueError(f"DescriptorConfig: field {f.name!r} must be a positive integer, "
+                                     f"got {v!r}")
+            elif not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"DescriptorConfig: field {f.name!r} must be a positive number, got {v!r}")
+        if self.r_max <= self.r_min:
+            raise ValueError(f"DescriptorConfig: r_max ({self.r_max}) must exceed r_min ({self.r_min})")
+        if self.sc_dim * max(self.n_samples, 1) >= 1 << 24:
+            raise ValueError("DescriptorConfig: sc bins x n_samples must stay below 2**24 "
+                             "(float32-exact index)")
+
+    @property
+    def cyl_dim(self) -> int:
+        return self.cyl_axial * self.cyl_radial * self.cyl_angular
+
+    @property
+    def sc_dim(self) -> int:
+        return self.sc_radial * self.sc_elevation * self.sc_azimuth
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DescriptorConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"DescriptorConfig: unknown field(s) {sorted(unknown)}")
+        return cls(**d)
+
+
+DEFAULT_CONFIG = DescriptorConfig()
+
+
+def _points(points, what: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{what}: points must have shape (N, 3), got {pts.shape}")
+    if len(pts) == 0:
+        raise ValueError(f"{what}: need at least one point, got an empty hull")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError(f"{what}: points contain NaN or inf")
+    return pts
+
+
+def _bin(x: np.ndarray, lo: float, width: float, n: int) -> np.ndarray:
+    """Uniform bins of ``width`` from ``lo``; values at or past the last edge go to bin n-1."""
+    if width <= 0:
+        return np.zeros(x.shape, dtype=np.int64)
+    return np.clip(np.floor((x - lo) / width), 0, n - 1).astype(np.int64)
+
+
+def cylindrical_descriptor(points, config: DescriptorConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """(N, 3) hull points, metres -> (cyl_dim,) float64 normalised counts (sum 1).
+
+    Vertical (world Z) axis through the hull's x-y centroid; axial bins span the hull's z range, radial
+    bins [0, max distance from the axis], angular bins atan2(dy, dx) over [-pi, pi) in the WORLD frame,
+    so the descriptor changes when the person turns: that is what lets it regress orientation.
+    """
+    pts = _points(points, "cylindrical_descriptor")
+    c = config
+    d = pts[:, :2] - pts[:, :2].mean(axis=0)
+    z = pts[:, 2]
+    rho = np.hypot(d[:, 0], d[:, 1])
+    zmin, height, radius = z.min(), np.ptp(z), rho.max()
+    a = _bin(z, zmin, height / c.cyl_axial, c.cyl_axial)
+    r = _bin(rho, 0.0, radius / c.cyl_radial, c.cyl_radial)
+    t = _bin(np.arctan2(d[:, 1], d[:, 0]), -np.pi, 2 * np.pi / c.cyl_angular, c.cyl_angular)
+    idx = (a * c.cyl_radial + r) * c.cyl_angular + t
+    hist = np.bincount(idx, minlength=c.cyl_dim).astype(np.float64)
+    return hist / hist.sum()
+
+
+def sample_voxels(n_points: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n,) int64 indices into n_points, uniform without replacement.
+
+    If the hull has fewer than n points, every point is taken once and the remainder is drawn with
+    replacement, so the output shape is fixed (datasets store n rows per frame).
+    """
+    if n_points < 1:
+        raise ValueError("sample_voxels: the hull is empty (n_points = 0)")
+    if n < 1:
+        raise ValueError(f"sample_voxels: n must be >= 1, got {n}")
+    if n_points >= n:
+        return np.sort(rng.choice(n_points, size=n, replace=False))
+    extra = rng.choice(n_points, size=n - n_points, replace=True)
+    return np.sort(np.concatenate([np.arange(n_points), extra]))
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """(3, 3) rotation by ``yaw`` radians about world +Z (body -> world)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _orientation(orientation) -> np.ndarray:
+    rot = np.asarray(orientation, dtype=np.float64)
+    if rot.ndim == 0:
+        if not np.isfinite(rot):
+            raise ValueError("shape_context: yaw is NaN or inf")
+        return yaw_matrix(float(rot))
+    if rot.shape != (3, 3) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-5) or np.linalg.det(rot) < 0:
+        raise ValueError("shape_context: orientation must be a yaw in radians or a (3, 3) rotation matrix")
+    return rot
+
+
+def shape_context(points, sample, origin, orientation, n_samples: int | None = None,
+                  config: DescriptorConfig = DEFAULT_CONFIG, chunk_pairs: int = 1 << 18) -> np.ndarray:
+    """3D shape context of sampled hull voxels: (n_samples, sc_dim) float32, each row sums to 1.
+
+    points: (N, 3) metres, world. sample: (n,) indices into points, or a Generator (then
+    `sample_voxels` draws ``n_samples``, default ``config.n_samples``). origin: (3,) metres, the root
+    estimate. orientation: yaw (radians about +Z) or (3, 3) body -> world rotation.
+
+    Each sampled voxel votes every OTHER sampled voxel (not all N: 2000^2 pairs keep a frame < 100 ms)
+    into log-radial x elevation x azimuth bins of the offset expressed in the body frame
+    ``q = R^T (p - origin)``, so rotating the hull and the orientation together leaves it unchanged.
+    Elevation is atan2(dz, horizontal distance), uniform in angle over [-pi/2, pi/2]; azimuth uniform over
+    [-pi, pi). Radii are divided by the mean pairwise distance of the samples (invariant to any rotation,
+    and unlike hull height not halved when the person crouches); r < r_min falls in the first radial
+    bin, r > r_max in the last, so every other sample votes. Duplicate samples (hulls smaller than n)
+    vote at r = 0, i.e. the first radial bin.
+
+    Implementation: float32 per chunk of rows; the bin index row*D + (e*A + a) is assembled in float32
+    (exact below 2**24), the radial part added once the scale is known, then one np.bincount.
+    """
+    c = config
+    pts = _points(points, "shape_context")
+    if isinstance(sample, np.random.Generator):
+        idx = sample_voxels(len(pts), c.n_samples if n_samples is None else int(n_samples), sample)
+    else:
+        idx = np.asarray(sample)
+        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError("shape_context: sample must be a 1-D integer index array or a Generator")
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(pts)):
+            raise ValueError(f"shape_context: sample indices must lie in [0, {len(pts)})")
+    n = len(idx)
+    if n < 2:
+        raise ValueError(f"shape_context: need at least 2 samples, got {n}")
+    if n * c.sc_dim >= 1 << 24:
+        raise ValueError(f"shape_context: {n} samples x {c.sc_dim} bins exceeds the float32-exact "
+                         "index range")
+    origin = np.asarray(origin, dtype=np.float64).reshape(-1)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        raise ValueError(f"shape_context: origin must be 3 finite numbers (metres), got {origin}")
+    q = ((pts[idx] - origin) @ _orientation(orientation)).astype(np.float32)  # (n, 3) body frame
+    X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
+
+    D = c.sc_dim
+    EA = c.sc_elevation * c.sc_azimuth
+    e_scale = np.float32(c.sc_elevation / np.pi)
+    a_scale = np.float32(c.sc_azimuth / (2 * np.pi))
+    half_pi, pi = np.float32(np.pi / 2), np.float32(np.pi)
+    partial = np.empty((n, n), dtype=np.float32)  # row*D + e*A + a
+    logr = np.empty((n, n), dtype=np.float32)
+    rsum = 0.0
+    rows = max(1, chunk_pairs // n)
+    with np.errstate(divide="ignore"):
+        for a in range(0, n, rows):
+            b = min(a + rows, n)
+            dx = X[None, :] - X[a:b, None]
+            dy = Y[None, :] - Y[a:b, None]
+            dz = Z[None, :] - Z[a:b, None]
+            h2 = dx * dx
+            h2 += dy * dy
+            az = np.arctan2(dy, dx)
+            np.sqrt(h2, out=dx)  # horizontal distance
+            el = np.arctan2(dz, dx)
+            dz *= dz
+            h2 += dz  # r^2
+            np.sqrt(h2, out=dy)
+            rsum += float(dy.sum(dtype=np.float64))
+            np.log(dy, out=logr[a:b])
+            el += half_pi
+            el *= e_scale
+            np.floor(el, out=el)
+            np.minimum(el, c.sc_elevation - 1, out=el)
+            az += pi
+            az *= a_scale
+            np.floor(az, out=az)
+            np.minimum(az, c.sc_azimuth - 1, out=az)
+            el *= c.sc_azimuth
+            el += az
+            el += (np.arange(a, b, dtype=np.float32) * D)[:, None]
+            partial[a:b] = el
+    diag = np.arange(n)
+    partial[diag, diag] = n * D  # self-pairs land in a dump row that is dropped below
+    scale = rsum / (n * (n - 1))
+    if scale <= 0:
+        raise ValueError("shape_context: all sampled points coincide (mean pairwise distance is 0)")
+    n_r = c.sc_radial
+    inv_dlog = np.float32(n_r / np.log(c.r_max / c.r_min))
+    logr -= np.float32(np.log(scale * c.r_min))
+    logr *= inv_dlog
+    np.floor(logr, out=logr)
+    np.clip(logr, 0, n_r - 1, out=logr)
+    logr *= EA
+    partial += logr
+    counts = np.bincount(partial.astype(np.int32).ravel(), minlength=(n + 1) * D)[: n * D]
+    out = counts.reshape(n, D).astype(np.float32)
+    out /= np.float32(n - 1)
+    return out

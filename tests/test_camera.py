@@ -1,0 +1,167 @@
+import json
+
+import numpy as np
+import pytest
+
+from models.camera import Camera, intrinsics, load_rig, look_at, save_rig
+from models.camera_rigs import default_rig, load_any, load_campus, load_h36m, load_shelf
+from tests.shared_paths import requires_shared
+
+
+def _cam(**kw):
+    base = dict(name="c", K=intrinsics(500.0, 640, 480), R=np.eye(3), t=[0.0, 0.0, 2.0], width=640,
+                height=480)
+    base.update(kw)
+    return Camera(**base)
+
+
+def test_project_known_points_pinhole():
+    cam = _cam()
+    # camera at (0, 0, -2) looking along +Z world; principal point (319.5, 239.5)
+    pts = np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0], [0.0, -0.2, 2.0]])
+    uv = cam.project(pts)
+    np.testing.assert_allclose(uv, [[319.5, 239.5], [319.5 + 100.0, 239.5], [319.5, 239.5 - 25.0]])
+    np.testing.assert_allclose(cam.center, [0.0, 0.0, -2.0])
+
+
+def test_project_behind_camera_is_nan():
+    uv, z = _cam().project([[0.0, 0.0, -3.0]], return_depth=True)
+    assert np.all(np.isnan(uv)) and z[0] < 0
+
+
+def test_project_distortion_matches_opencv_formula():
+    k1, k2, p1, p2, k3 = 0.1, -0.05, 0.002, -0.001, 0.01
+    cam = _cam(dist=[k1, k2, p1, p2, k3])
+    x, y = 0.3, -0.2  # normalised coordinates of the point (0.6, -0.4, 0) at depth 2
+    r2 = x * x + y * y
+    rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    np.testing.assert_allclose(cam.project([[0.6, -0.4, 0.0]])[0], [500 * xd + 319.5, 500 * yd + 239.5])
+
+
+def test_look_at_conventions():
+    cam = look_at([0.0, -4.0, 1.0], [0.0, 0.0, 1.0], size=(640, 480))
+    # person's left (+X) appears on the image right for a camera in front (at -Y) of the person
+    uv = cam.project([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [0.0, 0.0, 1.5]])
+    np.testing.assert_allclose(uv[0], [319.5, 239.5], atol=1e-9)
+    assert uv[1, 0] > uv[0, 0]  # +X -> right
+    assert uv[2, 1] < uv[0, 1]  # up -> smaller row
+    np.testing.assert_allclose(cam.center, [0.0, -4.0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        (dict(K=np.eye(2)), "K"),
+        (dict(K=np.diag([-1.0, 1.0, 1.0])), "K"),
+        (dict(R=np.diag([1.0, 1.0, -1.0])), "R"),
+        (dict(R=np.ones((3, 3))), "R"),
+        (dict(t=[0.0, np.nan, 1.0]), "t"),
+        (dict(dist=[0.0] * 4), "dist"),
+        (dict(width=0), "width"),
+        (dict(height=2.5), "height"),
+        (dict(name=""), "name"),
+    ],
+)
+def test_camera_validation_names_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        _cam(**kw)
+
+
+def test_rig_json_round_trip(tmp_path):
+    cams = default_rig()
+    cams[1] = Camera(cams[1].name, cams[1].K, cams[1].R, cams[1].t, [0.1, 0.0, 0.001, 0.0, 0.0], 640, 480)
+    path = save_rig(tmp_path / "rigs" / "r.json", cams)
+    assert json.loads(path.read_text())["format"] == "hullforge-rig/1"
+    back = load_rig(path)
+    assert [c.name for c in back] == [c.name for c in cams]
+    pts = np.random.default_rng(0).uniform(-1, 1, (20, 3)) + [0, 0, 1]
+    for a, b in zip(cams, back, strict=True):
+        np.testing.assert_allclose(a.project(pts), b.project(pts), atol=1e-9)
+        assert (a.width, a.height) == (b.width, b.height)
+    assert load_any(path)[0].name == cams[0].name
+    assert not list(path.parent.glob("*.tmp"))  # atomic write leaves no temp file
+
+
+def test_rig_json_errors_name_file_and_field(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        load_rig(p)
+    p.write_text(json.dumps({"format": "other/9", "cameras": []}))
+    with pytest.raises(ValueError, match="format"):
+        load_rig(p)
+    d = default_rig()[0].to_dict()
+    d["R"] = [[1, 0], [0, 1]]
+    p.write_text(json.dumps({"format": "hullforge-rig/1", "cameras": [d]}))
+    with pytest.raises(ValueError, match=r"bad.json.*cameras\[0\].*'R'"):
+        load_rig(p)
+    d = default_rig()[0].to_dict()
+    del d["width"]
+    p.write_text(json.dumps({"format": "hullforge-rig/1", "cameras": [d]}))
+    with pytest.raises(ValueError, match="width"):
+        load_rig(p)
+    with pytest.raises(ValueError, match="not found"):
+        load_rig(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="unique"):
+        save_rig(tmp_path / "dup.json", [default_rig()[0]] * 2)
+
+
+def test_default_rig_sees_person_anywhere_in_capture_area():
+    cams = default_rig()
+    assert len(cams) == 4 and all((c.width, c.height) == (640, 480) for c in cams)
+    assert all(abs(c.center[2] - 2.0) < 1e-9 for c in cams)
+    # a 2 m tall, 0.6 m wide person standing at the centre and at the area's edge midpoints
+    for x, y in [(0, 0), (1.0, 0), (0, -1.0), (-1.0, 0), (0, 1.0)]:
+        box = np.array([[x + sx, y + sy, z] for sx in (-0.3, 0.3) for sy in (-0.3, 0.3) for z in (0.0, 2.0)])
+        for c in cams:
+            uv = c.project(box)
+            assert np.all((uv >= -0.5) & (uv < [c.width - 0.5, c.height - 0.5])), (c.name, x, y)
+
+
+def test_load_any_unknown():
+    with pytest.raises(ValueError, match="not a known rig"):
+        load_any("nope")
+
+
+def _looks_at_origin(cams, tol_px):
+    """Every camera sees the world origin region (capture centre at ~1 m height) in front of it."""
+    for c in cams:
+        uv, z = c.project([[0.0, 0.0, 1.0]], return_depth=True)
+        assert z[0] > 1.0, c.name
+        assert -tol_px <= uv[0, 0] < c.width + tol_px and -tol_px <= uv[0, 1] < c.height + tol_px, c.name
+
+
+@requires_shared("cameras/h36m_4cam_videopose3d.json")
+def test_h36m_loader():
+    cams = load_h36m("S1")
+    assert [c.name for c in cams] == ["54138969", "55011271", "58860488", "60457274"]
+    assert (cams[0].width, cams[0].height) == (1000, 1002)
+    np.testing.assert_allclose(cams[0].center, [1.8411070556640625, 4.95528466796875, 1.5634454345703125],
+                               atol=1e-5)
+    assert cams[0].dist[0] == pytest.approx(-0.20709891617298126)
+    _looks_at_origin(cams, 0)
+    with pytest.raises(ValueError, match="S2"):
+        load_h36m("S2")  # empty in the source
+
+
+@requires_shared("cameras/humaneva_I_C1C3_extrinsics_videopose3d.json")
+def test_humaneva_loader():
+    cams = load_any("humaneva:S2")
+    assert [c.name for c in cams] == ["C1", "C2", "C3"]
+    np.testing.assert_allclose(cams[0].center, [4.1129121, 0.6264929, 1.5452988], atol=1e-6)
+    _looks_at_origin(cams, 0)
+
+
+@requires_shared("cameras/shelf_5cam_voxelpose_calibration_shelf.json")
+def test_shelf_campus_loaders():
+    shelf = load_shelf()
+    assert len(shelf) == 5 and (shelf[0].width, shelf[0].height) == (1032, 776)
+    np.testing.assert_allclose(shelf[0].center, [-1.5864496077989998, -2.10946905869, 1.104209800652],
+                               atol=1e-5)  # R is given to 6 digits
+    campus = load_campus()
+    assert len(campus) == 3 and campus[2].K[0, 0] > 0
+    # VoxelPose: x_cam = R (X - T): the camera centre itself maps to the camera origin
+    for c in shelf + campus:
+        np.testing.assert_allclose(c.to_camera(c.center[None]), 0.0, atol=1e-5)
