@@ -1,0 +1,306 @@
+"""Map a BVH motion onto the cmu_mb rig: naming scheme, axes, units, frame rate, rest-pose alignment.
+
+Why rest-pose alignment and not "copy the local rotations": our rig rests in MakeHuman's A-pose (arms
+~45 degrees down), the CMU files rest in a T-pose, and the Daz-friendly files have other bones
+altogether. Copying locals would leave every arm 45 degrees off. Instead, per frame, the source's
+global rotations G^s (converted to our axes) drive our bones through a fixed per-bone correction
+
+    G_i = G^s_{s(i)} C_i,    C_i d^rig_i = d^src_i  (minimal rotation, rest directions, unit vectors)
+
+so that our posed bone direction G_i d^rig_i equals the source's posed direction G^s d^src_i exactly.
+Our locals are then R_i = G_parent^T G_i (the project convention: local rotations in world-aligned
+rest frames, ``models.skeleton``). A bone whose source segment has zero length (cmu_mb's Hips and
+LeftHand: their children sit at the same point) inherits its parent's correction, which keeps the
+rig's own rest relation to the parent; a bone with no source joint gets the identity local.
+
+Axes: BVH here is Y up and the character faces +Z at rest; ours is Z up, facing -Y, left +X, so
+v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y)) and G_ours = M G M^T.
+Units: CMU units (x 0.0254 / 0.45 m) for cmu_mb and ASF names; the Daz files are centimetres. Both
+are the candidate that makes the rest skeleton human-sized (:func:`detect_unit`).
+
+Root: the source pelvis trajectory (metres) is scaled by ratio = our rest hip height / the source's
+rest hip height (each measured from the Hips head down to the lowest rest joint), so a shorter rig
+takes shorter strides and its feet stay near the floor (z = 0 = the source floor). Unless
+``keep_trajectory``, x and y are shifted so the first frame's pelvis is above the world origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from datagen.bvh import BvhMotion
+from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name
+
+CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
+UNIT_CANDIDATES_M = (CMU_UNIT_M, 0.01, 0.0254, 0.001, 1.0)
+#: BVH (Y up, faces +Z) -> ours (Z up, faces -Y).
+M_BVH = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+AMC2BVH_DEFAULT_FRAME_TIME = 0.033333           #: amc2bvh's header default; CMU captured at 120 fps
+CMU_FPS = 120.0
+
+
+class RetargetError(ValueError):
+    """The motion cannot be mapped onto the rig (unknown naming scheme); says which file and why."""
+
+
+@dataclass
+class RigMotion:
+    """A motion on the cmu_mb rig, in the project pose convention (``models.skeleton``).
+
+    rotations: (F, 31, 3, 3) local rotations in world-aligned rest frames. root_position: (F, 3) metres,
+    world frame (Z up, floor z = 0), position of the Hips head. fps: frames per second of these arrays.
+    """
+
+    name: str
+    source: str
+    scheme: str
+    fps: float
+    rotations: np.ndarray
+    root_position: np.ndarray
+    synthetic: bool = False
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """fps: output rate (None keeps the source rate). drop_tpose: "auto" drops frame 0 when it is
+    cgspeed's synthetic T-pose (root rotation exactly zero). keep_trajectory: keep the scaled source
+    x, y instead of starting above the origin. fix_amc2bvh_rate: read ASF-named files whose header says
+    amc2bvh's default 0.033333 s as the true 120 fps."""
+
+    fps: float | None = 30.0
+    drop_tpose: bool | str = "auto"
+    keep_trajectory: bool = False
+    fix_amc2bvh_rate: bool = True
+    unit_m: float | None = None
+
+
+# --- naming schemes --------------------------------------------------------------------------------
+# Per scheme: our bone -> (source joint, source tail) where the tail names the joint (or "end" for the
+# End Site) whose rest position fixes the source bone direction; None = derived (see _source_tail).
+
+_MB = {b: (b, None) for b in BONES}
+_MB_NAMES_2008 = {"LeftHandFinger1": "LFingers", "RightHandFinger1": "RFingers"}
+_MB_NAMES_2010 = {"LeftHandFinger1": "LeftHandIndex1", "RightHandFinger1": "RightHandIndex1"}
+
+_ASF_LEFT = {
+    "LHipJoint": "lhipjoint", "LeftUpLeg": "lfemur", "LeftLeg": "ltibia", "LeftFoot": "lfoot",
+    "LeftToeBase": "ltoes", "LeftShoulder": "lclavicle", "LeftArm": "lhumerus", "LeftForeArm": "lradius",
+    "LeftHand": "lwrist", "LeftFingerBase": "lhand", "LeftHandFinger1": "lfingers", "LThumb": "lthumb",
+}
+_ASF_NAMES = {
+    "Hips": "hip", "LowerBack": "lowerback", "Spine": "upperback", "Spine1": "thorax",
+    "Neck": "lowerneck", "Neck1": "upperneck", "Head": "head", **_ASF_LEFT,
+    **{mirror_name(b): "r" + s[1:] for b, s in _ASF_LEFT.items()},
+}
+
+_DAZ = {
+    "Hips": ("hip", "abdomen"), "LowerBack": ("hip", "abdomen"), "Spine": ("abdomen", "chest"),
+    "Spine1": ("chest", "neck"), "Neck": ("neck", "head"), "Neck1": ("neck", "head"), "Head": ("head", "end"),
+}
+for _side, _S in (("Left", "l"), ("Right", "r")):
+    _L = _side[0]
+    _DAZ.update({
+        f"{_L}HipJoint": ("hip", f"{_S}Thigh"), f"{_side}UpLeg": (f"{_S}Thigh", f"{_S}Shin"),
+        f"{_side}Leg": (f"{_S}Shin", f"{_S}Foot"), f"{_side}Foot": (f"{_S}Foot", "end"),
+        f"{_side}Shoulder": (f"{_S}Collar", f"{_S}Shldr"), f"{_side}Arm": (f"{_S}Shldr", f"{_S}ForeArm"),
+        f"{_side}ForeArm": (f"{_S}ForeArm", f"{_S}Hand"), f"{_side}Hand": (f"{_S}Hand", f"{_S}Mid1"),
+        f"{_side}FingerBase": (f"{_S}Mid1", f"{_S}Mid2"), f"{_side}HandFinger1": (f"{_S}Mid2", "end"),
+        f"{_L}Thumb": (f"{_S}Thumb1", f"{_S}Thumb2"),
+    })
+
+#: scheme -> our bone -> (source joint, tail or None). cmu_mb accepts both finger namings.
+SCHEMES: dict[str, dict[str, tuple[str, str | None]]] = {
+    "cmu_mb": _MB,
+    "cmu_asf": {b: (s, None) for b, s in _ASF_NAMES.items()},
+    "daz": _DAZ,
+}
+_ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "root"},)}
+DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": None}
+
+#: Our bone -> the child bone whose head is its tail (the chain continues there).
+_CHAIN_CHILD = {"Hips": "LowerBack", "Spine1": "Neck", "LeftHand": "LeftFingerBase",
+                "RightHand": "RightFingerBase"}
+
+
+def _chain_child(bone: str) -> str | None:
+    if bone in _CHAIN_CHILD:
+        return _CHAIN_CHILD[bone]
+    kids = [BONES[c] for c in np.flatnonzero(PARENTS == BONE_INDEX[bone])]
+    return kids[0] if len(kids) == 1 else None
+
+
+def bone_map(scheme: str, joints: list[str]) -> dict[str, tuple[str, str | None]]:
+    """Our bone -> (source joint, tail) for the joints present in this file (aliases resolved)."""
+    table = dict(SCHEMES[scheme])
+    present = set(joints)
+    out = {}
+    for bone, (src, tail) in table.items():
+        cands = [src] + [a[bone] for a in _ALIASES.get(scheme, ()) if bone in a]
+        hit = next((c for c in cands if c in present), None)
+        if hit is not None:
+            out[bone] = (hit, tail)
+    return out
+
+
+def detect_scheme(joints: list[str], path: str = "<bvh>") -> str:
+    """The naming scheme whose table covers the most joint names; refuses when none covers half."""
+    best, score = None, 0.0
+    for scheme, table in SCHEMES.items():
+        frac = len(bone_map(scheme, joints)) / len(table)
+        if frac > score:
+            best, score = scheme, frac
+    if best is None or score < 0.5:
+        raise RetargetError(f"{path}: joint names {joints[:6]}... match no known naming scheme "
+                            f"(expected one of {', '.join(SCHEMES)})")
+    return best
+
+
+def detect_unit(rest_positions: np.ndarray) -> float:
+    """Metres per file unit: the candidate that makes the rest joint span closest to 1.45 m.
+
+    rest_positions: (J, 3) file units. Joints only span ankle/toe to head joint (~1.35-1.5 m in CMU and
+    Daz files), hence 1.45 m rather than a full stature.
+    """
+    span = float(np.ptp(rest_positions[:, 1]))
+    return min(UNIT_CANDIDATES_M, key=lambda u: abs(np.log(max(span * u, 1e-9) / 1.45)))
+
+
+def align_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) minimal rotation taking direction a onto direction b (both (3,), any length > 0)."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if c < -1 + 1e-9:                              # opposite: rotate pi about any axis normal to a
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis)).as_matrix()
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
+
+
+def _rest_positions(m: BvhMotion) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """(J, 3) rest joint positions and End Site positions, file units and axes."""
+    P = m.forward_kinematics(rest=True)[1][0]
+    ends = {j: P[j] + off for j, off in m.end_sites.items()}
+    return P, ends
+
+
+def source_segments(m: BvhMotion, bmap, P, ends) -> dict[str, tuple[str, str, np.ndarray | None]]:
+    """Our bone -> (source joint, tail joint or "end", rest direction (3,) file units and axes or None
+    when the segment has no length)."""
+    idx = {n: i for i, n in enumerate(m.joints)}
+    out = {}
+    for bone, (src, tail) in bmap.items():
+        j = idx[src]
+        if tail is None:
+            child = _chain_child(bone)
+            tail = bmap[child][0] if child in bmap and bmap[child][0] != src else "end"
+        if tail == "end":
+            end = ends.get(j)
+            kids = m.children(j)
+            if end is None and len(kids) == 1:
+                end = P[kids[0]]
+            d = None if end is None else end - P[j]
+        else:
+            d = P[idx[tail]] - P[j] if tail in idx else None
+        out[bone] = (src, tail, d if d is not None and np.linalg.norm(d) > 1e-6 else None)
+    return out
+
+
+def is_tpose_frame(m: BvhMotion) -> bool:
+    """cgspeed's synthetic frame 0: root rotation channels exactly zero (real capture never is)."""
+    if m.n_frames < 2:
+        return False
+    cols = [c for n, c in zip(m.channels[0], m.channel_index[0], strict=True) if n.endswith("rotation")]
+    return bool(np.all(m.frames[0, cols] == 0.0) and np.any(m.frames[1, cols] != 0.0))
+
+
+def source_fps(m: BvhMotion, scheme: str, cfg: RetargetConfig) -> float:
+    if cfg.fix_amc2bvh_rate and scheme == "cmu_asf" and abs(m.frame_time - AMC2BVH_DEFAULT_FRAME_TIME) < 1e-5:
+        return CMU_FPS
+    return 1.0 / m.frame_time
+
+
+def resample(rotations: np.ndarray, root: np.ndarray, fps_in: float, fps_out: float):
+    """Resample (F, B, 3, 3) rotations (slerp per bone) and (F, 3) positions (linear) to fps_out."""
+    F = rotations.shape[0]
+    if F < 2 or abs(fps_in - fps_out) < 1e-9:
+        return rotations, root
+    t_in = np.arange(F) / fps_in
+    n_out = int(np.floor(t_in[-1] * fps_out + 1e-9)) + 1
+    t_out = np.arange(n_out) / fps_out
+    rot = np.empty((n_out,) + rotations.shape[1:])
+    for b in range(rotations.shape[1]):
+        rot[:, b] = Slerp(t_in, Rotation.from_matrix(rotations[:, b]))(t_out).as_matrix()
+    pos = np.stack([np.interp(t_out, t_in, root[:, k]) for k in range(3)], axis=1)
+    return rot, pos
+
+
+def hip_height(heads: np.ndarray, tails: np.ndarray | None = None, root: int = 0) -> float:
+    """Height of the root joint above the lowest rest joint, same units as the (N, 3) Z-up inputs."""
+    pts = heads if tails is None else np.concatenate([heads, tails])
+    return float(heads[root, 2] - pts[:, 2].min())
+
+
+def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
+             config: RetargetConfig | None = None, scheme: str | None = None) -> RigMotion:
+    """Retarget one BVH motion onto the rig whose rest skeleton is (31, 3) heads and tails, metres."""
+    cfg = config or RetargetConfig()
+    scheme = scheme or detect_scheme(m.joints, m.path)
+    bmap = bone_map(scheme, m.joints)
+    idx = {n: i for i, n in enumerate(m.joints)}
+    P, ends = _rest_positions(m)
+    unit = cfg.unit_m or DEFAULT_UNIT[scheme] or detect_unit(P)
+    seg = source_segments(m, bmap, P, ends)
+
+    d_rig = np.asarray(rest_tails, float) - np.asarray(rest_heads, float)
+    C = np.broadcast_to(np.eye(3), (len(BONES), 3, 3)).copy()
+    for i, bone in enumerate(BONES):
+        d = seg[bone][2] if bone in seg else None
+        if d is not None and np.linalg.norm(d_rig[i]) > 1e-9:
+            C[i] = align_rotation(d_rig[i], M_BVH @ d)
+        elif PARENTS[i] >= 0:
+            C[i] = C[PARENTS[i]]
+
+    drop = is_tpose_frame(m) if cfg.drop_tpose == "auto" else bool(cfg.drop_tpose)
+    first = 1 if drop else 0
+    L = m.local_rotations()[first:]
+    Gs = np.empty_like(L)
+    for j, p in enumerate(m.parents):
+        Gs[:, j] = L[:, j] if p < 0 else Gs[:, p] @ L[:, j]
+    Gs = M_BVH @ Gs @ M_BVH.T                                        # (F, J, 3, 3), our axes
+
+    F = Gs.shape[0]
+    G = np.empty((F, len(BONES), 3, 3))
+    for i, bone in enumerate(BONES):
+        if bone in bmap:
+            G[:, i] = Gs[:, idx[bmap[bone][0]]] @ C[i]
+        else:
+            G[:, i] = G[:, PARENTS[i]] if PARENTS[i] >= 0 else np.eye(3)
+    R = np.empty_like(G)
+    R[:, 0] = G[:, 0]
+    R[:, 1:] = np.swapaxes(G[:, PARENTS[1:]], -1, -2) @ G[:, 1:]
+
+    P_m = (P @ M_BVH.T) * unit
+    ends_m = np.array([e for e in ends.values()]).reshape(-1, 3) @ M_BVH.T * unit
+    src_h = hip_height(np.concatenate([P_m, ends_m]), None, root=0)
+    ratio = hip_height(np.asarray(rest_heads), np.asarray(rest_tails)) / src_h
+    root = (m.root_positions()[first:] @ M_BVH.T) * unit * ratio
+    if not cfg.keep_trajectory and F:
+        root[:, :2] -= root[0, :2]
+
+    fps_in = source_fps(m, scheme, cfg)
+    fps = cfg.fps or fps_in
+    R, root = resample(R, root, fps_in, fps)
+    return RigMotion(name=Path(m.path).stem, source=m.path, scheme=scheme, fps=float(fps), rotations=R,
+                     root_position=root, synthetic=False,
+                     info={"unit_m": unit, "hip_ratio": ratio, "dropped_tpose": drop, "source_fps": fps_in,
+                           "segments": {b: v[:2] for b, v in seg.items() if v[2] is not None}})
