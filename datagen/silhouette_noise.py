@@ -1,0 +1,113 @@
+"""Silhouette noise: make rendered masks look like background-subtraction output.
+
+Real silhouettes have ragged boundaries, are a little too fat or too thin, miss patches where the person
+matches the background (holes) and pick up shadows / clutter next to the body (blobs). Each effect is
+one field of :class:`NoiseConfig`, all off by default so ``apply_noise(mask, NoiseConfig(), rng)`` is the
+identity. Randomness comes only from the ``rng`` argument, so a task seed reproduces the same masks.
+Effects apply in a fixed order: erosion/dilation, boundary jitter, holes, blobs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Silhouette noise parameters (pixels unless stated). Zero disables an effect.
+
+    dilation_radius / erosion_radius: morphological grow / shrink by a disk of this radius (int px);
+        if both are set only the net radius (dilation - erosion) is applied.
+    jitter_px: standard deviation (px) of a smooth random displacement of the boundary.
+    jitter_scale_px: correlation length (px) of that displacement (Gaussian smoothing sigma).
+    holes: expected number of holes per mask (Poisson); hole_radius_px: (min, max) disk radius.
+    blobs: expected number of blobs per mask (Poisson), centred on random boundary pixels;
+        blob_radius_px: (min, max) disk radius.
+    """
+
+    dilation_radius: int = 0
+    erosion_radius: int = 0
+    jitter_px: float = 0.0
+    jitter_scale_px: float = 4.0
+    holes: float = 0.0
+    hole_radius_px: tuple[float, float] = (1.0, 4.0)
+    blobs: float = 0.0
+    blob_radius_px: tuple[float, float] = (2.0, 6.0)
+
+    def __post_init__(self):
+        for name in ("dilation_radius", "erosion_radius", "jitter_px", "holes", "blobs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"NoiseConfig: field {name!r} must be >= 0, got {getattr(self, name)}")
+        if self.jitter_scale_px <= 0:
+            raise ValueError(f"NoiseConfig: field 'jitter_scale_px' must be > 0, got {self.jitter_scale_px}")
+        for name in ("hole_radius_px", "blob_radius_px"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"NoiseConfig: field {name!r} must be (min, max) with 0 < min <= max, "
+                                 f"got {(lo, hi)}")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.dilation_radius or self.erosion_radius or self.jitter_px or self.holes or self.blobs)
+
+
+def _disk(radius: int) -> np.ndarray:
+    r = int(radius)
+    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    return x * x + y * y <= r * r + r  # "+ r" rounds the disk so radius 1 is a plus, not a point
+
+
+def _paint_disks(shape, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(H, W) bool union of disks with centres (N, 2) as (row, col) and radii (N,) px."""
+    out = np.zeros(shape, dtype=bool)
+    for (r0, c0), rad in zip(centres, radii, strict=True):
+        R = int(np.ceil(rad))
+        r_lo, r_hi = max(int(r0) - R, 0), min(int(r0) + R + 1, shape[0])
+        c_lo, c_hi = max(int(c0) - R, 0), min(int(c0) + R + 1, shape[1])
+        if r_lo >= r_hi or c_lo >= c_hi:
+            continue
+        yy, xx = np.mgrid[r_lo:r_hi, c_lo:c_hi]
+        out[r_lo:r_hi, c_lo:c_hi] |= (yy - r0) ** 2 + (xx - c0) ** 2 <= rad * rad
+    return out
+
+
+def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
+    """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified."""
+    m = np.array(mask, dtype=bool)  # a copy: the in-place steps below must not touch the input
+    if m.ndim != 2:
+        raise ValueError(f"apply_noise: mask must be (H, W), got {m.shape}")
+    if not cfg.enabled or not m.any():
+        return m.copy()
+    net = int(cfg.dilation_radius) - int(cfg.erosion_radius)
+    if net > 0:
+        m = ndimage.binary_dilation(m, structure=_disk(net))
+    elif net < 0:
+        m = ndimage.binary_erosion(m, structure=_disk(-net), border_value=0)
+    if cfg.jitter_px > 0:
+        # Signed distance to the boundary (px, > 0 inside) plus a smooth random field, thresholded at 0:
+        # the boundary moves by the field's value, locally coherent over ~jitter_scale_px.
+        sdf = ndimage.distance_transform_edt(m) - ndimage.distance_transform_edt(~m)
+        field = ndimage.gaussian_filter(rng.standard_normal(m.shape), cfg.jitter_scale_px, mode="reflect")
+        std = field.std()
+        if std > 0:
+            field *= cfg.jitter_px / std
+        m = sdf + field > 0  # sdf is >= 1 inside and <= -1 outside, so a zero field is the identity
+    if cfg.holes > 0:
+        n = rng.poisson(cfg.holes)
+        inside = np.argwhere(m)
+        if n and len(inside):
+            centres = inside[rng.integers(0, len(inside), size=n)].astype(np.float64)
+            radii = rng.uniform(*cfg.hole_radius_px, size=n)
+            m &= ~_paint_disks(m.shape, centres, radii)
+    if cfg.blobs > 0:
+        n = rng.poisson(cfg.blobs)
+        edge = np.argwhere(m & ~ndimage.binary_erosion(m))
+        if n and len(edge):
+            centres = edge[rng.integers(0, len(edge), size=n)].astype(np.float64)
+            radii = rng.uniform(*cfg.blob_radius_px, size=n)
+            centres += rng.normal(scale=radii[:, None] * 0.5, size=(n, 2))
+            m |= _paint_disks(m.shape, centres, radii)
+    return m
