@@ -104,20 +104,20 @@ class Camera:
         """
         pc = self.to_camera(points)
         z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # z <= 0 -> NaN below
             x = pc[:, 0] / z
             y = pc[:, 1] / z
-        if np.any(self.dist):
-            k1, k2, p1, p2, k3 = self.dist
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            x, y = xd, yd
-        K = self.K
-        uv = np.empty((pc.shape[0], 2))
-        uv[:, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-        uv[:, 1] = K[1, 1] * y + K[1, 2]
+            if np.any(self.dist):
+                k1, k2, p1, p2, k3 = self.dist
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                x, y = xd, yd
+            K = self.K
+            uv = np.empty((pc.shape[0], 2))
+            uv[:, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+            uv[:, 1] = K[1, 1] * y + K[1, 2]
         uv[z <= 0] = np.nan
         return (uv, z) if return_depth else uv
 
