@@ -1,0 +1,124 @@
+"""Contact sheet: one frame's silhouettes beside a shaded render of the posed body, as one PNG.
+
+The quickest check that cameras, posing and masks agree: a pose error shows in the shaded view, a
+camera error as a silhouette that does not match it. Usage:
+
+    python -m datagen.contact_sheet out.png [--bvh /work/shared/mocap/cmu/mb_verbatim/01_01.bvh --frame 100]
+        [--backend pyrender|blender] [--width 320 --height 240]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+GAP = 4
+
+
+def make_sheet(masks, shaded: np.ndarray, labels=None) -> Image.Image:
+    """Grid of the masks ((H, W) bool each, two per row) with the shaded image ((h, w, 3) uint8) on the right.
+
+    The shaded image is scaled to the grid's height. White = body, black = background.
+    """
+    if not masks:
+        raise ValueError("make_sheet: no masks")
+    labels = list(labels) if labels is not None else [f"view {i}" for i in range(len(masks))]
+    H = max(m.shape[0] for m in masks)
+    W = max(m.shape[1] for m in masks)
+    cols = 2 if len(masks) > 1 else 1
+    rows = (len(masks) + cols - 1) // cols
+    grid_w, grid_h = cols * W + (cols - 1) * GAP, rows * H + (rows - 1) * GAP
+    sh = Image.fromarray(np.asarray(shaded, dtype=np.uint8))
+    sh = sh.resize((max(1, round(sh.width * grid_h / sh.height)), grid_h), Image.BILINEAR)
+    sheet = Image.new("RGB", (grid_w + GAP + sh.width, grid_h), (60, 60, 60))
+    draw = ImageDraw.Draw(sheet)
+    for i, (m, lab) in enumerate(zip(masks, labels, strict=True)):
+        x, y = (i % cols) * (W + GAP), (i // cols) * (H + GAP)
+        sheet.paste(Image.fromarray(np.asarray(m, dtype=np.uint8) * 255).convert("RGB"), (x, y))
+        draw.text((x + 3, y + 2), f"{lab}  {int(np.count_nonzero(m))} px", fill=(255, 80, 80))
+    sheet.paste(sh, (grid_w + GAP, 0))
+    return sheet
+
+
+def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None) -> Path:
+    """Render ``cameras`` (masks) and a shaded front view of the mesh; write the sheet atomically.
+
+    vertices (V, 3) metres, faces (F, 3); ``renderer`` any ``datagen.render.Renderer`` (default pyrender);
+    ``view_camera`` the shaded view (default: 2.4 m in front of the body, facing it).
+    """
+    from datagen.render.pyrender_backend import PyrenderRenderer
+    from models.camera import look_at
+
+    path = Path(path)
+    pr = PyrenderRenderer()
+    renderer = renderer or pr
+    masks = renderer.render(vertices, faces, cameras)
+    if view_camera is None:
+        c = np.asarray(vertices).mean(axis=0)
+        view_camera = look_at(c + np.array([0.0, -2.4, 0.2]), c, size=(480, 640), name="front")
+    shaded = pr.render_shaded(vertices, faces, view_camera)
+    sheet = make_sheet(masks, shaded, [c.name for c in cameras])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        sheet.save(tmp, format="PNG")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _posed_base_body(bvh: str | None, frame: int):
+    """(vertices (V, 3), faces) of the base body, rest pose standing at the origin or a BVH frame."""
+    from datagen import assets
+    from datagen import makehuman as mh
+    from models import skeleton as sk
+
+    root = assets.mpfb2_dir()
+    mesh = mh.load_base_mesh(root)
+    heads, tails = mh.joints_from_vertices(mh.load_rig(root), mesh.vertices)
+    wi, wv = mh.load_weights(root)
+    rest = mesh.vertices[: mh.N_BODY]
+    if bvh is None:
+        R = np.broadcast_to(np.eye(3), (31, 3, 3))
+        root_pos = heads[0] - np.array([0.0, 0.0, rest[:, 2].min()])  # feet on the floor
+    else:
+        from datagen import bvh as bvh_mod
+        from datagen import retarget
+
+        motion = retarget.retarget(bvh_mod.load_bvh(bvh, max_frames=frame + 1), heads, tails)
+        f = min(frame, motion.n_frames - 1)
+        R, root_pos = motion.rotations[f], motion.root_position[f]
+    return sk.skin(rest, heads, wi, wv, R, root_pos), mesh.faces
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m datagen.contact_sheet", description=__doc__.split("\n")[0])
+    ap.add_argument("out", help="output PNG path")
+    ap.add_argument("--bvh", help="BVH file to pose the base body from (default: rest pose)")
+    ap.add_argument("--frame", type=int, default=0, help="frame of the BVH (default 0)")
+    ap.add_argument("--backend", choices=("pyrender", "blender"), default="pyrender")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    from datagen.render import make_renderer
+    from models.camera_rigs import default_rig
+
+    verts, faces = _posed_base_body(args.bvh, args.frame)
+    cams = default_rig(args.width, args.height, f=560.0 * args.width / 640.0)
+    out = write_sheet(args.out, verts, faces, cams, renderer=make_renderer(args.backend))
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
