@@ -1,0 +1,149 @@
+import math
+
+import numpy as np
+import pytest
+
+from models.descriptors import (
+    DescriptorConfig,
+    cylindrical_descriptor,
+    sample_voxels,
+    shape_context,
+    yaw_matrix,
+)
+
+
+def _body(rng, n=6000):
+    """A crude asymmetric 'person': torso, head, one raised arm, on z = 0, facing -Y (metres)."""
+    torso = rng.normal(size=(n // 2, 3)) * [0.15, 0.1, 0.3] + [0.0, 0.0, 1.1]
+    head = rng.normal(size=(n // 6, 3)) * 0.08 + [0.0, 0.0, 1.65]
+    arm = np.c_[rng.uniform(0.2, 0.7, n // 6), rng.normal(0, 0.03, n // 6), rng.normal(1.4, 0.03, n // 6)]
+    legs = np.c_[rng.choice([-0.1, 0.1], n // 6) + rng.normal(0, 0.04, n // 6),
+                 rng.normal(-0.05, 0.04, n // 6), rng.uniform(0.0, 0.8, n // 6)]
+    return np.concatenate([torso, head, arm, legs])
+
+
+def _reference_sc(q, cfg):
+    """Scalar per-pair shape context in the body frame q (n, 3): the definition, written plainly."""
+    n = len(q)
+    d = q[None] - q[:, None]
+    r = np.linalg.norm(d, axis=2)
+    s = r.sum() / (n * (n - 1))
+    dlog = math.log(cfg.r_max / cfg.r_min) / cfg.sc_radial
+    out = np.zeros((n, cfg.sc_dim))
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            dx, dy, dz = d[i, j]
+            rb = min(max(math.floor(math.log(r[i, j] / (s * cfg.r_min)) / dlog), 0), cfg.sc_radial - 1)
+            el = math.atan2(dz, math.hypot(dx, dy))
+            eb = min(math.floor((el + math.pi / 2) * cfg.sc_elevation / math.pi), cfg.sc_elevation - 1)
+            ab = min(math.floor((math.atan2(dy, dx) + math.pi) * cfg.sc_azimuth / (2 * math.pi)),
+                     cfg.sc_azimuth - 1)
+            out[i, (rb * cfg.sc_elevation + eb) * cfg.sc_azimuth + ab] += 1
+    return out / (n - 1)
+
+
+def test_cylindrical_hand_checked():
+    # centroid (0, 0); z range [0, 2]; radius = max distance from axis = sqrt(0.5)
+    pts = np.array([[0.5, 0.5, 0.0], [-0.5, -0.5, 1.0], [0.0, 0.0, 1.9]])
+    h = cylindrical_descriptor(pts)
+    assert h.shape == (400,) and h.sum() == pytest.approx(1.0)
+    # p0: axial 0, radial 4 (rho = R), angle 45 deg -> (pi/4 + pi) / (pi/4) = 5
+    # p1: axial 5, radial 4, angle -135 deg -> 1; p2: axial 9, radial 0, atan2(0, 0) = 0 -> 4
+    expected = {(0 * 5 + 4) * 8 + 5, (5 * 5 + 4) * 8 + 1, (9 * 5 + 0) * 8 + 4}
+    assert set(np.flatnonzero(h)) == expected
+    np.testing.assert_allclose(h[sorted(expected)], 1 / 3)
+
+
+def test_cylindrical_is_view_dependent():
+    rng = np.random.default_rng(0)
+    p = _body(rng)
+    c = np.r_[p[:, :2].mean(0), 0.0]
+    h0 = cylindrical_descriptor(p)
+    h1 = cylindrical_descriptor((p - c) @ yaw_matrix(np.pi / 2).T + c)
+    assert np.abs(h0 - h1).sum() > 0.2  # turning the person changes it (that is its job)
+    h2 = cylindrical_descriptor(p + [0.7, -0.3, 0.0])  # translation on the floor does not
+    np.testing.assert_allclose(h0, h2, atol=1e-12)
+
+
+def test_shape_context_two_points_hand_checked():
+    pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.2, 0.3]])
+    sc = shape_context(pts, np.array([0, 1]), origin=[0, 0, 0], orientation=0.0)
+    assert sc.shape == (2, 1600) and sc.dtype == np.float32
+    # mean pairwise distance = |d| so r/s = 1: radial bin floor(log(16) / (log(64) / 10)) = 6
+    # d = (1, .2, .3): elevation atan2(.3, hypot(1, .2)) = 16.4 deg -> floor((16.4+90)/18) = 5
+    # azimuth atan2(.2, 1) = 11.3 deg -> floor((11.3+180)/22.5) = 8; from p1: (-1,-.2,-.3) -> e 4, a 0
+    assert np.flatnonzero(sc[0]).tolist() == [6 * 160 + 5 * 16 + 8]
+    assert np.flatnonzero(sc[1]).tolist() == [6 * 160 + 4 * 16 + 0]
+    np.testing.assert_array_equal(sc.sum(1), [1.0, 1.0])
+
+
+def test_shape_context_matches_scalar_reference():
+    rng = np.random.default_rng(3)
+    p = _body(rng, 1200)
+    idx = sample_voxels(len(p), 120, rng)
+    origin, yaw, cfg = np.array([0.05, 0.0, 1.0]), 0.7, DescriptorConfig()
+    got = shape_context(p, idx, origin, yaw, chunk_pairs=1000)  # several chunks
+    ref = _reference_sc((p[idx] - origin) @ yaw_matrix(yaw), cfg)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+
+
+def test_shape_context_invariant_when_frame_rotates_with_hull():
+    rng = np.random.default_rng(1)
+    p = _body(rng)
+    origin = np.array([0.3, -0.2, 1.0])
+    p = p + [0.3, -0.2, 0.0]
+    idx = sample_voxels(len(p), 500, np.random.default_rng(7))
+    yaw0, turn = 0.4, 1.1
+    a = shape_context(p, idx, origin, yaw0)
+    rot = (p - origin) @ yaw_matrix(turn).T + origin  # whole hull turns about the vertical through origin
+    b = shape_context(rot, idx, origin, yaw0 + turn)
+    c = shape_context(rot, idx, origin, yaw_matrix(yaw0 + turn))  # rotation-matrix form agrees
+    np.testing.assert_array_equal(b, c)
+    # identical up to pairs sitting within float32 rounding of a bin edge
+    assert np.abs(a - b).sum() / len(idx) < 1e-3
+    stale = shape_context(rot, idx, origin, yaw0)  # frame NOT rotated: the descriptor changes
+    assert np.abs(a - stale).sum() / len(idx) > 0.3
+
+
+def test_shape_context_sample_by_rng_and_validation():
+    p = _body(np.random.default_rng(2), 3000)
+    a = shape_context(p, np.random.default_rng(5), [0, 0, 1], 0.0, n_samples=300)
+    b = shape_context(p, np.random.default_rng(5), [0, 0, 1], 0.0, n_samples=300)
+    assert a.shape == (300, 1600)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a.sum(1), 1.0, rtol=1e-5)
+    with pytest.raises(ValueError, match="orientation"):
+        shape_context(p, np.arange(10), [0, 0, 1], np.ones((3, 3)))
+    with pytest.raises(ValueError, match="indices"):
+        shape_context(p, np.array([0, len(p)]), [0, 0, 1], 0.0)
+    with pytest.raises(ValueError, match="NaN"):
+        shape_context(np.full((5, 3), np.nan), np.arange(5), [0, 0, 1], 0.0)
+    with pytest.raises(ValueError, match="empty"):
+        cylindrical_descriptor(np.zeros((0, 3)))
+
+
+def test_sample_voxels():
+    rng = np.random.default_rng(0)
+    s = sample_voxels(10_000, 2000, rng)
+    assert len(np.unique(s)) == 2000 and s.min() >= 0 and s.max() < 10_000
+    few = sample_voxels(50, 200, rng)  # fewer points than n: all once, the rest with replacement
+    assert len(few) == 200 and set(few.tolist()) == set(range(50))
+    with pytest.raises(ValueError):
+        sample_voxels(0, 10, rng)
+
+
+def test_config_round_trip_and_validation():
+    cfg = DescriptorConfig(sc_radial=5, n_samples=100)
+    assert DescriptorConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.sc_dim == 5 * 10 * 16 and cfg.cyl_dim == 400
+    with pytest.raises(ValueError, match="sc_azimuth"):
+        DescriptorConfig(sc_azimuth=0)
+    with pytest.raises(ValueError, match="r_max"):
+        DescriptorConfig(r_min=2.0, r_max=1.0)
+    with pytest.raises(ValueError, match="unknown"):
+        DescriptorConfig.from_dict({"bins": 3})
+    p = _body(np.random.default_rng(4), 500)
+    sc = shape_context(p, np.arange(50), [0, 0, 1], 0.0, config=cfg)
+    assert sc.shape == (50, 800)
