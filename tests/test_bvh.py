@@ -1,0 +1,155 @@
+"""BVH parser: a tiny file written here, located errors, the directory loader, channel orders."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datagen.bvh import BvhError, load_bvh, load_bvh_dir
+from tests.shared_paths import SHARED, requires_shared
+
+CMU = SHARED / "mocap" / "cmu"
+
+
+def tiny_bvh(frames, order="Zrotation Yrotation Xrotation", n_frames=None, frame_time="0.0333333"):
+    """Root (6 channels) -> Chest (3) -> End Site, and a Leg (3) with an End Site. 12 channels."""
+    head = f"""HIERARCHY
+ROOT Hips
+{{
+  OFFSET 0.0 0.0 0.0
+  CHANNELS 6 Xposition Yposition Zposition {order}
+  JOINT Chest
+  {{
+    OFFSET 0.0 10.0 0.0
+    CHANNELS 3 {order}
+    End Site
+    {{
+      OFFSET 0.0 5.0 0.0
+    }}
+  }}
+  JOINT Leg
+  {{
+    OFFSET 2.0 -1.0 0.0
+    CHANNELS 3 {order}
+    End Site
+    {{
+      OFFSET 0.0 -8.0 0.0
+    }}
+  }}
+}}
+MOTION
+Frames: {len(frames) if n_frames is None else n_frames}
+Frame Time: {frame_time}
+"""
+    return head + "".join(" ".join(str(v) for v in row) + "\n" for row in frames)
+
+
+def write(tmp_path, text, name="t.bvh"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_tiny_file_parses(tmp_path):
+    rows = [[1, 2, 3, 0, 0, 0, 0, 0, 0, 0, 0, 0], [4, 5, 6, 90, 0, 0, 0, 0, 0, 0, 0, 45]]
+    m = load_bvh(write(tmp_path, tiny_bvh(rows)))
+    assert m.joints == ["Hips", "Chest", "Leg"]
+    assert list(m.parents) == [-1, 0, 0]
+    assert m.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
+    assert [list(c) for c in m.channel_index] == [[0, 1, 2, 3, 4, 5], [6, 7, 8], [9, 10, 11]]
+    np.testing.assert_allclose(m.offsets[2], [2, -1, 0])
+    np.testing.assert_allclose(m.end_sites[1], [0, 5, 0])
+    assert m.frames.shape == (2, 12) and m.n_frames_declared == 2
+    assert m.fps == pytest.approx(30.0, rel=1e-5)
+    np.testing.assert_allclose(m.root_positions(), [[1, 2, 3], [4, 5, 6]])
+    R = m.local_rotations()
+    assert R.shape == (2, 3, 3, 3)
+    # frame 1: root Zrotation 90 deg; chest offset (0, 10, 0) -> (-10, 0, 0) from the root
+    G, P = m.forward_kinematics()
+    np.testing.assert_allclose(P[1, 1], [4 - 10, 5, 6], atol=1e-9)
+    # Leg Xrotation 45 under root Z 90
+    np.testing.assert_allclose(G[1, 2], R[1, 0] @ Rotation.from_euler("x", 45, degrees=True).as_matrix(),
+                               atol=1e-12)
+
+
+def test_max_frames_reads_only_the_first(tmp_path):
+    rows = [[0] * 12 for _ in range(5)]
+    m = load_bvh(write(tmp_path, tiny_bvh(rows)), max_frames=2)
+    assert m.n_frames == 2 and m.n_frames_declared == 5
+
+
+def test_channel_order_zxy_equals_xyz_of_same_rotation(tmp_path):
+    rng = np.random.default_rng(0)
+    rots = Rotation.from_rotvec(rng.normal(size=(4, 3)) * 0.8)
+    xyz = rots.as_euler("XYZ", degrees=True)             # intrinsic X, then Y, then Z
+    zxy = rots.as_euler("ZXY", degrees=True)             # as listed: Z, X, Y
+
+    def rows(e):
+        # the file lists the channels in the Euler sequence's order, so the angles go in as they come
+        return [[0, 0, 0, *e[k], *e[k], *e[k]] for k in range(len(e))]
+
+    a = load_bvh(write(tmp_path, tiny_bvh(rows(xyz), order="Xrotation Yrotation Zrotation"), "a.bvh"))
+    b = load_bvh(write(tmp_path, tiny_bvh(rows(zxy), order="Zrotation Xrotation Yrotation"), "b.bvh"))
+    np.testing.assert_allclose(a.local_rotations(), b.local_rotations(), atol=1e-9)
+    np.testing.assert_allclose(a.local_rotations()[:, 0], rots.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(a.forward_kinematics()[1], b.forward_kinematics()[1], atol=1e-9)
+
+
+def test_truncated_file_names_file_and_line(tmp_path):
+    rows = [[0] * 12 for _ in range(3)]
+    p = write(tmp_path, tiny_bvh(rows, n_frames=5), "trunc.bvh")
+    with pytest.raises(BvhError, match=r"trunc\.bvh:\d+: truncated: header declares 5 frames, file holds 3"):
+        load_bvh(p)
+    text = tiny_bvh(rows)
+    cut = text[: text.index("MOTION") - 10]                    # hierarchy cut off mid-way
+    with pytest.raises(BvhError, match=r"cut\.bvh:\d+: file ends early"):
+        load_bvh(write(tmp_path, cut, "cut.bvh"))
+
+
+def test_wrong_channel_count_names_line(tmp_path):
+    rows = [[0] * 12, [0] * 11, [0] * 12]
+    text = tiny_bvh(rows)
+    line = text.splitlines().index(" ".join(["0"] * 11)) + 1
+    with pytest.raises(BvhError, match=rf"bad\.bvh:{line}: frame 1: expected 12 channel values, found 11"):
+        load_bvh(write(tmp_path, text, "bad.bvh"))
+
+
+def test_nan_and_junk_name_line(tmp_path):
+    rows = [[0] * 12, [0] * 11 + ["nan"]]
+    text = tiny_bvh(rows)
+    line = len(text.splitlines())
+    with pytest.raises(BvhError, match=rf"nan\.bvh:{line}: frame 1: non-finite"):
+        load_bvh(write(tmp_path, text, "nan.bvh"))
+    rows = [[0] * 12, [0] * 11 + ["abc"]]
+    with pytest.raises(BvhError, match=rf"junk\.bvh:{line}: expected 12 numbers for frame 1"):
+        load_bvh(write(tmp_path, tiny_bvh(rows), "junk.bvh"))
+
+
+def test_unknown_token_and_channel(tmp_path):
+    text = tiny_bvh([[0] * 12]).replace("JOINT Leg", "BONE Leg")
+    line = text.splitlines().index("  BONE Leg") + 1
+    with pytest.raises(BvhError, match=rf"tok\.bvh:{line}: unknown token 'BONE'"):
+        load_bvh(write(tmp_path, text, "tok.bvh"))
+    text = tiny_bvh([[0] * 12]).replace("CHANNELS 3 Zrotation", "CHANNELS 3 Wrotation", 1)
+    with pytest.raises(BvhError, match=r"ch\.bvh:\d+: unknown channel 'Wrotation'"):
+        load_bvh(write(tmp_path, text, "ch.bvh"))
+    text = tiny_bvh([[0] * 12]).replace("OFFSET 2.0 -1.0 0.0", "OFFSET 2.0 -1.0")
+    with pytest.raises(BvhError, match=r"off\.bvh:\d+: expected 3 numbers for OFFSET"):
+        load_bvh(write(tmp_path, text, "off.bvh"))
+
+
+def test_dir_loader_continues_past_bad_file(tmp_path):
+    write(tmp_path, tiny_bvh([[0] * 12]), "a_good.bvh")
+    write(tmp_path, tiny_bvh([[0] * 11]), "b_bad.bvh")
+    write(tmp_path, tiny_bvh([[0] * 12, [1] * 12]), "c_good.bvh")
+    motions, errors = load_bvh_dir(tmp_path)
+    assert [m.n_frames for m in motions] == [1, 2]
+    assert len(errors) == 1 and "b_bad.bvh" in str(errors[0]) and errors[0].line is not None
+
+
+@requires_shared("mocap/cmu")
+def test_real_files_parse_and_crlf():
+    m = load_bvh(CMU / "mb_modified" / "02_01.bvh", max_frames=50)      # CRLF line ends
+    assert len(m.joints) == 31 and m.frames.shape == (50, 96) and m.n_frames_declared == 343
+    d = load_bvh(CMU / "daz_verbatim" / "05_01.bvh", max_frames=5)
+    assert len(d.joints) == 43 and d.frames.shape == (5, 132)
+    assert d.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
