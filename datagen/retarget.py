@@ -186,7 +186,7 @@ def align_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K / (1 + c)
 
 
-def _rest_positions(m: BvhMotion) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+def rest_positions(m: BvhMotion) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """(J, 3) rest joint positions and End Site positions, file units and axes."""
     P = m.forward_kinematics(rest=True)[1][0]
     ends = {j: P[j] + off for j, off in m.end_sites.items()}
@@ -257,7 +257,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     scheme = scheme or detect_scheme(m.joints, m.path)
     bmap = bone_map(scheme, m.joints)
     idx = {n: i for i, n in enumerate(m.joints)}
-    P, ends = _rest_positions(m)
+    P, ends = rest_positions(m)
     unit = cfg.unit_m or DEFAULT_UNIT[scheme] or detect_unit(P)
     seg = source_segments(m, bmap, P, ends)
 

@@ -1,0 +1,144 @@
+"""Retargeting real CMU files of each naming scheme onto the cmu_mb rig (base-mesh rest skeleton)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datagen import retarget as rt
+from datagen.bvh import BvhMotion, load_bvh
+from models import skeleton as sk
+from tests.shared_paths import SHARED, requires_shared
+
+CMU = SHARED / "mocap" / "cmu"
+needs_cmu = requires_shared("mocap/cmu")
+FOLDER_SCHEME = {"mb_verbatim": "cmu_mb", "mb_modified": "cmu_mb", "mb_converted_from_amc": "cmu_mb",
+                 "daz_verbatim": "daz", "amc2bvh_raw_verbatim": "cmu_asf"}
+ONE_FILE = {"cmu_mb": "mb_verbatim/01_01.bvh", "cmu_mb_2010": "mb_converted_from_amc/02_02.bvh",
+            "cmu_mb_modified": "mb_modified/02_01.bvh", "daz": "daz_verbatim/05_01.bvh",
+            "cmu_asf": "amc2bvh_raw_verbatim/16_01.bvh"}
+
+
+@pytest.fixture(scope="module")
+def rest():
+    from datagen import assets
+    from datagen import makehuman as mh
+
+    try:
+        root = assets.mpfb2_dir()
+    except Exception as e:  # noqa: BLE001 - no asset cache / no network: say why and skip
+        pytest.skip(f"MakeHuman assets unavailable: {e}")
+    return mh.joints_from_vertices(mh.load_rig(root), mh.load_base_mesh(root).vertices)
+
+
+def bone_direction_errors(m: BvhMotion, r: rt.RigMotion, heads, tails) -> dict[str, float]:
+    """Max angle (degrees) over frames between our posed bone and the source's posed segment, for
+    bones whose source tail is a direct child or an End Site (positions from the source's own FK)."""
+    G, P = m.forward_kinematics()
+    first = 1 if r.info["dropped_tpose"] else 0
+    G, P = G[first:], P[first:]
+    idx = {n: i for i, n in enumerate(m.joints)}
+    out = {}
+    for bone, (src, tail) in r.info["segments"].items():
+        j = idx[src]
+        if tail == "end":
+            if j not in m.end_sites:
+                continue
+            d = np.einsum("fij,j->fi", G[:, j], m.end_sites[j])
+        elif m.parents[idx[tail]] == j:
+            d = P[:, idx[tail]] - P[:, j]
+        else:
+            continue
+        d = d @ rt.M_BVH.T
+        b = sk.BONE_INDEX[bone]
+        o = tails[:, b] - heads[:, b]
+        cos = np.sum(d * o, 1) / np.linalg.norm(d, axis=1) / np.linalg.norm(o, axis=1)
+        out[bone] = float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+    return out
+
+
+@needs_cmu
+@pytest.mark.parametrize("folder", sorted(FOLDER_SCHEME))
+def test_scheme_detection_per_folder(folder):
+    for p in sorted((CMU / folder).glob("*.bvh")):
+        m = load_bvh(p, max_frames=2)
+        assert rt.detect_scheme(m.joints, str(p)) == FOLDER_SCHEME[folder], p
+
+
+def test_unknown_scheme_refused():
+    with pytest.raises(rt.RetargetError, match="foo.bvh: joint names"):
+        rt.detect_scheme(["a", "b", "c"], "foo.bvh")
+
+
+@needs_cmu
+@pytest.mark.parametrize("key", sorted(ONE_FILE))
+def test_real_file_follows_source(key, rest):
+    H, T = rest
+    path = CMU / ONE_FILE[key]
+    m = load_bvh(path, max_frames=None if key == "cmu_mb_modified" else 360)
+    expected_unit = rt.DEFAULT_UNIT[rt.detect_scheme(m.joints)] or 0.01       # Daz files: centimetres
+    assert rt.detect_unit(rt.rest_positions(m)[0]) == pytest.approx(expected_unit)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    assert r.rotations.shape == (r.n_frames, 31, 3, 3) and r.root_position.shape == (r.n_frames, 3)
+    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    errs = bone_direction_errors(m, r, heads, tails)
+    assert len(errs) >= 18, errs                 # legs, spine, arms at least
+    assert max(errs.values()) < 3.0, errs
+    pelvis = heads[:, 0, 2]
+    assert 0.75 < np.median(pelvis) < 1.15
+    lowest = np.concatenate([heads, tails], 1)[..., 2].min(axis=1)     # (F,) lowest joint per frame
+    assert lowest.min() < 0.06 and lowest.min() > -0.08, (lowest.min(), lowest.max())
+    assert np.median(tails[:, sk.BONE_INDEX["Head"], 2] - pelvis) > 0.5        # upright
+    np.testing.assert_allclose(heads[0, 0, :2], 0.0, atol=1e-9)               # starts above the origin
+    if key == "cmu_mb_modified":                                              # 02_01 walk
+        assert np.linalg.norm(heads[-1, 0, :2] - heads[0, 0, :2]) > 1.0
+
+
+@needs_cmu
+def test_tpose_frame_faces_minus_y_with_arms_out(rest):
+    """cgspeed's frame 0 is a T-pose facing +Z in BVH: on our rig toes point -Y and arms along +-X."""
+    H, T = rest
+    m = load_bvh(CMU / "mb_verbatim" / "01_01.bvh", max_frames=3)
+    assert rt.is_tpose_frame(m)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_tpose=False))
+    heads, tails = sk.pose_skeleton(H, T, r.rotations[0], r.root_position[0])
+    B = sk.BONE_INDEX
+    foot = tails[B["LeftFoot"]] - heads[B["LeftFoot"]]
+    assert foot[1] < -0.8 * np.linalg.norm(foot[:2]) and foot[1] < 0      # toes forward = -Y
+    arm = tails[B["LeftArm"]] - heads[B["LeftArm"]]
+    assert np.degrees(np.arccos(arm[0] / np.linalg.norm(arm))) < 20         # left arm out along +X
+    assert heads[B["LeftUpLeg"], 0] > heads[B["RightUpLeg"], 0]              # left is +X
+    assert not rt.is_tpose_frame(load_bvh(CMU / "mb_modified" / "02_01.bvh", max_frames=3))
+
+
+@needs_cmu
+def test_resample_and_amc2bvh_rate(rest):
+    H, T = rest
+    m = load_bvh(CMU / "amc2bvh_raw_verbatim" / "16_01.bvh", max_frames=121)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=30.0))
+    assert r.info["source_fps"] == 120.0 and r.fps == 30.0 and r.n_frames == 31
+    full = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    np.testing.assert_allclose(r.rotations[::2], full.rotations[::8], atol=1e-9)
+    np.testing.assert_allclose(r.root_position, full.root_position[::4], atol=1e-9)
+    kept = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True))
+    np.testing.assert_allclose(kept.root_position[:, 2], full.root_position[:, 2])
+    assert not np.allclose(kept.root_position[0, :2], 0)
+
+
+def test_resample_slerps_midpoints():
+    R = Rotation.from_euler("z", [[0.0], [90.0]], degrees=True).as_matrix().reshape(2, 1, 3, 3)
+    root = np.array([[0.0, 0, 0], [1.0, 2, 3]])
+    rot, pos = rt.resample(R, root, fps_in=1.0, fps_out=2.0)
+    assert rot.shape == (3, 1, 3, 3)
+    np.testing.assert_allclose(rot[1, 0], Rotation.from_euler("z", 45, degrees=True).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(pos[1], [0.5, 1, 1.5])
+
+
+def test_align_rotation():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        C = rt.align_rotation(a, b)
+        np.testing.assert_allclose(C @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)
+        np.testing.assert_allclose(C @ C.T, np.eye(3), atol=1e-12)
+    C = rt.align_rotation(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]))
+    np.testing.assert_allclose(C @ [1, 0, 0], [-1, 0, 0], atol=1e-12)
