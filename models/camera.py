@@ -107,19 +107,22 @@ class Camera:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # z <= 0 -> NaN below
             x = pc[:, 0] / z
             y = pc[:, 1] / z
-            if np.any(self.dist):
-                k1, k2, p1, p2, k3 = self.dist
-                r2 = x * x + y * y
-                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                x, y = xd, yd
-            K = self.K
-            uv = np.empty((pc.shape[0], 2))
-            uv[:, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-            uv[:, 1] = K[1, 1] * y + K[1, 2]
+            u, v = self.normalized_to_pixels(x, y)
+        uv = np.stack([u, v], axis=1)
         uv[z <= 0] = np.nan
         return (uv, z) if return_depth else uv
+
+    def normalized_to_pixels(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised image coordinates (x/z, y/z), any shape -> pixels (u, v): distortion, then K."""
+        if np.any(self.dist):
+            k1, k2, p1, p2, k3 = self.dist
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            x, y = xd, yd
+        K = self.K
+        return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
 
     # ---------------------------------------------------------------- serialisation
     def to_dict(self) -> dict:

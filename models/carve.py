@@ -116,23 +116,33 @@ def _integral(mask: np.ndarray) -> np.ndarray:
     return S
 
 
-def _cube_states(corners: np.ndarray, cam: Camera, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For M cubes given by (M, 8, 3) corners: (empty, full) (M,) bool in this view.
+def _cube_states(lo_w: np.ndarray, ext: np.ndarray, cam: Camera,
+                 S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For M axis-aligned cubes (low corner lo_w (M, 3) metres, edge lengths ext (M, 3) metres):
+    (empty, full) (M,) bool in this view.
 
     Footprint = every pixel whose square meets the bounding box of the projected corners. Cubes with a
     corner at or behind the camera plane are neither (undecided from this view), unless all are.
+    Corners are built in camera space as base + edge combinations, laid out (8, M) so that the min/max
+    over corners runs along contiguous memory (both are ~2x faster than projecting (8M, 3) points).
     """
-    M = corners.shape[0]
-    uv, z = cam.project(corners.reshape(-1, 3), return_depth=True)
-    z = z.reshape(M, 8)
-    behind_any = np.any(z <= 0, axis=1)
-    behind_all = np.all(z <= 0, axis=1)
-    uv = np.nan_to_num(uv.reshape(M, 8, 2), nan=0.0, posinf=0.0, neginf=0.0)
-    uv = np.clip(uv, -1e7, 1e7)
-    c0 = np.floor(uv[..., 0].min(axis=1) + 0.5).astype(np.int64)
-    c1 = np.floor(uv[..., 0].max(axis=1) + 0.5).astype(np.int64)
-    r0 = np.floor(uv[..., 1].min(axis=1) + 0.5).astype(np.int64)
-    r1 = np.floor(uv[..., 1].max(axis=1) + 0.5).astype(np.int64)
+    R = cam.R
+    base = lo_w @ R.T + cam.t  # (M, 3) camera coords of the low corner
+    pc = [base[None, :, a] + _CORNERS[:, 0, None] * (ext[None, :, 0] * R[a, 0])
+          + _CORNERS[:, 1, None] * (ext[None, :, 1] * R[a, 1])
+          + _CORNERS[:, 2, None] * (ext[None, :, 2] * R[a, 2]) for a in range(3)]  # 3 x (8, M)
+    z = pc[2]
+    behind_any = np.any(z <= 0, axis=0)
+    behind_all = np.all(z <= 0, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        zz = np.where(z > 0, z, 1.0)
+        u, v = cam.normalized_to_pixels(pc[0] / zz, pc[1] / zz)
+    u = np.clip(np.nan_to_num(u), -1e7, 1e7)
+    v = np.clip(np.nan_to_num(v), -1e7, 1e7)
+    c0 = np.floor(u.min(axis=0) + 0.5).astype(np.int64)
+    c1 = np.floor(u.max(axis=0) + 0.5).astype(np.int64)
+    r0 = np.floor(v.min(axis=0) + 0.5).astype(np.int64)
+    r1 = np.floor(v.max(axis=0) + 0.5).astype(np.int64)
     area = (c1 - c0 + 1) * (r1 - r0 + 1)
     W, H = cam.width, cam.height
     cc0, cc1 = np.clip(c0, 0, W), np.clip(c1 + 1, 0, W)  # half-open clipped column range
@@ -169,14 +179,13 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
         lo_idx = cubes * s
         if len(cubes) == 0:
             break
-        hi_idx = np.minimum(lo_idx + s, n)
-        corner_idx = np.where(_CORNERS[None].astype(bool), hi_idx[:, None, :], lo_idx[:, None, :])
-        corners = lo + corner_idx * leaf  # (M, 8, 3) metres
+        lo_w = lo + lo_idx * leaf  # (M, 3) metres
+        ext = (np.minimum(lo_idx + s, n) - lo_idx) * leaf  # clipped to the bounds
         undecided = np.ones(len(cubes), dtype=bool)
         full_all = np.ones(len(cubes), dtype=bool)
         for cam, S in zip(cameras, tables, strict=True):
             idx = np.flatnonzero(undecided)
-            empty, full = _cube_states(corners[idx], cam, S)
+            empty, full = _cube_states(lo_w[idx], ext[idx], cam, S)
             undecided[idx[empty]] = False
             full_all[idx[empty]] = False
             full_all[idx[~full]] = False
