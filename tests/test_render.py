@@ -24,8 +24,8 @@ def _have(mod: str) -> bool:
         return False
 
 
-BACKENDS = [pytest.param("blender", marks=[pytest.mark.blender,
-                                           pytest.mark.skipif(not _have("bpy"), reason="no bpy")]),
+_BL = [pytest.mark.blender, pytest.mark.skipif(not _have("bpy"), reason="no bpy")]
+BACKENDS = [pytest.param("blender", marks=_BL), pytest.param("blender-workbench", marks=_BL),
             pytest.param("pyrender", marks=pytest.mark.skipif(not _have("pyrender"), reason="no pyrender"))]
 
 
@@ -37,7 +37,8 @@ def renderers():
 
     def get(name):
         if name not in made:
-            made[name] = make_renderer(name)
+            made[name] = (make_renderer("blender", engine="BLENDER_WORKBENCH") if name == "blender-workbench"
+                          else make_renderer(name))
         return made[name]
 
     yield get

@@ -3,7 +3,7 @@
 Settings (FIELD_NOTES): samples 1, max_bounces 0, no denoising, film_transparent, persistent data. The
 pixel filter is shrunk to its minimum width so the single sample sits at the pixel centre, which makes the
 mask the exact "does the ray through the pixel centre hit the body" test that the carving assumes.
-The renderer owns a private scene (``hf_render``) holding one mesh and one camera, so the skinned
+Each renderer owns a private scene (``hf_render_<n>``) holding one mesh and one camera, so the skinned
 subject in the main scene (``datagen.blender_scene``) is never rendered twice. In background mode the
 Render Result holds no pixels, so each view is written as an uncompressed PNG in a temp dir and read back
 with PIL (top row first; no Blender image data block is created, so nothing accumulates).
@@ -12,6 +12,7 @@ with PIL (top row first; no Blender image data block is created, so nothing accu
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import sys
 import tempfile
@@ -23,6 +24,7 @@ from datagen.render import blender_cam
 from datagen.render.base import check_mesh
 
 SCENE_NAME = "hf_render"
+_IDS = itertools.count()
 
 
 @contextlib.contextmanager
@@ -47,14 +49,22 @@ def _valid(idblock) -> bool:
 
 
 class BlenderRenderer:
-    """``Renderer`` backed by Cycles. ``threads``: 0 = all cores; ``quiet`` hides Cycles' progress lines."""
+    """``Renderer`` backed by Blender. ``threads``: 0 = all cores; ``quiet`` hides the progress lines.
 
-    def __init__(self, threads: int = 0, quiet: bool = True):
+    ``engine``: "CYCLES" (the reference) or "BLENDER_WORKBENCH" (rasterised, anti-aliasing off; faster
+    on a loaded machine, held to the same projection test).
+    """
+
+    def __init__(self, threads: int = 0, quiet: bool = True, engine: str = "CYCLES"):
+        if engine not in ("CYCLES", "BLENDER_WORKBENCH"):
+            raise ValueError(f"BlenderRenderer: engine must be CYCLES or BLENDER_WORKBENCH, got {engine!r}")
+        self.engine = engine
         self.threads = threads
         self.quiet = quiet
         self._tmp = tempfile.TemporaryDirectory(prefix="hf_blender_")
         self._scene = self._mesh_obj = self._cam_obj = None
         self._faces = None
+        self._scene_name = f"{SCENE_NAME}_{next(_IDS)}"  # one private scene per renderer instance
 
     def _ensure_scene(self):
         import bpy
@@ -62,11 +72,12 @@ class BlenderRenderer:
         if _valid(self._scene) and _valid(self._mesh_obj) and _valid(self._cam_obj):
             return
         # Someone (``blender_scene.reset``) removed our data: rebuild from scratch.
-        old = bpy.data.scenes.get(SCENE_NAME)
+        old = bpy.data.scenes.get(self._scene_name)
         if old is not None:
             bpy.data.scenes.remove(old)
-        sc = bpy.data.scenes.new(SCENE_NAME)
-        sc.render.engine = "CYCLES"
+        sc = bpy.data.scenes.new(self._scene_name)
+        sc.render.engine = self.engine
+        sc.display.render_aa = "OFF"  # Workbench: binary alpha
         cy = sc.cycles
         cy.device = "CPU"
         cy.samples = 1
