@@ -31,6 +31,8 @@ ARM_DOWN_DEG = 32.0
 #: Nominal base-mesh (hm08 rest, cmu_mb rig) lengths, metres: pelvis-centre-to-hip drop, thigh, shin,
 #: ankle to the lowest rest joint (toe tip).
 HIP_DROP, THIGH, SHIN, ANKLE = 0.024, 0.42, 0.383, 0.055
+#: Rest leg splay of the base mesh (thigh from vertical; shin relative to the thigh), degrees.
+THIGH_ADDUCT_DEG, SHIN_ADDUCT_DEG = 6.5, 2.8
 #: Nominal rest directions of the left upper arm and forearm (base mesh): the A-pose elbow is already
 #: ~47 degrees flexed, so elbow angles below are absolute and the rest bend is undone first.
 _UPPER_L = np.array([0.145, 0.002, -0.176])
@@ -70,7 +72,16 @@ class _Pose:
 
 
 def _legs(p: _Pose, hip_l, knee_l, hip_r, knee_r) -> np.ndarray:
-    """Set sagittal hip and knee angles (F,) degrees; returns the root height (F,) metres."""
+    """Set sagittal hip and knee angles (F,) degrees; returns the root height (F,) metres.
+
+    The rest legs stand apart (ankles ~0.11 m outside the hips); they are first adducted so the ankles
+    come under the hips, as in a normal stance.
+    """
+    n = np.shape(hip_l)[0]
+    p.apply("LeftUpLeg", _rot("y", np.full(n, THIGH_ADDUCT_DEG)))
+    p.apply("LeftLeg", _rot("y", np.full(n, SHIN_ADDUCT_DEG)))
+    p.apply("RightUpLeg", _rot("y", np.full(n, -THIGH_ADDUCT_DEG)))
+    p.apply("RightLeg", _rot("y", np.full(n, -SHIN_ADDUCT_DEG)))
     p.apply("LeftUpLeg", _rot("x", -hip_l))
     p.apply("LeftLeg", _rot("x", knee_l))
     p.apply("RightUpLeg", _rot("x", -hip_r))

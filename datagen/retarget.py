@@ -74,7 +74,8 @@ class RetargetConfig:
     """fps: output rate (None keeps the source rate). drop_tpose: "auto" drops frame 0 when it is
     cgspeed's synthetic T-pose (root rotation exactly zero). keep_trajectory: keep the scaled source
     x, y instead of starting above the origin. fix_amc2bvh_rate: read ASF-named files whose header says
-    amc2bvh's default 0.033333 s as the true 120 fps."""
+    amc2bvh's default 0.033333 s as the true 120 fps. unit_m: metres per file unit (None: detected from
+    the rest skeleton's size)."""
 
     fps: float | None = 30.0
     drop_tpose: bool | str = "auto"
@@ -124,7 +125,8 @@ SCHEMES: dict[str, dict[str, tuple[str, str | None]]] = {
     "daz": _DAZ,
 }
 _ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "root"},)}
-DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": None}
+#: What :func:`detect_unit` finds on the CMU files of each scheme (the Daz-friendly ones are in cm).
+DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": 0.01}
 
 #: Our bone -> the child bone whose head is its tail (the chain continues there).
 _CHAIN_CHILD = {"Hips": "LowerBack", "Spine1": "Neck", "LeftHand": "LeftFingerBase",
@@ -258,7 +260,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     bmap = bone_map(scheme, m.joints)
     idx = {n: i for i, n in enumerate(m.joints)}
     P, ends = rest_positions(m)
-    unit = cfg.unit_m or DEFAULT_UNIT[scheme] or detect_unit(P)
+    unit = cfg.unit_m or detect_unit(P)          # CMU units for CMU skeletons, cm for Daz (tested)
     seg = source_segments(m, bmap, P, ends)
 
     d_rig = np.asarray(rest_tails, float) - np.asarray(rest_heads, float)

@@ -75,7 +75,7 @@ def test_real_file_follows_source(key, rest):
     H, T = rest
     path = CMU / ONE_FILE[key]
     m = load_bvh(path, max_frames=None if key == "cmu_mb_modified" else 360)
-    expected_unit = rt.DEFAULT_UNIT[rt.detect_scheme(m.joints)] or 0.01       # Daz files: centimetres
+    expected_unit = rt.DEFAULT_UNIT[rt.detect_scheme(m.joints)]
     assert rt.detect_unit(rt.rest_positions(m)[0]) == pytest.approx(expected_unit)
     r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
     assert r.rotations.shape == (r.n_frames, 31, 3, 3) and r.root_position.shape == (r.n_frames, 3)
