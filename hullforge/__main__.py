@@ -1,0 +1,3 @@
+from hullforge.cli import main
+
+raise SystemExit(main())

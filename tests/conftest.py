@@ -1,0 +1,32 @@
+"""Shared fixtures: the asset cache and a small body model built once per test session."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+@pytest.fixture(scope="session")
+def mpfb2():
+    from datagen import assets
+
+    return assets.mpfb2_dir()
+
+
+@pytest.fixture(scope="session")
+def body_model_dir(tmp_path_factory, mpfb2):
+    """A body model from 120 phenotypes (the default is 400): enough for 10 stable components."""
+    from datagen.body_build import build_and_save
+
+    root = tmp_path_factory.mktemp("artifacts")
+    return build_and_save(out_root=root, n_population=120, seed=7, progress=False)
+
+
+@pytest.fixture(scope="session")
+def body_model(body_model_dir):
+    from models.body import load_body_model
+
+    return load_body_model(body_model_dir)
