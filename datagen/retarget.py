@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datagen.bvh import BvhMotion
-from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name
+from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
 UNIT_CANDIDATES_M = (CMU_UNIT_M, 0.01, 0.0254, 0.001, 1.0)
@@ -75,13 +75,15 @@ class RetargetConfig:
     cgspeed's synthetic T-pose (root rotation exactly zero). keep_trajectory: keep the scaled source
     x, y instead of starting above the origin. fix_amc2bvh_rate: read ASF-named files whose header says
     amc2bvh's default 0.033333 s as the true 120 fps. unit_m: metres per file unit (None: detected from
-    the rest skeleton's size)."""
+    the rest skeleton's size). ground: also shift z so the 5th percentile of the rig's per-frame lowest
+    joint is at z = 0 (the Daz-friendly files float ~7 cm: their generic skeleton is not the subject's)."""
 
     fps: float | None = 30.0
     drop_tpose: bool | str = "auto"
     keep_trajectory: bool = False
     fix_amc2bvh_rate: bool = True
     unit_m: float | None = None
+    ground: bool = False
 
 
 # --- naming schemes --------------------------------------------------------------------------------
@@ -298,6 +300,10 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     root = (m.root_positions()[first:] @ M_BVH.T) * unit * ratio
     if not cfg.keep_trajectory and F:
         root[:, :2] -= root[0, :2]
+    if cfg.ground and F:
+        heads, tails = pose_skeleton(rest_heads, rest_tails, R, root)
+        lowest = np.minimum(heads[..., 2].min(axis=1), tails[..., 2].min(axis=1))
+        root[:, 2] -= np.percentile(lowest, 5)
 
     fps_in = source_fps(m, scheme, cfg)
     fps = cfg.fps or fps_in

@@ -142,3 +142,13 @@ def test_align_rotation():
         np.testing.assert_allclose(C @ C.T, np.eye(3), atol=1e-12)
     C = rt.align_rotation(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]))
     np.testing.assert_allclose(C @ [1, 0, 0], [-1, 0, 0], atol=1e-12)
+
+
+@needs_cmu
+def test_ground_option_puts_feet_on_floor(rest):
+    H, T = rest
+    m = load_bvh(CMU / "daz_verbatim" / "08_01.bvh", max_frames=200)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, ground=True))
+    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    lowest = np.concatenate([heads, tails], 1)[..., 2].min(axis=1)
+    assert np.percentile(lowest, 5) == pytest.approx(0.0, abs=1e-9)
