@@ -173,6 +173,9 @@ class BlenderBody:
         R = np.asarray(rotations, dtype=np.float64)
         if R.shape != (len(BONES), 3, 3):
             raise ValueError(f"pose: rotations must be ({len(BONES)}, 3, 3), got {R.shape}")
+        ad = self.armature.animation_data
+        if ad is not None and ad.action is not None:
+            ad.action = None  # an assigned action would overwrite the pose bones on evaluation
         L = self._L
         basis = np.einsum("bji,bjk,bkl->bil", L, R, L)  # L^T R L per bone
         q = _rotation_to_quaternion(basis)
@@ -203,13 +206,58 @@ class BlenderBody:
     def pose_sequence(self, rotations, root_positions):
         """Yield (vertices (V, 3), heads (31, 3)) for each frame of (F, 31, 3, 3) / (F, 3) inputs.
 
-        Direct pose setting per frame rather than keyframing an action and ``frame_set``: the result is
-        identical, it allocates no action/F-curve data blocks, and frames can stream from a parser.
+        Direct pose setting per frame (the default path of datagen): identical to :meth:`animate` +
+        :meth:`frame`, but it allocates no action/F-curve data blocks and frames can stream from a parser.
         """
         rot = np.asarray(rotations)
         root = np.asarray(root_positions).reshape(-1, 3)
         for f in range(rot.shape[0]):
             yield self.pose(rot[f], root[f])
+
+    def animate(self, rotations, root_positions, name: str = "hf_motion") -> int:
+        """Keyframe a whole motion as a Blender action (frames 1..F, constant interpolation).
+
+        rotations (F, 31, 3, 3) in our convention, root_positions (F, 3) metres. For inspecting a motion
+        in Blender or saving a .blend; returns F. Use :meth:`frame` to evaluate a frame.
+        """
+        bpy = _bpy()
+        R = np.asarray(rotations, dtype=np.float64)
+        root = np.asarray(root_positions, dtype=np.float64).reshape(-1, 3)
+        F, nb = R.shape[0], len(BONES)
+        if R.shape[1:] != (nb, 3, 3) or root.shape[0] != F:
+            raise ValueError(f"animate: need rotations (F, {nb}, 3, 3) and root (F, 3), got {R.shape} / "
+                             f"{root.shape}")
+        L = self._L
+        basis = np.einsum("bji,fbjk,bkl->fbil", L, R, L)
+        q = _rotation_to_quaternion(basis.reshape(-1, 3, 3)).reshape(F, nb, 4)
+        loc = (root - self.rest_heads[0]) @ L[0]  # rows: L^T (root - j0)
+        arm = self.armature
+        if arm.animation_data is None:
+            arm.animation_data_create()
+        old = arm.animation_data.action
+        act = bpy.data.actions.new(name)
+        frames = np.arange(1, F + 1, dtype=np.float64)
+        constant = np.zeros(F, dtype=np.int32)  # enum index 0 = CONSTANT: no interpolation between frames
+        channels = [(f'pose.bones["{b}"].rotation_quaternion', c, b, q[:, i, c])
+                    for i, b in enumerate(BONES) for c in range(4)]
+        channels += [(f'pose.bones["{BONES[0]}"].location', c, BONES[0], loc[:, c]) for c in range(3)]
+        for path, c, group, values in channels:
+            fc = act.fcurves.new(path, index=c, action_group=group)
+            fc.keyframe_points.add(F)
+            fc.keyframe_points.foreach_set("co", np.stack([frames, values], axis=1).ravel())
+            fc.keyframe_points.foreach_set("interpolation", constant)
+            fc.update()
+        arm.animation_data.action = act
+        if old is not None and old.users == 0:
+            bpy.data.actions.remove(old)
+        bpy.context.evaluated_depsgraph_get().update()  # rebuild relations now, else frame 1 reads stale
+        self._scene.frame_start, self._scene.frame_end = 1, F
+        return F
+
+    def frame(self, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """Evaluate keyframed frame ``f`` (1-based, see :meth:`animate`): (vertices (V, 3), heads (31, 3))."""
+        self._scene.frame_set(int(f))
+        return self._read()
 
     def rest_pose(self) -> None:
         """Clear the pose (identity rotations, root at its rest head)."""

@@ -66,6 +66,17 @@ def test_pose_matches_reference_lbs(body, base):
     assert worst_h < 1e-3, f"joint heads differ by {worst_h * 1e3:.4f} mm"
 
 
+def test_keyframed_action_matches_direct_pose(body):
+    rng = np.random.default_rng(5)
+    R = np.stack([random_rotations(rng) for _ in range(4)])
+    root = body.rest_heads[0] + rng.uniform(-0.5, 0.5, size=(4, 3))
+    assert body.animate(R, root) == 4
+    keyed = [body.frame(f + 1)[0] for f in range(4)]
+    for f in (2, 0, 3, 1):  # direct posing drops the action; order must not matter
+        direct, _ = body.pose(R[f], root[f])
+        assert np.abs(keyed[f] - direct).max() < 1e-5
+
+
 def test_rest_pose_is_identity(body, base):
     body.rest_pose()
     verts, _ = body._read()
