@@ -44,6 +44,15 @@ def _body_picture(args) -> int:
     return 0
 
 
+#: Modules that add verbs: each has ``register(subparsers)`` and keeps its heavy imports inside handlers,
+#: so ``hullforge --help`` stays fast.
+COMMAND_MODULES = (
+    "datagen.cli",     # render contact sheets, datasets build / inspect / show
+    "training.cli",    # train, evaluate, models list
+    "models.cli",      # pose
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hullforge", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -64,6 +73,16 @@ def build_parser() -> argparse.ArgumentParser:
     pic.add_argument("--model", default=None, help="body model folder (default: latest)")
     pic.add_argument("--out", default="docs/parts.png")
     pic.set_defaults(func=_body_picture)
+    for modname in COMMAND_MODULES:
+        import importlib
+
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:  # a verb whose module is not written yet
+            if exc.name != modname:
+                raise
+            continue
+        mod.register(sub)
     return p
 
 
