@@ -164,3 +164,26 @@ def test_noise_config_validates():
         NoiseConfig(erosion_radius=-1)
     with pytest.raises(ValueError, match="hole_radius_px"):
         NoiseConfig(hole_radius_px=(3.0, 1.0))
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(ln.split()[1]) / 1024.0 for ln in f if ln.startswith("VmRSS:"))
+
+
+@pytest.mark.parametrize("backend,frames", [pytest.param("pyrender", 60, marks=BACKENDS[2].marks),
+                                            pytest.param("blender", 20, marks=BACKENDS[0].marks)])
+def test_render_memory_flat(renderers, posed_body, backend, frames):
+    """Regression: pyrender's shader cache missed on every OSMesa render and leaked ~0.4 MB per view."""
+    from models.camera_rigs import default_rig
+
+    verts, faces = posed_body
+    cams = default_rig(W, H, f=200.0)[:2]
+    r = renderers(backend)
+    for i in range(5):
+        r.render(verts + 0.001 * i, faces, cams)
+    before = _rss_mb()
+    for i in range(frames):
+        r.render(verts + 0.001 * i, faces, cams)
+    growth = _rss_mb() - before
+    assert growth < 8.0, f"{backend}: RSS grew {growth:.1f} MB over {frames} frames x {len(cams)} views"

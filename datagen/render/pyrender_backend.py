@@ -5,6 +5,11 @@ gets ``cx + 0.5, cy + 0.5``; OSMesa has no MSAA (EGL forces 4x MSAA, which moves
 is the pixel-centre coverage like Blender's. One ``OffscreenRenderer`` per image size is kept and reused:
 creating contexts is slow and leaks under OSMesa. ``PYOPENGL_PLATFORM`` must be "osmesa" before
 PyOpenGL is first imported; this module sets it if unset and refuses a conflicting value.
+
+Leak fix: under PyOpenGL 3.1.10 + OSMesa the current-context handle is a fresh ctypes pointer object on
+every call, and those compare by identity, so pyrender's shader cache (keyed by that handle) missed on
+every render: it recompiled the shaders each time and never freed them (~0.4 MB per view). Each of our
+``OffscreenRenderer`` objects gets a cache keyed by the context's address instead (:func:`_fix_cache`).
 """
 
 from __future__ import annotations
@@ -25,6 +30,36 @@ def _pyrender():
     return pyrender
 
 
+def _fix_cache(offscreen) -> None:
+    """Give ``offscreen``'s renderer a shader cache keyed by the context address (see module docstring)."""
+    import ctypes
+
+    import OpenGL.contextdata
+    from pyrender.shader_program import ShaderProgramCache
+
+    class _AddressKeyedCache(ShaderProgramCache):
+        def __init__(self, shader_dir=None):
+            super().__init__(shader_dir=shader_dir)
+            self._by_address = {}
+
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            ctx = ctypes.cast(OpenGL.contextdata.getContext(), ctypes.c_void_p).value
+            key = (ctx, vertex_shader, fragment_shader, geometry_shader, tuple(sorted((defines or {}).items())))
+            prog = self._by_address.get(key)
+            if prog is None:
+                prog = super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+                self._by_address[key] = prog
+            return prog
+
+        def clear(self):
+            super().clear()
+            self._by_address = {}
+
+    old = offscreen._renderer._program_cache
+    offscreen._renderer._program_cache = _AddressKeyedCache(shader_dir=old.shader_dir)
+    old.clear()
+
+
 class PyrenderRenderer:
     """``Renderer`` backed by pyrender/OSMesa. ``znear``/``zfar`` in metres."""
 
@@ -36,7 +71,9 @@ class PyrenderRenderer:
         pr = _pyrender()
         key = (w, h)
         if key not in self._renderers:
-            self._renderers[key] = pr.OffscreenRenderer(w, h)
+            r = pr.OffscreenRenderer(w, h)
+            _fix_cache(r)
+            self._renderers[key] = r
         return self._renderers[key]
 
     def _camera(self, cam):
