@@ -1,0 +1,134 @@
+"""Per-voxel body-part classifier over the 3D shape context: random forest or calibrated linear SVMs.
+
+One estimator wraps the fitted classifier together with what inference needs to use it: the scaler
+(SVM only; trees are scale-invariant), the ``DescriptorConfig`` the shape contexts were computed with
+(so the runtime describes voxels exactly as at training time), and the part names. Probabilities always
+have 31 columns in ``models.parts.PARTS`` order, even when a part never occurred in training, so
+downstream code can index parts by number without looking at ``classes_``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.validation import check_is_fitted
+
+from models.descriptors import DescriptorConfig
+from models.parts import N_PARTS, PARTS
+
+__all__ = ["PartClassifier", "part_centres", "RF_DEFAULTS"]
+
+#: The paper's forest: 300 trees, 10 features tried per node, depth 20.
+RF_DEFAULTS = {"n_estimators": 300, "max_features": 10, "max_depth": 20}
+
+
+class PartClassifier(ClassifierMixin, BaseEstimator):
+    """Shape contexts (n, 1600) -> part probabilities (n, 31).
+
+    Parameters
+    ----------
+    kind : {"rf", "svm"}
+        "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``);
+        "svm": ``models.calibrated_svm.OneVsRestCalibratedSVM`` on standardised inputs (``svm_params``).
+    descriptor_config : DescriptorConfig, dict or None
+        Settings the training shape contexts were computed with (default: ``DescriptorConfig()``).
+    random_state : int or None; n_jobs : int or None (forest only).
+    """
+
+    def __init__(self, kind="rf", rf_params=None, svm_params=None, descriptor_config=None, random_state=0,
+                 n_jobs=None):
+        self.kind = kind
+        self.rf_params = rf_params
+        self.svm_params = svm_params
+        self.descriptor_config = descriptor_config
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+
+    def _make(self):
+        if self.kind == "rf":
+            from sklearn.ensemble import RandomForestClassifier
+
+            params = dict(RF_DEFAULTS)
+            params.update(self.rf_params or {})
+            return RandomForestClassifier(random_state=self.random_state, n_jobs=self.n_jobs, **params)
+        if self.kind == "svm":
+            from models.calibrated_svm import OneVsRestCalibratedSVM
+
+            return OneVsRestCalibratedSVM(classes=np.arange(N_PARTS), **(self.svm_params or {}))
+        raise ValueError(f"kind={self.kind!r}: expected 'rf' or 'svm'")
+
+    def fit(self, X, y):
+        """X: (n, 1600) shape contexts (any float dtype); y: (n,) part indices 0..30. Returns self."""
+        y = np.asarray(y).astype(np.int64)
+        if y.ndim != 1 or len(y) != len(X):
+            raise ValueError(f"y: expected ({len(X)},) part indices, got shape {y.shape}")
+        if y.min() < 0 or y.max() >= N_PARTS:
+            raise ValueError(f"y: part indices must be in 0..{N_PARTS - 1}, got {y.min()}..{y.max()}")
+        cfg = self.descriptor_config
+        if cfg is None:
+            cfg = DescriptorConfig()
+        elif isinstance(cfg, dict):
+            cfg = DescriptorConfig.from_dict(cfg)
+        X = np.asarray(X, dtype=np.float32)
+        if X.shape[1] != cfg.sc_dim:
+            raise ValueError(f"X has {X.shape[1]} features, descriptor config gives {cfg.sc_dim}")
+        self.descriptor_config_ = cfg
+        self.part_names_ = tuple(PARTS)
+        self.classes_ = np.arange(N_PARTS)
+        self.n_features_in_ = X.shape[1]
+        self.scaler_ = None
+        if self.kind == "svm":
+            self.scaler_ = StandardScaler().fit(X)
+            X = self.scaler_.transform(X).astype(np.float32)
+        self.estimator_ = self._make().fit(X, y)
+        return self
+
+    def _transform(self, X):
+        X = np.asarray(X, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X: expected (n, {self.n_features_in_}) shape contexts, got {X.shape}")
+        return X if self.scaler_ is None else self.scaler_.transform(X).astype(np.float32)
+
+    def predict_proba(self, X) -> np.ndarray:
+        """(n, 1600) -> (n, 31) float64 probabilities, columns in ``PARTS`` order, rows sum to 1."""
+        check_is_fitted(self, "estimator_")
+        p = self.estimator_.predict_proba(self._transform(X))
+        cls = np.asarray(self.estimator_.classes_).astype(np.int64)
+        out = np.zeros((len(p), N_PARTS))
+        out[:, cls] = p
+        s = out.sum(axis=1, keepdims=True)
+        return out / np.where(s > 0, s, 1.0)
+
+    def predict(self, X) -> np.ndarray:
+        """(n,) int64 part indices (argmax of ``predict_proba``)."""
+        return np.argmax(self.predict_proba(X), axis=1)
+
+    def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
+        """See ``part_centres``."""
+        return part_centres(points, proba, k=k)
+
+
+def part_centres(points, proba, k: int = 5) -> np.ndarray:
+    """(31, 3) part centres from voxel centres ``points`` (n, 3) and ``proba`` (n, 31).
+
+    A part that is the argmax of some voxels: probability-weighted mean of those voxels. A part that
+    wins no voxel (small parts often lose everywhere): weighted mean of its top ``k`` voxels by
+    probability (DESIGN: K = 5), so every part still gets a centre for the skeleton fit.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    p = np.asarray(proba, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or p.shape != (len(pts), N_PARTS):
+        raise ValueError(f"points (n, 3) and proba (n, {N_PARTS}) expected, got {pts.shape} and {p.shape}")
+    if len(pts) == 0:
+        raise ValueError("no voxels")
+    lab = np.argmax(p, axis=1)
+    out = np.empty((N_PARTS, 3))
+    for j in range(N_PARTS):
+        idx = np.flatnonzero(lab == j)
+        if idx.size == 0:
+            kk = min(k, len(pts))
+            idx = np.argpartition(-p[:, j], kk - 1)[:kk]
+        w = p[idx, j]
+        out[j] = pts[idx].mean(axis=0) if w.sum() <= 0 else (w[:, None] * pts[idx]).sum(axis=0) / w.sum()
+    return out
