@@ -91,6 +91,9 @@ class BlenderRenderer:
         cy.seed = 0
         r = sc.render
         r.film_transparent = True
+        r.use_compositing = r.use_sequencer = False  # nothing to post-process in a mask
+        r.dither_intensity = 0.0
+        sc.view_settings.view_transform = "Standard"
         r.use_persistent_data = True
         r.threads_mode = "FIXED" if self.threads else "AUTO"
         if self.threads:
