@@ -1,0 +1,142 @@
+"""Verbs ``train``, ``evaluate`` and ``models list`` for ``hullforge``; heavy imports stay inside handlers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _model_list(text: str) -> tuple[str, ...]:
+    from training.fit import MODEL_NAMES
+
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in names if m not in MODEL_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"--models {text!r}: expected a comma list of {','.join(MODEL_NAMES)}")
+    return names
+
+
+def _json_dict(text: str) -> dict:
+    try:
+        d = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r} ({exc})") from None
+    if not isinstance(d, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
+    return d
+
+
+def _train(args) -> int:
+    import time
+
+    from training.fit import train
+    from training.reader import open_dataset
+    from training.report import write_report
+
+    if args.backend == "dask" and not args.scheduler:
+        print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
+              file=sys.stderr)
+    t0 = time.perf_counter()
+    ds = open_dataset(args.dataset)
+    results = train(ds, args.models, max_memory=args.max_memory, backend=args.backend, scheduler=args.scheduler,
+                    artifacts=args.artifacts, voxels_per_frame=args.voxels_per_frame or None, seed=args.seed,
+                    rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params)
+    report_dir = Path(args.report) if args.report else Path("reports") / ds.name
+    md = write_report(results, report_dir)
+    print(f"report: {md}")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _fmt_metrics(metrics: dict) -> str:
+    t = metrics.get("test") or metrics.get("val") or {}
+    split = "test" if metrics.get("test") else "val"
+    if "accuracy" in t:
+        return f"{split} acc {100 * t['accuracy']:.1f}%"
+    if "error_deg_x" in t:
+        s = f"{split} err X/Y/Z {t['error_deg_x']:.1f}/{t['error_deg_y']:.1f}/{t['error_deg_z']:.1f} deg"
+        if metrics.get("n_relevance_vectors") is not None:
+            s += f", {metrics['n_relevance_vectors']} RVs"
+        return s
+    return "-"
+
+
+def _models_list(args) -> int:
+    from models.artifacts import list_artifacts, resolve_root
+
+    rows = list_artifacts(args.artifacts)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    if not rows:
+        print(f"no artifacts under {resolve_root(args.artifacts)}")
+        return 0
+    table = [("name", "version", "created", "dataset", "fit s", "metrics")]
+    for r in rows:
+        m = r.get("metrics") or {}
+        table.append((r["name"], r["version"], str(r.get("created") or "-"), str(r.get("dataset_id") or "-"),
+                      str(m.get("fit_seconds", "-")), _fmt_metrics(m)))
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    for i, row in enumerate(table):
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+        if i == 0:
+            print("  ".join("-" * w for w in widths))
+    return 0
+
+
+def _evaluate(args) -> int:
+    try:
+        from training import pose_eval
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("training.pose_eval",):
+            raise
+        print("hullforge evaluate: 3D pose evaluation (training/pose_eval.py) is not available yet; "
+              "part and orientation scores are in the report written by 'hullforge train'.", file=sys.stderr)
+        return 2
+    return int(pose_eval.evaluate(args) or 0)
+
+
+def register(subparsers) -> None:
+    """Add ``train``, ``evaluate`` and ``models list`` to the ``hullforge`` parser."""
+    t = subparsers.add_parser("train", help="fit orientation regressors and part classifiers on a dataset",
+                              description="Fit on the train split, score on val and test, save versioned "
+                                          "artifacts and write a Markdown report.")
+    t.add_argument("--dataset", required=True, help="dataset folder (with manifest.json)")
+    t.add_argument("--models", type=_model_list, default=("rf", "svm", "rvm", "linear"),
+                   help="comma list of rf,svm,rvm,linear (default: all)")
+    t.add_argument("--max-memory", default="4GB",
+                   help="memory budget; voxels per frame are subsampled to fit (default 4GB)")
+    t.add_argument("--voxels-per-frame", type=int, default=300,
+                   help="cap on sampled voxels per training frame (default 300; 0 = all that fit)")
+    t.add_argument("--backend", choices=("local", "dask"), default="local", help="random-forest backend")
+    t.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    t.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
+    t.add_argument("--report", default=None, help="report folder (default reports/<dataset name>)")
+    t.add_argument("--seed", type=int, default=0, help="subsampling and forest seed (default 0)")
+    t.add_argument("--rf-params", type=_json_dict, default=None,
+                   help='JSON overrides for the forest, e.g. \'{"n_estimators": 100}\'')
+    t.add_argument("--svm-params", type=_json_dict, default=None, help="JSON parameters of the calibrated SVM")
+    t.add_argument("--rvm-params", type=_json_dict, default=None, help="JSON parameters of the RVR")
+    t.set_defaults(func=_train)
+
+    e = subparsers.add_parser("evaluate", help="3D pose evaluation of the trained models on a dataset")
+    e.add_argument("--dataset", required=True, help="dataset folder (with manifest.json)")
+    e.add_argument("--artifacts", default=None, help="artifacts root")
+    e.add_argument("--split", default="test", choices=("val", "test"))
+    e.add_argument("--report", default=None, help="report folder")
+    e.set_defaults(func=_evaluate)
+
+    existing = subparsers.choices.get("models")
+    if existing is None:
+        m = subparsers.add_parser("models", help="trained model artifacts")
+        msub = m.add_subparsers(dest="models_command", required=True)
+    else:  # another module registered 'models' first: add to its sub-verbs
+        msub = next(a for a in existing._actions if isinstance(a, argparse._SubParsersAction))
+    ml = msub.add_parser("list", help="artifacts with their metrics")
+    ml.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
+    ml.add_argument("--json", action="store_true", help="print JSON rows instead of a table")
+    ml.set_defaults(func=_models_list)

@@ -1,0 +1,229 @@
+"""Fit the paper's models on a dataset's train split, score them on val and test, save artifacts.
+
+Models and artifact names: ``orientation_rvm`` / ``orientation_linear`` (``models.orientation``) and
+``parts_rf`` / ``parts_svm`` (``models.part_classifier``). Training data comes only from
+``training.reader.load_split(..., "train")``, which refuses any shard that is not train; val and test
+are read afterwards, for scores only.
+
+Forest size: the paper's forest (300 trees, depth 20) grown on hundreds of thousands of voxels with
+leaves of one sample would be gigabytes (each node stores 31 class fractions in float64). So by
+default each tree is grown on a bootstrap of at most ``RF_MAX_SAMPLES`` voxels and leaves hold at
+least ``RF_MIN_SAMPLES_LEAF``: 300 such trees together still see all the data, train several times
+faster, and keep the artifact to a few hundred MB. Both are parameters.
+
+Parallelism: the forest's trees are fitted through joblib, so ``backend="dask"`` only wraps the same
+``fit`` in ``joblib.parallel_backend("dask")`` with a ``distributed.Client``. The per-tree seeds are
+drawn from ``random_state`` before any tree is fitted, so the forest is the same on either backend.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from pathlib import Path
+
+import numpy as np
+
+from training import evaluate as ev
+from training.reader import open_dataset, parse_bytes
+
+__all__ = ["train", "fit_orientation", "fit_parts", "parallel_context", "MODEL_NAMES", "ARTIFACT_NAMES"]
+
+MODEL_NAMES = ("rf", "svm", "rvm", "linear")
+ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm", "linear": "orientation_linear"}
+RF_MAX_SAMPLES = 60_000
+RF_MIN_SAMPLES_LEAF = 5
+#: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
+#: copy, the forest itself and the evaluation arrays.
+TRAIN_MEMORY_SHARE = 0.4
+DEFAULT_VOXELS_PER_FRAME = 300
+EVAL_VOXELS_PER_FRAME = 400
+
+
+@contextlib.contextmanager
+def parallel_context(backend: str = "local", scheduler: str | None = None):
+    """joblib backend for the forest: local processes/threads, or a Dask cluster at ``scheduler``.
+
+    ``backend="dask"`` without a scheduler starts a ``LocalCluster`` for the duration (handy for tests).
+    """
+    if backend == "local":
+        yield None
+        return
+    if backend != "dask":
+        raise ValueError(f"backend={backend!r}: expected 'local' or 'dask'")
+    import joblib
+    from distributed import Client, LocalCluster
+
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+        scheduler = cluster
+    client = Client(scheduler)
+    try:
+        with joblib.parallel_backend("dask"):
+            yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def fit_orientation(X, y, kind: str, params: dict | None = None):
+    """OrientationRegressor(kind) fitted on descriptors X (N, 400) and angles y (N, 3) radians."""
+    from models.orientation import OrientationRegressor
+
+    return OrientationRegressor(kind=kind, **(params or {})).fit(X, y)
+
+
+def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
+    """Forest parameters for a training set of ``n_samples`` voxels (see module docstring)."""
+    params = {"max_samples": (RF_MAX_SAMPLES if n_samples > RF_MAX_SAMPLES else None),
+              "min_samples_leaf": RF_MIN_SAMPLES_LEAF}
+    params.update(overrides or {})
+    return params
+
+
+def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
+              backend: str = "local", scheduler: str | None = None):
+    """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``."""
+    from models.part_classifier import PartClassifier
+
+    if kind == "rf":
+        clf = PartClassifier(kind="rf", rf_params=rf_params_for(len(X), params),
+                             descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1)
+        with parallel_context(backend, scheduler):
+            return clf.fit(X, y)
+    return PartClassifier(kind="svm", svm_params=params, descriptor_config=descriptor_config,
+                          random_state=random_state).fit(X, y)
+
+
+def _descriptor_config(manifest: dict):
+    """The DescriptorConfig the dataset was built with (manifest ``config.descriptors``), else default."""
+    from models.descriptors import DescriptorConfig
+
+    cfg = (manifest.get("config") or {}).get("descriptors")
+    if isinstance(cfg, dict):
+        try:
+            return DescriptorConfig.from_dict(cfg)
+        except (TypeError, ValueError):
+            pass
+    return DescriptorConfig()
+
+
+def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "local", scheduler: str | None = None,
+          artifacts=None, voxels_per_frame: int | None = DEFAULT_VOXELS_PER_FRAME,
+          eval_voxels_per_frame: int = EVAL_VOXELS_PER_FRAME, seed: int = 0, rf_params: dict | None = None,
+          svm_params: dict | None = None, rvm_params: dict | None = None, log=print) -> dict:
+    """Fit ``models`` on the train split of ``dataset``, score on val/test, save; return the results.
+
+    Returns ``{"dataset": {...}, "models": {name: {"artifact", "fit_seconds", "params", "metrics"}},
+    "eval": {...arrays for the report...}}``.
+    """
+    from models import artifacts as art
+
+    models = tuple(models)
+    bad = [m for m in models if m not in MODEL_NAMES]
+    if bad:
+        raise ValueError(f"unknown model(s) {bad}; expected some of {MODEL_NAMES}")
+    ds = open_dataset(dataset)
+    budget = parse_bytes(max_memory)
+    rng = np.random.default_rng(seed)
+    dcfg = _descriptor_config(ds.manifest)
+    ds_card = {"id": ds.id, "checksum": ds.manifest_sha256}
+    results = {"dataset": {"id": ds.id, "name": ds.name, "root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
+                           "frames": {s: ds.n_frames(s) for s in ("train", "val", "test")}},
+               "models": {}, "eval": {}}
+    want_parts = [m for m in models if m in ("rf", "svm")]
+    want_ori = [m for m in models if m in ("rvm", "linear")]
+    frame_fields = ("cylindrical", "orientation", "subject", "sequence", "frame")
+
+    # Held-out data first (small: voxels capped per frame), so the train arrays are the last big allocation.
+    held = {}
+    for split in ("val", "test"):
+        if ds.n_frames(split) == 0:
+            continue
+        fields = frame_fields + (("shape_context", "label") if want_parts else ())
+        held[split] = _load(ds, split, fields, None if budget is None else budget * 0.15,
+                            np.random.default_rng([seed, 1]), eval_voxels_per_frame)
+        log(f"{split}: {len(held[split]['orientation'])} frames"
+            + (f", {len(held[split]['label'])} voxels" if want_parts else ""))
+
+    t0 = time.perf_counter()
+    fields = frame_fields + (("shape_context", "label") if want_parts else ())
+    tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame)
+    results["dataset"]["train_voxels_per_frame"] = tr.get("voxels_per_frame")
+    results["dataset"]["train_voxels"] = int(len(tr["label"])) if want_parts else 0
+    log(f"train: {len(tr['orientation'])} frames" + (f", {len(tr['label'])} voxels "
+        f"({tr['voxels_per_frame']} per frame)" if want_parts else "") + f", read in {time.perf_counter() - t0:.1f} s")
+    held_keys = {str(k) for s in held.values() for k in s["task"]}
+    leaked = held_keys & {str(k) for k in tr["task"]}
+    if leaked:  # the reader guarantees this; checked again because a leak would void every number
+        raise RuntimeError(f"held-out tasks appear in the training data: {sorted(leaked)[:5]}")
+    results["dataset"]["train_tasks"] = sorted({str(k) for k in tr["task"]})
+
+    for name in models:
+        t1 = time.perf_counter()
+        if name in want_ori:
+            model = fit_orientation(tr["cylindrical"], tr["orientation"], name,
+                                    {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None)
+        else:
+            model = fit_parts(tr["shape_context"], tr["label"], name,
+                              params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg,
+                              random_state=seed, backend=backend if name == "rf" else "local", scheduler=scheduler)
+        fit_s = time.perf_counter() - t1
+        metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
+        ev_out = {}
+        for split, h in held.items():
+            if name in want_ori:
+                pred = model.predict(h["cylindrical"])
+                m = ev.orientation_metrics(h["orientation"], pred)
+                metrics[split] = m
+                ev_out[split] = {"pred": pred,
+                                 "by_sequence": ev.orientation_by_sequence(h["orientation"], pred, h["subject"],
+                                                                           h["sequence"])}
+            else:
+                t2 = time.perf_counter()
+                pred = model.predict(h["shape_context"])
+                pm = ev.part_metrics(h["label"], pred)
+                metrics[split] = {"accuracy": pm["accuracy"], "mean_part_accuracy": pm["mean_part_accuracy"],
+                                  "n_voxels": pm["n_voxels"],
+                                  "predict_ms_per_1000_voxels": 1000 * (time.perf_counter() - t2) / len(pred) * 1000}
+                ev_out[split] = pm
+        if name in want_ori:
+            metrics["n_relevance_vectors"] = model.n_relevance_vectors_
+        else:
+            metrics["train_voxels"] = int(len(tr["label"]))
+        params = model.get_params(deep=False)
+        if name == "rf":
+            params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
+        path = art.save(model, ARTIFACT_NAMES[name], artifacts, dataset=ds_card, params=params, metrics=metrics,
+                        extra={"dataset_root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
+                               "train_tasks": results["dataset"]["train_tasks"], "backend": backend,
+                               "voxels_per_frame": tr.get("voxels_per_frame"), "seed": seed})
+        summary = _summary(name, metrics)
+        log(f"{name}: fit {fit_s:.1f} s; {summary}; saved {path}")
+        results["models"][name] = {"artifact": str(path), "fit_seconds": fit_s, "params": params,
+                                   "metrics": metrics}
+        results["eval"][name] = ev_out
+    results["held"] = {s: {k: h[k] for k in ("orientation", "subject", "sequence", "frame")} for s, h in held.items()}
+    return results
+
+
+def _summary(name: str, metrics: dict) -> str:
+    t = metrics.get("test") or metrics.get("val") or {}
+    if "accuracy" in t:
+        return f"test accuracy {100 * t['accuracy']:.1f} %"
+    if "error_deg_x" in t:
+        return "test error X/Y/Z {:.1f}/{:.1f}/{:.1f} deg".format(t["error_deg_x"], t["error_deg_y"], t["error_deg_z"])
+    return "no held-out split"
+
+
+def _load(ds, split, fields, budget, rng, voxels_per_frame):
+    from training.reader import load_split
+
+    return load_split(ds, split, fields, max_memory=None if budget is None else int(budget), rng=rng,
+                      voxels_per_frame=voxels_per_frame)
+
+
+def default_report_dir(dataset_name: str) -> Path:
+    return Path("reports") / dataset_name
