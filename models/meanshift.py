@@ -1,0 +1,111 @@
+"""Weighted mean-shift per body part (the paper's eq. 2): part centres from per-voxel part probabilities.
+
+Density of part i at x: f_i(x) = sum_j w_ij exp(-||x - x_j|| / h_i), w_ij = P(part i | voxel j).
+Why weighted mean-shift and not the probability-weighted mean: voxels classified with low confidence
+(and far-away confusions of the left/right or upper/lower twin of a part) pull the mean off the
+part; the mode of the kernel density stays on the densest, most confident cluster (the paper's Fig. 3).
+
+The iteration is the exact fixed point of grad f_i = 0 for this (Laplacian) kernel:
+x <- sum_j g_ij x_j / sum_j g_ij with g_ij = w_ij exp(-d_ij / h_i) / max(d_ij, eps) — the
+1/d factor is the kernel's derivative; ``eps`` (half a voxel by default) keeps it finite at voxel
+centres. All 31 parts iterate together as one (31, N) array operation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.parts import N_PARTS
+
+#: Shotton et al. 2011's mean-shift bandwidth (metres); the default for every part until fitted.
+DEFAULT_BANDWIDTH = 0.065
+
+__all__ = ["DEFAULT_BANDWIDTH", "fit_bandwidths", "mean_shift", "start_points"]
+
+
+def _bandwidths(bandwidth, n_parts: int) -> np.ndarray:
+    h = np.broadcast_to(np.asarray(bandwidth, dtype=np.float64), (n_parts,)).copy()
+    if not np.all(np.isfinite(h)) or np.any(h <= 0):
+        raise ValueError(f"mean_shift: bandwidths must be positive metres, got {h}")
+    return h
+
+
+def start_points(points: np.ndarray, probs: np.ndarray, top_k: int = 5) -> np.ndarray:
+    """(P, 3) probability-weighted mean per part; a part without weight starts at its top-K voxels' mean.
+
+    A part with (almost) no probability mass anywhere is still located (the design's rule: from its
+    ``top_k`` most probable voxels), so every part always has a centre.
+    """
+    w = probs.T                                        # (P, N)
+    mass = w.sum(axis=1)
+    out = (w @ points) / np.maximum(mass, 1e-12)[:, None]
+    weak = mass < 1e-6
+    if np.any(weak):
+        k = min(top_k, len(points))
+        top = np.argpartition(-w[weak], k - 1, axis=1)[:, :k]
+        out[weak] = points[top].mean(axis=1)
+    return out
+
+
+def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: int = 30, tol: float = 1e-4,
+               eps: float | None = None, min_prob: float = 0.0, top_k: int = 5):
+    """Mode of each part's weighted kernel density.
+
+    points: (N, 3) voxel centres, metres. probs: (N, P) part probabilities (P = 31). bandwidth: scalar or
+    (P,) metres. start: (P, 3) start points (default: :func:`start_points`). min_prob: probabilities
+    below it count as 0 (Shotton's threshold; 0 keeps them all). eps: distance floor of the 1/d factor
+    (default h/4).
+    Returns (centres (P, 3) metres, confidence (P,)): confidence is the density at the mode divided by
+    the number of voxels — about "how much confident mass sits within a bandwidth", comparable across
+    frames, used to weight the skeleton fit.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    p = np.asarray(probs, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+        raise ValueError(f"mean_shift: points must have shape (N, 3), N > 0, got {x.shape}")
+    if p.ndim != 2 or p.shape[0] != len(x):
+        raise ValueError(f"mean_shift: probs must have shape ({len(x)}, P), got {p.shape}")
+    n_parts = p.shape[1]
+    h = _bandwidths(bandwidth, n_parts)
+    w = np.where(p >= min_prob, p, 0.0).T if min_prob > 0 else p.T       # (P, N)
+    c = start_points(x, p) if start is None else np.array(start, dtype=np.float64, copy=True)
+    floor = (h / 4.0 if eps is None else np.full(n_parts, float(eps)))[:, None]
+    active = np.ones(n_parts, dtype=bool)
+    for _ in range(n_iter):
+        d = np.linalg.norm(c[active, None, :] - x[None, :, :], axis=2)     # (A, N)
+        g = w[active] * np.exp(-d / h[active, None]) / np.maximum(d, floor[active])
+        s = g.sum(axis=1)
+        ok = s > 1e-300
+        new = c[active].copy()
+        new[ok] = (g[ok] @ x) / s[ok, None]
+        step = np.linalg.norm(new - c[active], axis=1)
+        c[active] = new
+        idx = np.flatnonzero(active)
+        active[idx[step < tol]] = False
+        if not active.any():
+            break
+    d = np.linalg.norm(c[:, None, :] - x[None, :, :], axis=2)
+    conf = (w * np.exp(-d / h[:, None])).sum(axis=1) / len(x)
+    return c, conf
+
+
+def fit_bandwidths(frames, grid=(0.02, 0.03, 0.045, 0.065, 0.09, 0.13, 0.2), **kwargs) -> np.ndarray:
+    """(P,) per-part bandwidth (metres) minimising the mean centre error over training frames.
+
+    frames: iterable of (points (N, 3), probs (N, P), targets (P, 3)) — predicted probabilities on
+    held-in frames and the true part targets (``models.parts.part_targets`` of the posed skeleton).
+    Each part picks its own grid value: joint parts (small, often confused) and segment parts (long,
+    confident) want different widths, which is why eq. 2 has h_i per part.
+    """
+    grid = np.asarray(grid, dtype=np.float64)
+    err = None
+    for points, probs, targets in frames:
+        row = []
+        for h in grid:
+            c, _ = mean_shift(points, probs, h, **kwargs)
+            row.append(np.linalg.norm(c - targets, axis=1))
+        row = np.stack(row)                                           # (G, P)
+        err = row if err is None else err + row
+    if err is None:
+        return np.full(N_PARTS, DEFAULT_BANDWIDTH)
+    return grid[np.argmin(err, axis=0)]

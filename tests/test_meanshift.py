@@ -1,0 +1,78 @@
+"""Weighted mean-shift (eq. 2): modes on confident clusters, vectorised == per part, fallback, bandwidths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.meanshift import DEFAULT_BANDWIDTH, fit_bandwidths, mean_shift, start_points
+
+
+def _two_blobs(rng, n_a=400, n_b=400, sep=0.4):
+    a = rng.normal(0, 0.03, (n_a, 3))
+    b = rng.normal(0, 0.03, (n_b, 3)) + [sep, 0, 0]
+    x = np.vstack([a, b])
+    p = np.zeros((len(x), 2))
+    p[:n_a, 0] = 0.8          # part 0: confidently blob a ...
+    p[n_a:, 0] = 0.2          # ... confused with blob b at low probability
+    p[:, 1] = 1 - p[:, 0]
+    return x, p
+
+
+def test_mode_sits_on_confident_cluster_where_the_mean_does_not():
+    x, p = _two_blobs(np.random.default_rng(0))
+    mean = start_points(x, p)[0]
+    c, conf = mean_shift(x, p, 0.065)
+    assert np.linalg.norm(mean) > 0.07                      # the weighted mean is pulled to b
+    assert np.linalg.norm(c[0]) < 0.01                      # the mode is on a
+    assert np.linalg.norm(c[1] - [0.4, 0, 0]) < 0.01
+    assert conf.shape == (2,) and np.all(conf > 0)
+
+
+def test_vectorised_equals_one_part_at_a_time():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-0.5, 0.5, (600, 3))
+    p = rng.dirichlet(np.ones(5), size=600)
+    h = np.array([0.05, 0.065, 0.1, 0.2, 0.03])
+    c, conf = mean_shift(x, p, h)
+    for i in range(5):
+        ci, confi = mean_shift(x, p[:, [i]], h[i])
+        np.testing.assert_allclose(c[i], ci[0], atol=1e-6)
+        np.testing.assert_allclose(conf[i], confi[0], rtol=1e-6)
+
+
+def test_part_without_probability_starts_from_its_top_voxels():
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-1, 1, (300, 3))
+    p = np.zeros((300, 2))
+    p[:, 0] = 1.0
+    top = [7, 40, 41, 99, 200]
+    p[top, 1] = 1e-9 * np.arange(1, 6)                      # almost nothing
+    c, _ = mean_shift(x, p)
+    assert np.all(np.isfinite(c))
+    assert np.linalg.norm(start_points(x, p)[1] - x[top].mean(0)) < 1e-9
+
+
+def test_bad_inputs_name_the_field():
+    with pytest.raises(ValueError, match="points"):
+        mean_shift(np.zeros((0, 3)), np.zeros((0, 31)))
+    with pytest.raises(ValueError, match="probs"):
+        mean_shift(np.zeros((4, 3)), np.zeros((3, 31)))
+    with pytest.raises(ValueError, match="bandwidth"):
+        mean_shift(np.zeros((4, 3)), np.ones((4, 2)), bandwidth=-1)
+
+
+def test_fit_bandwidths_picks_the_width_that_minimises_error():
+    rng = np.random.default_rng(3)
+    frames = []
+    for _ in range(3):
+        x, p = _two_blobs(rng)
+        frames.append((x, p, np.array([[0.0, 0, 0], [0.4, 0, 0]])))
+    h = fit_bandwidths(frames)
+    assert h.shape == (2,)
+
+    def err(hh):
+        return np.mean([np.linalg.norm(mean_shift(x, p, hh)[0] - t, axis=1) for x, p, t in frames], 0)
+
+    assert np.all(err(h) <= err(np.full(2, 0.2)) + 1e-9)
+    assert np.all(fit_bandwidths([]) == DEFAULT_BANDWIDTH)
