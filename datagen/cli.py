@@ -1,0 +1,80 @@
+"""``hullforge`` verbs of datagen: ``datasets build``, ``dataset inspect`` / ``show``, ``render sheet``.
+
+Heavy imports (bpy, h5py, dask, matplotlib) stay inside the handlers so ``hullforge --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import json
+
+
+def _datasets_build(args) -> int:
+    from datagen.dataset_config import load_config
+    from datagen.dataset_jobs import build
+
+    config = load_config(args.config)
+    summary = build(config, out=args.out, backend=args.backend, scheduler=args.scheduler,
+                    workers=args.workers, progress=not args.quiet)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _dataset_inspect(args) -> int:
+    from datagen.dataset_view import inspect_dataset
+
+    info = inspect_dataset(args.path)
+    print(json.dumps(info, indent=1) if args.json else info["text"])
+    return 0
+
+
+def _dataset_show(args) -> int:
+    from datagen.dataset_view import show_frame
+
+    print(show_frame(args.path, args.frame, args.out))
+    return 0
+
+
+def _render_sheet(args) -> int:
+    from datagen.contact_sheet import main
+
+    return main(args.rest)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("datasets", help="build sharded visual-hull datasets")
+    ps = p.add_subparsers(dest="datasets_command", required=True)
+    b = ps.add_parser("build", help="generate (or resume) a dataset from a config",
+                      description="Plan tasks (subject, sequence, frame range), run them, write shards, "
+                                  "manifest.json, rig.json and dataset.h5. Rerunning resumes: shards whose "
+                                  "sha256 matches the manifest are kept, the rest regenerated.")
+    b.add_argument("--config", default="default", help="packaged name (default, full, tiny) or a TOML path")
+    b.add_argument("--out", default=None, help="dataset folder (default data/<name>)")
+    b.add_argument("--backend", choices=("local", "dask"), default="local",
+                   help="local joblib processes, or a Dask distributed cluster")
+    b.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address, e.g. tcp://HOST:8786 (default: start a LocalCluster)")
+    b.add_argument("--workers", type=int, default=None, help="local processes / LocalCluster workers "
+                                                              "(default: config jobs.workers)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_datasets_build)
+
+    d = sub.add_parser("dataset", help="look at a built dataset")
+    ds = d.add_subparsers(dest="dataset_command", required=True)
+    i = ds.add_parser("inspect", help="summary: frames, voxels per frame, label histogram, splits")
+    i.add_argument("path", help="dataset folder (or its dataset.h5)")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=_dataset_inspect)
+    s = ds.add_parser("show", help="PNG of one frame's hull coloured by part beside its silhouettes")
+    s.add_argument("path", help="dataset folder (or its dataset.h5)")
+    s.add_argument("--frame", type=int, default=0, help="global frame index in dataset.h5")
+    s.add_argument("--out", default=None, help="PNG path (default <dataset>/show_frame<N>.png)")
+    s.set_defaults(func=_dataset_show)
+
+    r = sub.add_parser("render", help="rendering previews")
+    rs = r.add_subparsers(dest="render_command", required=True)
+    sh = rs.add_parser("sheet", help="contact sheet: 4 silhouettes beside a shaded view (args as "
+                                     "python -m datagen.contact_sheet)", add_help=False)
+    import argparse
+
+    sh.add_argument("rest", nargs=argparse.REMAINDER)
+    sh.set_defaults(func=_render_sheet)

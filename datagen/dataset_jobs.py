@@ -1,0 +1,312 @@
+"""Plan a dataset into tasks and run them locally (joblib processes) or on Dask; resume by checksum.
+
+A task is (subject, sequence, frame range) and writes one shard. Everything random in a task comes from
+``task_rng(seed, key)`` (a SeedSequence over the dataset seed and a hash of the key) and the subject's
+shape from ``subject_coefficients(seed, subject)``, so any task gives the same bytes on any machine, in
+any order, on any backend. Workers keep one Blender scene per subject (rebuilt on a subject change) and
+are recycled after ``jobs.tasks_per_worker`` tasks (Blender grows when one process renders many scenes).
+
+Motions stay inside the capture volume: each frame's root x, y is wrapped into [-WRAP_M, WRAP_M) (a
+walk leaves the area within seconds; frames are independent samples, so a jump in position between
+frames is harmless and keeps every body inside the carve bounds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from datagen import manifest as mf
+from datagen.dataset_config import DatasetConfig
+
+WRAP_M = 1.0
+#: per-process state of a worker: body model, current subject scene, motion cache, task count
+_STATE: dict = {}
+
+
+# ------------------------------------------------------------------------------------- seeds
+def task_rng(seed: int, key: str) -> np.random.Generator:
+    h = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "little")
+    return np.random.default_rng(np.random.SeedSequence([int(seed), 1, h]))
+
+
+def subject_coefficients(body, seed: int, subject: int, bound: float) -> np.ndarray:
+    """(K,) shape coefficients of one subject, uniform in [-bound sigma, +bound sigma]."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0, int(subject)]))
+    return body.sample_coefficients(rng, bound=bound)
+
+
+# ------------------------------------------------------------------------------------- motions
+def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
+    """name -> {"source": "builtin:<name>" | BVH path, "n_frames": resampled frame count}; and errors."""
+    src = config.resolved_motion_source()
+    m = config.motions
+    if src == "builtin":
+        from datagen.motions import BUILTIN
+
+        n = max(int(round(m.builtin_seconds * m.fps)), 2)
+        return {k: {"source": f"builtin:{k}", "n_frames": int(n * 1.5) if k == "turn" else n}
+                for k in BUILTIN}, []
+    from datagen.motions import motion_source
+
+    motions, errors = motion_source(src, m.fps)
+    root = Path(src)
+    out: dict = {}
+    for mot in motions:
+        path = Path(mot.source)
+        name = path.stem
+        if name in out:  # same trial in two folders: qualify by the folder
+            name = f"{path.parent.name}_{path.stem}"
+        out[name] = {"source": str(path.relative_to(root)) if path.is_relative_to(root) else str(path),
+                     "root": str(root), "n_frames": mot.n_frames}
+    return dict(sorted(out.items())), errors
+
+
+def load_motion(config: DatasetConfig, seq: dict, rest_heads, rest_tails):
+    """The sequence retargeted onto a subject's rest skeleton: RigMotion at ``config.motions.fps``."""
+    m = config.motions
+    if seq["source"].startswith("builtin:"):
+        from datagen.motions import make_motion
+
+        return make_motion(seq["source"].split(":", 1)[1], seq["n_frames"], m.fps)
+    from datagen import bvh
+    from datagen.retarget import RetargetConfig, retarget
+
+    path = Path(seq["root"]) / seq["source"]
+    return retarget(bvh.load_bvh(path), rest_heads, rest_tails, RetargetConfig(fps=m.fps))
+
+
+# ------------------------------------------------------------------------------------- planning
+def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
+    """(tasks, split, sequences, errors). Tasks in subject-major order (workers reuse their scene)."""
+    seqs, errors = list_sequences(config)
+    if not seqs:
+        raise RuntimeError(f"dataset {config.name}: no usable motion under {config.resolved_motion_source()}"
+                           f" ({len(errors)} errors: {errors[:3]})")
+    seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed)
+    m = config.motions
+    split = {k: {"subjects": [s for s in range(config.subjects.count) if config.subject_split(s) == k],
+                 "sequences": sorted(q for q, v in seq_split.items() if v == k)} for k in ("train", "val", "test")}
+    tasks = []
+    for s in range(config.subjects.count):
+        sp = config.subject_split(s)
+        for q in split[sp]["sequences"]:
+            n = seqs[q]["n_frames"]
+            if m.max_frames_per_sequence:
+                n = min(n, m.max_frames_per_sequence)
+            idx = list(range(0, n, m.frame_stride))
+            for a in range(0, len(idx), m.frames_per_task):
+                chunk = idx[a:a + m.frames_per_task]
+                start, stop = chunk[0], chunk[-1] + 1
+                key = f"s{s:03d}_{q}_f{start:04d}-{stop:04d}"
+                tasks.append({"key": key, "split": sp, "subject": s, "sequence": q, "start": start,
+                              "stop": stop, "stride": m.frame_stride, "file": f"shards/{key}.h5",
+                              "sha256": None, "n_frames": len(chunk), "n_voxels": None, "bytes": None})
+    for q in seqs:
+        seqs[q]["split"] = seq_split[q]
+    return tasks, split, seqs, errors
+
+
+# ------------------------------------------------------------------------------------- one task
+def _cameras(config: DatasetConfig):
+    c = config.camera
+    if c.rig == "default":
+        from models.camera_rigs import default_rig
+
+        return default_rig(c.width, c.height, f=560.0 * c.width / 640.0)
+    from models.camera_rigs import load_any
+
+    cams = load_any(c.rig)
+    bad = [cam.name for cam in cams if (cam.width, cam.height) != (c.width, c.height)]
+    if bad:
+        raise ValueError(f"camera rig {c.rig}: cameras {bad} are not {c.width}x{c.height} (config camera.*)")
+    return cams
+
+
+def run_task(task: dict, ctx: dict) -> dict:
+    """Generate one shard. ctx: config, body_model (path), sequences, out (folder, or None to return
+    the bytes instead of writing them: remote workers need no shared filesystem). Returns the manifest
+    fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    from datagen.frame_pipeline import SubjectScene, process_frame
+    from datagen.shard_io import shard_bytes
+    from models.body import load_body_model
+
+    config: DatasetConfig = ctx["config"]
+    if _STATE.get("body_path") != ctx["body_model"]:
+        _STATE.clear()
+        _STATE.update(body_path=ctx["body_model"], body=load_body_model(ctx["body_model"]), motions={})
+    body = _STATE["body"]
+    s = int(task["subject"])
+    if _STATE.get("subject") != (s, config.sha256()):
+        if "scene" in _STATE:
+            _STATE.pop("scene").close()
+        coeffs = subject_coefficients(body, config.seed, s, config.subjects.shape_bound)
+        _STATE["scene"] = SubjectScene(body, coeffs, _cameras(config), config.renderer, threads=1)
+        _STATE["subject"] = (s, config.sha256())
+        _STATE["motions"] = {}
+    scene = _STATE["scene"]
+    q = task["sequence"]
+    if q not in _STATE["motions"]:
+        _STATE["motions"] = {q: load_motion(config, ctx["sequences"][q], scene.rest_heads, scene.rest_tails)}
+    motion = _STATE["motions"][q]
+    rng = task_rng(config.seed, task["key"])
+    frames, timings = [], {}
+    for f in range(task["start"], task["stop"], task["stride"]):
+        root = motion.root_position[f].copy()
+        root[:2] = (root[:2] + WRAP_M) % (2 * WRAP_M) - WRAP_M
+        fr = process_frame(scene, f, motion.rotations[f], root, rng, config.noise, config.carve,
+                           config.descriptors, keep_masks=config.store_silhouettes)
+        frames.append(fr)
+        for k, v in fr.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
+    meta = {"key": task["key"], "subject": s, "sequence": q, "split": task["split"], "seed": config.seed,
+            "config_sha256": config.sha256()}
+    t0 = time.perf_counter()
+    data = shard_bytes(frames, meta, config.carve.voxel_size, config.store_silhouettes)
+    out = {"key": task["key"], "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+           "n_frames": len(frames), "n_voxels": int(sum(len(fr.ijk) for fr in frames))}
+    if ctx.get("out") is None:
+        out["data"] = data
+    else:
+        from models.io_utils import write_bytes_atomic
+
+        write_bytes_atomic(Path(ctx["out"]) / task["file"], data)
+    timings["write"] = time.perf_counter() - t0
+    out["timings"] = timings
+    out["pid"] = os.getpid()
+    _STATE["n_tasks"] = _STATE.get("n_tasks", 0) + 1
+    return out
+
+
+# ------------------------------------------------------------------------------------- executors
+def _run_local(pending, ctx, workers: int, per_worker: int):
+    """Yield results as tasks finish; joblib/loky processes, recycled every ``per_worker`` tasks each."""
+    from joblib import Parallel, delayed
+    from joblib.externals.loky import get_reusable_executor
+
+    wave = max(1, workers * per_worker)
+    for a in range(0, len(pending), wave):
+        chunk = pending[a:a + wave]
+        par = Parallel(n_jobs=min(workers, len(chunk)), backend="loky", return_as="generator_unordered",
+                       batch_size=1, pre_dispatch="2*n_jobs")
+        yield from par(delayed(run_task)(t, ctx) for t in chunk)
+        get_reusable_executor().shutdown(wait=True)  # recycle: fresh Blender processes for the next wave
+
+
+def _run_dask(pending, ctx, scheduler: str | None, workers: int):
+    """Yield results from a Dask cluster (``scheduler`` address) or a LocalCluster of ``workers``.
+
+    Workers must run one thread each (bpy holds one global scene per process) and have the repository
+    installed, the body model at ``ctx['body_model']`` and the motion files at the same paths; shard
+    bytes come back to the client, so only the client needs the output folder.
+    """
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
+        client = Client(cluster)
+    try:
+        rctx = dict(ctx, out=None)
+        futs = client.map(run_task, pending, ctx=rctx, pure=False, key=[f"hf-{t['key']}" for t in pending])
+        for fut in as_completed(futs):
+            yield fut.result()
+            fut.release()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# ------------------------------------------------------------------------------------- build
+def ensure_body_model(config: DatasetConfig) -> Path:
+    """The body model folder (config.body_model or the latest artifact); built first when missing."""
+    from models.body import find_body_model
+
+    if config.body_model:
+        return find_body_model(Path(config.body_model).parent.parent, Path(config.body_model).name) \
+            if Path(config.body_model).is_dir() else Path(config.body_model)
+    try:
+        return find_body_model()
+    except FileNotFoundError:
+        from datagen.body_build import build_and_save
+
+        print("no body model artifact: building it first (hullforge body build)", file=sys.stderr)
+        return build_and_save()
+
+
+def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "local",
+          scheduler: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
+    """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
+    from tqdm import tqdm
+
+    from datagen.shard_io import shard_ok
+    from models.body import load_body_model
+    from models.camera import save_rig
+    from models.io_utils import write_bytes_atomic
+
+    t_start = time.perf_counter()
+    folder = Path(out) if out else Path("data") / config.name
+    (folder / "shards").mkdir(parents=True, exist_ok=True)
+    for stray in (folder / "shards").glob(".*.tmp"):
+        stray.unlink()  # temp files of a killed run
+    body_path = ensure_body_model(config)
+    body = load_body_model(body_path)
+    tasks, split, seqs, errors = plan(config)
+    for e in errors:
+        print(f"warning: motion skipped: {e}", file=sys.stderr)
+    old = mf.read_manifest(folder)
+    if old is not None and old.get("config_sha256") != config.sha256():
+        raise ValueError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
+                         "choose another --out or delete the folder")
+    known = {t["key"]: t for t in (old or {}).get("tasks", [])}
+    manifest = mf.new_manifest(config, body.card, split, tasks, seqs)
+    save_rig(folder / mf.RIG, _cameras(config))
+    pending = []
+    for t in tasks:
+        prev = known.get(t["key"])
+        if prev and prev.get("sha256") and shard_ok(folder / t["file"], prev["sha256"]):
+            t.update({k: prev[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
+        else:
+            pending.append(t)
+    mf.write_manifest(folder, manifest)
+    by_key = {t["key"]: t for t in tasks}
+    ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder)}
+    n_frames = sum(t["n_frames"] for t in pending)
+    stage: dict = {}
+    workers = workers or config.jobs.workers
+    bar = tqdm(total=n_frames, unit="frame", desc=f"{config.name} ({len(pending)}/{len(tasks)} shards)",
+               disable=not progress, smoothing=0.05)
+    t_run = time.perf_counter()
+    if pending:
+        results = _run_dask(pending, ctx, scheduler, workers) if backend == "dask" else \
+            _run_local(pending, ctx, workers, config.jobs.tasks_per_worker)
+        for r in results:
+            t = by_key[r["key"]]
+            if "data" in r:
+                write_bytes_atomic(folder / t["file"], r["data"])
+            t.update({k: r[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
+            for k, v in r["timings"].items():
+                stage[k] = stage.get(k, 0.0) + v
+            mf.write_manifest(folder, manifest)
+            bar.update(r["n_frames"])
+    bar.close()
+    run_s = time.perf_counter() - t_run
+    manifest["complete"] = all(t["sha256"] for t in tasks)
+    mf.write_manifest(folder, manifest)
+    mf.build_merged(folder, manifest)
+    done = sum(t["n_frames"] for t in pending)
+    return {"folder": str(folder), "id": config.dataset_id, "tasks": len(tasks), "generated": len(pending),
+            "skipped": len(tasks) - len(pending), "frames": sum(t["n_frames"] for t in tasks),
+            "frames_generated": done, "seconds": round(time.perf_counter() - t_start, 2),
+            "frames_per_second": round(done / run_s, 3) if done and run_s > 0 else None,
+            "stage_seconds_per_frame": {k: round(v / done, 4) for k, v in stage.items()} if done else {},
+            "split_frames": {k: sum(t["n_frames"] for t in tasks if t["split"] == k) for k in split}}

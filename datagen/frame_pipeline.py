@@ -1,0 +1,117 @@
+"""One dataset frame: Blender pose -> 4 silhouettes -> (noise) -> carve -> part labels -> descriptors.
+
+Carving and descriptors are the ``models`` functions the runtime uses, so training data and inference
+see identical features. The shape context is computed in the human frame of the *ground-truth* root
+(Hips head) and yaw: at training time the frame is known; at inference the estimated one replaces it.
+Each stage is timed (seconds) so the benchmark can say what bounds generation.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from datagen.ground_truth import ground_truth
+from datagen.silhouette_noise import apply_noise
+from datagen.voxel_labels import label_voxels
+from models.carve import carve
+from models.descriptors import cylindrical_descriptor, sample_voxels, shape_context
+
+
+@dataclass
+class FrameResult:
+    """Everything one frame stores (see docs/dataset_format.md); arrays in metres / radians."""
+
+    frame: int
+    shape: np.ndarray            # (K,) float
+    orientation: np.ndarray      # (3,) radians
+    root: np.ndarray             # (3,) metres
+    joints: np.ndarray           # (17, 3) metres
+    heads: np.ndarray            # (31, 3) metres
+    tails: np.ndarray            # (31, 3) metres
+    rotations: np.ndarray        # (31, 3, 3)
+    cylindrical: np.ndarray      # (400,)
+    grid_origin: np.ndarray      # (3,) metres
+    ijk: np.ndarray              # (N, 3) int16
+    label: np.ndarray            # (N,) int8
+    sample_index: np.ndarray     # (S,) int32 rows within this frame's voxels
+    sample_label: np.ndarray     # (S,) int8
+    shape_context: np.ndarray    # (S, sc_dim) float16
+    masks: list | None = None    # per camera (H, W) bool, when silhouettes are stored
+    timings: dict = field(default_factory=dict)
+
+
+class SubjectScene:
+    """One subject in one process: its rest body, its Blender armature + mesh, a renderer and the rig.
+
+    Build one per (process, subject); :meth:`close` resets Blender so the next subject starts clean.
+    """
+
+    def __init__(self, body_model, coeffs, cameras, renderer: str = "blender", threads: int = 1):
+        from datagen import blender_scene
+        from datagen.render import make_renderer
+
+        self.body = body_model
+        self.coeffs = np.asarray(coeffs, dtype=np.float64)
+        self.cameras = list(cameras)
+        self.rest_vertices = body_model.vertices(self.coeffs)
+        self.rest_heads, self.rest_tails = body_model.bones(self.coeffs)
+        blender_scene.reset()
+        self.blender = blender_scene.build_body(self.rest_vertices, body_model.faces, self.rest_heads,
+                                                self.rest_tails, body_model.roll, body_model.weights_idx,
+                                                body_model.weights_val)
+        kw = {"threads": threads} if renderer == "blender" else {}
+        self.renderer = make_renderer(renderer, **kw)
+
+    def close(self) -> None:
+        from datagen import blender_scene
+
+        blender_scene.reset()
+
+
+def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng: np.random.Generator,
+                  noise, carve_cfg, descriptors, keep_masks: bool = False) -> FrameResult:
+    """rotations (31, 3, 3) project convention; root_position (3,) metres; rng drives noise + sampling."""
+    t = {}
+    t0 = time.perf_counter()
+    vertices, _ = scene.blender.pose(rotations, root_position)
+    t["pose"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    masks = scene.renderer.render(vertices, scene.body.faces, scene.cameras)
+    t["render"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if noise.enabled:
+        masks = [apply_noise(m, noise, rng) for m in masks]
+    t["noise"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in carve_cfg.bounds)
+    grid = carve(masks, scene.cameras, bounds=(lo, hi), leaf_size=carve_cfg.voxel_size)
+    t["carve"] = time.perf_counter() - t0
+    if len(grid) < 2:
+        raise RuntimeError(f"frame {frame}: the visual hull has {len(grid)} voxels; is the body inside "
+                           f"the carve bounds {carve_cfg.bounds} and seen by every camera?")
+
+    t0 = time.perf_counter()
+    centres = grid.centres()
+    labels = label_voxels(centres, vertices, scene.body.labels)
+    gt = ground_truth(scene.rest_heads, scene.rest_tails, rotations, root_position, scene.coeffs)
+    t["label"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    cyl = cylindrical_descriptor(centres, descriptors)
+    idx = sample_voxels(len(grid), descriptors.n_samples, rng)
+    sc = shape_context(centres, idx, gt.root, gt.yaw, config=descriptors)
+    t["descriptors"] = time.perf_counter() - t0
+
+    return FrameResult(
+        frame=int(frame), shape=gt.shape, orientation=gt.orientation, root=gt.root, joints=gt.joints,
+        heads=gt.heads, tails=gt.tails, rotations=np.asarray(rotations, dtype=np.float64),
+        cylindrical=cyl, grid_origin=grid.origin, ijk=grid.ijk.astype(np.int16), label=labels,
+        sample_index=idx.astype(np.int32), sample_label=labels[idx], shape_context=sc.astype(np.float16),
+        masks=[np.asarray(m, dtype=bool) for m in masks] if keep_masks else None, timings=t,
+    )
