@@ -17,6 +17,10 @@ POINTS = np.array([[0.0, 0.0, 1.0], [0.45, 0.1, 1.35], [-0.5, 0.2, 0.6], [0.3, -
 
 
 def _have(mod: str) -> bool:
+    """Both renderers are part of `make setup`; CI sets HULLFORGE_STRICT=1 so a broken import fails loudly."""
+    if os.environ.get("HULLFORGE_STRICT") == "1":
+        __import__(mod)
+        return True
     try:
         __import__(mod)
         return True
