@@ -3,8 +3,10 @@
 The quickest check that cameras, posing and masks agree: a pose error shows in the shaded view, a
 camera error as a silhouette that does not match it. Usage:
 
-    python -m datagen.contact_sheet out.png [--bvh /work/shared/mocap/cmu/mb_verbatim/01_01.bvh --frame 100]
-        [--backend pyrender|blender] [--width 320 --height 240]
+    hullforge render sheet out.png [--bvh ../shared/mocap/cmu/mb_converted_from_amc/13_17.bvh --frame 100]
+        [--motion box] [--backend pyrender|blender] [--posing blender|numpy] [--width 320 --height 240]
+
+The subject is the mean body of the latest PCA body model (the MakeHuman base mesh if none is built).
 """
 
 from __future__ import annotations
@@ -76,35 +78,69 @@ def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None)
     return path
 
 
-def _posed_base_body(bvh: str | None, frame: int):
-    """(vertices (V, 3), faces) of the base body, rest pose standing at the origin or a BVH frame."""
-    from datagen import assets
-    from datagen import makehuman as mh
+def _subject():
+    """Rest vertices, faces, heads, tails, rolls, skin weights of the mean PCA body, or the base mesh."""
+    from models.body import find_body_model, load_body_model
+
+    try:
+        body = load_body_model(find_body_model())
+        heads, tails = body.bones()
+        return body.vertices(), body.faces, heads, tails, body.roll, body.weights_idx, body.weights_val
+    except FileNotFoundError:
+        from datagen import assets
+        from datagen import makehuman as mh
+
+        root = assets.mpfb2_dir()
+        mesh = mh.load_base_mesh(root)
+        rig = mh.load_rig(root)
+        heads, tails = mh.joints_from_vertices(rig, mesh.vertices)
+        wi, wv = mh.load_weights(root)
+        lift = np.array([0.0, 0.0, -mesh.vertices[: mh.N_BODY, 2].min()])  # feet on the floor
+        return mesh.vertices[: mh.N_BODY] + lift, mesh.faces, heads + lift, tails + lift, rig.roll, wi, wv
+
+
+def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
+    """(vertices (V, 3), faces, title): the subject posed at a BVH or built-in motion frame (or at rest)."""
     from models import skeleton as sk
 
-    root = assets.mpfb2_dir()
-    mesh = mh.load_base_mesh(root)
-    heads, tails = mh.joints_from_vertices(mh.load_rig(root), mesh.vertices)
-    wi, wv = mh.load_weights(root)
-    rest = mesh.vertices[: mh.N_BODY]
-    if bvh is None:
+    rest, faces, heads, tails, roll, wi, wv = _subject()
+    title = "rest pose"
+    if bvh is None and motion is None:
         R = np.broadcast_to(np.eye(3), (31, 3, 3))
-        root_pos = heads[0] - np.array([0.0, 0.0, rest[:, 2].min()])  # feet on the floor
+        root_pos = heads[0]
     else:
-        from datagen import bvh as bvh_mod
-        from datagen import retarget
+        if bvh is not None:
+            from datagen import bvh as bvh_mod
+            from datagen import retarget
 
-        motion = retarget.retarget(bvh_mod.load_bvh(bvh, max_frames=frame + 1), heads, tails)
-        f = min(frame, motion.n_frames - 1)
-        R, root_pos = motion.rotations[f], motion.root_position[f]
-    return sk.skin(rest, heads, wi, wv, R, root_pos), mesh.faces
+            mot = retarget.retarget(bvh_mod.load_bvh(bvh, max_frames=None), heads, tails)
+        else:
+            from datagen.motions import make_motion
+
+            mot = make_motion(motion, max(frame + 1, 60), 30.0)
+        f = min(frame, mot.n_frames - 1)
+        R, root_pos = mot.rotations[f], mot.root_position[f]
+        title = f"{mot.name} frame {f}" + (" (synthetic)" if mot.synthetic else "")
+    if posing == "blender":
+        from datagen.blender_scene import build_body, reset
+
+        reset()
+        verts, _ = build_body(rest, faces, heads, tails, roll, wi, wv).pose(np.asarray(R), np.asarray(root_pos))
+        reset()
+    else:
+        verts = sk.skin(rest, heads, wi, wv, R, root_pos)
+    return verts, faces, title
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m datagen.contact_sheet", description=__doc__.split("\n")[0])
     ap.add_argument("out", help="output PNG path")
-    ap.add_argument("--bvh", help="BVH file to pose the base body from (default: rest pose)")
-    ap.add_argument("--frame", type=int, default=0, help="frame of the BVH (default 0)")
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--bvh", help="BVH file (any of the three CMU naming schemes) to pose the body from")
+    src.add_argument("--motion", help="built-in synthetic motion: walk, jog, box, turn, arm_raise")
+    ap.add_argument("--frame", type=int, default=0, help="frame after resampling to 30 fps (default 0)")
+    ap.add_argument("--posing", choices=("blender", "numpy"), default="blender",
+                    help="skin with Blender's Armature modifier (default) or the numpy LBS reference")
     ap.add_argument("--backend", choices=("pyrender", "blender"), default="pyrender")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
@@ -113,7 +149,7 @@ def main(argv=None) -> int:
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
 
-    verts, faces = _posed_base_body(args.bvh, args.frame)
+    verts, faces, _title = _posed_body(args.bvh, args.motion, args.frame, args.posing)
     cams = default_rig(args.width, args.height, f=560.0 * args.width / 640.0)
     out = write_sheet(args.out, verts, faces, cams, renderer=make_renderer(args.backend))
     print(out)
