@@ -55,6 +55,7 @@ class MotionsConfig:
     fps: rate motions are resampled to; frame_stride: keep every n-th resampled frame;
     frames_per_task: kept frames per task (one shard); max_frames_per_sequence: cap on resampled
     frames per sequence (0 = all); builtin_seconds: length of each built-in motion;
+    builtin_frame_stride: stride used instead when the source resolves to the built-in library;
     sequence_split: fractions of the (seeded, shuffled) sequences per split.
     """
 
@@ -64,6 +65,7 @@ class MotionsConfig:
     frames_per_task: int = 20
     max_frames_per_sequence: int = 0
     builtin_seconds: float = 2.0
+    builtin_frame_stride: int = 0  # stride for the built-in library (0 = frame_stride): it is shorter than CMU
     sequence_split: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.2, "test": 0.2})
 
 
@@ -131,6 +133,12 @@ class DatasetConfig:
         if subject < s["train"]:
             return "train"
         return "val" if subject < s["train"] + s["val"] else "test"
+
+    def frame_stride(self) -> int:
+        """The stride that applies to the resolved motion source."""
+        m = self.motions
+        builtin = self.resolved_motion_source() == "builtin"
+        return m.builtin_frame_stride if builtin and m.builtin_frame_stride else m.frame_stride
 
     def resolved_motion_source(self) -> str:
         """"builtin" or an existing folder of BVH files (``${HULLFORGE_SHARED}`` expanded)."""
@@ -232,6 +240,9 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     for k in ("frame_stride", "frames_per_task"):
         if getattr(motions, k) < 1:
             raise ConfigError(path, f"motions.{k}", "an integer >= 1", getattr(motions, k))
+    if motions.builtin_frame_stride < 0:
+        raise ConfigError(path, "motions.builtin_frame_stride", "an integer >= 0 (0 = frame_stride)",
+                          motions.builtin_frame_stride)
     if motions.max_frames_per_sequence < 0:
         raise ConfigError(path, "motions.max_frames_per_sequence", "an integer >= 0 (0 = all)",
                           motions.max_frames_per_sequence)

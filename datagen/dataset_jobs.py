@@ -90,6 +90,7 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
                            f" ({len(errors)} errors: {errors[:3]})")
     seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed)
     m = config.motions
+    stride = config.frame_stride()
     split = {k: {"subjects": [s for s in range(config.subjects.count) if config.subject_split(s) == k],
                  "sequences": sorted(q for q, v in seq_split.items() if v == k)} for k in ("train", "val", "test")}
     tasks = []
@@ -99,13 +100,13 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
             n = seqs[q]["n_frames"]
             if m.max_frames_per_sequence:
                 n = min(n, m.max_frames_per_sequence)
-            idx = list(range(0, n, m.frame_stride))
+            idx = list(range(0, n, stride))
             for a in range(0, len(idx), m.frames_per_task):
                 chunk = idx[a:a + m.frames_per_task]
                 start, stop = chunk[0], chunk[-1] + 1
                 key = f"s{s:03d}_{q}_f{start:04d}-{stop:04d}"
                 tasks.append({"key": key, "split": sp, "subject": s, "sequence": q, "start": start,
-                              "stop": stop, "stride": m.frame_stride, "file": f"shards/{key}.h5",
+                              "stop": stop, "stride": stride, "file": f"shards/{key}.h5",
                               "sha256": None, "n_frames": len(chunk), "n_voxels": None, "bytes": None})
     for q in seqs:
         seqs[q]["split"] = seq_split[q]
