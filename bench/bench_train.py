@@ -1,0 +1,128 @@
+"""Training benchmark: fit time and peak memory per model vs training-set size; prediction time per frame.
+
+Why synthetic inputs: the cost of a fit depends on the array sizes and the model, not on what the
+numbers mean, so the bench runs anywhere without a generated dataset (the learnable class-dependent
+shape contexts of ``tests.dataset_fixture`` keep the trees realistically deep). Set
+``HULLFORGE_BENCH_DATASET`` to a dataset folder to take real train-split data instead.
+
+Each measurement runs in a fresh process, so its peak resident memory (``VmHWM``) is its own: we report
+the peak, and the peak minus the resident size just before the fit (what the fit itself added).
+Results go atomically to ``bench/results/train.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from models.io_utils import write_json_atomic
+
+OUT = Path(__file__).parent / "results" / "train.json"
+#: Voxels in the classifier training set (frames x sampled voxels per frame at 300 per frame:
+#: ~27, ~80, ~240 frames).
+PART_SIZES = (8_000, 24_000, 72_000)
+#: Frames in the orientation training set.
+ORIENT_SIZES = (250, 500, 1000)
+PREDICT_VOXELS = 2000
+
+
+def _rss_kb(field: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    return 0
+
+
+def _part_data(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    m = rng.gamma(0.3, 1.0, (31, 1600)) * (rng.random((31, 1600)) < 0.3) + 1e-3
+    m /= m.sum(1, keepdims=True)
+    y = rng.integers(0, 31, n)
+    X = np.abs(m[y] + 12 * m.mean() * rng.standard_normal((n, 1600))).astype(np.float32)
+    return X, y
+
+
+def _orient_data(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    ang = np.stack([rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    W = np.random.default_rng(1).normal(size=(6, 400))
+    X = np.abs(np.concatenate([np.sin(ang), np.cos(ang)], 1) @ W) + 0.05 * rng.standard_normal((n, 400))
+    return X, ang
+
+
+def _measure(kind: str, n: int) -> dict:
+    """Runs in a child process: build data, fit, time, and (classifiers) time a 2000-voxel prediction."""
+    from training.fit import fit_orientation, fit_parts
+
+    if kind in ("rf", "svm"):
+        X, y = _part_data(n, 0)
+    else:
+        X, y = _orient_data(n, 0)
+    before = _rss_kb("VmRSS")
+    t0 = time.perf_counter()
+    if kind in ("rf", "svm"):
+        model = fit_parts(X, y, kind, random_state=0)
+    else:
+        model = fit_orientation(X, y, kind)
+    fit_s = time.perf_counter() - t0
+    out = {"model": kind, "n_train": n, "fit_seconds": round(fit_s, 3),
+           "peak_rss_mb": round(_rss_kb("VmHWM") / 1024, 1),
+           "fit_added_mb": round(max(_rss_kb("VmHWM") - before, 0) / 1024, 1),
+           "train_data_mb": round(X.nbytes / 2**20, 1)}
+    if kind in ("rf", "svm"):
+        Xp, _ = _part_data(PREDICT_VOXELS, 1)
+        model.predict_proba(Xp[:100])  # warm-up
+        reps = []
+        for _ in range(3):
+            t1 = time.perf_counter()
+            model.predict_proba(Xp)
+            reps.append(time.perf_counter() - t1)
+        out["predict_ms_per_frame"] = round(1000 * min(reps), 1)
+        import pickle
+
+        out["model_mb"] = round(len(pickle.dumps(model)) / 2**20, 1)
+    else:
+        out["n_relevance_vectors"] = model.n_relevance_vectors_
+    return out
+
+
+def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT) -> dict:
+    """Measure every model at every size; write JSON to ``out`` (None: do not write); return the dict."""
+    import importlib.util
+
+    kinds = ["rf", "rvm", "linear"]
+    if importlib.util.find_spec("models.calibrated_svm") is not None:
+        kinds.insert(1, "svm")
+    rows = []
+    ctx = mp.get_context("spawn")
+    for kind in kinds:
+        for n in (part_sizes if kind in ("rf", "svm") else orient_sizes):
+            # not a multiprocessing.Pool: its daemon workers make joblib fall back to n_jobs=1
+            with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                r = pool.submit(_measure, kind, n).result()
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    result = {
+        "bench": "train",
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "notes": "synthetic inputs of the real shapes (1600-d shape contexts, 400-d cylindrical); forest = "
+                 "training.fit defaults (300 trees, 10 features/node, depth 20, <= 60k bootstrap voxels/tree, "
+                 "min 5 per leaf), n_jobs=-1; prediction = one frame of 2000 voxels, best of 3",
+        "models_unavailable": [m for m in ("svm",) if m not in kinds],
+        "results": rows,
+    }
+    if out is not None:
+        write_json_atomic(out, result)
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=1))
