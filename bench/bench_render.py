@@ -14,7 +14,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -114,18 +113,9 @@ def _faces(body) -> np.ndarray:
 
 
 def write(result: dict, path: Path = RESULTS) -> Path:
-    """Atomic JSON write (temp file in the same folder, then os.replace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(result, fh, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    from models.io_utils import write_json_atomic
+
+    return write_json_atomic(path, result, indent=1)
 
 
 def main(argv=None) -> int:

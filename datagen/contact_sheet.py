@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -65,16 +64,13 @@ def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None)
         view_camera = look_at(c + np.array([0.0, -2.4, 0.2]), c, size=(480, 640), name="front")
     shaded = pr.render_shaded(vertices, faces, view_camera)
     sheet = make_sheet(masks, shaded, [c.name for c in cameras])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        sheet.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    import io
+
+    from models.io_utils import write_bytes_atomic
+
+    buf = io.BytesIO()
+    sheet.save(buf, format="PNG")
+    write_bytes_atomic(path, buf.getvalue())
     return path
 
 

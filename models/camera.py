@@ -11,12 +11,12 @@ so a convention fixed here is fixed everywhere.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from models.io_utils import write_json_atomic
 
 RIG_FORMAT = "hullforge-rig/1"
 
@@ -197,18 +197,7 @@ def save_rig(path, cameras: list[Camera]) -> Path:
     if len(set(names)) != len(names):
         raise ValueError(f"save_rig {path}: camera names must be unique, got {names}")
     doc = {"format": RIG_FORMAT, "cameras": [c.to_dict() for c in cameras]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=1)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_json_atomic(path, doc, indent=1)
     return path
 
 
