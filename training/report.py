@@ -25,6 +25,7 @@ PAPER_TABLE1 = {
     ("linear", "S3 jog"): (8.95, 14.64, 22.74), ("rvm", "S3 jog"): (8.8, 13.8, 17.98),
     ("linear", "S2 box"): (10.67, 17.75, 14.90), ("rvm", "S2 box"): (6.28, 7.55, 13.59),
 }
+MAX_ORIENTATION_PLOTS = 12
 _LABEL = {"rf": "random forest", "svm": "linear SVM one-vs-rest (IRLS-calibrated)", "rvm": "non-linear (RVM)",
           "linear": "linear (ridge)"}
 
@@ -100,7 +101,10 @@ def write_report(results: dict, out_dir) -> Path:
         test = held.get("test")
         if test is not None:
             keys = np.array([f"s{int(s)} {q}" for s, q in zip(test["subject"], test["sequence"], strict=True)])
-            for k in sorted(set(keys)):
+            seqs = sorted(set(keys))
+            if len(seqs) > MAX_ORIENTATION_PLOTS:
+                lines += [f"(Plots for the first {MAX_ORIENTATION_PLOTS} of {len(seqs)} test sequences.)", ""]
+            for k in seqs[:MAX_ORIENTATION_PLOTS]:
                 sel = keys == k
                 preds = {m: ev_all[m]["test"]["pred"][sel] for m in ori if "test" in ev_all.get(m, {})}
                 png = ev.plot_orientation(test["frame"][sel], test["orientation"][sel], preds,
