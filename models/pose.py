@@ -1,0 +1,221 @@
+"""3D pose from multi-view silhouettes: the runtime pipeline of the paper, end to end.
+
+carve -> cylindrical descriptor -> orientation (RVM) -> root = hull centroid + learnt offset ->
+shape context in the human frame -> part probabilities -> weighted mean-shift -> skeleton fit.
+
+Only numpy / scipy / scikit-learn / joblib are imported (no bpy, pyrender, ``datagen`` or ``training``),
+so downstream inference can ``import models.pose`` anywhere.
+
+What is learnt besides the two trained models travels in a third artifact, ``pose_runtime`` (a plain
+dict: root offset in the human frame, per-part mean-shift bandwidths, voxel size, carve bounds,
+subject-skeleton frame count), written by ``training.pose_eval.calibrate``; without it the defaults
+are a zero offset, Shotton's 0.065 m bandwidth, and the dataset's 15 mm voxels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from time import perf_counter
+
+import numpy as np
+
+from models.carve import carve
+from models.descriptors import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
+from models.meanshift import DEFAULT_BANDWIDTH, mean_shift
+from models.parts import N_PARTS
+from models.skeleton_fit import (
+    FitConfig,
+    FitResult,
+    SkeletonFitter,
+    SkeletonPrior,
+    fit_subject_skeleton,
+    joint_estimates,
+)
+from models.voxels import VoxelGrid
+
+RUNTIME_ARTIFACT = "pose_runtime"
+STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit")
+
+
+def euler_to_matrix(angles) -> np.ndarray:
+    """(3,) extrinsic xyz Euler radians (the dataset convention) -> (3, 3) body -> world rotation."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", np.asarray(angles, dtype=np.float64)).as_matrix()
+
+
+def default_runtime() -> dict:
+    return {"root_offset": [0.0, 0.0, 0.0], "bandwidths": [DEFAULT_BANDWIDTH] * N_PARTS,
+            "voxel_size": 0.015, "bounds": None, "subject_frames": 10}
+
+
+@dataclass
+class PoseResult:
+    """One frame's estimate.
+
+    hull: the carved VoxelGrid. sample_index: (S,) indices into the hull's voxels of the sampled voxels;
+    probabilities: (S, 31) part probabilities of those sampled voxels only (the classifier sees shape
+    contexts of the S samples, not of all hull voxels). orientation: (3,) radians, extrinsic xyz Euler
+    (predicted, or the one given). root: (3,) metres. part_centres (31, 3) metres and
+    part_confidence (31,) from mean-shift. joints_before: (17, 3) metres, H3.6M order, from the part
+    centres alone; joints: (17, 3) after the skeleton fit. timings: seconds per stage (``STAGES``).
+    """
+
+    hull: VoxelGrid
+    sample_index: np.ndarray
+    probabilities: np.ndarray
+    orientation: np.ndarray
+    root: np.ndarray
+    part_centres: np.ndarray
+    part_confidence: np.ndarray
+    joints_before: np.ndarray
+    joints: np.ndarray
+    fit: FitResult | None = None
+    timings: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (metres, radians, seconds)."""
+        from models.skeleton import H36M_NAMES
+
+        return {
+            "joint_names": list(H36M_NAMES),
+            "joints_before_fit": np.round(self.joints_before, 5).tolist(),
+            "joints_after_fit": np.round(self.joints, 5).tolist(),
+            "orientation_xyz_euler_rad": np.round(self.orientation, 5).tolist(),
+            "root": np.round(self.root, 5).tolist(),
+            "part_centres": np.round(self.part_centres, 5).tolist(),
+            "part_confidence": np.round(self.part_confidence, 6).tolist(),
+            "n_voxels": len(self.hull),
+            "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
+            "units": "metres, radians, seconds; world frame Z up",
+        }
+
+
+class PoseEstimator:
+    """Silhouettes + cameras -> 3D pose, with the trained orientation regressor and part classifier.
+
+    Sequences: the first ``subject_frames`` calls fit the body model's mean skeleton and collect their
+    joint estimates; after that the subject's skeleton (``fit_subject_skeleton``) is used. Call
+    :meth:`reset` between subjects; pass ``subject_coeffs`` to fix the skeleton from the start.
+    """
+
+    def __init__(self, orientation_model, part_model, prior: SkeletonPrior, runtime: dict | None = None,
+                 fit_config: FitConfig | None = None, subject_coeffs=None, seed: int = 0, cards=None):
+        self.orientation_model = orientation_model
+        self.part_model = part_model
+        self.prior = prior
+        self.runtime = dict(default_runtime(), **(runtime or {}))
+        self.fit_config = fit_config or FitConfig()
+        cfg = getattr(part_model, "descriptor_config", None)
+        self.descriptor_config = (cfg if isinstance(cfg, DescriptorConfig)
+                                  else DescriptorConfig.from_dict(cfg) if cfg else DescriptorConfig())
+        self.seed = seed
+        self.cards = cards or {}
+        self._fixed_coeffs = subject_coeffs
+        self.reset()
+
+    @classmethod
+    def load(cls, orientation: str = "orientation_rvm", parts: str = "parts_rf", body=None,
+             artifacts_root=None, runtime: str | dict | None = RUNTIME_ARTIFACT, **kwargs) -> PoseEstimator:
+        """Load the models from the artifact store (sha256-verified) and the body model.
+
+        body: a BodyModel, a path to one, or None (the latest ``body_pca`` under ``artifacts_root``).
+        runtime: artifact name of the calibrated runtime settings, a dict, or None for the defaults;
+        a missing ``pose_runtime`` artifact falls back to the defaults.
+        """
+        from models import artifacts
+        from models.body import BodyModel, find_body_model, load_body_model
+
+        orient, ocard = artifacts.load(orientation, root=artifacts_root)
+        part, pcard = artifacts.load(parts, root=artifacts_root)
+        if not isinstance(body, BodyModel):
+            where = body if body is not None else find_body_model(artifacts.resolve_root(artifacts_root))
+            body = load_body_model(where)
+        rt = None
+        if isinstance(runtime, dict):
+            rt = runtime
+        elif runtime:
+            try:
+                rt, _ = artifacts.load(runtime, root=artifacts_root)
+            except artifacts.ArtifactNotFoundError:
+                rt = None
+        return cls(orient, part, SkeletonPrior.from_body(body), runtime=rt,
+                   cards={"orientation": ocard, "parts": pcard}, **kwargs)
+
+    def reset(self) -> None:
+        """Forget the subject: start a new sequence."""
+        self._rng = np.random.default_rng(self.seed)
+        self._collected: list[np.ndarray] = []
+        self.subject_coeffs = self._fixed_coeffs
+        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config)
+
+    def _update_subject(self, joints_before: np.ndarray) -> None:
+        if self._fixed_coeffs is not None or self.subject_coeffs is not None:
+            return
+        self._collected.append(joints_before)
+        if len(self._collected) >= int(self.runtime["subject_frames"]):
+            self.subject_coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
+            self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config)
+
+    def carve(self, silhouettes, cameras) -> VoxelGrid:
+        bounds = self.runtime.get("bounds")
+        if bounds is not None:
+            bounds = tuple(np.asarray(b, dtype=np.float64) for b in bounds)
+        return carve([np.asarray(s, dtype=bool) for s in silhouettes], cameras, bounds=bounds,
+                     leaf_size=float(self.runtime["voxel_size"]))
+
+    def estimate(self, silhouettes, cameras, orientation=None) -> PoseResult:
+        """silhouettes: list of (H, W) bool, one per camera, same order as ``cameras``."""
+        t0 = perf_counter()
+        hull = self.carve(silhouettes, cameras)
+        if len(hull) < 2:
+            raise ValueError(f"the visual hull has {len(hull)} voxels: are the silhouettes empty or the cameras "
+                             "not matching them?")
+        return self.estimate_hull(hull, orientation=orientation, timings={"carve": perf_counter() - t0})
+
+    def estimate_hull(self, hull: VoxelGrid, orientation=None, timings: dict | None = None,
+                      sample_index=None) -> PoseResult:
+        """From a hull onward. orientation: (3,) radians to use instead of the regressor (e.g. ground
+        truth, the paper's "GT orientation" rows); sample_index: voxels to describe (default: drawn)."""
+        t = dict(timings or {})
+        t.setdefault("carve", 0.0)
+        pts = hull.centres()
+        cfg = self.descriptor_config
+
+        t0 = perf_counter()
+        cyl = cylindrical_descriptor(pts, cfg)
+        t["descriptors"] = perf_counter() - t0
+
+        t0 = perf_counter()
+        if orientation is None:
+            angles = np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
+        else:
+            angles = np.asarray(orientation, dtype=np.float64)
+        t["orientation"] = perf_counter() - t0
+        yaw = float(angles[2])
+        c, s = np.cos(yaw), np.sin(yaw)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        root = pts.mean(axis=0) + Rz @ np.asarray(self.runtime["root_offset"], dtype=np.float64)
+
+        t0 = perf_counter()
+        idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
+               else np.asarray(sample_index))
+        sc = shape_context(pts, idx, root, yaw, config=cfg)
+        t["descriptors"] += perf_counter() - t0
+
+        t0 = perf_counter()
+        proba = np.asarray(self.part_model.predict_proba(sc), dtype=np.float64)
+        t["classification"] = perf_counter() - t0
+
+        t0 = perf_counter()
+        centres, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64))
+        before = joint_estimates(centres)
+        t["mean_shift"] = perf_counter() - t0
+
+        t0 = perf_counter()
+        weights = conf / max(np.median(conf), 1e-12)
+        fit = self._fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles))
+        self._update_subject(before)
+        t["fit"] = perf_counter() - t0
+        t["total"] = sum(t[k] for k in STAGES)
+        return PoseResult(hull, idx, proba, angles, root, centres, conf, before, fit.joints, fit, t)
