@@ -26,6 +26,7 @@ The per-basis update then uses the summed quality ``Q_i = sum_k q_ik^2``:
 
 from __future__ import annotations
 
+import contextlib
 import numbers
 import warnings
 
@@ -35,6 +36,11 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.metrics.pairwise import linear_kernel, rbf_kernel
 from sklearn.utils.validation import check_is_fitted
+
+try:  # a scikit-learn dependency; optional so that a missing copy only costs speed
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover
+    threadpool_limits = None
 
 try:  # scikit-learn >= 1.6
     from sklearn.utils.validation import validate_data as _validate_data
@@ -169,9 +175,13 @@ class RVR(RegressorMixin, BaseEstimator):
         learn_noise = self.noise == "learn"
         max_beta = 1.0 / float(self.min_noise) if learn_noise else np.inf
         beta0 = min(100.0, max_beta) if learn_noise else 1.0 / float(self.noise)  # noise std 0.1 std(y)
-        idx, w, sigma, alpha, beta, n_iter, converged = _sparse_bayes(
-            Phi, T, beta0, learn_noise, max_beta, self.alpha_threshold, self.max_iter, self.tol
-        )
+        # The sequential steps work on (M,) vectors and (m, m) matrices: BLAS threads only add
+        # overhead there, and on a loaded 2-core machine they made the fit 5x slower.
+        limit = threadpool_limits(limits=1, user_api="blas") if threadpool_limits else contextlib.nullcontext()
+        with limit:
+            idx, w, sigma, alpha, beta, n_iter, converged = _sparse_bayes(
+                Phi, T, beta0, learn_noise, max_beta, self.alpha_threshold, self.max_iter, self.tol
+            )
         self.n_iter_, self.converged_ = n_iter, converged
         if not converged:
             warnings.warn(
