@@ -6,8 +6,10 @@ alphas drives most of them to infinity, and the training points that survive are
 vectors. We use the fast sequential algorithm of Tipping & Faul (2003, "Fast marginal likelihood
 maximisation for sparse Bayesian models"): start from one basis function, and at each step take the
 single add / re-estimate / delete that increases the marginal likelihood most, with rank-one updates
-of the posterior. The model never holds more than the relevance vectors' covariance, so a fit costs
-O(n * M * m) for m relevance vectors rather than O(n^3) per iteration.
+of the posterior. The posterior is only ever over the m active basis functions, so a step costs
+O(n * m) (plus O(n^2) to add a basis) rather than O(n^3). Memory is the (n, n) kernel matrix, fine
+for the orientation regressor (the paper trains on 100 frames; n=2000 is 32 MB). Measured here:
+n=2000 x 400-d x 3 outputs fits in ~2 s with ~120 relevance vectors (learnt noise).
 
 Why our own and not a dependency (FIELD_NOTES, "Relevance Vector Machine options"): ``fastrvm``
 is single-output only and at defaults its noise estimate collapses (n=2000: > 25 min, ~all vectors
