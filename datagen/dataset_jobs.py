@@ -129,11 +129,23 @@ def _cameras(config: DatasetConfig):
     return cams
 
 
+def _clean_bpy_path() -> None:
+    """Drop Blender's script folders from sys.path before this process first imports bpy.
+
+    A process that imported bpy has ``.../bpy/4.5/scripts/modules`` on sys.path, and spawned children
+    (Dask's LocalCluster workers) inherit that path; there ``import bpy`` finds the scripts' own ``bpy``
+    package, which needs ``_bpy``, and fails. bpy adds the folders itself when it is really imported.
+    """
+    if "bpy" not in sys.modules:
+        sys.path[:] = [p for p in sys.path if not (f"{os.sep}bpy{os.sep}" in p and f"{os.sep}scripts" in p)]
+
+
 def run_task(task: dict, ctx: dict) -> dict:
     """Generate one shard. ctx: config, body_model (path), sequences, out (folder, or None to return
     the bytes instead of writing them: remote workers need no shared filesystem). Returns the manifest
     fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    _clean_bpy_path()
     from datagen.frame_pipeline import SubjectScene, process_frame
     from datagen.shard_io import shard_bytes
     from models.body import load_body_model

@@ -1,0 +1,170 @@
+"""End to end on the tiny config: build, inspect/show, resume after SIGKILL, corrupt shards, Dask.
+
+Every variant must give the same bytes as one uninterrupted local run: shards, manifest and dataset.h5.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from datagen.dataset_config import CONFIG_DIR, load_config
+
+pytestmark = [pytest.mark.slow, pytest.mark.blender]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and not p.name.startswith(".") and p.suffix in (".h5", ".json"):
+            out[str(p.relative_to(folder))] = p.read_bytes()
+    return out
+
+
+def _manifest_sans_git(raw: bytes) -> dict:
+    doc = json.loads(raw)
+    doc["versions"].pop("git")  # others commit while the tests run; every other byte must agree
+    return doc
+
+
+def _assert_same(a: Path, b: Path):
+    fa, fb = _files(a), _files(b)
+    assert sorted(fa) == sorted(fb)
+    ma, mb = fa.pop("manifest.json"), fb.pop("manifest.json")
+    if json.loads(ma)["versions"]["git"] == json.loads(mb)["versions"]["git"]:
+        assert ma == mb
+    else:
+        assert _manifest_sans_git(ma) == _manifest_sans_git(mb)
+    diff = [k for k in fa if fa[k] != fb[k]]
+    assert not diff, f"files differ: {diff}"
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory, body_model_dir):
+    """The packaged tiny config pointed at the session's test body model."""
+    path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    path.write_text(f'body_model = "{body_model_dir}"\n' + (CONFIG_DIR / "tiny.toml").read_text())
+    return path
+
+
+def _build_cmd(config, out, *extra):
+    return [sys.executable, "-m", "hullforge", "datasets", "build", "--config", str(config), "--out", str(out),
+            "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_config, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "tiny"
+    r = subprocess.run(_build_cmd(tiny_config, out), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+def test_build_contents(reference, tiny_config):
+    from datagen import manifest as mf
+    from datagen.shard_io import read_frame, shard_ok
+    from models.camera import load_rig
+    from models.parts import N_PARTS
+
+    man = mf.read_manifest(reference)
+    cfg = load_config(tiny_config)
+    assert man["complete"] and man["id"] == cfg.dataset_id and man["config_sha256"] == cfg.sha256()
+    assert all(shard_ok(reference / t["file"], t["sha256"]) for t in man["tasks"])
+    assert len(load_rig(reference / "rig.json")) == 4
+    for k in ("train", "val", "test"):
+        assert any(t["split"] == k for t in man["tasks"])
+    with h5py.File(reference / "dataset.h5", "r") as f:
+        F = f["frames/subject"].shape[0]
+        assert F == sum(t["n_frames"] for t in man["tasks"])
+        assert f["samples/shape_context"].shape == (F, 200, 1600)
+        assert f["frames/voxel_offset_global"][-1] == f["voxels/ijk"].shape[0]
+        sc = f["samples/shape_context"][:].astype(np.float64)
+        assert np.allclose(sc.sum(axis=2), 1.0, atol=2e-2)
+        assert f["voxels/label"][:].max() < N_PARTS
+    d = read_frame(reference / "dataset.h5", 1)
+    assert np.array_equal(d["sample_label"], d["label"][d["sample_index"]])
+    assert np.allclose(d["joints"][0], d["root"])
+    # the hull surrounds the skeleton: every joint within 6 cm of some voxel centre
+    gap = np.min(np.linalg.norm(d["centres"][None] - d["joints"][:, None], axis=2), axis=1)
+    assert gap.max() < 0.06, gap
+    # shard checks
+    with h5py.File(reference / man["tasks"][0]["file"], "r") as f:
+        assert f.attrs["format"] == "hullforge-shard/1"
+        assert "extrinsic xyz" in f.attrs["orientation_convention"]
+        assert f["frames/root"].attrs["units"] == "metres, world"
+
+
+def test_inspect_and_show(reference, tmp_path):
+    from hullforge.cli import main
+
+    assert main(["dataset", "inspect", str(reference)]) == 0
+    from datagen.dataset_view import inspect_dataset
+
+    info = inspect_dataset(reference)
+    assert info["frames"] > 0 and info["voxels_per_frame"]["min"] > 100
+    assert abs(sum(info["label_fraction"].values()) - 1) < 1e-2
+    png = tmp_path / "f.png"
+    assert main(["dataset", "show", str(reference), "--frame", "2", "--out", str(png)]) == 0
+    from PIL import Image
+
+    with Image.open(png) as im:
+        assert im.width > 200 and im.height > 300
+
+
+def test_resume_after_sigkill(reference, tiny_config, tmp_path):
+    out = tmp_path / "tiny"
+    proc = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline and not list((out / "shards").glob("*.h5")):
+            assert proc.poll() is None, "build finished or failed before the first shard"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its joblib worker processes
+        proc.wait()
+    n_total = len(list((reference / "shards").glob("*.h5")))
+    n_done = len(list((out / "shards").glob("*.h5")))
+    assert 1 <= n_done < n_total, "the kill came too late to test anything"
+    r = subprocess.run(_build_cmd(tiny_config, out), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert '"skipped": ' in r.stdout
+    _assert_same(reference, out)
+
+
+def test_corrupt_truncated_missing_shards_regenerated(reference, tiny_config, tmp_path):
+    from datagen.dataset_jobs import build
+
+    out = tmp_path / "tiny"
+    shutil.copytree(reference, out)
+    shards = sorted((out / "shards").glob("*.h5"))
+    data = bytearray(shards[0].read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shards[0].write_bytes(bytes(data))                       # corrupt
+    shards[1].write_bytes(shards[1].read_bytes()[:1000])     # truncated
+    shards[2].unlink()                                       # missing
+    summary = build(load_config(tiny_config), out=out, workers=1, progress=False)
+    assert summary["generated"] == 3 and summary["skipped"] == len(shards) - 3
+    _assert_same(reference, out)
+
+
+def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from datagen.dataset_jobs import build
+
+    out = tmp_path / "tiny"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        summary = build(load_config(tiny_config), out=out, backend="dask", scheduler=cluster.scheduler_address,
+                        progress=False)
+    assert summary["generated"] == summary["tasks"]
+    _assert_same(reference, out)
