@@ -7,9 +7,13 @@ Only numpy / scipy / scikit-learn / joblib are imported (no bpy, pyrender, ``dat
 so downstream inference can ``import models.pose`` anywhere.
 
 What is learnt besides the two trained models travels in a third artifact, ``pose_runtime`` (a plain
-dict: root offset in the human frame, per-part mean-shift bandwidths, voxel size, carve bounds,
-subject-skeleton frame count), written by ``training.pose_eval.calibrate``; without it the defaults
-are a zero offset, Shotton's 0.065 m bandwidth, and the dataset's 15 mm voxels.
+dict: root offset in the human frame, per-part mean-shift bandwidths, per-part centre offsets, voxel
+size, carve bounds, subject-skeleton frame count), written by ``training.pose_eval.calibrate``; without
+it the defaults are zero offsets, Shotton's 0.065 m bandwidth, and the dataset's 15 mm voxels.
+
+Why per-part centre offsets: a part's voxel mode is not the point eq. 3 matches it to — the mode of a
+torso quadrant sits inside the chest, not at the midpoint of neck and shoulder. The mean difference,
+expressed in the human (yaw) frame, is learnt on training frames and added back before the fit.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ def euler_to_matrix(angles) -> np.ndarray:
 
 def default_runtime() -> dict:
     return {"root_offset": [0.0, 0.0, 0.0], "bandwidths": [DEFAULT_BANDWIDTH] * N_PARTS,
+            "part_offsets": [[0.0, 0.0, 0.0]] * N_PARTS,
             "voxel_size": 0.015, "bounds": None, "subject_frames": 10}
 
 
@@ -208,7 +213,8 @@ class PoseEstimator:
         t["classification"] = perf_counter() - t0
 
         t0 = perf_counter()
-        centres, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64))
+        modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64))
+        centres = modes + np.asarray(self.runtime["part_offsets"], dtype=np.float64) @ Rz.T
         before = joint_estimates(centres)
         t["mean_shift"] = perf_counter() - t0
 
