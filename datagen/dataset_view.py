@@ -117,6 +117,10 @@ def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
     panels = [front, side]
     if "masks" in d:
         for m in d["masks"]:
+            rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+            if len(rows):  # crop to the person (+10% margin) so the four views stay readable
+                pad = max(2, int(0.1 * (rows[-1] - rows[0])))
+                m = m[max(rows[0] - pad, 0):rows[-1] + pad + 1, max(cols[0] - pad, 0):cols[-1] + pad + 1]
             h = height
             w = int(round(m.shape[1] * h / m.shape[0]))
             im = Image.fromarray(np.where(m, 0, 255).astype(np.uint8)).resize((w, h), Image.NEAREST)

@@ -134,7 +134,8 @@ def read_frame(h5: h5py.File | str | Path, f: int, global_offsets: bool = False)
     out["shape_context"] = h5["samples/shape_context"][f].astype(np.float32)
     if "silhouettes/masks" in h5:
         packed = h5["silhouettes/masks"][f]
-        w = int(h5["silhouettes/masks"].attrs["width"])
+        a = h5["silhouettes/masks"].attrs
+        w = int(a["width"]) if "width" in a else int(h5.attrs["silhouette_width"])  # shard / dataset.h5
         out["masks"] = np.unpackbits(packed, axis=-1)[..., :w].astype(bool)
     return out
 
