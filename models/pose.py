@@ -134,8 +134,12 @@ class PoseEstimator:
         orient, ocard = artifacts.load(orientation, root=artifacts_root)
         part, pcard = artifacts.load(parts, root=artifacts_root)
         if not isinstance(body, BodyModel):
-            where = body if body is not None else find_body_model(artifacts.resolve_root(artifacts_root))
-            body = load_body_model(where)
+            if body is None:
+                try:
+                    body = find_body_model(artifacts.resolve_root(artifacts_root))
+                except FileNotFoundError:
+                    body = find_body_model()       # the default artifacts root
+            body = load_body_model(body)
         rt = None
         if isinstance(runtime, dict):
             rt = runtime
