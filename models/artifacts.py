@@ -20,6 +20,7 @@ import re
 import shutil
 import tempfile
 import warnings
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,9 @@ __all__ = [
     "MODEL_FILE",
     "CARD_FILE",
     "save",
+    "save_file",
     "load",
+    "locate",
     "list_artifacts",
     "resolve_root",
     "library_versions",
@@ -195,31 +198,56 @@ def save(
     metrics: dict | None = None,
     extra: dict | None = None,
 ) -> Path:
-    """Write a new version of artifact ``name``; return its directory ``<root>/<name>/vNNNN``.
+    """Write a new version of artifact ``name`` (the model pickled with joblib); return its directory.
 
     dataset: ``{"id": ..., "checksum": ...}`` of the training data. params: defaults to
     ``model.get_params(deep=False)`` when the model has it. metrics: held-out scores.
-    The version is one more than the highest existing ``vNNNN`` directory (valid or not), so nothing
-    is ever overwritten; a concurrent writer that wins the rename pushes us to the next number.
+    """
+    if params is None and hasattr(model, "get_params"):
+        params = model.get_params(deep=False)
+    return save_file(
+        lambda path: joblib.dump(model, path), name, root, model_file=MODEL_FILE,
+        model_class=f"{type(model).__module__}.{type(model).__qualname__}",
+        dataset=dataset, params=params, metrics=metrics, extra=extra,
+    )
+
+
+def save_file(
+    write: Callable[[Path], Any],
+    name: str,
+    root: str | os.PathLike | None = None,
+    *,
+    model_file: str = MODEL_FILE,
+    model_class: str = "",
+    dataset: dict | None = None,
+    params: dict | None = None,
+    metrics: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
+    """Write a new version ``<root>/<name>/vNNNN`` whose model file ``write(path)`` creates.
+
+    The one place versions are allocated, for pickled models and plain-array files (the body model)
+    alike. The version is one more than the highest existing ``vNNNN`` directory (valid or not), so
+    nothing is ever overwritten; a concurrent writer that wins the rename pushes us to the next number.
     """
     _check_name(name)
     if dataset is not None and not isinstance(dataset, dict):
         raise TypeError(f"dataset: expected a dict with 'id' and 'checksum', got {type(dataset).__name__}")
-    if params is None and hasattr(model, "get_params"):
-        params = model.get_params(deep=False)
+    if Path(model_file).name != model_file:
+        raise ValueError(f"model_file {model_file!r}: expected a plain file name")
     name_dir = resolve_root(root) / name
     name_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=name_dir))
     try:
-        joblib.dump(model, tmp / MODEL_FILE)
+        write(tmp / model_file)
         card = {
             "format": CARD_FORMAT,
             "name": name,
             "version": None,
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
-            "model_class": f"{type(model).__module__}.{type(model).__qualname__}",
-            "model_file": MODEL_FILE,
-            "sha256": sha256_file(tmp / MODEL_FILE),
+            "model_class": model_class,
+            "model_file": model_file,
+            "sha256": sha256_file(tmp / model_file),
             "dataset": {
                 "id": None if dataset is None else _jsonable(dataset.get("id")),
                 "checksum": None if dataset is None else _jsonable(dataset.get("checksum")),
@@ -258,6 +286,21 @@ def _find_version_dir(name: str, version: str | int, root: Path) -> Path:
     if not vdir.is_dir():
         raise ArtifactNotFoundError(f"{vdir}: no such artifact version")
     return vdir
+
+
+def locate(name: str, version: str | int = "latest", root: str | os.PathLike | None = None) -> tuple[Path, dict]:
+    """``(model file path, card)`` of a version whose model file matches its card's sha256.
+
+    For artifacts that are not pickles (the body model's ``.npz``): the caller reads the file itself.
+    """
+    _check_name(name)
+    vdir = _find_version_dir(name, version, resolve_root(root))
+    card = _read_card(vdir)
+    model_path = vdir / card["model_file"]
+    actual = sha256_file(model_path)
+    if actual != card["sha256"]:
+        raise ArtifactIntegrityError(f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}")
+    return model_path, card
 
 
 def load(name: str, version: str | int = "latest", root: str | os.PathLike | None = None) -> tuple[Any, dict]:

@@ -7,8 +7,6 @@ still records the hash. Row layout of the PCA: [13380 body vertices x 3, 31 bone
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,10 +16,6 @@ N_BODY = 13380
 N_BONES = 31
 NAME = "body_pca"
 FILE = "body_pca.npz"
-
-
-def artifacts_root(root: str | Path | None = None) -> Path:
-    return Path(root if root is not None else os.environ.get("HULLFORGE_ARTIFACTS", "artifacts"))
 
 
 @dataclass(frozen=True)
@@ -66,49 +60,42 @@ class BodyModel:
 
 
 def save_body_model(arrays: dict, card: dict, root: str | Path | None = None) -> Path:
-    """Write a new version ``<root>/body_pca/vNNNN/`` (temp dir, then rename; never overwrites)."""
-    from models.io_utils import sha256_file, write_json_atomic
+    """Write a new version ``<root>/body_pca/vNNNN/`` through the artifact store (never overwrites)."""
+    from models import artifacts
 
-    base = artifacts_root(root) / NAME
-    base.mkdir(parents=True, exist_ok=True)
-    tmp = base / f".tmp-{os.getpid()}"
-    tmp.mkdir(exist_ok=True)
-    np.savez(tmp / FILE, **arrays)
-    card = dict(card, name=NAME, file=FILE, sha256=sha256_file(tmp / FILE))
-    while True:
-        existing = [int(p.name[1:]) for p in base.glob("v[0-9]*") if p.name[1:].isdigit()]
-        version = f"v{(max(existing) + 1) if existing else 1:04d}"
-        card["version"] = version
-        write_json_atomic(tmp / "card.json", card)
-        try:
-            os.rename(tmp, base / version)
-            return base / version
-        except OSError:
-            continue
+    return artifacts.save_file(lambda path: np.savez(path, **arrays), NAME, root, model_file=FILE,
+                               model_class="models.body.BodyModel", extra=card)
 
 
 def find_body_model(root: str | Path | None = None, version: str = "latest") -> Path:
-    base = artifacts_root(root) / NAME
-    if version != "latest":
-        path = base / version
-    else:
-        versions = sorted(p for p in base.glob("v[0-9]*") if (p / "card.json").exists())
-        if not versions:
-            raise FileNotFoundError(f"no body model under {base}; build one with `hullforge body build`")
-        path = versions[-1]
-    if not (path / FILE).exists():
-        raise FileNotFoundError(f"{path / FILE}: body model file missing")
-    return path
+    """The version folder of a body model whose file matches its card's sha256."""
+    from models import artifacts
+
+    try:
+        path, _ = artifacts.locate(NAME, version, root)
+    except artifacts.ArtifactNotFoundError:
+        raise FileNotFoundError(
+            f"no body model under {artifacts.resolve_root(root) / NAME}; build one with `hullforge body build`"
+        ) from None
+    return path.parent
 
 
 def load_body_model(path: str | Path | None = None) -> BodyModel:
-    """Load from a version folder, an ``.npz`` file, or the latest version under the artifacts root."""
-    p = Path(path) if path is not None else find_body_model()
-    if p.is_dir() and not (p / FILE).exists():
-        p = find_body_model(p.parent, p.name) if p.name.startswith("v") else find_body_model(p.parent.parent)
-    npz = p / FILE if p.is_dir() else p
-    card_path = npz.parent / "card.json"
-    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    """Load from a version folder (``.../body_pca/vNNNN``) or the latest version under the artifacts root.
+
+    The card's sha256 is checked first: a dataset built from a silently changed body would not be the
+    dataset its manifest describes.
+    """
+    from models import artifacts
+
+    if path is None:
+        vdir = find_body_model()
+    else:
+        vdir = Path(path)
+        if vdir.name == NAME:  # the artifact's name folder: take its latest version
+            vdir = find_body_model(vdir.parent)
+    npz, card = artifacts.locate(NAME, vdir.name, vdir.parent.parent)
+    card = dict(card.get("extra", {}), **{k: card[k] for k in ("name", "version", "sha256", "created")})
     with np.load(npz) as z:
         missing = {"mean", "components", "sigma", "faces", "weights_idx", "weights_val", "labels"} - set(z)
         if missing:

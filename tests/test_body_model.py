@@ -57,3 +57,20 @@ def test_sampled_statures_and_joints(body_model):
 def test_skin_weights_normalised(body_model):
     assert np.allclose(body_model.weights_val.sum(axis=1), 1.0)
     assert np.all(body_model.weights_val >= 0)
+
+
+def test_tampered_body_model_is_refused(body_model_dir, tmp_path):
+    import shutil
+
+    import pytest
+
+    from models.artifacts import ArtifactIntegrityError
+    from models.body import FILE, load_body_model
+
+    copy = tmp_path / "body_pca" / body_model_dir.name
+    shutil.copytree(body_model_dir, copy)
+    data = bytearray((copy / FILE).read_bytes())
+    data[-100] ^= 0xFF
+    (copy / FILE).write_bytes(bytes(data))
+    with pytest.raises(ArtifactIntegrityError, match="sha256 mismatch"):
+        load_body_model(copy)
