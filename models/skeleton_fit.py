@@ -243,6 +243,8 @@ class FitConfig:
     alpha4: float = 0.3
     damping: float = 1e-4
     method: str = "lm"
+    loss: str = "linear"
+    f_scale: float = 0.05
     max_nfev: int = 20
     tol: float = 1e-4
     min_weight: float = 0.2
@@ -335,7 +337,8 @@ class SkeletonFitter:
             r = self._residuals(full(X), centres, sw, terms)
             return ((r[1:] - r[0]) / h).T
 
-        res = least_squares(fun, x0[free], jac=jac, method=self.config.method,
+        robust = {} if self.config.loss == "linear" else {"loss": self.config.loss, "f_scale": self.config.f_scale}
+        res = least_squares(fun, x0[free], jac=jac, method=self.config.method, **robust,
                             max_nfev=self.config.max_nfev, ftol=self.config.tol, xtol=self.config.tol)
         out = base.copy()
         out[free] = res.x
