@@ -71,8 +71,15 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     c = start_points(x, p) if start is None else np.array(start, dtype=np.float64, copy=True)
     floor = (h / 4.0 if eps is None else np.full(n_parts, float(eps)))[:, None]
     active = np.ones(n_parts, dtype=bool)
+    xx = np.einsum("ij,ij->i", x, x)
+
+    def dist(cc):
+        """(A, N) distances by the |c|^2 + |x|^2 - 2 c.x expansion: one matmul, no (A, N, 3) temporary."""
+        d2 = np.einsum("ij,ij->i", cc, cc)[:, None] + xx[None, :] - 2.0 * (cc @ x.T)
+        return np.sqrt(np.maximum(d2, 0.0))
+
     for _ in range(n_iter):
-        d = np.linalg.norm(c[active, None, :] - x[None, :, :], axis=2)     # (A, N)
+        d = dist(c[active])                                               # (A, N)
         g = w[active] * np.exp(-d / h[active, None]) / np.maximum(d, floor[active])
         s = g.sum(axis=1)
         ok = s > 1e-300
@@ -84,7 +91,7 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
         active[idx[step < tol]] = False
         if not active.any():
             break
-    d = np.linalg.norm(c[:, None, :] - x[None, :, :], axis=2)
+    d = dist(c)
     conf = (w * np.exp(-d / h[:, None])).sum(axis=1) / len(x)
     return c, conf
 
