@@ -1,5 +1,5 @@
-"""End to end: tiny dataset -> train -> ``hullforge evaluate`` (Table 2 report) -> ``hullforge pose`` on
-silhouette PNGs written to disk from a test-split frame."""
+"""The pose estimator on ground-truth part labels; end to end: tiny dataset -> train -> ``hullforge
+evaluate`` (Table 2 report) -> ``hullforge pose`` on silhouette PNGs written to disk from a test-split frame."""
 
 from __future__ import annotations
 
@@ -12,7 +12,87 @@ import pytest
 
 from hullforge.cli import main
 
-pytestmark = pytest.mark.slow
+
+class _Oracle:
+    """A part 'classifier' that answers with the ground-truth labels of the sampled voxels."""
+
+    descriptor_config = None
+    labels = None
+
+    def predict_proba(self, X):
+        p = np.zeros((len(self.labels), 31))
+        p[np.arange(len(self.labels)), self.labels] = 1.0
+        return p
+
+
+class _NoOrientation:
+    def predict(self, X):
+        raise AssertionError("the ground-truth orientation is given")
+
+
+def test_estimator_on_ground_truth_labels(body_model):
+    """Rendered silhouettes -> hull -> true voxel labels -> mean-shift -> fit: joints within a few cm, and
+    the learnt per-part offsets (calibrated on another subject) bring them closer."""
+    pytest.importorskip("pyrender")
+    from scipy.spatial.transform import Rotation
+
+    from datagen.motions import builtin_motions
+    from datagen.render import make_renderer
+    from datagen.voxel_labels import label_voxels
+    from models.camera_rigs import default_rig
+    from models.descriptors import sample_voxels
+    from models.meanshift import mean_shift
+    from models.parts import part_targets
+    from models.pose import PoseEstimator
+    from models.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.skeleton_fit import SkeletonPrior
+
+    cams = default_rig(320, 240, f=280.0)
+    rend = make_renderer("pyrender")
+    rng = np.random.default_rng(0)
+    motions = builtin_motions()
+
+    def frames(coeffs, step):
+        h, t = body_model.bones(coeffs)
+        V = body_model.vertices(coeffs)
+        for m in motions:
+            for f in range(0, m.n_frames, step):
+                R, root = m.rotations[f], m.root_position[f] * [0, 0, 1]      # stay inside the rig
+                verts = skin(V, h, body_model.weights_idx, body_model.weights_val, R, root)
+                yield verts, R, pose_skeleton(h, t, R, root)
+
+    prior = SkeletonPrior.from_body(body_model)
+    oracle = _Oracle()
+    est = PoseEstimator(_NoOrientation(), oracle, prior, runtime={"voxel_size": 0.02})
+    offsets = []
+    for verts, R, (ph, pt) in frames(body_model.sample_coefficients(rng), 20):
+        hull = est.carve(rend.render(verts, body_model.faces, cams), cams)
+        idx = sample_voxels(len(hull), 1000, rng)
+        lab = label_voxels(hull.centres(), verts, body_model.labels)[idx]
+        modes, _ = mean_shift(hull.centres()[idx], np.eye(31)[lab])
+        yaw = Rotation.from_matrix(R[0]).as_euler("xyz")[2]
+        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        offsets.append((part_targets(ph, pt) - modes) @ Rz)
+    coeffs = body_model.sample_coefficients(rng)
+    tuned = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=coeffs,
+                          runtime={"voxel_size": 0.02, "part_offsets": np.mean(offsets, 0).tolist()})
+    plain = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=coeffs, runtime={"voxel_size": 0.02})
+    err = {"plain": [], "tuned": [], "before": []}
+    for verts, R, (ph, pt) in frames(coeffs, 25):
+        hull = est.carve(rend.render(verts, body_model.faces, cams), cams)
+        idx = sample_voxels(len(hull), 1000, rng)
+        oracle.labels = label_voxels(hull.centres(), verts, body_model.labels)[idx]
+        gt = h36m_from_bones(ph, pt)
+        ang = Rotation.from_matrix(R[0]).as_euler("xyz")
+        for name, e in (("plain", plain), ("tuned", tuned)):
+            res = e.estimate_hull(hull, orientation=ang, sample_index=idx)
+            err[name].append(np.linalg.norm(res.joints - gt, axis=1).mean())
+            if name == "tuned":
+                err["before"].append(np.linalg.norm(res.joints_before - gt, axis=1).mean())
+    mm = {k: 1000 * float(np.mean(v)) for k, v in err.items()}
+    assert mm["plain"] < 60, mm
+    assert mm["tuned"] < 45 and mm["tuned"] < mm["plain"], mm
+    assert mm["tuned"] < mm["before"] + 5, mm
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +111,7 @@ def trained(tmp_path_factory, body_model_dir):
         mp.undo()
 
 
+@pytest.mark.slow
 def test_evaluate_writes_table2_report(trained, tmp_path):
     root, ds = trained
     rep = tmp_path / "report"
@@ -48,6 +129,7 @@ def test_evaluate_writes_table2_report(trained, tmp_path):
     assert len(runtime["bandwidths"]) == 31 and card["dataset"]["id"]
 
 
+@pytest.mark.slow
 def test_pose_cli_on_silhouettes_from_disk(trained, tmp_path, body_model):
     from PIL import Image
 
@@ -83,6 +165,7 @@ def test_pose_cli_on_silhouettes_from_disk(trained, tmp_path, body_model):
     assert out.with_suffix(".png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_pose_cli_missing_silhouettes_is_a_clear_error(trained, tmp_path, capsys):
     root, ds = trained
     (tmp_path / "empty").mkdir()
