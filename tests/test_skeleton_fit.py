@@ -17,6 +17,7 @@ from models.skeleton_fit import (
     rotvec_to_matrix,
     skeleton_lengths,
 )
+from tests.shared_paths import SHARED, requires_shared
 
 
 @pytest.fixture(scope="module")
@@ -119,3 +120,20 @@ def test_subject_skeleton_from_joint_estimates(prior, body_model, frames):
     h0, t0 = prior.skeleton()
     assert np.abs(skeleton_lengths(h36m_from_bones(hf, tf)) - true_len).mean() < \
         np.abs(skeleton_lengths(h36m_from_bones(h0, t0)) - true_len).mean()
+
+
+@requires_shared("mocap/cmu/mb_verbatim")
+def test_cmu_mocap_is_not_penalised(prior, body_model):
+    """Real captured poses (CMU, MotionBuilder BVH) sit inside the joint limits and do not self-intersect."""
+    from datagen.motions import motion_source
+
+    h, t = body_model.bones()
+    motions, errors = motion_source(str(SHARED / "mocap/cmu/mb_verbatim"), rest_heads=h, rest_tails=t,
+                                    max_frames=300)
+    assert motions and not errors
+    fitter = SkeletonFitter(prior, h, t)
+    for m in motions:
+        for f in range(0, m.n_frames, 15):
+            pen = fitter.penalties(params_from_pose(m.rotations[f], m.root_position[f]))
+            assert pen["limits"].max() < 1e-6, (m.name, f, pen["limits"].max(axis=1))
+            assert pen["intersection"].max() < 0.01, (m.name, f, pen["intersection"])
