@@ -145,9 +145,18 @@ class PoseEstimator:
             rt = runtime
         elif runtime:
             try:
-                rt, _ = artifacts.load(runtime, root=artifacts_root)
+                rt, rcard = artifacts.load(runtime, root=artifacts_root)
             except artifacts.ArtifactNotFoundError:
                 rt = None
+            else:
+                used = (rcard.get("extra") or {}).get("models") or {}
+                now = {"orientation": [ocard.get("name"), ocard.get("version")],
+                       "parts": [pcard.get("name"), pcard.get("version")]}
+                if used and {k: list(v) for k, v in used.items()} != now:
+                    import warnings
+
+                    warnings.warn(f"{runtime} {rcard.get('version')} was calibrated with {used}, loading {now}; "
+                                  "re-run 'hullforge evaluate' to recalibrate", stacklevel=2)
         return cls(orient, part, SkeletonPrior.from_body(body), runtime=rt,
                    cards={"orientation": ocard, "parts": pcard}, **kwargs)
 

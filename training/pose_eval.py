@@ -204,7 +204,9 @@ def evaluate(args) -> int:
     est_gt = PoseEstimator.load(orientation=orient, parts=parts, artifacts_root=root, runtime=None)
     runtime = calibrate(ds, est_gt.part_model)
     artifacts.save(runtime, RUNTIME_ARTIFACT, root=root, dataset={"id": ds.id, "checksum": ds.manifest_sha256},
-                   params={"orientation": orient, "parts": parts}, extra={"calibration_split": "train"})
+                   params={"orientation": orient, "parts": parts},
+                   extra={"calibration_split": "train",
+                          "models": {k: [v.get("name"), v.get("version")] for k, v in est_gt.cards.items()}})
     est_gt.runtime = dict(default_runtime(), **runtime)
     est_pred = PoseEstimator(est_gt.orientation_model, est_gt.part_model, est_gt.prior, runtime=runtime,
                              cards=est_gt.cards)
