@@ -245,7 +245,7 @@ class FitConfig:
     method: str = "lm"
     loss: str = "linear"
     f_scale: float = 0.05
-    max_nfev: int = 20
+    max_nfev: int = 15
     tol: float = 1e-4
     min_weight: float = 0.2
 
