@@ -13,6 +13,18 @@ rest frames, ``models.skeleton``). A bone whose source segment has zero length (
 LeftHand: their children sit at the same point) inherits its parent's correction, which keeps the
 rig's own rest relation to the parent; a bone with no source joint gets the identity local.
 
+Daz-friendly files have no hip-joint bones: the thighs hang off the root ``hip`` (via ``lButtock``), so
+for that scheme the pelvis (:data:`RIGID_PELVIS`: Hips, LHipJoint, RHipJoint) is not direction-aligned
+but moves rigidly with the source root: Hips keeps C = I (our rest frame = the source root's, as for
+cmu_mb whose Hips segment has no length) and L/RHipJoint inherit it, so their locals are exactly the
+identity and a leg's whole orientation lives in LeftUpLeg / RightUpLeg. Aligning them instead (Hips to
+hip->abdomen, 26 degrees off our backward-tilted root bone; LHipJoint to hip->lThigh, which spans
+lButtock) gave the hip joints constant ~38 degree locals carrying part of the thigh orientation, and
+consumers that keep only the anatomical bones (``models.skeleton_fit.params_from_pose`` drops
+LHipJoint) saw the Daz thighs cross. cmu_mb / ASF files have real hip-joint bones (zero local
+rotation) and stay direction-aligned; their rig hip-joint locals are ~45 degrees (CMU's hip joints sit
+~10 cm below and 7.7 cm beside the root, ours 2.4 cm below and 11 cm beside).
+
 Axes: BVH here is Y up and the character faces +Z at rest; ours is Z up, facing -Y, left +X, so
 v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y)) and G_ours = M G M^T.
 Units: CMU units (x 0.0254 / 0.45 m) for cmu_mb and ASF names; the Daz files are centimetres. Both
@@ -129,6 +141,11 @@ SCHEMES: dict[str, dict[str, tuple[str, str | None]]] = {
 _ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "root"},)}
 #: What :func:`detect_unit` finds on the CMU files of each scheme (the Daz-friendly ones are in cm).
 DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": 0.01}
+
+#: Pelvis bones that move rigidly with the source root instead of being direction-aligned (module doc),
+#: for the schemes whose source has no hip-joint bones.
+RIGID_PELVIS = ("Hips", "LHipJoint", "RHipJoint")
+RIGID_PELVIS_SCHEMES = ("daz",)
 
 #: Our bone -> the child bone whose head is its tail (the chain continues there).
 _CHAIN_CHILD = {"Hips": "LowerBack", "Spine1": "Neck", "LeftHand": "LeftFingerBase",
@@ -265,10 +282,11 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     unit = cfg.unit_m or detect_unit(P)          # CMU units for CMU skeletons, cm for Daz (tested)
     seg = source_segments(m, bmap, P, ends)
 
+    rigid = RIGID_PELVIS if scheme in RIGID_PELVIS_SCHEMES else ()
     d_rig = np.asarray(rest_tails, float) - np.asarray(rest_heads, float)
     C = np.broadcast_to(np.eye(3), (len(BONES), 3, 3)).copy()
     for i, bone in enumerate(BONES):
-        d = seg[bone][2] if bone in seg else None
+        d = seg[bone][2] if bone in seg and bone not in rigid else None
         if d is not None and np.linalg.norm(d_rig[i]) > 1e-9:
             C[i] = align_rotation(d_rig[i], M_BVH @ d)
         elif PARENTS[i] >= 0:
@@ -311,4 +329,5 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     return RigMotion(name=Path(m.path).stem, source=m.path, scheme=scheme, fps=float(fps), rotations=R,
                      root_position=root, synthetic=False,
                      info={"unit_m": unit, "hip_ratio": ratio, "dropped_tpose": drop, "source_fps": fps_in,
-                           "segments": {b: v[:2] for b, v in seg.items() if v[2] is not None}})
+                           "segments": {b: v[:2] for b, v in seg.items()
+                                        if v[2] is not None and b not in rigid}})

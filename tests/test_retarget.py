@@ -152,3 +152,46 @@ def test_ground_option_puts_feet_on_floor(rest):
     heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
     lowest = np.concatenate([heads, tails], 1)[..., 2].min(axis=1)
     assert np.percentile(lowest, 5) == pytest.approx(0.0, abs=1e-9)
+
+
+def _segment_distance(p1, q1, p2, q2, n=41):
+    """(F,) minimum distance between segments p1q1 and p2q2 ((F, 3) each), sampled at n points."""
+    s = np.linspace(0.0, 1.0, n)[None, :, None]
+    a, b = p1[:, None] + s * (q1 - p1)[:, None], p2[:, None] + s * (q2 - p2)[:, None]
+    return np.linalg.norm(a[:, :, None] - b[:, None], axis=-1).min(axis=(1, 2))
+
+
+DAZ_FILES = sorted((CMU / "daz_verbatim").glob("*.bvh")) if (CMU / "daz_verbatim").is_dir() else []
+
+
+@needs_cmu
+@pytest.mark.skipif(not DAZ_FILES, reason=f"no Daz-friendly BVH files in {CMU / 'daz_verbatim'}")
+@pytest.mark.parametrize("path", DAZ_FILES, ids=lambda p: p.stem)
+def test_daz_thighs_do_not_cross_and_legs_follow_source(path, rest):
+    """Regression: Daz thighs hang off the root; aligning Hips / LHipJoint gave the hip joints ~38 degree
+    locals, and a consumer keeping only the anatomical bones (skeleton_fit drops LHipJoint) saw the
+    thighs cross in 88 % of frames. The pelvis is now rigid: hip-joint locals are identity."""
+    H, T = rest
+    B = sk.BONE_INDEX
+    m = load_bvh(path, max_frames=600)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    for b in ("LHipJoint", "RHipJoint"):
+        np.testing.assert_allclose(r.rotations[:, B[b]], np.broadcast_to(np.eye(3), (r.n_frames, 3, 3)),
+                                   atol=1e-9)
+    free_only = r.rotations.copy()
+    free_only[:, [B["LHipJoint"], B["RHipJoint"]]] = np.eye(3)            # what skeleton_fit keeps
+    for R in (r.rotations, free_only):
+        h, _ = sk.pose_skeleton(H, T, R, r.root_position)
+        d = _segment_distance(h[:, B["LeftUpLeg"]], h[:, B["LeftLeg"]], h[:, B["RightUpLeg"]],
+                              h[:, B["RightLeg"]])
+        assert d.min() > 0.08, (path.stem, d.min(), np.mean(d < 0.02))
+    # knees / ankles relative to the hip joint follow the source's (scaled): only bone lengths differ
+    h, _ = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    first = 1 if r.info["dropped_tpose"] else 0
+    P = m.forward_kinematics()[1][first:] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
+    j = {n: i for i, n in enumerate(m.joints)}
+    for s, side in (("l", "Left"), ("r", "Right")):
+        hip_o, hip_s = h[:, B[f"{side}UpLeg"]], P[:, j[f"{s}Thigh"]]
+        for ours, src, tol in ((f"{side}Leg", f"{s}Shin", 0.06), (f"{side}Foot", f"{s}Foot", 0.12)):
+            err = np.linalg.norm((h[:, B[ours]] - hip_o) - (P[:, j[src]] - hip_s), axis=1)
+            assert err.max() < tol, (path.stem, ours, err.max())
