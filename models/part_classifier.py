@@ -55,7 +55,9 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         if self.kind == "svm":
             from models.calibrated_svm import OneVsRestCalibratedSVM
 
-            return OneVsRestCalibratedSVM(classes=np.arange(N_PARTS), **(self.svm_params or {}))
+            params = {"random_state": self.random_state}
+            params.update(self.svm_params or {})
+            return OneVsRestCalibratedSVM(classes=np.arange(N_PARTS), **params)
         raise ValueError(f"kind={self.kind!r}: expected 'rf' or 'svm'")
 
     def fit(self, X, y):

@@ -26,7 +26,7 @@ MODELS = "rf,svm,rvm,linear" if HAVE_SVM else "rf,rvm,linear"
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
-    ds = write_dataset(root / "synthetic", frames_per_task=10, n_samples=100, noise=12.0)
+    ds = write_dataset(root / "synthetic", frames_per_task=8, n_samples=60, noise=12.0)
     opened = []
     real_open = reader._open_shard
 

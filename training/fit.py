@@ -33,6 +33,11 @@ MODEL_NAMES = ("rf", "svm", "rvm", "linear")
 ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm", "linear": "orientation_linear"}
 RF_MAX_SAMPLES = 60_000
 RF_MIN_SAMPLES_LEAF = 5
+#: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
+#: fitted on a reproducible random subset. Dual coordinate descent with a small C converges in ~100
+#: passes here, where the primal solver (``dual="auto"`` when n > 1600) stalled for minutes at n = 3000.
+SVM_MAX_SAMPLES = 40_000
+SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 200, "tol": 1e-3}
 #: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
 #: copy, the forest itself and the evaluation arrays.
 TRAIN_MEMORY_SHARE = 0.4
@@ -93,7 +98,13 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
                              descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1)
         with parallel_context(backend, scheduler):
             return clf.fit(X, y)
-    return PartClassifier(kind="svm", svm_params=params, descriptor_config=descriptor_config,
+    svm_params = dict(SVM_DEFAULTS)
+    svm_params.update(params or {})
+    max_n = svm_params.pop("max_samples", SVM_MAX_SAMPLES)
+    if max_n is not None and len(X) > max_n:
+        keep = np.sort(np.random.default_rng([random_state, 2]).choice(len(X), int(max_n), replace=False))
+        X, y = X[keep], np.asarray(y)[keep]
+    return PartClassifier(kind="svm", svm_params=svm_params, descriptor_config=descriptor_config,
                           random_state=random_state).fit(X, y)
 
 
@@ -196,6 +207,8 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
         params = model.get_params(deep=False)
         if name == "rf":
             params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
+        if name == "svm":
+            params["svm_params_resolved"] = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}
         path = art.save(model, ARTIFACT_NAMES[name], artifacts, dataset=ds_card, params=params, metrics=metrics,
                         extra={"dataset_root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
                                "train_tasks": results["dataset"]["train_tasks"], "backend": backend,
