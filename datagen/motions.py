@@ -204,8 +204,9 @@ def motion_source(spec: str, fps: float = 30.0, rest_heads=None, rest_tails=None
                   config: RetargetConfig | None = None, max_frames: int | None = None):
     """Resolve a motion source: "builtin" or a directory of BVH files. Returns (motions, errors).
 
-    BVH files are retargeted onto the rig rest skeleton (31, 3) heads/tails, metres (the base mesh's when
-    not given). Unreadable or unmappable files land in ``errors`` (exceptions naming the file).
+    BVH files are retargeted onto the rig rest skeleton (31, 3) heads/tails, metres, floor-referenced
+    (lowest body vertex at z = 0; the base mesh's, lifted so, when not given). Unreadable or unmappable
+    files land in ``errors`` (exceptions naming the file).
     """
     if spec == "builtin":
         return builtin_motions(fps), []
@@ -216,7 +217,10 @@ def motion_source(spec: str, fps: float = 30.0, rest_heads=None, rest_tails=None
         from datagen import makehuman as mh
 
         root = assets.mpfb2_dir()
-        rest_heads, rest_tails = mh.joints_from_vertices(mh.load_rig(root), mh.load_base_mesh(root).vertices)
+        verts = mh.load_base_mesh(root).vertices
+        rest_heads, rest_tails = mh.joints_from_vertices(mh.load_rig(root), verts)
+        lift = np.array([0.0, 0.0, -verts[: mh.N_BODY, 2].min()])   # floor-referenced: feet on z = 0,
+        rest_heads, rest_tails = rest_heads + lift, rest_tails + lift  # as retarget's grounding expects
     cfg = config or RetargetConfig(fps=fps)
     path = Path(spec).expanduser()
     if not path.is_dir():

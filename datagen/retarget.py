@@ -13,17 +13,16 @@ rest frames, ``models.skeleton``). A bone whose source segment has zero length (
 LeftHand: their children sit at the same point) inherits its parent's correction, which keeps the
 rig's own rest relation to the parent; a bone with no source joint gets the identity local.
 
-Daz-friendly files have no hip-joint bones: the thighs hang off the root ``hip`` (via ``lButtock``), so
-for that scheme the pelvis (:data:`RIGID_PELVIS`: Hips, LHipJoint, RHipJoint) is not direction-aligned
-but moves rigidly with the source root: Hips keeps C = I (our rest frame = the source root's, as for
-cmu_mb whose Hips segment has no length) and L/RHipJoint inherit it, so their locals are exactly the
-identity and a leg's whole orientation lives in LeftUpLeg / RightUpLeg. Aligning them instead (Hips to
-hip->abdomen, 26 degrees off our backward-tilted root bone; LHipJoint to hip->lThigh, which spans
-lButtock) gave the hip joints constant ~38 degree locals carrying part of the thigh orientation, and
-consumers that keep only the anatomical bones (``models.skeleton_fit.params_from_pose`` drops
-LHipJoint) saw the Daz thighs cross. cmu_mb / ASF files have real hip-joint bones (zero local
-rotation) and stay direction-aligned; their rig hip-joint locals are ~45 degrees (CMU's hip joints sit
-~10 cm below and 7.7 cm beside the root, ours 2.4 cm below and 11 cm beside).
+The pelvis (:data:`RIGID_PELVIS`: Hips, LHipJoint, RHipJoint) is not direction-aligned, for every
+scheme: it moves rigidly with the source root. Hips keeps C = I (our rest frame = the source root's) and
+L/RHipJoint take the Hips global rotation, so their locals are exactly the identity and a leg's whole
+global orientation lives in LeftUpLeg / RightUpLeg (still direction-aligned to the source thigh, so
+thigh / shin / foot directions match the source's). Aligning the hip-joint bones instead rotated them by
+a constant 38-56 degrees that was skeleton design, not pose: CMU's hip joints sit ~10 cm below and
+7.7 cm beside the root, ours 2.4 cm below and 11 cm beside; the Daz thighs hang off ``hip`` via
+``lButtock``. That put the posed hip joints 10-13 cm apart instead of the rig's ~21 cm, swung every
+vertex skinned to L/RHipJoint (pelvis, buttocks) by ~5 cm in every frame, and made consumers that keep
+only the anatomical bones (``models.skeleton_fit.params_from_pose`` drops LHipJoint) see thighs cross.
 
 Axes: BVH here is Y up and the character faces +Z at rest; ours is Z up, facing -Y, left +X, so
 v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y)) and G_ours = M G M^T.
@@ -32,8 +31,14 @@ are the candidate that makes the rest skeleton human-sized (:func:`detect_unit`)
 
 Root: the source pelvis trajectory (metres) is scaled by ratio = our rest hip height / the source's
 rest hip height (each measured from the Hips head down to the lowest rest joint), so a shorter rig
-takes shorter strides and its feet stay near the floor (z = 0 = the source floor). Unless
-``keep_trajectory``, x and y are shifted so the first frame's pelvis is above the world origin.
+takes shorter strides. Unless ``keep_trajectory``, x and y are shifted so the first frame's pelvis is
+above the world origin. The scaled height alone does not put our feet on the floor (the pelvis shapes
+differ: with the rigid pelvis and no grounding the lowest joint is off by -3 to +8.5 cm), so by
+default (``ground``) the whole sequence's root z is shifted by one constant, measured on our own posed
+skeleton: the 5th percentile over frames of the per-frame lowest posed joint (bone heads and tails:
+toes and feet when standing) is put at the rig's rest lowest-joint height above the floor (the rest
+skeleton's lowest joint z when it is floor-referenced, as ``models.body`` skeletons are: feet on
+z = 0; ``floor_clearance`` overrides it). A constant keeps jumps as jumps.
 """
 
 from __future__ import annotations
@@ -87,15 +92,18 @@ class RetargetConfig:
     cgspeed's synthetic T-pose (root rotation exactly zero). keep_trajectory: keep the scaled source
     x, y instead of starting above the origin. fix_amc2bvh_rate: read ASF-named files whose header says
     amc2bvh's default 0.033333 s as the true 120 fps. unit_m: metres per file unit (None: detected from
-    the rest skeleton's size). ground: also shift z so the 5th percentile of the rig's per-frame lowest
-    joint is at z = 0 (the Daz-friendly files float ~7 cm: their generic skeleton is not the subject's)."""
+    the rest skeleton's size). ground (default on): shift the sequence's root z by one constant so the 5th
+    percentile over frames of the rig's per-frame lowest posed joint sits at floor_clearance (None: the
+    rest skeleton's lowest joint z, i.e. the rest skeleton is floor-referenced, mesh feet on z = 0);
+    off keeps the scaled source height (feet up to 8.5 cm off the floor, module doc)."""
 
     fps: float | None = 30.0
     drop_tpose: bool | str = "auto"
     keep_trajectory: bool = False
     fix_amc2bvh_rate: bool = True
     unit_m: float | None = None
-    ground: bool = False
+    ground: bool = True
+    floor_clearance: float | None = None
 
 
 # --- naming schemes --------------------------------------------------------------------------------
@@ -143,9 +151,10 @@ _ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "ro
 DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": 0.01}
 
 #: Pelvis bones that move rigidly with the source root instead of being direction-aligned (module doc),
-#: for the schemes whose source has no hip-joint bones.
+#: for every scheme.
 RIGID_PELVIS = ("Hips", "LHipJoint", "RHipJoint")
-RIGID_PELVIS_SCHEMES = ("daz",)
+#: Percentile over frames of the per-frame lowest posed joint that grounding puts at the floor clearance.
+GROUND_PERCENTILE = 5.0
 
 #: Our bone -> the child bone whose head is its tail (the chain continues there).
 _CHAIN_CHILD = {"Hips": "LowerBack", "Spine1": "Neck", "LeftHand": "LeftFingerBase",
@@ -271,6 +280,20 @@ def hip_height(heads: np.ndarray, tails: np.ndarray | None = None, root: int = 0
     return float(heads[root, 2] - pts[:, 2].min())
 
 
+def rest_lowest_joint(rest_heads, rest_tails) -> float:
+    """z of the rest skeleton's lowest bone head or tail (its height above the floor when the rest
+    skeleton is floor-referenced, e.g. ``models.body``: lowest body vertex at z = 0)."""
+    return float(min(np.min(np.asarray(rest_heads)[:, 2]), np.min(np.asarray(rest_tails)[:, 2])))
+
+
+def lowest_joint_percentile(rest_heads, rest_tails, rotations, root_position,
+                            q: float = GROUND_PERCENTILE) -> float:
+    """The q-th percentile over frames of the per-frame lowest posed bone head or tail z, metres."""
+    heads, tails = pose_skeleton(rest_heads, rest_tails, rotations, root_position)
+    lowest = np.minimum(heads[..., 2].min(axis=-1), tails[..., 2].min(axis=-1))
+    return float(np.percentile(lowest, q))
+
+
 def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
              config: RetargetConfig | None = None, scheme: str | None = None) -> RigMotion:
     """Retarget one BVH motion onto the rig whose rest skeleton is (31, 3) heads and tails, metres."""
@@ -282,7 +305,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     unit = cfg.unit_m or detect_unit(P)          # CMU units for CMU skeletons, cm for Daz (tested)
     seg = source_segments(m, bmap, P, ends)
 
-    rigid = RIGID_PELVIS if scheme in RIGID_PELVIS_SCHEMES else ()
+    rigid = RIGID_PELVIS
     d_rig = np.asarray(rest_tails, float) - np.asarray(rest_heads, float)
     C = np.broadcast_to(np.eye(3), (len(BONES), 3, 3)).copy()
     for i, bone in enumerate(BONES):
@@ -303,7 +326,9 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     F = Gs.shape[0]
     G = np.empty((F, len(BONES), 3, 3))
     for i, bone in enumerate(BONES):
-        if bone in bmap:
+        if bone in rigid and PARENTS[i] >= 0:
+            G[:, i] = G[:, PARENTS[i]]                               # rigid pelvis: identity local
+        elif bone in bmap:
             G[:, i] = Gs[:, idx[bmap[bone][0]]] @ C[i]
         else:
             G[:, i] = G[:, PARENTS[i]] if PARENTS[i] >= 0 else np.eye(3)
@@ -318,10 +343,12 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     root = (m.root_positions()[first:] @ M_BVH.T) * unit * ratio
     if not cfg.keep_trajectory and F:
         root[:, :2] -= root[0, :2]
-    if cfg.ground and F:
-        heads, tails = pose_skeleton(rest_heads, rest_tails, R, root)
-        lowest = np.minimum(heads[..., 2].min(axis=1), tails[..., 2].min(axis=1))
-        root[:, 2] -= np.percentile(lowest, 5)
+    shift = 0.0
+    if cfg.ground and F:                    # at the source rate: the shift does not depend on fps
+        clearance = rest_lowest_joint(rest_heads, rest_tails) if cfg.floor_clearance is None \
+            else float(cfg.floor_clearance)
+        shift = clearance - lowest_joint_percentile(rest_heads, rest_tails, R, root)
+        root[:, 2] += shift
 
     fps_in = source_fps(m, scheme, cfg)
     fps = cfg.fps or fps_in
@@ -329,5 +356,6 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     return RigMotion(name=Path(m.path).stem, source=m.path, scheme=scheme, fps=float(fps), rotations=R,
                      root_position=root, synthetic=False,
                      info={"unit_m": unit, "hip_ratio": ratio, "dropped_tpose": drop, "source_fps": fps_in,
+                           "ground_shift_m": shift,
                            "segments": {b: v[:2] for b, v in seg.items()
                                         if v[2] is not None and b not in rigid}})

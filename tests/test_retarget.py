@@ -27,7 +27,10 @@ def rest():
         root = assets.mpfb2_dir()
     except Exception as e:  # noqa: BLE001 - no asset cache / no network: say why and skip
         pytest.skip(f"MakeHuman assets unavailable: {e}")
-    return mh.joints_from_vertices(mh.load_rig(root), mh.load_base_mesh(root).vertices)
+    verts = mh.load_base_mesh(root).vertices
+    heads, tails = mh.joints_from_vertices(mh.load_rig(root), verts)
+    lift = np.array([0.0, 0.0, -verts[: mh.N_BODY, 2].min()])     # floor-referenced, like models.body
+    return heads + lift, tails + lift
 
 
 def bone_direction_errors(m: BvhMotion, r: rt.RigMotion, heads, tails) -> dict[str, float]:
@@ -146,12 +149,22 @@ def test_align_rotation():
 
 @needs_cmu
 def test_ground_option_puts_feet_on_floor(rest):
+    """Grounding (the default) puts the 5th percentile of the lowest posed joint at the rest skeleton's
+    lowest-joint height (floor-referenced rest) or at floor_clearance; ground=False keeps the scaled
+    source height, and the two differ by one constant shift (jumps stay jumps)."""
     H, T = rest
     m = load_bvh(CMU / "daz_verbatim" / "08_01.bvh", max_frames=200)
-    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, ground=True))
-    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    assert rt.lowest_joint_percentile(H, T, r.rotations, r.root_position) == pytest.approx(
+        rt.rest_lowest_joint(H, T), abs=1e-9)
+    r0 = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, floor_clearance=0.0))
+    heads, tails = sk.pose_skeleton(H, T, r0.rotations, r0.root_position)
     lowest = np.concatenate([heads, tails], 1)[..., 2].min(axis=1)
     assert np.percentile(lowest, 5) == pytest.approx(0.0, abs=1e-9)
+    off = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, ground=False))
+    assert off.info["ground_shift_m"] == 0.0
+    np.testing.assert_allclose(r.root_position[:, 2] - off.root_position[:, 2], r.info["ground_shift_m"])
+    np.testing.assert_allclose(r.root_position[:, :2], off.root_position[:, :2])
 
 
 def _segment_distance(p1, q1, p2, q2, n=41):
@@ -195,3 +208,63 @@ def test_daz_thighs_do_not_cross_and_legs_follow_source(path, rest):
         for ours, src, tol in ((f"{side}Leg", f"{s}Shin", 0.06), (f"{side}Foot", f"{s}Foot", 0.12)):
             err = np.linalg.norm((h[:, B[ours]] - hip_o) - (P[:, j[src]] - hip_s), axis=1)
             assert err.max() < tol, (path.stem, ours, err.max())
+
+
+#: One file per naming scheme, with the source joints whose rest offsets fix thigh / shin / foot.
+PELVIS_FILES = {"cmu_mb": "mb_modified/02_01.bvh", "cmu_mb_2010": "mb_converted_from_amc/02_02.bvh",
+                "cmu_asf": "amc2bvh_raw_verbatim/16_01.bvh", "daz": "daz_verbatim/05_01.bvh"}
+
+
+def _source_direction(m: BvhMotion, G, P, src: str, tail: str):
+    """(F, 3) posed source segment src -> tail (a joint, or "end": End Site / only child), our axes."""
+    idx = {n: i for i, n in enumerate(m.joints)}
+    j = idx[src]
+    if tail != "end":
+        d = P[:, idx[tail]] - P[:, j]
+    elif j in m.end_sites:
+        d = np.einsum("fij,j->fi", G[:, j], m.end_sites[j])
+    else:
+        (k,) = m.children(j)
+        d = P[:, k] - P[:, j]
+    return d @ rt.M_BVH.T
+
+
+@needs_cmu
+@pytest.mark.parametrize("key", sorted(PELVIS_FILES))
+def test_pelvis_rigid_legs_follow_source_feet_on_floor(key, rest):
+    """Regression (every scheme): the pelvis carries no design-only rotation. Direction-aligning the CMU
+    hip-joint bones gave them constant 38-56 degree locals: posed hip joints 10-13 cm apart instead of
+    the rig's ~21 cm and every vertex skinned to L/RHipJoint swung by ~5 cm. Now hip-joint locals are
+    the identity, the hip separation is the rest rig's, the thighs carry the full leg orientation (leg
+    directions = the source's), and grounding puts the lowest joint's 5th percentile at rest height."""
+    H, T = rest
+    B = sk.BONE_INDEX
+    path = CMU / PELVIS_FILES[key]
+    m = load_bvh(path, max_frames=480)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    eye = np.broadcast_to(np.eye(3), (r.n_frames, 3, 3))
+    for b in ("LHipJoint", "RHipJoint"):                     # identity relative to Hips
+        np.testing.assert_allclose(r.rotations[:, B[b]], eye, atol=1e-9, err_msg=f"{key} {b}")
+    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    sep = np.linalg.norm(heads[:, B["LeftUpLeg"]] - heads[:, B["RightUpLeg"]], axis=1)
+    rest_sep = np.linalg.norm(H[B["LeftUpLeg"]] - H[B["RightUpLeg"]])
+    assert np.abs(sep - rest_sep).max() < 1e-3, (key, sep.min(), sep.max(), rest_sep)
+
+    G, P = m.forward_kinematics()
+    first = 1 if r.info["dropped_tpose"] else 0
+    G, P = G[first:], P[first:]
+    seg = rt.source_segments(m, rt.bone_map(r.scheme, m.joints), *rt.rest_positions(m))
+    for side in ("Left", "Right"):
+        for bone in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
+            src, tail, _ = seg[bone]
+            d = _source_direction(m, G, P, src, tail)
+            o = tails[:, B[bone]] - heads[:, B[bone]]
+            cos = np.sum(d * o, 1) / np.linalg.norm(d, axis=1) / np.linalg.norm(o, axis=1)
+            err = np.degrees(np.arccos(np.clip(cos, -1, 1))).max()
+            assert err < 3.0, (key, bone, err)
+
+    lowest = np.concatenate([heads, tails], 1)[..., 2].min(axis=1)
+    assert abs(np.percentile(lowest, 5) - rt.rest_lowest_joint(H, T)) < 0.01, (key, np.percentile(lowest, 5))
+    r30 = rt.retarget(m, H, T)                                 # default 30 fps output: grounded too
+    assert abs(rt.lowest_joint_percentile(H, T, r30.rotations, r30.root_position)
+               - rt.rest_lowest_joint(H, T)) < 0.01
