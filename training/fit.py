@@ -203,7 +203,11 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
         if name in want_ori:
             metrics["n_relevance_vectors"] = model.n_relevance_vectors_
         else:
-            metrics["train_voxels"] = int(len(tr["label"]))
+            n_fit = len(tr["label"])
+            if name == "svm":
+                cap = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}["max_samples"]
+                n_fit = n_fit if cap is None else min(n_fit, int(cap))
+            metrics["train_voxels"] = int(n_fit)
         params = model.get_params(deep=False)
         if name == "rf":
             params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
