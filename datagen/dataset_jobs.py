@@ -280,6 +280,11 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     if old is not None and old.get("config_sha256") != config.sha256():
         raise ValueError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
                          "choose another --out or delete the folder")
+    old_body = (old or {}).get("versions", {}).get("body_model_sha256")
+    if old_body and old_body != body.card.get("sha256"):
+        raise ValueError(f"{folder}: its shards were made with body model {old_body[:12]}, the current one is "
+                         f"{str(body.card.get('sha256'))[:12]}; resuming would mix bodies. Choose another --out, "
+                         "delete the folder, or set body_model in the config to the old artifact")
     known = {t["key"]: t for t in (old or {}).get("tasks", [])}
     manifest = mf.new_manifest(config, body.card, split, tasks, seqs)
     save_rig(folder / mf.RIG, _cameras(config))
