@@ -168,3 +168,17 @@ def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
                         progress=False)
     assert summary["generated"] == summary["tasks"]
     _assert_same(reference, out)
+
+
+def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):
+    from datagen.dataset_jobs import build
+
+    out = tmp_path / "tiny"
+    shutil.copytree(reference, out)
+    doc = json.loads((out / "manifest.json").read_text())
+    doc["versions"]["body_model_sha256"] = "0" * 64
+    (out / "manifest.json").write_text(json.dumps(doc))
+    before = {p.name: p.read_bytes() for p in (out / "shards").glob("*.h5")}
+    with pytest.raises(ValueError, match="another --out"):
+        build(load_config(tiny_config), out=out, workers=1, progress=False)
+    assert {p.name: p.read_bytes() for p in (out / "shards").glob("*.h5")} == before  # nothing touched
