@@ -42,6 +42,15 @@ def _rss_kb(field: str) -> int:
 
 
 def _part_data(n: int, seed: int):
+    real = os.environ.get("HULLFORGE_BENCH_DATASET")
+    if real:  # n voxels of the real train split, 300 per frame from evenly spaced frames
+        from training.reader import load_split
+
+        split = "train" if seed == 0 else "test"
+        d = load_split(real, split, ("shape_context", "label"), voxels_per_frame=300,
+                       max_frames=max(1, -(-n // 300)), rng=np.random.default_rng(seed))
+        reps = -(-n // len(d["label"]))
+        return np.tile(d["shape_context"], (reps, 1))[:n], np.tile(d["label"], reps)[:n]
     rng = np.random.default_rng(seed)
     m = rng.gamma(0.3, 1.0, (31, 1600)) * (rng.random((31, 1600)) < 0.3) + 1e-3
     m /= m.sum(1, keepdims=True)
@@ -113,7 +122,9 @@ def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT
     result = {
         "bench": "train",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "notes": "synthetic inputs of the real shapes (1600-d shape contexts, 400-d cylindrical); forest = "
+        "data": os.environ.get("HULLFORGE_BENCH_DATASET") or "synthetic",
+        "notes": "inputs: HULLFORGE_BENCH_DATASET's train split if set, else synthetic; "
+                 "real shapes (1600-d shape contexts, 400-d cylindrical); forest = "
                  "training.fit defaults (300 trees, 10 features/node, depth 20, <= 60k bootstrap voxels/tree, "
                  "min 5 per leaf), n_jobs=-1; prediction = one frame of 2000 voxels, best of 3",
         "models_unavailable": [m for m in ("svm",) if m not in kinds],
