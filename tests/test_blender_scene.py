@@ -10,6 +10,7 @@ from datagen import assets  # noqa: E402
 from datagen import blender_scene as bs  # noqa: E402
 from datagen import makehuman as mh  # noqa: E402
 from models import skeleton as sk  # noqa: E402
+from tests.shared_paths import SHARED, requires_shared  # noqa: E402
 
 
 def random_rotations(rng, n_bones=31, max_deg=60.0):
@@ -64,6 +65,24 @@ def test_pose_matches_reference_lbs(body, base):
     assert verts.shape == (mh.N_BODY, 3)
     assert worst_v < 1e-3, f"vertices differ by {worst_v * 1e3:.4f} mm"
     assert worst_h < 1e-3, f"joint heads differ by {worst_h * 1e3:.4f} mm"
+
+
+@requires_shared("mocap/cmu")
+@pytest.mark.parametrize("rel", ["mb_verbatim/01_01.bvh", "mb_converted_from_amc/13_17.bvh",
+                                 "daz_verbatim/05_01.bvh", "amc2bvh_raw_verbatim/16_01.bvh"])
+def test_pose_matches_reference_lbs_on_cmu_frames(body, base, rel):
+    from datagen import bvh, retarget
+
+    motion = retarget.retarget(bvh.load_bvh(SHARED / "mocap" / "cmu" / rel, max_frames=400),
+                               base["rest_heads"], base["rest_tails"])
+    worst = 0.0
+    for f in np.linspace(0, motion.n_frames - 1, 8).astype(int):
+        R, root = motion.rotations[f], motion.root_position[f]
+        verts, _ = body.pose(R, root)
+        ref = sk.skin(base["rest_vertices"], base["rest_heads"], base["weights_idx"], base["weights_val"],
+                      R, root)
+        worst = max(worst, np.abs(verts - ref).max())
+    assert worst < 1e-3, f"{rel}: Blender and the numpy LBS differ by {worst * 1e3:.4f} mm"
 
 
 def test_keyframed_action_matches_direct_pose(body):
