@@ -31,8 +31,11 @@ __all__ = ["train", "fit_orientation", "fit_parts", "parallel_context", "MODEL_N
 
 MODEL_NAMES = ("rf", "svm", "rvm", "linear")
 ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm", "linear": "orientation_linear"}
-RF_MAX_SAMPLES = 60_000
-RF_MIN_SAMPLES_LEAF = 5
+#: Each of the 300 trees grows on a bootstrap of at most this many voxels and stops at leaves of this
+#: many: a depth-20 forest on every voxel is several GB on disk and ~0.5 s per frame to evaluate; this
+#: keeps the artifact in the low hundreds of MB for a point or two of accuracy.
+RF_MAX_SAMPLES = 40_000
+RF_MIN_SAMPLES_LEAF = 15
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
 #: fitted on a reproducible random subset. Dual coordinate descent with a small C converges in ~100
 #: passes here, where the primal solver (``dual="auto"`` when n > 1600) stalled for minutes at n = 3000.
