@@ -299,7 +299,9 @@ def locate(name: str, version: str | int = "latest", root: str | os.PathLike | N
     model_path = vdir / card["model_file"]
     actual = sha256_file(model_path)
     if actual != card["sha256"]:
-        raise ArtifactIntegrityError(f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}")
+        raise ArtifactIntegrityError(
+            f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}; refusing to read it"
+        )
     return model_path, card
 
 
@@ -310,15 +312,8 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
     Raises ArtifactIntegrityError on hash mismatch (the file is not unpickled) and warns with
     LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
     """
-    _check_name(name)
-    vdir = _find_version_dir(name, version, resolve_root(root))
-    card = _read_card(vdir)
-    model_path = vdir / card["model_file"]
-    actual = sha256_file(model_path)
-    if actual != card["sha256"]:
-        raise ArtifactIntegrityError(
-            f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}; refusing to unpickle"
-        )
+    model_path, card = locate(name, version, root)
+    vdir = model_path.parent
     recorded = card.get("libraries") or {}
     current = library_versions()
     diffs = [
