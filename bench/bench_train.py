@@ -103,6 +103,12 @@ def _measure(kind: str, n: int) -> dict:
     return out
 
 
+def _rf_defaults():
+    from training.fit import RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF
+
+    return RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF
+
+
 def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT) -> dict:
     """Measure every model at every size; write JSON to ``out`` (None: do not write); return the dict."""
     import importlib.util
@@ -119,14 +125,17 @@ def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT
                 r = pool.submit(_measure, kind, n).result()
             print(json.dumps(r), flush=True)
             rows.append(r)
+    RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF = _rf_defaults()
     result = {
         "bench": "train",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "data": os.environ.get("HULLFORGE_BENCH_DATASET") or "synthetic",
         "notes": "inputs: HULLFORGE_BENCH_DATASET's train split if set, else synthetic; "
                  "real shapes (1600-d shape contexts, 400-d cylindrical); forest = "
-                 "training.fit defaults (300 trees, 10 features/node, depth 20, <= 60k bootstrap voxels/tree, "
-                 "min 5 per leaf), n_jobs=-1; prediction = one frame of 2000 voxels, best of 3",
+                 f"training.fit defaults (300 trees, 10 features/node, depth 20, <= {RF_MAX_SAMPLES} bootstrap "
+                 f"voxels/tree, min {RF_MIN_SAMPLES_LEAF} per leaf), n_jobs=-1; "
+                 "prediction = one frame of 2000 voxels, best of 3",
+        "load_average_1min": os.getloadavg()[0],
         "models_unavailable": [m for m in ("svm",) if m not in kinds],
         "results": rows,
     }
