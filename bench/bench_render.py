@@ -47,7 +47,15 @@ def _stats(ts) -> dict:
             "first_ms": round(float(ts[0] * 1e3), 2), "n": int(a.size)}
 
 
-def run(n_frames: int = 30, width: int = 640, height: int = 480) -> dict:
+def run(n_frames: int = 30, width: int = 640, height: int = 480, out: Path | None = RESULTS) -> dict:
+    """Time the stages; write the JSON to ``out`` (atomic) unless it is None, like every bench."""
+    result = _measure(n_frames, width, height)
+    if out is not None:
+        write(result, out)
+    return result
+
+
+def _measure(n_frames: int, width: int, height: int) -> dict:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     import bpy
 
@@ -124,7 +132,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     res = run(args.frames)
     print(json.dumps(res, indent=1))
-    print(write(res))
+    print(RESULTS)
     return 0
 
 

@@ -35,9 +35,9 @@ def _dataset_show(args) -> int:
 
 
 def _render_sheet(args) -> int:
-    from datagen.contact_sheet import main
+    from datagen.contact_sheet import run
 
-    return main(args.rest)
+    return run(args)
 
 
 def register(sub) -> None:
@@ -72,9 +72,8 @@ def register(sub) -> None:
 
     r = sub.add_parser("render", help="rendering previews")
     rs = r.add_subparsers(dest="render_command", required=True)
-    sh = rs.add_parser("sheet", help="contact sheet: 4 silhouettes beside a shaded view (args as "
-                                     "python -m datagen.contact_sheet)", add_help=False)
-    import argparse
+    sh = rs.add_parser("sheet", help="contact sheet: one frame's 4 silhouettes beside a shaded view")
+    from datagen.contact_sheet import add_arguments
 
-    sh.add_argument("rest", nargs=argparse.REMAINDER)
+    add_arguments(sh)
     sh.set_defaults(func=_render_sheet)

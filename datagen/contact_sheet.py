@@ -128,8 +128,8 @@ def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
     return verts, faces, title
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m datagen.contact_sheet", description=__doc__.split("\n")[0])
+def add_arguments(ap) -> None:
+    """The sheet's options, shared by ``python -m datagen.contact_sheet`` and ``hullforge render sheet``."""
     ap.add_argument("out", help="output PNG path")
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--bvh", help="BVH file (any of the three CMU naming schemes) to pose the body from")
@@ -140,7 +140,9 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", choices=("pyrender", "blender"), default="pyrender")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    args = ap.parse_args(argv)
+
+
+def run(args) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
@@ -150,6 +152,12 @@ def main(argv=None) -> int:
     out = write_sheet(args.out, verts, faces, cams, renderer=make_renderer(args.backend))
     print(out)
     return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m datagen.contact_sheet", description=__doc__.split("\n")[0])
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
 
 
 if __name__ == "__main__":
