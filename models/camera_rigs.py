@@ -105,6 +105,18 @@ def _videopose_camera(ext: dict, K: np.ndarray, dist: np.ndarray, size, name: st
         raise ValueError(f"calibration file {path}: {where}: {exc}") from None
 
 
+def _videopose_subject(path: Path, subject: str) -> tuple[dict, list]:
+    """VideoPose3D camera files: intrinsics by camera id, and the subject's non-empty extrinsics."""
+    doc = _read_json(path)
+    intr = {c["id"]: c for c in _field(doc, "intrinsics", path, "top level")}
+    per_subject = _field(doc, "extrinsics_per_subject", path, "top level")
+    exts = [e for e in per_subject.get(subject, []) if e]
+    if not exts:
+        have = [s for s, v in per_subject.items() if any(v)]
+        raise ValueError(f"calibration file {path}: no extrinsics for subject {subject!r}; have {have}")
+    return intr, exts
+
+
 def load_h36m(subject: str = "S1", path=None) -> list[Camera]:
     """The 4 Human3.6M cameras for ``subject`` (S1, S5-S9, S11), world Z up, metres.
 
@@ -113,13 +125,7 @@ def load_h36m(subject: str = "S1", path=None) -> list[Camera]:
     well under a pixel, and we keep the standard model everywhere.
     """
     path = Path(path) if path else shared_cameras_dir() / "h36m_4cam_videopose3d.json"
-    doc = _read_json(path)
-    intr = {c["id"]: c for c in _field(doc, "intrinsics", path, "top level")}
-    per_subject = _field(doc, "extrinsics_per_subject", path, "top level")
-    exts = [e for e in per_subject.get(subject, []) if e]
-    if not exts:
-        have = [s for s, v in per_subject.items() if any(v)]
-        raise ValueError(f"calibration file {path}: no extrinsics for subject {subject!r}; have {have}")
+    intr, exts = _videopose_subject(path, subject)
     cams = []
     for i, ext in enumerate(exts):
         where = f"extrinsics_per_subject[{subject}][{i}]"
@@ -141,13 +147,7 @@ def load_humaneva(subject: str = "S1", path=None, f: float = HUMANEVA_ASSUMED_F)
     The shared file has no intrinsics (see its README); pass ``f`` if you know better.
     """
     path = Path(path) if path else shared_cameras_dir() / "humaneva_I_C1C3_extrinsics_videopose3d.json"
-    doc = _read_json(path)
-    intr = {c["id"]: c for c in _field(doc, "intrinsics", path, "top level")}
-    per_subject = _field(doc, "extrinsics_per_subject", path, "top level")
-    exts = [e for e in per_subject.get(subject, []) if e]
-    if not exts:
-        have = [s for s, v in per_subject.items() if any(v)]
-        raise ValueError(f"calibration file {path}: no extrinsics for subject {subject!r}; have {have}")
+    intr, exts = _videopose_subject(path, subject)
     cams = []
     for i, ext in enumerate(exts):
         where = f"extrinsics_per_subject[{subject}][{i}]"
