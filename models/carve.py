@@ -196,16 +196,20 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
             kept.append(leaves[np.all(leaves < n, axis=1)])
         mixed = cubes[undecided & ~full_all]
         if level == 0:
-            centres = lo + (mixed + 0.5) * leaf
-            inside = np.ones(len(mixed), dtype=bool)
-            for cam, m in zip(cameras, masks, strict=True):
-                idx = np.flatnonzero(inside)
-                inside[idx] = _centres_inside(centres[idx], cam, m)
-            kept.append(mixed[inside])
+            kept.append(mixed[_inside_all(lo + (mixed + 0.5) * leaf, cameras, masks)])
         else:
             cubes = (mixed[:, None, :] * 2 + _CORNERS[None]).reshape(-1, 3)
     ijk = np.concatenate(kept).astype(np.int32) if kept else np.zeros((0, 3), dtype=np.int32)
     return VoxelGrid(lo, leaf, ijk).sorted()
+
+
+def _inside_all(centres: np.ndarray, cameras, masks) -> np.ndarray:
+    """(N,) bool: the centres (N, 3) project inside every silhouette (tested only while still inside)."""
+    inside = np.ones(len(centres), dtype=bool)
+    for cam, m in zip(cameras, masks, strict=True):
+        idx = np.flatnonzero(inside)
+        inside[idx] = _centres_inside(centres[idx], cam, m)
+    return inside
 
 
 def carve_dense(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
@@ -220,10 +224,5 @@ def carve_dense(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=N
     for start in range(0, total, chunk):
         flat = np.arange(start, min(start + chunk, total))
         ijk = np.stack(np.unravel_index(flat, tuple(n)), axis=1)
-        centres = lo + (ijk + 0.5) * leaf
-        inside = np.ones(len(flat), dtype=bool)
-        for cam, m in zip(cameras, masks, strict=True):
-            idx = np.flatnonzero(inside)
-            inside[idx] = _centres_inside(centres[idx], cam, m)
-        kept.append(ijk[inside])
+        kept.append(ijk[_inside_all(lo + (ijk + 0.5) * leaf, cameras, masks)])
     return VoxelGrid(lo, leaf, np.concatenate(kept).astype(np.int32))
