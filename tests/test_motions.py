@@ -13,15 +13,8 @@ B = sk.BONE_INDEX
 
 
 @pytest.fixture(scope="module")
-def rest():
-    from datagen import assets
-    from datagen import makehuman as mh
-
-    try:
-        root = assets.mpfb2_dir()
-    except Exception as e:  # noqa: BLE001 - no asset cache / no network: say why and skip
-        pytest.skip(f"MakeHuman assets unavailable: {e}")
-    return mh.joints_from_vertices(mh.load_rig(root), mh.load_base_mesh(root).vertices)
+def rest(base_skeleton):
+    return base_skeleton
 
 
 @pytest.fixture(scope="module")

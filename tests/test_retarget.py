@@ -19,18 +19,8 @@ ONE_FILE = {"cmu_mb": "mb_verbatim/01_01.bvh", "cmu_mb_2010": "mb_converted_from
 
 
 @pytest.fixture(scope="module")
-def rest():
-    from datagen import assets
-    from datagen import makehuman as mh
-
-    try:
-        root = assets.mpfb2_dir()
-    except Exception as e:  # noqa: BLE001 - no asset cache / no network: say why and skip
-        pytest.skip(f"MakeHuman assets unavailable: {e}")
-    verts = mh.load_base_mesh(root).vertices
-    heads, tails = mh.joints_from_vertices(mh.load_rig(root), verts)
-    lift = np.array([0.0, 0.0, -verts[: mh.N_BODY, 2].min()])     # floor-referenced, like models.body
-    return heads + lift, tails + lift
+def rest(base_skeleton):
+    return base_skeleton
 
 
 def bone_direction_errors(m: BvhMotion, r: rt.RigMotion, heads, tails) -> dict[str, float]:
