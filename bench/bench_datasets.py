@@ -28,7 +28,7 @@ FRAMES = 12
 
 
 def _config(renderer: str, name: str):
-    from datagen.dataset_config import load_config
+    from datagen.dataset.config import load_config
 
     c = load_config("default")
     m = dataclasses.replace(c.motions, source="builtin", builtin_seconds=4.0, builtin_frame_stride=4,
@@ -39,10 +39,10 @@ def _config(renderer: str, name: str):
 
 def _stages(renderer: str) -> dict:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-    from datagen.dataset_jobs import _cameras, subject_coefficients, task_rng
-    from datagen.frame_pipeline import SubjectScene, process_frame
-    from datagen.motions import make_motion
-    from datagen.shard_io import shard_bytes
+    from datagen.dataset.build import _cameras, subject_coefficients, task_rng
+    from datagen.dataset.shards import shard_bytes
+    from datagen.frame.pipeline import SubjectScene, process_frame
+    from datagen.mocap.motions import make_motion
     from models.body import load_body_model
 
     cfg = _config(renderer, f"bench_{renderer}")
@@ -73,7 +73,7 @@ def _stages(renderer: str) -> dict:
 
 
 def _end_to_end(renderer: str) -> dict:
-    from datagen.dataset_jobs import build
+    from datagen.dataset.build import build
 
     cfg = _config(renderer, f"bench_e2e_{renderer}")
     with tempfile.TemporaryDirectory(prefix="hf_bench_ds_") as tmp:

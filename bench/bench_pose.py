@@ -41,7 +41,7 @@ def _stand_ins(rng):
 
 
 def _frames(body, n: int):
-    from datagen.motions import builtin_motions
+    from datagen.mocap.motions import builtin_motions
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
     from models.skeleton import skin

@@ -26,7 +26,7 @@ CMU_FILE = Path("/work/shared/mocap/cmu/mb_verbatim/01_01.bvh")
 def _motion(heads, tails, n_frames: int, rng: np.random.Generator):
     """(F, 31, 3, 3) rotations and (F, 3) root positions: a CMU file if the mocap code exists, else random."""
     try:
-        from datagen import bvh, retarget
+        from datagen.mocap import bvh, retarget
 
         if CMU_FILE.exists():
             m = retarget.retarget(bvh.load_bvh(CMU_FILE, max_frames=4 * n_frames + 1), heads, tails)
@@ -59,7 +59,7 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     import bpy
 
-    from datagen import blender_scene as bs
+    from datagen.blender import scene as bs
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
 

@@ -9,8 +9,8 @@ import json
 
 
 def _datasets_build(args) -> int:
-    from datagen.dataset_config import load_config
-    from datagen.dataset_jobs import build
+    from datagen.dataset.build import build
+    from datagen.dataset.config import load_config
 
     config = load_config(args.config)
     summary = build(config, out=args.out, backend=args.backend, scheduler=args.scheduler,
@@ -20,7 +20,7 @@ def _datasets_build(args) -> int:
 
 
 def _dataset_inspect(args) -> int:
-    from datagen.dataset_view import inspect_dataset
+    from datagen.preview.dataset_view import inspect_dataset
 
     info = inspect_dataset(args.path)
     print(json.dumps(info, indent=1) if args.json else info["text"])
@@ -28,14 +28,14 @@ def _dataset_inspect(args) -> int:
 
 
 def _dataset_show(args) -> int:
-    from datagen.dataset_view import show_frame
+    from datagen.preview.dataset_view import show_frame
 
     print(show_frame(args.path, args.frame, args.out))
     return 0
 
 
 def _render_sheet(args) -> int:
-    from datagen.contact_sheet import run
+    from datagen.preview.contact_sheet import run
 
     return run(args)
 
@@ -73,7 +73,7 @@ def register(sub) -> None:
     r = sub.add_parser("render", help="rendering previews")
     rs = r.add_subparsers(dest="render_command", required=True)
     sh = rs.add_parser("sheet", help="contact sheet: one frame's 4 silhouettes beside a shaded view")
-    from datagen.contact_sheet import add_arguments
+    from datagen.preview.contact_sheet import add_arguments
 
     add_arguments(sh)
     sh.set_defaults(func=_render_sheet)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -11,8 +12,8 @@ from pathlib import Path
 def _body_build(args) -> int:
     import time
 
-    from datagen.body_build import build_and_save
-    from datagen.body_picture import parts_picture
+    from datagen.body.build import build_and_save
+    from datagen.body.picture import parts_picture
     from models.body import load_body_model
 
     t0 = time.perf_counter()
@@ -29,14 +30,14 @@ def _body_build(args) -> int:
 
 
 def _body_fetch(args) -> int:
-    from datagen import assets
+    from datagen.body import assets
 
     print(assets.mpfb2_dir())
     return 0
 
 
 def _body_picture(args) -> int:
-    from datagen.body_picture import parts_picture
+    from datagen.body.picture import parts_picture
     from models.body import load_body_model
 
     body = load_body_model(args.model)
@@ -49,7 +50,7 @@ def _body_picture(args) -> int:
 COMMAND_MODULES = (
     "datagen.cli",     # render contact sheets, datasets build / inspect / show
     "training.cli",    # train, evaluate, models list
-    "models.cli",      # pose
+    "hullforge.pose_cli",  # pose
 )
 
 
@@ -74,15 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     pic.add_argument("--out", default="docs/parts.png")
     pic.set_defaults(func=_body_picture)
     for modname in COMMAND_MODULES:
-        import importlib
-
-        try:
-            mod = importlib.import_module(modname)
-        except ModuleNotFoundError as exc:  # a verb whose module is not written yet
-            if exc.name != modname:
-                raise
-            continue
-        mod.register(sub)
+        importlib.import_module(modname).register(sub)
     return p
 
 

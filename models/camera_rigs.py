@@ -8,12 +8,12 @@ The default rig is built in code so a fresh clone needs no external file.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from .camera import Camera, intrinsics, load_rig, look_at
+from .paths import shared_root
 
 __all__ = [
     "default_rig",
@@ -37,10 +37,8 @@ _CAMPUS_SIZE = (360, 288)
 
 
 def shared_cameras_dir() -> Path:
-    """``$HULLFORGE_SHARED/cameras`` or ``<repo>/../shared/cameras``."""
-    root = os.environ.get("HULLFORGE_SHARED")
-    base = Path(root) if root else Path(__file__).resolve().parents[2] / "shared"
-    return base / "cameras"
+    """The real calibrations under the shared data folder (``models.paths.shared_root``)."""
+    return shared_root() / "cameras"
 
 
 def _read_json(path: Path) -> dict:

@@ -5,7 +5,7 @@ at the bone's head — in the rest pose every bone frame has the world's axes (Z
 faces -Y and its left is +X). This is the BVH convention (joints carry offsets, not orientations),
 so BVH rotations apply after a fixed rest-pose alignment, and it is the SMPL convention, so the
 linear-blend-skinning below is the textbook one. Blender's bone rolls are a Blender detail and are
-converted in ``datagen.blender_scene`` only.
+converted in ``datagen.blender.scene`` only.
 
 The numpy LBS here is the reference that Blender's skinning is tested against.
 """

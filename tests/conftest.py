@@ -11,7 +11,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 @pytest.fixture(scope="session")
 def mpfb2():
-    from datagen import assets
+    from datagen.body import assets
 
     return assets.mpfb2_dir()
 
@@ -19,7 +19,7 @@ def mpfb2():
 @pytest.fixture(scope="session")
 def body_model_dir(tmp_path_factory, mpfb2):
     """A body model from 120 phenotypes (the default is 400): enough for 10 stable components."""
-    from datagen.body_build import build_and_save
+    from datagen.body.build import build_and_save
 
     root = tmp_path_factory.mktemp("artifacts")
     return build_and_save(out_root=root, n_population=120, seed=7, progress=False)
@@ -38,7 +38,7 @@ def base_skeleton(mpfb2):
     (floor-referenced, like every body-model skeleton)."""
     import numpy as np
 
-    from datagen import makehuman as mh
+    from datagen.body import makehuman as mh
 
     verts = mh.load_base_mesh(mpfb2).vertices
     heads, tails = mh.joints_from_vertices(mh.load_rig(mpfb2), verts)

@@ -1,15 +1,10 @@
-"""Where the shared reference data lives, and a skip marker for tests that need it.
-
-``HULLFORGE_SHARED`` overrides the default ``<repo>/../shared``; a fresh clone without it skips those
-tests with the reason instead of failing.
-"""
-
-import os
-from pathlib import Path
+"""Where the shared reference data lives (``models.paths.shared_root``), and a skip marker for it."""
 
 import pytest
 
-SHARED = Path(os.environ.get("HULLFORGE_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+from models.paths import shared_root
+
+SHARED = shared_root()
 
 
 def requires_shared(subpath: str):

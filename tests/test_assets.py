@@ -3,7 +3,7 @@ import zipfile
 
 import pytest
 
-from datagen import assets
+from datagen.body import assets
 
 
 def test_second_run_makes_no_download(mpfb2, monkeypatch):

@@ -6,9 +6,9 @@ import pytest
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
 
-from datagen import assets  # noqa: E402
-from datagen import blender_scene as bs  # noqa: E402
-from datagen import makehuman as mh  # noqa: E402
+from datagen.blender import scene as bs  # noqa: E402
+from datagen.body import assets  # noqa: E402
+from datagen.body import makehuman as mh  # noqa: E402
 from models import skeleton as sk  # noqa: E402
 from tests.shared_paths import SHARED, requires_shared  # noqa: E402
 
@@ -71,7 +71,7 @@ def test_pose_matches_reference_lbs(body, base):
 @pytest.mark.parametrize("rel", ["mb_verbatim/01_01.bvh", "mb_converted_from_amc/13_17.bvh",
                                  "daz_verbatim/05_01.bvh", "amc2bvh_raw_verbatim/16_01.bvh"])
 def test_pose_matches_reference_lbs_on_cmu_frames(body, base, rel):
-    from datagen import bvh, retarget
+    from datagen.mocap import bvh, retarget
 
     motion = retarget.retarget(bvh.load_bvh(SHARED / "mocap" / "cmu" / rel, max_frames=400),
                                base["rest_heads"], base["rest_tails"])

@@ -1,8 +1,8 @@
 import numpy as np
 
-from datagen import makehuman as mh
-from datagen.body_build import _TargetBank, morph
-from datagen.phenotypes import Phenotype, age_weights, macro_target_weights, sample_adult
+from datagen.body import makehuman as mh
+from datagen.body.build import _TargetBank, morph
+from datagen.body.phenotypes import Phenotype, age_weights, macro_target_weights, sample_adult
 
 
 def test_macro_weights_follow_makehuman():

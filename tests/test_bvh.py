@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen.bvh import BvhError, load_bvh, load_bvh_dir
+from datagen.mocap.bvh import BvhError, load_bvh, load_bvh_dir
 from tests.shared_paths import SHARED, requires_shared
 
 CMU = SHARED / "mocap" / "cmu"

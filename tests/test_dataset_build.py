@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
-from datagen.dataset_config import CONFIG_DIR, load_config
+from datagen.dataset.config import CONFIG_DIR, load_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.blender]
 REPO = Path(__file__).resolve().parents[1]
@@ -70,8 +70,8 @@ def reference(tiny_config, tmp_path_factory):
 
 
 def test_build_contents(reference, tiny_config):
-    from datagen import manifest as mf
-    from datagen.shard_io import read_frame, shard_ok
+    from datagen.dataset import manifest as mf
+    from datagen.dataset.shards import read_frame, shard_ok
     from models.camera import load_rig
     from models.parts import N_PARTS
 
@@ -107,7 +107,7 @@ def test_inspect_and_show(reference, tmp_path):
     from hullforge.cli import main
 
     assert main(["dataset", "inspect", str(reference)]) == 0
-    from datagen.dataset_view import inspect_dataset
+    from datagen.preview.dataset_view import inspect_dataset
 
     info = inspect_dataset(reference)
     assert info["frames"] > 0 and info["voxels_per_frame"]["min"] > 100
@@ -142,7 +142,7 @@ def test_resume_after_sigkill(reference, tiny_config, tmp_path):
 
 
 def test_corrupt_truncated_missing_shards_regenerated(reference, tiny_config, tmp_path):
-    from datagen.dataset_jobs import build
+    from datagen.dataset.build import build
 
     out = tmp_path / "tiny"
     shutil.copytree(reference, out)
@@ -159,7 +159,7 @@ def test_corrupt_truncated_missing_shards_regenerated(reference, tiny_config, tm
 
 def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
     distributed = pytest.importorskip("distributed")
-    from datagen.dataset_jobs import build
+    from datagen.dataset.build import build
 
     out = tmp_path / "tiny"
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -171,7 +171,7 @@ def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
 
 
 def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):
-    from datagen.dataset_jobs import build
+    from datagen.dataset.build import build
 
     out = tmp_path / "tiny"
     shutil.copytree(reference, out)

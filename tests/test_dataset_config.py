@@ -4,7 +4,7 @@ import tomllib
 
 import pytest
 
-from datagen.dataset_config import CONFIG_DIR, ConfigError, config_from_dict, load_config
+from datagen.dataset.config import CONFIG_DIR, ConfigError, config_from_dict, load_config
 
 
 @pytest.mark.parametrize("name", ["default", "full", "tiny"])
@@ -71,7 +71,7 @@ def test_auto_source_falls_back_to_builtin(tmp_path, monkeypatch):
 
 def test_default_plans_enough_training_frames(monkeypatch, tmp_path):
     """Without shared data the default still gives >= 1000 train frames from built-in motions."""
-    from datagen.dataset_jobs import plan
+    from datagen.dataset.build import plan
 
     monkeypatch.setenv("HULLFORGE_SHARED", str(tmp_path))
     tasks, split, seqs, errors = plan(load_config("default"))

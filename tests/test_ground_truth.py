@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen.ground_truth import ORIENTATION_CONVENTION, ground_truth, orientation_angles
+from datagen.frame.ground_truth import ORIENTATION_CONVENTION, ground_truth, orientation_angles
 from models.skeleton import H36M_NAMES, pose_skeleton
 
 

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from datagen import motions
+from datagen.mocap import motions
 from models import skeleton as sk
 from tests.shared_paths import SHARED, requires_shared
 

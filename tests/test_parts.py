@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from datagen import makehuman as mh
+from datagen.body import makehuman as mh
 from models.parts import JOINT_PARTS, MIRROR, N_PARTS, PART_TABLE, PARTS, label_vertices, part_targets
 from models.skeleton import BONE_INDEX
 

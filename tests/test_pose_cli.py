@@ -36,9 +36,9 @@ def test_estimator_on_ground_truth_labels(body_model):
     pytest.importorskip("pyrender")
     from scipy.spatial.transform import Rotation
 
-    from datagen.motions import builtin_motions
+    from datagen.frame.labels import label_voxels
+    from datagen.mocap.motions import builtin_motions
     from datagen.render import make_renderer
-    from datagen.voxel_labels import label_voxels
     from models.camera_rigs import default_rig
     from models.descriptors import sample_voxels
     from models.meanshift import mean_shift

@@ -23,7 +23,7 @@ def test_models_pose_imports_without_heavy_or_upstream_packages():
                 return None
 
         sys.meta_path.insert(0, Block())
-        import models, models.pose, models.meanshift, models.skeleton_fit, models.cli  # noqa: E401,F401
+        import models, models.pose, models.meanshift, models.skeleton_fit, models.silhouettes  # noqa: E401,F401
         bad = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
         assert not bad, bad
         print("ok")

@@ -8,7 +8,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from datagen.silhouette_noise import NoiseConfig, apply_noise  # noqa: E402
+from datagen.frame.noise import NoiseConfig, apply_noise  # noqa: E402
 from models.camera import Camera, look_at  # noqa: E402
 
 W, H = 160, 120
@@ -92,8 +92,8 @@ def test_known_points_land_on_projected_pixels(renderers, backend):
 def posed_body():
     from scipy.spatial.transform import Rotation
 
-    from datagen import assets
-    from datagen import makehuman as mh
+    from datagen.body import assets
+    from datagen.body import makehuman as mh
     from models import skeleton as sk
 
     root = assets.mpfb2_dir()

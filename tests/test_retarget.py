@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen import retarget as rt
-from datagen.bvh import BvhMotion, load_bvh
+from datagen.mocap import retarget as rt
+from datagen.mocap.bvh import BvhMotion, load_bvh
 from models import skeleton as sk
 from tests.shared_paths import SHARED, requires_shared
 

@@ -28,7 +28,7 @@ def prior(body_model):
 @pytest.fixture(scope="module")
 def frames(body_model):
     """(rest heads, tails, rotations, root) of a random subject over every built-in motion, every 8th frame."""
-    from datagen.motions import builtin_motions
+    from datagen.mocap.motions import builtin_motions
 
     rng = np.random.default_rng(0)
     h, t = body_model.bones(body_model.sample_coefficients(rng))
@@ -125,7 +125,7 @@ def test_subject_skeleton_from_joint_estimates(prior, body_model, frames):
 @requires_shared("mocap/cmu/mb_verbatim")
 def test_cmu_mocap_is_not_penalised(prior, body_model):
     """Real captured poses (CMU, MotionBuilder BVH) sit inside the joint limits and do not self-intersect."""
-    from datagen.motions import motion_source
+    from datagen.mocap.motions import motion_source
 
     h, t = body_model.bones()
     motions, errors = motion_source(str(SHARED / "mocap/cmu/mb_verbatim"), rest_heads=h, rest_tails=t,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from datagen.voxel_labels import label_voxels
+from datagen.frame.labels import label_voxels
 
 
 def test_nearest_vertex_label_hand_checked():

@@ -117,7 +117,7 @@ def _angle_err_deg(pred, true) -> np.ndarray:
 def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
               n_pictures: int = 6):
     """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences."""
-    from models.cli import pose_figure
+    from training.figures import pose_figure
 
     rows = defaultdict(lambda: defaultdict(list))
     last_task = None

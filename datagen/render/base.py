@@ -15,8 +15,6 @@ import numpy as np
 #: OpenCV camera axes (x right, y down, z forward) -> OpenGL/Blender camera axes (x right, y up, -z forward).
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
-BACKENDS = ("blender", "pyrender")
-
 
 @runtime_checkable
 class Renderer(Protocol):
@@ -49,16 +47,3 @@ def check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"render: faces index vertices outside [0, {len(v)})")
     return v, f.astype(np.int64)
-
-
-def make_renderer(name: str, **kwargs) -> Renderer:
-    """A backend by name: "blender" (reference, Cycles CPU) or "pyrender" (OSMesa, fast)."""
-    if name == "blender":
-        from datagen.render.blender import BlenderRenderer
-
-        return BlenderRenderer(**kwargs)
-    if name == "pyrender":
-        from datagen.render.pyrender_backend import PyrenderRenderer
-
-        return PyrenderRenderer(**kwargs)
-    raise ValueError(f"make_renderer: unknown backend {name!r}, expected one of {BACKENDS}")

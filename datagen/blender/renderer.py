@@ -4,7 +4,7 @@ Settings (FIELD_NOTES): samples 1, max_bounces 0, no denoising, film_transparent
 pixel filter is shrunk to its minimum width so the single sample sits at the pixel centre, which makes the
 mask the exact "does the ray through the pixel centre hit the body" test that the carving assumes.
 Each renderer owns a private scene (``hf_render_<n>``) holding one mesh and one camera, so the skinned
-subject in the main scene (``datagen.blender_scene``) is never rendered twice. In background mode the
+subject in the main scene (``datagen.blender.scene``) is never rendered twice. In background mode the
 Render Result holds no pixels, so each view is written as an uncompressed PNG in a temp dir and read back
 with PIL (top row first; no Blender image data block is created, so nothing accumulates).
 """
@@ -20,7 +20,7 @@ import tempfile
 import numpy as np
 from PIL import Image
 
-from datagen.render import blender_cam
+from datagen.blender import camera as blender_cam
 from datagen.render.base import check_mesh
 
 SCENE_NAME = "hf_render"

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datagen.ground_truth import ground_truth
-from datagen.silhouette_noise import apply_noise
-from datagen.voxel_labels import label_voxels
+from datagen.frame.ground_truth import ground_truth
+from datagen.frame.labels import label_voxels
+from datagen.frame.noise import apply_noise
 from models.carve import carve
 from models.descriptors import cylindrical_descriptor, sample_voxels, shape_context
 
@@ -50,7 +50,7 @@ class SubjectScene:
     """
 
     def __init__(self, body_model, coeffs, cameras, renderer: str = "blender", threads: int = 1):
-        from datagen import blender_scene
+        from datagen.blender import scene as blender_scene
         from datagen.render import make_renderer
 
         self.body = body_model
@@ -66,7 +66,7 @@ class SubjectScene:
         self.renderer = make_renderer(renderer, **kw)
 
     def close(self) -> None:
-        from datagen import blender_scene
+        from datagen.blender import scene as blender_scene
 
         blender_scene.reset()
 

@@ -13,8 +13,8 @@ import h5py
 import numpy as np
 from PIL import Image, ImageDraw
 
-from datagen import manifest as mf
-from datagen.shard_io import read_frame
+from datagen.dataset import manifest as mf
+from datagen.dataset.shards import read_frame
 from models.parts import N_PARTS, PARTS, palette
 
 

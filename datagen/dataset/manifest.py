@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.shard_io import LIBVER, _group
+from datagen.dataset.shards import LIBVER, _group
 from models.io_utils import write_json_atomic
 
 FORMAT = "hullforge-dataset/1"
@@ -38,7 +38,7 @@ def _version(pkg: str) -> str | None:
 
 
 def code_versions(body_card: dict) -> dict:
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     try:
         git = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
                              timeout=10).stdout.strip() or None

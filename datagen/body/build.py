@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from datagen import assets
-from datagen import makehuman as mh
-from datagen.phenotypes import Phenotype, local_target_weights, macro_target_weights, sample_adult
+from datagen.body import assets
+from datagen.body import makehuman as mh
+from datagen.body.phenotypes import Phenotype, local_target_weights, macro_target_weights, sample_adult
 from models import body as body_mod
 from models.parts import label_vertices
 

@@ -29,7 +29,7 @@ MESH_NAME = "hf_body"
 
 
 def _bpy():
-    import bpy  # heavy import kept local: `import datagen.blender_scene` must stay cheap
+    import bpy  # heavy import kept local: `import datagen.blender.scene` must stay cheap
 
     return bpy
 
@@ -272,8 +272,8 @@ def build_body(rest_vertices, faces, rest_heads, rest_tails, rolls, weights_idx,
 
 def base_body() -> BlenderBody:
     """The MakeHuman base mesh as a Blender body (for tests, benchmarks and previews)."""
-    from datagen import assets
-    from datagen import makehuman as mh
+    from datagen.body import assets
+    from datagen.body import makehuman as mh
 
     root = assets.mpfb2_dir()
     mesh = mh.load_base_mesh(root)

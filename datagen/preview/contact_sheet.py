@@ -83,8 +83,8 @@ def _subject():
         heads, tails = body.bones()
         return body.vertices(), body.faces, heads, tails, body.roll, body.weights_idx, body.weights_val
     except FileNotFoundError:
-        from datagen import assets
-        from datagen import makehuman as mh
+        from datagen.body import assets
+        from datagen.body import makehuman as mh
 
         root = assets.mpfb2_dir()
         mesh = mh.load_base_mesh(root)
@@ -106,19 +106,19 @@ def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
         root_pos = heads[0]
     else:
         if bvh is not None:
-            from datagen import bvh as bvh_mod
-            from datagen import retarget
+            from datagen.mocap import bvh as bvh_mod
+            from datagen.mocap import retarget
 
             mot = retarget.retarget(bvh_mod.load_bvh(bvh, max_frames=None), heads, tails)
         else:
-            from datagen.motions import make_motion
+            from datagen.mocap.motions import make_motion
 
             mot = make_motion(motion, max(frame + 1, 60), 30.0)
         f = min(frame, mot.n_frames - 1)
         R, root_pos = mot.rotations[f], mot.root_position[f]
         title = f"{mot.name} frame {f}" + (" (synthetic)" if mot.synthetic else "")
     if posing == "blender":
-        from datagen.blender_scene import build_body, reset
+        from datagen.blender.scene import build_body, reset
 
         reset()
         verts, _ = build_body(rest, faces, heads, tails, roll, wi, wv).pose(np.asarray(R), np.asarray(root_pos))
@@ -129,7 +129,7 @@ def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
 
 
 def add_arguments(ap) -> None:
-    """The sheet's options, shared by ``python -m datagen.contact_sheet`` and ``hullforge render sheet``."""
+    """The sheet's options, shared by ``python -m datagen.preview.contact_sheet`` and ``hullforge render sheet``."""
     ap.add_argument("out", help="output PNG path")
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--bvh", help="BVH file (any of the three CMU naming schemes) to pose the body from")
@@ -155,7 +155,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m datagen.contact_sheet", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m datagen.preview.contact_sheet", description=__doc__.split("\n")[0])
     add_arguments(ap)
     return run(ap.parse_args(argv))
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datagen.retarget import RetargetConfig, RigMotion, retarget
+from datagen.mocap.retarget import RetargetConfig, RigMotion, retarget
 from models.skeleton import BONE_INDEX, BONES
 
 ARM_DOWN_DEG = 32.0
@@ -210,11 +210,11 @@ def motion_source(spec: str, fps: float = 30.0, rest_heads=None, rest_tails=None
     """
     if spec == "builtin":
         return builtin_motions(fps), []
-    from datagen import bvh
+    from datagen.mocap import bvh
 
     if rest_heads is None or rest_tails is None:
-        from datagen import assets
-        from datagen import makehuman as mh
+        from datagen.body import assets
+        from datagen.body import makehuman as mh
 
         root = assets.mpfb2_dir()
         verts = mh.load_base_mesh(root).vertices

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from datagen.bvh import BvhMotion
+from datagen.mocap.bvh import BvhMotion
 from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)

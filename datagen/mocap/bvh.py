@@ -1,7 +1,7 @@
 """BVH (Biovision hierarchy) reader: the skeleton, the channel layout and the raw frame values.
 
 Kept free of any naming scheme or axis convention: values stay in the file's own units and axes
-(CMU: Y up, "CMU units" or centimetres). ``datagen.retarget`` maps a :class:`BvhMotion` onto our rig.
+(CMU: Y up, "CMU units" or centimetres). ``datagen.mocap.retarget`` maps a :class:`BvhMotion` onto our rig.
 
 Why a hand-written parser: BVH is a tiny grammar, and at the boundary we want errors that name the
 file, the line and what was expected (a truncated download or a hand-edited frame line should say

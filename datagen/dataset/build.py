@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import manifest as mf
-from datagen.dataset_config import DatasetConfig
+from datagen.dataset import manifest as mf
+from datagen.dataset.config import DatasetConfig
 
 WRAP_M = 1.0
 #: per-process state of a worker: body model, current subject scene, motion cache, task count
@@ -47,12 +47,12 @@ def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
     src = config.resolved_motion_source()
     m = config.motions
     if src == "builtin":
-        from datagen.motions import BUILTIN
+        from datagen.mocap.motions import BUILTIN
 
         n = max(int(round(m.builtin_seconds * m.fps)), 2)
         return {k: {"source": f"builtin:{k}", "n_frames": int(n * 1.5) if k == "turn" else n}
                 for k in BUILTIN}, []
-    from datagen.motions import motion_source
+    from datagen.mocap.motions import motion_source
 
     motions, errors = motion_source(src, m.fps)
     root = Path(src)
@@ -71,11 +71,11 @@ def load_motion(config: DatasetConfig, seq: dict, rest_heads, rest_tails):
     """The sequence retargeted onto a subject's rest skeleton: RigMotion at ``config.motions.fps``."""
     m = config.motions
     if seq["source"].startswith("builtin:"):
-        from datagen.motions import make_motion
+        from datagen.mocap.motions import make_motion
 
         return make_motion(seq["source"].split(":", 1)[1], seq["n_frames"], m.fps)
-    from datagen import bvh
-    from datagen.retarget import RetargetConfig, retarget
+    from datagen.mocap import bvh
+    from datagen.mocap.retarget import RetargetConfig, retarget
 
     path = Path(seq["root"]) / seq["source"]
     return retarget(bvh.load_bvh(path), rest_heads, rest_tails, RetargetConfig(fps=m.fps))
@@ -146,8 +146,8 @@ def run_task(task: dict, ctx: dict) -> dict:
     fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     _clean_bpy_path()
-    from datagen.frame_pipeline import SubjectScene, process_frame
-    from datagen.shard_io import shard_bytes
+    from datagen.dataset.shards import shard_bytes
+    from datagen.frame.pipeline import SubjectScene, process_frame
     from models.body import load_body_model
 
     config: DatasetConfig = ctx["config"]
@@ -250,7 +250,7 @@ def ensure_body_model(config: DatasetConfig) -> Path:
     try:
         return find_body_model()
     except FileNotFoundError:
-        from datagen.body_build import build_and_save
+        from datagen.body.build import build_and_save
 
         print("no body model artifact: building it first (hullforge body build)", file=sys.stderr)
         return build_and_save()
@@ -261,7 +261,7 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
     from tqdm import tqdm
 
-    from datagen.shard_io import shard_ok
+    from datagen.dataset.shards import shard_ok
     from models.body import load_body_model
     from models.camera import save_rig
     from models.io_utils import write_bytes_atomic

@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.ground_truth import ORIENTATION_CONVENTION
+from datagen.frame.ground_truth import ORIENTATION_CONVENTION
 from models.io_utils import write_bytes_atomic
 from models.skeleton import H36M_NAMES
 

@@ -2,7 +2,7 @@
 
 A config names everything that decides a dataset's bytes (subjects, motions, cameras, carving, noise,
 descriptors, renderer, seed); inner code trusts it. Errors name the file, the field and what was
-expected. ``load_config("default")`` reads the packaged ``datagen/configs/default.toml``; any other
+expected. ``load_config("default")`` reads the packaged ``datagen/dataset/configs/default.toml``; any other
 argument is a path. ``to_dict`` is the canonical resolved form stored in the manifest (its sha256 is
 the dataset id), so two configs that resolve to the same dict make the same dataset.
 """
@@ -16,18 +16,14 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from datagen.silhouette_noise import NoiseConfig
+from datagen.frame.noise import NoiseConfig
+from datagen.render.registry import BACKENDS
 from models.descriptors import DescriptorConfig
+from models.paths import shared_root
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 SPLITS = ("train", "val", "test")
-RENDERERS = ("blender", "pyrender")
-
-
-def shared_root() -> Path:
-    """``$HULLFORGE_SHARED`` or ``<repo>/../shared`` (the project's shared reference data)."""
-    env = os.environ.get("HULLFORGE_SHARED")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared"
+RENDERERS = tuple(BACKENDS)
 
 
 class ConfigError(ValueError):
@@ -200,7 +196,7 @@ def _split_table(d: dict, path, name: str, kind: type) -> dict:
 
 
 def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
-    """Validate a parsed TOML document (see ``datagen/configs/default.toml`` for every field)."""
+    """Validate a parsed TOML document (see ``datagen/dataset/configs/default.toml`` for every field)."""
     top = {"name", "seed", "renderer", "store_silhouettes", "body_model", "subjects", "motions", "camera",
            "carve", "noise", "descriptors", "jobs"}
     unknown = sorted(set(doc) - top)

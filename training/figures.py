@@ -1,0 +1,59 @@
+"""Pictures of pose results (the paper's Fig. 6 layout), kept out of the runtime package ``models``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+#: Bones of the 17-joint skeleton drawn in pictures (H3.6M indices).
+LIMBS = ((0, 1), (1, 2), (2, 3), (0, 4), (4, 5), (5, 6), (0, 7), (7, 8), (8, 9), (9, 10),
+         (8, 11), (11, 12), (12, 13), (8, 14), (14, 15), (15, 16))
+
+
+def pose_figure(path: Path, result, masks=None, truth=None, title: str = "") -> Path:
+    """PNG: the silhouettes, the hull's sampled voxels coloured by predicted part, the fitted skeleton
+    (red; the part centres' joints dashed grey, ground truth green if given), like the paper's Fig. 6."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from models.io_utils import write_bytes_atomic
+    from models.parts import palette
+
+    n_sil = len(masks) if masks is not None else 0
+    fig = plt.figure(figsize=(2.2 * n_sil + 10, 5))
+    gs = fig.add_gridspec(1, n_sil + 2, width_ratios=[1] * n_sil + [2.2, 2.2], wspace=0.02)
+    for i in range(n_sil):
+        ax = fig.add_subplot(gs[0, i], aspect="equal")
+        ax.imshow(masks[i], cmap="gray")
+        ax.set_axis_off()
+        ax.set_title(f"view {i + 1}", fontsize=8)
+    pts = result.hull.centres()[result.sample_index]
+    col = palette()[np.argmax(result.probabilities, axis=1)] / 255.0
+    for k, (elev, azim, name) in enumerate(((10, -90, "front"), (10, 0, "side"))):
+        ax = fig.add_subplot(gs[0, n_sil + k], projection="3d", computed_zorder=False)
+        ax.scatter(*pts.T, c=col, s=3, alpha=0.25, depthshade=False, zorder=1)
+        for a, b in LIMBS:
+            for J, style in ((result.joints_before, dict(color="0.4", ls="--", lw=1)),
+                             (truth, dict(color="g", lw=2)), (result.joints, dict(color="r", lw=2))):
+                if J is not None:
+                    ax.plot(*np.stack([J[a], J[b]]).T, zorder=5, **style)
+        c = pts.mean(0)
+        r = 0.55 * np.ptp(pts, axis=0).max()
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_title(f"parts + skeleton ({name})", fontsize=8)
+        ax.set_axis_off()
+        ax.dist = 6
+    if title:
+        fig.suptitle(title, fontsize=9)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
