@@ -10,6 +10,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from models.rotations import yaw_matrix
+
 __all__ = ["DescriptorConfig", "cylindrical_descriptor", "sample_voxels", "shape_context", "yaw_matrix"]
 
 
@@ -124,12 +126,6 @@ def sample_voxels(n_points: int, n: int, rng: np.random.Generator) -> np.ndarray
         return np.sort(rng.choice(n_points, size=n, replace=False))
     extra = rng.choice(n_points, size=n - n_points, replace=True)
     return np.sort(np.concatenate([np.arange(n_points), extra]))
-
-
-def yaw_matrix(yaw: float) -> np.ndarray:
-    """(3, 3) rotation by ``yaw`` radians about world +Z (body -> world)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _orientation(orientation) -> np.ndarray:

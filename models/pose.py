@@ -27,6 +27,7 @@ from models.carve import carve
 from models.descriptors import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
 from models.meanshift import DEFAULT_BANDWIDTH, mean_shift
 from models.parts import N_PARTS
+from models.rotations import yaw_matrix
 from models.skeleton_fit import (
     FitConfig,
     FitResult,
@@ -211,8 +212,7 @@ class PoseEstimator:
             angles = np.asarray(orientation, dtype=np.float64)
         t["orientation"] = perf_counter() - t0
         yaw = float(angles[2])
-        c, s = np.cos(yaw), np.sin(yaw)
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        Rz = yaw_matrix(yaw)
         root = pts.mean(axis=0) + Rz @ np.asarray(self.runtime["root_offset"], dtype=np.float64)
 
         t0 = perf_counter()

@@ -37,6 +37,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from models.parts import JOINT_PARTS, N_PARTS, PART_INDEX, PART_TABLE, PARTS, SEGMENT_PARTS
+from models.rotations import align_rotation, matrix_to_rotvec, rotvec_to_matrix
 from models.skeleton import BONE_INDEX, BONES, H36M_JOINTS, PARENTS, global_transforms, mirror_name
 
 FREE_BONES: tuple[str, ...] = (
@@ -118,26 +119,6 @@ def _part_matrix() -> np.ndarray:
 
 PART_MATRIX = _part_matrix()
 H36M_REFS = np.array([_ref_index((bone, end)) for _, bone, end in H36M_JOINTS])
-
-
-def rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle (radians) -> (..., 3, 3) rotations (Rodrigues; exact near 0)."""
-    r = np.asarray(r, dtype=np.float64)
-    th = np.linalg.norm(r, axis=-1)[..., None, None]
-    K = np.zeros(r.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -r[..., 2], r[..., 1], -r[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = r[..., 2], -r[..., 1], r[..., 0]
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(R).reshape(-1, 3, 3)).as_rotvec().reshape(np.shape(R)[:-2] + (3,))
 
 
 def _mirror_axial(v: np.ndarray) -> np.ndarray:
@@ -358,7 +339,7 @@ class SkeletonFitter:
             want = targets[_AIM[name]] - stack[0, b]
             if np.linalg.norm(want) < 1e-6 or np.linalg.norm(u) < 1e-6:
                 continue
-            Rw = _align(u, want)
+            Rw = align_rotation(u, want)
             p[6 + 3 * k: 9 + 3 * k] = matrix_to_rotvec(gp.T @ Rw @ gp)
         return p
 
@@ -411,22 +392,6 @@ class SkeletonFitter:
         inter = r[n: n + len(PAIRS)] / np.sqrt(cfg.alpha3)
         lim = r[n + len(PAIRS): n + len(PAIRS) + 3 * len(FREE_BONES)] / np.sqrt(cfg.alpha4)
         return {"intersection": inter, "limits": lim.reshape(-1, 3)}
-
-
-def _align(u, v) -> np.ndarray:
-    """Smallest rotation taking direction u to direction v (3, 3)."""
-    u = u / np.linalg.norm(u)
-    v = v / np.linalg.norm(v)
-    axis = np.cross(u, v)
-    s, cth = np.linalg.norm(axis), float(u @ v)
-    if s < 1e-9:
-        if cth > 0:
-            return np.eye(3)
-        perp = np.cross(u, [1.0, 0, 0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(u, [0, 1.0, 0])
-        return rotvec_to_matrix(np.pi * perp / np.linalg.norm(perp))
-    return rotvec_to_matrix(axis / s * np.arctan2(s, cth))
 
 
 def params_from_pose(rotations, root) -> np.ndarray:

@@ -36,11 +36,7 @@ def body_model(body_model_dir):
 def base_skeleton(mpfb2):
     """Rest bone heads and tails (31, 3) of the MakeHuman base mesh, lifted so its feet are on z = 0
     (floor-referenced, like every body-model skeleton)."""
-    import numpy as np
+    from datagen.body.makehuman import floor_base_body
 
-    from datagen.body import makehuman as mh
-
-    verts = mh.load_base_mesh(mpfb2).vertices
-    heads, tails = mh.joints_from_vertices(mh.load_rig(mpfb2), verts)
-    lift = np.array([0.0, 0.0, -verts[: mh.N_BODY, 2].min()])
-    return heads + lift, tails + lift
+    b = floor_base_body(mpfb2)
+    return b.heads, b.tails

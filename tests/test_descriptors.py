@@ -8,8 +8,8 @@ from models.descriptors import (
     cylindrical_descriptor,
     sample_voxels,
     shape_context,
-    yaw_matrix,
 )
+from models.rotations import yaw_matrix
 
 
 def _body(rng, n=6000):

@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 from datagen.mocap import retarget as rt
 from datagen.mocap.bvh import BvhMotion, load_bvh
 from models import skeleton as sk
+from models.rotations import align_rotation
 from tests.shared_paths import SHARED, requires_shared
 
 CMU = SHARED / "mocap" / "cmu"
@@ -130,10 +131,10 @@ def test_align_rotation():
     rng = np.random.default_rng(1)
     for _ in range(20):
         a, b = rng.normal(size=3), rng.normal(size=3)
-        C = rt.align_rotation(a, b)
+        C = align_rotation(a, b)
         np.testing.assert_allclose(C @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)
         np.testing.assert_allclose(C @ C.T, np.eye(3), atol=1e-12)
-    C = rt.align_rotation(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]))
+    C = align_rotation(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]))
     np.testing.assert_allclose(C @ [1, 0, 0], [-1, 0, 0], atol=1e-12)
 
 

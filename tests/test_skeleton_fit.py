@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from models.parts import part_targets
+from models.rotations import rotvec_to_matrix
 from models.skeleton import h36m_from_bones, pose_skeleton
 from models.skeleton_fit import (
     FREE_BONES,
@@ -14,7 +15,6 @@ from models.skeleton_fit import (
     fit_subject_skeleton,
     joint_estimates,
     params_from_pose,
-    rotvec_to_matrix,
     skeleton_lengths,
 )
 from tests.shared_paths import SHARED, requires_shared

@@ -60,20 +60,11 @@ def parallel_context(backend: str = "local", scheduler: str | None = None):
     if backend != "dask":
         raise ValueError(f"backend={backend!r}: expected 'local' or 'dask'")
     import joblib
-    from distributed import Client, LocalCluster
 
-    cluster = None
-    if scheduler is None:
-        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
-        scheduler = cluster
-    client = Client(scheduler)
-    try:
-        with joblib.parallel_backend("dask"):
-            yield client
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    from models.cluster import dask_client
+
+    with dask_client(scheduler, workers=2) as client, joblib.parallel_backend("dask"):
+        yield client
 
 
 def fit_orientation(X, y, kind: str, params: dict | None = None):

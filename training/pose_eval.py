@@ -26,6 +26,7 @@ import numpy as np
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
+from models.rotations import yaw_matrix
 from models.voxels import VoxelGrid
 
 #: The paper's Table 2 (mm, before -> after the skeleton fit), HumanEva-I.
@@ -35,11 +36,6 @@ PAPER_TABLE2 = (
     ("pred", "S1 jog", 90.95, 85.51),
     ("GT", "S2 box", 75.06, 81.21), ("pred", "S2 box", 88.58, 90.72),
 )
-
-
-def _yaw_matrix(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: int | None = None):
@@ -91,7 +87,7 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dic
     offsets_root = []
     for fr in iter_frames(ds, split, with_shape_context=True, max_frames=max_frames):
         pts = fr["hull"].centres()
-        Rz = _yaw_matrix(fr["orientation"][2])
+        Rz = yaw_matrix(fr["orientation"][2])
         offsets_root.append(Rz.T @ (fr["root"] - pts.mean(axis=0)))
         proba = part_model.predict_proba(fr["shape_context"])
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))

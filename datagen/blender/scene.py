@@ -271,13 +271,9 @@ def build_body(rest_vertices, faces, rest_heads, rest_tails, rolls, weights_idx,
 
 
 def base_body() -> BlenderBody:
-    """The MakeHuman base mesh as a Blender body (for tests, benchmarks and previews)."""
+    """The floor-referenced MakeHuman base mesh as a Blender body (for tests, benchmarks and previews)."""
     from datagen.body import assets
-    from datagen.body import makehuman as mh
+    from datagen.body.makehuman import floor_base_body
 
-    root = assets.mpfb2_dir()
-    mesh = mh.load_base_mesh(root)
-    rig = mh.load_rig(root)
-    heads, tails = mh.joints_from_vertices(rig, mesh.vertices)
-    wi, wv = mh.load_weights(root)
-    return BlenderBody(mesh.vertices[: mh.N_BODY], mesh.faces, heads, tails, rig.roll, wi, wv)
+    b = floor_base_body(assets.mpfb2_dir())
+    return BlenderBody(b.vertices, b.faces, b.heads, b.tails, b.roll, b.weights_idx, b.weights_val)

@@ -150,3 +150,28 @@ def load_mirror(root: Path) -> np.ndarray:
     mirror = np.arange(19158)
     mirror[arr[:, 0]] = arr[:, 1]
     return mirror[:N_BODY]
+
+
+@dataclass(frozen=True)
+class FloorBody:
+    """The base mesh's body, floor-referenced (lowest body vertex at z = 0, like every body-model
+    subject), with its cmu_mb rest skeleton and top-4 skin weights: the one subject used when no PCA
+    body model is given (previews, motion retargeting, tests, benchmarks)."""
+
+    vertices: np.ndarray      # (13380, 3) metres
+    faces: np.ndarray         # (F, 3)
+    heads: np.ndarray         # (31, 3)
+    tails: np.ndarray         # (31, 3)
+    roll: np.ndarray          # (31,)
+    weights_idx: np.ndarray
+    weights_val: np.ndarray
+
+
+@lru_cache(maxsize=2)
+def floor_base_body(root: Path) -> FloorBody:
+    mesh = load_base_mesh(root)
+    rig = load_rig(root)
+    heads, tails = joints_from_vertices(rig, mesh.vertices)
+    wi, wv = load_weights(root)
+    lift = np.array([0.0, 0.0, -mesh.vertices[:N_BODY, 2].min()])
+    return FloorBody(mesh.vertices[:N_BODY] + lift, mesh.faces, heads + lift, tails + lift, rig.roll, wi, wv)

@@ -219,24 +219,16 @@ def _run_dask(pending, ctx, scheduler: str | None, workers: int):
     installed, the body model at ``ctx['body_model']`` and the motion files at the same paths; shard
     bytes come back to the client, so only the client needs the output folder.
     """
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
 
-    cluster = None
-    if scheduler:
-        client = Client(scheduler)
-    else:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
-        client = Client(cluster)
-    try:
+    from models.cluster import dask_client
+
+    with dask_client(scheduler, workers) as client:
         rctx = dict(ctx, out=None)
         futs = client.map(run_task, pending, ctx=rctx, pure=False, key=[f"hf-{t['key']}" for t in pending])
         for fut in as_completed(futs):
             yield fut.result()
             fut.release()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 # ------------------------------------------------------------------------------------- build

@@ -214,13 +214,10 @@ def motion_source(spec: str, fps: float = 30.0, rest_heads=None, rest_tails=None
 
     if rest_heads is None or rest_tails is None:
         from datagen.body import assets
-        from datagen.body import makehuman as mh
+        from datagen.body.makehuman import floor_base_body
 
-        root = assets.mpfb2_dir()
-        verts = mh.load_base_mesh(root).vertices
-        rest_heads, rest_tails = mh.joints_from_vertices(mh.load_rig(root), verts)
-        lift = np.array([0.0, 0.0, -verts[: mh.N_BODY, 2].min()])   # floor-referenced: feet on z = 0,
-        rest_heads, rest_tails = rest_heads + lift, rest_tails + lift  # as retarget's grounding expects
+        base = floor_base_body(assets.mpfb2_dir())   # floor-referenced, as retarget's grounding expects
+        rest_heads, rest_tails = base.heads, base.tails
     cfg = config or RetargetConfig(fps=fps)
     path = Path(spec).expanduser()
     if not path.is_dir():

@@ -50,6 +50,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datagen.mocap.bvh import BvhMotion
+from models.rotations import align_rotation
 from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
@@ -202,18 +203,6 @@ def detect_unit(rest_positions: np.ndarray) -> float:
     """
     span = float(np.ptp(rest_positions[:, 1]))
     return min(UNIT_CANDIDATES_M, key=lambda u: abs(np.log(max(span * u, 1e-9) / 1.45)))
-
-
-def align_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3, 3) minimal rotation taking direction a onto direction b (both (3,), any length > 0)."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v, c = np.cross(a, b), float(np.dot(a, b))
-    if c < -1 + 1e-9:                              # opposite: rotate pi about any axis normal to a
-        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        return Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis)).as_matrix()
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1 + c)
 
 
 def rest_positions(m: BvhMotion) -> tuple[np.ndarray, dict[int, np.ndarray]]:

@@ -84,15 +84,10 @@ def _subject():
         return body.vertices(), body.faces, heads, tails, body.roll, body.weights_idx, body.weights_val
     except FileNotFoundError:
         from datagen.body import assets
-        from datagen.body import makehuman as mh
+        from datagen.body.makehuman import floor_base_body
 
-        root = assets.mpfb2_dir()
-        mesh = mh.load_base_mesh(root)
-        rig = mh.load_rig(root)
-        heads, tails = mh.joints_from_vertices(rig, mesh.vertices)
-        wi, wv = mh.load_weights(root)
-        lift = np.array([0.0, 0.0, -mesh.vertices[: mh.N_BODY, 2].min()])  # feet on the floor
-        return mesh.vertices[: mh.N_BODY] + lift, mesh.faces, heads + lift, tails + lift, rig.roll, wi, wv
+        b = floor_base_body(assets.mpfb2_dir())
+        return b.vertices, b.faces, b.heads, b.tails, b.roll, b.weights_idx, b.weights_val
 
 
 def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
