@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml scripts/system_deps.sh
 
 lint: setup
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 test: lint
 	$(BIN)/pytest -q -ra

@@ -37,7 +37,6 @@ def test_rf_probabilities_cover_all_parts():
 
 
 def test_svm_uses_scaler():
-    pytest.importorskip("models.calibrated_svm")
     rng = np.random.default_rng(1)
     X, y = _data(600, rng, np.arange(N_PARTS))
     clf = PartClassifier(kind="svm").fit(X, y)

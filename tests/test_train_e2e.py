@@ -105,14 +105,6 @@ def test_second_train_is_a_new_version(trained, capsys):
     assert "orientation_linear  v0002" in out and "test err X/Y/Z" in out and "test acc" in out
 
 
-def test_evaluate_without_pose_eval_is_clear(trained, capsys):
-    root, ds, _ = trained
-    if Path(__file__).resolve().parents[1].joinpath("training", "pose_eval.py").exists():
-        pytest.skip("pose_eval exists")
-    assert main(["evaluate", "--dataset", str(ds)]) == 2
-    assert "not available" in capsys.readouterr().err
-
-
 @pytest.mark.slow
 def test_train_on_real_tiny_dataset(tmp_path):
     """Build the tiny configuration with the real generator and train every model on it."""

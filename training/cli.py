@@ -89,14 +89,8 @@ def _models_list(args) -> int:
 
 
 def _evaluate(args) -> int:
-    import importlib
-    import importlib.util
+    from training import pose_eval
 
-    if importlib.util.find_spec("training.pose_eval") is None:
-        print("hullforge evaluate: 3D pose evaluation (training/pose_eval.py) is not available yet; "
-              "part and orientation scores are in the report written by 'hullforge train'.", file=sys.stderr)
-        return 2
-    pose_eval = importlib.import_module("training.pose_eval")
     return int(pose_eval.evaluate(args) or 0)
 
 
