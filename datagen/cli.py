@@ -35,9 +35,11 @@ def _dataset_show(args) -> int:
 
 
 def _render_sheet(args) -> int:
-    from datagen.preview.contact_sheet import run
+    from datagen.preview.contact_sheet import render_sheet
 
-    return run(args)
+    print(render_sheet(args.out, bvh=args.bvh, motion=args.motion, frame=args.frame, posing=args.posing,
+                       backend=args.backend, width=args.width, height=args.height))
+    return 0
 
 
 def register(sub) -> None:
@@ -73,7 +75,14 @@ def register(sub) -> None:
     r = sub.add_parser("render", help="rendering previews")
     rs = r.add_subparsers(dest="render_command", required=True)
     sh = rs.add_parser("sheet", help="contact sheet: one frame's 4 silhouettes beside a shaded view")
-    from datagen.preview.contact_sheet import add_arguments
-
-    add_arguments(sh)
+    sh.add_argument("out", help="output PNG path")
+    src = sh.add_mutually_exclusive_group()
+    src.add_argument("--bvh", help="BVH file (any of the three CMU naming schemes) to pose the body from")
+    src.add_argument("--motion", help="built-in synthetic motion (see datagen.mocap.motions.BUILTIN)")
+    sh.add_argument("--frame", type=int, default=0, help="frame after resampling to 30 fps (default 0)")
+    sh.add_argument("--posing", choices=("blender", "numpy"), default="blender",
+                    help="skin with Blender's Armature modifier (default) or the numpy LBS reference")
+    sh.add_argument("--backend", choices=("pyrender", "blender"), default="pyrender")
+    sh.add_argument("--width", type=int, default=320)
+    sh.add_argument("--height", type=int, default=240)
     sh.set_defaults(func=_render_sheet)

@@ -1,6 +1,7 @@
 """Reference silhouette backend: Blender Cycles on the CPU, one sample, alpha > 0.5 as the mask.
 
-Settings (FIELD_NOTES): samples 1, max_bounces 0, no denoising, film_transparent, persistent data. The
+Settings: samples 1, max_bounces 0, no denoising, film_transparent, persistent data (a silhouette needs
+only primary-ray coverage; every other setting costs time and changes nothing in the mask). The
 pixel filter is shrunk to its minimum width so the single sample sits at the pixel centre, which makes the
 mask the exact "does the ray through the pixel centre hit the body" test that the carving assumes.
 Each renderer owns a private scene (``hf_render_<n>``) holding one mesh and one camera, so the skinned

@@ -15,7 +15,8 @@ attached), and for the root ``[L^-1 R_0 L | L^-1 (root - j_0)]``. Derivation: Bl
 equating with v' = G_i (v - j_i) + j'_i gives the formula above.
 
 One process holds one ``bpy`` state: call :func:`reset` between subjects (or tasks) so no mesh,
-armature or action leaks, and recycle worker processes for long runs (FIELD_NOTES: Blender grows).
+armature or action leaks, and recycle worker processes for long runs (a process that renders many
+scenes keeps growing even after resets, so the dataset builder restarts its workers every few tasks).
 """
 
 from __future__ import annotations

@@ -11,7 +11,6 @@ The subject is the mean body of the latest PCA body model (the MakeHuman base me
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
@@ -123,37 +122,13 @@ def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
     return verts, faces, title
 
 
-def add_arguments(ap) -> None:
-    """The sheet's options, shared by ``python -m datagen.preview.contact_sheet`` and ``hullforge render sheet``."""
-    ap.add_argument("out", help="output PNG path")
-    src = ap.add_mutually_exclusive_group()
-    src.add_argument("--bvh", help="BVH file (any of the three CMU naming schemes) to pose the body from")
-    src.add_argument("--motion", help="built-in synthetic motion: walk, jog, box, turn, arm_raise")
-    ap.add_argument("--frame", type=int, default=0, help="frame after resampling to 30 fps (default 0)")
-    ap.add_argument("--posing", choices=("blender", "numpy"), default="blender",
-                    help="skin with Blender's Armature modifier (default) or the numpy LBS reference")
-    ap.add_argument("--backend", choices=("pyrender", "blender"), default="pyrender")
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
-
-
-def run(args) -> int:
+def render_sheet(out: str | Path, bvh: str | None = None, motion: str | None = None, frame: int = 0,
+                 posing: str = "blender", backend: str = "pyrender", width: int = 320, height: int = 240) -> Path:
+    """One frame (a BVH file's or a built-in motion's, or the rest pose) rendered through the default rig."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
 
-    verts, faces, _title = _posed_body(args.bvh, args.motion, args.frame, args.posing)
-    cams = default_rig(args.width, args.height, f=560.0 * args.width / 640.0)
-    out = write_sheet(args.out, verts, faces, cams, renderer=make_renderer(args.backend))
-    print(out)
-    return 0
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m datagen.preview.contact_sheet", description=__doc__.split("\n")[0])
-    add_arguments(ap)
-    return run(ap.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    verts, faces, _title = _posed_body(bvh, motion, frame, posing)
+    cams = default_rig(width, height, f=560.0 * width / 640.0)
+    return write_sheet(out, verts, faces, cams, renderer=make_renderer(backend))

@@ -1,6 +1,6 @@
 """Fast silhouette backend: pyrender on OSMesa (CPU), depth-only pass, mask = depth > 0.
 
-FIELD_NOTES: pyrender's ``IntrinsicsCamera`` is half a pixel off OpenCV's pixel-centre convention, so it
+pyrender's ``IntrinsicsCamera`` is half a pixel off OpenCV's pixel-centre convention, so it
 gets ``cx + 0.5, cy + 0.5``; OSMesa has no MSAA (EGL forces 4x MSAA, which moves mask edges), so the mask
 is the pixel-centre coverage like Blender's. One ``OffscreenRenderer`` per image size is kept and reused:
 creating contexts is slow and leaks under OSMesa. ``PYOPENGL_PLATFORM`` must be "osmesa" before
