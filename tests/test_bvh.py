@@ -153,3 +153,99 @@ def test_real_files_parse_and_crlf():
     d = load_bvh(CMU / "daz_verbatim" / "05_01.bvh", max_frames=5)
     assert len(d.joints) == 43 and d.frames.shape == (5, 132)
     assert d.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
+
+
+# ---------------------------------------------------------------- issue 10: attacks, each a one-line BvhError
+ROWS = [[0] * 12, [1] * 12]
+
+
+def _refused(tmp_path, text, pattern, name="x.bvh"):
+    with pytest.raises(BvhError, match=pattern) as info:
+        load_bvh(write(tmp_path, text, name))
+    assert isinstance(info.value, ValueError) and "\n" not in str(info.value)
+    assert name in str(info.value)
+    return info.value
+
+
+def test_end_site_before_root_brace(tmp_path):
+    text = tiny_bvh(ROWS).replace("ROOT Hips\n{", "ROOT Hips\nEnd Site\n{", 1)
+    e = _refused(tmp_path, text, r"x\.bvh:3: expected '\{' after joint 'Hips', found 'End Site'")
+    assert e.line == 3
+    text = tiny_bvh(ROWS).replace("MOTION", "End Site\n{\nOFFSET 0 1 0\n}\nMOTION")
+    _refused(tmp_path, text, r"x\.bvh:\d+: expected MOTION after the hierarchy")
+
+
+def test_end_site_and_joint_misplaced(tmp_path):
+    text = tiny_bvh(ROWS).replace("      OFFSET 0.0 5.0 0.0", "      JOINT Nose\n      {\n      }", 1)
+    _refused(tmp_path, text, r"x\.bvh:\d+: expected 'JOINT <name>' inside a joint \(not an End Site\)")
+    text = tiny_bvh(ROWS).replace("  JOINT Chest\n  {\n", "  JOINT Chest\n  OFFSET 1 1 1\n  {\n", 1)
+    _refused(tmp_path, text, r"x\.bvh:\d+: expected '\{' after joint 'Chest', found 'OFFSET 1 1 1'")
+
+
+def test_all_zero_offsets_refused_before_retargeting(tmp_path):
+    import re
+
+    text = re.sub(r"OFFSET [^\n]*", "OFFSET 0 0 0", tiny_bvh(ROWS))
+    _refused(tmp_path, text, r"x\.bvh: field 'OFFSET': every joint OFFSET is zero")
+    flat = tiny_bvh(ROWS).replace("-1.0 0.0", "1.0 0.0").replace("0.0 -8.0 0.0", "3.0 0.0 0.0")
+    _refused(tmp_path, flat, r"the rest skeleton has no height")     # root is the lowest joint
+
+
+def test_duplicate_channels_line_refused(tmp_path):
+    order = "Zrotation Yrotation Xrotation"
+    text = tiny_bvh(ROWS).replace(f"    CHANNELS 3 {order}\n", f"    CHANNELS 3 {order}\n    CHANNELS 3 {order}\n", 1)
+    _refused(tmp_path, text, r"x\.bvh:\d+: second CHANNELS line in joint 'Chest'")
+    text = tiny_bvh(ROWS, order="Zrotation Zrotation Xrotation")
+    _refused(tmp_path, text, r"channel listed twice in joint 'Hips'")
+    text = tiny_bvh(ROWS).replace("    OFFSET 0.0 10.0 0.0\n", "    OFFSET 0.0 10.0 0.0\n    OFFSET 0.0 9.0 0.0\n")
+    _refused(tmp_path, text, r"second OFFSET in joint 'Chest'")
+
+
+@pytest.mark.parametrize("frames", ["-5", "0", "100000000000", "5.0"])
+def test_bad_frame_count(tmp_path, frames):
+    _refused(tmp_path, tiny_bvh(ROWS, n_frames=frames), r"x\.bvh:\d+: (field 'Frames'|expected an integer)")
+
+
+@pytest.mark.parametrize("ft", ["1e-300", "0", "-0.01", "1e300", "inf", "nan", "11"])
+def test_bad_frame_time(tmp_path, ft):
+    _refused(tmp_path, tiny_bvh(ROWS, frame_time=ft), r"x\.bvh:\d+: (field 'Frame Time'|expected a positive)")
+
+
+def test_more_frame_lines_than_declared(tmp_path):
+    text = tiny_bvh(ROWS, n_frames=1)
+    _refused(tmp_path, text, r"x\.bvh:\d+: header declares 1 frames but the file holds more")
+    assert load_bvh(write(tmp_path, text), max_frames=1).n_frames == 1   # a prefix read is fine
+
+
+def test_duplicate_joint_names(tmp_path):
+    _refused(tmp_path, tiny_bvh(ROWS).replace("JOINT Leg", "JOINT Chest"),
+             r"x\.bvh:\d+: duplicate joint name 'Chest'")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "1e300", "2e6"])
+def test_non_finite_and_huge_numbers(tmp_path, value):
+    rows = [[0] * 12, [0] * 5 + [value] + [0] * 6]
+    _refused(tmp_path, tiny_bvh(rows), r"x\.bvh:\d+: (frame 1|expected 12 numbers|value out of range)")
+    text = tiny_bvh(ROWS).replace("OFFSET 2.0 -1.0 0.0", f"OFFSET 2.0 {value} 0.0")
+    _refused(tmp_path, text, r"x\.bvh:\d+: (non-finite value in OFFSET|value out of range in OFFSET)")
+
+
+def test_utf8_bom_accepted(tmp_path):
+    p = tmp_path / "bom.bvh"
+    p.write_bytes(b"\xef\xbb\xbf" + tiny_bvh(ROWS).encode())
+    assert load_bvh(p).joints == ["Hips", "Chest", "Leg"]
+
+
+def test_bad_file_in_folder_is_reported_and_skipped(tmp_path):
+    """Issue 10: one bad BVH (any of the attacks) must not stop a folder load (the dataset build)."""
+    import re
+
+    write(tmp_path, tiny_bvh(ROWS), "a_good.bvh")
+    write(tmp_path, tiny_bvh(ROWS).replace("ROOT Hips\n{", "ROOT Hips\nEnd Site\n{", 1), "b_endsite.bvh")
+    write(tmp_path, re.sub(r"OFFSET [^\n]*", "OFFSET 0 0 0", tiny_bvh(ROWS)), "c_zero.bvh")
+    write(tmp_path, tiny_bvh(ROWS, n_frames="-5"), "d_neg.bvh")
+    (tmp_path / "e_dir.bvh").mkdir()
+    motions, errors = load_bvh_dir(tmp_path)
+    assert [m.path.rsplit("/", 1)[-1] for m in motions] == ["a_good.bvh"]
+    assert sorted(str(e).split(":")[0].rsplit("/", 1)[-1] for e in errors) == \
+        ["b_endsite.bvh", "c_zero.bvh", "d_neg.bvh", "e_dir.bvh"]

@@ -12,6 +12,14 @@ Conventions
   (replacing the OFFSET on the axes they name), rotation channels compose intrinsically as listed,
   ``Zrotation Yrotation Xrotation`` -> R = Rz(z) @ Ry(y) @ Rx(x), angles in degrees.
 - World position of joint j: p_j = p_parent + G_parent @ t_j, G_j = G_parent @ R_j.
+
+What is refused (a :class:`BvhError`, never another exception): anything outside the grammar (an
+End Site or OFFSET outside a joint, a second CHANNELS or OFFSET in one joint, a repeated channel,
+a duplicated joint name), numbers that are not finite or exceed ``MAX_ABS_VALUE``, ``Frames:`` outside
+[1, ``MAX_FRAMES``], ``Frame Time:`` outside [``MIN_FRAME_TIME``, ``MAX_FRAME_TIME``] seconds, more
+frame lines than declared, and a rest skeleton without height: this project reads human motion, so
+the root must stand above the lowest rest joint on the BVH up axis, Y (all OFFSETs zero is the common
+case). A UTF-8 byte-order mark is accepted.
 """
 
 from __future__ import annotations
@@ -25,6 +33,13 @@ import numpy as np
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+#: Limits on what a file may declare (far beyond any capture: they only stop garbage and overflow).
+MAX_ABS_VALUE = 1e6        # any OFFSET or channel value, file units or degrees
+MAX_FRAMES = 10_000_000    # ~23 h at 120 fps
+MAX_JOINTS = 1000
+MIN_FRAME_TIME = 1e-4      # seconds (10 kHz)
+MAX_FRAME_TIME = 10.0      # seconds
 
 
 class BvhError(ValueError):
@@ -156,6 +171,8 @@ def _floats(path, line, toks, n, what) -> np.ndarray:
         raise BvhError(path, line, f"expected {n} numbers for {what}, found {' '.join(toks)!r}") from None
     if not np.all(np.isfinite(v)):
         raise BvhError(path, line, f"non-finite value in {what}: {' '.join(toks)}")
+    if np.any(np.abs(v) > MAX_ABS_VALUE):
+        raise BvhError(path, line, f"value out of range in {what}: {' '.join(toks)} (|x| <= {MAX_ABS_VALUE:g})")
     return v
 
 
@@ -173,10 +190,14 @@ def _parse_hierarchy(path: str, src: _Lines):
         raise BvhError(path, ln, f"expected 'ROOT <name>', found {' '.join(toks)!r}")
     stack: list[int] = []          # joint index per open brace; -2 marks an End Site block
     pending: tuple[str, str] | None = ("joint", " ".join(toks[1:]))
+    seen: set[int] = set()         # joints that already have an OFFSET / CHANNELS line: ids * 2 + kind
     n_channels = 0
     while True:
         toks, ln = src.next("'}' or MOTION" if not stack and pending is None else "joint body")
         key = toks[0]
+        if pending is not None and key != "{":
+            what = f"joint {pending[1]!r}" if pending[0] == "joint" else "End Site"
+            raise BvhError(path, ln, f"expected '{{' after {what}, found {' '.join(toks)!r}")
         if key == "{":
             if pending is None:
                 raise BvhError(path, ln, "unexpected '{'")
@@ -185,6 +206,10 @@ def _parse_hierarchy(path: str, src: _Lines):
             if kind == "end":
                 stack.append(-2)
                 continue
+            if name in joints:
+                raise BvhError(path, ln, f"duplicate joint name {name!r}; joint names must be unique")
+            if len(joints) >= MAX_JOINTS:
+                raise BvhError(path, ln, f"more than {MAX_JOINTS} joints")
             joints.append(name)
             parents.append(next((s for s in reversed(stack) if s >= 0), -1))
             offsets.append(np.zeros(3))
@@ -198,6 +223,10 @@ def _parse_hierarchy(path: str, src: _Lines):
             if not stack:
                 raise BvhError(path, ln, "OFFSET outside a joint")
             v = _floats(path, ln, toks[1:], 3, "OFFSET")
+            if stack[-1] >= 0:
+                if 2 * stack[-1] in seen:
+                    raise BvhError(path, ln, f"second OFFSET in joint {joints[stack[-1]]!r}")
+                seen.add(2 * stack[-1])
             if stack[-1] == -2:
                 end_sites[next(s for s in reversed(stack) if s >= 0)] = v
             else:
@@ -210,19 +239,27 @@ def _parse_hierarchy(path: str, src: _Lines):
             except (IndexError, ValueError):
                 raise BvhError(path, ln, "expected 'CHANNELS <n> <names...>'") from None
             names = tuple(toks[2:])
+            if 2 * stack[-1] + 1 in seen:
+                raise BvhError(path, ln, f"second CHANNELS line in joint {joints[stack[-1]]!r} "
+                               "(it would shift every frame column)")
+            seen.add(2 * stack[-1] + 1)
             if len(names) != n or n == 0:
                 raise BvhError(path, ln, f"CHANNELS says {n} channels but lists {len(names)}")
             bad = [c for c in names if c not in ROTATION_CHANNELS + POSITION_CHANNELS]
             if bad:
                 raise BvhError(path, ln, f"unknown channel {bad[0]!r}; expected one of "
                                f"{', '.join(POSITION_CHANNELS + ROTATION_CHANNELS)}")
+            if len(set(names)) != len(names):
+                raise BvhError(path, ln, f"channel listed twice in joint {joints[stack[-1]]!r}: {' '.join(names)}")
             channels[stack[-1]] = names
             n_channels += n
         elif key == "JOINT":
-            if not stack or len(toks) < 2:
-                raise BvhError(path, ln, "expected 'JOINT <name>' inside a joint")
+            if not stack or stack[-1] < 0 or len(toks) < 2:
+                raise BvhError(path, ln, "expected 'JOINT <name>' inside a joint (not an End Site)")
             pending = ("joint", " ".join(toks[1:]))
         elif key == "End" and toks[1:2] == ["Site"]:
+            if not stack or stack[-1] < 0:
+                raise BvhError(path, ln, "End Site outside a joint: expected it inside a joint's braces")
             pending = ("end", "")
         elif key == "MOTION" and not stack:
             break
@@ -240,6 +277,21 @@ def _parse_hierarchy(path: str, src: _Lines):
     return joints, parents, offsets, channels, end_sites, n_channels
 
 
+def _check_rest_height(path, parents, offsets, end_sites) -> None:
+    """Refuse a rest skeleton whose root is not above its lowest joint on Y, the BVH up axis: there is
+    no body height to scale by (retargeting divides by it), e.g. every OFFSET zero."""
+    P = np.zeros((len(parents), 3))
+    for j, p in enumerate(parents):
+        P[j] = offsets[j] if p < 0 else P[p] + offsets[j]
+    pts = np.concatenate([P, np.array([P[j] + e for j, e in end_sites.items()]).reshape(-1, 3)])
+    if not np.any(offsets[1:]) and not any(np.any(e) for e in end_sites.values()):
+        raise BvhError(path, None, "field 'OFFSET': every joint OFFSET is zero; expected a skeleton with "
+                       "bone lengths")
+    if not P[0, 1] - pts[:, 1].min() > 1e-9 * max(1.0, float(np.abs(pts).max())):
+        raise BvhError(path, None, "field 'OFFSET': the rest skeleton has no height (the root is not above "
+                       "its lowest joint on Y, the BVH up axis); expected a standing human skeleton")
+
+
 def _header_value(path, src: _Lines, label: str) -> tuple[str, int]:
     toks, ln = src.next(label)
     words = label.split()
@@ -255,6 +307,8 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
         text = Path(path).read_text(encoding="utf-8", errors="replace")
     except OSError as e:
         raise BvhError(path, None, f"cannot read: {e}") from None
+    if text.startswith("\ufeff"):
+        text = text[1:]                       # UTF-8 byte-order mark (some Windows exporters)
     lines = text.splitlines()
     src = _Lines(path, lines)
     joints, parents, offsets, channels, end_sites, n_ch = _parse_hierarchy(path, src)
@@ -263,13 +317,16 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
         n_decl = int(v)
     except ValueError:
         raise BvhError(path, ln, f"expected an integer frame count, found {v!r}") from None
+    if not 1 <= n_decl <= MAX_FRAMES:
+        raise BvhError(path, ln, f"field 'Frames': expected an integer in [1, {MAX_FRAMES}], found {v!r}")
     v, ln = _header_value(path, src, "Frame Time:")
     try:
         frame_time = float(v)
     except ValueError:
         raise BvhError(path, ln, f"expected a frame time in seconds, found {v!r}") from None
-    if not (math.isfinite(frame_time) and frame_time > 0):
-        raise BvhError(path, ln, f"expected a positive frame time, found {v!r}")
+    if not (math.isfinite(frame_time) and MIN_FRAME_TIME <= frame_time <= MAX_FRAME_TIME):
+        raise BvhError(path, ln, f"field 'Frame Time': expected seconds in [{MIN_FRAME_TIME:g}, "
+                       f"{MAX_FRAME_TIME:g}], found {v!r}")
     want = n_decl if max_frames is None else min(n_decl, int(max_frames))
     rows: list[str] = []
     row_lines: list[int] = []
@@ -283,6 +340,11 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
     if len(rows) < want:
         raise BvhError(path, len(lines), f"truncated: header declares {n_decl} frames, "
                        f"file holds {len(rows)} frame lines")
+    if max_frames is None:
+        extra = next((k for k in range(i, len(lines)) if lines[k].strip()), None)
+        if extra is not None:
+            raise BvhError(path, extra + 1, f"header declares {n_decl} frames but the file holds more "
+                           "frame lines (a wrong 'Frames:' or two files joined?)")
     counts = np.fromiter((len(r.split()) for r in rows), dtype=np.int64, count=len(rows))
     bad = np.flatnonzero(counts != n_ch)
     if bad.size:
@@ -298,6 +360,12 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
     if not finite.all():
         k = int(np.flatnonzero(~finite.all(axis=1))[0])
         raise BvhError(path, row_lines[k], f"frame {k}: non-finite value (NaN/inf); expected finite numbers")
+    big = np.abs(frames) > MAX_ABS_VALUE
+    if big.any():
+        k = int(np.flatnonzero(big.any(axis=1))[0])
+        raise BvhError(path, row_lines[k], f"frame {k}: value out of range ({frames[k][big[k]][0]:g}); "
+                       f"expected |x| <= {MAX_ABS_VALUE:g}")
+    _check_rest_height(path, parents, offsets, end_sites)
     idx, start = [], 0
     for ch in channels:
         idx.append(np.arange(start, start + len(ch)))
