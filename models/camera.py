@@ -16,25 +16,53 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import RigError
 from models.io_utils import write_json_atomic
 
 RIG_FORMAT = "hullforge-rig/1"
 
+#: Limits a camera must satisfy (documented in the README; far beyond any real camera, they stop garbage
+#: that would otherwise give a plausible-looking but meaningless hull).
+FOCAL_RANGE_PX = (1e-3, 1e6)        # fx, fy
+MAX_ABS_PRINCIPAL_PX = 1e6          # |cx|, |cy|, |skew|
+MAX_IMAGE_SIDE_PX = 16384           # width, height
+MAX_ABS_TRANSLATION_M = 1e6         # |t|
+MAX_ABS_RADIAL = 100.0              # |k1|, |k2|, |k3| (OpenCV 5-parameter model)
+MAX_ABS_TANGENTIAL = 1.0            # |p1|, |p2|
+ROTATION_ATOL = 1e-5                # |R R^T - I| and |det R - 1|
+MAX_NAME_LEN = 128
+MAX_CAMERAS = 1000
+MAX_RIG_BYTES = 64 << 20
+CAMERA_FIELDS = ("name", "K", "R", "t", "dist", "width", "height")
+
 
 def _as_array(value, shape: tuple[int, ...], name: str, cam: str) -> np.ndarray:
     try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"Camera {cam!r}: field {name!r} is not numeric: {exc}") from None
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf":     # strings ("1.0"), booleans, ints too large for float64
+            raise TypeError(f"expected numbers, got {raw.dtype.name} values")
+        arr = np.array(raw, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError, RecursionError) as exc:
+        raise RigError(f"Camera {cam!r}: field {name!r} is not numeric: {str(exc).splitlines()[0]}") from None
     if arr.shape != shape:
         if arr.size == int(np.prod(shape)):
             arr = arr.reshape(shape)
         else:
-            raise ValueError(f"Camera {cam!r}: field {name!r} must have shape {shape}, got {arr.shape}")
+            raise RigError(f"Camera {cam!r}: field {name!r} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Camera {cam!r}: field {name!r} contains NaN or inf")
+        raise RigError(f"Camera {cam!r}: field {name!r} contains NaN or inf")
     arr.setflags(write=False)
     return arr
+
+
+def _check_name(name) -> None:
+    """A camera name may name a mask file: one path component, printable, not '.' or '..'."""
+    if not isinstance(name, str) or not name:
+        raise RigError(f"Camera: field 'name' must be a non-empty string, got {repr(name)[:60]}")
+    if (len(name) > MAX_NAME_LEN or name in (".", "..") or any(c in name for c in "/\\")
+            or not name.isprintable()):
+        raise RigError(f"Camera {name[:40]!r}: field 'name' must be a printable file-name-safe string "
+                       f"(no '/', '\\', not '.' or '..', <= {MAX_NAME_LEN} characters)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,23 +85,38 @@ class Camera:
     height: int = 480
 
     def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"Camera: field 'name' must be a non-empty string, got {self.name!r}")
+        _check_name(self.name)
         n = self.name
         K = _as_array(self.K, (3, 3), "K", n)
         R = _as_array(self.R, (3, 3), "R", n)
         t = _as_array(self.t, (3,), "t", n)
         dist = _as_array(self.dist, (5,), "dist", n)
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"Camera {n!r}: field 'K' needs fx, fy > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+        lo, hi = FOCAL_RANGE_PX
+        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+            raise RigError(f"Camera {n!r}: field 'K' needs focal lengths fx, fy in [{lo:g}, {hi:g}] px, "
+                           f"got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
         if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-12:
-            raise ValueError(f"Camera {n!r}: field 'K' last row must be [0, 0, 1] and K[1,0] = 0, got {K}")
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
-            raise ValueError(f"Camera {n!r}: field 'R' must be a rotation (orthonormal, det +1)")
+            raise RigError(f"Camera {n!r}: field 'K' last row must be [0, 0, 1] and K[1,0] = 0, "
+                           f"got {K.tolist()}")
+        if np.abs(K[:2, 1:]).max() > MAX_ABS_PRINCIPAL_PX:
+            raise RigError(f"Camera {n!r}: field 'K' principal point and skew must be within "
+                           f"+-{MAX_ABS_PRINCIPAL_PX:g} px, got cx={K[0, 2]:g}, cy={K[1, 2]:g}, "
+                           f"skew={K[0, 1]:g}")
+        if (np.abs(R @ R.T - np.eye(3)).max() > ROTATION_ATOL
+                or abs(np.linalg.det(R) - 1.0) > ROTATION_ATOL):
+            raise RigError(f"Camera {n!r}: field 'R' must be a rotation (orthonormal, det +1, "
+                           f"tolerance {ROTATION_ATOL:g}), got det {np.linalg.det(R):.6g}")
+        if np.abs(t).max() > MAX_ABS_TRANSLATION_M:
+            raise RigError(f"Camera {n!r}: field 't' must be within +-{MAX_ABS_TRANSLATION_M:g} m, "
+                           f"got {t.tolist()}")
+        if np.abs(dist[[0, 1, 4]]).max() > MAX_ABS_RADIAL or np.abs(dist[2:4]).max() > MAX_ABS_TANGENTIAL:
+            raise RigError(f"Camera {n!r}: field 'dist' (k1, k2, p1, p2, k3) needs |k| <= {MAX_ABS_RADIAL:g} "
+                           f"and |p| <= {MAX_ABS_TANGENTIAL:g}, got {dist.tolist()}")
         for fname in ("width", "height"):
             v = getattr(self, fname)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                raise ValueError(f"Camera {n!r}: field {fname!r} must be a positive integer, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 < v <= MAX_IMAGE_SIDE_PX:
+                raise RigError(f"Camera {n!r}: field {fname!r} must be an integer in [1, {MAX_IMAGE_SIDE_PX}] "
+                               f"pixels, got {v!r}")
             object.__setattr__(self, fname, int(v))
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "R", R)
@@ -139,10 +182,14 @@ class Camera:
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
         if not isinstance(d, dict):
-            raise ValueError(f"camera entry must be an object, got {type(d).__name__}")
+            raise RigError(f"camera entry must be an object, got {type(d).__name__}")
         missing = [k for k in ("name", "K", "R", "t", "width", "height") if k not in d]
         if missing:
-            raise ValueError(f"camera {d.get('name', '?')!r}: missing field(s) {missing}")
+            raise RigError(f"camera {d.get('name', '?')!r}: missing field(s) {missing}")
+        unknown = sorted(set(d) - set(CAMERA_FIELDS))
+        if unknown:   # a typo ("dsit") would silently mean "no distortion"
+            raise RigError(f"camera {d.get('name', '?')!r}: unknown field {unknown[0]!r}; expected "
+                           f"{', '.join(CAMERA_FIELDS)}")
         return cls(
             name=d["name"],
             K=d["K"],
@@ -174,11 +221,11 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0), K=None, size=(640, 480), name="cam"
     up = np.asarray(up, dtype=np.float64)
     z = target - eye
     if np.linalg.norm(z) < 1e-12:
-        raise ValueError(f"look_at {name!r}: eye and target coincide ({eye})")
+        raise RigError(f"look_at {name!r}: eye and target coincide ({eye})")
     z /= np.linalg.norm(z)
     x = np.cross(z, up)  # OpenCV: y is down, so x = forward x up points right
     if np.linalg.norm(x) < 1e-9:
-        raise ValueError(f"look_at {name!r}: 'up' {up} is parallel to the viewing direction")
+        raise RigError(f"look_at {name!r}: 'up' {up} is parallel to the viewing direction")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])
@@ -195,34 +242,53 @@ def save_rig(path, cameras: list[Camera]) -> Path:
     path = Path(path)
     names = [c.name for c in cameras]
     if len(set(names)) != len(names):
-        raise ValueError(f"save_rig {path}: camera names must be unique, got {names}")
+        raise RigError(f"save_rig {path}: camera names must be unique, got {names}")
     doc = {"format": RIG_FORMAT, "cameras": [c.to_dict() for c in cameras]}
     write_json_atomic(path, doc, indent=1)
     return path
 
 
 def load_rig(path) -> list[Camera]:
-    """Read a hullforge-rig/1 JSON file; errors name the file, the camera and the field."""
+    """Read a hullforge-rig/1 JSON file; errors (:class:`RigError`) name the file, the camera and the field.
+
+    Mixed image sizes in one rig are fine (Human3.6M mixes 1000 x 1000 and 1000 x 1002).
+    """
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
+        data = path.read_bytes()
     except FileNotFoundError:
-        raise ValueError(f"rig file {path}: not found") from None
+        raise RigError(f"rig file {path}: not found") from None
+    except OSError as exc:
+        raise RigError(f"rig file {path}: cannot read ({exc.strerror or exc})") from None
+    if len(data) > MAX_RIG_BYTES:
+        raise RigError(f"rig file {path}: {len(data)} bytes; expected at most {MAX_RIG_BYTES}")
+    try:
+        doc = json.loads(data.decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise RigError(f"rig file {path}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"rig file {path}: not valid JSON ({exc})") from None
+        raise RigError(f"rig file {path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise RigError(f"rig file {path}: JSON nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != RIG_FORMAT:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise ValueError(f"rig file {path}: field 'format' must be {RIG_FORMAT!r}, got {got!r}")
+        raise RigError(f"rig file {path}: field 'format' must be {RIG_FORMAT!r}, got {str(got)[:60]!r}")
+    unknown = sorted(set(doc) - {"format", "cameras"})
+    if unknown:
+        raise RigError(f"rig file {path}: unknown top-level field {unknown[0][:60]!r}; expected format, cameras")
     cams = doc.get("cameras")
     if not isinstance(cams, list) or not cams:
-        raise ValueError(f"rig file {path}: field 'cameras' must be a non-empty list")
+        raise RigError(f"rig file {path}: field 'cameras' must be a non-empty list")
+    if len(cams) > MAX_CAMERAS:
+        raise RigError(f"rig file {path}: field 'cameras' holds {len(cams)} cameras; expected at most {MAX_CAMERAS}")
     out = []
     for i, entry in enumerate(cams):
         try:
             out.append(Camera.from_dict(entry))
         except ValueError as exc:
-            raise ValueError(f"rig file {path}: cameras[{i}]: {exc}") from None
+            raise RigError(f"rig file {path}: cameras[{i}]: {exc}") from None
     names = [c.name for c in out]
-    if len(set(names)) != len(names):
-        raise ValueError(f"rig file {path}: camera names must be unique, got {names}")
+    dup = sorted({x for x in names if names.count(x) > 1})
+    if dup:
+        raise RigError(f"rig file {path}: camera names must be unique, {dup[0]!r} appears twice")
     return out

@@ -7,12 +7,14 @@ The default rig is built in code so a fresh clone needs no external file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
 import numpy as np
 
-from .camera import Camera, intrinsics, load_rig, look_at
+from .camera import MAX_RIG_BYTES, Camera, intrinsics, load_rig, look_at
+from .errors import RigError
 from .paths import shared_root
 
 __all__ = [
@@ -43,17 +45,43 @@ def shared_cameras_dir() -> Path:
 
 def _read_json(path: Path) -> dict:
     try:
-        return json.loads(Path(path).read_text())
+        data = Path(path).read_bytes()
+        if len(data) > MAX_RIG_BYTES:
+            raise RigError(f"calibration file {path}: {len(data)} bytes; expected at most {MAX_RIG_BYTES}")
+        return json.loads(data.decode("utf-8-sig"))
     except FileNotFoundError:
-        raise ValueError(f"calibration file {path}: not found") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"calibration file {path}: not valid JSON ({exc})") from None
+        raise RigError(f"calibration file {path}: not found") from None
+    except OSError as exc:
+        raise RigError(f"calibration file {path}: cannot read ({exc.strerror or exc})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise RigError(f"calibration file {path}: not valid JSON ({str(exc).splitlines()[0]})") from None
 
 
 def _field(d: dict, key: str, path: Path, where: str):
     if not isinstance(d, dict) or key not in d:
-        raise ValueError(f"calibration file {path}: {where}: missing field {key!r}")
+        raise RigError(f"calibration file {path}: {where}: missing field {key!r}")
     return d[key]
+
+
+def _unique(path: Path, cams: list[Camera]) -> list[Camera]:
+    names = [c.name for c in cams]
+    dup = sorted({x for x in names if names.count(x) > 1})
+    if dup:
+        raise RigError(f"calibration file {path}: camera names must be unique, {dup[0]!r} appears twice")
+    return cams
+
+
+@contextlib.contextmanager
+def _malformed(path: Path, where: str = "top level"):
+    """Turn a wrong type or shape met while walking a calibration file into one RigError naming it."""
+    try:
+        yield
+    except RigError:
+        raise
+    except (KeyError, IndexError, TypeError, ValueError, OverflowError, AttributeError, ZeroDivisionError) as exc:
+        what = f"missing field {exc}" if isinstance(exc, KeyError) else str(exc).splitlines()[0] if str(exc) \
+            else type(exc).__name__
+        raise RigError(f"calibration file {path}: {where}: malformed ({what})") from None
 
 
 # ------------------------------------------------------------------ default
@@ -95,12 +123,12 @@ def _videopose_camera(ext: dict, K: np.ndarray, dist: np.ndarray, size, name: st
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
     if not np.allclose(R_c2w.T, R, atol=1e-4) or not np.allclose(-R @ C, t, atol=1e-3):
-        raise ValueError(f"calibration file {path}: {where}: R_world_to_cam / t_world_to_cam_m disagree "
+        raise RigError(f"calibration file {path}: {where}: R_world_to_cam / t_world_to_cam_m disagree "
                          "with the quaternion and camera centre")
     try:
         return Camera(name=name, K=K, R=R, t=t, dist=dist, width=int(size[0]), height=int(size[1]))
     except ValueError as exc:
-        raise ValueError(f"calibration file {path}: {where}: {exc}") from None
+        raise RigError(f"calibration file {path}: {where}: {exc}") from None
 
 
 def _videopose_subject(path: Path, subject: str) -> tuple[dict, list]:
@@ -111,7 +139,7 @@ def _videopose_subject(path: Path, subject: str) -> tuple[dict, list]:
     exts = [e for e in per_subject.get(subject, []) if e]
     if not exts:
         have = [s for s, v in per_subject.items() if any(v)]
-        raise ValueError(f"calibration file {path}: no extrinsics for subject {subject!r}; have {have}")
+        raise RigError(f"calibration file {path}: no extrinsics for subject {subject!r}; have {have}")
     return intr, exts
 
 
@@ -123,13 +151,18 @@ def load_h36m(subject: str = "S1", path=None) -> list[Camera]:
     well under a pixel, and we keep the standard model everywhere.
     """
     path = Path(path) if path else shared_cameras_dir() / "h36m_4cam_videopose3d.json"
+    with _malformed(path):
+        return _unique(path, _load_h36m(path, subject))
+
+
+def _load_h36m(path: Path, subject: str) -> list[Camera]:
     intr, exts = _videopose_subject(path, subject)
     cams = []
     for i, ext in enumerate(exts):
         where = f"extrinsics_per_subject[{subject}][{i}]"
         cid = _field(ext, "camera_id", path, where)
         if cid not in intr:
-            raise ValueError(f"calibration file {path}: {where}: camera_id {cid!r} has no intrinsics")
+            raise RigError(f"calibration file {path}: {where}: camera_id {cid!r} has no intrinsics")
         ci = intr[cid]
         (fx, fy), (cx, cy) = ci["focal_length"], ci["center"]
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -145,6 +178,11 @@ def load_humaneva(subject: str = "S1", path=None, f: float = HUMANEVA_ASSUMED_F)
     The shared file has no intrinsics (see its README); pass ``f`` if you know better.
     """
     path = Path(path) if path else shared_cameras_dir() / "humaneva_I_C1C3_extrinsics_videopose3d.json"
+    with _malformed(path):
+        return _unique(path, _load_humaneva(path, subject, f))
+
+
+def _load_humaneva(path: Path, subject: str, f: float) -> list[Camera]:
     intr, exts = _videopose_subject(path, subject)
     cams = []
     for i, ext in enumerate(exts):
@@ -165,7 +203,12 @@ def _load_voxelpose(path: Path, size, prefix: str) -> list[Camera]:
     """
     doc = _read_json(path)
     if not isinstance(doc, dict) or not doc:
-        raise ValueError(f"calibration file {path}: expected an object of cameras keyed by index")
+        raise RigError(f"calibration file {path}: expected an object of cameras keyed by index")
+    with _malformed(path):
+        return _unique(path, _voxelpose_cameras(doc, path, size, prefix))
+
+
+def _voxelpose_cameras(doc: dict, path: Path, size, prefix: str) -> list[Camera]:
     cams = []
     for key in sorted(doc, key=lambda s: int(s) if str(s).isdigit() else str(s)):
         c = doc[key]
@@ -176,13 +219,13 @@ def _load_voxelpose(path: Path, size, prefix: str) -> list[Camera]:
         k = np.asarray(c.get("k", [0, 0, 0]), dtype=np.float64).ravel()
         p = np.asarray(c.get("p", [0, 0]), dtype=np.float64).ravel()
         if k.size != 3 or p.size != 2:
-            raise ValueError(f"calibration file {path}: {where}: field 'k' needs 3 and 'p' 2 values")
+            raise RigError(f"calibration file {path}: {where}: field 'k' needs 3 and 'p' 2 values")
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         try:
             cams.append(Camera(name=f"{prefix}{key}", K=K, R=R, t=-R @ T,
                                dist=np.array([k[0], k[1], p[0], p[1], k[2]]), width=size[0], height=size[1]))
         except ValueError as exc:
-            raise ValueError(f"calibration file {path}: {where}: {exc}") from None
+            raise RigError(f"calibration file {path}: {where}: {exc}") from None
     return cams
 
 
@@ -216,10 +259,10 @@ def load_any(path_or_name) -> list[Camera]:
         fn = _NAMED[name.lower()]
         if arg:
             if name.lower() not in ("h36m", "humaneva"):
-                raise ValueError(f"rig {spec!r}: only h36m and humaneva take a ':subject' suffix")
+                raise RigError(f"rig {spec!r}: only h36m and humaneva take a ':subject' suffix")
             return fn(subject=arg)
         return fn()
     p = Path(spec)
     if not p.exists():
-        raise ValueError(f"rig {spec!r}: not a known rig name ({sorted(_NAMED)}) nor an existing file")
+        raise RigError(f"rig {spec!r}: not a known rig name ({sorted(_NAMED)}) nor an existing file")
     return load_rig(p)

@@ -165,3 +165,110 @@ def test_shelf_campus_loaders():
     # VoxelPose: x_cam = R (X - T): the camera centre itself maps to the camera origin
     for c in shelf + campus:
         np.testing.assert_allclose(c.to_camera(c.center[None]), 0.0, atol=1e-5)
+
+
+# ---------------------------------------------------------------- issue 10: rig JSON attacks
+def _rig_file(tmp_path, mutate, name="rig.json"):
+    cams = [c.to_dict() for c in default_rig()]
+    doc = {"format": "hullforge-rig/1", "cameras": cams}
+    mutate(doc, cams[1])
+    p = tmp_path / name
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def _set(key, value):
+    def f(doc, cam):
+        cam[key] = value
+    return f
+
+
+def _set_k(i, j, value):
+    def f(doc, cam):
+        cam["K"][i][j] = value
+    return f
+
+
+RIG_ATTACKS = {
+    "focal_tiny": (_set_k(0, 0, 1e-300), r"cameras\[1\]: Camera 'C2': field 'K' needs focal lengths"),
+    "focal_negative": (_set_k(1, 1, -500.0), r"field 'K' needs focal lengths"),
+    "focal_huge": (_set_k(0, 0, 1e9), r"field 'K' needs focal lengths"),
+    "principal_huge": (_set_k(0, 2, 1e300), r"field 'K' principal point"),
+    "principal_nan": (_set_k(0, 2, float("nan")), r"field 'K' contains NaN"),
+    "distortion_1e6": (_set("dist", [1e6, 0, 0, 0, 0]), r"Camera 'C2': field 'dist'"),
+    "tangential_big": (_set("dist", [0, 0, 5.0, 0, 0]), r"field 'dist'"),
+    "dist_inf": (_set("dist", [0, float("inf"), 0, 0, 0]), r"field 'dist' contains NaN or inf"),
+    "R_scaled": (_set("R", (2 * np.eye(3)).tolist()), r"field 'R' must be a rotation"),
+    "R_reflection": (_set("R", np.diag([1.0, 1.0, -1.0]).tolist()), r"field 'R' must be a rotation"),
+    "R_strings": (_set("R", [["1", "0", "0"], ["0", "1", "0"], ["0", "0", "1"]]), r"field 'R' is not numeric"),
+    "t_huge_int": (_set("t", [10 ** 400, 0, 0]), r"field 't' is not numeric"),
+    "t_far": (_set("t", [1e9, 0, 0]), r"field 't' must be within"),
+    "width_zero": (_set("width", 0), r"field 'width' must be an integer in \[1, 16384\]"),
+    "height_huge": (_set("height", 100000), r"field 'height' must be an integer"),
+    "width_float": (_set("width", 640.5), r"field 'width' must be an integer"),
+    "width_bool": (_set("width", True), r"field 'width' must be an integer"),
+    "name_path": (_set("name", "../etc"), r"field 'name' must be a printable file-name-safe"),
+    "name_empty": (_set("name", ""), r"field 'name' must be a non-empty string"),
+    "name_number": (_set("name", 7), r"field 'name' must be a non-empty string"),
+    "dist_typo": (lambda d, c: c.update(dsit=c.pop("dist")), r"unknown field 'dsit'"),
+    "duplicate_names": (_set("name", "C1"), r"camera names must be unique, 'C1' appears twice"),
+    "schema": (lambda d, c: d.update(format="hullforge-rig/2"), r"field 'format' must be 'hullforge-rig/1'"),
+    "no_cameras": (lambda d, c: d.update(cameras=[]), r"field 'cameras' must be a non-empty list"),
+    "cameras_not_list": (lambda d, c: d.update(cameras={"a": 1}), r"field 'cameras' must be a non-empty list"),
+    "extra_top": (lambda d, c: d.update(camras=[]), r"unknown top-level field 'camras'"),
+}
+
+
+@pytest.mark.parametrize("attack", sorted(RIG_ATTACKS))
+def test_rig_attack_refused_with_one_line(tmp_path, attack):
+    from models.errors import HullforgeError
+
+    mutate, pattern = RIG_ATTACKS[attack]
+    p = _rig_file(tmp_path, mutate)
+    with pytest.raises(HullforgeError, match=pattern) as info:
+        load_rig(p)
+    msg = str(info.value)
+    assert msg.startswith(f"rig file {p}: ") and "\n" not in msg, msg
+
+
+def test_rig_bytes_attacks(tmp_path):
+    from models.errors import RigError
+
+    p = tmp_path / "x.json"
+    for data, pattern in ((b"\xff\xfe\x00garbage", "not UTF-8"), (b"[" * 100000, "not valid JSON|nested"),
+                          (b"{\"format\": \"hullforge-rig/1\", \"cameras\": [[[[]]]]}", r"cameras\[0\]"),
+                          (b"null", "field 'format'")):
+        p.write_bytes(data)
+        with pytest.raises(RigError, match=pattern):
+            load_rig(p)
+    with pytest.raises(RigError, match="cannot read"):
+        load_rig(tmp_path)                                     # a folder
+
+
+def test_rig_accepts_bom_and_mixed_image_sizes(tmp_path):
+    """Human3.6M mixes 1000 x 1000 and 1000 x 1002 images in one rig: that stays allowed."""
+    cams = default_rig()
+    cams[2] = Camera("C3", intrinsics(560.0, 1000, 1002), cams[2].R, cams[2].t, width=1000, height=1002)
+    p = save_rig(tmp_path / "mixed.json", cams)
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    back = load_rig(p)
+    assert sorted({c.size for c in back}) == [(640, 480), (1000, 1002)]
+
+
+def test_calibration_file_malformed_is_a_rig_error(tmp_path):
+    from models.camera_rigs import load_humaneva
+    from models.errors import RigError
+
+    p = tmp_path / "h36m.json"
+    p.write_text(json.dumps({"intrinsics": [{"id": "54138969"}], "extrinsics_per_subject": {"S1": [
+        {"camera_id": "54138969", "R_world_to_cam": np.eye(3).tolist(), "t_world_to_cam_m": [0, 0, 0],
+         "camera_center_world_mm": [0, 0, 0], "orientation_quat_wxyz_cam_to_world": [1, 0, 0, 0]}]}}))
+    with pytest.raises(RigError, match=r"h36m\.json: .*malformed \(missing field 'focal_length'\)"):
+        load_h36m("S1", path=p)
+    p.write_text(json.dumps({"intrinsics": 5, "extrinsics_per_subject": {}}))
+    with pytest.raises(RigError, match=r"h36m\.json: top level: malformed"):
+        load_humaneva("S1", path=p)
+    p.write_text(json.dumps({"0": {"R": np.eye(3).tolist(), "T": [0, 0, 1], "fx": "a", "fy": 1, "cx": 0,
+                                   "cy": 0}}))
+    with pytest.raises(RigError, match=r"h36m\.json: top level: malformed"):
+        load_shelf(p)
