@@ -34,15 +34,16 @@ def _doc(**over):
     ({"subjects__split": {"train": 1, "val": 1, "test": 5}}, "subjects.split", "summing"),
     ({"subjects__split": {"train": 1, "val": 2}}, "subjects.split", "exactly train, val, test"),
     ({"subjects__count": "three"}, "subjects.count", "an integer"),
-    ({"motions__frame_stride": 0}, "motions.frame_stride", ">= 1"),
+    ({"motions__frame_stride": 0}, "motions.frame_stride", "[1, 100000]"),
     ({"motions__sequence_split": {"train": 0.5, "val": 0.2, "test": 0.2}}, "motions.sequence_split", "sum"),
     ({"motions__speed": 2}, "motions.speed", "one of"),
     ({"camera__width": 5}, "camera.width/height", "[16, 4096]"),
     ({"carve__bounds": [[0, 0, 0], [1, -1, 1]]}, "carve.bounds", "x0 < x1"),
     ({"carve__voxel_size": 2.0}, "carve.voxel_size", "metres"),
-    ({"noise__holes": -1}, "noise", ">= 0"),
+    ({"noise__holes": -1}, "noise.holes", "[0, 1000]"),
     ({"noise__hole_radius_px": [3]}, "noise.hole_radius_px", "[min, max]"),
-    ({"descriptors__sc_radial": 0}, "descriptors", "positive integer"),
+    ({"descriptors__sc_radial": 0}, "descriptors.sc_radial", "[1, 1024]"),
+    ({"descriptors__sc_radial": 2.0}, "descriptors", "positive integer"),
     ({"jobs__workers": 0}, "jobs", "workers >= 1"),
 ])
 def test_errors_name_file_field_and_expectation(over, field, expected):
@@ -80,3 +81,64 @@ def test_default_plans_enough_training_frames(monkeypatch, tmp_path):
     assert not set(split["train"]["sequences"]) & set(split["test"]["sequences"])
     assert not set(split["train"]["subjects"]) & set(split["test"]["subjects"])
     assert len({t["key"] for t in tasks}) == len(tasks)
+
+
+# ---------------------------------------------------------------- issue 10: TOML attacks
+@pytest.mark.parametrize("over, field, expected", [
+    ({"motions__fps": float("inf")}, "motions.fps", "a finite number"),
+    ({"motions__fps": float("nan")}, "motions.fps", "a finite number"),
+    ({"noise__jitter_px": float("nan")}, "noise.jitter_px", "a finite number"),   # nan would disable it
+    ({"carve__bounds": [[0, 0, 0], [1, float("inf"), 1]]}, "carve.bounds", "a finite number"),
+    ({"descriptors__r_max": float("inf")}, "descriptors.r_max", "a finite number"),
+    ({"noise__dilation_radius": 2.5}, "noise.dilation_radius", "an integer"),       # was truncated to 2
+    ({"noise__erosion_radius": True}, "noise.erosion_radius", "an integer"),
+    ({"noise__dilation_radius": 10 ** 6}, "noise.dilation_radius", "[0, 64]"),
+    ({"noise__hole_radius_px": [1, "a"]}, "noise.hole_radius_px", "[min, max]"),
+    ({"noise__hole_radius_px": [1, 1e9]}, "noise.hole_radius_px", "[0.001, 512]"),
+    ({"noise__jitter": 1}, "noise.jitter", "one of"),
+    ({"subjects__count": 10 ** 9, "subjects__split": {"train": 10 ** 9 - 2, "val": 1, "test": 1}},
+     "subjects.count", "[1, 10000]"),                                             # hung planning
+    ({"subjects__count": 1e9}, "subjects.count", "an integer"),
+    ({"subjects__count": 3.0}, "subjects.count", "an integer"),
+    ({"motions__frames_per_task": 10 ** 12}, "motions.frames_per_task", "[1, 100000]"),
+    ({"motions__max_frames_per_sequence": 10 ** 15}, "motions.max_frames_per_sequence", "[0, 1e+07]"),
+    ({"motions__builtin_seconds": 1e9}, "motions.builtin_seconds", "[0.001, 3600]"),
+    ({"camera__width": 640.0}, "camera.width", "an integer"),
+    ({"camera__rig": 3}, "camera.rig", "a string"),
+    ({"carve__bounds": [[-500, -500, 0], [500, 500, 2]]}, "carve.bounds", "at most 4096 voxels"),
+    ({"carve__bounds": [[-5000, 0, 0], [1, 1, 1]]}, "carve.bounds", "[-1000, 1000]"),
+    ({"descriptors__n_samples": 10 ** 9}, "descriptors.n_samples", "[1, 1e+06]"),
+    ({"jobs__workers": 10 ** 6}, "jobs.workers", "[1, 1024]"),
+    ({"name": ".."}, "name", "without slashes"),
+    ({"name": "a" * 200}, "name", "without slashes"),
+    ({"seed": 1.5}, "seed", "non-negative integer"),
+    ({"store_silhouettes": 1}, "store_silhouettes", "true or false"),
+    ({"subjects": 5}, "subjects", "a table"),
+])
+def test_toml_attacks_refused(over, field, expected):
+    test_errors_name_file_field_and_expectation(over, field, expected)
+
+
+def test_toml_file_attacks(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text('name = "x"\n[motions]\nfps = inf\n')
+    with pytest.raises(ConfigError, match=r"x\.toml: field 'motions.fps': expected a finite number, got inf"):
+        load_config(p)
+    p.write_bytes(b"\xff\xfe name")
+    with pytest.raises(ConfigError, match="UTF-8"):
+        load_config(p)
+    p.write_bytes("\ufeff".encode() + (CONFIG_DIR / "tiny.toml").read_bytes())      # BOM accepted
+    assert load_config(p).name == "tiny"
+    p.write_text("a = " + "[" * 5000 + "]" * 5000)
+    with pytest.raises(ConfigError, match="valid TOML"):
+        load_config(p)
+
+
+def test_packaged_config_ids_unchanged():
+    """Validation must not change what a valid config resolves to (the dataset id is its hash)."""
+    import json
+
+    c = load_config("default")
+    d = c.to_dict()
+    assert isinstance(d["noise"]["holes"], float) and d["noise"]["dilation_radius"] == 0
+    assert json.loads(json.dumps(d)) == d

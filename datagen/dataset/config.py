@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -19,6 +21,7 @@ from pathlib import Path
 from datagen.frame.noise import NoiseConfig
 from datagen.render.registry import BACKENDS
 from models.descriptors import DescriptorConfig
+from models.errors import HullforgeError
 from models.paths import shared_root
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -26,7 +29,7 @@ SPLITS = ("train", "val", "test")
 RENDERERS = tuple(BACKENDS)
 
 
-class ConfigError(ValueError):
+class ConfigError(HullforgeError):
     """A config value is missing or wrong: the message names file, field and what was expected."""
 
     def __init__(self, path, fieldname: str, expected: str, got=None):
@@ -147,6 +150,80 @@ class DatasetConfig:
         return str(Path(os.path.expandvars(src.replace("${HULLFORGE_SHARED}", str(shared_root())))).expanduser())
 
 
+# ---------------------------------------------------------------------------------------- limits
+#: Inclusive [lo, hi] per numeric field (dotted TOML name). Far beyond any useful dataset; they stop a
+#: typo (``count = 1000000000``) from hanging planning or exhausting memory. New numeric options should
+#: get an entry here; every number, listed or not, must be finite (inf and nan are refused).
+LIMITS: dict[str, tuple[float, float]] = {
+    "seed": (0, 2**63 - 1),
+    "subjects.count": (1, 10_000),
+    "motions.fps": (1e-3, 1000.0),
+    "motions.frame_stride": (1, 100_000),
+    "motions.frames_per_task": (1, 100_000),
+    "motions.max_frames_per_sequence": (0, 10_000_000),
+    "motions.builtin_seconds": (1e-3, 3600.0),
+    "motions.builtin_frame_stride": (0, 100_000),
+    "camera.width": (16, 4096),
+    "camera.height": (16, 4096),
+    "noise.dilation_radius": (0, 64),
+    "noise.erosion_radius": (0, 64),
+    "noise.jitter_px": (0.0, 100.0),
+    "noise.jitter_scale_px": (1e-3, 1000.0),
+    "noise.holes": (0.0, 1000.0),
+    "noise.blobs": (0.0, 1000.0),
+    "noise.hole_radius_px": (1e-3, 512.0),
+    "noise.blob_radius_px": (1e-3, 512.0),
+    "descriptors.cyl_axial": (1, 1024),
+    "descriptors.cyl_radial": (1, 1024),
+    "descriptors.cyl_angular": (1, 1024),
+    "descriptors.sc_radial": (1, 1024),
+    "descriptors.sc_elevation": (1, 1024),
+    "descriptors.sc_azimuth": (1, 1024),
+    "descriptors.r_min": (1e-6, 1e6),
+    "descriptors.r_max": (1e-6, 1e6),
+    "descriptors.n_samples": (1, 1_000_000),
+    "jobs.workers": (1, 1024),
+    "jobs.tasks_per_worker": (1, 10_000_000),
+    "carve.bounds": (-1000.0, 1000.0),
+}
+MAX_GRID_CELLS_PER_AXIS = 4096   # carve: (bounds extent / voxel_size) per axis
+MAX_STRING_LEN = 4096
+MAX_CONFIG_BYTES = 1 << 20
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def _check_finite(obj, path, name: str = "") -> None:
+    """Every number anywhere in the document must be finite: TOML allows inf and nan."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ConfigError(path, name or "<toml>", "a finite number", obj)
+    if isinstance(obj, str) and len(obj) > MAX_STRING_LEN:
+        raise ConfigError(path, name, f"a string of at most {MAX_STRING_LEN} characters", obj[:40] + "...")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, path, f"{name}.{k}" if name else str(k))
+    elif isinstance(obj, list):
+        for v in obj:
+            _check_finite(v, path, name)
+
+
+def _check_limits(path, name: str, value) -> None:
+    if name not in LIMITS:
+        return
+    lo, hi = LIMITS[name]
+    vals = value if isinstance(value, (list, tuple)) else [value]
+    for v in vals:
+        if isinstance(v, (list, tuple)):
+            for x in v:
+                _check_limits(path, name, x)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool) and not lo <= v <= hi:
+            raise ConfigError(path, name, f"a value in [{lo:g}, {hi:g}]", value)
+
+
+def _check_section_limits(path, prefix: str, obj) -> None:
+    for f in fields(obj):
+        _check_limits(path, f"{prefix}.{f.name}", getattr(obj, f.name))
+
+
 # ---------------------------------------------------------------------------------------- loading
 def _section(doc: dict, name: str, path) -> dict:
     sec = doc.get(name, {})
@@ -199,12 +276,16 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     """Validate a parsed TOML document (see ``datagen/dataset/configs/default.toml`` for every field)."""
     top = {"name", "seed", "renderer", "store_silhouettes", "body_model", "subjects", "motions", "camera",
            "carve", "noise", "descriptors", "jobs"}
+    if not isinstance(doc, dict):
+        raise ConfigError(path, "<toml>", "a table of fields", type(doc).__name__)
     unknown = sorted(set(doc) - top)
     if unknown:
         raise ConfigError(path, unknown[0], f"one of {sorted(top)}", "unknown key")
+    _check_finite(doc, path)
     name = doc.get("name", Path(str(path)).stem)
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\ "):
-        raise ConfigError(path, "name", "a non-empty string without slashes or spaces", name)
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
+        raise ConfigError(path, "name", "a non-empty string without slashes or spaces (letters, digits, "
+                          "'.', '_', '-'; not starting with '.' or '-'; <= 128 characters)", name)
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(path, "seed", "a non-negative integer", seed)
@@ -219,6 +300,7 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
         raise ConfigError(path, "body_model", "a path string ('' = latest)", body_model)
 
     subjects = _typed(SubjectsConfig, _section(doc, "subjects", path), "subjects", path)
+    _check_limits(path, "subjects.count", subjects.count)
     split = _split_table(subjects.split, path, "subjects.split", int)
     if subjects.count < 1 or sum(split.values()) != subjects.count:
         raise ConfigError(path, "subjects.split", f"counts summing to subjects.count = {subjects.count}", split)
@@ -227,6 +309,7 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     subjects = SubjectsConfig(subjects.count, split, subjects.shape_bound)
 
     motions = _typed(MotionsConfig, _section(doc, "motions", path), "motions", path)
+    _check_section_limits(path, "motions", motions)
     seq_split = _split_table(motions.sequence_split, path, "motions.sequence_split", float)
     if abs(sum(seq_split.values()) - 1.0) > 1e-6:
         raise ConfigError(path, "motions.sequence_split", "fractions summing to 1", seq_split)
@@ -245,6 +328,8 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     motions = MotionsConfig(**{**asdict(motions), "sequence_split": seq_split})
 
     camera = _typed(CameraConfig, _section(doc, "camera", path), "camera", path)
+    if not camera.rig:
+        raise ConfigError(path, "camera.rig", "a rig name or path", camera.rig)
     if not (16 <= camera.width <= 4096 and 16 <= camera.height <= 4096):
         raise ConfigError(path, "camera.width/height", "integers in [16, 4096] pixels",
                           (camera.width, camera.height))
@@ -260,15 +345,30 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
                           carve.bounds)
     if not 0.002 <= carve.voxel_size <= 0.2:
         raise ConfigError(path, "carve.voxel_size", "metres in [0.002, 0.2]", carve.voxel_size)
+    _check_limits(path, "carve.bounds", b)
+    cells = max((b[1][i] - b[0][i]) / carve.voxel_size for i in range(3))
+    if cells > MAX_GRID_CELLS_PER_AXIS:
+        raise ConfigError(path, "carve.bounds", f"at most {MAX_GRID_CELLS_PER_AXIS} voxels of carve.voxel_size "
+                          "along each axis", carve.bounds)
     carve = CarveConfig(carve.voxel_size, b)
 
     noise_sec = dict(_section(doc, "noise", path))
-    for k in ("hole_radius_px", "blob_radius_px"):
-        if k in noise_sec:
-            v = noise_sec[k]
-            if not (isinstance(v, list) and len(v) == 2):
+    noise_fields = {f.name: f for f in fields(NoiseConfig)}
+    noise_defaults = NoiseConfig()
+    for k, v in noise_sec.items():
+        if k not in noise_fields:
+            raise ConfigError(path, f"noise.{k}", f"one of {sorted(noise_fields)}", "unknown key")
+        want = type(getattr(noise_defaults, k))
+        if k in ("hole_radius_px", "blob_radius_px"):
+            if not (isinstance(v, list) and len(v) == 2 and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
                 raise ConfigError(path, f"noise.{k}", "[min, max] pixels", v)
             noise_sec[k] = (float(v[0]), float(v[1]))
+        elif want is int and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ConfigError(path, f"noise.{k}", "an integer (pixels)", v)
+        elif want is float and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ConfigError(path, f"noise.{k}", "a number", v)
+        _check_limits(path, f"noise.{k}", noise_sec[k])
     try:
         noise = NoiseConfig(**noise_sec)
     except TypeError:
@@ -277,13 +377,17 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     except ValueError as exc:
         raise ConfigError(path, "noise", str(exc)) from None
 
+    desc_sec = _section(doc, "descriptors", path)
+    for k, v in desc_sec.items():
+        _check_limits(path, f"descriptors.{k}", v)
     try:
-        descriptors = DescriptorConfig.from_dict(_section(doc, "descriptors", path))
+        descriptors = DescriptorConfig.from_dict(desc_sec)
     except (TypeError, ValueError) as exc:
         raise ConfigError(path, "descriptors", str(exc)) from None
     jobs = _typed(JobsConfig, _section(doc, "jobs", path), "jobs", path)
     if jobs.workers < 1 or jobs.tasks_per_worker < 1:
         raise ConfigError(path, "jobs", "workers >= 1 and tasks_per_worker >= 1", asdict(jobs))
+    _check_section_limits(path, "jobs", jobs)
     return DatasetConfig(name=name, seed=seed, renderer=renderer, store_silhouettes=sil, body_model=body_model,
                          subjects=subjects, motions=motions, camera=camera, carve=carve, noise=noise,
                          descriptors=descriptors, jobs=jobs, source_path=str(path))
@@ -306,7 +410,17 @@ def config_path(name_or_path: str | os.PathLike) -> Path:
 def load_config(name_or_path: str | os.PathLike) -> DatasetConfig:
     path = config_path(name_or_path)
     try:
-        doc = tomllib.loads(path.read_text())
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(path, "<file>", "a readable TOML file", exc.strerror or str(exc)) from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(path, "<file>", f"at most {MAX_CONFIG_BYTES} bytes", len(data))
+    try:
+        doc = tomllib.loads(data.decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise ConfigError(path, "<toml>", "UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<toml>", "valid TOML", str(exc)) from None
+    except RecursionError:
+        raise ConfigError(path, "<toml>", "valid TOML", "nested too deeply") from None
     return config_from_dict(doc, path)

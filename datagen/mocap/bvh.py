@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import HullforgeError
+
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
@@ -42,7 +44,7 @@ MIN_FRAME_TIME = 1e-4      # seconds (10 kHz)
 MAX_FRAME_TIME = 10.0      # seconds
 
 
-class BvhError(ValueError):
+class BvhError(HullforgeError):
     """A BVH file that cannot be read; the message names the file, the line and what was expected."""
 
     def __init__(self, path, line: int | None, message: str):
