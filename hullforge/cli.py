@@ -1,12 +1,26 @@
-"""``hullforge`` command line: a few verbs, each with ``--help``; heavy imports happen inside the verb."""
+"""``hullforge`` command line: a few verbs, each with ``--help``; heavy imports happen inside the verb.
+
+Errors: a bad input (any :class:`models.errors.HullforgeError` or ``ValueError``, a missing or
+unreadable file, a corrupt HDF5 file, an artifact error, an overflow) prints ``hullforge: error: <one
+line>`` on stderr and exits 2; an unexpected exception prints one line too and exits 1; ``--debug``
+(or ``HULLFORGE_DEBUG=1``) shows the traceback instead; Ctrl-C exits 130.
+Logging: library modules log through ``logging.getLogger(__name__)``; ``-v`` shows INFO, ``-vv`` DEBUG,
+``-q`` only errors (the default shows warnings). A verb's own ``--quiet`` (no progress bar) is separate.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import logging
+import os
 import sys
 from pathlib import Path
+
+EXIT_USER_ERROR = 2
+EXIT_INTERNAL_ERROR = 1
+EXIT_INTERRUPTED = 130
 
 
 def _body_build(args) -> int:
@@ -55,7 +69,12 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hullforge", description=__doc__)
+    p = argparse.ArgumentParser(prog="hullforge", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("-v", "--verbose", dest="log_verbose", action="count", default=0,
+                   help="more log output (-v INFO, -vv DEBUG)")
+    p.add_argument("-q", "--quiet", dest="log_quiet", action="store_true", help="log errors only")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     body = sub.add_parser("body", help="the PCA body model (MakeHuman CC0 shapes)")
@@ -79,13 +98,65 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
+    """Root logger to stderr: WARNING by default, INFO with -v, DEBUG with -vv, ERROR with -q."""
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr,
+                        force=True)
+
+
+def _user_error_types() -> tuple[type, ...]:
+    """Exception types that mean "this input is wrong", not "this program is wrong"."""
+    types: list[type] = [ValueError, OSError, OverflowError, RuntimeError, EOFError, MemoryError]
+    for mod, name in (("models.artifacts", "ArtifactError"), ("pickle", "UnpicklingError"),
+                      ("zipfile", "BadZipFile"), ("tarfile", "TarError")):
+        module = sys.modules.get(mod)
+        if module is not None and isinstance(getattr(module, name, None), type):
+            types.append(getattr(module, name))
+    return tuple(types)
+
+
+def _from_h5py(exc: BaseException) -> bool:
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_globals.get("__name__", "").startswith("h5py"):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def one_line(exc: BaseException) -> str:
+    """The exception as one line: its message with line breaks folded ("; "), or its type's name."""
+    text = "; ".join(part.strip() for part in str(exc).splitlines() if part.strip())
+    if isinstance(exc, KeyError) and len(exc.args) == 1:
+        text = str(exc.args[0])
+    return text or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = args.debug or os.environ.get("HULLFORGE_DEBUG", "") not in ("", "0")
+    configure_logging(args.log_verbose, args.log_quiet)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        print(f"hullforge: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("hullforge: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:                  # `hullforge ... | head`: the reader went away
+        sys.stderr.close()
+        return EXIT_USER_ERROR
+    except Exception as exc:  # noqa: BLE001 -- the one place every error becomes one line
+        if debug:
+            raise
+        if isinstance(exc, _user_error_types()) or _from_h5py(exc):
+            print(f"hullforge: error: {one_line(exc)}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        print(f"hullforge: internal error: {type(exc).__name__}: {one_line(exc)} "
+              "(a bug; rerun with --debug for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL_ERROR
 
 
 if __name__ == "__main__":

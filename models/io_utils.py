@@ -2,6 +2,8 @@
 
 Writes are atomic (temp file in the same directory, fsync, ``os.replace``) so a crash or a
 concurrent reader never sees half a file; hashes are streamed so large model files are fine.
+``tempfile`` creates files 0600 and folders 0700; a written file gets the mode a plain ``open`` would
+give (0666 minus the umask), or keeps the mode of the file it replaces.
 """
 
 from __future__ import annotations
@@ -9,11 +11,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["sha256_file", "write_json_atomic", "write_bytes_atomic"]
+__all__ = ["default_mode", "set_default_mode", "sha256_file", "write_json_atomic", "write_bytes_atomic"]
 
 _CHUNK = 1 << 20
 
@@ -27,13 +30,45 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux allows (os.umask is process-wide)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def default_mode(directory: bool = False) -> int:
+    """The mode ``open()`` / ``mkdir()`` would give a new file / folder: 0666 / 0777 minus the umask."""
+    return (0o777 if directory else 0o666) & ~_umask()
+
+
+def set_default_mode(path: str | os.PathLike) -> None:
+    """Give a file or folder made by ``tempfile`` (0600 / 0700) the usual mode before it is published."""
+    os.chmod(path, default_mode(Path(path).is_dir()))
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``."""
+    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``.
+
+    The file gets the replaced file's mode, else 0666 minus the umask (not tempfile's 0600).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        mode = default_mode()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), mode)
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())

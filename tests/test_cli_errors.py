@@ -1,0 +1,158 @@
+"""``hullforge`` error handling: every project error is one ``hullforge: error:`` line and exit 2."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hullforge.cli as cli
+from models.camera import save_rig
+from models.camera_rigs import default_rig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(monkeypatch, capsys, exc, argv=("body", "fetch")):
+    def boom(args):
+        if isinstance(exc, type) and issubclass(exc, BaseException) or isinstance(exc, BaseException):
+            raise exc
+        return exc(args)
+
+    monkeypatch.setattr(cli, "_body_fetch", boom)
+    code = cli.main(list(argv))
+    return code, capsys.readouterr().err
+
+
+def _artifact_error():
+    from models.artifacts import ArtifactError
+
+    return ArtifactError("model card parts_rf/v0001/card.json: sha256 mismatch")
+
+
+def _h5py_key_error(tmp_path):
+    import h5py
+
+    p = tmp_path / "x.h5"
+    with h5py.File(p, "w") as f:
+        f["a"] = np.zeros(3)
+
+    def verb(args):
+        with h5py.File(p, "r") as f:
+            return f["missing"][()]
+    return verb
+
+
+def _h5py_garbage(tmp_path):
+    import h5py
+
+    p = tmp_path / "bad.h5"
+    p.write_bytes(b"\x89HDF\r\n\x1a\n" + os.urandom(512))
+    return lambda args: h5py.File(p, "r")
+
+
+@pytest.mark.parametrize("make", [
+    lambda t: ValueError("dataset config x.toml: field 'seed': expected an integer"),
+    lambda t: FileNotFoundError(2, "No such file or directory", "/nope/rig.json"),
+    lambda t: PermissionError(13, "Permission denied", "/root/x"),
+    lambda t: OverflowError("int too large to convert to float"),
+    lambda t: RuntimeError("dataset tiny: no usable motion"),
+    lambda t: MemoryError(),
+    lambda t: ValueError("first line\nsecond line\n  third"),
+    lambda t: _artifact_error(),
+    _h5py_key_error,
+    _h5py_garbage,
+], ids=["value", "missing", "permission", "overflow", "runtime", "memory", "multiline", "artifact",
+        "h5py_key", "h5py_garbage"])
+def test_project_errors_are_one_line_exit_2(monkeypatch, capsys, tmp_path, make):
+    code, err = _run(monkeypatch, capsys, make(tmp_path))
+    assert code == 2, err
+    assert err.startswith("hullforge: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err and len(err) > len("hullforge: error: x\n")
+
+
+def test_bug_is_one_line_exit_1_and_debug_shows_traceback(monkeypatch, capsys):
+    code, err = _run(monkeypatch, capsys, TypeError("unsupported operand"))
+    assert code == 1 and err.startswith("hullforge: internal error: TypeError: unsupported operand")
+    assert err.count("\n") == 1 and "--debug" in err
+    with pytest.raises(TypeError):
+        _run(monkeypatch, capsys, TypeError("x"), argv=("--debug", "body", "fetch"))
+    monkeypatch.setenv("HULLFORGE_DEBUG", "1")
+    with pytest.raises(ValueError):
+        _run(monkeypatch, capsys, ValueError("x"))
+
+
+def test_keyboard_interrupt_exits_130(monkeypatch, capsys):
+    code, err = _run(monkeypatch, capsys, KeyboardInterrupt())
+    assert code == 130 and err == "hullforge: interrupted\n"
+
+
+def test_verbosity_configures_logging_and_verb_quiet_still_parses(monkeypatch, capsys):
+    seen = {}
+
+    def verb(args):
+        seen["level"] = logging.getLogger().level
+        logging.getLogger("models.test").info("an info line")
+        return 0
+
+    for argv, level in ((("body", "fetch"), logging.WARNING), (("-v", "body", "fetch"), logging.INFO),
+                        (("-vv", "body", "fetch"), logging.DEBUG), (("-q", "body", "fetch"), logging.ERROR)):
+        assert _run(monkeypatch, capsys, verb, argv)[0] == 0
+        assert seen["level"] == level, argv
+    monkeypatch.setattr(cli, "_body_fetch", verb)
+    cli.main(["-v", "body", "fetch"])
+    assert "INFO models.test: an info line" in capsys.readouterr().err
+    args = cli.build_parser().parse_args(["-q", "body", "build", "--quiet"])
+    assert args.log_quiet and args.quiet                      # the verb's own --quiet (no progress bar)
+    args = cli.build_parser().parse_args(["body", "build"])
+    assert not args.log_quiet and not args.quiet
+
+
+def _bad_rig(tmp_path, **cam_fields):
+    p = save_rig(tmp_path / "rig.json", default_rig(160, 120, f=140.0))
+    doc = json.loads(p.read_text())
+    doc["cameras"][0].update(cam_fields)
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def test_pose_with_bad_rig_is_one_line_in_a_real_process(tmp_path):
+    """End to end in a subprocess, as a user runs it: distortion 1e6 in the rig -> exit 2, one line."""
+    from PIL import Image
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for i in range(4):
+        Image.fromarray(np.zeros((120, 160), np.uint8)).save(masks / f"C{i + 1}.png")
+    rig = _bad_rig(tmp_path, dist=[1e6, 0, 0, 0, 0])
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("HULLFORGE_DEBUG", None)
+    r = subprocess.run([sys.executable, "-m", "hullforge", "pose", "--silhouettes", str(masks), "--cameras",
+                        str(rig), "--out", str(tmp_path / "out.json")], capture_output=True, text=True,
+                       env=env, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith(f"hullforge: error: rig file {rig}: cameras[0]: Camera 'C1': field 'dist'"), r.stderr
+    assert r.stderr.count("\n") == 1 and not (tmp_path / "out.json").exists()
+
+
+def test_atomic_writes_use_the_umask_not_0600(tmp_path):
+    from models.io_utils import default_mode, write_bytes_atomic, write_json_atomic
+
+    old = os.umask(0o022)
+    try:
+        a = write_json_atomic(tmp_path / "a.json", {"x": 1})
+        b = write_bytes_atomic(tmp_path / "sub" / "b.bin", b"x")
+        assert (a.stat().st_mode & 0o777, b.stat().st_mode & 0o777) == (0o644, 0o644)
+        os.umask(0o027)
+        assert default_mode() == 0o640 and default_mode(directory=True) == 0o750
+        a.chmod(0o600)                        # a file the user locked down keeps its mode when replaced
+        write_json_atomic(a, {"x": 2})
+        assert a.stat().st_mode & 0o777 == 0o600 and json.loads(a.read_text()) == {"x": 2}
+    finally:
+        os.umask(old)
