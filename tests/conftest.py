@@ -8,6 +8,13 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
+from tests import shared_paths  # noqa: E402  -- resolves the shared folder (or tests/data) first
+
+
+def pytest_report_header(config):
+    src = "vendored tests/data" if shared_paths.USING_VENDORED else "shared folder"
+    return f"hullforge shared data: {shared_paths.SHARED} ({src})"
+
 
 @pytest.fixture(scope="session")
 def mpfb2():

@@ -1,10 +1,31 @@
-"""Where the shared reference data lives (``models.paths.shared_root``), and a skip marker for it."""
+"""Where the shared reference data lives for the tests, and a skip marker for it.
+
+``models.paths.shared_root()`` (``$HULLFORGE_SHARED``, else ``../shared``) when that folder exists; else
+the small real subset vendored in ``tests/data`` (same relative paths, provenance in its README). In the
+fallback case ``HULLFORGE_SHARED`` is pointed at ``tests/data`` too, so library code that resolves
+shared files itself (``models.camera_rigs.load_h36m()``, ``motions.source = "auto"``) and subprocesses
+see the same files. ``conftest.py`` imports this module first, before any test module.
+"""
+
+import os
+from pathlib import Path
 
 import pytest
 
 from models.paths import shared_root
 
-SHARED = shared_root()
+VENDORED = Path(__file__).resolve().parent / "data"
+
+
+def _resolve() -> tuple[Path, bool]:
+    root = shared_root()
+    if root.is_dir():
+        return root, False
+    os.environ["HULLFORGE_SHARED"] = str(VENDORED)
+    return VENDORED, True
+
+
+SHARED, USING_VENDORED = _resolve()
 
 
 def requires_shared(subpath: str):
