@@ -142,3 +142,18 @@ def test_packaged_config_ids_unchanged():
     d = c.to_dict()
     assert isinstance(d["noise"]["holes"], float) and d["noise"]["dilation_radius"] == 0
     assert json.loads(json.dumps(d)) == d
+
+
+def test_huge_plan_refused_quickly(monkeypatch, tmp_path):
+    """subjects.count = 10000 with 1-frame tasks is within each field's limit but a 10^7-shard plan:
+    planning stops at MAX_TASKS with a ConfigError instead of running for minutes."""
+    from datagen.dataset.build import plan
+    from datagen.dataset.config import MAX_TASKS
+
+    monkeypatch.setenv("HULLFORGE_SHARED", str(tmp_path))
+    doc = _doc(subjects__count=10_000, subjects__split={"train": 9_998, "val": 1, "test": 1},
+               motions__frames_per_task=1, motions__frame_stride=1, motions__builtin_seconds=4.0)
+    c = config_from_dict(doc, "big.toml")
+    pattern = rf"big\.toml: field 'subjects.count': expected a plan of at most {MAX_TASKS}"
+    with pytest.raises(ConfigError, match=pattern):
+        plan(c)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.dataset import manifest as mf
-from datagen.dataset.config import DatasetConfig
+from datagen.dataset.config import DatasetConfig, check_plan_size
 
 WRAP_M = 1.0
 #: per-process state of a worker: body model, current subject scene, motion cache, task count
@@ -108,6 +108,7 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
                 tasks.append({"key": key, "split": sp, "subject": s, "sequence": q, "start": start,
                               "stop": stop, "stride": stride, "file": f"shards/{key}.h5",
                               "sha256": None, "n_frames": len(chunk), "n_voxels": None, "bytes": None})
+                check_plan_size(config, len(tasks))
     for q in seqs:
         seqs[q]["split"] = seq_split[q]
     return tasks, split, seqs, errors

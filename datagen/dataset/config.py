@@ -186,10 +186,21 @@ LIMITS: dict[str, tuple[float, float]] = {
     "jobs.tasks_per_worker": (1, 10_000_000),
     "carve.bounds": (-1000.0, 1000.0),
 }
+MAX_TASKS = 200_000             # planned tasks (shards) per dataset: see check_plan_size
 MAX_GRID_CELLS_PER_AXIS = 4096   # carve: (bounds extent / voxel_size) per axis
 MAX_STRING_LEN = 4096
 MAX_CONFIG_BYTES = 1 << 20
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_plan_size(config: DatasetConfig, n_tasks: int) -> None:
+    """Planning calls this as it goes: a plan beyond ``MAX_TASKS`` shards is refused, not built for hours
+    (each field may be within its limit while their product is not, e.g. many subjects x 1-frame tasks)."""
+    if n_tasks > MAX_TASKS:
+        raise ConfigError(config.source_path or "<dict>", "subjects.count",
+                          f"a plan of at most {MAX_TASKS} tasks (subjects x sequences x frames / "
+                          "(motions.frame_stride x motions.frames_per_task)); lower subjects.count or "
+                          "raise motions.frames_per_task", f"more than {MAX_TASKS}")
 
 
 def _check_finite(obj, path, name: str = "") -> None:
