@@ -6,6 +6,7 @@ Heavy imports (bpy, h5py, dask, matplotlib) stay inside the handlers so ``hullfo
 from __future__ import annotations
 
 import json
+import sys
 
 
 def _datasets_build(args) -> int:
@@ -22,8 +23,12 @@ def _datasets_build(args) -> int:
 def _dataset_inspect(args) -> int:
     from datagen.preview.dataset_view import inspect_dataset
 
-    info = inspect_dataset(args.path)
+    info = inspect_dataset(args.path, verify="fast" if args.fast else "full")
     print(json.dumps(info, indent=1) if args.json else info["text"])
+    if info["problems"]:
+        print(f"hullforge: error: {len(info['problems'])} bad shard(s), first: {info['problems'][0]}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -60,9 +65,12 @@ def register(sub) -> None:
 
     d = sub.add_parser("dataset", help="look at a built dataset")
     ds = d.add_subparsers(dest="dataset_command", required=True)
-    i = ds.add_parser("inspect", help="summary: frames, voxels per frame, label histogram, splits")
+    i = ds.add_parser("inspect", help="verify every shard's sha256, then summarise: frames, voxels per "
+                                      "frame, label histogram, splits (exit 1 naming any bad shard)")
     i.add_argument("path", help="dataset folder (or its dataset.h5)")
     i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.add_argument("--fast", action="store_true",
+                   help="skip hashing shards whose size and file times match an earlier full verification")
     i.set_defaults(func=_dataset_inspect)
     s = ds.add_parser("show", help="PNG of one frame's hull coloured by part beside its silhouettes")
     s.add_argument("path", help="dataset folder (or its dataset.h5)")

@@ -4,7 +4,8 @@ Why: the readers and trainers must be testable before (and independently of) the
 data are random but learnable: each part has its own mean shape context (sparse, non-negative, like
 normalised histograms) plus noise, and the cylindrical descriptor is a fixed smooth map of the sin/cos
 of the root angles plus noise, so both the classifiers and the orientation regressors have something
-to find. Splits follow the format: train / val / test subjects *and* sequences.
+to find. Splits follow the format: train / val / test subjects *and* sequences. Written through
+``models.dataset_format`` (the generator's writer), so it cannot drift from the format the readers check.
 """
 
 from __future__ import annotations
@@ -12,10 +13,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 
-from models.io_utils import sha256_file, write_json_atomic
+from models import dataset_format as fmt
+from models.io_utils import write_json_atomic
 from models.parts import N_PARTS
 
 SPLIT = {
@@ -34,8 +35,9 @@ def _class_means(rng: np.random.Generator, n_features: int) -> np.ndarray:
     return m / m.sum(axis=1, keepdims=True)
 
 
-def _write_shard(path: Path, task: dict, rng: np.random.Generator, means: np.ndarray, cyl_map: np.ndarray,
-                 n_samples: int, noise: float) -> None:
+def _write_shard(root: Path, task: dict, rng: np.random.Generator, means: np.ndarray, cyl_map: np.ndarray,
+                 n_samples: int, noise: float) -> dict:
+    """Write one shard through the format's writer; return its manifest fields."""
     F = task["n_frames"]
     S = n_samples
     n_vox = rng.integers(S + 50, S + 400, size=F)
@@ -53,33 +55,31 @@ def _write_shard(path: Path, task: dict, rng: np.random.Generator, means: np.nda
     slabel = np.stack([label[offsets[f] + index[f]] for f in range(F)]).astype(np.int8)
     sc = means[slabel.astype(np.int64)]  # (F, S, D)
     sc = np.abs(sc + noise * means.mean() * rng.standard_normal(sc.shape)).astype(np.float16)
-    tmp = path.with_suffix(".h5.tmp")
-    with h5py.File(tmp, "w") as h:
-        h.attrs.update({"format": "hullforge-shard/1", "key": task["key"], "subject": task["subject"],
-                        "sequence": task["sequence"], "split": task["split"], "seed": 0,
-                        "config_sha256": "0" * 64, "voxel_size": VOXEL_SIZE, "orientation_convention": CONVENTION})
-        fr = h.create_group("frames")
-        fr["subject"] = np.full(F, task["subject"], np.int32)
-        fr["sequence"] = np.array([task["sequence"].encode()] * F, dtype="S32")
-        fr["frame"] = (task["start"] + t).astype(np.int32)
-        fr["shape"] = rng.uniform(-1.5, 1.5, (F, 10)).astype(np.float32)
-        fr["orientation"] = ori
-        fr["root"] = rng.normal(0, 0.5, (F, 3)).astype(np.float32)
-        fr["joints"] = rng.normal(0, 0.5, (F, 17, 3)).astype(np.float32)
-        fr["bone_heads"] = rng.normal(0, 0.5, (F, 31, 3)).astype(np.float32)
-        fr["bone_tails"] = rng.normal(0, 0.5, (F, 31, 3)).astype(np.float32)
-        fr["rotations"] = np.broadcast_to(np.eye(3, dtype=np.float32), (F, 31, 3, 3))
-        fr["cylindrical"] = cyl
-        fr["grid_origin"] = np.full((F, 3), -1.0, np.float32)
-        fr["voxel_offset"] = offsets
-        vx = h.create_group("voxels")
-        vx["ijk"] = ijk
-        vx["label"] = label
-        sm = h.create_group("samples")
-        sm["index"] = index
-        sm["label"] = slabel
-        sm.create_dataset("shape_context", data=sc, chunks=(1, S, sc.shape[2]), compression="gzip", shuffle=True)
-    tmp.rename(path)
+    arrays = {
+        "frames/subject": np.full(F, task["subject"], np.int32),
+        "frames/sequence": np.array([task["sequence"].encode()] * F, dtype="S32"),
+        "frames/frame": (task["start"] + t).astype(np.int32),
+        "frames/shape": rng.uniform(-1.5, 1.5, (F, 10)),
+        "frames/orientation": ori,
+        "frames/root": rng.normal(0, 0.5, (F, 3)),
+        "frames/joints": rng.normal(0, 0.5, (F, 17, 3)),
+        "frames/bone_heads": rng.normal(0, 0.5, (F, 31, 3)),
+        "frames/bone_tails": rng.normal(0, 0.5, (F, 31, 3)),
+        "frames/rotations": np.broadcast_to(np.eye(3, dtype=np.float32), (F, 31, 3, 3)),
+        "frames/cylindrical": cyl,
+        "frames/grid_origin": np.full((F, 3), -1.0, np.float32),
+        "frames/voxel_offset": offsets,
+        "voxels/ijk": ijk,
+        "voxels/label": label,
+        "samples/index": index,
+        "samples/label": slabel,
+        "samples/shape_context": sc,
+    }
+    attrs = {"key": task["key"], "subject": task["subject"], "sequence": task["sequence"], "split": task["split"],
+             "seed": 0, "config_sha256": "0" * 64, "voxel_size": VOXEL_SIZE, "orientation_convention": CONVENTION}
+    data = fmt.shard_bytes(arrays, attrs)
+    fmt.write_shard(root, task["file"], data)
+    return fmt.shard_entry(data)
 
 
 def write_dataset(root, *, name: str = "synthetic", frames_per_task: int = 12, n_samples: int = 120,
@@ -90,7 +90,6 @@ def write_dataset(root, *, name: str = "synthetic", frames_per_task: int = 12, n
     ``n_samples`` sampled voxels. ``noise`` scales the shape-context noise (higher = harder).
     """
     root = Path(root)
-    (root / "shards").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     means = _class_means(rng, sc_dim)
     cyl_map = rng.normal(0, 1, (6, cyl_dim))
@@ -106,17 +105,14 @@ def write_dataset(root, *, name: str = "synthetic", frames_per_task: int = 12, n
             for seq in spec["sequences"]:
                 key = f"s{subj:03d}_{seq}_f0000-{frames_per_task:04d}"
                 task = {"key": key, "split": split, "subject": subj, "sequence": seq, "start": 0,
-                        "stop": frames_per_task, "file": f"shards/{key}.h5", "n_frames": frames_per_task}
-                _write_shard(root / task["file"], task, np.random.default_rng([seed, len(tasks)]), means, cyl_map,
-                             n_samples, noise)
-                with h5py.File(root / task["file"], "r") as h:
-                    task["n_voxels"] = int(h["frames/voxel_offset"][-1])
-                task["sha256"] = sha256_file(root / task["file"])
+                        "stop": frames_per_task, "file": fmt.shard_file(key), "n_frames": frames_per_task}
+                task.update(_write_shard(root, task, np.random.default_rng([seed, len(tasks)]), means, cyl_map,
+                                         n_samples, noise))
                 tasks.append(task)
-    manifest = {"format": "hullforge-dataset/1", "id": f"{name}-{cfg_sha[:12]}", "name": name, "config": config,
+    manifest = {"format": fmt.MANIFEST_FORMAT, "id": f"{name}-{cfg_sha[:12]}", "name": name, "config": config,
                 "config_sha256": cfg_sha, "seed": seed,
                 "versions": {"hullforge": "0.1.0", "git": None, "asset_sha256": None, "body_model_sha256": None,
                              "numpy": np.__version__, "bpy": None},
-                "split": SPLIT, "tasks": tasks}
-    write_json_atomic(root / "manifest.json", manifest)
+                "split": SPLIT, "complete": True, "tasks": tasks}
+    write_json_atomic(root / fmt.MANIFEST, manifest)
     return root

@@ -71,14 +71,15 @@ def reference(tiny_config, tmp_path_factory):
 
 def test_build_contents(reference, tiny_config):
     from datagen.dataset import manifest as mf
-    from datagen.dataset.shards import read_frame, shard_ok
+    from models import dataset_format as fmt
     from models.camera import load_rig
     from models.parts import N_PARTS
 
     man = mf.read_manifest(reference)
     cfg = load_config(tiny_config)
     assert man["complete"] and man["id"] == cfg.dataset_id and man["config_sha256"] == cfg.sha256()
-    assert all(shard_ok(reference / t["file"], t["sha256"]) for t in man["tasks"])
+    for t in man["tasks"]:
+        fmt.verify_shard(reference, t)  # raises if any differs from the manifest
     assert len(load_rig(reference / "rig.json")) == 4
     for k in ("train", "val", "test"):
         assert any(t["split"] == k for t in man["tasks"])
@@ -90,7 +91,8 @@ def test_build_contents(reference, tiny_config):
         sc = f["samples/shape_context"][:].astype(np.float64)
         assert np.allclose(sc.sum(axis=2), 1.0, atol=2e-2)
         assert f["voxels/label"][:].max() < N_PARTS
-    d = read_frame(reference / "dataset.h5", 1)
+    with fmt.open_merged(reference, man) as f:
+        d = fmt.read_frame(f, 1)
     assert np.array_equal(d["sample_label"], d["label"][d["sample_index"]])
     assert np.allclose(d["joints"][0], d["root"])
     # the hull surrounds the skeleton: every joint within 6 cm of some voxel centre
@@ -182,3 +184,107 @@ def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):
     with pytest.raises(ValueError, match="another --out"):
         build(load_config(tiny_config), out=out, workers=1, progress=False)
     assert {p.name: p.read_bytes() for p in (out / "shards").glob("*.h5")} == before  # nothing touched
+
+
+def test_inspect_names_every_bad_shard_and_show_refuses(reference, tmp_path, capsys):
+    from hullforge.cli import main
+
+    out = tmp_path / "tiny"
+    shutil.copytree(reference, out)
+    shards = sorted((out / "shards").glob("*.h5"))
+    data = bytearray(shards[0].read_bytes())
+    data[len(data) // 3] ^= 0x01
+    shards[0].write_bytes(bytes(data))                       # one bit flipped
+    shards[1].write_bytes(shards[1].read_bytes()[:1000])     # truncated
+    shards[2].unlink()                                       # deleted
+    for fast in ([], ["--fast"]):
+        capsys.readouterr()
+        assert main(["dataset", "inspect", str(out), *fast]) == 1
+        text = capsys.readouterr().out
+        assert "3 of 6 shards bad" in text
+        assert f"{shards[0].name}: sha256" in text
+        assert f"{shards[1].name}: 1000 bytes" in text
+        assert f"{shards[2].name}: missing" in text
+        assert "Traceback" not in text
+    # dataset.h5 would read the deleted shard's frames as zeros: show reads the verified shard instead
+    man = json.loads((out / "manifest.json").read_text())
+    first = sum(t["n_frames"] for t in man["tasks"][:[t["file"] for t in man["tasks"]].index(
+        f"shards/{shards[2].name}")])
+    assert main(["dataset", "show", str(out), "--frame", str(first), "--out", str(tmp_path / "x.png")]) == 2
+    assert f"{shards[2].name}: missing" in capsys.readouterr().err
+    from models import dataset_format as fmt
+
+    with pytest.raises(fmt.ShardError, match="missing|sha256|bytes"):
+        fmt.open_merged(out, man)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
+    """SIGKILL only the build process: its loky workers notice (watchdog on getppid) and exit."""
+    out = tmp_path / "tiny"
+    proc = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        workers: list[int] = []
+        while time.time() < deadline and len(workers) < 2:
+            assert proc.poll() is None, "build finished before its workers were seen"
+            workers = [c for c in _children(proc.pid) if "loky" in Path(f"/proc/{c}/cmdline").read_text()]
+            time.sleep(0.02)
+        assert len(workers) >= 2
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 30
+        while time.time() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "workers outlived their build"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def test_concurrent_builds_into_one_folder_never_mix(reference, tiny_config, tmp_path):
+    """A second build (another config) into a folder being built refuses, naming the holder; the first
+    finishes with exactly its own bytes."""
+    other = tmp_path / "tiny_seed8.toml"
+    other.write_text(tiny_config.read_text().replace("seed = 7", "seed = 8"))
+    assert load_config(other).sha256() != load_config(tiny_config).sha256()
+    out = tmp_path / "tiny"
+    first = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not ((out / ".lock").exists() and (out / ".lock").read_text().strip()):
+        assert first.poll() is None, "first build ended before it took the lock"
+        time.sleep(0.01)
+    second = subprocess.run(_build_cmd(other, out), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert second.returncode != 0
+    assert f"locked by pid {first.pid}" in second.stderr, second.stderr[-2000:]
+    _, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err[-3000:]
+    _assert_same(reference, out)
+    # afterwards (lock free) the other config is still refused: the folder holds another dataset
+    third = subprocess.run(_build_cmd(other, out), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert third.returncode != 0 and "config changed" in third.stderr
+    _assert_same(reference, out)

@@ -62,8 +62,9 @@ def test_refuses_shard_whose_split_disagrees(dataset, tmp_path):
     m = json.loads((bad / "manifest.json").read_text())
     test_task = next(t for t in m["tasks"] if t["split"] == "test")
     train_task = next(t for t in m["tasks"] if t["split"] == "train")
-    # point a train entry at a test shard: the shard's own 'split' attribute must stop it
-    train_task["file"] = test_task["file"]
+    # a train entry whose (checksummed) shard is a test shard: the shard's own 'split' attribute stops it
+    shutil.copyfile(bad / test_task["file"], bad / train_task["file"])
+    train_task.update(sha256=test_task["sha256"], bytes=test_task["bytes"])
     (bad / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(DatasetError, match="refusing to mix splits"):
         load_split(bad, "train", ("label",))
@@ -105,3 +106,134 @@ def test_memory_budget_subsamples_reproducibly(dataset):
     np.testing.assert_array_equal(np.bincount(a["frame_of_sample"]), np.full(24, 20))
     with pytest.raises(ValueError, match="cannot hold even one voxel"):
         load_split(dataset, "train", ("shape_context",), max_memory="10kB")
+
+
+# ------------------------------------------------------------------------------------- integrity
+def _copy(dataset, tmp_path, name="bad"):
+    import shutil
+
+    out = tmp_path / name
+    shutil.copytree(dataset, out)
+    return out, json.loads((out / "manifest.json").read_text())
+
+
+def _train_shard(m) -> str:
+    return next(t for t in m["tasks"] if t["split"] == "train")["file"]
+
+
+def test_deleted_shard_is_an_error_naming_it(dataset, tmp_path):
+    bad, m = _copy(dataset, tmp_path)
+    (bad / _train_shard(m)).unlink()
+    with pytest.raises(DatasetError, match=rf"{_train_shard(m)}: missing"):
+        open_dataset(bad)
+
+
+def test_truncated_shard_is_a_clean_error_naming_it(dataset, tmp_path):
+    bad, m = _copy(dataset, tmp_path)
+    p = bad / _train_shard(m)
+    p.write_bytes(p.read_bytes()[:1000])
+    with pytest.raises(DatasetError, match=rf"{_train_shard(m)}: 1000 bytes, the manifest says \d+"):
+        load_split(bad, "train", ("label",))
+    # without a size in the manifest the hash still refuses it, and never as a raw OSError
+    for t in m["tasks"]:
+        t.pop("bytes")
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=rf"{_train_shard(m)}: sha256 .* differs"):
+        load_split(bad, "train", ("label",))
+
+
+@pytest.mark.parametrize("mode", ["full", "fast"])
+def test_every_flipped_byte_is_refused(dataset, tmp_path, mode):
+    """Flip one byte at offsets spread over the whole file (superblock, headers, gzip chunks, raw data):
+    the reader refuses every one, in both modes (the flip changes the file's times, so fast mode re-hashes)."""
+    bad, m = _copy(dataset, tmp_path)
+    p = bad / _train_shard(m)
+    orig = p.read_bytes()
+    ds = open_dataset(bad, verify=mode)
+    ds.verify_all("train")  # in fast mode this writes the record the flips must not fool
+    offsets = sorted({0, 8, 100, 1000, len(orig) // 3, len(orig) // 2, 2 * len(orig) // 3, len(orig) - 1}
+                     | set(np.random.default_rng(1).integers(0, len(orig), 12).tolist()))
+    for off in offsets:
+        data = bytearray(orig)
+        data[off] ^= 0x5A
+        p.write_bytes(bytes(data))
+        with pytest.raises(DatasetError, match=rf"{_train_shard(m)}: sha256"):
+            load_split(ds, "train", ("shape_context", "label", "orientation"))
+    p.write_bytes(orig)
+    assert len(load_split(ds, "train", ("label",))["label"]) == 24 * 80
+
+
+def test_fast_mode_skips_hashing_only_for_a_matching_old_record(dataset, tmp_path, monkeypatch):
+    import os
+
+    from models import dataset_format as fmt
+
+    good, m = _copy(dataset, tmp_path, "good")
+    ds = open_dataset(good, verify="fast")
+    ds.verify_all()
+    recs = json.loads((good / fmt.VERIFIED).read_text())
+    assert set(recs) == {t["file"] for t in m["tasks"]}
+    hashed = []
+    real = fmt.hashlib.sha256
+    monkeypatch.setattr(fmt.hashlib, "sha256", lambda data=b"": hashed.append(len(data)) or real(data))
+    ds.verify_all()
+    assert len(hashed) == len(m["tasks"])  # records younger than the file times are not trusted (racy)
+    for t in m["tasks"]:  # age the files: now the records vouch
+        os.utime(good / t["file"], ns=(1, 1))
+    hashed.clear()
+    ds.verify_all()
+    assert len(hashed) == len(m["tasks"])  # utime changed mtime and ctime: hashed once more, re-recorded
+    rec = json.loads((good / fmt.VERIFIED).read_text())
+    for r in rec.values():
+        r["verified_ns"] += int(10e9)  # as if verified 10 s after the last change
+    (good / fmt.VERIFIED).write_text(json.dumps(rec))
+    hashed.clear()
+    ds.verify_all()
+    assert hashed == []
+    # a same-size change behind the record's back changes ctime: caught
+    p = good / _train_shard(m)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 1
+    p.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="sha256"):
+        ds.verify_all("train")
+
+
+def test_unbuilt_task_is_an_error(dataset, tmp_path):
+    bad, m = _copy(dataset, tmp_path)
+    next(t for t in m["tasks"] if t["split"] == "train")["sha256"] = None
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="no sha256 in the manifest"):
+        load_split(bad, "train", ("label",))
+
+
+# ------------------------------------------------------------------------------------- paths
+@pytest.mark.parametrize("name", ["..", "../x", "a/b", ".hidden", ""])
+def test_unsafe_dataset_name_is_refused(dataset, tmp_path, name):
+    bad, m = _copy(dataset, tmp_path)
+    m["name"] = name
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="field 'name'"):
+        open_dataset(bad)
+
+
+@pytest.mark.parametrize("file", ["../outside.h5", "/etc/passwd", "shards/../../x.h5", "other/x.h5",
+                                  "shards/x.txt", "shards/.x.h5"])
+def test_shard_file_outside_the_folder_is_refused(dataset, tmp_path, file):
+    bad, m = _copy(dataset, tmp_path)
+    m["tasks"][0]["file"] = file
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"tasks\[0\]\.file"):
+        open_dataset(bad)
+
+
+def test_shard_symlinked_out_of_the_folder_is_refused(dataset, tmp_path):
+    import os
+
+    bad, m = _copy(dataset, tmp_path)
+    p = bad / _train_shard(m)
+    outside = tmp_path / "outside.h5"
+    p.rename(outside)
+    os.symlink(outside, p)
+    with pytest.raises(DatasetError, match="outside"):
+        open_dataset(bad)

@@ -45,7 +45,9 @@ def _train(args) -> int:
     results = train(ds, args.models, max_memory=args.max_memory, backend=args.backend, scheduler=args.scheduler,
                     artifacts=args.artifacts, voxels_per_frame=args.voxels_per_frame or None, seed=args.seed,
                     rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params)
-    report_dir = Path(args.report) if args.report else Path("reports") / ds.name
+    from training.report import report_dir as default_report_dir
+
+    report_dir = Path(args.report) if args.report else default_report_dir(ds.name)
     md = write_report(results, report_dir)
     print(f"report: {md}")
     print(f"done in {time.perf_counter() - t0:.1f} s")

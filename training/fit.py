@@ -237,4 +237,6 @@ def _load(ds, split, fields, budget, rng, voxels_per_frame):
 
 
 def default_report_dir(dataset_name: str) -> Path:
-    return Path("reports") / dataset_name
+    from training.report import report_dir
+
+    return report_dir(dataset_name)

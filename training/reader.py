@@ -9,6 +9,13 @@ Why the split is enforced here: the only way to be sure a model never sees the t
 code that reads training data cannot return anything else. Every shard is checked three ways -- its
 manifest entry's split, its subject's split in the manifest, and the shard's own ``split`` attribute --
 and a disagreement is an error, not a skip.
+
+Why every shard is verified before it is read: a flipped bit in a gzip chunk can decode to plausible
+numbers. A shard is parsed only from bytes that hashed to the manifest's sha256 (or, with
+``verify="fast"``, whose size and file times match an earlier full check); a missing, truncated or
+changed shard is a ``DatasetError`` naming it. Paths come from ``models.dataset_format.shard_path``
+(``shards/<safe name>.h5`` under the folder), never from the manifest's ``name``. The layout itself is
+``models.dataset_format``'s.
 """
 
 from __future__ import annotations
@@ -21,29 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
+from models import dataset_format as fmt
+from models.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
 from models.io_utils import sha256_file
 
 __all__ = ["Dataset", "DatasetError", "open_dataset", "iter_frames", "load_split", "parse_bytes",
            "FRAME_FIELDS", "SAMPLE_FIELDS", "SPLITS"]
 
-SPLITS = ("train", "val", "test")
-MANIFEST_FORMAT = "hullforge-dataset/1"
-SHARD_FORMAT = "hullforge-shard/1"
-
-#: Per-frame fields: name -> HDF5 path. ``sequence`` is decoded to str.
-FRAME_FIELDS = {
-    "subject": "frames/subject", "sequence": "frames/sequence", "frame": "frames/frame",
-    "shape": "frames/shape", "orientation": "frames/orientation", "root": "frames/root",
-    "joints": "frames/joints", "bone_heads": "frames/bone_heads", "bone_tails": "frames/bone_tails",
-    "rotations": "frames/rotations", "cylindrical": "frames/cylindrical", "grid_origin": "frames/grid_origin",
-}
 #: Per-sampled-voxel fields. ``points``: (S, 3) float32 voxel centres in metres, world frame (from ijk).
 SAMPLE_FIELDS = ("shape_context", "label", "points", "index")
-_TASK_KEYS = {"key": str, "split": str, "subject": int, "file": str, "n_frames": int}
-
-
-class DatasetError(ValueError):
-    """The dataset on disk does not match the documented format; the message names file and field."""
 
 
 def parse_bytes(text) -> int | None:
@@ -66,6 +59,7 @@ class Dataset:
     root: Path
     manifest: dict
     manifest_sha256: str
+    verify: str = "full"
 
     @property
     def id(self) -> str:
@@ -73,7 +67,9 @@ class Dataset:
 
     @property
     def name(self) -> str:
-        return self.manifest.get("name") or self.root.name
+        """For display; checked as a safe name at open (``check_name``), but build paths from it only
+        through ``models.names.path_under``."""
+        return self.manifest.get("name") or self.root.resolve().name
 
     def tasks(self, split: str) -> list[dict]:
         """Manifest tasks of ``split`` only, in manifest order."""
@@ -83,12 +79,15 @@ class Dataset:
     def n_frames(self, split: str) -> int:
         return sum(int(t["n_frames"]) for t in self.tasks(split))
 
-    def verify(self, split: str | None = None) -> None:
-        """Check every shard's sha256 against the manifest (reads all bytes: slow on big datasets)."""
+    def verify_all(self, split: str | None = None, mode: str | None = None) -> None:
+        """Check every shard (of ``split``) against the manifest up front, raising on the first bad one;
+        reading verifies each shard anyway, this just fails before any work is done."""
         for t in self.manifest["tasks"] if split is None else self.tasks(split):
-            actual = sha256_file(self.root / t["file"])
-            if t.get("sha256") and actual != t["sha256"]:
-                raise DatasetError(f"{self.root / t['file']}: sha256 {actual} != manifest {t['sha256']}")
+            fmt.verify_shard(self.root, t, mode or self.verify)
+
+    def open_shard(self, task: dict, split: str):
+        """The task's shard, verified and split-checked (``models.dataset_format.open_shard``)."""
+        return _open_shard(self, task, split)
 
 
 def _check_split(split: str) -> None:
@@ -96,8 +95,14 @@ def _check_split(split: str) -> None:
         raise ValueError(f"split {split!r}: expected one of {SPLITS}")
 
 
-def open_dataset(path) -> Dataset:
-    """Open ``path`` (a dataset folder or its manifest.json) and validate the manifest's structure."""
+def open_dataset(path, verify: str = "full") -> Dataset:
+    """Open ``path`` (a dataset folder or its manifest.json) and validate the manifest's structure.
+
+    ``verify``: how each shard is checked when read, "full" (sha256 of its bytes) or "fast" (size and
+    file times against a record of an earlier full check in ``.verified.json``; see the format module).
+    """
+    if verify not in fmt.VERIFY_MODES:
+        raise ValueError(f"verify={verify!r}: expected one of {fmt.VERIFY_MODES}")
     if isinstance(path, Dataset):
         return path
     root = Path(path)
@@ -111,73 +116,17 @@ def open_dataset(path) -> Dataset:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
     except ValueError as exc:
         raise DatasetError(f"{mpath}: not valid JSON ({exc})") from exc
-    _validate_manifest(manifest, mpath, root)
-    return Dataset(root=root, manifest=manifest, manifest_sha256=sha256_file(mpath))
-
-
-def _validate_manifest(m, mpath: Path, root: Path) -> None:
-    if not isinstance(m, dict):
-        raise DatasetError(f"{mpath}: expected a JSON object")
-    if m.get("format") != MANIFEST_FORMAT:
-        raise DatasetError(f"{mpath}: field 'format' is {m.get('format')!r}, expected {MANIFEST_FORMAT!r}")
-    if not isinstance(m.get("id"), str):
-        raise DatasetError(f"{mpath}: field 'id' missing or not a string")
-    split = m.get("split")
-    if not isinstance(split, dict) or not set(SPLITS) <= set(split):
-        raise DatasetError(f"{mpath}: field 'split' must have 'train', 'val' and 'test'")
-    owner = {}
-    for s in SPLITS:
-        subjects = (split[s] or {}).get("subjects") if isinstance(split[s], dict) else None
-        if not isinstance(subjects, list):
-            raise DatasetError(f"{mpath}: field 'split.{s}.subjects' missing or not a list")
-        for subj in subjects:
-            if subj in owner:
-                raise DatasetError(f"{mpath}: subject {subj} is in both split {owner[subj]!r} and {s!r}")
-            owner[subj] = s
-    tasks = m.get("tasks")
-    if not isinstance(tasks, list):
-        raise DatasetError(f"{mpath}: field 'tasks' missing or not a list")
-    for i, t in enumerate(tasks):
-        if not isinstance(t, dict):
-            raise DatasetError(f"{mpath}: tasks[{i}] is not an object")
-        for key, typ in _TASK_KEYS.items():
-            if not isinstance(t.get(key), typ) or isinstance(t.get(key), bool):
-                raise DatasetError(f"{mpath}: tasks[{i}].{key} missing or not {typ.__name__} (got {t.get(key)!r})")
-        if t["split"] not in SPLITS:
-            raise DatasetError(f"{mpath}: tasks[{i}].split is {t['split']!r}, expected one of {SPLITS}")
-        if owner.get(t["subject"]) != t["split"]:
-            raise DatasetError(f"{mpath}: tasks[{i}] ({t['key']}) has split {t['split']!r} but subject "
-                               f"{t['subject']} belongs to split {owner.get(t['subject'])!r}")
-        if Path(t["file"]).is_absolute() or ".." in Path(t["file"]).parts:
-            raise DatasetError(f"{mpath}: tasks[{i}].file {t['file']!r} must be relative, inside the dataset")
-        if not (root / t["file"]).is_file():
-            raise DatasetError(f"{mpath}: tasks[{i}].file {t['file']!r} does not exist under {root}")
+    fmt.validate_manifest(manifest, mpath, root)
+    return Dataset(root=root, manifest=manifest, manifest_sha256=sha256_file(mpath), verify=verify)
 
 
 def _open_shard(ds: Dataset, task: dict, split: str):
-    import h5py
-
-    path = ds.root / task["file"]
-    h = h5py.File(path, "r")
-    fmt = h.attrs.get("format")
-    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
-    ssplit = h.attrs.get("split")
-    ssplit = ssplit.decode() if isinstance(ssplit, bytes) else ssplit
-    if fmt != SHARD_FORMAT:
-        h.close()
-        raise DatasetError(f"{path}: attribute 'format' is {fmt!r}, expected {SHARD_FORMAT!r}")
-    if ssplit != split or task["split"] != split:
-        h.close()
-        raise DatasetError(f"{path}: shard split {ssplit!r} / manifest split {task['split']!r}, "
-                           f"but split {split!r} was requested; refusing to mix splits")
-    return h
+    _check_split(split)
+    return fmt.open_shard(ds.root, task, split, verify=ds.verify)
 
 
 def _read(h, name: str, path: Path, sl=slice(None)):
-    try:
-        return h[name][sl]
-    except KeyError:
-        raise DatasetError(f"{path}: dataset {name!r} missing") from None
+    return fmt.read(h, name, sl)
 
 
 def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), sample_select=None
@@ -230,7 +179,7 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
                         out["shape_context"] = _read(h, "samples/shape_context", path, fi)[sel]
                     if need_vox:
                         # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
-                        ijk = h["voxels/ijk"][offsets[fi]:offsets[fi + 1]][index[sel]]
+                        ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
                         out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
                 yield out
 

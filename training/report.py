@@ -1,7 +1,9 @@
 """Markdown training report with PNGs under ``reports/<dataset name>/``, the paper's numbers beside ours.
 
 Every file is written atomically (temp + ``os.replace``), so a reader never sees half a report; the
-Markdown is written last, after the figures it links.
+Markdown is written last, after the figures it links. The default folder comes from :func:`report_dir`,
+which never leaves ``reports/`` whatever the dataset calls itself (a dataset named ``..`` once made
+``train`` overwrite the checkout's README).
 """
 
 from __future__ import annotations
@@ -11,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from models.io_utils import write_bytes_atomic, write_json_atomic
+from models.names import UnsafeNameError, check_name, path_under
 from models.parts import PARTS
 from training import evaluate as ev
 
-__all__ = ["write_report", "PAPER_PART_ACCURACY", "PAPER_TABLE1"]
+__all__ = ["write_report", "report_dir", "PAPER_PART_ACCURACY", "PAPER_TABLE1"]
 
 #: The paper: synthetic walking, 200 test frames, classifiers trained on 100 frames.
 PAPER_PART_ACCURACY = {"rf": 55.05, "svm": 54.633}
@@ -28,6 +31,15 @@ PAPER_TABLE1 = {
 MAX_ORIENTATION_PLOTS = 12
 _LABEL = {"rf": "random forest", "svm": "linear SVM one-vs-rest (IRLS-calibrated)", "rvm": "non-linear (RVM)",
           "linear": "linear (ridge)"}
+
+
+def report_dir(dataset_name: str, base="reports") -> Path:
+    """``base/<dataset_name>``, refused (``ValueError``) unless the name is a safe single path component
+    and the folder stays under ``base`` (symlinks included)."""
+    try:
+        return path_under(base, check_name("dataset name (report folder)", dataset_name))
+    except UnsafeNameError as exc:
+        raise ValueError(f"report folder: {exc}; pass --report to choose one") from None
 
 
 def _safe(name: str) -> str:

@@ -14,8 +14,10 @@ frames is harmless and keeps every body inside the carve bounds).
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,6 +25,10 @@ import numpy as np
 
 from datagen.dataset import manifest as mf
 from datagen.dataset.config import DatasetConfig
+from models import dataset_format as fmt
+from models.names import UnsafeNameError, check_name, path_under
+
+log = logging.getLogger(__name__)
 
 WRAP_M = 1.0
 #: per-process state of a worker: body model, current subject scene, motion cache, task count
@@ -62,6 +68,11 @@ def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
         name = path.stem
         if name in out:  # same trial in two folders: qualify by the folder
             name = f"{path.parent.name}_{path.stem}"
+        try:  # the name becomes part of a shard file name
+            check_name("sequence name", name)
+        except UnsafeNameError as exc:
+            errors.append(f"{path}: {exc}")
+            continue
         out[name] = {"source": str(path.relative_to(root)) if path.is_relative_to(root) else str(path),
                      "root": str(root), "n_frames": mot.n_frames}
     return dict(sorted(out.items())), errors
@@ -106,7 +117,7 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
                 start, stop = chunk[0], chunk[-1] + 1
                 key = f"s{s:03d}_{q}_f{start:04d}-{stop:04d}"
                 tasks.append({"key": key, "split": sp, "subject": s, "sequence": q, "start": start,
-                              "stop": stop, "stride": stride, "file": f"shards/{key}.h5",
+                              "stop": stop, "stride": stride, "file": fmt.shard_file(key),
                               "sha256": None, "n_frames": len(chunk), "n_voxels": None, "bytes": None})
     for q in seqs:
         seqs[q]["split"] = seq_split[q]
@@ -140,10 +151,38 @@ def _clean_bpy_path() -> None:
         sys.path[:] = [p for p in sys.path if not (f"{os.sep}bpy{os.sep}" in p and f"{os.sep}scripts" in p)]
 
 
+def _exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """In a worker process: exit as soon as the build process that started it is gone.
+
+    Why: loky workers outlive a SIGKILLed parent, finish their task and write
+    shards nobody records, then idle holding their memory. A daemon thread polls ``os.getppid()``
+    (reparenting changes it) rather than ``PR_SET_PDEATHSIG``, which fires when the *thread* that forked
+    the worker exits and so can kill healthy workers of a thread-spawning executor.
+    """
+    if _STATE.get("watchdog") or os.getpid() == parent_pid or os.getppid() != parent_pid:
+        return  # in the build process itself (n_jobs=1), already watching, or a remote worker
+
+    def watch():
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="hullforge-exit-with-parent", daemon=True).start()
+    _STATE["watchdog"] = True
+
+
+def _worker_init(parent_pid: int) -> None:
+    """loky initializer: every worker watches its parent from start-up (idle workers too)."""
+    _exit_with_parent(parent_pid)
+
+
 def run_task(task: dict, ctx: dict) -> dict:
     """Generate one shard. ctx: config, body_model (path), sequences, out (folder, or None to return
     the bytes instead of writing them: remote workers need no shared filesystem). Returns the manifest
     fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
+    if ctx.get("parent_pid"):
+        _exit_with_parent(int(ctx["parent_pid"]))
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     _clean_bpy_path()
     from datagen.dataset.shards import shard_bytes
@@ -152,8 +191,10 @@ def run_task(task: dict, ctx: dict) -> dict:
 
     config: DatasetConfig = ctx["config"]
     if _STATE.get("body_path") != ctx["body_model"]:
+        watching = _STATE.get("watchdog")
         _STATE.clear()
-        _STATE.update(body_path=ctx["body_model"], body=load_body_model(ctx["body_model"]), motions={})
+        _STATE.update(watchdog=watching, body_path=ctx["body_model"], body=load_body_model(ctx["body_model"]),
+                      motions={})
     body = _STATE["body"]
     s = int(task["subject"])
     if _STATE.get("subject") != (s, config.sha256()):
@@ -182,14 +223,11 @@ def run_task(task: dict, ctx: dict) -> dict:
             "config_sha256": config.sha256()}
     t0 = time.perf_counter()
     data = shard_bytes(frames, meta, config.carve.voxel_size, config.store_silhouettes)
-    out = {"key": task["key"], "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-           "n_frames": len(frames), "n_voxels": int(sum(len(fr.ijk) for fr in frames))}
+    out = {"key": task["key"], **fmt.shard_entry(data)}
     if ctx.get("out") is None:
         out["data"] = data
     else:
-        from models.io_utils import write_bytes_atomic
-
-        write_bytes_atomic(Path(ctx["out"]) / task["file"], data)
+        fmt.write_shard(ctx["out"], task["file"], data)
     timings["write"] = time.perf_counter() - t0
     out["timings"] = timings
     out["pid"] = os.getpid()
@@ -200,15 +238,16 @@ def run_task(task: dict, ctx: dict) -> dict:
 # ------------------------------------------------------------------------------------- executors
 def _run_local(pending, ctx, workers: int, per_worker: int):
     """Yield results as tasks finish; joblib/loky processes, recycled every ``per_worker`` tasks each."""
-    from joblib import Parallel, delayed
+    from joblib import Parallel, delayed, parallel_config
     from joblib.externals.loky import get_reusable_executor
 
     wave = max(1, workers * per_worker)
     for a in range(0, len(pending), wave):
         chunk = pending[a:a + wave]
-        par = Parallel(n_jobs=min(workers, len(chunk)), backend="loky", return_as="generator_unordered",
-                       batch_size=1, pre_dispatch="2*n_jobs")
-        yield from par(delayed(run_task)(t, ctx) for t in chunk)
+        with parallel_config(backend="loky", initializer=_worker_init, initargs=(os.getpid(),)):
+            par = Parallel(n_jobs=min(workers, len(chunk)), return_as="generator_unordered", batch_size=1,
+                           pre_dispatch="2*n_jobs")
+            yield from par(delayed(run_task)(t, ctx) for t in chunk)
         get_reusable_executor().shutdown(wait=True)  # recycle: fresh Blender processes for the next wave
 
 
@@ -244,30 +283,42 @@ def ensure_body_model(config: DatasetConfig) -> Path:
     except FileNotFoundError:
         from datagen.body.build import build_and_save
 
-        print("no body model artifact: building it first (hullforge body build)", file=sys.stderr)
+        log.warning("no body model artifact: building it first (hullforge body build)")
         return build_and_save()
 
 
 def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "local",
           scheduler: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
     """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
+    from models.folder_lock import folder_lock
+
+    try:
+        folder = Path(out) if out else path_under("data", check_name("dataset name", config.name))
+    except UnsafeNameError as exc:
+        raise ValueError(f"dataset config: field 'name': {exc}") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    # One build per folder: the read-check-write of the manifest, the stray clean-up and every shard
+    # write happen under the lock, so two builds never mix (the second refuses, naming the first).
+    with folder_lock(folder, f"hullforge datasets build {config.dataset_id}"):
+        return _build_locked(config, folder, backend, scheduler, workers, progress)
+
+
+def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: str | None,
+                  workers: int | None, progress: bool) -> dict:
     from tqdm import tqdm
 
-    from datagen.dataset.shards import shard_ok
     from models.body import load_body_model
     from models.camera import save_rig
-    from models.io_utils import write_bytes_atomic
 
     t_start = time.perf_counter()
-    folder = Path(out) if out else Path("data") / config.name
-    (folder / "shards").mkdir(parents=True, exist_ok=True)
-    for stray in (folder / "shards").glob(".*.tmp"):
-        stray.unlink()  # temp files of a killed run
+    (folder / fmt.SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    for stray in (folder / fmt.SHARD_DIR).glob(".*.tmp"):
+        stray.unlink()  # temp files of a killed run (no other build can be writing: we hold the lock)
     body_path = ensure_body_model(config)
     body = load_body_model(body_path)
     tasks, split, seqs, errors = plan(config)
     for e in errors:
-        print(f"warning: motion skipped: {e}", file=sys.stderr)
+        log.warning("motion skipped: %s", e)
     old = mf.read_manifest(folder)
     if old is not None and old.get("config_sha256") != config.sha256():
         raise ValueError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
@@ -283,13 +334,19 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     pending = []
     for t in tasks:
         prev = known.get(t["key"])
-        if prev and prev.get("sha256") and shard_ok(folder / t["file"], prev["sha256"]):
+        try:
+            if not (prev and prev.get("sha256")):
+                raise fmt.ShardError(folder / t["file"], "not built")
+            fmt.verify_shard(folder, {**t, "sha256": prev["sha256"], "bytes": prev.get("bytes")})
             t.update({k: prev[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
-        else:
+        except fmt.ShardError as exc:
+            if prev and prev.get("sha256"):
+                log.info("regenerating %s", exc)
             pending.append(t)
     mf.write_manifest(folder, manifest)
     by_key = {t["key"]: t for t in tasks}
-    ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder)}
+    ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder),
+           "parent_pid": os.getpid()}
     n_frames = sum(t["n_frames"] for t in pending)
     stage: dict = {}
     workers = workers or config.jobs.workers
@@ -302,7 +359,7 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
         for r in results:
             t = by_key[r["key"]]
             if "data" in r:
-                write_bytes_atomic(folder / t["file"], r["data"])
+                fmt.write_shard(folder, t["file"], r["data"], sha256=r["sha256"])
             t.update({k: r[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
             for k, v in r["timings"].items():
                 stage[k] = stage.get(k, 0.0) + v

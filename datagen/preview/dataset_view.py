@@ -3,18 +3,21 @@
 The picture is an orthographic splat of the voxels (front and side views, painter's order, nearer
 voxels drawn last and a little brighter), coloured with ``models.parts.palette()``, beside the frame's
 silhouettes when the dataset stores them. PIL only: no plotting library needed.
+
+Both verify before they read (``models.dataset_format``): ``inspect`` checks every shard against the
+manifest and lists each bad one; ``show`` reads its frame from the verified shard, never through the
+virtual ``dataset.h5`` (which would show a missing shard as zeros).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
 from PIL import Image, ImageDraw
 
 from datagen.dataset import manifest as mf
-from datagen.dataset.shards import read_frame
+from models import dataset_format as fmt
 from models.parts import N_PARTS, PARTS, palette
 
 
@@ -23,18 +26,40 @@ def _folder(path) -> Path:
     return p.parent if p.suffix == ".h5" else p
 
 
-def inspect_dataset(path) -> dict:
-    """Summary dict (and its ``text`` rendering): frames per split, voxels per frame, labels, bytes."""
-    folder = _folder(path)
+def _manifest(folder: Path) -> dict:
     man = mf.read_manifest(folder)
     if man is None:
         raise FileNotFoundError(f"{folder}: no {mf.MANIFEST}; not a dataset folder")
-    merged = folder / mf.MERGED
-    if not merged.exists():
-        raise FileNotFoundError(f"{merged}: missing; rerun `hullforge datasets build` to complete it")
+    return man
+
+
+def check_shards(folder, man: dict, verify: str = "full") -> list[str]:
+    """One line per bad shard (not built, missing, truncated, changed, unreadable); empty if all good."""
+    problems = []
+    for t in man["tasks"]:
+        try:
+            fmt.verify_shard(folder, t, verify)
+        except fmt.ShardError as exc:
+            problems.append(str(exc))
+    return problems
+
+
+def inspect_dataset(path, verify: str = "full") -> dict:
+    """Summary dict (and its ``text`` rendering): frames per split, voxels per frame, labels, bytes.
+
+    Every shard is verified first (``verify``: "full" hashes each, "fast" trusts size + times recorded
+    by an earlier full check); ``problems`` lists the bad ones and then nothing else is read.
+    """
+    folder = _folder(path)
+    man = _manifest(folder)
     tasks = man["tasks"]
+    problems = check_shards(folder, man, verify)
+    if problems:
+        text = "\n".join([f"dataset {man['id']}  ({folder}): {len(problems)} of {len(tasks)} shards bad"]
+                         + [f"  BAD {p}" for p in problems])
+        return {"id": man["id"], "folder": str(folder), "complete": False, "problems": problems, "text": text}
     done = [t for t in tasks if t.get("sha256")]
-    with h5py.File(merged, "r") as f:
+    with fmt.open_merged(folder, man, verify=None) as f:
         F = int(f["frames/subject"].shape[0])
         off = f["frames/voxel_offset_global"][:]
         per = np.diff(off)
@@ -50,7 +75,7 @@ def inspect_dataset(path) -> dict:
     splits = {k: {"subjects": v["subjects"], "sequences": v["sequences"],
                   "frames": sum(t["n_frames"] for t in done if t["split"] == k)} for k, v in man["split"].items()}
     info = {
-        "id": man["id"], "folder": str(folder), "complete": bool(man.get("complete")),
+        "id": man["id"], "folder": str(folder), "complete": bool(man.get("complete")), "problems": [],
         "shards": f"{len(done)}/{len(tasks)}", "frames": F, "voxel_size_m": vs,
         "voxels_per_frame": {"mean": float(per.mean()) if F else 0.0, "min": int(per.min()) if F else 0,
                              "max": int(per.max()) if F else 0},
@@ -106,10 +131,14 @@ def splat(centres, labels, axes=(0, 2), depth_axis=1, height: int = 360, extent=
 def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
     """Write a PNG: hull front + side views coloured by part, then the frame's silhouettes."""
     folder = _folder(path)
-    merged = folder / mf.MERGED
-    if not merged.exists():
-        raise FileNotFoundError(f"{merged}: missing; build the dataset first")
-    d = read_frame(merged, frame)
+    man = _manifest(folder)
+    done = [t for t in man["tasks"] if t.get("sha256")]
+    starts = np.cumsum([0] + [int(t["n_frames"]) for t in done])
+    if not 0 <= frame < starts[-1]:
+        raise IndexError(f"{folder}: frame {frame} out of range [0, {starts[-1]})")
+    i = int(np.searchsorted(starts, frame, side="right") - 1)
+    with fmt.open_shard(folder, done[i]) as h:  # the frame's own shard, verified
+        d = fmt.read_frame(h, frame - int(starts[i]))
     c, lab = d["centres"], d["label"]
     lo, hi = c.min(axis=0) - 0.1, c.max(axis=0) + 0.1
     front = splat(c, lab, (0, 2), 1, height, ((lo[0], hi[0]), (lo[2], hi[2])), towards=-1)

@@ -1,0 +1,59 @@
+"""One writer per folder: a second holder is refused naming the first; a dead holder's lock is taken over."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from models.folder_lock import LOCK_NAME, FolderLockedError, folder_lock
+
+HOLD = """
+import sys, time
+from models.folder_lock import folder_lock
+with folder_lock(sys.argv[1], "test holder"):
+    print("held", flush=True)
+    time.sleep(60)
+"""
+
+
+def _holder(folder):
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(folder)], stdout=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test_second_holder_is_refused_naming_the_first(tmp_path):
+    p = _holder(tmp_path)
+    try:
+        with pytest.raises(FolderLockedError, match=rf"locked by pid {p.pid} on .* \(test holder\)"):
+            with folder_lock(tmp_path, "second"):
+                pass
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_dead_holders_lock_is_taken_over(tmp_path):
+    p = _holder(tmp_path)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    note = json.loads((tmp_path / LOCK_NAME).read_text())
+    assert note["pid"] == p.pid  # the dead holder's note is still there...
+    with folder_lock(tmp_path, "after"):  # ...but the kernel released its flock
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+    assert (tmp_path / LOCK_NAME).read_text() == ""
+
+
+def test_lock_is_exclusive_within_a_process_and_released_after(tmp_path):
+    with folder_lock(tmp_path, "first"):
+        with pytest.raises(FolderLockedError, match=f"pid {os.getpid()}"):
+            with folder_lock(tmp_path, "second"):
+                pass
+    with folder_lock(tmp_path, "third"):  # released on exit: free again
+        pass
