@@ -249,9 +249,10 @@ def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
         workers: list[int] = []
         while time.time() < deadline and len(workers) < 2:
             assert proc.poll() is None, "build finished before its workers were seen"
-            workers = [c for c in _children(proc.pid) if "loky" in Path(f"/proc/{c}/cmdline").read_text()]
+            workers = [c for c in _children(proc.pid) if "popen_loky" in Path(f"/proc/{c}/cmdline").read_text()]
             time.sleep(0.02)
         assert len(workers) >= 2
+        time.sleep(1.0)  # let them start working (the kill may also land before a worker started)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.time() + 30

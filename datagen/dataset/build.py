@@ -151,7 +151,7 @@ def _clean_bpy_path() -> None:
         sys.path[:] = [p for p in sys.path if not (f"{os.sep}bpy{os.sep}" in p and f"{os.sep}scripts" in p)]
 
 
-def _exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+def _exit_with_parent(parent_pid: int, local: bool = False, poll_s: float = 1.0) -> None:
     """In a worker process: exit as soon as the build process that started it is gone.
 
     Why: loky workers outlive a SIGKILLed parent, finish their task and write
@@ -159,8 +159,12 @@ def _exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
     (reparenting changes it) rather than ``PR_SET_PDEATHSIG``, which fires when the *thread* that forked
     the worker exits and so can kill healthy workers of a thread-spawning executor.
     """
-    if _STATE.get("watchdog") or os.getpid() == parent_pid or os.getppid() != parent_pid:
-        return  # in the build process itself (n_jobs=1), already watching, or a remote worker
+    if _STATE.get("watchdog") or os.getpid() == parent_pid:
+        return  # already watching, or in the build process itself (n_jobs=1)
+    if os.getppid() != parent_pid:
+        if local:  # a local worker whose build died before the worker started
+            os._exit(3)
+        return  # a remote (Dask) worker: its parent is not the build
 
     def watch():
         while True:
@@ -174,7 +178,7 @@ def _exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
 
 def _worker_init(parent_pid: int) -> None:
     """loky initializer: every worker watches its parent from start-up (idle workers too)."""
-    _exit_with_parent(parent_pid)
+    _exit_with_parent(parent_pid, local=True)
 
 
 def run_task(task: dict, ctx: dict) -> dict:
