@@ -160,16 +160,23 @@ def test_corrupt_truncated_missing_shards_regenerated(reference, tiny_config, tm
 
 
 def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
+    """The project's own LocalCluster path (models.cluster: loopback, free ports, waits for its workers),
+    and a scheduler given by address, both give the local run's bytes."""
     distributed = pytest.importorskip("distributed")
     from datagen.dataset.build import build
+    from models.cluster import dask_client
 
     out = tmp_path / "tiny"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
-        summary = build(load_config(tiny_config), out=out, backend="dask", scheduler=cluster.scheduler_address,
-                        progress=False)
+    summary = build(load_config(tiny_config), out=out, backend="dask", workers=2, progress=False)
     assert summary["generated"] == summary["tasks"]
     _assert_same(reference, out)
+    out2 = tmp_path / "tiny2"
+    with dask_client(None, 2) as client:
+        assert isinstance(client, distributed.Client)
+        summary = build(load_config(tiny_config), out=out2, backend="dask", scheduler=client.scheduler.address,
+                        progress=False)
+    assert summary["generated"] == summary["tasks"]
+    _assert_same(reference, out2)
 
 
 def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):

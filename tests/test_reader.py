@@ -237,3 +237,29 @@ def test_shard_symlinked_out_of_the_folder_is_refused(dataset, tmp_path):
     os.symlink(outside, p)
     with pytest.raises(DatasetError, match="outside"):
         open_dataset(bad)
+
+
+def test_pose_eval_frames_go_through_the_reader_checks(dataset, tmp_path):
+    import shutil
+
+    from training.pose_eval import iter_frames as pose_frames
+
+    frames = list(pose_frames(open_dataset(dataset), "test", with_shape_context=True))
+    assert len(frames) == open_dataset(dataset).n_frames("test") == 6
+    f = frames[0]
+    assert f["shape_context"].shape == (80, 1600) and f["sample_index"].shape == (80,)
+    assert len(f["hull"].centres()) > 80 and f["subject"] == 3
+    bad, m = _copy(dataset, tmp_path)
+    test_task = next(t for t in m["tasks"] if t["split"] == "test")
+    train_task = next(t for t in m["tasks"] if t["split"] == "train")
+    shutil.copyfile(bad / train_task["file"], bad / test_task["file"])  # a train shard in the test split
+    test_task.update(sha256=train_task["sha256"], bytes=train_task["bytes"])
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="refusing to mix splits"):
+        list(pose_frames(open_dataset(bad), "test"))
+    p = bad / test_task["file"]
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="sha256"):
+        list(pose_frames(open_dataset(bad), "test"))

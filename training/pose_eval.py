@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.dataset_format import unpack_masks
+from models.dataset_format import FRAME_FIELDS, read, unpack_masks
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
@@ -42,32 +42,28 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
     """One dict per frame of ``split``: hull (VoxelGrid), sample_index (S,), orientation (3,), root (3,),
     heads/tails (31, 3), joints (17, 3), subject, sequence, task key, masks (C, H, W) bool or None, and
     shape_context (S, 1600) float32 if asked. Reads one shard at a time."""
-    from training.reader import FRAME_FIELDS, _open_shard, _read
-
     n = 0
     widths = _rig_widths(ds)
     for task in ds.tasks(split):
-        path = ds.root / task["file"]
-        with _open_shard(ds, task, split) as h:  # verified, split-checked (training.reader)
+        with ds.open_shard(task, split) as h:  # verified and split-checked (training.reader)
             size = float(h.attrs["voxel_size"])
-            off = _read(h, "frames/voxel_offset", path)
-            origin = _read(h, "frames/grid_origin", path).astype(np.float64)
-            fr = {k: _read(h, FRAME_FIELDS[k], path)
-                  for k in ("orientation", "root", "bone_heads", "bone_tails", "joints")}
-            sidx = _read(h, "samples/index", path)
+            off = read(h, "frames/voxel_offset")
+            origin = read(h, "frames/grid_origin").astype(np.float64)
+            fr = {k: read(h, FRAME_FIELDS[k]) for k in ("orientation", "root", "bone_heads", "bone_tails", "joints")}
+            sidx = read(h, "samples/index")
             has_masks = "silhouettes/masks" in h
             for f in range(int(task["n_frames"])):
-                ijk = _read(h, "voxels/ijk", path, slice(off[f], off[f + 1])).astype(np.int32)
+                ijk = read(h, "voxels/ijk", slice(off[f], off[f + 1])).astype(np.int32)
                 d = {"hull": VoxelGrid(origin[f], size, ijk), "sample_index": sidx[f].astype(np.int64),
                      "orientation": fr["orientation"][f].astype(np.float64), "root": fr["root"][f].astype(np.float64),
                      "heads": fr["bone_heads"][f].astype(np.float64), "tails": fr["bone_tails"][f].astype(np.float64),
                      "joints": fr["joints"][f].astype(np.float64), "subject": int(task["subject"]),
                      "sequence": str(task["sequence"]), "task": task["key"], "masks": None}
                 if has_masks:
-                    bits = unpack_masks(h, _read(h, "silhouettes/masks", path, f))
+                    bits = unpack_masks(h, read(h, "silhouettes/masks", f))
                     d["masks"] = [bits[c, :, : widths[c]] if widths else bits[c] for c in range(len(bits))]
                 if with_shape_context:
-                    d["shape_context"] = _read(h, "samples/shape_context", path, f).astype(np.float32)
+                    d["shape_context"] = read(h, "samples/shape_context", f).astype(np.float32)
                 yield d
                 n += 1
                 if max_frames is not None and n >= max_frames:
@@ -99,9 +95,7 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dic
     bw = fit_bandwidths([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw)[0]) @ Rz for p, q, t, Rz in frames]
     cfg = ds.manifest.get("config", {})
-    from training.reader import _open_shard
-
-    with _open_shard(ds, ds.tasks(split)[0], split) as h:
+    with ds.open_shard(ds.tasks(split)[0], split) as h:
         voxel = float(h.attrs["voxel_size"])
     rt.update(root_offset=np.mean(offsets_root, axis=0).tolist(), bandwidths=bw.tolist(),
               part_offsets=np.mean(offs, axis=0).tolist(), voxel_size=voxel,

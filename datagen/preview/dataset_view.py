@@ -135,7 +135,7 @@ def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
     done = [t for t in man["tasks"] if t.get("sha256")]
     starts = np.cumsum([0] + [int(t["n_frames"]) for t in done])
     if not 0 <= frame < starts[-1]:
-        raise IndexError(f"{folder}: frame {frame} out of range [0, {starts[-1]})")
+        raise fmt.DatasetError(f"{folder}: frame {frame} out of range [0, {starts[-1]})")
     i = int(np.searchsorted(starts, frame, side="right") - 1)
     with fmt.open_shard(folder, done[i]) as h:  # the frame's own shard, verified
         d = fmt.read_frame(h, frame - int(starts[i]))
