@@ -296,8 +296,9 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
     from models.folder_lock import folder_lock
 
-    try:
-        folder = Path(out) if out else path_under("data", check_name("dataset name", config.name))
+    try:  # the name goes into the manifest (readers refuse an unsafe one) and names the default folder
+        name = check_name("dataset name", config.name)
+        folder = Path(out) if out else path_under("data", name)
     except UnsafeNameError as exc:
         raise ValueError(f"dataset config: field 'name': {exc}") from None
     folder.mkdir(parents=True, exist_ok=True)
