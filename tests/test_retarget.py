@@ -189,16 +189,37 @@ def test_daz_thighs_do_not_cross_and_legs_follow_source(path, rest):
         d = _segment_distance(h[:, B["LeftUpLeg"]], h[:, B["LeftLeg"]], h[:, B["RightUpLeg"]],
                               h[:, B["RightLeg"]])
         assert d.min() > 0.08, (path.stem, d.min(), np.mean(d < 0.02))
-    # knees / ankles relative to the hip joint follow the source's (scaled): only bone lengths differ
+    # Knees / ankles relative to the hip joint follow the source's (scaled) up to bone lengths, exactly.
+    # The retarget copies directions, not lengths, and every Daz-friendly file carries the same fixed Daz
+    # skeleton (thigh 36.8 cm, shin 45.4 cm for all subjects; scaled by hip_ratio 1.05: 0.387 / 0.478 m)
+    # while the rig has thigh 0.421 / shin 0.382 m. The knee offset is then the constant |dl_thigh| and
+    # the ankle offset |dl_thigh u_thigh + dl_shin u_shin|, which grows with knee flexion (the two length
+    # differences have opposite signs) up to |dl_thigh| + |dl_shin| = 0.130 m at full flexion. Measured:
+    # that prediction equals the error to 1e-15 m in every frame of all 12 files; the former fixed 0.12 m
+    # tolerance only failed for the deepest knee bends (09_11 run: 129 deg, 0.1203 m; 85_02 jump twist:
+    # 135 deg, 0.1223 m). So the tolerance was wrong, not the retargeting: the test now predicts the
+    # offset from the source's own directions and allows 5 mm (~0.7 deg of direction error per bone).
     h, _ = sk.pose_skeleton(H, T, r.rotations, r.root_position)
     first = 1 if r.info["dropped_tpose"] else 0
     P = m.forward_kinematics()[1][first:] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
     j = {n: i for i, n in enumerate(m.joints)}
+
+    def unit(v):
+        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        return v / n, n[..., 0]
+
     for s, side in (("l", "Left"), ("r", "Right")):
         hip_o, hip_s = h[:, B[f"{side}UpLeg"]], P[:, j[f"{s}Thigh"]]
-        for ours, src, tol in ((f"{side}Leg", f"{s}Shin", 0.06), (f"{side}Foot", f"{s}Foot", 0.12)):
+        u_thigh, l_thigh = unit(P[:, j[f"{s}Shin"]] - hip_s)
+        u_shin, l_shin = unit(P[:, j[f"{s}Foot"]] - P[:, j[f"{s}Shin"]])
+        d_thigh = np.linalg.norm(H[B[f"{side}Leg"]] - H[B[f"{side}UpLeg"]]) - l_thigh       # (F,)
+        d_shin = np.linalg.norm(H[B[f"{side}Foot"]] - H[B[f"{side}Leg"]]) - l_shin
+        expect = {f"{side}Leg": np.abs(d_thigh),
+                  f"{side}Foot": np.linalg.norm(d_thigh[:, None] * u_thigh + d_shin[:, None] * u_shin, axis=1)}
+        for ours, src in ((f"{side}Leg", f"{s}Shin"), (f"{side}Foot", f"{s}Foot")):
             err = np.linalg.norm((h[:, B[ours]] - hip_o) - (P[:, j[src]] - hip_s), axis=1)
-            assert err.max() < tol, (path.stem, ours, err.max())
+            assert np.abs(err - expect[ours]).max() < 0.005, (path.stem, ours, np.abs(err - expect[ours]).max())
+            assert err.max() <= np.abs(d_thigh).max() + np.abs(d_shin).max() + 0.005, (path.stem, ours)
 
 
 #: One file per naming scheme, with the source joints whose rest offsets fix thigh / shin / foot.
