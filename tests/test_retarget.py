@@ -28,8 +28,8 @@ def bone_direction_errors(m: BvhMotion, r: rt.RigMotion, heads, tails) -> dict[s
     """Max angle (degrees) over frames between our posed bone and the source's posed segment, for
     bones whose source tail is a direct child or an End Site (positions from the source's own FK)."""
     G, P = m.forward_kinematics()
-    first = 1 if r.info["dropped_tpose"] else 0
-    G, P = G[first:], P[first:]
+    kept = r.info["source_frames"]
+    G, P = G[kept], P[kept]
     idx = {n: i for i, n in enumerate(m.joints)}
     out = {}
     for bone, (src, tail) in r.info["segments"].items():
@@ -93,7 +93,7 @@ def test_tpose_frame_faces_minus_y_with_arms_out(rest):
     H, T = rest
     m = load_bvh(CMU / "mb_verbatim" / "01_01.bvh", max_frames=3)
     assert rt.is_tpose_frame(m)
-    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_tpose=False))
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_tpose=False, drop_calibration=False))
     heads, tails = sk.pose_skeleton(H, T, r.rotations[0], r.root_position[0])
     B = sk.BONE_INDEX
     foot = tails[B["LeftFoot"]] - heads[B["LeftFoot"]]
@@ -200,8 +200,7 @@ def test_daz_thighs_do_not_cross_and_legs_follow_source(path, rest):
     # 135 deg, 0.1223 m). So the tolerance was wrong, not the retargeting: the test now predicts the
     # offset from the source's own directions and allows 5 mm (~0.7 deg of direction error per bone).
     h, _ = sk.pose_skeleton(H, T, r.rotations, r.root_position)
-    first = 1 if r.info["dropped_tpose"] else 0
-    P = m.forward_kinematics()[1][first:] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
+    P = m.forward_kinematics()[1][r.info["source_frames"]] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
     j = {n: i for i, n in enumerate(m.joints)}
 
     def unit(v):
@@ -263,8 +262,7 @@ def test_pelvis_rigid_legs_follow_source_feet_on_floor(key, rest):
     assert np.abs(sep - rest_sep).max() < 1e-3, (key, sep.min(), sep.max(), rest_sep)
 
     G, P = m.forward_kinematics()
-    first = 1 if r.info["dropped_tpose"] else 0
-    G, P = G[first:], P[first:]
+    G, P = G[r.info["source_frames"]], P[r.info["source_frames"]]
     seg = rt.source_segments(m, rt.bone_map(r.scheme, m.joints), *rt.rest_positions(m))
     for side in ("Left", "Right"):
         for bone in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
@@ -280,3 +278,65 @@ def test_pelvis_rigid_legs_follow_source_feet_on_floor(key, rest):
     r30 = rt.retarget(m, H, T)                                 # default 30 fps output: grounded too
     assert abs(rt.lowest_joint_percentile(H, T, r30.rotations, r30.root_position)
                - rt.rest_lowest_joint(H, T)) < 0.01
+
+
+def _limb_offsets_from_rest(m: BvhMotion, frames) -> np.ndarray:
+    """(len(frames),) largest angle (degrees) of an upper arm / forearm / thigh / shin from its rest
+    (T-pose) direction, relative to the root, from the source's own forward kinematics."""
+    seg = rt.source_segments(m, rt.bone_map(rt.detect_scheme(m.joints), m.joints), *rt.rest_positions(m))
+    G = m.forward_kinematics()[0][frames]
+    idx = {n: i for i, n in enumerate(m.joints)}
+    out = []
+    for b in rt.CALIBRATION_BONES:
+        src, _, d = seg[b]
+        d = d / np.linalg.norm(d)
+        v = np.einsum("fji,fjk,k->fi", G[:, 0], G[:, idx[src]], d)
+        out.append(np.degrees(np.arccos(np.clip(v @ d, -1, 1))))
+    return np.max(out, axis=0)
+
+
+@needs_cmu
+def test_calibration_lead_dropped_on_daz_file(rest):
+    """The Daz-friendly cgspeed files blend from their synthetic T-pose into the capture over source frames
+    1-5 (limbs turning at ~3000 deg/s, frame 1 within 23 deg of the T-pose): those 5 frames are dropped,
+    in all 12 files (the survey in the module doc); no mb file loses a frame."""
+    H, T = rest
+    m = load_bvh(CMU / "daz_verbatim" / "05_01.bvh", max_frames=240)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    assert r.info["dropped_tpose"] and r.info["dropped_calibration"] == 5
+    np.testing.assert_array_equal(r.info["source_frames"], np.arange(6, 240))
+    assert _limb_offsets_from_rest(m, [1])[0] < rt.CALIBRATION_MAX_DEG           # near the T-pose
+    assert _limb_offsets_from_rest(m, [6])[0] > 60                                # the capture proper
+    full = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_calibration=False))
+    assert full.n_frames == r.n_frames + 5 and full.info["dropped_calibration"] == 0
+    np.testing.assert_allclose(full.rotations[5:], r.rotations, atol=1e-12)
+    # the kept motion starts settled: the limb directions turn slowly from the first kept frame on
+    heads, tails = sk.pose_skeleton(H, T, r.rotations[:3], r.root_position[:3])
+    d = tails[:, sk.BONE_INDEX["LeftArm"]] - heads[:, sk.BONE_INDEX["LeftArm"]]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip(np.sum(d[1:] * d[:-1], 1), -1, 1))).max() * r.fps < 600
+    for f in ("mb_verbatim/05_11.bvh", "mb_verbatim/05_08.bvh"):             # arms-spread dance starts
+        mm = load_bvh(CMU / f, max_frames=240)
+        assert rt.retarget(mm, H, T, rt.RetargetConfig(fps=None)).info["dropped_calibration"] == 0, f
+
+
+@needs_cmu
+def test_frames_far_below_the_floor_dropped(rest):
+    """A root metres below the floor in the first frames (as some cgspeed files have; none of the 79
+    here does, so a real walk gets 8 such frames): they are dropped, the rest is unchanged."""
+    H, T = rest
+    m = load_bvh(CMU / "mb_modified" / "02_01.bvh", max_frames=200)
+    ref = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True))
+    assert ref.info["dropped_below_floor"] == 0 and ref.n_frames == 200
+    ty = m.channel_index[0][list(m.channels[0]).index("Yposition")]
+    m.frames[:8, ty] -= 3.0 / rt.CMU_UNIT_M                                      # 3 m down
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True))
+    assert r.info["dropped_below_floor"] == 8
+    np.testing.assert_array_equal(r.info["source_frames"], np.arange(8, 200))
+    np.testing.assert_allclose(r.rotations, ref.rotations[8:], atol=1e-12)
+    np.testing.assert_allclose(r.root_position, ref.root_position[8:], atol=0.01)  # grounding barely moves
+    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    assert np.concatenate([heads, tails], 1)[..., 2].min() > -0.08
+    kept = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True, below_floor_m=0))
+    assert kept.n_frames == 200
+    assert rt.below_floor(np.array([0.0, 0.02, -0.4, -2.0, 0.05])).tolist() == [False] * 3 + [True, False]

@@ -39,10 +39,20 @@ skeleton: the 5th percentile over frames of the per-frame lowest posed joint (bo
 toes and feet when standing) is put at the rig's rest lowest-joint height above the floor (the rest
 skeleton's lowest joint z when it is floor-referenced, as ``models.body`` skeletons are: feet on
 z = 0; ``floor_clearance`` overrides it). A constant keeps jumps as jumps.
+
+Frames that are not human motion are dropped before grounding (``info`` counts them): cgspeed's
+synthetic T-pose frame 0; a *calibration lead*, the leading frames that stand in the source's rest
+T-pose (every upper arm, forearm, thigh and shin within :data:`CALIBRATION_MAX_DEG` of its rest direction
+relative to the root) and the implausibly fast blend out of it that follows (limb directions turning
+faster than :data:`CALIBRATION_BLEND_DEG_S`: the Daz-friendly cgspeed files blend from the T-pose into
+the capture over their first 4-5 frames at ~3000 deg/s); and frames whose lowest posed joint lies more
+than :data:`BELOW_FLOOR_M` below the sequence's median lowest joint (a root metres below the floor; a
+real body cannot get there).
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,6 +62,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from datagen.mocap.bvh import BvhMotion
 from models.rotations import align_rotation
 from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
+
+log = logging.getLogger(__name__)
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
 UNIT_CANDIDATES_M = (CMU_UNIT_M, 0.01, 0.0254, 0.001, 1.0)
@@ -96,7 +108,10 @@ class RetargetConfig:
     the rest skeleton's size). ground (default on): shift the sequence's root z by one constant so the 5th
     percentile over frames of the rig's per-frame lowest posed joint sits at floor_clearance (None: the
     rest skeleton's lowest joint z, i.e. the rest skeleton is floor-referenced, mesh feet on z = 0);
-    off keeps the scaled source height (feet up to 8.5 cm off the floor, module doc)."""
+    off keeps the scaled source height (feet up to 8.5 cm off the floor, module doc). drop_calibration:
+    drop a leading calibration T-pose and the blend out of it (module doc). below_floor_m: drop frames
+    whose lowest joint is this far below the median lowest joint (None: :data:`BELOW_FLOOR_M`; 0 or
+    negative: keep every frame)."""
 
     fps: float | None = 30.0
     drop_tpose: bool | str = "auto"
@@ -105,6 +120,8 @@ class RetargetConfig:
     unit_m: float | None = None
     ground: bool = True
     floor_clearance: float | None = None
+    drop_calibration: bool = True
+    below_floor_m: float | None = None
 
 
 # --- naming schemes --------------------------------------------------------------------------------
@@ -156,6 +173,23 @@ DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": 0.01}
 RIGID_PELVIS = ("Hips", "LHipJoint", "RHipJoint")
 #: Percentile over frames of the per-frame lowest posed joint that grounding puts at the floor clearance.
 GROUND_PERCENTILE = 5.0
+
+#: Limb bones whose source directions decide whether a frame is a calibration T-pose.
+CALIBRATION_BONES = ("LeftArm", "LeftForeArm", "RightArm", "RightForeArm",
+                     "LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg")
+#: A frame is a calibration T-pose when every CALIBRATION_BONES direction (relative to the root) is within
+#: this angle of its rest (T-pose) direction. Measured: the Daz files' first kept frame 22-30 deg, the
+#: nearest real captured start (05_11, arms spread) 47 deg, every other file >= 62 deg.
+CALIBRATION_MAX_DEG = 35.0
+#: After a calibration pose, frames keep being dropped while some limb direction turns faster than this
+#: (deg/s). Measured: the Daz blend 700-4700 deg/s, its first settled frame 80-570 deg/s.
+CALIBRATION_BLEND_DEG_S = 600.0
+#: The calibration lead is looked for in the first this many seconds only.
+CALIBRATION_MAX_S = 1.0
+#: Frames whose lowest posed joint is this far (metres) below the sequence's median lowest joint are
+#: dropped. Measured over all 79 CMU files: real frames reach at most 0.21 m below it (05_06 ballet;
+#: cartwheels 0.16-0.17 m).
+BELOW_FLOOR_M = 0.5
 
 #: Our bone -> the child bone whose head is its tail (the chain continues there).
 _CHAIN_CHILD = {"Hips": "LowerBack", "Spine1": "Neck", "LeftHand": "LeftFingerBase",
@@ -242,6 +276,40 @@ def is_tpose_frame(m: BvhMotion) -> bool:
     return bool(np.all(m.frames[0, cols] == 0.0) and np.any(m.frames[1, cols] != 0.0))
 
 
+def calibration_lead(Gs: np.ndarray, seg: dict, idx: dict, fps: float) -> int:
+    """How many leading frames are a calibration T-pose or the fast blend out of it (module doc).
+
+    Gs: (F, J, 3, 3) source global rotations in our axes (synthetic frame 0 already removed); seg: our
+    bone -> (source joint, tail, rest direction (3,) file axes or None); idx: source joint -> index.
+    """
+    bones = [b for b in CALIBRATION_BONES if b in seg and seg[b][2] is not None]
+    F = Gs.shape[0]
+    if not bones or F == 0:
+        return 0
+    rel = np.swapaxes(Gs[:, :1], -1, -2) @ Gs                     # relative to the root
+    dirs, rest = [], []
+    for b in bones:
+        d = M_BVH @ seg[b][2]
+        d = d / np.linalg.norm(d)
+        dirs.append(rel[:, idx[seg[b][0]]] @ d)
+        rest.append(d)
+    dirs = np.stack(dirs, axis=1)                                  # (F, n, 3)
+    off_t = np.degrees(np.arccos(np.clip(dirs @ np.stack(rest).T, -1, 1)[:, range(len(bones)), range(len(bones))]))
+    tpose = off_t.max(axis=1) < CALIBRATION_MAX_DEG
+    turn = np.degrees(np.arccos(np.clip(np.sum(dirs[1:] * dirs[:-1], -1), -1, 1))).max(axis=1) * fps
+    n, limit = 0, min(F, int(round(CALIBRATION_MAX_S * fps)))
+    while n < limit and (tpose[n] or (n > 0 and turn[n - 1] > CALIBRATION_BLEND_DEG_S)):
+        n += 1
+    return n if n < F else 0                                       # never the whole file
+
+
+def below_floor(lowest: np.ndarray, margin: float = BELOW_FLOOR_M) -> np.ndarray:
+    """(F,) bool: frames whose lowest joint z (F,) is more than margin below the median lowest joint."""
+    if lowest.size == 0 or margin <= 0:
+        return np.zeros(lowest.shape, bool)
+    return lowest < np.median(lowest) - margin
+
+
 def source_fps(m: BvhMotion, scheme: str, cfg: RetargetConfig) -> float:
     if cfg.fix_amc2bvh_rate and scheme == "cmu_asf" and abs(m.frame_time - AMC2BVH_DEFAULT_FRAME_TIME) < 1e-5:
         return CMU_FPS
@@ -306,6 +374,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
 
     drop = is_tpose_frame(m) if cfg.drop_tpose == "auto" else bool(cfg.drop_tpose)
     first = 1 if drop else 0
+    fps_in = source_fps(m, scheme, cfg)
     L = m.local_rotations()[first:]
     Gs = np.empty_like(L)
     for j, p in enumerate(m.parents):
@@ -330,6 +399,26 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     src_h = hip_height(np.concatenate([P_m, ends_m]), None, root=0)
     ratio = hip_height(np.asarray(rest_heads), np.asarray(rest_tails)) / src_h
     root = (m.root_positions()[first:] @ M_BVH.T) * unit * ratio
+
+    # drop what is not human motion: a calibration lead, frames far below the floor (module doc)
+    keep = np.ones(F, bool)
+    n_cal = calibration_lead(Gs, seg, idx, fps_in) if cfg.drop_calibration else 0
+    keep[:n_cal] = False
+    margin = BELOW_FLOOR_M if cfg.below_floor_m is None else float(cfg.below_floor_m)
+    if F:
+        heads, tails = pose_skeleton(rest_heads, rest_tails, R, root)
+        lowest = np.minimum(heads[..., 2].min(axis=-1), tails[..., 2].min(axis=-1))
+        sunk = below_floor(lowest, margin)
+    else:
+        sunk = np.zeros(0, bool)
+    keep &= ~sunk
+    kept = np.flatnonzero(keep)
+    if len(kept) and np.any(np.diff(kept) > 1):
+        log.warning("%s: dropped frames inside the motion (below the floor: %d); the sequence jumps there",
+                    m.path, int(sunk.sum()))
+    R, root = R[kept], root[kept]
+    F = len(kept)
+
     if not cfg.keep_trajectory and F:
         root[:, :2] -= root[0, :2]
     shift = 0.0
@@ -339,12 +428,13 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
         shift = clearance - lowest_joint_percentile(rest_heads, rest_tails, R, root)
         root[:, 2] += shift
 
-    fps_in = source_fps(m, scheme, cfg)
     fps = cfg.fps or fps_in
     R, root = resample(R, root, fps_in, fps)
     return RigMotion(name=Path(m.path).stem, source=m.path, scheme=scheme, fps=float(fps), rotations=R,
                      root_position=root, synthetic=False,
                      info={"unit_m": unit, "hip_ratio": ratio, "dropped_tpose": drop, "source_fps": fps_in,
+                           "dropped_calibration": int(n_cal), "dropped_below_floor": int(sunk.sum()),
+                           "source_frames": kept + first,
                            "ground_shift_m": shift,
                            "segments": {b: v[:2] for b, v in seg.items()
                                         if v[2] is not None and b not in rigid}})
