@@ -24,13 +24,16 @@ is the world X axis made orthogonal to d (the elbow: the normal of the rest uppe
 abduction axis d x flex, the twist axis d. Right-side frames are the mirror images of the left ones,
 so one table of limits serves both sides. Signs (left side): hip flexion (thigh forward) < 0, knee
 flexion > 0, spine forward bend > 0, elbow flexion > 0 relative to MakeHuman's already bent rest
-elbow, hip abduction > 0. The ranges are wide anatomical ones in radians (``LIMITS``), checked in the
-tests to leave every built-in motion unpenalised.
+elbow, hip abduction > 0. The ranges (``LIMITS``, radians) come from data: ``joint_limits.json``, the
+range of every CMU capture's poses in this parametrisation, left and right pooled (mirrored), plus a
+margin (``scripts/derive_joint_limits.py``); checked in the tests to leave every CMU frame and every
+built-in motion unpenalised and to penalise impossible poses.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from time import perf_counter
 
 import numpy as np
@@ -49,22 +52,55 @@ FREE_BONES: tuple[str, ...] = (
 FREE_INDEX = np.array([BONE_INDEX[b] for b in FREE_BONES])
 N_PARAMS = 6 + 3 * len(FREE_BONES)
 
+#: The left / centre bones with a limit row (right bones take the mirror of the left row).
+LIMITED_BONES: tuple[str, ...] = tuple(b for b in FREE_BONES if mirror_name(b) == b or mirror_name(b)[0] == "R")
+#: The joint-limit table shipped with the package (written by ``scripts/derive_joint_limits.py``).
+JOINT_LIMITS_FILE = Path(__file__).with_name("joint_limits.json")
+JOINT_LIMITS_FORMAT = "hullforge-joint-limits/1"
+
+
+class JointLimitsError(ValueError):
+    """A joint-limit file is unreadable or malformed; names the file, the field and what was expected."""
+
+
+def load_joint_limits(path=JOINT_LIMITS_FILE) -> dict[str, tuple[tuple[float, float], ...]]:
+    """Bone -> ((lo, hi) flexion, (lo, hi) abduction, (lo, hi) twist) radians, left / centre bones.
+
+    Plain JSON (never code). The ranges are the CMU captures' (mirrored, plus a margin; the file's
+    ``provenance`` says which files and how much), not textbook ranges: hand-set ones rejected real
+    modern-dance poses.
+    """
+    import json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise JointLimitsError(f"{path}: cannot read joint limits ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != JOINT_LIMITS_FORMAT:
+        raise JointLimitsError(f"{path}: field 'format': expected {JOINT_LIMITS_FORMAT!r}")
+    bones = doc.get("limits")
+    if not isinstance(bones, dict) or not bones:
+        raise JointLimitsError(f"{path}: field 'limits': expected an object bone -> [[lo, hi] x 3]")
+    out = {}
+    for bone, rows in bones.items():
+        try:
+            a = np.asarray(rows, dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if bone not in LIMITED_BONES:
+            raise JointLimitsError(f"{path}: field 'limits.{bone}': expected one of {', '.join(LIMITED_BONES)}")
+        if a is None or a.shape != (3, 2) or not np.all(np.isfinite(a)) or np.any(a[:, 0] > a[:, 1]):
+            raise JointLimitsError(f"{path}: field 'limits.{bone}': expected 3 finite [lo, hi] pairs, lo <= hi")
+        out[bone] = tuple((float(lo), float(hi)) for lo, hi in a)
+    missing = [b for b in LIMITED_BONES if b not in out]
+    if missing:
+        raise JointLimitsError(f"{path}: field 'limits': missing bones {', '.join(missing)}")
+    return out
+
+
 #: Limits (radians) of (flexion, abduction, twist) per left / centre bone; right bones mirror them.
-LIMITS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
-    "LowerBack": ((-0.6, 1.0), (-0.6, 0.6), (-0.8, 0.8)),
-    "Spine": ((-0.6, 1.0), (-0.6, 0.6), (-0.8, 0.8)),
-    "Spine1": ((-0.6, 1.0), (-0.6, 0.6), (-0.8, 0.8)),
-    "Neck": ((-1.0, 1.0), (-0.8, 0.8), (-1.3, 1.3)),
-    "Neck1": ((-1.0, 1.0), (-0.8, 0.8), (-1.3, 1.3)),
-    "Head": ((-1.0, 1.0), (-0.8, 0.8), (-1.3, 1.3)),
-    "LeftShoulder": ((-0.7, 0.7), (-0.7, 0.7), (-0.7, 0.7)),
-    "LeftArm": ((-2.9, 2.9), (-2.2, 2.2), (-1.8, 1.8)),
-    "LeftForeArm": ((-1.0, 2.2), (-0.75, 0.75), (-1.8, 1.8)),  # CMU clips: carrying angle to 0.65
-    "LeftHand": ((-1.4, 1.4), (-0.8, 0.8), (-1.8, 1.8)),
-    "LeftUpLeg": ((-2.3, 0.8), (-0.9, 1.5), (-1.0, 1.0)),
-    "LeftLeg": ((-0.15, 2.7), (-0.35, 0.35), (-0.7, 0.7)),
-    "LeftFoot": ((-1.7, 1.7), (-0.6, 0.6), (-0.8, 0.8)),  # procedural jog: 1.5
-}
+LIMITS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = load_joint_limits()
 
 #: Tapered cylinders: name -> (axis start (bone, end), axis end (bone, end), parts whose rest vertices
 #: give the radii).
@@ -190,14 +226,15 @@ class SkeletonPrior:
         return flat[: len(BONES)], flat[len(BONES):]
 
 
-def _limit_frames(h0, t0):
+def limit_frames(h0, t0, bones=None) -> np.ndarray:
+    """(31, 3, 3) anatomical frames (rows: flexion, abduction, twist axes) for the rest skeleton (31, 3)
+    heads and tails; identity for bones outside ``bones`` (default: the limited ones and their mirrors)."""
     frames = np.tile(np.eye(3), (len(BONES), 1, 1))
-    limits = np.tile(np.array([-np.pi, np.pi]), (len(BONES), 3, 1))
     x = np.array([1.0, 0, 0])
-    for name in LIMITS:
+    for name in (LIMITS if bones is None else bones):
         i = BONE_INDEX[name]
         d = t0[i] - h0[i]
-        d /= np.linalg.norm(d)
+        d = d / np.linalg.norm(d)
         if name == "LeftForeArm":
             u = t0[BONE_INDEX["LeftArm"]] - h0[BONE_INDEX["LeftArm"]]
             f = np.cross(u, d)
@@ -207,11 +244,18 @@ def _limit_frames(h0, t0):
         f /= np.linalg.norm(f)
         a = np.cross(d, f)
         frames[i] = np.stack([f, a, d])
-        limits[i] = np.array(LIMITS[name])
         m = mirror_name(name)
         if m != name:
             frames[BONE_INDEX[m]] = _mirror_axial(frames[i])
-            limits[BONE_INDEX[m]] = limits[i]
+    return frames
+
+
+def _limit_frames(h0, t0):
+    frames = limit_frames(h0, t0)
+    limits = np.tile(np.array([-np.pi, np.pi]), (len(BONES), 3, 1))
+    for name in LIMITS:
+        limits[BONE_INDEX[name]] = np.array(LIMITS[name])
+        limits[BONE_INDEX[mirror_name(name)]] = limits[BONE_INDEX[name]]
     return frames, limits
 
 

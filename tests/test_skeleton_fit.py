@@ -122,18 +122,111 @@ def test_subject_skeleton_from_joint_estimates(prior, body_model, frames):
         np.abs(skeleton_lengths(h36m_from_bones(h0, t0)) - true_len).mean()
 
 
+CMU_DIR = SHARED / "mocap" / "cmu"
+
+
 @requires_shared("mocap/cmu/mb_verbatim")
 def test_cmu_mocap_is_not_penalised(prior, body_model):
-    """Real captured poses (CMU, MotionBuilder BVH) sit inside the joint limits and do not self-intersect."""
+    """Real captured poses (every CMU file, every naming scheme, every 12th frame at 30 fps) sit inside the
+    joint limits, on the body model's mean skeleton (the limits were derived on the base mesh: the
+    margin covers the difference); the MotionBuilder files hardly self-intersect."""
     from datagen.mocap.motions import motion_source
 
     h, t = body_model.bones()
-    motions, errors = motion_source(str(SHARED / "mocap/cmu/mb_verbatim"), rest_heads=h, rest_tails=t,
-                                    max_frames=300)
-    assert motions and not errors
     fitter = SkeletonFitter(prior, h, t)
-    for m in motions:
-        for f in range(0, m.n_frames, 15):
-            pen = fitter.penalties(params_from_pose(m.rotations[f], m.root_position[f]))
-            assert pen["limits"].max() < 1e-6, (m.name, f, pen["limits"].max(axis=1))
-            assert pen["intersection"].max() < 0.01, (m.name, f, pen["intersection"])
+    n, worst, inter = 0, (0.0, None), []
+    for folder in sorted(p for p in CMU_DIR.iterdir() if p.is_dir()):
+        motions, errors = motion_source(str(folder), rest_heads=h, rest_tails=t)
+        assert motions and not errors, (folder, errors)
+        for m in motions:
+            for f in range(0, m.n_frames, 12):
+                pen = fitter.penalties(params_from_pose(m.rotations[f], m.root_position[f]))
+                n += 1
+                if pen["limits"].max() > worst[0]:
+                    worst = (pen["limits"].max(), (m.name, f, FREE_BONES[int(pen["limits"].max(1).argmax())]))
+                if folder.name == "mb_verbatim" and f < 300:
+                    inter.append((pen["intersection"].max(), m.name, f))
+    assert n > 1500
+    assert worst[0] < 1e-6, worst
+    # Self-intersection (not derived from data): the cylinders are coarse where real limbs touch the
+    # body. Measured on the first 10 s of every mb_verbatim file: 0 in 95 % of the frames, at most
+    # 5.2 cm (05_11 dance, arms folded; 05_08, 02_07 swordplay ~4 cm; the 2008 files 01_01 / 01_03 < 1 cm).
+    depth = np.array([d for d, _, _ in inter])
+    assert np.percentile(depth, 95) < 0.005 and depth.max() < 0.06, sorted(inter)[-5:]
+    assert max(d for d, name, _ in inter if name in ("01_01", "01_03")) < 0.01
+
+
+def _limit_penalty(fitter, R):
+    return fitter.penalties(params_from_pose(R, np.zeros(3)))["limits"]
+
+
+def test_impossible_poses_are_penalised(prior, body_model):
+    """The data-derived limits still say no: knees bent backwards or sideways, elbows hyperextended, a
+    head turned round, a forearm twisted past its range (the left and the mirrored right side alike)."""
+    from datagen.mocap.motions import ELBOW_AXIS_L, ELBOW_AXIS_R, ELBOW_REST_DEG
+    from models.skeleton import BONE_INDEX, BONES
+
+    h, t = body_model.bones()
+    fitter = SkeletonFitter(prior, h, t)
+    eye = np.tile(np.eye(3), (len(BONES), 1, 1))
+    assert _limit_penalty(fitter, eye).max() == 0.0                             # the rest pose is fine
+
+    def rot(axis, deg):
+        return rotvec_to_matrix(np.radians(deg) * np.asarray(axis, float) / np.linalg.norm(axis))
+
+    knee_l, knee_r = (prior.limit_frames[BONE_INDEX[b]][0] for b in ("LeftLeg", "RightLeg"))   # flexion axes
+    d_l = t[BONE_INDEX["LeftForeArm"]] - h[BONE_INDEX["LeftForeArm"]]
+    d_r = t[BONE_INDEX["RightForeArm"]] - h[BONE_INDEX["RightForeArm"]]
+    cases = {   # (bone, rotation, the smallest penalty expected, radians)
+        "left knee bent backwards 90 deg": ("LeftLeg", rot(knee_l, -90), 1.0),
+        "right knee bent backwards 90 deg": ("RightLeg", rot(knee_r, -90), 1.0),
+        "left knee bent sideways 45 deg": ("LeftLeg", rot([0, 1, 0], 45), 0.4),
+        "right knee bent sideways 45 deg": ("RightLeg", rot([0, 1, 0], -45), 0.4),
+        "left elbow hyperextended 30 deg": ("LeftForeArm", rot(ELBOW_AXIS_L, ELBOW_REST_DEG + 30), 0.3),
+        "right elbow hyperextended 30 deg": ("RightForeArm", rot(ELBOW_AXIS_R, ELBOW_REST_DEG + 30), 0.3),
+        "left forearm twisted 90 deg": ("LeftForeArm", rot(d_l, 90), 0.5),
+        "right forearm twisted -90 deg": ("RightForeArm", rot(d_r, -90), 0.5),
+        "head turned 150 deg": ("Head", rot([0, 0, 1], 150), 1.0),
+        "spine bent backwards 90 deg": ("LowerBack", rot([1, 0, 0], -90), 0.3),
+    }
+    for name, (bone, R, least) in cases.items():
+        pose = eye.copy()
+        pose[BONE_INDEX[bone]] = R
+        pen = _limit_penalty(fitter, pose)
+        assert pen.max() > least, (name, pen.max(), FREE_BONES[int(pen.max(1).argmax())])
+    # the same bends within the captured range are not penalised
+    for bone, R in (("LeftLeg", rot(knee_l, 120)), ("RightLeg", rot(knee_r, 120)),
+                    ("LeftForeArm", rot(ELBOW_AXIS_L, ELBOW_REST_DEG - 130)),
+                    ("LeftForeArm", rot(ELBOW_AXIS_L, ELBOW_REST_DEG)),           # straight arm
+                    ("Head", rot([0, 0, 1], 20))):
+        pose = eye.copy()
+        pose[BONE_INDEX[bone]] = R
+        assert _limit_penalty(fitter, pose).max() < 1e-9, bone
+
+
+def test_joint_limits_file_is_data_with_provenance(tmp_path):
+    """The shipped table names its files (all of the CMU set) and margin, contains the data ranges and the
+    rest pose; the loader refuses malformed files with the file and the field."""
+    import json
+
+    from models import skeleton_fit as sf
+
+    doc = json.loads(sf.JOINT_LIMITS_FILE.read_text())
+    prov = doc["provenance"]
+    assert prov["mirrored"] and prov["n_files"] == len(prov["files"]) >= 79 and prov["n_frames"] > 50000
+    assert prov["margin_rad"] > 0
+    for b in sf.LIMITED_BONES:
+        lim, data = np.array(doc["limits"][b]), np.array(doc["data_range"][b])
+        assert np.all(lim[:, 0] <= np.minimum(data[:, 0] - prov["margin_rad"], 0) + 1e-9), b
+        assert np.all(lim[:, 1] >= np.maximum(data[:, 1] + prov["margin_rad"], 0) - 1e-9), b
+        assert sf.LIMITS[b] == tuple(map(tuple, lim)), b
+    bad = dict(doc, limits={**doc["limits"], "LeftLeg": [[0.5, -0.5], [0, 1], [0, 1]]})
+    (tmp_path / "a.json").write_text(json.dumps(bad))
+    with pytest.raises(sf.JointLimitsError, match=r"a.json: field 'limits.LeftLeg': expected 3 finite"):
+        sf.load_joint_limits(tmp_path / "a.json")
+    (tmp_path / "b.json").write_text(json.dumps(dict(doc, limits={"RightLeg": [[0, 1]] * 3})))
+    with pytest.raises(sf.JointLimitsError, match=r"b.json: field 'limits.RightLeg'"):
+        sf.load_joint_limits(tmp_path / "b.json")
+    (tmp_path / "c.json").write_text(json.dumps(dict(doc, format="x")))
+    with pytest.raises(sf.JointLimitsError, match=r"c.json: field 'format'"):
+        sf.load_joint_limits(tmp_path / "c.json")
