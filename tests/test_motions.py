@@ -87,7 +87,7 @@ def test_every_frame_inside_the_joint_limits(body_model):
 
 
 def test_root_moves_and_turns_as_named(posed):
-    for name, (m, heads, _tails) in posed.items():
+    for name, (_m, heads, _tails) in posed.items():
         travel = heads[-1, 0, :2] - heads[0, 0, :2]
         turned = _heading(heads)[-1] - _heading(heads)[0]
         want_travel, want_turn = TRAVEL.get(name, ((0, 0), 0))
