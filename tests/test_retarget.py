@@ -28,8 +28,8 @@ def bone_direction_errors(m: BvhMotion, r: rt.RigMotion, heads, tails) -> dict[s
     """Max angle (degrees) over frames between our posed bone and the source's posed segment, for
     bones whose source tail is a direct child or an End Site (positions from the source's own FK)."""
     G, P = m.forward_kinematics()
-    first = 1 if r.info["dropped_tpose"] else 0
-    G, P = G[first:], P[first:]
+    kept = r.info["source_frames"]
+    G, P = G[kept], P[kept]
     idx = {n: i for i, n in enumerate(m.joints)}
     out = {}
     for bone, (src, tail) in r.info["segments"].items():
@@ -93,7 +93,7 @@ def test_tpose_frame_faces_minus_y_with_arms_out(rest):
     H, T = rest
     m = load_bvh(CMU / "mb_verbatim" / "01_01.bvh", max_frames=3)
     assert rt.is_tpose_frame(m)
-    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_tpose=False))
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_tpose=False, drop_calibration=False))
     heads, tails = sk.pose_skeleton(H, T, r.rotations[0], r.root_position[0])
     B = sk.BONE_INDEX
     foot = tails[B["LeftFoot"]] - heads[B["LeftFoot"]]
@@ -189,16 +189,36 @@ def test_daz_thighs_do_not_cross_and_legs_follow_source(path, rest):
         d = _segment_distance(h[:, B["LeftUpLeg"]], h[:, B["LeftLeg"]], h[:, B["RightUpLeg"]],
                               h[:, B["RightLeg"]])
         assert d.min() > 0.08, (path.stem, d.min(), np.mean(d < 0.02))
-    # knees / ankles relative to the hip joint follow the source's (scaled): only bone lengths differ
+    # Knees / ankles relative to the hip joint follow the source's (scaled) up to bone lengths, exactly.
+    # The retarget copies directions, not lengths, and every Daz-friendly file carries the same fixed Daz
+    # skeleton (thigh 36.8 cm, shin 45.4 cm for all subjects; scaled by hip_ratio 1.05: 0.387 / 0.478 m)
+    # while the rig has thigh 0.421 / shin 0.382 m. The knee offset is then the constant |dl_thigh| and
+    # the ankle offset |dl_thigh u_thigh + dl_shin u_shin|, which grows with knee flexion (the two length
+    # differences have opposite signs) up to |dl_thigh| + |dl_shin| = 0.130 m at full flexion. Measured:
+    # that prediction equals the error to 1e-15 m in every frame of all 12 files; the former fixed 0.12 m
+    # tolerance only failed for the deepest knee bends (09_11 run: 129 deg, 0.1203 m; 85_02 jump twist:
+    # 135 deg, 0.1223 m). So the tolerance was wrong, not the retargeting: the test now predicts the
+    # offset from the source's own directions and allows 5 mm (~0.7 deg of direction error per bone).
     h, _ = sk.pose_skeleton(H, T, r.rotations, r.root_position)
-    first = 1 if r.info["dropped_tpose"] else 0
-    P = m.forward_kinematics()[1][first:] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
+    P = m.forward_kinematics()[1][r.info["source_frames"]] @ rt.M_BVH.T * r.info["unit_m"] * r.info["hip_ratio"]
     j = {n: i for i, n in enumerate(m.joints)}
+
+    def unit(v):
+        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        return v / n, n[..., 0]
+
     for s, side in (("l", "Left"), ("r", "Right")):
         hip_o, hip_s = h[:, B[f"{side}UpLeg"]], P[:, j[f"{s}Thigh"]]
-        for ours, src, tol in ((f"{side}Leg", f"{s}Shin", 0.06), (f"{side}Foot", f"{s}Foot", 0.12)):
+        u_thigh, l_thigh = unit(P[:, j[f"{s}Shin"]] - hip_s)
+        u_shin, l_shin = unit(P[:, j[f"{s}Foot"]] - P[:, j[f"{s}Shin"]])
+        d_thigh = np.linalg.norm(H[B[f"{side}Leg"]] - H[B[f"{side}UpLeg"]]) - l_thigh       # (F,)
+        d_shin = np.linalg.norm(H[B[f"{side}Foot"]] - H[B[f"{side}Leg"]]) - l_shin
+        expect = {f"{side}Leg": np.abs(d_thigh),
+                  f"{side}Foot": np.linalg.norm(d_thigh[:, None] * u_thigh + d_shin[:, None] * u_shin, axis=1)}
+        for ours, src in ((f"{side}Leg", f"{s}Shin"), (f"{side}Foot", f"{s}Foot")):
             err = np.linalg.norm((h[:, B[ours]] - hip_o) - (P[:, j[src]] - hip_s), axis=1)
-            assert err.max() < tol, (path.stem, ours, err.max())
+            assert np.abs(err - expect[ours]).max() < 0.005, (path.stem, ours, np.abs(err - expect[ours]).max())
+            assert err.max() <= np.abs(d_thigh).max() + np.abs(d_shin).max() + 0.005, (path.stem, ours)
 
 
 #: One file per naming scheme, with the source joints whose rest offsets fix thigh / shin / foot.
@@ -242,8 +262,7 @@ def test_pelvis_rigid_legs_follow_source_feet_on_floor(key, rest):
     assert np.abs(sep - rest_sep).max() < 1e-3, (key, sep.min(), sep.max(), rest_sep)
 
     G, P = m.forward_kinematics()
-    first = 1 if r.info["dropped_tpose"] else 0
-    G, P = G[first:], P[first:]
+    G, P = G[r.info["source_frames"]], P[r.info["source_frames"]]
     seg = rt.source_segments(m, rt.bone_map(r.scheme, m.joints), *rt.rest_positions(m))
     for side in ("Left", "Right"):
         for bone in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
@@ -259,3 +278,65 @@ def test_pelvis_rigid_legs_follow_source_feet_on_floor(key, rest):
     r30 = rt.retarget(m, H, T)                                 # default 30 fps output: grounded too
     assert abs(rt.lowest_joint_percentile(H, T, r30.rotations, r30.root_position)
                - rt.rest_lowest_joint(H, T)) < 0.01
+
+
+def _limb_offsets_from_rest(m: BvhMotion, frames) -> np.ndarray:
+    """(len(frames),) largest angle (degrees) of an upper arm / forearm / thigh / shin from its rest
+    (T-pose) direction, relative to the root, from the source's own forward kinematics."""
+    seg = rt.source_segments(m, rt.bone_map(rt.detect_scheme(m.joints), m.joints), *rt.rest_positions(m))
+    G = m.forward_kinematics()[0][frames]
+    idx = {n: i for i, n in enumerate(m.joints)}
+    out = []
+    for b in rt.CALIBRATION_BONES:
+        src, _, d = seg[b]
+        d = d / np.linalg.norm(d)
+        v = np.einsum("fji,fjk,k->fi", G[:, 0], G[:, idx[src]], d)
+        out.append(np.degrees(np.arccos(np.clip(v @ d, -1, 1))))
+    return np.max(out, axis=0)
+
+
+@needs_cmu
+def test_calibration_lead_dropped_on_daz_file(rest):
+    """The Daz-friendly cgspeed files blend from their synthetic T-pose into the capture over source frames
+    1-5 (limbs turning at ~3000 deg/s, frame 1 within 23 deg of the T-pose): those 5 frames are dropped,
+    in all 12 files (the survey in the module doc); no mb file loses a frame."""
+    H, T = rest
+    m = load_bvh(CMU / "daz_verbatim" / "05_01.bvh", max_frames=240)
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None))
+    assert r.info["dropped_tpose"] and r.info["dropped_calibration"] == 5
+    np.testing.assert_array_equal(r.info["source_frames"], np.arange(6, 240))
+    assert _limb_offsets_from_rest(m, [1])[0] < rt.CALIBRATION_MAX_DEG           # near the T-pose
+    assert _limb_offsets_from_rest(m, [6])[0] > 60                                # the capture proper
+    full = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, drop_calibration=False))
+    assert full.n_frames == r.n_frames + 5 and full.info["dropped_calibration"] == 0
+    np.testing.assert_allclose(full.rotations[5:], r.rotations, atol=1e-12)
+    # the kept motion starts settled: the limb directions turn slowly from the first kept frame on
+    heads, tails = sk.pose_skeleton(H, T, r.rotations[:3], r.root_position[:3])
+    d = tails[:, sk.BONE_INDEX["LeftArm"]] - heads[:, sk.BONE_INDEX["LeftArm"]]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip(np.sum(d[1:] * d[:-1], 1), -1, 1))).max() * r.fps < 600
+    for f in ("mb_verbatim/05_11.bvh", "mb_verbatim/05_08.bvh"):             # arms-spread dance starts
+        mm = load_bvh(CMU / f, max_frames=240)
+        assert rt.retarget(mm, H, T, rt.RetargetConfig(fps=None)).info["dropped_calibration"] == 0, f
+
+
+@needs_cmu
+def test_frames_far_below_the_floor_dropped(rest):
+    """A root metres below the floor in the first frames (as some cgspeed files have; none of the 79
+    here does, so a real walk gets 8 such frames): they are dropped, the rest is unchanged."""
+    H, T = rest
+    m = load_bvh(CMU / "mb_modified" / "02_01.bvh", max_frames=200)
+    ref = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True))
+    assert ref.info["dropped_below_floor"] == 0 and ref.n_frames == 200
+    ty = m.channel_index[0][list(m.channels[0]).index("Yposition")]
+    m.frames[:8, ty] -= 3.0 / rt.CMU_UNIT_M                                      # 3 m down
+    r = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True))
+    assert r.info["dropped_below_floor"] == 8
+    np.testing.assert_array_equal(r.info["source_frames"], np.arange(8, 200))
+    np.testing.assert_allclose(r.rotations, ref.rotations[8:], atol=1e-12)
+    np.testing.assert_allclose(r.root_position, ref.root_position[8:], atol=0.01)  # grounding barely moves
+    heads, tails = sk.pose_skeleton(H, T, r.rotations, r.root_position)
+    assert np.concatenate([heads, tails], 1)[..., 2].min() > -0.08
+    kept = rt.retarget(m, H, T, rt.RetargetConfig(fps=None, keep_trajectory=True, below_floor_m=0))
+    assert kept.n_frames == 200
+    assert rt.below_floor(np.array([0.0, 0.02, -0.4, -2.0, 0.05])).tolist() == [False] * 3 + [True, False]
