@@ -1,11 +1,17 @@
-"""Versioned model artifacts: ``<root>/<name>/<version>/{model.joblib, card.json}``.
+"""Versioned model artifacts: ``<root>/<name>/<version>/{model.npz, card.json}``.
 
 Why this shape: a trained model is only trustworthy together with what made it (dataset id and
 checksum, parameters, library versions) and proof that the bytes are the ones written (sha256 in
 the card). Versions (``v0001``, ``v0002``, ...) are never overwritten: each is assembled in a temp
 directory next to its siblings and ``os.rename``-d into place, which is atomic and fails if the
-target exists, so a reader sees either a complete version or none. ``load`` checks the sha256
-*before* unpickling, because unpickling runs code: a tampered file must never be deserialised.
+target exists, so a reader sees either a complete version or none.
+
+Loading never runs code from the artifact: model files are plain arrays + JSON (``models.serialize``,
+which says why not pickle or skops), rebuilt only into a fixed list of trusted estimator classes; an old
+pickled ``model.joblib`` is refused, never opened. The card's sha256 sits beside the file, so it detects
+damage, not tampering: pin a version and its hash (``load("parts_rf:v0003@<sha256>")``) when the hash
+comes from somewhere you trust. Every path is built from validated names and must resolve (symlinks
+followed) inside the root: a version folder that is a symlink out of the root is refused.
 
 The root is ``$HULLFORGE_ARTIFACTS`` if set, else ``./artifacts``, unless passed explicitly.
 """
@@ -14,6 +20,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import logging
 import os
 import platform
 import re
@@ -27,12 +34,15 @@ from typing import Any
 
 import joblib
 
+from models import serialize
 from models.io_utils import sha256_file, write_json_atomic
 
 __all__ = [
     "ArtifactError",
     "ArtifactIntegrityError",
     "ArtifactNotFoundError",
+    "ArtifactUnsafeError",
+    "ArtifactFormatError",
     "LibraryVersionWarning",
     "MODEL_FILE",
     "CARD_FILE",
@@ -43,15 +53,21 @@ __all__ = [
     "list_artifacts",
     "resolve_root",
     "library_versions",
+    "parse_ref",
+    "check_name",
+    "path_under",
 ]
 
-MODEL_FILE = "model.joblib"
+logger = logging.getLogger(__name__)
+
+MODEL_FILE = "model.npz"
 CARD_FILE = "card.json"
-CARD_FORMAT = 1
+CARD_FORMAT = 2
 ENV_ROOT = "HULLFORGE_ARTIFACTS"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _VERSION_RE = re.compile(r"^v(\d{4,})$")
-# A mismatch in these changes how pickled estimators behave; others (joblib, python) rarely do.
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+# A mismatch in these can change how rebuilt estimators behave; others (joblib, python) rarely do.
 _CHECKED_LIBS = ("numpy", "scipy", "sklearn")
 
 
@@ -65,6 +81,14 @@ class ArtifactNotFoundError(ArtifactError, FileNotFoundError):
 
 class ArtifactIntegrityError(ArtifactError):
     """The model file's sha256 differs from the card's; the file was not unpickled."""
+
+
+class ArtifactUnsafeError(ArtifactError):
+    """A path would leave the artifacts root (a symlink out of it, a bad name), or a pinned hash differs."""
+
+
+class ArtifactFormatError(ArtifactError, ValueError):
+    """The model file is not one we can rebuild without running code (e.g. a pickle)."""
 
 
 class LibraryVersionWarning(UserWarning):
@@ -118,9 +142,31 @@ def _jsonable(obj: Any) -> Any:
     return repr(obj)
 
 
+def check_name(name: str, what: str = "artifact name") -> str:
+    """``name`` if it is safe as one path component (letters, digits, ``.``, ``_``, ``-``; not starting with
+    ``.`` or ``-``; at most 100 characters); else ValueError naming ``what``.
+
+    Until ``models.names`` lands this is the artifact store's own copy of the rule."""
+    if not isinstance(name, str) or len(name) > 100 or not _NAME_RE.match(name):
+        raise ValueError(f"{what} {name!r}: expected letters, digits, '.', '_' or '-' (no slashes, "
+                         "not starting with '.' or '-', at most 100 characters)")
+    return name
+
+
+def path_under(root: str | os.PathLike, *parts: str) -> Path:
+    """``root / parts...`` after checking that it resolves (symlinks followed) inside ``root``.
+
+    Raises ArtifactUnsafeError otherwise: nothing outside the artifacts root is read or written."""
+    base = Path(os.path.realpath(root))
+    target = Path(os.path.realpath(Path(root, *parts)))
+    if target != base and base not in target.parents:
+        raise ArtifactUnsafeError(f"{Path(root, *parts)}: resolves to {target}, outside the artifacts root {base}; "
+                                  "refusing to follow it")
+    return Path(root, *parts)
+
+
 def _check_name(name: str) -> None:
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ValueError(f"artifact name {name!r}: expected letters, digits, '.', '_' or '-' (no slashes)")
+    check_name(name)
 
 
 def _format_version(number: int) -> str:
@@ -154,7 +200,8 @@ def _version_dirs(name_dir: Path) -> list[tuple[int, Path]]:
 
 def _read_card(version_dir: Path) -> dict:
     """The card of one version; raises ArtifactError naming the file and the problem."""
-    path = version_dir / CARD_FILE
+    root = version_dir.parent.parent
+    path = path_under(root, version_dir.parent.name, version_dir.name, CARD_FILE)
     try:
         card = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -173,16 +220,23 @@ def _read_card(version_dir: Path) -> dict:
         )
     if Path(card["model_file"]).name != card["model_file"]:
         raise ArtifactError(f"{path}: 'model_file' must be a plain file name, got {card['model_file']!r}")
+    path_under(root, version_dir.parent.name, version_dir.name, card["model_file"])
     if not (version_dir / card["model_file"]).is_file():
         raise ArtifactError(f"{path}: model file {card['model_file']!r} missing")
     return card
 
 
-def _valid_cards(name_dir: Path) -> list[dict]:
+def _valid_cards(name_dir: Path, strict: bool = True) -> list[dict]:
+    """Cards of the valid versions, highest first. A version that points out of the root raises
+    (strict: an attack, not damage, so never fall back to an older version silently) or is logged."""
     cards = []
     for _, vdir in _version_dirs(name_dir):
         try:
             cards.append(_read_card(vdir))
+        except ArtifactUnsafeError as exc:
+            if strict:
+                raise
+            logger.warning("skipping %s", exc)
         except ArtifactError:
             continue
     return cards
@@ -198,7 +252,7 @@ def save(
     metrics: dict | None = None,
     extra: dict | None = None,
 ) -> Path:
-    """Write a new version of artifact ``name`` (the model pickled with joblib); return its directory.
+    """Write a new version of artifact ``name`` (``models.serialize``: arrays + JSON); return its directory.
 
     dataset: ``{"id": ..., "checksum": ...}`` of the training data. params: defaults to
     ``model.get_params(deep=False)`` when the model has it. metrics: held-out scores.
@@ -206,7 +260,7 @@ def save(
     if params is None and hasattr(model, "get_params"):
         params = model.get_params(deep=False)
     return save_file(
-        lambda path: joblib.dump(model, path), name, root, model_file=MODEL_FILE,
+        lambda path: serialize.dump(model, path), name, root, model_file=MODEL_FILE, model_format=serialize.FORMAT,
         model_class=f"{type(model).__module__}.{type(model).__qualname__}",
         dataset=dataset, params=params, metrics=metrics, extra=extra,
     )
@@ -218,6 +272,7 @@ def save_file(
     root: str | os.PathLike | None = None,
     *,
     model_file: str = MODEL_FILE,
+    model_format: str = "",
     model_class: str = "",
     dataset: dict | None = None,
     params: dict | None = None,
@@ -235,8 +290,11 @@ def save_file(
         raise TypeError(f"dataset: expected a dict with 'id' and 'checksum', got {type(dataset).__name__}")
     if Path(model_file).name != model_file:
         raise ValueError(f"model_file {model_file!r}: expected a plain file name")
-    name_dir = resolve_root(root) / name
-    name_dir.mkdir(parents=True, exist_ok=True)
+    root = resolve_root(root)
+    root.mkdir(parents=True, exist_ok=True)
+    name_dir = path_under(root, name)
+    name_dir.mkdir(exist_ok=True)
+    path_under(root, name)  # not swapped for a symlink meanwhile
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=name_dir))
     try:
         write(tmp / model_file)
@@ -247,6 +305,7 @@ def save_file(
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "model_class": model_class,
             "model_file": model_file,
+            "model_format": model_format,
             "sha256": sha256_file(tmp / model_file),
             "dataset": {
                 "id": None if dataset is None else _jsonable(dataset.get("id")),
@@ -276,7 +335,7 @@ def save_file(
 
 
 def _find_version_dir(name: str, version: str | int, root: Path) -> Path:
-    name_dir = root / name
+    name_dir = path_under(root, name)
     if version == "latest":
         cards = _valid_cards(name_dir)
         if not cards:
@@ -285,19 +344,45 @@ def _find_version_dir(name: str, version: str | int, root: Path) -> Path:
     vdir = name_dir / _parse_version(version)
     if not vdir.is_dir():
         raise ArtifactNotFoundError(f"{vdir}: no such artifact version")
-    return vdir
+    return path_under(root, name, vdir.name)
 
 
-def locate(name: str, version: str | int = "latest", root: str | os.PathLike | None = None) -> tuple[Path, dict]:
+def parse_ref(ref: str, version: str | int = "latest") -> tuple[str, str | int, str | None]:
+    """``"name[:version][@sha256]"`` -> ``(name, version, sha256 or None)``; ``version`` is the default.
+
+    ``parts_rf``, ``parts_rf:v0003``, ``parts_rf:3``, ``parts_rf@<64 hex>``, ``parts_rf:v0003@<64 hex>``.
+    """
+    if not isinstance(ref, str):
+        raise ValueError(f"artifact reference {ref!r}: expected 'name[:version][@sha256]'")
+    text, _, sha = ref.partition("@")
+    name, sep, ver = text.partition(":")
+    check_name(name)
+    if sep:
+        version = _parse_version(ver) if ver != "latest" else "latest"
+    if sha and not _SHA_RE.match(sha):
+        raise ValueError(f"artifact reference {ref!r}: the pin after '@' must be 64 lower-case hex digits (sha256)")
+    return name, version, sha or None
+
+
+def locate(name: str, version: str | int = "latest", root: str | os.PathLike | None = None, *,
+           sha256: str | None = None) -> tuple[Path, dict]:
     """``(model file path, card)`` of a version whose model file matches its card's sha256.
 
-    For artifacts that are not pickles (the body model's ``.npz``): the caller reads the file itself.
+    ``name`` may be a reference ``name[:version][@sha256]`` (see ``parse_ref``). With a pin (``sha256``
+    or ``@...``) the file must also hash to it: the card is then not trusted at all. For artifacts the
+    caller reads itself (the body model's ``.npz``).
     """
-    _check_name(name)
-    vdir = _find_version_dir(name, version, resolve_root(root))
+    name, version, pin = parse_ref(name, version)
+    pin = sha256 or pin
+    if pin is not None and not _SHA_RE.match(pin):
+        raise ValueError(f"sha256 pin {pin!r}: expected 64 lower-case hex digits")
+    root = resolve_root(root)
+    vdir = _find_version_dir(name, version, root)
     card = _read_card(vdir)
-    model_path = vdir / card["model_file"]
+    model_path = path_under(root, name, vdir.name, card["model_file"])
     actual = sha256_file(model_path)
+    if pin is not None and actual != pin:
+        raise ArtifactUnsafeError(f"{model_path}: sha256 {actual} is not the pinned {pin}; refusing to read it")
     if actual != card["sha256"]:
         raise ArtifactIntegrityError(
             f"{model_path}: sha256 mismatch: expected {card['sha256']}, actual {actual}; refusing to read it"
@@ -305,15 +390,24 @@ def locate(name: str, version: str | int = "latest", root: str | os.PathLike | N
     return model_path, card
 
 
-def load(name: str, version: str | int = "latest", root: str | os.PathLike | None = None) -> tuple[Any, dict]:
-    """Return ``(model, card)``; verify the sha256 before unpickling.
+def load(name: str, version: str | int = "latest", root: str | os.PathLike | None = None, *,
+         sha256: str | None = None) -> tuple[Any, dict]:
+    """Return ``(model, card)``, rebuilt from arrays + JSON after the sha256 check; never unpickles.
 
-    version: ``"latest"`` (highest version whose card is valid), an integer, or ``"vNNNN"``.
-    Raises ArtifactIntegrityError on hash mismatch (the file is not unpickled) and warns with
-    LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
+    name: an artifact name or reference ``name[:version][@sha256]``. version: ``"latest"`` (highest
+    version whose card is valid), an integer, or ``"vNNNN"``. sha256: pin the model file's hash.
+    Raises ArtifactIntegrityError on hash mismatch, ArtifactUnsafeError for a path out of the root or a
+    pin mismatch, ArtifactFormatError for a file that is not a safe model file (e.g. an old pickle);
+    warns with LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
     """
-    model_path, card = locate(name, version, root)
+    model_path, card = locate(name, version, root, sha256=sha256)
     vdir = model_path.parent
+    if card.get("model_format") != serialize.FORMAT or not card["model_file"].endswith(".npz"):
+        kind = "a pickle" if card["model_file"].endswith((".joblib", ".pkl", ".pickle")) else "not a model file"
+        raise ArtifactFormatError(
+            f"{model_path}: {kind} (card model_format {card.get('model_format')!r}, expected "
+            f"{serialize.FORMAT!r}); pickles are never loaded because loading one runs code: retrain with "
+            "`hullforge train` (and `hullforge evaluate` for pose_runtime)")
     recorded = card.get("libraries") or {}
     current = library_versions()
     diffs = [
@@ -325,7 +419,10 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
         warnings.warn(
             LibraryVersionWarning(f"{vdir}: library versions differ: " + "; ".join(diffs)), stacklevel=2
         )
-    return joblib.load(model_path), card
+    try:
+        return serialize.load(model_path), card
+    except serialize.SerializationError as exc:
+        raise ArtifactFormatError(str(exc)) from None
 
 
 def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:
@@ -338,7 +435,7 @@ def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:
         return []
     rows = []
     for name_dir in sorted(p for p in root.iterdir() if p.is_dir() and _NAME_RE.match(p.name)):
-        for card in reversed(_valid_cards(name_dir)):
+        for card in reversed(_valid_cards(name_dir, strict=False)):
             rows.append(
                 {
                     "name": card["name"],

@@ -1,7 +1,8 @@
 """The PCA body model at run time: shapes from 10 coefficients, rest skeletons, skin weights, part labels.
 
-The model file is plain ``.npz`` (no pickle), so loading it is safe without a hash check; its card
-still records the hash. Row layout of the PCA: [13380 body vertices x 3, 31 bone heads x 3,
+The model file is plain ``.npz`` read with ``allow_pickle=False``, so loading it runs no code; its card's
+hash is still checked (a silently changed body would not be the one a dataset's manifest describes).
+Row layout of the PCA: [13380 body vertices x 3, 31 bone heads x 3,
 31 bone tails x 3], metres, world frame (Z up, facing -Y), feet on z = 0.
 """
 
@@ -64,7 +65,7 @@ def save_body_model(arrays: dict, card: dict, root: str | Path | None = None) ->
     from models import artifacts
 
     return artifacts.save_file(lambda path: np.savez(path, **arrays), NAME, root, model_file=FILE,
-                               model_class="models.body.BodyModel", extra=card)
+                               model_format="npz", model_class="models.body.BodyModel", extra=card)
 
 
 def find_body_model(root: str | Path | None = None, version: str = "latest") -> Path:
@@ -96,7 +97,7 @@ def load_body_model(path: str | Path | None = None) -> BodyModel:
             vdir = find_body_model(vdir.parent)
     npz, card = artifacts.locate(NAME, vdir.name, vdir.parent.parent)
     card = dict(card.get("extra", {}), **{k: card[k] for k in ("name", "version", "sha256", "created")})
-    with np.load(npz) as z:
+    with np.load(npz, allow_pickle=False) as z:
         missing = {"mean", "components", "sigma", "faces", "weights_idx", "weights_val", "labels"} - set(z)
         if missing:
             raise ValueError(f"{npz}: body model lacks fields {sorted(missing)}")

@@ -5,6 +5,10 @@ One estimator wraps the fitted classifier together with what inference needs to 
 (so the runtime describes voxels exactly as at training time), and the part names. Probabilities always
 have 31 columns in ``models.parts.PARTS`` order, even when a part never occurred in training, so
 downstream code can index parts by number without looking at ``classes_``.
+
+The forest's probabilities come from ``models.forest.FlatForest`` (all trees as flat arrays, one compiled
+walk), which equals scikit-learn's ``predict_proba`` and is several times faster on one frame; it is
+built from the fitted trees on first use and is not part of the saved state.
 """
 
 from __future__ import annotations
@@ -84,7 +88,26 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
             self.scaler_ = StandardScaler().fit(X)
             X = self.scaler_.transform(X).astype(np.float32)
         self.estimator_ = self._make().fit(X, y)
+        self.__dict__.pop("_flat_forest", None)
         return self
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_flat_forest", None)  # rebuilt from estimator_ on first use
+        return state
+
+    def _forest(self):
+        """The FlatForest of a fitted forest, or None (SVM, or numba missing: scikit-learn's own walk)."""
+        if self.kind != "rf":
+            return None
+        flat = self.__dict__.get("_flat_forest")
+        if flat is None:
+            from models.forest import FlatForest, numba_available
+
+            if not numba_available():
+                return None
+            flat = self._flat_forest = FlatForest.from_sklearn(self.estimator_)
+        return flat
 
     def _transform(self, X):
         X = np.asarray(X, dtype=np.float32)
@@ -95,7 +118,9 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     def predict_proba(self, X) -> np.ndarray:
         """(n, 1600) -> (n, 31) float64 probabilities, columns in ``PARTS`` order, rows sum to 1."""
         check_is_fitted(self, "estimator_")
-        p = self.estimator_.predict_proba(self._transform(X))
+        forest = self._forest()
+        X = self._transform(X)
+        p = self.estimator_.predict_proba(X) if forest is None else forest.predict_proba(X)
         cls = np.asarray(self.estimator_.classes_).astype(np.int64)
         out = np.zeros((len(p), N_PARTS))
         out[:, cls] = p

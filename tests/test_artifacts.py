@@ -1,29 +1,40 @@
-"""Artifact store: versions, integrity check before unpickling, version warnings, listing."""
+"""Artifact store: versions, integrity check, no code on load (planted pickles, symlinks), pins, listing."""
 
 from __future__ import annotations
 
 import json
+import os
+import pickle
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from models import artifacts
-from models.artifacts import ArtifactIntegrityError, LibraryVersionWarning, list_artifacts, load, save
+from models.artifacts import (
+    ArtifactFormatError,
+    ArtifactIntegrityError,
+    ArtifactUnsafeError,
+    LibraryVersionWarning,
+    list_artifacts,
+    load,
+    save,
+)
 from models.io_utils import sha256_file, write_json_atomic
-
-UNPICKLED = {"count": 0}
-
-
-def _trip() -> str:
-    """Called by pickle when a Trap is loaded: proves whether unpickling happened."""
-    UNPICKLED["count"] += 1
-    return "tripped"
+from models.serialize import SerializationError
 
 
 class Trap:
+    """Unpickling this runs ``touch MARKER``: the marker file proves whether anything executed."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
     def __reduce__(self):
-        return (_trip, ())
+        return (os.system, (f"touch {self.marker}",))
 
 
 def test_save_twice_gives_two_versions_latest_is_second(tmp_path):
@@ -36,7 +47,8 @@ def test_save_twice_gives_two_versions_latest_is_second(tmp_path):
     model1, card1 = load("orient", 1, root=tmp_path)
     np.testing.assert_array_equal(model1["w"], np.arange(3))
     assert card1["dataset"] == {"id": "ds1", "checksum": "abc"}
-    assert card1["sha256"] == sha256_file(p1 / "model.joblib")
+    assert card1["sha256"] == sha256_file(p1 / "model.npz")
+    assert card1["model_format"] == "hullforge-npz/1"
     for key in ("python", "numpy", "scipy", "sklearn", "joblib", "hullforge"):
         assert key in card1["libraries"]
     assert card1["created"].endswith("+00:00")
@@ -54,19 +66,115 @@ def test_latest_skips_invalid_card_and_never_overwrites(tmp_path):
     assert load("m", root=tmp_path)[0] == 3
 
 
-def test_tampered_model_refused_before_unpickling(tmp_path):
-    path = save(Trap(), "trap", tmp_path)
-    UNPICKLED["count"] = 0
-    model, _ = load("trap", root=tmp_path)  # the trap works when the file is intact
-    assert model == "tripped" and UNPICKLED["count"] == 1
+def test_untrusted_objects_are_refused_on_save(tmp_path):
+    with pytest.raises(SerializationError, match="Trap"):
+        save(Trap(tmp_path / "m"), "trap", tmp_path)
+    assert not (tmp_path / "trap").exists() or not list((tmp_path / "trap").glob("v*"))
 
-    model_file = path / "model.joblib"
-    model_file.write_bytes(model_file.read_bytes() + b"\x00")  # still unpicklable, but not ours
+
+def _plant_pickle(vdir: Path, marker: Path, as_file: str) -> None:
+    """Write a command-running pickle as ``as_file`` and point the card (hash updated) at it."""
+    vdir.mkdir(parents=True, exist_ok=True)
+    (vdir / as_file).write_bytes(pickle.dumps(Trap(marker)))
+    card_path = vdir / "card.json"
+    card = json.loads(card_path.read_text()) if card_path.exists() else {
+        "name": vdir.parent.name, "version": vdir.name, "libraries": artifacts.library_versions()}
+    card.update(model_file=as_file, sha256=sha256_file(vdir / as_file))
+    write_json_atomic(card_path, card)
+
+
+@pytest.mark.parametrize("as_file", ["model.npz", "model.joblib"])
+def test_planted_pickle_with_updated_hash_runs_nothing(tmp_path, as_file):
+    """The issue-10 attack: a pickle whose __reduce__ runs a command, its sha256 written into card.json."""
+    marker = tmp_path / "pwned"
+    pickle.loads(pickle.dumps(Trap(marker)))   # the trap is real: unpickling it runs the command
+    assert marker.exists()
+    marker.unlink()
+    path = save({"w": np.arange(3)}, "parts_rf", tmp_path)
+    _plant_pickle(path, marker, as_file)
+    with pytest.raises(ArtifactFormatError, match="pickle") as err:
+        load("parts_rf", root=tmp_path)
+    assert str(path) in str(err.value)
+    assert not marker.exists()
+
+
+def test_planted_new_version_runs_nothing_and_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    save({"w": np.arange(3)}, "parts_rf", tmp_path)
+    _plant_pickle(tmp_path / "parts_rf" / "v0002", marker, "model.joblib")   # becomes "latest"
+    with pytest.raises(ArtifactFormatError, match="never loaded"):
+        load("parts_rf", root=tmp_path)
+    # the planted card even claims the safe format and names an .npz: still only bytes, never unpickled
+    card = json.loads((tmp_path / "parts_rf" / "v0002" / "card.json").read_text())
+    (tmp_path / "parts_rf" / "v0002" / "model.npz").write_bytes(pickle.dumps(Trap(marker)))
+    card.update(model_file="model.npz", model_format="hullforge-npz/1",
+                sha256=sha256_file(tmp_path / "parts_rf" / "v0002" / "model.npz"))
+    write_json_atomic(tmp_path / "parts_rf" / "v0002" / "card.json", card)
+    with pytest.raises(ArtifactFormatError, match="looks like a pickle"):
+        load("parts_rf", root=tmp_path)
+    assert not marker.exists()
+    assert load("parts_rf:v0001", root=tmp_path)[1]["version"] == "v0001"   # the genuine one still loads
+
+
+def test_planted_pickle_in_a_fresh_process_runs_nothing(tmp_path):
+    """Through the real entry points, in a fresh interpreter: models.load and PoseEstimator.load."""
+    marker = tmp_path / "pwned"
+    save({"w": 1}, "orientation_rvm", tmp_path)
+    save({"w": 1}, "parts_rf", tmp_path)
+    _plant_pickle(tmp_path / "parts_rf" / "v0002", marker, "model.joblib")
+    code = ("import sys\nfrom models import artifacts\nfrom models.pose import PoseEstimator\n"
+            "for f in (lambda: artifacts.load('parts_rf', root=sys.argv[1]),\n"
+            "          lambda: PoseEstimator.load(artifacts_root=sys.argv[1])):\n"
+            "    try:\n        f()\n    except artifacts.ArtifactFormatError as e:\n        print('refused', e)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("refused") == 2 and not marker.exists()
+
+
+def test_version_symlinked_out_of_root_is_refused(tmp_path):
+    root, outside = tmp_path / "art", tmp_path / "elsewhere"
+    save({"w": np.arange(3)}, "m", root)
+    evil = save({"w": np.arange(9)}, "m", outside)        # a valid artifact, but outside the root
+    (root / "m" / "v0002").symlink_to(evil)
+    with pytest.raises(ArtifactUnsafeError, match="outside the artifacts root"):
+        load("m", root=root)                                # latest: refused, no silent fallback to v0001
+    with pytest.raises(ArtifactUnsafeError):
+        load("m", "v0002", root=root)
+    # a model file symlinked out of the root, and a name folder that is a symlink out of it
+    (root / "m" / "v0001" / "model.npz").unlink()
+    (root / "m" / "v0001" / "model.npz").symlink_to(evil / "model.npz")
+    with pytest.raises(ArtifactUnsafeError):
+        load("m", 1, root=root)
+    (root / "n").symlink_to(outside / "m")
+    with pytest.raises(ArtifactUnsafeError):
+        load("n", root=root)
+    assert [r["name"] for r in list_artifacts(root)] == []   # listing skips them (and logs why)
+
+
+def test_pinned_version_and_hash(tmp_path):
+    p1 = save({"w": np.arange(3)}, "m", tmp_path)
+    save({"w": np.arange(4)}, "m", tmp_path)
+    sha1 = sha256_file(p1 / "model.npz")
+    model, card = load(f"m:v0001@{sha1}", root=tmp_path)
+    assert card["version"] == "v0001" and len(model["w"]) == 3
+    assert load("m:1", root=tmp_path)[1]["version"] == "v0001"
+    with pytest.raises(ArtifactUnsafeError, match="pinned"):
+        load(f"m@{sha1}", root=tmp_path)                      # latest is v0002, not the pinned bytes
+    with pytest.raises(ArtifactUnsafeError, match="pinned"):
+        load("m", 2, root=tmp_path, sha256=sha1)
+    for bad in ("m:v1x", "m@abc", "../m", "m:v0001@" + "G" * 64, ".hidden", "a/b"):
+        with pytest.raises(ValueError):
+            load(bad, root=tmp_path)
+
+
+def test_tampered_model_refused_before_reading(tmp_path):
+    path = save({"w": np.arange(3)}, "t", tmp_path)
+    model_file = path / "model.npz"
+    model_file.write_bytes(model_file.read_bytes() + b"\x00")
     expected = json.loads((path / "card.json").read_text())["sha256"]
-    UNPICKLED["count"] = 0
     with pytest.raises(ArtifactIntegrityError) as err:
-        load("trap", root=tmp_path)
-    assert UNPICKLED["count"] == 0
+        load("t", root=tmp_path)
     msg = str(err.value)
     assert str(model_file) in msg and expected in msg and sha256_file(model_file) in msg
 
@@ -98,8 +206,10 @@ def test_list_and_env_root(tmp_path, monkeypatch):
 
 
 def test_bad_name_and_missing_version(tmp_path):
-    with pytest.raises(ValueError, match="name"):
-        save(1, "../escape", tmp_path)
+    for bad in ("../escape", "..", ".", "a/b", "", "-x", "x" * 101, "a\x00b"):
+        with pytest.raises(ValueError, match="name"):
+            save(1, bad, tmp_path)
+    assert list(tmp_path.iterdir()) == []
     with pytest.raises(artifacts.ArtifactNotFoundError):
         load("nothing", root=tmp_path)
     save(1, "m", tmp_path)
