@@ -79,11 +79,11 @@ class ArtifactNotFoundError(ArtifactError, FileNotFoundError):
     """No such artifact name or version (or no valid version)."""
 
 
-class ArtifactIntegrityError(ArtifactError):
+class ArtifactIntegrityError(ArtifactError, ValueError):
     """The model file's sha256 differs from the card's; the file was not unpickled."""
 
 
-class ArtifactUnsafeError(ArtifactError):
+class ArtifactUnsafeError(ArtifactError, ValueError):
     """A path would leave the artifacts root (a symlink out of it, a bad name), or a pinned hash differs."""
 
 

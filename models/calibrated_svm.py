@@ -11,6 +11,10 @@ training decisions are close to held-out ones, and Platt's target smoothing alre
 overconfidence; cross-fitting costs ``calibration_cv + 1`` SVM fits (~80 s each at full size).
 ``calibration_cv=k`` fits the sigmoids on k-fold out-of-fold decisions instead (Platt's advice).
 
+Sparse input (CSR) is accepted and is what ``models.part_classifier`` passes: liblinear's work per
+pass is proportional to the non-zeros, and shape contexts are mostly zero, so scaling without centring
+keeps the problem several times cheaper per pass (and, measured, it needs fewer passes).
+
 Absent classes: with ``classes=`` (e.g. all 31 part labels) a class with no training sample gets no
 SVM; its ``predict_proba`` column is exactly 0 and it is never predicted.
 """
@@ -141,6 +145,11 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
         self.max_iter = max_iter
         self.random_state = random_state
 
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.sparse = True
+        return tags
+
     def _svm(self):
         return LinearSVC(
             C=self.C,
@@ -167,7 +176,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
         cv = self.calibration_cv
         if cv is not None and not (isinstance(cv, numbers.Integral) and cv >= 2):
             raise ValueError(f"calibration_cv={cv!r}: expected None or an int >= 2")
-        X, y = _validate_data(self, X, y, dtype=np.float64)
+        X, y = _validate_data(self, X, y, dtype=np.float64, accept_sparse="csr")
         check_classification_targets(y)
         present = np.unique(y)
         if self.classes is None:
@@ -210,7 +219,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
     def svm_decision(self, X):
         """(n, n_classes) raw SVM decisions ``w_c . x + b_c``; -inf for absent classes."""
         check_is_fitted(self, "coef_")
-        X = _validate_data(self, X, reset=False, dtype=np.float64)
+        X = _validate_data(self, X, reset=False, dtype=np.float64, accept_sparse="csr")
         F = X @ self.coef_.T + self.intercept_
         F[:, ~self.present_] = -np.inf
         return F
@@ -218,7 +227,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
     def predict_log_proba(self, X):
         """(n, n_classes) log of ``predict_proba`` (-inf for absent classes)."""
         check_is_fitted(self, "coef_")
-        X = _validate_data(self, X, reset=False, dtype=np.float64)
+        X = _validate_data(self, X, reset=False, dtype=np.float64, accept_sparse="csr")
         out = np.full((X.shape[0], len(self.classes_)), -np.inf)
         cols = np.flatnonzero(self.present_)
         if len(cols) == 1:

@@ -34,7 +34,8 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     ----------
     kind : {"rf", "svm"}
         "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``);
-        "svm": ``models.calibrated_svm.OneVsRestCalibratedSVM`` on standardised inputs (``svm_params``).
+        "svm": ``models.calibrated_svm.OneVsRestCalibratedSVM`` on inputs scaled to unit variance
+        (not centred, so they stay sparse) (``svm_params``).
     descriptor_config : DescriptorConfig, dict or None
         Settings the training shape contexts were computed with (default: ``DescriptorConfig()``).
     random_state : int or None; n_jobs : int or None (forest only).
@@ -85,8 +86,12 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         self.n_features_in_ = X.shape[1]
         self.scaler_ = None
         if self.kind == "svm":
-            self.scaler_ = StandardScaler().fit(X)
-            X = self.scaler_.transform(X).astype(np.float32)
+            # Scaled, not centred: centring would make the mostly-zero shape contexts dense, and
+            # liblinear's cost per pass is the number of non-zeros (the bias absorbs the offset).
+            from scipy import sparse
+
+            self.scaler_ = StandardScaler(with_mean=False).fit(X)
+            X = sparse.csr_matrix(self.scaler_.transform(X).astype(np.float32))
         self.estimator_ = self._make().fit(X, y)
         self.__dict__.pop("_flat_forest", None)
         return self

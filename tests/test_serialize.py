@@ -1,0 +1,148 @@
+"""Model files without pickle: every estimator we save round-trips to identical predictions; hostile files
+(untrusted types, object arrays, broken trees) are refused with a clear error."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from models import serialize
+from models.descriptors import DescriptorConfig
+from models.parts import N_PARTS
+from models.serialize import SerializationError
+
+
+def _parts_data(n, seed):
+    rng = np.random.default_rng(seed)
+    means = np.random.default_rng(5).gamma(0.5, 1.0, (N_PARTS, 1600))
+    y = rng.integers(0, N_PARTS, n)
+    return (means[y] + 0.5 * rng.standard_normal((n, 1600))).astype(np.float32), y
+
+
+def _roundtrip(obj, tmp_path):
+    path = serialize.dump(obj, tmp_path / "m.npz")
+    again = serialize.load(path)
+    # same object -> same bytes (no timestamps, deterministic member order)
+    assert serialize.dump(again, tmp_path / "m2.npz").read_bytes() == path.read_bytes()
+    return again
+
+
+@pytest.mark.parametrize("kind", ["rf", "svm"])
+def test_part_classifier_roundtrip_identical(kind, tmp_path):
+    from models.part_classifier import PartClassifier
+
+    X, y = _parts_data(800, 0)
+    cfg = DescriptorConfig().to_dict() if hasattr(DescriptorConfig, "to_dict") else None
+    clf = PartClassifier(kind=kind, rf_params={"n_estimators": 15}, n_jobs=1, descriptor_config=cfg).fit(X, y)
+    again = _roundtrip(clf, tmp_path)
+    Xt, _ = _parts_data(300, 1)
+    np.testing.assert_array_equal(again.predict_proba(Xt), clf.predict_proba(Xt))   # to the last bit
+    assert again.get_params() == clf.get_params()
+    assert again.descriptor_config_ == clf.descriptor_config_ and again.part_names_ == clf.part_names_
+    if kind == "rf":
+        for a, b in zip(again.estimator_.estimators_, clf.estimator_.estimators_, strict=True):
+            np.testing.assert_array_equal(a.tree_.value, b.tree_.value)
+            np.testing.assert_array_equal(a.tree_.threshold, b.tree_.threshold)
+        # scikit-learn's own walk over the rebuilt trees agrees too
+        np.testing.assert_array_equal(again.estimator_.predict_proba(Xt), clf.estimator_.predict_proba(Xt))
+        members = zipfile.ZipFile(tmp_path / "m.npz").namelist()
+        assert len(members) < 30   # 15 trees share one array per node field, not 15 x 9 members
+
+
+@pytest.mark.parametrize("kind", ["rvm", "linear"])
+def test_orientation_roundtrip_identical(kind, tmp_path):
+    from models.orientation import OrientationRegressor
+
+    rng = np.random.default_rng(2)
+    ang = np.stack([rng.normal(0, 0.1, 300), rng.normal(0, 0.1, 300), rng.uniform(-np.pi, np.pi, 300)], 1)
+    X = np.abs(np.concatenate([np.sin(ang), np.cos(ang)], 1) @ rng.normal(size=(6, 400)))
+    X += 0.05 * rng.standard_normal(X.shape)
+    model = OrientationRegressor(kind=kind).fit(X, ang)
+    again = _roundtrip(model, tmp_path)
+    np.testing.assert_array_equal(again.predict(X[:50]), model.predict(X[:50]))
+    if kind == "rvm":
+        m, s = model.regressor_.predict(model.scaler_.transform(X[:20]), return_std=True)
+        m2, s2 = again.regressor_.predict(again.scaler_.transform(X[:20]), return_std=True)
+        np.testing.assert_array_equal(m, m2)
+        np.testing.assert_array_equal(s, s2)
+        np.testing.assert_array_equal(again.regressor_.relevance_vectors_, model.regressor_.relevance_vectors_)
+
+
+def test_plain_data_roundtrip(tmp_path):
+    obj = {"root_offset": [0.0, -0.01, 0.2], "bounds": None, "nan": float("nan"), "inf": -float("inf"),
+           "t": (1, "a", np.float32(1.5)), "a": np.arange(100, dtype=np.int16), "s": np.array(["x", "yz"]),
+           "i64": np.int64(2**40), "nested": [{"k": np.float64(0.1)}], "empty": np.zeros((0, 3))}
+    again = _roundtrip(obj, tmp_path)
+    assert again["root_offset"] == obj["root_offset"] and again["bounds"] is None
+    assert np.isnan(again["nan"]) and again["inf"] == -np.inf
+    assert again["t"] == (1, "a", 1.5) and type(again["t"][2]) is np.float32
+    assert again["a"].dtype == np.int16 and np.array_equal(again["a"], obj["a"])
+    assert list(again["s"]) == ["x", "yz"] and type(again["i64"]) is np.int64 and again["i64"] == 2**40
+    assert again["nested"][0]["k"] == 0.1 and again["empty"].shape == (0, 3)
+
+
+def _rewrite(path, out, state_fn=None, extra=None):
+    """Copy an npz, editing its JSON state and/or adding members (a hostile writer)."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    state = json.loads(arrays.pop(serialize.STATE_MEMBER).tobytes())
+    if state_fn:
+        state_fn(state)
+    with zipfile.ZipFile(out, "w") as zf:
+        for k, a in {**arrays, **(extra or {})}.items():
+            with zf.open(f"{k}.npy", "w") as fh:
+                np.lib.format.write_array(fh, a, allow_pickle=True)
+        with zf.open(f"{serialize.STATE_MEMBER}.npy", "w") as fh:
+            np.lib.format.write_array(fh, np.frombuffer(json.dumps(state).encode(), np.uint8))
+    return out
+
+
+def test_untrusted_type_in_file_is_refused(tmp_path):
+    from sklearn.preprocessing import StandardScaler
+
+    path = serialize.dump(StandardScaler().fit(np.eye(3)), tmp_path / "s.npz")
+    for name in ("os.system", "builtins.eval", "subprocess.Popen", "sklearn.pipeline.Pipeline"):
+        def edit(state, name=name):
+            state["root"]["$object"] = name
+        bad = _rewrite(path, tmp_path / "bad.npz", edit)
+        with pytest.raises(SerializationError, match="not in the trusted types"):
+            serialize.load(bad)
+
+
+def test_object_array_member_is_refused(tmp_path):
+    path = serialize.dump({"a": np.arange(200)}, tmp_path / "s.npz")
+    key = json.loads(np.load(path)[serialize.STATE_MEMBER].tobytes())["root"]["$dict"]["a"]["$array"]
+    bad = _rewrite(path, tmp_path / "bad.npz", extra={key: np.array([print], dtype=object)})
+    with pytest.raises(ValueError, match="allow_pickle"):
+        serialize.load(bad)
+
+
+def test_broken_tree_is_refused_before_sklearn_sees_it(tmp_path):
+    from sklearn.ensemble import RandomForestClassifier
+
+    X, y = _parts_data(200, 3)
+    rf = RandomForestClassifier(n_estimators=2, max_depth=4, random_state=0).fit(X, y)
+    path = serialize.dump(rf, tmp_path / "rf.npz")
+    with np.load(path) as z:
+        left_key = next(k for k in z.files if k.startswith("tree.left_child"))
+        left = z[left_key].copy()
+    for value, msg in ((10**6, "out of range"), (0, "not after its parent"), (-1, "exactly one child")):
+        bad_left = left.copy()
+        bad_left[0] = value
+        bad = _rewrite(path, tmp_path / "bad.npz", extra={left_key: bad_left})
+        with pytest.raises(SerializationError, match=msg):
+            serialize.load(bad)
+
+
+def test_not_an_npz(tmp_path):
+    import pickle
+
+    (tmp_path / "p.npz").write_bytes(pickle.dumps({"a": 1}))
+    with pytest.raises(SerializationError, match="looks like a pickle"):
+        serialize.load(tmp_path / "p.npz")
+    (tmp_path / "z.npz").write_bytes(b"PK\x03\x04garbage")
+    with pytest.raises(SerializationError, match="unreadable"):
+        serialize.load(tmp_path / "z.npz")
