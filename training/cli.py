@@ -1,4 +1,5 @@
-"""Verbs ``train``, ``evaluate`` and ``models list`` for ``hullforge``; heavy imports stay inside handlers."""
+"""Verbs ``train``, ``evaluate`` and ``models list|pack|unpack`` for ``hullforge``; heavy imports stay inside
+handlers."""
 
 from __future__ import annotations
 
@@ -90,6 +91,28 @@ def _models_list(args) -> int:
     return 0
 
 
+def _models_pack(args) -> int:
+    from models.bundle import pack
+
+    res = pack(args.out, args.refs, args.artifacts)
+    for a in res["artifacts"]:
+        print(f"{a['name']}  {a['version']}")
+    print(f"wrote {res['path']} ({len(res['artifacts'])} artifact versions)")
+    print(f"sha256 {res['sha256']}  (check it on the other side: hullforge models unpack --sha256 ...)")
+    return 0
+
+
+def _models_unpack(args) -> int:
+    from models.artifacts import resolve_root
+    from models.bundle import unpack
+
+    rows = unpack(args.bundle, args.artifacts, sha256=args.sha256)
+    for r in rows:
+        print(f"{r['name']}  {r['version']}  {r['status']}")
+    print(f"unpacked into {resolve_root(args.artifacts)}")
+    return 0
+
+
 def _evaluate(args) -> int:
     from training import pose_eval
 
@@ -136,3 +159,22 @@ def register(subparsers) -> None:
     ml.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
     ml.add_argument("--json", action="store_true", help="print JSON rows instead of a table")
     ml.set_defaults(func=_models_list)
+
+    mp = msub.add_parser("pack", help="write chosen artifact versions with their cards into one tar bundle",
+                         description="Bundle artifact versions (default: the latest of every artifact) for "
+                                     "another machine; prints the bundle's sha256.")
+    mp.add_argument("out", help="bundle file to write, e.g. models.tar")
+    mp.add_argument("refs", nargs="*", metavar="NAME[:VERSION]",
+                    help="artifacts to include, e.g. parts_rf orientation_rvm:v0002 (default: latest of each)")
+    mp.add_argument("--artifacts", default=None, help="artifacts root to read (default $HULLFORGE_ARTIFACTS or "
+                                                      "./artifacts)")
+    mp.set_defaults(func=_models_pack)
+
+    mu = msub.add_parser("unpack", help="verify a bundle and add its artifact versions to an artifacts root",
+                         description="Checks every member's sha256 against the bundle manifest and the cards, "
+                                     "refuses links and paths outside the root, and moves versions in atomically.")
+    mu.add_argument("bundle", help="bundle file written by 'hullforge models pack'")
+    mu.add_argument("--artifacts", default=None, help="artifacts root to add to (default $HULLFORGE_ARTIFACTS or "
+                                                      "./artifacts)")
+    mu.add_argument("--sha256", default=None, help="expected sha256 of the bundle file (as printed by pack)")
+    mu.set_defaults(func=_models_unpack)

@@ -1,0 +1,259 @@
+"""``hullforge models pack / unpack``: a bundle round-trips into a root that ``PoseEstimator.load`` reads with
+only the runtime dependencies; every hostile or damaged member is refused and nothing is written."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hullforge.cli import main
+from models import artifacts
+from models.bundle import MANIFEST, BundleError, pack, unpack
+from models.io_utils import sha256_file
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, body_model_dir):
+    """An artifacts root with a body model, small trained models and a pose_runtime, like after training."""
+    from models.orientation import OrientationRegressor
+    from models.part_classifier import PartClassifier
+    from models.pose import default_runtime
+
+    root = Path(body_model_dir).parent.parent
+    rng = np.random.default_rng(0)
+    means = rng.gamma(0.5, 1.0, (31, 1600))
+    y = rng.integers(0, 31, 600)
+    X = (means[y] + 0.5 * rng.standard_normal((600, 1600))).astype(np.float32)
+    artifacts.save(PartClassifier(rf_params={"n_estimators": 8}, n_jobs=1).fit(X, y), "parts_rf", root)
+    ang = np.stack([rng.normal(0, 0.1, 200), rng.normal(0, 0.1, 200), rng.uniform(-3, 3, 200)], 1)
+    C = np.abs(np.concatenate([np.sin(ang), np.cos(ang)], 1) @ rng.normal(size=(6, 400)))
+    artifacts.save(OrientationRegressor(kind="rvm").fit(C, ang), "orientation_rvm", root)
+    artifacts.save(default_runtime(), "pose_runtime", root)
+    return root, X[:50], C[:20]
+
+
+def test_pack_unpack_roundtrip_loads_with_runtime_dependencies_only(store, tmp_path):
+    root, X, C = store
+    res = pack(tmp_path / "models.tar", None, root)
+    assert {a["name"] for a in res["artifacts"]} == {"body_pca", "parts_rf", "orientation_rvm", "pose_runtime"}
+    assert pack(tmp_path / "again.tar", None, root)["sha256"] == res["sha256"]       # same versions, same bytes
+    target = tmp_path / "elsewhere"
+    rows = unpack(tmp_path / "models.tar", target, sha256=res["sha256"])
+    assert {r["status"] for r in rows} == {"added"}
+    assert {r["status"] for r in unpack(tmp_path / "models.tar", target)} == {"present"}     # idempotent
+    assert not [p for p in target.iterdir() if p.name.startswith(".")]                     # no temp left
+    for a in res["artifacts"]:
+        rel = Path(a["name"], a["version"])
+        for f in a["files"]:
+            assert sha256_file(target / rel / f) == sha256_file(root / rel / f)
+
+    part, _ = artifacts.load("parts_rf", root=root)
+    ori, _ = artifacts.load("orientation_rvm", root=root)
+    np.save(tmp_path / "X.npy", X)
+    np.save(tmp_path / "C.npy", C)
+    code = f"""
+import sys, importlib.abc
+BLOCK = {{"training", "datagen", "hullforge", "bpy", "pyrender", "matplotlib", "dask", "distributed", "trimesh"}}
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCK:
+            raise ImportError("blocked: " + name)
+sys.meta_path.insert(0, Block())
+import numpy as np
+from models.pose import PoseEstimator
+from models.voxels import VoxelGrid
+est = PoseEstimator.load(artifacts_root={str(target)!r})
+np.save({str(tmp_path / "p.npy")!r}, est.part_model.predict_proba(np.load({str(tmp_path / "X.npy")!r})))
+np.save({str(tmp_path / "o.npy")!r}, est.orientation_model.predict(np.load({str(tmp_path / "C.npy")!r})))
+ijk = np.stack(np.meshgrid(np.arange(12), np.arange(8), np.arange(60), indexing="ij"), -1).reshape(-1, 3)
+res = est.estimate_hull(VoxelGrid(np.array([-0.18, -0.12, 0.0]), 0.03, ijk.astype(np.int32)))
+assert res.joints.shape == (17, 3) and np.isfinite(res.joints).all()
+print("ok", sorted(m for m in sys.modules if m.split(".")[0] in BLOCK))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(REPO), "HULLFORGE_ARTIFACTS": str(tmp_path / "none")})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip() == "ok []"
+    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), part.predict_proba(X))
+    np.testing.assert_array_equal(np.load(tmp_path / "o.npy"), ori.predict(C))
+
+
+def test_cli_pack_chosen_versions_and_unpack(store, tmp_path, capsys):
+    root, _, _ = store
+    out = tmp_path / "b.tar"
+    assert main(["models", "pack", str(out), "parts_rf", "orientation_rvm:v0001", "--artifacts", str(root)]) == 0
+    text = capsys.readouterr().out
+    digest = sha256_file(out)
+    assert f"sha256 {digest}" in text and "parts_rf  v0001" in text
+    assert main(["models", "unpack", str(out), "--artifacts", str(tmp_path / "t"), "--sha256", digest]) == 0
+    assert "parts_rf  v0001  added" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["orientation_rvm", "parts_rf"]
+
+
+# ------------------------------------------------------------------ hostile bundles
+def _bundle_members(path: Path) -> list[tuple[tarfile.TarInfo, bytes | None]]:
+    with tarfile.open(path) as tf:
+        return [(m, tf.extractfile(m).read() if m.isfile() else None) for m in tf.getmembers()]
+
+
+def _write(path: Path, members) -> Path:
+    with tarfile.open(path, "w") as tf:
+        for info, data in members:
+            info = tarfile.TarInfo(info.name) if isinstance(info, str) else info
+            if data is not None:
+                info.size = len(data)
+            tf.addfile(info, None if data is None else io.BytesIO(data))
+    return path
+
+
+@pytest.fixture
+def good(store, tmp_path):
+    root, _, _ = store
+    return pack(tmp_path / "good.tar", ["pose_runtime"], root), tmp_path
+
+
+def _manifest_plus(members, extra_file: str, data: bytes):
+    """Members with the manifest rewritten to also list ``extra_file`` (so only the path rule can refuse it)."""
+    out = []
+    for info, d in members:
+        if info.name == MANIFEST:
+            man = json.loads(d)
+            man["artifacts"][0]["files"][extra_file] = __import__("hashlib").sha256(data).hexdigest()
+            d = json.dumps(man).encode()
+        out.append((info, d))
+    return out
+
+
+def _special(name, type_, linkname=""):
+    info = tarfile.TarInfo(name)
+    info.type, info.linkname = type_, linkname
+    return info, None
+
+
+@pytest.mark.parametrize("case", ["absolute", "dotdot", "symlink", "hardlink", "device", "fifo", "unlisted",
+                                  "nested", "bad_name"])
+def test_unsafe_member_is_refused(good, case):
+    res, tmp = good
+    a = res["artifacts"][0]
+    base = f"{a['name']}/{a['version']}"
+    members = _bundle_members(Path(res["path"]))
+    victim = tmp / "victim.txt"
+    extra = {
+        "absolute": ((str(victim), b"owned"), "absolute"),
+        "dotdot": ((f"{base}/../../../victim.txt", b"owned"), "'..'"),
+        "symlink": (_special(f"{base}/model.npz.link", tarfile.SYMTYPE, str(victim)), "symbolic link"),
+        "hardlink": (_special(f"{base}/hard", tarfile.LNKTYPE, "/etc/passwd"), "hard link"),
+        "device": (_special(f"{base}/dev", tarfile.CHRTYPE), "device"),
+        "fifo": (_special(f"{base}/fifo", tarfile.FIFOTYPE), "FIFO"),
+        "unlisted": ((f"{base}/extra.bin", b"x"), "not listed"),
+        "nested": ((f"{base}/sub/x.npz", b"x"), "expected NAME/vNNNN/FILE"),
+        "bad_name": (("..hidden/v0001/card.json", b"x"), "name"),
+    }
+    (member, data), msg = extra[case]
+    info = tarfile.TarInfo(member) if isinstance(member, str) else member
+    hostile = _write(tmp / f"{case}.tar", members + [(info, data)])
+    target = tmp / "target"
+    with pytest.raises(BundleError, match=msg):
+        unpack(hostile, target)
+    assert not victim.exists()
+    assert not target.exists() or list(target.iterdir()) == []      # nothing unpacked, no temp left
+
+
+def test_member_listed_in_manifest_still_needs_a_safe_path(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    hostile = _write(tmp / "m.tar", _manifest_plus(members, "../../escape", b"owned") +
+                     [(tarfile.TarInfo("pose_runtime/v0001/../../escape"), b"owned")])
+    with pytest.raises(BundleError, match="'..'"):
+        unpack(hostile, tmp / "target")
+    assert not (tmp / "escape").exists()
+
+
+def test_damaged_member_card_mismatch_and_pin(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    # one flipped byte in the model file: its sha256 no longer matches the manifest
+    flipped = [(i, (d[:100] + bytes([d[100] ^ 1]) + d[101:]) if i.name.endswith(".npz") else d) for i, d in members]
+    with pytest.raises(BundleError, match="sha256"):
+        unpack(_write(tmp / "flip.tar", flipped), tmp / "t1")
+    # manifest and member agree but the card says another hash (a card/model pair that never existed)
+    def edit(i, d):
+        if i.name.endswith("card.json"):
+            card = json.loads(d)
+            card["sha256"] = "0" * 64
+            return json.dumps(card).encode()
+        return d
+    edited = [(i, edit(i, d)) for i, d in members]
+    card_sha = __import__("hashlib").sha256(next(d for i, d in edited if i.name.endswith("card.json"))).hexdigest()
+    edited = [(i, d if i.name != MANIFEST else d.replace(
+        json.loads(d)["artifacts"][0]["files"]["card.json"].encode(), card_sha.encode())) for i, d in edited]
+    with pytest.raises(BundleError, match="differs from its card"):
+        unpack(_write(tmp / "card.tar", edited), tmp / "t2")
+    with pytest.raises(BundleError, match="is not the expected"):
+        unpack(res["path"], tmp / "t3", sha256="0" * 64)
+    missing = [(i, d) for i, d in members if not i.name.endswith(".npz")]
+    with pytest.raises(BundleError, match="missing"):
+        unpack(_write(tmp / "missing.tar", missing), tmp / "t4")
+    with pytest.raises(BundleError, match="not a hullforge model bundle"):
+        unpack(_write(tmp / "nomanifest.tar", [(i, d) for i, d in members if i.name != MANIFEST]), tmp / "t5")
+    (tmp / "junk.tar").write_bytes(b"not a tar at all" * 100)
+    with pytest.raises(BundleError, match="not a readable tar"):
+        unpack(tmp / "junk.tar", tmp / "t6")
+    for t in ("t1", "t2", "t3", "t4", "t5", "t6"):
+        assert not (tmp / t).exists() or list((tmp / t).iterdir()) == []
+
+
+def test_pickle_artifact_is_neither_packed_nor_unpacked(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    import pickle
+
+    data = pickle.dumps({"a": 1})
+    sha = __import__("hashlib").sha256(data).hexdigest()
+    out = []
+    for i, d in members:
+        if i.name.endswith(".npz"):
+            i, d = tarfile.TarInfo(i.name.replace("model.npz", "model.joblib")), data
+        elif i.name.endswith("card.json"):
+            card = json.loads(d)
+            card.update(model_file="model.joblib", sha256=sha)
+            d = json.dumps(card).encode()
+        out.append((i, d))
+    man = json.loads(out[0][1])
+    f = man["artifacts"][0]["files"]
+    f.pop("model.npz")
+    f["model.joblib"] = sha
+    f["card.json"] = __import__("hashlib").sha256(next(d for i, d in out if i.name.endswith("card.json"))).hexdigest()
+    out[0] = (out[0][0], json.dumps(man).encode())
+    with pytest.raises(BundleError, match="pickles are never unpacked"):
+        unpack(_write(tmp / "pickle.tar", out), tmp / "t")
+
+
+def test_conflicting_version_is_refused_and_nothing_moves(good, store):
+    res, tmp = good
+    target = tmp / "target"
+    artifacts.save({"other": 1}, "pose_runtime", target)                 # v0001 with other bytes
+    before = sha256_file(target / "pose_runtime" / "v0001" / "model.npz")
+    with pytest.raises(BundleError, match="already exists with other content"):
+        unpack(res["path"], target)
+    assert sha256_file(target / "pose_runtime" / "v0001" / "model.npz") == before
+    assert sorted(p.name for p in target.iterdir()) == ["pose_runtime"]
+    shutil.rmtree(target)
+    # a target name folder that is a symlink out of the root
+    target.mkdir()
+    (tmp / "outside").mkdir()
+    (target / "pose_runtime").symlink_to(tmp / "outside")
+    with pytest.raises(artifacts.ArtifactUnsafeError):
+        unpack(res["path"], target)
+    assert list((tmp / "outside").iterdir()) == []
