@@ -37,8 +37,10 @@ ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm"
 RF_MAX_SAMPLES = 40_000
 RF_MIN_SAMPLES_LEAF = 15
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
-#: fitted on a reproducible random subset. Dual coordinate descent with a small C converges in ~100
-#: passes here, where the primal solver (``dual="auto"`` when n > 1600) stalled for minutes at n = 3000.
+#: fitted on a reproducible random subset. The inputs are scaled but not centred and passed as CSR
+#: (``models.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
+#: context), not every entry; with a small C it converges well inside ``max_iter`` passes. The primal
+#: solver (``dual="auto"`` when n > 1600) is slower here at every size we measured.
 SVM_MAX_SAMPLES = 40_000
 SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 200, "tol": 1e-3}
 #: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
@@ -196,12 +198,23 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
                 ev_out[split] = pm
         if name in want_ori:
             metrics["n_relevance_vectors"] = model.n_relevance_vectors_
+            reg = model.regressor_
+            if hasattr(reg, "converged_"):   # the RVM: say whether it converged or stopped at max_iter
+                metrics["solver"] = {"steps": int(reg.n_iter_), "max_iter": int(reg.max_iter),
+                                     "converged": bool(reg.converged_),
+                                     "noise_variance": [float(v) for v in np.atleast_1d(reg.noise_variance_)],
+                                     "noise_at_floor": bool(reg.noise == "learn" and np.isclose(
+                                         float(np.max(reg.beta_)), 1.0 / reg.min_noise))}
         else:
             n_fit = len(tr["label"])
             if name == "svm":
                 cap = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}["max_samples"]
                 n_fit = n_fit if cap is None else min(n_fit, int(cap))
             metrics["train_voxels"] = int(n_fit)
+            if name == "svm":                  # liblinear passes of the slowest class vs the cap
+                svm = model.estimator_
+                metrics["solver"] = {"passes": int(svm.n_iter_), "max_iter": int(svm.max_iter),
+                                     "converged": bool(int(svm.n_iter_) < int(svm.max_iter))}
         params = model.get_params(deep=False)
         if name == "rf":
             params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
