@@ -95,11 +95,18 @@ def _measure(kind: str, n: int) -> dict:
             model.predict_proba(Xp)
             reps.append(time.perf_counter() - t1)
         out["predict_ms_per_frame"] = round(1000 * min(reps), 1)
-        import pickle
+        import tempfile
 
-        out["model_mb"] = round(len(pickle.dumps(model)) / 2**20, 1)
+        from models import serialize
+
+        with tempfile.TemporaryDirectory() as tmp:   # the artifact's model file (arrays + JSON)
+            out["model_mb"] = round(serialize.dump(model, Path(tmp) / "m.npz").stat().st_size / 2**20, 1)
+        if kind == "svm":
+            out["solver_passes"] = int(model.estimator_.n_iter_)
     else:
         out["n_relevance_vectors"] = model.n_relevance_vectors_
+        if kind == "rvm":
+            out["rvm_steps"], out["rvm_converged"] = int(model.regressor_.n_iter_), bool(model.regressor_.converged_)
     return out
 
 

@@ -32,13 +32,15 @@ _KERNEL = None
 BLOCK = 16
 
 
-def _accumulate(X, feature, threshold, children, nan_left, roots, depth, leaf_row, leaf_values, out, block):
+def _accumulate(X, feature, threshold, children, nan_left, roots, depth, leaf_row, leaf_start, leaf_class,
+                leaf_value, out, block):
     """out[i] += leaf value of row i in every tree (plain Python; compiled by ``_kernel``).
 
-    Leaves point to themselves, so each block of rows takes exactly ``depth[t]`` steps through tree t
-    with no per-row loop exit."""
+    Leaves point to themselves, so a block of rows steps through tree t together (at most ``depth[t]``
+    steps, fewer once all its rows sit at leaves) with no per-row loop exit. A leaf's distribution is
+    stored sparse (its non-zero classes only): adding the zeros would not change a bit, and the table is
+    several times smaller, so it stays in cache."""
     n = X.shape[0]
-    n_classes = leaf_values.shape[1]
     nodes = np.empty(block, np.int64)
     for b0 in range(0, n, block):
         m = min(n, b0 + block) - b0
@@ -46,17 +48,22 @@ def _accumulate(X, feature, threshold, children, nan_left, roots, depth, leaf_ro
             for k in range(m):
                 nodes[k] = roots[t]
             for _ in range(depth[t]):
+                moved = False
                 for k in range(m):
                     nd = nodes[k]
                     x = X[b0 + k, feature[nd]]
                     go = 1 if x > threshold[nd] else 0
                     if x != x:                          # NaN: scikit-learn's missing_go_to_left
                         go = 0 if nan_left[nd] else 1
-                    nodes[k] = children[nd, go]
+                    nxt = children[nd, go]
+                    moved |= nxt != nd
+                    nodes[k] = nxt
+                if not moved:                           # every row of the block is at its leaf
+                    break
             for k in range(m):
                 r = leaf_row[nodes[k]]
-                for c in range(n_classes):
-                    out[b0 + k, c] += leaf_values[r, c]
+                for j in range(leaf_start[r], leaf_start[r + 1]):
+                    out[b0 + k, leaf_class[j]] += leaf_value[j]
 
 
 def _depths(children, roots, n_nodes):
@@ -98,10 +105,12 @@ def numba_available() -> bool:
 class FlatForest:
     """All trees of a single-output forest classifier as flat arrays (global node numbers).
 
-    feature, threshold, nan_left: (N,) per node; children: (N, 2) left/right, a leaf's own number twice;
-    roots: (T,) the first node of each tree; depth: (T,) steps from root to the deepest leaf; leaf_row:
-    (N,) row of ``leaf_values`` for a leaf, -1 for a split; leaf_values: (L, n_classes) float64, each
-    leaf's ``tree_.value`` row (class fractions).
+    feature, nan_left: (N,) per node; threshold: (N,) float32, scikit-learn's float64 threshold rounded
+    down to float32 (for a float32 input ``x <= t`` then holds exactly when scikit-learn's test does);
+    children: (N, 2) int32 left/right, a leaf's own number twice; roots: (T,) the first node of each
+    tree; depth: (T,) steps from root to the deepest leaf; leaf_row: (N,) leaf number of a leaf (-1 for a
+    split); leaf ``r``'s non-zero class fractions (its ``tree_.value`` row) are ``leaf_value[j]`` for classes
+    ``leaf_class[j]``, ``j`` in ``leaf_start[r]:leaf_start[r + 1]``.
     """
 
     feature: np.ndarray
@@ -111,8 +120,11 @@ class FlatForest:
     roots: np.ndarray
     depth: np.ndarray
     leaf_row: np.ndarray
-    leaf_values: np.ndarray
+    leaf_start: np.ndarray
+    leaf_class: np.ndarray
+    leaf_value: np.ndarray
     n_features: int
+    n_classes: int
 
     @classmethod
     def from_sklearn(cls, forest) -> FlatForest:
@@ -145,17 +157,29 @@ class FlatForest:
         children = np.ascontiguousarray(cat["children"], dtype=np.int64)
         own = np.arange(offset)
         inner = children[:, 0] != own
+        sizes = np.diff(np.append(roots, offset))
+        tree_end = np.repeat(np.asarray(roots) + sizes, sizes)   # children must stay inside their own tree
         n_features = int(forest.n_features_in_)
         # The kernel does not bounds-check: every walk must stay inside the table and end.
-        if (inner & ((children.min(1) <= own) | (children.max(1) >= offset))).any() or \
+        if (inner & ((children.min(1) <= own) | (children.max(1) >= tree_end))).any() or \
                 (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
             raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
         roots = np.asarray(roots, dtype=np.int64)
+        thr = cat["threshold"].astype(np.float64)
+        with np.errstate(over="ignore"):
+            t32 = thr.astype(np.float32)
+        up = t32.astype(np.float64) > thr
+        t32[up] = np.nextafter(t32[up], np.float32(-np.inf))     # round down: x <= t32 iff x <= thr
+        values = np.asarray(cat["values"], dtype=np.float64)
+        nz = values != 0
+        leaf_start = np.zeros(len(values) + 1, dtype=np.int64)
+        np.cumsum(nz.sum(axis=1), out=leaf_start[1:])
+        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
         return cls(
-            feature=cat["feature"].astype(np.int64), threshold=cat["threshold"].astype(np.float64),
-            children=children, nan_left=cat["nan_left"].astype(np.uint8), roots=roots,
-            depth=_kernel()[1](children, roots, offset), leaf_row=cat["leaf_row"].astype(np.int64),
-            leaf_values=np.ascontiguousarray(cat["values"], dtype=np.float64), n_features=n_features,
+            feature=cat["feature"].astype(np.int32), threshold=t32, children=children.astype(np.int32),
+            nan_left=cat["nan_left"].astype(np.uint8), roots=roots, depth=_kernel()[1](children, roots, offset),
+            leaf_row=cat["leaf_row"].astype(np.int32), leaf_start=leaf_start, leaf_class=leaf_cls.astype(np.int32),
+            leaf_value=np.ascontiguousarray(values[leaf_idx, leaf_cls]), n_features=n_features, n_classes=n_classes,
         )
 
     @property
@@ -165,15 +189,15 @@ class FlatForest:
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, k).nbytes for k in ("feature", "threshold", "children", "nan_left", "roots", "depth",
-                                                     "leaf_row", "leaf_values"))
+                                                     "leaf_row", "leaf_start", "leaf_class", "leaf_value"))
 
     def predict_proba(self, X) -> np.ndarray:
         """(n, n_features) -> (n, n_classes) float64: the mean of the trees' leaf class distributions."""
         X = np.ascontiguousarray(X, dtype=np.float32)
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
-        out = np.zeros((X.shape[0], self.leaf_values.shape[1]), dtype=np.float64)
+        out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
         _kernel()[0](X, self.feature, self.threshold, self.children, self.nan_left, self.roots, self.depth,
-                     self.leaf_row, self.leaf_values, out, BLOCK)
+                     self.leaf_row, self.leaf_start, self.leaf_class, self.leaf_value, out, BLOCK)
         out /= self.n_trees
         return out

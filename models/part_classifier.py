@@ -91,7 +91,9 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
             from scipy import sparse
 
             self.scaler_ = StandardScaler(with_mean=False).fit(X)
-            X = sparse.csr_matrix(self.scaler_.transform(X).astype(np.float32))
+            X = self.scaler_.transform(X).astype(np.float32)
+            if np.count_nonzero(X) < 0.5 * X.size:
+                X = sparse.csr_matrix(X)
         self.estimator_ = self._make().fit(X, y)
         self.__dict__.pop("_flat_forest", None)
         return self

@@ -19,7 +19,8 @@ def _parts_data(n, seed):
     rng = np.random.default_rng(seed)
     means = np.random.default_rng(5).gamma(0.5, 1.0, (N_PARTS, 1600))
     y = rng.integers(0, N_PARTS, n)
-    return (means[y] + 0.5 * rng.standard_normal((n, 1600))).astype(np.float32), y
+    X = np.maximum(means[y] + 0.5 * rng.standard_normal((n, 1600)) - 0.3, 0)   # mostly zero, like shape contexts
+    return X.astype(np.float32), y
 
 
 def _roundtrip(obj, tmp_path):

@@ -1,0 +1,82 @@
+"""FlatForest (numba) equals scikit-learn's RandomForestClassifier.predict_proba to the last bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.ensemble import RandomForestClassifier
+
+from models import forest as forest_mod
+from models.forest import FlatForest
+from models.part_classifier import PartClassifier
+
+
+def _data(n, seed, d=60, k=7):
+    rng = np.random.default_rng(seed)
+    means = rng.gamma(0.5, 1.0, (k, d))
+    y = rng.integers(0, k, n)
+    return np.maximum(means[y] + rng.standard_normal((n, d)) - 0.2, 0).astype(np.float32), y
+
+
+@pytest.fixture(scope="module")
+def rf():
+    X, y = _data(1500, 0)
+    return RandomForestClassifier(n_estimators=40, max_features=5, max_depth=12, min_samples_leaf=3,
+                                  random_state=0, n_jobs=1).fit(X, y)
+
+
+def test_equals_sklearn_bitwise_including_nan_and_ties(rf):
+    flat = FlatForest.from_sklearn(rf)
+    X, _ = _data(700, 1)
+    t = rf.estimators_[0].tree_
+    inner = np.flatnonzero(t.children_left != -1)
+    X[:50, t.feature[inner[:50]]] = t.threshold[inner[:50]].astype(np.float32)          # on a threshold
+    X[50:100, t.feature[inner[:50]]] = np.nextafter(t.threshold[inner[:50]].astype(np.float32), np.float32(9))
+    X[100, 3] = np.nan                                                                  # missing values
+    X[101] = np.nan
+    X[102] = np.float32(3e38)
+    ref = rf.predict_proba(X)
+    got = flat.predict_proba(X)
+    np.testing.assert_array_equal(got, ref)
+    assert got.dtype == np.float64 and got.shape == (700, 7)
+    np.testing.assert_array_equal(flat.depth, [e.tree_.max_depth for e in rf.estimators_])
+    assert flat.predict_proba(X[:0]).shape == (0, 7)
+    with pytest.raises(ValueError, match="expected"):
+        flat.predict_proba(X[:, :5])
+
+
+def test_threaded_sklearn_differs_only_in_float_order(rf):
+    X, _ = _data(300, 2)
+    rf.n_jobs = 2
+    try:
+        ref = rf.predict_proba(X)
+    finally:
+        rf.n_jobs = 1
+    np.testing.assert_allclose(FlatForest.from_sklearn(rf).predict_proba(X), ref, rtol=0, atol=1e-12)
+
+
+def test_part_classifier_uses_flat_forest_and_falls_back(monkeypatch):
+    rng = np.random.default_rng(3)
+    means = rng.gamma(0.5, 1.0, (31, 1600))
+    y = rng.integers(0, 31, 500)
+    X = (means[y] + 0.5 * rng.standard_normal((500, 1600))).astype(np.float32)
+    clf = PartClassifier(rf_params={"n_estimators": 10}, n_jobs=1).fit(X, y)
+    p = clf.predict_proba(X[:100])
+    assert isinstance(clf.__dict__.get("_flat_forest"), FlatForest)
+    assert "_flat_forest" not in clf.__getstate__()          # never saved: rebuilt from the trees
+    monkeypatch.setattr(forest_mod, "numba_available", lambda: False)
+    clf2 = PartClassifier(rf_params={"n_estimators": 10}, n_jobs=1).fit(X, y)
+    np.testing.assert_array_equal(clf2.predict_proba(X[:100]), p)   # scikit-learn's own walk: same numbers
+    assert clf2.__dict__.get("_flat_forest") is None
+
+
+def test_inconsistent_node_table_is_refused(rf):
+    import copy
+
+    bad = copy.deepcopy(rf)
+    t = bad.estimators_[1].tree_
+    state = t.__getstate__()
+    state["nodes"]["left_child"][0] = t.node_count + 5     # scikit-learn accepts this; its walk would not
+    t.__setstate__(state)
+    with pytest.raises(ValueError, match="inconsistent"):
+        FlatForest.from_sklearn(bad)
