@@ -35,6 +35,7 @@ from typing import Any
 import joblib
 
 from models import serialize
+from models.errors import HullforgeError
 from models.io_utils import sha256_file, write_json_atomic
 
 __all__ = [
@@ -79,15 +80,15 @@ class ArtifactNotFoundError(ArtifactError, FileNotFoundError):
     """No such artifact name or version (or no valid version)."""
 
 
-class ArtifactIntegrityError(ArtifactError, ValueError):
+class ArtifactIntegrityError(ArtifactError, HullforgeError):
     """The model file's sha256 differs from the card's; the file was not unpickled."""
 
 
-class ArtifactUnsafeError(ArtifactError, ValueError):
+class ArtifactUnsafeError(ArtifactError, HullforgeError):
     """A path would leave the artifacts root (a symlink out of it, a bad name), or a pinned hash differs."""
 
 
-class ArtifactFormatError(ArtifactError, ValueError):
+class ArtifactFormatError(ArtifactError, HullforgeError):
     """The model file is not one we can rebuild without running code (e.g. a pickle)."""
 
 

@@ -28,6 +28,7 @@ import tempfile
 from pathlib import Path
 
 from models import artifacts
+from models.errors import HullforgeError
 from models.io_utils import sha256_file
 
 __all__ = ["BundleError", "MANIFEST", "FORMAT", "pack", "unpack", "read_manifest"]
@@ -39,7 +40,7 @@ _CHUNK = 1 << 20
 _MAX_MANIFEST = 16 << 20
 
 
-class BundleError(ValueError):
+class BundleError(HullforgeError):
     """A bundle is malformed, unsafe, damaged, or conflicts with the target root."""
 
 

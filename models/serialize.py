@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from models.errors import HullforgeError
+
 __all__ = ["TRUSTED", "SerializationError", "dump", "load", "encode", "decode"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
@@ -63,7 +65,7 @@ _KINDS = set("biufcUS")
 _INLINE = 64
 
 
-class SerializationError(ValueError):
+class SerializationError(HullforgeError):
     """An object cannot be stored safely, or a model file is not one we can rebuild safely."""
 
 
