@@ -34,7 +34,7 @@ from typing import Any
 
 import joblib
 
-from models import serialize
+from models import names, serialize
 from models.errors import HullforgeError
 from models.io_utils import sha256_file, write_json_atomic
 
@@ -65,7 +65,6 @@ MODEL_FILE = "model.npz"
 CARD_FILE = "card.json"
 CARD_FORMAT = 2
 ENV_ROOT = "HULLFORGE_ARTIFACTS"
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _VERSION_RE = re.compile(r"^v(\d{4,})$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 # A mismatch in these can change how rebuilt estimators behave; others (joblib, python) rarely do.
@@ -144,26 +143,29 @@ def _jsonable(obj: Any) -> Any:
 
 
 def check_name(name: str, what: str = "artifact name") -> str:
-    """``name`` if it is safe as one path component (letters, digits, ``.``, ``_``, ``-``; not starting with
-    ``.`` or ``-``; at most 100 characters); else ValueError naming ``what``.
-
-    Until ``models.names`` lands this is the artifact store's own copy of the rule."""
-    if not isinstance(name, str) or len(name) > 100 or not _NAME_RE.match(name):
-        raise ValueError(f"{what} {name!r}: expected letters, digits, '.', '_' or '-' (no slashes, "
-                         "not starting with '.' or '-', at most 100 characters)")
-    return name
+    """``name`` if it is safe as one path component (``models.names.check_name``); else ValueError naming
+    ``what``."""
+    return names.check_name(what, name)
 
 
 def path_under(root: str | os.PathLike, *parts: str) -> Path:
-    """``root / parts...`` after checking that it resolves (symlinks followed) inside ``root``.
-
-    Raises ArtifactUnsafeError otherwise: nothing outside the artifacts root is read or written."""
-    base = Path(os.path.realpath(root))
-    target = Path(os.path.realpath(Path(root, *parts)))
-    if target != base and base not in target.parents:
-        raise ArtifactUnsafeError(f"{Path(root, *parts)}: resolves to {target}, outside the artifacts root {base}; "
-                                  "refusing to follow it")
+    """``root / parts...`` (not resolved) after checking with ``models.names.path_under`` that it resolves
+    (symlinks followed) inside ``root``; ArtifactUnsafeError otherwise: nothing outside the root is read
+    or written."""
+    try:
+        names.path_under(root, *parts)
+    except names.PathEscapeError as exc:
+        raise ArtifactUnsafeError(f"{Path(root, *parts)}: resolves outside the artifacts root ({exc}); "
+                                  "refusing to follow it") from None
     return Path(root, *parts)
+
+
+def _is_name(text: str) -> bool:
+    try:
+        names.check_name("artifact name", text)
+    except ValueError:
+        return False
+    return True
 
 
 def _check_name(name: str) -> None:
@@ -435,7 +437,7 @@ def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:
     if not root.is_dir():
         return []
     rows = []
-    for name_dir in sorted(p for p in root.iterdir() if p.is_dir() and _NAME_RE.match(p.name)):
+    for name_dir in sorted(p for p in root.iterdir() if p.is_dir() and _is_name(p.name)):
         for card in reversed(_valid_cards(name_dir, strict=False)):
             rows.append(
                 {

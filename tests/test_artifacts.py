@@ -206,7 +206,7 @@ def test_list_and_env_root(tmp_path, monkeypatch):
 
 
 def test_bad_name_and_missing_version(tmp_path):
-    for bad in ("../escape", "..", ".", "a/b", "", "-x", "x" * 101, "a\x00b"):
+    for bad in ("../escape", "..", ".", "a/b", "", "-x", "x" * 129, "a\x00b"):
         with pytest.raises(ValueError, match="name"):
             save(1, bad, tmp_path)
     assert list(tmp_path.iterdir()) == []
