@@ -140,7 +140,8 @@ def _orientation(orientation) -> np.ndarray:
 
 
 def shape_context(points, sample, origin, orientation, n_samples: int | None = None,
-                  config: DescriptorConfig = DEFAULT_CONFIG, chunk_pairs: int = 1 << 18) -> np.ndarray:
+                  config: DescriptorConfig = DEFAULT_CONFIG, chunk_pairs: int = 1 << 18,
+                  reference: bool = False) -> np.ndarray:
     """3D shape context of sampled hull voxels: (n_samples, sc_dim) float32, each row sums to 1.
 
     points: (N, 3) metres, world. sample: (n,) indices into points, or a Generator (then
@@ -156,8 +157,13 @@ def shape_context(points, sample, origin, orientation, n_samples: int | None = N
     bin, r > r_max in the last, so every other sample votes. Duplicate samples (hulls smaller than n)
     vote at r = 0, i.e. the first radial bin.
 
-    Implementation: float32 per chunk of rows; the bin index row*D + (e*A + a) is assembled in float32
-    (exact below 2**24), the radial part added once the scale is known, then one np.bincount.
+    Implementation (``reference=True``, and the definition of the result): float32 per chunk of rows;
+    the bin index row*D + (e*A + a) is assembled in float32 (exact below 2**24), the radial part added
+    once the scale is known, then one np.bincount. By default a compiled kernel
+    (``models.kernels.shape_context_counts``) gives the same counts without the float32 transcendental
+    functions, handing pairs within rounding distance of a bin edge back to the reference operations;
+    without numba, or if the scale's float32 logarithm is not decided by the summation order, the
+    reference runs.
     """
     c = config
     pts = _points(points, "shape_context")
@@ -180,6 +186,16 @@ def shape_context(points, sample, origin, orientation, n_samples: int | None = N
         raise ValueError(f"shape_context: origin must be 3 finite numbers (metres), got {origin}")
     q = ((pts[idx] - origin) @ _orientation(orientation)).astype(np.float32)  # (n, 3) body frame
     X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
+    if not reference:
+        out = _shape_context_fast(X, Y, Z, c, chunk_pairs)
+        if out is not None:
+            return out
+    return _shape_context_reference(X, Y, Z, c, chunk_pairs)
+
+
+def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> np.ndarray:
+    """The numpy float32 pipeline (see `shape_context`) on body-frame float32 coordinates (n,) each."""
+    n = len(X)
 
     D = c.sc_dim
     EA = c.sc_elevation * c.sc_azimuth
@@ -233,5 +249,46 @@ def shape_context(points, sample, origin, orientation, n_samples: int | None = N
     partial += logr
     counts = np.bincount(partial.astype(np.int32).ravel(), minlength=(n + 1) * D)[: n * D]
     out = counts.reshape(n, D).astype(np.float32)
+    out /= np.float32(n - 1)
+    return out
+
+
+def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
+    """`_shape_context_reference` with the elementwise steps and the histogram compiled: the same
+    float32 operations in the same order (so the same bins), arctan2 / sqrt / log still numpy's, and
+    the scale summed chunk by chunk as the reference sums it. None without numba."""
+    try:
+        from models import kernels
+    except ImportError:  # numba missing: the reference path is always available
+        return None
+    n = len(X)
+    EA = c.sc_elevation * c.sc_azimuth
+    e_scale = np.float32(c.sc_elevation / np.pi)
+    a_scale = np.float32(c.sc_azimuth / (2 * np.pi))
+    half_pi, pi = np.float32(np.pi / 2), np.float32(np.pi)
+    ea = np.empty((n, n), dtype=np.int16)
+    logr = np.empty((n, n), dtype=np.float32)
+    rows = max(1, chunk_pairs // n)
+    bufs = [np.empty((min(rows, n), n), dtype=np.float32) for _ in range(5)]
+    rsum = 0.0
+    with np.errstate(divide="ignore"):
+        for a in range(0, n, rows):
+            b = min(a + rows, n)
+            dx, dy, dz, h2, r2 = (buf[: b - a] for buf in bufs)
+            kernels.pair_offsets(X, Y, Z, a, b, dx, dy, dz, h2, r2)
+            az = np.arctan2(dy, dx)
+            np.sqrt(h2, out=dx)
+            el = np.arctan2(dz, dx)
+            np.sqrt(r2, out=dy)
+            rsum += float(dy.sum(dtype=np.float64))
+            np.log(dy, out=logr[a:b])
+            kernels.angle_bins(el, az, half_pi, e_scale, pi, a_scale, c.sc_elevation, c.sc_azimuth, ea[a:b])
+    scale = rsum / (n * (n - 1))
+    if scale <= 0:
+        raise ValueError("shape_context: all sampled points coincide (mean pairwise distance is 0)")
+    log_c = np.float32(np.log(scale * c.r_min))
+    inv = np.float32(c.sc_radial / np.log(c.r_max / c.r_min))
+    counts = kernels.radial_histogram(logr, ea, log_c, inv, c.sc_radial, EA, c.sc_dim)
+    out = counts.astype(np.float32)
     out /= np.float32(n - 1)
     return out

@@ -147,3 +147,21 @@ def test_config_round_trip_and_validation():
     p = _body(np.random.default_rng(4), 500)
     sc = shape_context(p, np.arange(50), [0, 0, 1], 0.0, config=cfg)
     assert sc.shape == (50, 800)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.9])
+def test_compiled_shape_context_equals_numpy_reference_bit_for_bit(yaw):
+    """The numba path must give the reference's exact float32 values (datasets store them): on a voxel
+    lattice (yaw 0 puts many pairs exactly on bin edges: dx = 0, dy = 0, dz = 0, |dx| = |dy|), and on a
+    small hull drawn with replacement (duplicate samples vote at r = 0)."""
+    pytest.importorskip("numba")
+    g = np.stack(np.meshgrid(np.arange(12), np.arange(8), np.arange(40), indexing="ij"), -1).reshape(-1, 3)
+    pts = (g + 0.5) * 0.015 + np.array([-0.1, 0.2, 0.0])
+    rng = np.random.default_rng(3)
+    origin = pts.mean(axis=0) + [0.01, -0.02, 0.03]
+    for sample in (sample_voxels(len(pts), 900, rng), sample_voxels(300, 500, rng)):
+        ref = shape_context(pts, sample, origin, yaw, reference=True, chunk_pairs=1 << 15)
+        fast = shape_context(pts, sample, origin, yaw, chunk_pairs=1 << 15)
+        assert ref.dtype == fast.dtype == np.float32
+        assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
+        assert np.allclose(fast.sum(axis=1), 1.0, atol=1e-5)
