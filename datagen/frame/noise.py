@@ -74,6 +74,28 @@ def _paint_disks(shape, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     return out
 
 
+def _jitter(m: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """sdf + field > 0 (sdf: signed distance to the boundary, > 0 inside), the distance transforms taken
+    on the mask's bounding box grown by max|field| + 2 px only, which is exact: inside pixels' nearest
+    background is within the box (clamping a point into a box containing p brings it closer to p and
+    the box rim is background), and a pixel outside the box is farther than max|field| from the mask, so
+    it stays background. sdf is >= 1 inside and <= -1 outside, so a zero field is the identity."""
+    pad = int(np.ceil(np.abs(field).max())) + 2
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, m.shape[0])
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, m.shape[1])
+    sub = m[r0:r1, c0:c1]
+    sdf = ndimage.distance_transform_edt(sub) - ndimage.distance_transform_edt(~sub)
+    out = np.zeros_like(m)
+    out[r0:r1, c0:c1] = sdf + field[r0:r1, c0:c1] > 0
+    return out
+
+
+def _jitter_reference(m: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """`_jitter` on the whole image (the definition; kept for the tests and the benchmark)."""
+    return ndimage.distance_transform_edt(m) - ndimage.distance_transform_edt(~m) + field > 0
+
+
 def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
     """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified."""
     m = np.array(mask, dtype=bool)  # a copy: the in-place steps below must not touch the input
@@ -89,12 +111,11 @@ def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) ->
     if cfg.jitter_px > 0:
         # Signed distance to the boundary (px, > 0 inside) plus a smooth random field, thresholded at 0:
         # the boundary moves by the field's value, locally coherent over ~jitter_scale_px.
-        sdf = ndimage.distance_transform_edt(m) - ndimage.distance_transform_edt(~m)
         field = ndimage.gaussian_filter(rng.standard_normal(m.shape), cfg.jitter_scale_px, mode="reflect")
         std = field.std()
         if std > 0:
             field *= cfg.jitter_px / std
-        m = sdf + field > 0  # sdf is >= 1 inside and <= -1 outside, so a zero field is the identity
+        m = _jitter(m, field)
     if cfg.holes > 0:
         n = rng.poisson(cfg.holes)
         inside = np.argwhere(m)

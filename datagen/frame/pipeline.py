@@ -1,4 +1,5 @@
-"""One dataset frame: Blender pose -> 4 silhouettes -> (noise) -> carve -> part labels -> descriptors.
+"""One dataset frame: pose (Blender, or numpy skinning for other renderers) -> 4 silhouettes -> (noise) ->
+carve -> part labels -> descriptors.
 
 Carving and descriptors are the ``models`` functions the runtime uses, so training data and inference
 see identical features. The shape context is computed in the human frame of the *ground-truth* root
@@ -18,6 +19,7 @@ from datagen.frame.labels import label_voxels
 from datagen.frame.noise import apply_noise
 from models.carve import carve
 from models.descriptors import cylindrical_descriptor, sample_voxels, shape_context
+from models.skeleton import skin
 
 
 @dataclass
@@ -44,13 +46,15 @@ class FrameResult:
 
 
 class SubjectScene:
-    """One subject in one process: its rest body, its Blender armature + mesh, a renderer and the rig.
+    """One subject in one process: its rest body, a poser, a renderer and the rig.
 
-    Build one per (process, subject); :meth:`close` resets Blender so the next subject starts clean.
+    The poser is Blender's armature for the Blender renderer (what it renders is Blender's own mesh), and
+    the numpy linear-blend skinning (``models.skeleton.skin``, equal to Blender's to 0.0005 mm) for any
+    other renderer, so pyrender generation never imports bpy. Build one per (process, subject);
+    :meth:`close` resets Blender (when used) so the next subject starts clean.
     """
 
     def __init__(self, body_model, coeffs, cameras, renderer: str = "blender", threads: int = 1):
-        from datagen.blender import scene as blender_scene
         from datagen.render import make_renderer
 
         self.body = body_model
@@ -58,17 +62,30 @@ class SubjectScene:
         self.cameras = list(cameras)
         self.rest_vertices = body_model.vertices(self.coeffs)
         self.rest_heads, self.rest_tails = body_model.bones(self.coeffs)
-        blender_scene.reset()
-        self.blender = blender_scene.build_body(self.rest_vertices, body_model.faces, self.rest_heads,
-                                                self.rest_tails, body_model.roll, body_model.weights_idx,
-                                                body_model.weights_val)
+        self.blender = None
+        if renderer == "blender":
+            from datagen.blender import scene as blender_scene
+
+            blender_scene.reset()
+            self.blender = blender_scene.build_body(self.rest_vertices, body_model.faces, self.rest_heads,
+                                                    self.rest_tails, body_model.roll, body_model.weights_idx,
+                                                    body_model.weights_val)
         kw = {"threads": threads} if renderer == "blender" else {}
         self.renderer = make_renderer(renderer, **kw)
 
-    def close(self) -> None:
-        from datagen.blender import scene as blender_scene
+    def pose(self, rotations, root_position) -> np.ndarray:
+        """(V, 3) posed vertices, metres, world: rotations (31, 3, 3) project convention, root (3,)."""
+        if self.blender is not None:
+            return self.blender.pose(rotations, root_position)[0]
+        return skin(self.rest_vertices, self.rest_heads, self.body.weights_idx, self.body.weights_val,
+                    np.asarray(rotations, dtype=np.float64), np.asarray(root_position, dtype=np.float64))
 
-        blender_scene.reset()
+    def close(self) -> None:
+        if self.blender is not None:
+            from datagen.blender import scene as blender_scene
+
+            blender_scene.reset()
+            self.blender = None
 
 
 def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng: np.random.Generator,
@@ -76,7 +93,7 @@ def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng
     """rotations (31, 3, 3) project convention; root_position (3,) metres; rng drives noise + sampling."""
     t = {}
     t0 = time.perf_counter()
-    vertices, _ = scene.blender.pose(rotations, root_position)
+    vertices = scene.pose(rotations, root_position)
     t["pose"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -1,0 +1,72 @@
+"""The fast paths of one dataset frame: cropped silhouette jitter, pyrender frames without Blender."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.frame.noise import NoiseConfig, _jitter, _jitter_reference, apply_noise
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _blob_mask(shape, centre, radii):
+    r, c = np.mgrid[: shape[0], : shape[1]]
+    return ((r - centre[0]) / radii[0]) ** 2 + ((c - centre[1]) / radii[1]) ** 2 <= 1
+
+
+@pytest.mark.parametrize("centre", [(120, 160), (3, 5), (236, 318)])  # middle, touching two corners
+def test_cropped_jitter_equals_whole_image(centre):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(1)
+    m = _blob_mask((240, 320), centre, (40, 25)) | _blob_mask((240, 320), (centre[0], centre[1] // 2), (6, 30))
+    for amp in (0.7, 3.0, 9.0):
+        field = ndimage.gaussian_filter(rng.standard_normal(m.shape), 3.0)
+        field *= amp / field.std()
+        ref = _jitter_reference(m, field)
+        assert ref.sum() != m.sum()  # the field does move the boundary
+        assert np.array_equal(_jitter(m, field), ref)
+
+
+def test_noise_zero_field_is_identity_and_seeded():
+    m = _blob_mask((60, 80), (30, 40), (20, 10))
+    assert np.array_equal(_jitter(m, np.zeros(m.shape)), m)
+    cfg = NoiseConfig(jitter_px=1.0, holes=2, blobs=2)
+    a = apply_noise(m, cfg, np.random.default_rng(5))
+    b = apply_noise(m, cfg, np.random.default_rng(5))
+    assert np.array_equal(a, b) and not np.array_equal(a, m)
+
+
+_SCRIPT = """
+import json, sys
+import numpy as np
+from datagen.dataset.config import NoiseConfig, CarveConfig
+from datagen.frame.pipeline import SubjectScene, process_frame
+from models.body import load_body_model
+from models.camera_rigs import default_rig
+from models.descriptors import DescriptorConfig
+body = load_body_model(sys.argv[1])
+scene = SubjectScene(body, np.zeros(body.n_components), default_rig(160, 120, f=140.0), "pyrender")
+rot = np.tile(np.eye(3), (31, 1, 1))
+fr = process_frame(scene, 0, rot, scene.rest_heads[0], np.random.default_rng(0), NoiseConfig(),
+                   CarveConfig(), DescriptorConfig(n_samples=200))
+scene.close()
+print(json.dumps({"bpy": "bpy" in sys.modules, "voxels": int(len(fr.ijk)), "sc": list(fr.shape_context.shape)}))
+"""
+
+
+def test_pyrender_frame_does_not_import_bpy(body_model_dir):
+    pytest.importorskip("pyrender")
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYOPENGL_PLATFORM="osmesa")
+    out = subprocess.run([sys.executable, "-c", _SCRIPT, str(body_model_dir)], env=env, capture_output=True,
+                         text=True, timeout=300, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["bpy"] is False
+    assert res["voxels"] > 1000
+    assert res["sc"] == [200, 1600]
