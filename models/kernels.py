@@ -59,14 +59,15 @@ def radial_histogram(logr, ea, log_c, inv, n_r, EA, D):
     counts = np.zeros(n * D, dtype=np.int32)
     top = np.float32(n_r - 1)
     zero = np.float32(0)
+    k = np.empty(n, dtype=np.int64)
     for i in range(n):
         base = i * D
-        for j in range(n):
-            if j == i:
-                continue
+        for j in range(n):  # branch-free, so it vectorises
             v = np.floor((logr[i, j] - log_c) * inv)
-            v = zero if v < zero else (top if v > top else v)
-            k = base + int(v) * EA + ea[i, j]
-            if 0 <= k < n * D:
-                counts[k] += 1
+            v = max(zero, min(top, v))  # -inf (a duplicate sample, r = 0) -> 0
+            k[j] = base + np.int64(v) * EA + ea[i, j]
+        k[i] = -1  # the self-pair
+        for j in range(n):
+            if 0 <= k[j] < n * D:
+                counts[k[j]] += 1
     return counts.reshape(n, D)
