@@ -154,7 +154,7 @@ def _cube_states(lo_w: np.ndarray, ext: np.ndarray, cam: Camera,
 
 
 def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
-          leaf_size: float = 0.015) -> VoxelGrid:
+          leaf_size: float = 0.015, reference: bool = False) -> VoxelGrid:
     """Octree visual hull. masks: per camera (H, W) bool, row 0 at top; bounds: (lo, hi) (3,) metres
     or None for `DEFAULT_BOUNDS`; leaf_size: metres. Returns the hull on the lattice anchored at lo.
 
@@ -163,12 +163,24 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
     full in all views, else split in 8. Cubes still undecided at leaf size are kept iff their centre
     projects into every silhouette (the `carve_dense` rule). Outside the image is "not silhouette"
     (see module docstring). An all-empty silhouette gives an empty hull and a warning.
+
+    The cube tests run in a compiled kernel (``models.kernels.cube_states``, the same operations per
+    cube) when numba is there and the views share one image size; ``reference=True`` (or no numba)
+    runs the numpy version, kept for the comparison.
     """
     masks, cameras, lo, hi, leaf, n = _validate(masks, cameras, bounds, leaf_size)
     for m, cam in zip(masks, cameras, strict=True):
         if not m.any():
             return _empty(lo, leaf, f"silhouette of camera {cam.name!r} is empty")
-    tables = [_integral(m) for m in masks]
+    compiled = None if reference else _kernels(masks)
+    if compiled is not None:
+        tables = np.stack([compiled.integral_image(m) for m in masks])
+        packed = (np.stack([c.R for c in cameras]), np.stack([c.t for c in cameras]),
+                  np.stack([c.K for c in cameras]), np.stack([c.dist for c in cameras]),
+                  np.array([bool(np.any(c.dist)) for c in cameras]),
+                  np.array([[c.width, c.height] for c in cameras], dtype=np.int64), tables)
+    else:
+        tables = [_integral(m) for m in masks]
     L = int(np.ceil(np.log2(n.max()))) if n.max() > 1 else 0
     cubes = np.zeros((1, 3), dtype=np.int64)
     kept = []
@@ -181,15 +193,15 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
             break
         lo_w = lo + lo_idx * leaf  # (M, 3) metres
         ext = (np.minimum(lo_idx + s, n) - lo_idx) * leaf  # clipped to the bounds
-        undecided = np.ones(len(cubes), dtype=bool)
-        full_all = np.ones(len(cubes), dtype=bool)
-        for cam, S in zip(cameras, tables, strict=True):
-            idx = np.flatnonzero(undecided)
-            empty, full = _cube_states(lo_w[idx], ext[idx], cam, S)
-            undecided[idx[empty]] = False
-            full_all[idx[empty]] = False
-            full_all[idx[~full]] = False
-        full_all &= undecided
+        if level == 0 and compiled is not None:
+            # A leaf's footprint holds the pixel its centre projects to, so the footprint tests can only
+            # agree with the centre rule that decides the undecided leaves anyway: skip them.
+            kept.append(cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks)])
+            break
+        if compiled is not None:
+            undecided, full_all = compiled.cube_states(lo_w, ext, *packed)
+        else:
+            undecided, full_all = _level_states(lo_w, ext, cameras, tables)
         if full_all.any():
             off = np.stack(np.meshgrid(*(np.arange(s),) * 3, indexing="ij"), -1).reshape(-1, 3)
             leaves = (lo_idx[full_all][:, None, :] + off[None]).reshape(-1, 3)
@@ -201,6 +213,30 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
             cubes = (mixed[:, None, :] * 2 + _CORNERS[None]).reshape(-1, 3)
     ijk = np.concatenate(kept).astype(np.int32) if kept else np.zeros((0, 3), dtype=np.int32)
     return VoxelGrid(lo, leaf, ijk).sorted()
+
+
+def _kernels(masks):
+    """models.kernels when it can take these masks (numba installed, one image size), else None."""
+    if len({m.shape for m in masks}) != 1:
+        return None
+    try:
+        from models import kernels
+    except ImportError:
+        return None
+    return kernels
+
+
+def _level_states(lo_w, ext, cameras, tables):
+    """numpy cube tests of one level over every view: (undecided, full in all views) (M,)."""
+    undecided = np.ones(len(lo_w), dtype=bool)
+    full_all = np.ones(len(lo_w), dtype=bool)
+    for cam, S in zip(cameras, tables, strict=True):
+        idx = np.flatnonzero(undecided)
+        empty, full = _cube_states(lo_w[idx], ext[idx], cam, S)
+        undecided[idx[empty]] = False
+        full_all[idx[empty]] = False
+        full_all[idx[~full]] = False
+    return undecided, full_all & undecided
 
 
 def _inside_all(centres: np.ndarray, cameras, masks) -> np.ndarray:

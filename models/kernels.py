@@ -71,3 +71,85 @@ def radial_histogram(logr, ea, log_c, inv, n_r, EA, D):
             if 0 <= k[j] < n * D:
                 counts[k[j]] += 1
     return counts.reshape(n, D)
+
+
+@njit(cache=True)
+def integral_image(mask):
+    """(H+1, W+1) int32 summed-area table of a bool mask (one pass; the same integers as two cumsums)."""
+    H, W = mask.shape
+    S = np.zeros((H + 1, W + 1), dtype=np.int32)
+    for r in range(H):
+        run = 0
+        for c in range(W):
+            run += mask[r, c]
+            S[r + 1, c + 1] = S[r, c + 1] + run
+    return S
+
+
+@njit(cache=True, inline="always")
+def _to_pixels(x, y, K, dist, has_dist):
+    """``Camera.normalized_to_pixels`` for one point, the same operations in the same order."""
+    if has_dist:
+        k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x, y = xd, yd
+    return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
+
+
+@njit(cache=True)
+def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
+    """Octree cube tests of ``carve._cube_states`` over every view: (undecided, full in all views) (M,).
+
+    A cube leaves the views' loop as soon as one view finds its footprint empty (carved). Per view: the 8
+    corners in camera space, footprint = pixel bounding box of their projections widened to every pixel
+    touched, silhouette pixel count from the view's summed-area table (``tables[c]``, (H+1, W+1))."""
+    M = lo_w.shape[0]
+    C = Rs.shape[0]
+    undecided = np.ones(M, dtype=np.bool_)
+    full_all = np.ones(M, dtype=np.bool_)
+    for m in range(M):
+        for c in range(C):
+            R = Rs[c]
+            W, H = sizes[c, 0], sizes[c, 1]
+            bx = lo_w[m, 0] * R[0, 0] + lo_w[m, 1] * R[0, 1] + lo_w[m, 2] * R[0, 2] + ts[c, 0]
+            by = lo_w[m, 0] * R[1, 0] + lo_w[m, 1] * R[1, 1] + lo_w[m, 2] * R[1, 2] + ts[c, 1]
+            bz = lo_w[m, 0] * R[2, 0] + lo_w[m, 1] * R[2, 1] + lo_w[m, 2] * R[2, 2] + ts[c, 2]
+            umin, umax, vmin, vmax = np.inf, -np.inf, np.inf, -np.inf
+            behind_any, behind_all = False, True
+            for k in range(8):
+                i, j, l = (k >> 2) & 1, (k >> 1) & 1, k & 1
+                px = bx + i * (ext[m, 0] * R[0, 0]) + j * (ext[m, 1] * R[0, 1]) + l * (ext[m, 2] * R[0, 2])
+                py = by + i * (ext[m, 0] * R[1, 0]) + j * (ext[m, 1] * R[1, 1]) + l * (ext[m, 2] * R[1, 2])
+                pz = bz + i * (ext[m, 0] * R[2, 0]) + j * (ext[m, 1] * R[2, 1]) + l * (ext[m, 2] * R[2, 2])
+                if pz <= 0:
+                    behind_any = True
+                    zz = 1.0
+                else:
+                    behind_all = False
+                    zz = pz
+                u, v = _to_pixels(px / zz, py / zz, Ks[c], dists[c], has_dist[c])
+                u = 0.0 if np.isnan(u) else min(max(u, -1e7), 1e7)
+                v = 0.0 if np.isnan(v) else min(max(v, -1e7), 1e7)
+                umin, umax = min(umin, u), max(umax, u)
+                vmin, vmax = min(vmin, v), max(vmax, v)
+            c0 = np.int64(np.floor(umin + 0.5))
+            c1 = np.int64(np.floor(umax + 0.5))
+            r0 = np.int64(np.floor(vmin + 0.5))
+            r1 = np.int64(np.floor(vmax + 0.5))
+            area = (c1 - c0 + 1) * (r1 - r0 + 1)
+            cc0, cc1 = min(max(c0, 0), W), min(max(c1 + 1, 0), W)
+            rr0, rr1 = min(max(r0, 0), H), min(max(r1 + 1, 0), H)
+            S = tables[c]
+            count = np.int64(S[rr1, cc1]) - S[rr0, cc1] - S[rr1, cc0] + S[rr0, cc0]
+            empty = (count == 0 and not behind_any) or behind_all
+            full = count == area and not behind_any
+            if empty:
+                undecided[m] = False
+                full_all[m] = False
+                break
+            if not full:
+                full_all[m] = False
+    return undecided, full_all

@@ -57,7 +57,14 @@ class VoxelGrid:
 
     def sorted(self) -> VoxelGrid:
         """Same cells in lexicographic (i, j, k) order — a canonical order for comparisons and storage."""
-        order = np.lexsort((self.ijk[:, 2], self.ijk[:, 1], self.ijk[:, 0]))
+        if len(self) == 0:
+            return self
+        rel = self.ijk.astype(np.int64) - self.ijk.min(axis=0)
+        span = rel.max(axis=0) + 1
+        if np.prod(span.astype(np.float64)) < 2.0**62:  # one int64 key, same order as the lexsort
+            order = np.argsort((rel[:, 0] * span[1] + rel[:, 1]) * span[2] + rel[:, 2], kind="stable")
+        else:
+            order = np.lexsort((self.ijk[:, 2], self.ijk[:, 1], self.ijk[:, 0]))
         return VoxelGrid(self.origin, self.size, self.ijk[order])
 
     def to_dense(self, shape=None) -> np.ndarray:

@@ -61,10 +61,22 @@ def test_octree_equals_dense_pinhole(shape):
     else:
         masks = [box_mask(c, (-0.31, -0.2, 0.55), (0.22, 0.27, 1.43)) for c in cams]
     oct_, dense = carve(masks, cams, BOUNDS, LEAF), carve_dense(masks, cams, BOUNDS, LEAF)
+    numpy_oct = carve(masks, cams, BOUNDS, LEAF, reference=True)
     assert 500 < len(dense) < 40**3 // 2
-    # For pinhole cameras the footprint test is conservative both ways, so the hulls are identical.
+    # For pinhole cameras the footprint test is conservative both ways, so the hulls are identical:
+    # the compiled octree, the numpy octree and the dense rule, cell for cell in the same sorted order.
     assert as_set(oct_) == as_set(dense)
+    np.testing.assert_array_equal(oct_.ijk, dense.sorted().ijk)
+    np.testing.assert_array_equal(numpy_oct.ijk, oct_.ijk)
     np.testing.assert_array_equal(oct_.origin, BOUNDS[0])
+
+
+def test_sorted_is_lexicographic():
+    rng = np.random.default_rng(0)
+    ijk = rng.integers(-5, 300, size=(5000, 3))
+    g = VoxelGrid([0, 0, 0], 0.1, ijk).sorted()
+    order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+    np.testing.assert_array_equal(g.ijk, ijk[order])
 
 
 def test_hull_contains_object_and_is_near_it():
