@@ -153,3 +153,69 @@ def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
             if not full:
                 full_all[m] = False
     return undecided, full_all
+
+
+@njit(cache=True)
+def pose_batch(params, rest_heads, offsets, parents, free_index):
+    """Forward kinematics of the skeleton fit for B parameter vectors at once (the Jacobian's batch).
+
+    params (B, 6 + 3F): root translation, root axis-angle, one axis-angle per free bone (free_index);
+    rest_heads (31, 3); offsets (31, 3) = rest tails - heads; parents (31,) (parent before child).
+    Returns (G (B, 31, 3, 3) world rotations, stack (B, 62, 3) [heads; tails], rot (B, 31, 3, 3) local):
+    ``SkeletonFitter.pose`` with Rodrigues (``models.rotations.rotvec_to_matrix``) and
+    ``models.skeleton.global_transforms`` in one compiled loop.
+    """
+    B = params.shape[0]
+    nb = rest_heads.shape[0]
+    rot = np.zeros((B, nb, 3, 3))
+    G = np.empty((B, nb, 3, 3))
+    stack = np.empty((B, 2 * nb, 3))
+    for b in range(B):
+        for i in range(nb):
+            rot[b, i, 0, 0] = 1.0
+            rot[b, i, 1, 1] = 1.0
+            rot[b, i, 2, 2] = 1.0
+        for k in range(free_index.shape[0] + 1):
+            bone = 0 if k == 0 else free_index[k - 1]
+            o = 3 + 3 * k
+            x, y, z = params[b, o], params[b, o + 1], params[b, o + 2]
+            th = math.sqrt(x * x + y * y + z * z)
+            if th < 1e-8:
+                sa = 1.0 - th * th / 6.0
+                cb = 0.5 - th * th / 24.0
+            else:
+                sa = math.sin(th) / th
+                cb = (1.0 - math.cos(th)) / (th * th)
+            # R = I + sa K + cb K^2, K the cross-product matrix of (x, y, z)
+            xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+            R = rot[b, bone]
+            R[0, 0] = 1.0 - cb * (yy + zz)
+            R[1, 1] = 1.0 - cb * (xx + zz)
+            R[2, 2] = 1.0 - cb * (xx + yy)
+            R[0, 1] = -sa * z + cb * xy
+            R[1, 0] = sa * z + cb * xy
+            R[0, 2] = sa * y + cb * xz
+            R[2, 0] = -sa * y + cb * xz
+            R[1, 2] = -sa * x + cb * yz
+            R[2, 1] = sa * x + cb * yz
+        G[b, 0] = rot[b, 0]
+        for a in range(3):
+            stack[b, 0, a] = params[b, a]
+        for i in range(1, nb):
+            p = parents[i]
+            Gp = G[b, p]
+            Ri = rot[b, i]
+            for r in range(3):
+                for c in range(3):
+                    G[b, i, r, c] = Gp[r, 0] * Ri[0, c] + Gp[r, 1] * Ri[1, c] + Gp[r, 2] * Ri[2, c]
+            d0 = rest_heads[i, 0] - rest_heads[p, 0]
+            d1 = rest_heads[i, 1] - rest_heads[p, 1]
+            d2 = rest_heads[i, 2] - rest_heads[p, 2]
+            for r in range(3):
+                stack[b, i, r] = stack[b, p, r] + Gp[r, 0] * d0 + Gp[r, 1] * d1 + Gp[r, 2] * d2
+        for i in range(nb):
+            Gi = G[b, i]
+            for r in range(3):
+                stack[b, nb + i, r] = (stack[b, i, r] + Gi[r, 0] * offsets[i, 0] + Gi[r, 1] * offsets[i, 1]
+                                       + Gi[r, 2] * offsets[i, 2])
+    return G, stack, rot

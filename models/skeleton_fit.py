@@ -32,6 +32,7 @@ built-in motion unpenalised and to penalise impossible poses.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from time import perf_counter
@@ -290,6 +291,19 @@ class FitResult:
     seconds: float = 0.0
 
 
+@functools.cache
+def _kernels():
+    """models.kernels (numba, imported on first use), or None without numba."""
+    try:
+        from models import kernels
+    except ImportError:  # numba missing: numpy forward kinematics
+        return None
+    return kernels
+
+
+_PARENTS = np.asarray(PARENTS, dtype=np.int64)
+
+
 class SkeletonFitter:
     """Fits one rest skeleton to part centres frame by frame (eq. 3)."""
 
@@ -311,9 +325,15 @@ class SkeletonFitter:
         assert len(JOINT_PARTS) + len(SEGMENT_PARTS) == N_PARTS
 
     # -- forward kinematics ------------------------------------------------------------------------
-    def pose(self, params: np.ndarray):
-        """(B, N_PARAMS) -> (G (B, 31, 3, 3), stack (B, 62, 3) [heads; tails], local rotations)."""
-        params = np.atleast_2d(params)
+    def pose(self, params: np.ndarray, reference: bool = False):
+        """(B, N_PARAMS) -> (G (B, 31, 3, 3), stack (B, 62, 3) [heads; tails], local rotations).
+
+        Compiled (``models.kernels.pose_batch``) when numba is there; ``reference=True`` is the numpy
+        version (equal to ~1e-15 m: only the summation order of the 3 x 3 products differs)."""
+        params = np.atleast_2d(np.asarray(params, dtype=np.float64))
+        if not reference and _kernels() is not None:
+            return _kernels().pose_batch(np.ascontiguousarray(params), self.rest_heads, self._offsets, _PARENTS,
+                                       FREE_INDEX)
         B = len(params)
         rot = np.tile(np.eye(3), (B, len(BONES), 1, 1))
         rot[:, 0] = rotvec_to_matrix(params[:, 3:6])

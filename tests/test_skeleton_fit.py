@@ -10,6 +10,7 @@ from models.rotations import rotvec_to_matrix
 from models.skeleton import h36m_from_bones, pose_skeleton
 from models.skeleton_fit import (
     FREE_BONES,
+    N_PARAMS,
     SkeletonFitter,
     SkeletonPrior,
     fit_subject_skeleton,
@@ -230,3 +231,16 @@ def test_joint_limits_file_is_data_with_provenance(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps(dict(doc, format="x")))
     with pytest.raises(sf.JointLimitsError, match=r"c.json: field 'format'"):
         sf.load_joint_limits(tmp_path / "c.json")
+
+
+def test_compiled_forward_kinematics_equals_numpy(prior, frames):
+    """The fit's compiled pose (Rodrigues + forward kinematics, batched) equals the numpy reference."""
+    pytest.importorskip("numba")
+    h, t, _ = frames
+    fitter = SkeletonFitter(prior, h, t)
+    rng = np.random.default_rng(4)
+    P = rng.normal(0, 0.6, size=(9, N_PARAMS))
+    P[0, 6:] = 0.0
+    P[1, 6:9] = 1e-10  # Rodrigues' small-angle branch
+    for a, b in zip(fitter.pose(P), fitter.pose(P, reference=True), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

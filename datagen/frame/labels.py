@@ -28,6 +28,7 @@ def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False
     if len(c) == 0:
         out = np.zeros(0, dtype=np.int8)
         return (out, np.zeros(0)) if return_distance else out
-    dist, idx = cKDTree(v).query(c, k=1)
+    # An unbalanced, non-compact tree builds ~4x faster and queries as fast (nearest neighbours are exact).
+    dist, idx = cKDTree(v, leafsize=32, balanced_tree=False, compact_nodes=False).query(c, k=1)
     out = lab[idx].astype(np.int8)
     return (out, dist) if return_distance else out
