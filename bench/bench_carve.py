@@ -1,8 +1,10 @@
-"""Cost of the hull front end: octree vs dense carving and the 2000 x 1600 shape context.
+"""Cost of the hull front end: octree (compiled, and the numpy reference path) vs dense carving, and the
+2000 x 1600 shape context (compiled vs the numpy reference path, bit-identical).
 
 Hull: a human-sized synthetic body (union of 11 ellipsoids, 1.75 m tall, arms slightly out), ray cast
 exactly through pixel centres into the 4-view default rig at 640 x 480, carved at 15 mm over the
-default capture volume (3 x 3 x 2.2 m). Best of ``repeats`` runs (the machine is shared and noisy).
+default capture volume (3 x 3 x 2.2 m). Median of ``repeats`` runs (the machine is shared and noisy; the
+1-minute load average is recorded beside the numbers).
 
     python -m bench.bench_carve   -> bench/results/carve_descriptors.json (printed too)
 """
@@ -61,13 +63,13 @@ def body_masks(cameras, body=BODY) -> list[np.ndarray]:
     return masks
 
 
-def _best(fn, repeats: int):
-    best, out = np.inf, None
+def _median(fn, repeats: int):
+    ts, out = [], None
     for _ in range(repeats):
         t = time.perf_counter()
         out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts)), out
 
 
 def _write_atomic(path: Path, doc: dict) -> None:
@@ -78,18 +80,26 @@ def _write_atomic(path: Path, doc: dict) -> None:
     os.replace(tmp, path)
 
 
-def run(repeats: int = 5, write: bool = True) -> dict:
+def run(repeats: int = 7, write: bool = True) -> dict:
     cams = default_rig()
     masks = body_masks(cams)
     leaf = 0.015
-    t_oct, hull = _best(lambda: carve(masks, cams, DEFAULT_BOUNDS, leaf), repeats)
-    t_dense, dense = _best(lambda: carve_dense(masks, cams, DEFAULT_BOUNDS, leaf), max(1, repeats // 2))
+    carve(masks, cams, DEFAULT_BOUNDS, leaf)  # compile (numba caches to disk) / warm up
+    t_oct, hull = _median(lambda: carve(masks, cams, DEFAULT_BOUNDS, leaf), repeats)
+    t_ref, ref = _median(lambda: carve(masks, cams, DEFAULT_BOUNDS, leaf, reference=True), repeats)
+    t_dense, dense = _median(lambda: carve_dense(masks, cams, DEFAULT_BOUNDS, leaf), max(1, repeats // 3))
     same = len(hull) == len(dense) and np.array_equal(hull.ijk, dense.sorted().ijk)
+    same_ref = np.array_equal(hull.ijk, ref.ijk)
     pts = hull.centres()
-    t_cyl, _ = _best(lambda: cylindrical_descriptor(pts), repeats)
+    t_cyl, _ = _median(lambda: cylindrical_descriptor(pts), repeats)
     origin = np.r_[pts[:, :2].mean(0), pts[:, 2].mean()]
-    t_sc, sc = _best(lambda: shape_context(pts, np.random.default_rng(0), origin, 0.0, n_samples=2000),
-                     repeats)
+
+    def sc(reference):
+        return shape_context(pts, np.random.default_rng(0), origin, 0.4, n_samples=2000, reference=reference)
+
+    sc(False)
+    t_sc, fast = _median(lambda: sc(False), repeats)
+    t_sc_ref, slow = _median(lambda: sc(True), repeats)
     doc = {
         "benchmark": "carve_descriptors",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
@@ -97,15 +107,22 @@ def run(repeats: int = 5, write: bool = True) -> dict:
         "setup": {"views": len(cams), "image": [cams[0].width, cams[0].height], "leaf_size_m": leaf,
                   "bounds_m": [b.tolist() for b in DEFAULT_BOUNDS],
                   "hull": "11-ellipsoid synthetic body, 1.75 m", "repeats": repeats,
-                  "timing": "best of repeats"},
+                  "timing": "median of repeats, in this process's threads (run under taskset -c 0)"},
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "hull_voxels": len(hull),
         "octree_equals_dense": bool(same),
+        "compiled_octree_equals_numpy_octree": bool(same_ref),
         "carve_octree_ms": round(t_oct * 1e3, 2),
+        "carve_octree_numpy_reference_ms": round(t_ref * 1e3, 2),
         "carve_dense_ms": round(t_dense * 1e3, 2),
-        "octree_speedup": round(t_dense / t_oct, 2),
+        "octree_speedup_over_dense": round(t_dense / t_oct, 2),
+        "carve_speedup_over_numpy_octree": round(t_ref / t_oct, 2),
         "cylindrical_ms": round(t_cyl * 1e3, 3),
         "shape_context_ms": round(t_sc * 1e3, 2),
-        "shape_context_shape": list(sc.shape),
+        "shape_context_numpy_reference_ms": round(t_sc_ref * 1e3, 2),
+        "shape_context_speedup": round(t_sc_ref / t_sc, 2),
+        "shape_context_bit_identical": bool(np.array_equal(fast.view(np.uint32), slow.view(np.uint32))),
+        "shape_context_shape": list(fast.shape),
     }
     if write:
         _write_atomic(RESULTS, doc)

@@ -1,13 +1,18 @@
-"""Latency of the pose runtime per frame and stage, on one core: carve, descriptors, orientation,
-classification, mean-shift, skeleton fit, total; frames per second.
+"""Latency of the pose runtime per frame and stage on one core, the compiled paths against the numpy
+reference paths in the same run (``PoseEstimator(reference=True)``: numpy octree carve, numpy shape
+context, numpy kinematics in the fit), and frames/s over a 100-frame sequence (also with warm starts).
 
-Input: the PCA mean body posed by the built-in walk / box / arm-raise motions, silhouettes rendered with
-pyrender into the default 4-view rig at 640 x 480, carved at 15 mm (the paper's setting). Models: the
-trained ``orientation_rvm`` + ``parts_rf`` under the artifacts root; without them, stand-ins of the
-same structure (a 300-tree depth-20 forest on random shape contexts, a linear orientation regressor),
-flagged ``stand_in_models`` — latency depends on the forest's size, not on what it learnt.
+Input: the body model's mean body posed by built-in motions (numpy skinning), silhouettes rendered with
+pyrender into the default 4-view rig at 640 x 480, carved at 15 mm (the paper's setting), 2000 samples.
+Models: the trained ``orientation_rvm`` + ``parts_rf`` under the artifacts root when they load. Without
+them (``trained_models: false``) orientation and classification are not measured: the true orientation
+is given and the part probabilities are the sampled voxels' true labels (nearest posed vertex) blurred
+by seeded noise (0.8 one-hot + 0.2 sparse Dirichlet(0.1)), so carve, descriptors, mean-shift and the fit run on
+realistic inputs; the forest's latency is the artifacts benchmark's.
 
-    python -m bench.bench_pose [--artifacts DIR] [--frames N]  -> bench/results/pose.json
+Medians over frames (the machine is shared: the 1-minute load average is recorded beside the numbers).
+
+    python -m bench.bench_pose [--artifacts DIR] [--frames N] [--sequence N]  -> bench/results/pose.json
 """
 
 from __future__ import annotations
@@ -26,78 +31,189 @@ import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "pose.json"
 KINECT_FPS = 200.0
+GOAL_MS = 100.0
 
 
-def _stand_ins(rng):
-    from models.orientation import OrientationRegressor
-    from models.part_classifier import RF_DEFAULTS, PartClassifier
+class _OracleParts:
+    """Stand-in part classifier: returns the probabilities set for the current frame (see module doc)."""
 
-    X = rng.dirichlet(np.ones(1600) * 0.1, size=3000).astype(np.float32)
-    y = rng.integers(0, 31, size=3000)
-    parts = PartClassifier(kind="rf", rf_params=dict(RF_DEFAULTS), n_jobs=1).fit(X, y)
-    cyl = rng.dirichlet(np.ones(400), size=200)
-    ori = OrientationRegressor(kind="linear").fit(cyl, rng.uniform(-np.pi, np.pi, (200, 3)))
-    return ori, parts
+    descriptor_config = None
+
+    def __init__(self):
+        self.next = None
+
+    def predict_proba(self, sc):
+        assert self.next is not None and len(self.next) == len(sc)
+        return self.next
 
 
-def _frames(body, n: int):
-    from datagen.mocap.motions import builtin_motions
+class _NoOrientation:
+    def predict(self, cyl):
+        raise RuntimeError("orientation is given in the stand-in benchmark")
+
+
+def _scene(body, n: int, motion: str | None = None, stride: int = 7):
+    """Rendered frames: list of (masks, rotations, root, posed vertices)."""
+    from datagen.mocap.motions import make_motion
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
     from models.skeleton import skin
 
     cams = default_rig()
     rend = make_renderer("pyrender")
-    h, t = body.bones()
+    h, _ = body.bones()
     V = body.vertices()
-    motions = {m.name: m for m in builtin_motions()}
+    names = (motion,) if motion else ("walk", "box", "arm_raise")
+    motions = {m: make_motion(m, max(n * stride, 60) if not motion else n, 30.0) for m in names}
     out = []
     for k in range(n):
-        m = motions[("walk", "box", "arm_raise")[k % 3]]
-        f = (7 * k) % m.n_frames
-        root = m.root_position[f] * [0, 0, 1]
+        m = motions[names[k % len(names)]]
+        f = k if motion else (stride * k) % m.n_frames
+        root = m.root_position[f] * [0, 0, 1]  # walking on the spot, in the middle of the volume
         verts = skin(V, h, body.weights_idx, body.weights_val, m.rotations[f], root)
-        out.append(rend.render(verts, body.faces, cams))
+        out.append((rend.render(verts, body.faces, cams), m.rotations[f], root, verts))
+    rend.close()
     return cams, out
 
 
-def run(artifacts=None, n_frames: int = 6, write: bool = True) -> dict:
-    """Per-stage mean latency (ms) over ``n_frames`` frames after one warm-up frame; JSON to RESULTS."""
+def _truth(body, R, root):
+    from models.skeleton import h36m_from_bones, pose_skeleton
+
+    h, t = body.bones()
+    return h36m_from_bones(*pose_skeleton(h, t, R, root))
+
+
+def _run_frames(est, oracle, body, cams, frames, trained: bool, seed: int = 0):
+    """Estimate every frame; returns (per-frame timings dicts, joint errors m, hull ijk list, results)."""
+    from datagen.frame.ground_truth import orientation_angles
+    from datagen.frame.labels import label_voxels
+    from models.descriptors import sample_voxels
+
+    rng = np.random.default_rng(seed)
+    times, errs, hulls = [], [], []
+    for masks, R, root, verts in frames:
+        t0 = time.perf_counter()
+        if trained:
+            res = est.estimate(masks, cams)
+            wall = time.perf_counter() - t0
+        else:
+            hull = est.carve(masks, cams)
+            tc = time.perf_counter() - t0
+            pts = hull.centres()
+            idx = sample_voxels(len(pts), est.descriptor_config.n_samples, rng)
+            lab = label_voxels(pts[idx], verts, body.labels)  # the stand-in's input, not timed
+            oracle.next = 0.8 * np.eye(31)[lab] + 0.2 * rng.dirichlet(np.full(31, 0.1), size=len(idx))
+            t1 = time.perf_counter()
+            res = est.estimate_hull(hull, orientation=orientation_angles(R[0]), timings={"carve": tc},
+                                    sample_index=idx)
+            wall = tc + time.perf_counter() - t1
+        times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
+        errs.append(float(np.linalg.norm(res.joints - _truth(body, R, root), axis=1).mean()))
+        hulls.append(res.hull.ijk)
+    return times, errs, hulls
+
+
+def _median_ms(times, key):
+    return round(1000 * float(np.median([t[key] for t in times])), 2)
+
+
+def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = True) -> dict:
+    """Per-stage median latency (ms), both paths, and sequence frames/s; JSON to RESULTS."""
     from threadpoolctl import threadpool_limits
 
     from models.body import find_body_model, load_body_model
+    from models.descriptors import shape_context
     from models.io_utils import write_json_atomic
     from models.pose import STAGES, PoseEstimator
     from models.skeleton_fit import SkeletonPrior
 
-    rng = np.random.default_rng(0)
     with threadpool_limits(1):
         try:
-            est = PoseEstimator.load(artifacts_root=artifacts)
-            stand_in = False
-            if hasattr(est.part_model, "estimator_") and hasattr(est.part_model.estimator_, "n_jobs"):
-                est.part_model.estimator_.n_jobs = 1
-        except Exception:  # noqa: BLE001 - any missing / unreadable artifact -> stand-ins
-            ori, parts = _stand_ins(rng)
-            est = PoseEstimator(ori, parts, SkeletonPrior.from_body(load_body_model(find_body_model())))
-            stand_in = True
-        body = load_body_model(find_body_model())
-        cams, frames = _frames(body, n_frames + 1)
-        times = []
-        for i, masks in enumerate(frames):
+            base = PoseEstimator.load(artifacts_root=artifacts)
+            trained = True
+            if hasattr(base.part_model, "estimator_") and hasattr(base.part_model.estimator_, "n_jobs"):
+                base.part_model.estimator_.n_jobs = 1
+        except Exception as exc:  # noqa: BLE001 - any missing / unreadable artifact -> stand-ins
+            print(f"bench_pose: no trained models ({type(exc).__name__}: {str(exc)[:120]}); orientation and "
+                  "classification are not measured (true orientation, probabilities from true labels)")
+            trained = False
+        body = load_body_model(find_body_model(artifacts) if artifacts else None)
+        prior = SkeletonPrior.from_body(body)
+        zeros = np.zeros(body.n_components)
+
+        def make(reference: bool, warm: bool = False):
+            if trained:
+                e = PoseEstimator(base.orientation_model, base.part_model, prior, runtime=base.runtime,
+                                  subject_coeffs=zeros, warm_start=warm, reference=reference)
+                return e, None
+            oracle = _OracleParts()
+            e = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=zeros, warm_start=warm,
+                              reference=reference)
+            return e, oracle
+
+        cams, frames = _scene(body, n_frames + 1)
+        paths = {}
+        for name, ref in (("reference", True), ("compiled", False)):
+            est, oracle = make(ref)
+            times, errs, hulls = _run_frames(est, oracle, body, cams, frames, trained)
+            paths[name] = (times[1:], errs[1:], hulls[1:])  # frame 0 warms caches / compiles
+        same_hulls = all(np.array_equal(a, b) for a, b in zip(paths["reference"][2], paths["compiled"][2],
+                                                              strict=True))
+        # Shape contexts, bit for bit, on the frames' hulls.
+        from models.voxels import VoxelGrid
+
+        sc_equal = True
+        rng = np.random.default_rng(1)
+        for ijk in paths["compiled"][2][:3]:
+            pts = VoxelGrid(np.array([-1.5, -1.5, 0.0]), 0.015, ijk).centres()
+            o, yaw = pts.mean(0), float(rng.uniform(-np.pi, np.pi))
+            a = shape_context(pts, np.random.default_rng(2), o, yaw)
+            b = shape_context(pts, np.random.default_rng(2), o, yaw, reference=True)
+            sc_equal &= bool(np.array_equal(a.view(np.uint32), b.view(np.uint32)))
+
+        measured = [s for s in STAGES if trained or s not in ("orientation", "classification")]
+        per_path = {}
+        for name, (times, errs, _) in paths.items():
+            st = {s: _median_ms(times, s) for s in measured}
+            per_path[name] = {"per_frame_ms": st, "sum_of_measured_stages_ms": round(sum(st.values()), 2),
+                              "wall_ms": _median_ms(times, "wall"),
+                              "joint_error_mm": round(1000 * float(np.mean(errs)), 3)}
+        ratio = {s: round(per_path["reference"]["per_frame_ms"][s] / max(per_path["compiled"]["per_frame_ms"][s],
+                                                                         1e-9), 2)
+                 for s in measured}
+
+        # A 100-frame sequence (consecutive walk frames at 30 fps).
+        _, seq = _scene(body, n_sequence, motion="walk")
+        sequence = {}
+        for name, ref, warm in (("reference", True, False), ("compiled", False, False),
+                                ("compiled_warm_start", False, True)):
+            est, oracle = make(ref, warm)
+            _run_frames(est, oracle, body, cams, seq[:1], trained)  # compile / warm caches, then reset
+            est.reset()
             t0 = time.perf_counter()
-            res = est.estimate(masks, cams)
-            wall = time.perf_counter() - t0
-            if i:
-                times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
-    stages = {s: 1000 * float(np.mean([t[s] for t in times])) for s in STAGES}
-    total = 1000 * float(np.mean([t["wall"] for t in times]))
-    out = {"per_frame_ms": stages, "total_ms": total, "frames_per_second": 1000.0 / total,
-           "kinect_fps_reference": KINECT_FPS, "frames": len(times),
-           "voxels_mean": float(np.mean([t["voxels"] for t in times])), "image": "4 x 640 x 480",
-           "voxel_size_m": float(est.runtime["voxel_size"]), "shape_context_samples": est.descriptor_config.n_samples,
-           "stand_in_models": stand_in, "threads": 1, "machine": platform.processor() or platform.machine(),
-           "python": platform.python_version()}
+            times, errs, _ = _run_frames(est, oracle, body, cams, seq, trained)
+            total = sum(t["wall"] for t in times)
+            sequence[name] = {"frames": len(seq), "frames_per_second": round(len(seq) / total, 2),
+                              "wall_ms_median": _median_ms(times, "wall"),
+                              "fit_ms_median": _median_ms(times, "fit"),
+                              "mean_shift_ms_median": _median_ms(times, "mean_shift"),
+                              "joint_error_mm": round(1000 * float(np.mean(errs)), 3),
+                              "bench_wall_s": round(time.perf_counter() - t0, 1)}
+    out = {
+        "benchmark": "pose", "trained_models": trained,
+        "measured_stages": measured,
+        "not_measured": [] if trained else ["orientation", "classification (the forest: bench of the artifacts)"],
+        "frames": len(paths["compiled"][0]), "image": "4 x 640 x 480", "voxel_size_m": 0.015,
+        "shape_context_samples": 2000,
+        "voxels_median": int(np.median([t["voxels"] for t in paths["compiled"][0]])),
+        "paths": per_path, "speedup_reference_over_compiled": ratio,
+        "hulls_identical": bool(same_hulls), "shape_contexts_bit_identical": bool(sc_equal),
+        "sequence": sequence, "goal_ms": GOAL_MS, "kinect_fps_reference": KINECT_FPS,
+        "timing": "median over frames, one thread (threadpool_limits(1)); run under `taskset -c 0` for one core",
+        "load_average_1min": round(os.getloadavg()[0], 2), "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(), "python": platform.python_version(),
+        "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     if write:
         write_json_atomic(RESULTS, out)
     return out
@@ -108,9 +224,10 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--artifacts", default=None)
-    p.add_argument("--frames", type=int, default=6)
+    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--sequence", type=int, default=100)
     a = p.parse_args()
-    print(json.dumps(run(a.artifacts, a.frames), indent=2))
+    print(json.dumps(run(a.artifacts, a.frames, a.sequence), indent=2))
 
 
 if __name__ == "__main__":

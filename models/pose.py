@@ -103,10 +103,18 @@ class PoseEstimator:
     Sequences: the first ``subject_frames`` calls fit the body model's mean skeleton and collect their
     joint estimates; after that the subject's skeleton (``fit_subject_skeleton``) is used. Call
     :meth:`reset` between subjects; pass ``subject_coeffs`` to fix the skeleton from the start.
+
+    warm_start: in a sequence, start mean-shift from the previous frame's modes and the skeleton fit
+    from its parameters (skipping the root-only stage and the closed-form limb aim); off by default, so
+    every frame is estimated on its own. reference: run the numpy reference paths of the carve, the
+    shape context and the fit's kinematics (same results; kept for the benchmark's comparison).
     """
 
     def __init__(self, orientation_model, part_model, prior: SkeletonPrior, runtime: dict | None = None,
-                 fit_config: FitConfig | None = None, subject_coeffs=None, seed: int = 0, cards=None):
+                 fit_config: FitConfig | None = None, subject_coeffs=None, seed: int = 0, cards=None,
+                 warm_start: bool = False, reference: bool = False):
+        self.warm_start = warm_start
+        self.reference = reference
         self.orientation_model = orientation_model
         self.part_model = part_model
         self.prior = prior
@@ -166,7 +174,10 @@ class PoseEstimator:
         self._rng = np.random.default_rng(self.seed)
         self._collected: list[np.ndarray] = []
         self.subject_coeffs = self._fixed_coeffs
-        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config)
+        self._previous = None  # (mean-shift modes, fit params) of the last frame, for warm starts
+        self._fitter_of_previous = None
+        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
+                                      reference=self.reference)
 
     def _update_subject(self, joints_before: np.ndarray) -> None:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:
@@ -174,14 +185,15 @@ class PoseEstimator:
         self._collected.append(joints_before)
         if len(self._collected) >= int(self.runtime["subject_frames"]):
             self.subject_coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
-            self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config)
+            self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
+                                          reference=self.reference)
 
     def carve(self, silhouettes, cameras) -> VoxelGrid:
         bounds = self.runtime.get("bounds")
         if bounds is not None:
             bounds = tuple(np.asarray(b, dtype=np.float64) for b in bounds)
         return carve([np.asarray(s, dtype=bool) for s in silhouettes], cameras, bounds=bounds,
-                     leaf_size=float(self.runtime["voxel_size"]))
+                     leaf_size=float(self.runtime["voxel_size"]), reference=self.reference)
 
     def estimate(self, silhouettes, cameras, orientation=None) -> PoseResult:
         """silhouettes: list of (H, W) bool, one per camera, same order as ``cameras``."""
@@ -218,23 +230,33 @@ class PoseEstimator:
         t0 = perf_counter()
         idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
-        sc = shape_context(pts, idx, root, yaw, config=cfg)
+        sc = shape_context(pts, idx, root, yaw, config=cfg, reference=self.reference)
         t["descriptors"] += perf_counter() - t0
 
         t0 = perf_counter()
         proba = np.asarray(self.part_model.predict_proba(sc), dtype=np.float64)
         t["classification"] = perf_counter() - t0
 
+        return self._from_probabilities(hull, pts, idx, proba, angles, root, t)
+
+    def _from_probabilities(self, hull, pts, idx, proba, angles, root, t) -> PoseResult:
+        """Mean-shift and the skeleton fit (with the warm start, when on)."""
+        Rz = yaw_matrix(float(angles[2]))
+        warm = self._previous if self.warm_start else None
+        fitter = self._fitter
         t0 = perf_counter()
-        modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64))
+        modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64),
+                                 start=None if warm is None else warm[0])
         centres = modes + np.asarray(self.runtime["part_offsets"], dtype=np.float64) @ Rz.T
         before = joint_estimates(centres)
         t["mean_shift"] = perf_counter() - t0
 
         t0 = perf_counter()
         weights = conf / max(np.median(conf), 1e-12)
-        fit = self._fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles))
+        fit = fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles),
+                         init=None if warm is None or fitter is not self._fitter_of_previous else warm[1])
         self._update_subject(before)
+        self._previous, self._fitter_of_previous = (modes, fit.params), fitter
         t["fit"] = perf_counter() - t0
         t["total"] = sum(t[k] for k in STAGES)
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, fit.joints, fit, t)

@@ -307,8 +307,10 @@ _PARENTS = np.asarray(PARENTS, dtype=np.int64)
 class SkeletonFitter:
     """Fits one rest skeleton to part centres frame by frame (eq. 3)."""
 
-    def __init__(self, prior: SkeletonPrior, rest_heads=None, rest_tails=None, config: FitConfig | None = None):
+    def __init__(self, prior: SkeletonPrior, rest_heads=None, rest_tails=None, config: FitConfig | None = None,
+                 reference: bool = False):
         self.prior = prior
+        self.reference = reference  # numpy forward kinematics (the comparison path of the benchmarks)
         self.config = config or FitConfig()
         if rest_heads is None:
             rest_heads, rest_tails = prior.mean_heads, prior.mean_tails
@@ -331,7 +333,7 @@ class SkeletonFitter:
         Compiled (``models.kernels.pose_batch``) when numba is there; ``reference=True`` is the numpy
         version (equal to ~1e-15 m: only the summation order of the 3 x 3 products differs)."""
         params = np.atleast_2d(np.asarray(params, dtype=np.float64))
-        if not reference and _kernels() is not None:
+        if not (reference or self.reference) and _kernels() is not None:
             return _kernels().pose_batch(np.ascontiguousarray(params), self.rest_heads, self._offsets, _PARENTS,
                                        FREE_INDEX)
         B = len(params)
