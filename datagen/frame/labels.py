@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False):
+def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False, reference: bool = False):
     """centres (N, 3) metres, world; vertices (V, 3) posed mesh vertices, metres; vertex_labels (V,) int.
 
     Returns (N,) int8 part indices (``models.parts.PARTS``), and with ``return_distance`` also (N,)
@@ -28,7 +28,9 @@ def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False
     if len(c) == 0:
         out = np.zeros(0, dtype=np.int8)
         return (out, np.zeros(0)) if return_distance else out
-    # An unbalanced, non-compact tree builds ~4x faster and queries as fast (nearest neighbours are exact).
-    dist, idx = cKDTree(v, leafsize=32, balanced_tree=False, compact_nodes=False).query(c, k=1)
+    # An unbalanced, non-compact tree builds ~4x faster and queries as fast (nearest neighbours are exact;
+    # ``reference`` builds scipy's default tree, for the benchmark's comparison).
+    tree = cKDTree(v) if reference else cKDTree(v, leafsize=32, balanced_tree=False, compact_nodes=False)
+    dist, idx = tree.query(c, k=1)
     out = lab[idx].astype(np.int8)
     return (out, dist) if return_distance else out

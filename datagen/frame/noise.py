@@ -96,8 +96,9 @@ def _jitter_reference(m: np.ndarray, field: np.ndarray) -> np.ndarray:
     return ndimage.distance_transform_edt(m) - ndimage.distance_transform_edt(~m) + field > 0
 
 
-def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
-    """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified."""
+def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, reference: bool = False) -> np.ndarray:
+    """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified. ``reference``: the
+    jitter's distance transforms on the whole image (same result; the benchmark's comparison path)."""
     m = np.array(mask, dtype=bool)  # a copy: the in-place steps below must not touch the input
     if m.ndim != 2:
         raise ValueError(f"apply_noise: mask must be (H, W), got {m.shape}")
@@ -115,7 +116,7 @@ def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) ->
         std = field.std()
         if std > 0:
             field *= cfg.jitter_px / std
-        m = _jitter(m, field)
+        m = _jitter_reference(m, field) if reference else _jitter(m, field)
     if cfg.holes > 0:
         n = rng.poisson(cfg.holes)
         inside = np.argwhere(m)

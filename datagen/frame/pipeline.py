@@ -89,8 +89,11 @@ class SubjectScene:
 
 
 def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng: np.random.Generator,
-                  noise, carve_cfg, descriptors, keep_masks: bool = False) -> FrameResult:
-    """rotations (31, 3, 3) project convention; root_position (3,) metres; rng drives noise + sampling."""
+                  noise, carve_cfg, descriptors, keep_masks: bool = False, reference: bool = False) -> FrameResult:
+    """rotations (31, 3, 3) project convention; root_position (3,) metres; rng drives noise + sampling.
+
+    reference: every stage on its numpy reference path (whole-image noise, numpy octree, scipy's default
+    KD-tree, numpy shape context): the same frame, for the benchmark's before / after comparison."""
     t = {}
     t0 = time.perf_counter()
     vertices = scene.pose(rotations, root_position)
@@ -102,12 +105,12 @@ def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng
 
     t0 = time.perf_counter()
     if noise.enabled:
-        masks = [apply_noise(m, noise, rng) for m in masks]
+        masks = [apply_noise(m, noise, rng, reference=reference) for m in masks]
     t["noise"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     lo, hi = (np.asarray(b, dtype=np.float64) for b in carve_cfg.bounds)
-    grid = carve(masks, scene.cameras, bounds=(lo, hi), leaf_size=carve_cfg.voxel_size)
+    grid = carve(masks, scene.cameras, bounds=(lo, hi), leaf_size=carve_cfg.voxel_size, reference=reference)
     t["carve"] = time.perf_counter() - t0
     if len(grid) < 2:
         raise RuntimeError(f"frame {frame}: the visual hull has {len(grid)} voxels; is the body inside "
@@ -115,14 +118,14 @@ def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng
 
     t0 = time.perf_counter()
     centres = grid.centres()
-    labels = label_voxels(centres, vertices, scene.body.labels)
+    labels = label_voxels(centres, vertices, scene.body.labels, reference=reference)
     gt = ground_truth(scene.rest_heads, scene.rest_tails, rotations, root_position, scene.coeffs)
     t["label"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     cyl = cylindrical_descriptor(centres, descriptors)
     idx = sample_voxels(len(grid), descriptors.n_samples, rng)
-    sc = shape_context(centres, idx, gt.root, gt.yaw, config=descriptors)
+    sc = shape_context(centres, idx, gt.root, gt.yaw, config=descriptors, reference=reference)
     t["descriptors"] = time.perf_counter() - t0
 
     return FrameResult(
