@@ -219,3 +219,45 @@ def pose_batch(params, rest_heads, offsets, parents, free_index):
                 stack[b, nb + i, r] = (stack[b, i, r] + Gi[r, 0] * offsets[i, 0] + Gi[r, 1] * offsets[i, 1]
                                        + Gi[r, 2] * offsets[i, 2])
     return G, stack, rot
+
+
+@njit(cache=True)
+def mean_shift_modes(x, w, h, floor, start, n_iter, tol):
+    """Weighted Laplacian-kernel mean-shift of ``models.meanshift.mean_shift``, one part at a time.
+
+    x (N, 3); w (P, N) weights; h, floor (P,); start (P, 3). Each part iterates until its step is below
+    ``tol`` or ``n_iter`` steps, as the numpy version; voxels of weight exactly 0 (most of a forest's
+    probabilities) are skipped, which changes nothing. Returns (centres (P, 3), confidence (P,)).
+    """
+    P, N = w.shape
+    out = start.copy()
+    conf = np.zeros(P)
+    for p in range(P):
+        cx, cy, cz = out[p, 0], out[p, 1], out[p, 2]
+        inv_h = 1.0 / h[p]
+        fl = floor[p]
+        nz = np.flatnonzero(w[p])
+        for _ in range(n_iter):
+            s = sx = sy = sz = 0.0
+            for j in nz:
+                dx, dy, dz = x[j, 0] - cx, x[j, 1] - cy, x[j, 2] - cz
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                g = w[p, j] * math.exp(-d * inv_h) / max(d, fl)
+                s += g
+                sx += g * x[j, 0]
+                sy += g * x[j, 1]
+                sz += g * x[j, 2]
+            if not s > 1e-300:
+                break
+            nx, ny, nz_ = sx / s, sy / s, sz / s
+            step = math.sqrt((nx - cx) ** 2 + (ny - cy) ** 2 + (nz_ - cz) ** 2)
+            cx, cy, cz = nx, ny, nz_
+            if step < tol:
+                break
+        out[p, 0], out[p, 1], out[p, 2] = cx, cy, cz
+        f = 0.0
+        for j in nz:
+            dx, dy, dz = x[j, 0] - cx, x[j, 1] - cy, x[j, 2] - cz
+            f += w[p, j] * math.exp(-math.sqrt(dx * dx + dy * dy + dz * dz) * inv_h)
+        conf[p] = f / N
+    return out, conf

@@ -48,7 +48,7 @@ def start_points(points: np.ndarray, probs: np.ndarray, top_k: int = 5) -> np.nd
 
 
 def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: int = 30, tol: float = 1e-4,
-               eps: float | None = None, min_prob: float = 0.0, top_k: int = 5):
+               eps: float | None = None, min_prob: float = 0.0, top_k: int = 5, reference: bool = False):
     """Mode of each part's weighted kernel density.
 
     points: (N, 3) voxel centres, metres. probs: (N, P) part probabilities (P = 31). bandwidth: scalar or
@@ -58,6 +58,9 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     Returns (centres (P, 3) metres, confidence (P,)): confidence is the density at the mode divided by
     the number of voxels — about "how much confident mass sits within a bandwidth", comparable across
     frames, used to weight the skeleton fit.
+
+    Runs compiled (``models.kernels.mean_shift_modes``, the same iteration per part, distances summed in
+    another order: centres agree to ~1e-12 m) when numba is there; ``reference=True`` is the numpy one.
     """
     x = np.asarray(points, dtype=np.float64)
     p = np.asarray(probs, dtype=np.float64)
@@ -70,6 +73,15 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     w = np.where(p >= min_prob, p, 0.0).T if min_prob > 0 else p.T       # (P, N)
     c = start_points(x, p) if start is None else np.array(start, dtype=np.float64, copy=True)
     floor = (h / 4.0 if eps is None else np.full(n_parts, float(eps)))[:, None]
+    if not reference:
+        try:
+            from models import kernels
+        except ImportError:
+            kernels = None
+        if kernels is not None:
+            return kernels.mean_shift_modes(np.ascontiguousarray(x), np.ascontiguousarray(w), h,
+                                            np.ascontiguousarray(floor[:, 0]), np.ascontiguousarray(c),
+                                            int(n_iter), float(tol))
     active = np.ones(n_parts, dtype=bool)
     xx = np.einsum("ij,ij->i", x, x)
 

@@ -107,7 +107,7 @@ class PoseEstimator:
     warm_start: in a sequence, start mean-shift from the previous frame's modes and the skeleton fit
     from its parameters (skipping the root-only stage and the closed-form limb aim); off by default, so
     every frame is estimated on its own. reference: run the numpy reference paths of the carve, the
-    shape context and the fit's kinematics (same results; kept for the benchmark's comparison).
+    shape context, mean-shift and the fit's kinematics (same results; kept for the benchmark's comparison).
     """
 
     def __init__(self, orientation_model, part_model, prior: SkeletonPrior, runtime: dict | None = None,
@@ -246,7 +246,7 @@ class PoseEstimator:
         fitter = self._fitter
         t0 = perf_counter()
         modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64),
-                                 start=None if warm is None else warm[0])
+                                 start=None if warm is None else warm[0], reference=self.reference)
         centres = modes + np.asarray(self.runtime["part_offsets"], dtype=np.float64) @ Rz.T
         before = joint_estimates(centres)
         t["mean_shift"] = perf_counter() - t0

@@ -76,3 +76,20 @@ def test_fit_bandwidths_picks_the_width_that_minimises_error():
 
     assert np.all(err(h) <= err(np.full(2, 0.2)) + 1e-9)
     assert np.all(fit_bandwidths([]) == DEFAULT_BANDWIDTH)
+
+
+def test_compiled_mean_shift_equals_numpy_reference():
+    """Same iteration, other summation order: centres to 1e-10 m, confidences to 1e-10 relative, with
+    dense weights, exactly-zero weights (skipped by the kernel), a part without weight and a given start."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(1500, 3)) * [0.15, 0.1, 0.5] + [0, 0, 1]
+    lab = rng.integers(0, 31, len(x))
+    dense = 0.8 * np.eye(31)[lab] + 0.2 * rng.dirichlet(np.full(31, 0.3), size=len(x))
+    sparse = np.eye(31)[lab] * 0.7 + 0.3 * np.eye(31)[(lab + 1) % 31]
+    sparse[:, 30] = 0.0
+    for probs, start in ((dense, None), (sparse, None), (dense, x[:31] + 0.01)):
+        a, ca = mean_shift(x, probs, np.linspace(0.03, 0.1, 31), start=start)
+        b, cb = mean_shift(x, probs, np.linspace(0.03, 0.1, 31), start=start, reference=True)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(ca, cb, rtol=1e-10, atol=1e-300)
