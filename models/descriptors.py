@@ -288,7 +288,4 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
         raise ValueError("shape_context: all sampled points coincide (mean pairwise distance is 0)")
     log_c = np.float32(np.log(scale * c.r_min))
     inv = np.float32(c.sc_radial / np.log(c.r_max / c.r_min))
-    counts = kernels.radial_histogram(logr, ea, log_c, inv, c.sc_radial, EA, c.sc_dim)
-    out = counts.astype(np.float32)
-    out /= np.float32(n - 1)
-    return out
+    return kernels.radial_histogram(logr, ea, log_c, inv, c.sc_radial, EA, c.sc_dim)

@@ -52,25 +52,36 @@ def angle_bins(el, az, half_pi, e_scale, pi, a_scale, n_el, n_az, out):
 
 @njit(cache=True)
 def radial_histogram(logr, ea, log_c, inv, n_r, EA, D):
-    """(n, D) int32 counts of the pairs i != j: bin i*D + r*EA + ea[i, j], r = clip(floor((log r - log_c)
-    * inv), 0, n_r - 1) in float32; an index outside [0, n*D) (the reference's uncapped azimuth -1 on
-    row 0) is dropped as the reference's dump row drops it."""
+    """(n, D) float32 shape contexts: counts of the pairs i != j in bin r*EA + ea[i, j] of row i,
+    r = clip(floor((log r - log_c) * inv), 0, n_r - 1) in float32, divided by float32(n - 1) as the
+    reference divides its float32 counts. An index outside the row (the reference's uncapped azimuth -1
+    at e = r = 0) lands in the previous row, as in the reference's flat bincount (row 0: dropped)."""
     n = logr.shape[0]
-    counts = np.zeros(n * D, dtype=np.int32)
+    out = np.empty((n, D), dtype=np.float32)
+    cur = np.zeros(D + 1, dtype=np.int32)   # cur[0]: an index -1, which belongs to the previous row
+    prev = np.zeros(D + 1, dtype=np.int32)
     top = np.float32(n_r - 1)
     zero = np.float32(0)
+    den = np.float32(n - 1)
     k = np.empty(n, dtype=np.int64)
     for i in range(n):
-        base = i * D
         for j in range(n):  # branch-free, so it vectorises
             v = np.floor((logr[i, j] - log_c) * inv)
             v = max(zero, min(top, v))  # -inf (a duplicate sample, r = 0) -> 0
-            k[j] = base + np.int64(v) * EA + ea[i, j]
+            k[j] = np.int64(v) * EA + ea[i, j] + 1
         k[i] = -1  # the self-pair
+        cur[:] = 0
         for j in range(n):
-            if 0 <= k[j] < n * D:
-                counts[k[j]] += 1
-    return counts.reshape(n, D)
+            if k[j] >= 0:
+                cur[k[j]] += 1
+        if i > 0:
+            prev[D] += cur[0]
+            for b in range(D):
+                out[i - 1, b] = np.float32(prev[b + 1]) / den
+        prev, cur = cur, prev
+    for b in range(D):
+        out[n - 1, b] = np.float32(prev[b + 1]) / den
+    return out
 
 
 @njit(cache=True)
