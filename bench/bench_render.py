@@ -1,8 +1,9 @@
 """Per-frame cost of the data-generation front end at 640 x 480 on the default 4-camera rig: Blender
-posing, Blender 4-view silhouettes (Cycles, the reference; Workbench for comparison) and pyrender
-(OSMesa) 4-view silhouettes, base body driven by a real CMU motion (retargeted). Medians over >= 20
-frames after one warm-up frame (first renders build caches). The machine is shared: the 1-minute load
-average is recorded beside the numbers.
+posing and the numpy skinning that replaces it for pyrender (with their largest vertex difference),
+Blender 4-view silhouettes (Cycles, the reference; Workbench for comparison) and pyrender (OSMesa) 4-view
+silhouettes, base body driven by a real CMU motion (retargeted). Medians over >= 20 frames after one
+warm-up frame (first renders build caches). The machine is shared: the 1-minute load average is
+recorded beside the numbers.
 
     python -m bench.bench_render [--frames 30]   -> bench/results/render.json
 """
@@ -73,10 +74,17 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
     cams = default_rig(width, height, f=560.0 * width / 640.0)
     blender, pyr = make_renderer("blender"), make_renderer("pyrender")
     workbench = make_renderer("blender", engine="BLENDER_WORKBENCH")
-    t_pose, t_bl, t_pr, t_wb, ious = [], [], [], [], []
+    from models.skeleton import skin
+
+    rest = _rest_arrays()
+    t_pose, t_np, np_err, t_bl, t_pr, t_wb, ious = [], [], [], [], [], [], []
     for f in range(len(rot)):
         t0 = time.perf_counter()
         verts, _ = body.pose(rot[f], root[f])
+        t1 = time.perf_counter()
+        vn = skin(rest["vertices"], rest["heads"], rest["weights_idx"], rest["weights_val"], rot[f], root[f])
+        t_np.append(time.perf_counter() - t1)
+        np_err.append(float(np.abs(vn - verts).max()))
         t1 = time.perf_counter()
         mb = blender.render(verts, faces, cams)
         t2 = time.perf_counter()
@@ -100,6 +108,8 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
         "n_vertices": int(body.n_vertices), "n_faces": int(len(faces)),
         "blender_build_body_s": round(build_s, 3),
         "blender_pose": _stats(t_pose),
+        "numpy_skinning_pose": _stats(t_np),
+        "numpy_vs_blender_vertices_max_m": max(np_err),
         "blender_render_4_views": _stats(t_bl),
         "pyrender_render_4_views": _stats(t_pr),
         "blender_workbench_render_4_views": _stats(t_wb),
@@ -110,6 +120,15 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def _rest_arrays() -> dict:
+    """The base body's rest arrays (what ``datagen.blender.scene.base_body`` builds), for the numpy skinning."""
+    from datagen.body import assets
+    from datagen.body.makehuman import floor_base_body
+
+    b = floor_base_body(assets.mpfb2_dir())
+    return {"vertices": b.vertices, "heads": b.heads, "weights_idx": b.weights_idx, "weights_val": b.weights_val}
 
 
 def _faces(body) -> np.ndarray:
