@@ -83,34 +83,40 @@ def _truth(body, R, root):
     return h36m_from_bones(*pose_skeleton(h, t, R, root))
 
 
-def _run_frames(est, oracle, body, cams, frames, trained: bool, seed: int = 0):
-    """Estimate every frame; returns (per-frame timings dicts, joint errors m, hull ijk list, results)."""
+def _run_frames(ests, body, cams, frames, trained: bool, seed: int = 0):
+    """Estimate every frame with each (estimator, oracle) of ``ests`` in turn (interleaved, so a load
+    change on the shared machine hits every path alike). Returns per path (timings dicts, joint errors m,
+    hull ijk list)."""
     from datagen.frame.ground_truth import orientation_angles
     from datagen.frame.labels import label_voxels
     from models.descriptors import sample_voxels
 
     rng = np.random.default_rng(seed)
-    times, errs, hulls = [], [], []
+    out = [([], [], []) for _ in ests]
     for masks, R, root, verts in frames:
-        t0 = time.perf_counter()
-        if trained:
-            res = est.estimate(masks, cams)
-            wall = time.perf_counter() - t0
-        else:
-            hull = est.carve(masks, cams)
-            tc = time.perf_counter() - t0
-            pts = hull.centres()
-            idx = sample_voxels(len(pts), est.descriptor_config.n_samples, rng)
-            lab = label_voxels(pts[idx], verts, body.labels)  # the stand-in's input, not timed
-            oracle.next = 0.8 * np.eye(31)[lab] + 0.2 * rng.dirichlet(np.full(31, 0.1), size=len(idx))
-            t1 = time.perf_counter()
-            res = est.estimate_hull(hull, orientation=orientation_angles(R[0]), timings={"carve": tc},
-                                    sample_index=idx)
-            wall = tc + time.perf_counter() - t1
-        times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
-        errs.append(float(np.linalg.norm(res.joints - _truth(body, R, root), axis=1).mean()))
-        hulls.append(res.hull.ijk)
-    return times, errs, hulls
+        probs = None
+        for (est, oracle), (times, errs, hulls) in zip(ests, out, strict=True):
+            t0 = time.perf_counter()
+            if trained:
+                res = est.estimate(masks, cams)
+                wall = time.perf_counter() - t0
+            else:
+                hull = est.carve(masks, cams)
+                tc = time.perf_counter() - t0
+                if probs is None:  # the stand-in's input, the same for every path, not timed
+                    pts = hull.centres()
+                    idx = sample_voxels(len(pts), est.descriptor_config.n_samples, rng)
+                    lab = label_voxels(pts[idx], verts, body.labels)
+                    probs = idx, 0.8 * np.eye(31)[lab] + 0.2 * rng.dirichlet(np.full(31, 0.1), size=len(idx))
+                oracle.next = probs[1]
+                t1 = time.perf_counter()
+                res = est.estimate_hull(hull, orientation=orientation_angles(R[0]), timings={"carve": tc},
+                                        sample_index=probs[0])
+                wall = tc + time.perf_counter() - t1
+            times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
+            errs.append(float(np.linalg.norm(res.joints - _truth(body, R, root), axis=1).mean()))
+            hulls.append(res.hull.ijk)
+    return out
 
 
 def _median_ms(times, key):
@@ -152,11 +158,9 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             return e, oracle
 
         cams, frames = _scene(body, n_frames + 1)
-        paths = {}
-        for name, ref in (("reference", True), ("compiled", False)):
-            est, oracle = make(ref)
-            times, errs, hulls = _run_frames(est, oracle, body, cams, frames, trained)
-            paths[name] = (times[1:], errs[1:], hulls[1:])  # frame 0 warms caches / compiles
+        names = ("reference", "compiled")
+        runs = _run_frames([make(True), make(False)], body, cams, frames, trained)
+        paths = {n: (t[1:], e[1:], h[1:]) for n, (t, e, h) in zip(names, runs, strict=True)}  # frame 0 warms up
         same_hulls = all(np.array_equal(a, b) for a, b in zip(paths["reference"][2], paths["compiled"][2],
                                                               strict=True))
         # Shape contexts, bit for bit, on the frames' hulls.
@@ -185,20 +189,21 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         # A 100-frame sequence (consecutive walk frames at 30 fps).
         _, seq = _scene(body, n_sequence, motion="walk")
         sequence = {}
-        for name, ref, warm in (("reference", True, False), ("compiled", False, False),
-                                ("compiled_warm_start", False, True)):
-            est, oracle = make(ref, warm)
-            _run_frames(est, oracle, body, cams, seq[:1], trained)  # compile / warm caches, then reset
-            est.reset()
-            t0 = time.perf_counter()
-            times, errs, _ = _run_frames(est, oracle, body, cams, seq, trained)
+        kinds = (("reference", True, False), ("compiled", False, False), ("compiled_warm_start", False, True))
+        ests = [make(ref, warm) for _, ref, warm in kinds]
+        _run_frames(ests, body, cams, seq[:1], trained)  # compile / warm caches, then reset
+        for e, _ in ests:
+            e.reset()
+        t0 = time.perf_counter()
+        runs = _run_frames(ests, body, cams, seq, trained)
+        for (name, _, _), (times, errs, _) in zip(kinds, runs, strict=True):
             total = sum(t["wall"] for t in times)
             sequence[name] = {"frames": len(seq), "frames_per_second": round(len(seq) / total, 2),
                               "wall_ms_median": _median_ms(times, "wall"),
                               "fit_ms_median": _median_ms(times, "fit"),
                               "mean_shift_ms_median": _median_ms(times, "mean_shift"),
-                              "joint_error_mm": round(1000 * float(np.mean(errs)), 3),
-                              "bench_wall_s": round(time.perf_counter() - t0, 1)}
+                              "joint_error_mm": round(1000 * float(np.mean(errs)), 3)}
+        sequence["bench_wall_s"] = round(time.perf_counter() - t0, 1)
     out = {
         "benchmark": "pose", "trained_models": trained,
         "measured_stages": measured,

@@ -88,7 +88,7 @@ def test_compiled_mean_shift_equals_numpy_reference():
     dense = 0.8 * np.eye(31)[lab] + 0.2 * rng.dirichlet(np.full(31, 0.3), size=len(x))
     sparse = np.eye(31)[lab] * 0.7 + 0.3 * np.eye(31)[(lab + 1) % 31]
     sparse[:, 30] = 0.0
-    for probs, start in ((dense, None), (sparse, None), (dense, x[:31] + 0.01)):
+    for probs, start in ((dense, None), (sparse, None), (sparse, x[:31] + 0.01)):
         a, ca = mean_shift(x, probs, np.linspace(0.03, 0.1, 31), start=start)
         b, cb = mean_shift(x, probs, np.linspace(0.03, 0.1, 31), start=start, reference=True)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
