@@ -1,34 +1,82 @@
-"""Verb ``pose`` for ``hullforge``: silhouettes on disk + a camera rig -> 3D pose JSON (and a picture).
+"""Verb ``pose`` for ``hullforge``: silhouettes on disk + a camera rig -> 3D pose (JSON, NPZ, BVH).
 
-Only parses and calls: reading masks is ``models.silhouettes``, the estimate ``models.pose``, the
-picture ``training.figures``.
+Input (``--silhouettes``): one frame (``DIR/<camera>.png``), or a sequence: ``DIR/<camera>/<...><n>.png``
+or ``DIR/<camera>_<n>.png``; ``--camera-map`` pairs cameras with differently named files / folders.
+Output: ``--out result.json`` for one frame (today's JSON), or ``--out FOLDER`` for any input: per-frame
+JSON, ``pose.npz``, ``motion.bvh``, ``sequence.json`` (resumable: rerun the same command after an
+interruption). ``--rerender`` renders the BVH back through the cameras and reports silhouette IoU.
+
+Only parses and calls: masks are ``models.silhouettes``, the run ``models.sequence``, pictures
+``training.figures``, the re-render ``datagen.preview.rerender``.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("pose", help="3D pose from silhouette PNGs with the trained models",
-                              description=__doc__)
-    p.add_argument("--silhouettes", required=True, help="folder of PNG silhouettes (non-zero = person)")
+    p = subparsers.add_parser("pose", help="3D pose from silhouette PNGs (one frame or a sequence) with the "
+                              "trained models", description=__doc__)
+    p.add_argument("--silhouettes", required=True, help="folder of silhouette PNGs (layouts above; a pixel >= 50 %% "
+                   "of full scale is silhouette, alpha if the image has transparency)")
     p.add_argument("--cameras", required=True, help="camera rig JSON (models.camera.save_rig format)")
-    p.add_argument("--out", required=True, help="result JSON path (written atomically)")
-    p.add_argument("--png", action="store_true", help="also write <out>.png: silhouettes, parts, skeleton")
+    p.add_argument("--out", required=True, help="result JSON path (one frame) or output folder (any input)")
+    p.add_argument("--camera-map", default=None, help="CAM=NAME[,CAM=NAME...] or a JSON file {camera: file stem "
+                   "or folder name} for masks not named like the cameras")
+    p.add_argument("--frames", default=None, help="START:STOP[:STEP] frame numbers (STOP exclusive)")
+    p.add_argument("--chunk", type=int, default=25, help="frames per resumable chunk (default 25)")
+    p.add_argument("--fps", type=float, default=30.0, help="capture frame rate, for the BVH and jitter (default 30)")
+    p.add_argument("--smooth", default=None, metavar="WINDOW[,ORDER]", help="also write Savitzky-Golay smoothed "
+                   "motion (e.g. 7,2; off by default)")
+    p.add_argument("--seed", type=int, default=0, help="voxel sampling seed (default 0)")
+    p.add_argument("--png", action="store_true", help="pictures: <out>.png for one frame; for a folder, "
+                   "figures/ of the first, middle and last frame")
+    p.add_argument("--rerender", action="store_true", help="render motion.bvh with the subject's shape through "
+                   "the cameras: IoU per view and frame (rerender.json) and a contact sheet (rerender.png)")
+    p.add_argument("--renderer", default="pyrender", help="renderer for --rerender (default pyrender)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
     p.add_argument("--orientation-model", default="orientation_rvm", help="artifact name (default orientation_rvm)")
     p.add_argument("--parts-model", default="parts_rf", help="artifact name (default parts_rf)")
     p.set_defaults(func=_pose)
 
 
+def _smooth_arg(spec):
+    if spec is None:
+        return None
+    try:
+        vals = [int(v) for v in str(spec).split(",")]
+    except ValueError:
+        raise ValueError(f"--smooth: expected WINDOW[,ORDER] integers, found {spec!r}") from None
+    if len(vals) not in (1, 2):
+        raise ValueError(f"--smooth: expected WINDOW[,ORDER], found {spec!r}")
+    from models.smoothing import DEFAULT_ORDER, savgol
+
+    window, order = vals[0], vals[1] if len(vals) == 2 else DEFAULT_ORDER
+    savgol([0.0, 0.0, 0.0], window, order)           # validates window / order
+    return window, order
+
+
 def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientation="orientation_rvm",
-             parts="parts_rf") -> Path:
+             parts="parts_rf", est=None) -> Path:
+    """One frame -> today's result JSON (and picture)."""
+    from time import perf_counter
+
+    from models.carve import DEFAULT_BOUNDS
     from models.io_utils import write_json_atomic
     from models.pose import PoseEstimator
+    from models.silhouettes import MaskError, check_hull
 
-    est = PoseEstimator.load(orientation=orientation, parts=parts, artifacts_root=artifacts)
-    res = est.estimate(masks, cams)
+    est = est or PoseEstimator.load(orientation=orientation, parts=parts, artifacts_root=artifacts)
+    t0 = perf_counter()
+    hull = est.carve(masks, cams)
+    b = est.runtime.get("bounds")
+    check_hull(hull, DEFAULT_BOUNDS if b is None else b, est.runtime["voxel_size"], where=", ".join(names))
+    if len(hull) < 2:
+        raise MaskError(f"the visual hull has {len(hull)} voxels: do the silhouettes and the cameras match?")
+    res = est.estimate_hull(hull, timings={"carve": perf_counter() - t0})
     d = res.to_dict()
     d["inputs"] = {"silhouettes": names, "cameras": [c.name for c in cams]}
     d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
@@ -41,10 +89,54 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
 
 
 def _pose(args) -> int:
-    from models.silhouettes import read_silhouettes
+    from models.camera import load_rig
+    from models.pose import PoseEstimator
+    from models.silhouettes import discover, parse_frames
 
-    masks, cams, names = read_silhouettes(Path(args.silhouettes), Path(args.cameras))
-    out = run_pose(masks, cams, names, Path(args.out), png=args.png, artifacts=args.artifacts,
-                   orientation=args.orientation_model, parts=args.parts_model)
-    print(f"wrote {out}")
+    cams = load_rig(Path(args.cameras))
+    seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
+    smooth = _smooth_arg(args.smooth)
+    out = Path(args.out)
+    est = PoseEstimator.load(orientation=args.orientation_model, parts=args.parts_model,
+                             artifacts_root=args.artifacts)
+    if out.suffix.lower() == ".json":
+        if len(seq) != 1:
+            raise ValueError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")
+        print(f"wrote {run_pose(seq.read(0), cams, seq.names(0), out, png=args.png, est=est)}")
+        return 0
+    from models.sequence import run_sequence
+
+    on_frame = None
+    if args.png:
+        from training.figures import pose_figure
+
+        pick = {seq.frames[0], seq.frames[len(seq) // 2], seq.frames[-1]}
+
+        def on_frame(n, res, masks):
+            if n in pick:
+                pose_figure(out / "figures" / f"frame_{n:06d}.png", res, masks, title=f"frame {n}")
+
+    try:
+        result = run_sequence(est, seq, out, chunk=args.chunk, seed=args.seed, fps=args.fps, smooth=smooth,
+                              progress=not args.quiet, on_frame=on_frame)
+    except KeyboardInterrupt:
+        print(f"hullforge: interrupted; finished chunks are kept in {out}: rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    s = result.summary
+    print(f"wrote {out}: {s['frames']} frames ({s['frames_per_s']} frames/s), {result.bvh.name}, "
+          f"{result.npz.name}; jitter {s['jitter_m_per_s2']:.3f} m/s^2")
+    if args.rerender:
+        from datagen.preview.rerender import rerender_report
+        from models import artifacts
+        from models.body import find_body_model, load_body_model
+
+        try:
+            body = find_body_model(artifacts.resolve_root(args.artifacts))
+        except FileNotFoundError:
+            body = find_body_model()                   # the default artifacts root, as PoseEstimator.load
+        body = load_body_model(body)
+        rep = rerender_report(out, seq, body, renderer=args.renderer, progress=not args.quiet)
+        print(f"wrote {out / 'rerender.json'}: silhouette IoU mean {rep['iou_mean']:.3f} "
+              f"(min view {min(rep['iou_per_view'].values()):.3f}), {out / 'rerender.png'}")
     return 0

@@ -1,0 +1,143 @@
+"""The sequence runner: frames in order, one subject skeleton, chunked resumable output, BVH that matches.
+
+The two learnt models are stand-ins (a fixed linear softmax over the shape contexts, a zero
+orientation): what is tested here is the runner, not the models; the masks are real renders.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from models.descriptors import DescriptorConfig
+from models.pose import PoseEstimator
+from models.skeleton_fit import SkeletonPrior
+
+
+class _LinearParts:
+    """A fixed linear softmax classifier over the shape-context features."""
+
+    descriptor_config = DescriptorConfig(n_samples=150)
+
+    def predict_proba(self, X):
+        W = np.random.default_rng(0).normal(size=(X.shape[1], 31))
+        z = X @ W
+        z -= z.max(axis=1, keepdims=True)
+        p = np.exp(z)
+        return p / p.sum(axis=1, keepdims=True)
+
+
+class _Upright:
+    def predict(self, X):
+        return np.zeros((len(X), 3))
+
+
+@pytest.fixture(scope="module")
+def rendered(body_model, tmp_path_factory):
+    """A 9-frame walk of one subject as per-camera folders, and the rig JSON."""
+    pytest.importorskip("pyrender")
+    from datagen.mocap.motions import builtin_motions
+    from datagen.render import make_renderer
+    from models.camera import save_rig
+    from models.camera_rigs import default_rig
+    from models.skeleton import skin
+
+    cams = default_rig(120, 90, f=105.0)
+    root = tmp_path_factory.mktemp("seq")
+    rig = save_rig(root / "rig.json", cams)
+    m = {m.name: m for m in builtin_motions()}["walk"]
+    coeffs = body_model.sample_coefficients(np.random.default_rng(3))
+    h, _ = body_model.bones(coeffs)
+    V = body_model.vertices(coeffs)
+    rend = make_renderer("pyrender")
+    folder = root / "masks"
+    for f in range(9):
+        verts = skin(V, h, body_model.weights_idx, body_model.weights_val, m.rotations[2 * f],
+                     m.root_position[2 * f] * [0, 0, 1])
+        for cam, mask in zip(cams, rend.render(verts, body_model.faces, cams), strict=True):
+            (folder / cam.name).mkdir(parents=True, exist_ok=True)
+            Image.fromarray(np.asarray(mask, dtype=np.uint8) * 255).save(folder / cam.name / f"{100 + f:06d}.png")
+    return folder, rig, cams
+
+
+def _estimator(body_model, subject_frames=4):
+    return PoseEstimator(_Upright(), _LinearParts(), SkeletonPrior.from_body(body_model),
+                         runtime={"voxel_size": 0.03, "subject_frames": subject_frames})
+
+
+def _run(body_model, rendered, out, **kw):
+    from models.sequence import run_sequence
+    from models.silhouettes import discover
+
+    folder, _, cams = rendered
+    subject_frames = kw.pop("subject_frames", 4)
+    seq = discover(folder, cams, frames=kw.pop("frames", None))
+    return run_sequence(_estimator(body_model, subject_frames), seq, out, progress=False, **kw)
+
+
+def test_sequence_outputs_and_bvh_agree_with_the_joints(body_model, rendered, tmp_path):
+    from datagen.preview.rerender import motion_from_bvh
+    from models.skeleton import h36m_from_bones, pose_skeleton
+
+    res = _run(body_model, rendered, tmp_path / "out", chunk=4, smooth=(5, 2))
+    z = np.load(res.npz)
+    assert z["frames"].tolist() == list(range(100, 109))
+    assert z["joints"].shape == (9, 17, 3) and z["rotations"].shape == (9, 31, 3, 3)
+    assert z["part_centres"].shape == (9, 31, 3) and z["timings"].shape == (9, len(z["timing_names"]))
+    assert z["subject_skeleton"].all() and z["subject_coeffs"].shape == (body_model.n_components,)
+    # every frame, warm-up ones included, fitted on the one subject skeleton the BVH carries
+    heads, R, root = motion_from_bvh(res.bvh)
+    assert np.abs(heads - z["rest_heads"]).max() < 1e-5
+    ph, pt = pose_skeleton(z["rest_heads"], z["rest_tails"], R, root)
+    assert np.abs(h36m_from_bones(ph, pt) - z["joints"]).max() < 1e-4
+    frames = sorted((tmp_path / "out" / "frames").glob("frame_*.json"))
+    assert [f.name for f in frames] == [f"frame_{n:06d}.json" for n in range(100, 109)]
+    d = json.loads(frames[0].read_text())
+    assert np.allclose(d["joints_after_fit"], z["joints"][0], atol=1e-5) and d["subject_skeleton"]
+    assert d["inputs"]["silhouettes"][0] == "C1/000100.png"
+    s = json.loads((tmp_path / "out" / "sequence.json").read_text())
+    assert s["frames"] == 9 and s["frames_per_s"] > 0 and s["smoothing"]["jitter_m_per_s2"] < s["jitter_m_per_s2"]
+    assert res.bvh_smoothed is not None and res.bvh_smoothed.exists()
+    assert sorted(p.name for p in (tmp_path / "out" / "chunks").iterdir()) == [f"chunk_{k:05d}.npz" for k in range(3)]
+
+
+def test_interrupted_run_resumes_to_the_same_result(body_model, rendered, tmp_path):
+    full = _run(body_model, rendered, tmp_path / "full", chunk=3)
+    seen = []
+
+    def stop_at_7(n, res, masks):
+        seen.append(n)
+        if n == 106:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(body_model, rendered, tmp_path / "cut", chunk=3, on_frame=stop_at_7)
+    prog = json.loads((tmp_path / "cut" / "progress.json").read_text())
+    assert prog["chunks_done"] == [0, 1] and prog["subject_coeffs"] is not None
+    again = []
+    res = _run(body_model, rendered, tmp_path / "cut", chunk=3, on_frame=lambda n, r, m: again.append(n))
+    assert again == [106, 107, 108]                                   # finished chunks are not redone
+    assert res.bvh.read_bytes() == full.bvh.read_bytes()
+    a, b = np.load(full.npz), np.load(res.npz)
+    for k in a.files:
+        if k != "timings":
+            assert np.array_equal(a[k], b[k]), k
+    assert res.summary["frames_run_now"] == 3
+
+
+def test_other_inputs_into_the_same_folder_are_refused(body_model, rendered, tmp_path):
+    from models.sequence import SequenceError
+
+    _run(body_model, rendered, tmp_path / "o", chunk=5, frames=(100, 103, 1))
+    with pytest.raises(SequenceError, match="another run"):
+        _run(body_model, rendered, tmp_path / "o", chunk=5, frames=(100, 105, 1))
+
+
+def test_sequence_shorter_than_the_warm_up_fits_the_subject_from_all_frames(body_model, rendered, tmp_path):
+    res = _run(body_model, rendered, tmp_path / "s", chunk=2, frames=(100, 108, 4), subject_frames=10)
+    z = np.load(res.npz)
+    assert z["frames"].tolist() == [100, 104] and z["subject_skeleton"].all()
+    assert np.abs(z["subject_coeffs"]).sum() > 0
