@@ -42,7 +42,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: Silhouette = value >= THRESHOLD * full scale.
 THRESHOLD = 0.5
 #: A mask with more grey pixels than this fraction is not a binary mask.
-MAX_GREY_FRACTION = 0.05
+MAX_GREY_FRACTION = 0.10
 #: A silhouette covering more of its image than this looks inverted (a person rarely fills 60 %).
 MAX_COVERAGE = 0.6
 #: A hull filling more of the carve volume than this looks inverted.
