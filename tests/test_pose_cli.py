@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hullforge.cli import main
+from tests.shared_paths import SHARED, requires_shared
 
 
 class _Oracle:
@@ -174,4 +175,95 @@ def test_pose_cli_missing_silhouettes_is_a_clear_error(trained, tmp_path, capsys
     rc = main(["pose", "--silhouettes", str(tmp_path / "empty"), "--cameras", str(ds / "rig.json"),
                "--out", str(tmp_path / "r.json"), "--artifacts", str(root)])
     assert rc == 2
-    assert "expected 4 PNG silhouettes" in capsys.readouterr().err
+    assert "no mask for camera(s) C1, C2, C3, C4" in capsys.readouterr().err
+
+
+def _test_sequence(ds, body_model, folder):
+    """The test split's frames of one subject and motion as per-camera PNG folders; their true joints."""
+    from PIL import Image
+
+    from datagen.render import make_renderer
+    from models.camera import load_rig
+    from models.skeleton import skin
+
+    manifest = json.loads((ds / "manifest.json").read_text())
+    tasks = sorted((t for t in manifest["tasks"] if t["split"] == "test"), key=lambda t: t["start"])
+    tasks = [t for t in tasks if (t["subject"], t["sequence"]) == (tasks[0]["subject"], tasks[0]["sequence"])]
+    cams = load_rig(ds / "rig.json")
+    rend = make_renderer("pyrender")
+    truth, numbers = [], []
+    for t in tasks:
+        with h5py.File(ds / t["file"], "r") as h:
+            fr = h["frames"]
+            for k, n in enumerate(range(t["start"], t["stop"], t["stride"])):
+                shape = fr["shape"][k].astype(np.float64)
+                heads, _ = body_model.bones(shape)
+                verts = skin(body_model.vertices(shape), heads, body_model.weights_idx, body_model.weights_val,
+                             fr["rotations"][k].astype(np.float64), fr["root"][k].astype(np.float64))
+                for cam, m in zip(cams, rend.render(verts, body_model.faces, cams), strict=True):
+                    (folder / cam.name).mkdir(parents=True, exist_ok=True)
+                    Image.fromarray(np.asarray(m, dtype=np.uint8) * 255).save(folder / cam.name / f"{n:06d}.png")
+                truth.append(fr["joints"][k].astype(np.float64))
+                numbers.append(n)
+    return numbers, np.stack(truth)
+
+
+@pytest.mark.slow
+def test_pose_cli_on_a_test_split_sequence(trained, tmp_path, body_model, capsys):
+    """Per-camera folders -> per-frame JSON, NPZ, BVH (our reader), re-render IoU and contact sheet; a
+    rerun resumes (nothing recomputed)."""
+    from datagen.mocap.bvh import load_bvh
+
+    root, ds = trained
+    numbers, truth = _test_sequence(ds, body_model, tmp_path / "seq")
+    out = tmp_path / "out"
+    args = ["pose", "--silhouettes", str(tmp_path / "seq"), "--cameras", str(ds / "rig.json"), "--out", str(out),
+            "--artifacts", str(root), "--smooth", "3,1", "--rerender", "--png", "-q", "--chunk", "2"]
+    assert main(args) == 0
+    z = np.load(out / "pose.npz")
+    assert z["frames"].tolist() == numbers and z["joints"].shape == (len(numbers), 17, 3)
+    assert np.linalg.norm(z["joints"] - truth, axis=-1).mean() < 0.4     # tiny models: sanity, not accuracy
+    bvh = load_bvh(out / "motion.bvh")
+    assert bvh.n_frames == len(numbers) and bvh.joints[0] == "Hips"
+    assert sorted(p.name for p in (out / "frames").iterdir()) == [f"frame_{n:06d}.json" for n in numbers]
+    rep = json.loads((out / "rerender.json").read_text())
+    assert np.array(rep["iou"]).shape == (len(numbers), 4) and 0.3 < rep["iou_mean"] <= 1.0
+    assert (out / "rerender.png").stat().st_size > 1000 and list((out / "figures").glob("frame_*.png"))
+    summary = json.loads((out / "sequence.json").read_text())
+    assert summary["frames"] == len(numbers) and "smoothing" in summary
+    capsys.readouterr()
+    assert main(args[:-4] + ["--chunk", "2"]) == 0                      # same inputs and settings: resumes
+    assert json.loads((out / "sequence.json").read_text())["frames_run_now"] == 0
+    assert main(args + ["--frames", "x"]) == 2 and "--frames: expected START:STOP" in capsys.readouterr().err
+    assert main(args[:-2] + ["--chunk", "3"]) == 2                      # another run into the same folder
+    assert "holds results of another run" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_pose_cli_refuses_inverted_masks_before_estimating(trained, tmp_path, body_model, capsys):
+    from PIL import Image
+
+    root, ds = trained
+    _test_sequence(ds, body_model, tmp_path / "seq")
+    for p in (tmp_path / "seq" / "C3").iterdir():
+        Image.fromarray(255 - np.asarray(Image.open(p))).save(p)
+    rc = main(["pose", "--silhouettes", str(tmp_path / "seq"), "--cameras", str(ds / "rig.json"),
+               "--out", str(tmp_path / "out"), "--artifacts", str(root), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "silhouettes look inverted or empty" in err and "C3/" in err
+
+
+@requires_shared("realcapture/tsinghua_lkB/masks")
+def test_real_capture_masks_pair_and_read(tmp_path):
+    """The Tsinghua capture's 20 masks (names unlike any rig's cameras) pair through a camera map and
+    pass the mask checks. Posing it needs its calibration loader (models.camera_rigs, another task):
+    until then only the inputs are checked here."""
+    from models.camera import look_at
+    from models.silhouettes import discover
+
+    masks = SHARED / "realcapture" / "tsinghua_lkB" / "masks"
+    cams = [look_at((3.0, 0.0, 1.0), (0, 0, 1), size=(1024, 768), name=f"cam{i:02d}") for i in range(20)]
+    seq = discover(masks, cams, camera_map={f"cam{i:02d}": f"lkB_000{i}_segmented" for i in range(20)})
+    got = seq.read(0)
+    assert len(got) == 20 and all(m.shape == (768, 1024) for m in got)
+    assert all(0.01 < m.mean() < 0.3 for m in got)
