@@ -58,13 +58,13 @@ class SequenceOutput:
     bvh_smoothed: Path | None = None
 
 
-def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int) -> dict:
+def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, given: bool) -> dict:
     files = [[f"{n}:{f.stat().st_size}" for n, f in zip(seq.names(k), seq.files[k], strict=True)]
              for k in range(len(seq))]
     return {"frames": list(seq.frames), "cameras": [c.name for c in seq.cameras], "files": files,
             "models": {k: [v.get("name"), v.get("version")] for k, v in est.cards.items()},
-            "chunk": int(chunk), "seed": int(seed), "subject_frames": int(est.runtime["subject_frames"]),
-            "fixed_subject": est.subject_coeffs is not None}
+            "chunk": int(chunk), "seed": int(seed), "given_orientation": given,
+            "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None}
 
 
 def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
@@ -102,12 +102,14 @@ def _stack(records: list[dict]) -> dict:
 
 
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
-                 smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None) -> SequenceOutput:
+                 smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
+                 orientations=None) -> SequenceOutput:
     """Pose every frame of ``seq`` into the folder ``out`` (see the module docstring); resumes a run.
 
     smooth: (window, order) of the Savitzky-Golay filter (``models.smoothing``) for the smoothed
     outputs, None for none. on_frame(frame number, PoseResult, masks): called once per frame when its
-    result is final (pictures); not called for frames finished by an earlier run.
+    result is final (pictures); not called for frames finished by an earlier run. orientations:
+    {frame number: (3,) radians} to use instead of the regressor (ground truth, the paper's "GT" rows).
     """
     out = Path(out)
     chunk = int(chunk)
@@ -116,7 +118,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     cams = seq.cameras
     est.reset()
     fixed = est.subject_coeffs is not None
-    fp = _fingerprint(seq, est, chunk, seed)
+    fp = _fingerprint(seq, est, chunk, seed, orientations is not None)
     prog_path = out / "progress.json"
     done: set[int] = set()
     subject = est.subject_coeffs
@@ -205,7 +207,8 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
             t_carve = perf_counter() - t0
             rng = np.random.default_rng([int(seed), int(n)])
             idx = sample_voxels(len(hull), n_cfg, rng)
-            res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx)
+            res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
+                                    orientation=None if orientations is None else orientations[n])
             n_run += 1
             in_todo = any(i in range(k * chunk, (k + 1) * chunk) for k in todo)
             if subject is None:
