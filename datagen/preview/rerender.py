@@ -57,8 +57,21 @@ def overlay(inp, ren) -> np.ndarray:
     return img
 
 
-def contact_sheet(rows, labels, view_names, height: int = 120, max_views: int = 8) -> bytes:
-    """PNG bytes: one row per frame, one overlay per view (the first ``max_views``), with IoU labels.
+def _crop_box(pairs, pad: float = 0.15):
+    """(r0, r1, c0, c1): the box around every mask of one view (all frames shown), padded, whole image if
+    empty; so a small person fills the tile."""
+    union = np.any([np.asarray(a, bool) | np.asarray(b, bool) for a, b in pairs], axis=0)
+    H, W = union.shape
+    rr, cc = np.flatnonzero(union.any(1)), np.flatnonzero(union.any(0))
+    if not rr.size:
+        return 0, H, 0, W
+    p = int(pad * max(rr[-1] - rr[0], cc[-1] - cc[0])) + 2
+    return max(0, rr[0] - p), min(H, rr[-1] + 1 + p), max(0, cc[0] - p), min(W, cc[-1] + 1 + p)
+
+
+def contact_sheet(rows, labels, view_names, height: int = 160, max_views: int = 8) -> bytes:
+    """PNG bytes: one row per frame, one overlay per view (the first ``max_views``, cropped to the person),
+    with IoU labels.
 
     rows: per frame a list of (input mask, rendered mask); labels: per frame a title.
     """
@@ -66,11 +79,12 @@ def contact_sheet(rows, labels, view_names, height: int = 120, max_views: int = 
 
     gap = 3
     n_views = min(max_views, len(view_names))
+    boxes = [_crop_box([p[c] for p in rows]) for c in range(n_views)]
     tiles = []
     for pairs in rows:
         line = []
-        for inp, ren in pairs[:n_views]:
-            im = Image.fromarray(overlay(inp, ren))
+        for (inp, ren), (r0, r1, c0, c1) in zip(pairs[:n_views], boxes, strict=True):
+            im = Image.fromarray(overlay(inp, ren)[r0:r1, c0:c1])
             w = max(1, round(im.width * height / im.height))
             line.append((im.resize((w, height), Image.NEAREST), iou(inp, ren)))
         tiles.append(line)
