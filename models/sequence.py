@@ -171,7 +171,8 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
         for k in list(todo):
             idx = range(k * chunk, min(len(seq), (k + 1) * chunk))
             if all(i in final for i in idx):
-                write_bytes_atomic(out / "chunks" / f"chunk_{k:05d}.npz", _npz_bytes(_stack([final[i] for i in idx])))
+                data = _npz_bytes(_stack([final.pop(i) for i in idx]))
+                write_bytes_atomic(out / "chunks" / f"chunk_{k:05d}.npz", data)
                 done.add(k)
                 todo.remove(k)
                 write_json_atomic(prog_path, {"version": FORMAT_VERSION, "input": fp, "chunks_done": sorted(done),
@@ -181,7 +182,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     def release(coeffs):
         fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config)
         for i, res, masks in buffer:
-            if i not in final and any(i in range(k * chunk, (k + 1) * chunk) for k in todo):
+            if any(i in range(k * chunk, (k + 1) * chunk) for k in todo):
                 finalize(i, _refit(est, fitter, res), masks, True)
         buffer.clear()
 
