@@ -89,10 +89,14 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
 
 
 def _pose(args) -> int:
+    import math
+
     from models.camera import load_rig
     from models.pose import PoseEstimator
     from models.silhouettes import discover, parse_frames
 
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise ValueError(f"--fps: expected a positive frame rate, found {args.fps}")
     cams = load_rig(Path(args.cameras))
     seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
     smooth = _smooth_arg(args.smooth)
@@ -102,6 +106,8 @@ def _pose(args) -> int:
     if out.suffix.lower() == ".json":
         if len(seq) != 1:
             raise ValueError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")
+        if args.rerender or smooth:
+            raise ValueError("--rerender and --smooth write into an output folder: give --out a folder, not a .json")
         print(f"wrote {run_pose(seq.read(0), cams, seq.names(0), out, png=args.png, est=est)}")
         return 0
     from models.sequence import run_sequence
