@@ -13,7 +13,9 @@ an uninterrupted one.
 Output folder (every file written atomically):
 - ``frames/frame_<n>.json``: the per-frame JSON of ``hullforge pose`` (plus frame number and inputs);
 - ``chunks/chunk_<k>.npz`` and ``progress.json``: the resumable record; a rerun with the same inputs
-  skips finished chunks, a rerun with other inputs into the same folder is refused;
+  skips finished chunks, except a chunk whose mask files changed (sha256), which is posed again (all of
+  them when a warm-up frame changed: the skeleton comes from those); a rerun with other frames, file
+  names, cameras, models or settings into the same folder is refused;
 - ``pose.npz``: all frames (:data:`ARRAYS`), ``motion.bvh`` (and ``motion_smoothed.bvh`` when
   smoothing), ``sequence.json``: the summary (frames/s, stage timings, jitter).
 """
@@ -59,12 +61,27 @@ class SequenceOutput:
 
 
 def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, given: bool) -> dict:
-    files = [[f"{n}:{f.stat().st_size}" for n, f in zip(seq.names(k), seq.files[k], strict=True)]
-             for k in range(len(seq))]
+    """What must match for a rerun to continue a run (file contents are checked per chunk)."""
+    files = [seq.names(k) for k in range(len(seq))]
     return {"frames": list(seq.frames), "cameras": [c.name for c in seq.cameras], "files": files,
             "models": {k: [v.get("name"), v.get("version")] for k, v in est.cards.items()},
             "chunk": int(chunk), "seed": int(seed), "given_orientation": given,
             "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None}
+
+
+def _chunk_digest(seq: MaskSequence, idx) -> str:
+    """sha256 over the names and bytes of a chunk's mask files: a rerun redoes a chunk whose masks changed."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for i in idx:
+        for name, f in zip(seq.names(i), seq.files[i], strict=True):
+            try:
+                data = f.read_bytes()
+            except OSError as e:
+                raise MaskError(f"{f}: cannot read: {e.strerror or e}") from None
+            h.update(name.encode() + b"\0" + len(data).to_bytes(8, "little") + data)
+    return h.hexdigest()
 
 
 def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
@@ -89,6 +106,10 @@ def _refit(est: PoseEstimator, fitter: SkeletonFitter, res):
     t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
     t["total"] = sum(t[k] for k in STAGES)
     return replace(res, joints=fit.joints, fit=fit, timings=t)
+
+
+def _chunk_range(k: int, chunk: int, n: int) -> range:
+    return range(k * chunk, min(n, (k + 1) * chunk))
 
 
 def _npz_bytes(arrays: dict) -> bytes:
@@ -121,6 +142,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     fp = _fingerprint(seq, est, chunk, seed, orientations is not None)
     prog_path = out / "progress.json"
     done: set[int] = set()
+    digests: dict[int, str] = {}
     subject = est.subject_coeffs
     if prog_path.exists():
         try:
@@ -130,11 +152,22 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
         if prog.get("version") != FORMAT_VERSION or prog.get("input") != fp:
             raise SequenceError(f"{out}: holds results of another run (other inputs, models or settings); "
                                 "choose another output folder or delete it")
+        digests = {int(k): v for k, v in (prog.get("chunk_digests") or {}).items()}
         done = {int(k) for k in prog.get("chunks_done", [])
                 if (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
-        if prog.get("subject_coeffs") is not None and not fixed:
+        changed = {k for k in done if digests.get(k) != _chunk_digest(seq, _chunk_range(k, chunk, len(seq)))}
+        if changed:
+            log.warning("%s: the masks of chunk(s) %s changed since they were posed: posing them again", out,
+                        sorted(changed))
+            done -= changed
+        warm_chunks = set(range(-(-min(int(est.runtime["subject_frames"]), len(seq)) // chunk)))
+        if changed & warm_chunks and not fixed:
+            log.warning("%s: warm-up frames changed, so the subject skeleton may: posing every frame again", out)
+            done = set()
+        elif prog.get("subject_coeffs") is not None and not fixed:
             subject = np.asarray(prog["subject_coeffs"], dtype=np.float64)
             est.set_subject(subject)
+        digests = {k: v for k, v in digests.items() if k in done}
         if done:
             log.info("%s: resuming, %d of %d chunks done", out, len(done), -(-len(seq) // chunk))
     n_chunks = -(-len(seq) // chunk)
@@ -175,7 +208,9 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
                 write_bytes_atomic(out / "chunks" / f"chunk_{k:05d}.npz", data)
                 done.add(k)
                 todo.remove(k)
+                digests[k] = _chunk_digest(seq, idx)
                 write_json_atomic(prog_path, {"version": FORMAT_VERSION, "input": fp, "chunks_done": sorted(done),
+                                              "chunk_digests": {str(c): digests[c] for c in sorted(done)},
                                               "subject_coeffs": None if subject is None or fixed
                                               else np.asarray(subject).tolist()})
 

@@ -141,3 +141,24 @@ def test_sequence_shorter_than_the_warm_up_fits_the_subject_from_all_frames(body
     z = np.load(res.npz)
     assert z["frames"].tolist() == [100, 104] and z["subject_skeleton"].all()
     assert np.abs(z["subject_coeffs"]).sum() > 0
+
+
+def test_a_chunk_whose_masks_changed_is_posed_again(body_model, rendered, tmp_path):
+    folder = rendered[0]
+    first = _run(body_model, rendered, tmp_path / "c", chunk=3)
+    seen = []
+    p = folder / "C2" / "000107.png"                      # chunk 2; same pixels, other bytes
+    w = folder / "C1" / "000101.png"                      # a warm-up frame: the skeleton may change
+    original, w_orig = p.read_bytes(), w.read_bytes()
+    try:
+        Image.open(p).save(p, compress_level=1)
+        assert p.read_bytes() != original
+        res = _run(body_model, rendered, tmp_path / "c", chunk=3, on_frame=lambda n, r, m: seen.append(n))
+        assert seen == [106, 107, 108] and res.bvh.read_bytes() == first.bvh.read_bytes()
+        seen.clear()
+        Image.open(w).save(w, compress_level=1)
+        _run(body_model, rendered, tmp_path / "c", chunk=3, on_frame=lambda n, r, m: seen.append(n))
+        assert seen == list(range(100, 109))
+    finally:
+        p.write_bytes(original)
+        w.write_bytes(w_orig)
