@@ -162,3 +162,26 @@ def test_a_chunk_whose_masks_changed_is_posed_again(body_model, rendered, tmp_pa
     finally:
         p.write_bytes(original)
         w.write_bytes(w_orig)
+
+
+def test_one_frame_folder_is_a_sequence_of_one(body_model, rendered, tmp_path):
+    """Today's input (one PNG per camera) into an output folder: a sequence of length 1 still gives the
+    NPZ, a one-frame BVH, the subject skeleton from that frame, and smoothing is a no-op."""
+    import shutil
+
+    from datagen.mocap.bvh import load_bvh
+    from models.sequence import run_sequence
+    from models.silhouettes import discover
+
+    folder, _, cams = rendered
+    one = tmp_path / "one"
+    one.mkdir()
+    for c in cams:
+        shutil.copy(folder / c.name / "000104.png", one / f"{c.name}.png")
+    seq = discover(one, cams)
+    assert seq.layout == "single" and seq.frames == [0]
+    res = run_sequence(_estimator(body_model), seq, tmp_path / "out", smooth=(7, 2), progress=False)
+    z = np.load(res.npz)
+    assert z["joints"].shape == (1, 17, 3) and np.allclose(z["joints_smoothed"], z["joints"], atol=1e-9)
+    assert load_bvh(res.bvh).n_frames == 1 and res.summary["jitter_m_per_s2"] == 0.0
+    assert z["subject_skeleton"].all() and np.abs(z["subject_coeffs"]).sum() > 0
