@@ -31,6 +31,7 @@ from time import perf_counter
 
 import numpy as np
 
+from models.errors import HullforgeError
 from models.io_utils import write_bytes_atomic, write_json_atomic
 from models.pose import STAGES, PoseEstimator, euler_to_matrix
 from models.silhouettes import MaskError, MaskSequence, check_hull
@@ -45,7 +46,7 @@ ARRAYS = ("frames", "joints", "joints_before", "part_centres", "part_confidence"
           "rotations", "fit_root", "params", "timings", "n_voxels", "subject_skeleton")
 
 
-class SequenceError(ValueError):
+class SequenceError(HullforgeError):
     """A sequence run that cannot start or go on (e.g. the output folder holds another run)."""
 
 

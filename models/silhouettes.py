@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import HullforgeError
+
 log = logging.getLogger(__name__)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -50,7 +52,7 @@ MAX_HULL_FILL = 0.5
 SUFFIXES = (".png",)
 
 
-class MaskError(ValueError):
+class MaskError(HullforgeError):
     """An input mask (or the set of them) that cannot be used; the message names the file or camera."""
 
 
