@@ -12,6 +12,13 @@ file format (``libver=("v110", "v110")``), no object timestamps, attribute creat
 fixed chunk shapes and gzip levels; written with ``write_bytes_atomic``, so the manifest's sha256 is of
 exactly what is on disk.
 
+Versions: ``hullforge-shard/1`` stores ``samples/shape_context`` (F, S, 1600) float16, ~95 % of a shard;
+``hullforge-shard/2`` (what the generator writes now) stores instead the descriptor settings in the root
+attribute ``descriptors``, and readers compute the contexts from what the shard already holds -- the
+voxels, the sample indices, root and yaw -- with ``models.descriptors.shape_context``
+(:func:`shape_contexts`), cached per shard under ``<dataset>/.cache/`` keyed by the shard's sha256 and
+the settings. Both versions read the same through every reader.
+
 Integrity: a shard is opened only after its bytes hashed to the manifest's sha256 (``verify="full"``:
 the bytes hashed are the bytes parsed, opened from memory), or after its size, mtime, ctime and inode
 matched a record written by an earlier full verification (``verify="fast"``, records in
@@ -42,20 +49,25 @@ from models.skeleton import H36M_NAMES
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "MANIFEST_FORMAT", "SHARD_FORMAT", "MERGED_FORMAT", "MANIFEST", "MERGED", "RIG", "SHARD_DIR", "VERIFIED",
+    "MANIFEST_FORMAT", "SHARD_FORMAT", "SHARD_FORMAT_V1", "SHARD_FORMATS", "MERGED_FORMAT", "CACHE_DIR",
+    "MANIFEST", "MERGED", "RIG", "SHARD_DIR", "VERIFIED",
     "SPLITS", "LAYOUT", "FRAME_FIELDS", "SHARD_ATTRS", "VERIFY_MODES", "DatasetError", "ShardError", "Field",
     "shard_bytes", "shard_entry", "write_shard", "shard_file", "shard_path", "open_shard", "verify_shard",
-    "check_split", "read", "read_frame", "validate_manifest", "write_merged", "open_merged",
+    "check_split", "read", "read_frame", "unpack_masks", "validate_manifest", "write_merged", "open_merged",
+    "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts",
 ]
 
 MANIFEST_FORMAT = "hullforge-dataset/1"
-SHARD_FORMAT = "hullforge-shard/1"
+SHARD_FORMAT_V1 = "hullforge-shard/1"
+SHARD_FORMAT = "hullforge-shard/2"
+SHARD_FORMATS = (SHARD_FORMAT_V1, SHARD_FORMAT)
 MERGED_FORMAT = "hullforge-merged/1"
 MANIFEST = "manifest.json"
 MERGED = "dataset.h5"
 RIG = "rig.json"
 SHARD_DIR = "shards"
 VERIFIED = ".verified.json"
+CACHE_DIR = ".cache"
 SPLITS = ("train", "val", "test")
 VERIFY_MODES = ("full", "fast")
 RACY_SECONDS = 2.0
@@ -99,7 +111,7 @@ LAYOUT: tuple[Field, ...] = (
     Field("voxels/label", "int8", "N", "models.parts.PARTS index", "voxels"),
     Field("samples/index", "int32", "F", "rows within the frame's voxels"),
     Field("samples/label", "int8", "F"),
-    Field("samples/shape_context", "float16", "F", "vote fractions (each row sums to 1)", "frame"),
+    Field("samples/shape_context", "float16", "F", "vote fractions (each row sums to 1)", "frame", optional=True),
     Field("silhouettes/masks", "uint8", "F", "np.packbits(mask, axis=-1) per camera", "frame", optional=True),
 )
 _BY_PATH = {f.path: f for f in LAYOUT}
@@ -158,18 +170,28 @@ def shard_bytes(arrays: Mapping[str, np.ndarray], attrs: Mapping[str, object],
                 silhouette_width: int | None = None) -> bytes:
     """The HDF5 bytes of one shard: ``arrays`` by layout path (cast to the layout dtypes), root ``attrs``
     (every name in :data:`SHARD_ATTRS`). ``silhouette_width`` (pixels before packbits) is required with
-    ``silhouettes/masks``."""
+    ``silhouettes/masks``. With ``samples/shape_context`` the shard is version 1; without, version 2
+    and ``attrs["descriptors"]`` (the ``DescriptorConfig`` as a dict) is required."""
     key = attrs.get("key")
     missing = [a for a in SHARD_ATTRS if a not in attrs]
     if missing:
         raise DatasetError(f"shard {key}: missing root attribute(s) {missing}")
-    check_name("shard key", key)
+    v1 = "samples/shape_context" in arrays
+    if not v1:
+        if not isinstance(attrs.get("descriptors"), dict):
+            raise DatasetError(f"shard {key}: without samples/shape_context, attrs['descriptors'] must be the "
+                               "descriptor settings (a dict)")
+        attrs = {**attrs, "descriptors": _descriptor_json(attrs["descriptors"])}
+    try:
+        check_name("shard key", key)
+    except UnsafeNameError as exc:
+        raise DatasetError(str(exc)) from None
     if "silhouettes/masks" in arrays and silhouette_width is None:
         raise DatasetError(f"shard {key}: silhouettes/masks needs silhouette_width")
     F, N = _check_arrays(arrays, key)
     bio = io.BytesIO()
     with h5py.File(bio, "w", libver=LIBVER, track_order=True) as f:
-        f.attrs["format"] = SHARD_FORMAT
+        f.attrs["format"] = SHARD_FORMAT_V1 if v1 else SHARD_FORMAT
         for k in SHARD_ATTRS:
             f.attrs[k] = attrs[k]
         for k, v in attrs.items():
@@ -202,6 +224,12 @@ def shard_bytes(arrays: Mapping[str, np.ndarray], attrs: Mapping[str, object],
             d.id.close()
             del d
     return bio.getvalue()
+
+
+def _descriptor_json(d: Mapping) -> str:
+    from models.descriptors import DescriptorConfig
+
+    return json.dumps(DescriptorConfig.from_dict(dict(d)).to_dict(), sort_keys=True, separators=(",", ":"))
 
 
 def shard_entry(data: bytes) -> dict:
@@ -344,8 +372,8 @@ def open_shard(root, task: Mapping, split: str | None = None, verify: str = "ful
     h = _open_h5(path, _read_verified(root, task, path, verify))
     try:
         fmt = _attr(h, "format")
-        if fmt != SHARD_FORMAT:
-            raise ShardError(path, f"attribute 'format' is {fmt!r}, expected {SHARD_FORMAT!r}")
+        if fmt not in SHARD_FORMATS:
+            raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
         if split is not None:
             check_split(h, task, split, path)
     except BaseException:
@@ -394,7 +422,11 @@ def read_frame(h5: h5py.File, f: int) -> dict:
     out["centres"] = out["grid_origin"].astype(np.float64) + (out["ijk"].astype(np.float64) + 0.5) * vs
     out["sample_index"] = read(h5, "samples/index", f)
     out["sample_label"] = read(h5, "samples/label", f)
-    out["shape_context"] = read(h5, "samples/shape_context", f).astype(np.float32)
+    if "samples/shape_context" in h5:
+        out["shape_context"] = read(h5, "samples/shape_context", f).astype(np.float32)
+    else:
+        out["shape_context"] = _frame_shape_context(descriptor_config(h5), out["centres"], out["sample_index"],
+                                                    out["root"], out["orientation"]).astype(np.float32)
     if "silhouettes/masks" in h5:
         out["masks"] = unpack_masks(h5, read(h5, "silhouettes/masks", f))
     return out
@@ -405,6 +437,111 @@ def unpack_masks(h5: h5py.File, packed: np.ndarray) -> np.ndarray:
     a = h5["silhouettes/masks"].attrs
     w = int(a["width"]) if "width" in a else int(h5.attrs["silhouette_width"])
     return np.unpackbits(packed, axis=-1)[..., :w].astype(bool)
+
+
+# ------------------------------------------------------------------------------------- shape contexts
+def descriptor_config(h: h5py.File):
+    """The ``DescriptorConfig`` a version-2 shard (or its dataset.h5) was made with."""
+    from models.descriptors import DescriptorConfig
+
+    text = _attr(h, "descriptors")
+    try:
+        return DescriptorConfig.from_dict(json.loads(text))
+    except (TypeError, ValueError) as exc:
+        raise ShardError(h.filename, f"attribute 'descriptors' is not a descriptor config ({exc})") from None
+
+
+def _frame_shape_context(cfg, centres, sample_index, root, orientation) -> np.ndarray:
+    from models.descriptors import shape_context
+
+    return shape_context(centres, np.asarray(sample_index, dtype=np.int64), np.asarray(root, np.float64),
+                         float(orientation[2]), config=cfg).astype(np.float16)
+
+
+def sample_dims(h: h5py.File) -> tuple[int, int]:
+    """(S samples per frame, D shape-context bins) of a shard of either version."""
+    if "samples/shape_context" in h:
+        shp = h["samples/shape_context"].shape
+        if len(shp) != 3:
+            raise ShardError(h.filename, f"'samples/shape_context' has shape {shp}, expected (F, S, D)")
+        return int(shp[1]), int(shp[2])
+    return int(read(h, "samples/index", 0).shape[0]), int(descriptor_config(h).sc_dim)
+
+
+def compute_shape_contexts(h: h5py.File) -> np.ndarray:
+    """(F, S, D) float16 shape contexts of a version-2 shard, from its voxels, samples, root and yaw."""
+    cfg = descriptor_config(h)
+    off = read(h, "frames/voxel_offset")
+    origin = read(h, "frames/grid_origin").astype(np.float64)
+    root = read(h, "frames/root")
+    ori = read(h, "frames/orientation")
+    index = read(h, "samples/index")
+    vs = float(h.attrs["voxel_size"])
+    ijk = read(h, "voxels/ijk")
+    out = np.empty(index.shape + (cfg.sc_dim,), dtype=np.float16)
+    for f in range(len(index)):
+        centres = origin[f] + (ijk[off[f]:off[f + 1]].astype(np.float64) + 0.5) * vs
+        out[f] = _frame_shape_context(cfg, centres, index[f], root[f], ori[f])
+    return out
+
+
+def _cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
+    key = hashlib.sha256(_attr(h, "descriptors").encode()).hexdigest()[:16]
+    return Path(root) / CACHE_DIR / "shape_context" / f"{task['sha256']}-{key}.npy.gz"
+
+
+def _read_cache(path: Path, shape: tuple) -> np.ndarray | None:
+    """The cached array, or None if absent or not exactly what was written (it is then recomputed)."""
+    import gzip
+
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    digest, payload = blob[:32], blob[32:]
+    if hashlib.sha256(payload).digest() != digest:
+        log.warning("%s: cache damaged; recomputing", path)
+        return None
+    try:
+        a = np.load(io.BytesIO(gzip.decompress(payload)), allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        log.warning("%s: cache unreadable (%s); recomputing", path, exc)
+        return None
+    return a if a.shape == shape and a.dtype == np.float16 else None
+
+
+def _write_cache(path: Path, a: np.ndarray) -> None:
+    import gzip
+
+    bio = io.BytesIO()
+    np.save(bio, a, allow_pickle=False)
+    payload = gzip.compress(bio.getvalue(), compresslevel=1, mtime=0)
+    try:
+        write_bytes_atomic(path, hashlib.sha256(payload).digest() + payload)
+    except OSError as exc:  # read-only dataset: no cache, still correct
+        log.debug("cannot write %s: %s", path, exc)
+
+
+def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: bool = True) -> np.ndarray:
+    """(F, S, D) float16 shape contexts of an open, verified shard of either version.
+
+    Version 1: the stored array. Version 2: computed (:func:`compute_shape_contexts`); with ``cache`` and
+    the dataset ``root`` and manifest ``task``, kept in ``<root>/.cache/shape_context/<shard sha256>-
+    <settings hash>.npy.gz`` (a sha256 of its bytes in front; a damaged cache is recomputed, never used).
+    """
+    if "samples/shape_context" in h:
+        return read(h, "samples/shape_context")
+    use_cache = cache and root is not None and task is not None and task.get("sha256")
+    F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
+    if use_cache:
+        path = _cache_path(Path(root), task, h)
+        a = _read_cache(path, (F, S, D))
+        if a is not None:
+            return a
+    a = compute_shape_contexts(h)
+    if use_cache:
+        _write_cache(path, a)
+    return a
 
 
 # ------------------------------------------------------------------------------------- manifest
@@ -487,6 +624,8 @@ def write_merged(folder, manifest: dict, verify: str = "full") -> Path:
         with open_shard(folder, t, verify=verify) as f:
             if not attrs:
                 attrs = {k: f.attrs[k] for k in ("voxel_size", "orientation_convention", "config_sha256")}
+                if "descriptors" in f.attrs:
+                    attrs["descriptors"] = f.attrs["descriptors"]
             info = {"i": i, "file": t["file"], "F": f["frames/subject"].shape[0],
                     "N": f["voxels/ijk"].shape[0], "offset": read(f, "frames/voxel_offset"), "shapes": {}}
             for p in _MERGED_PATHS:
@@ -499,6 +638,9 @@ def write_merged(folder, manifest: dict, verify: str = "full") -> Path:
                 if p == "silhouettes/masks":
                     attrs["silhouette_width"] = int(d.attrs["width"])
             per_shard.append(info)
+    # a resumed version-1 dataset finished by version-2 code: view only what every shard has
+    for p in [p for p in shapes if any(p not in s["shapes"] for s in per_shard)]:
+        del shapes[p]
     tmp = folder / f".{MERGED}.tmp"
     with h5py.File(tmp, "w", libver=LIBVER, track_order=True) as out:
         out.attrs["format"] = MERGED_FORMAT

@@ -36,7 +36,7 @@ def _class_means(rng: np.random.Generator, n_features: int) -> np.ndarray:
 
 
 def _write_shard(root: Path, task: dict, rng: np.random.Generator, means: np.ndarray, cyl_map: np.ndarray,
-                 n_samples: int, noise: float) -> dict:
+                 n_samples: int, noise: float, stored_contexts: bool = True) -> dict:
     """Write one shard through the format's writer; return its manifest fields."""
     F = task["n_frames"]
     S = n_samples
@@ -75,19 +75,25 @@ def _write_shard(root: Path, task: dict, rng: np.random.Generator, means: np.nda
         "samples/label": slabel,
         "samples/shape_context": sc,
     }
+    if not stored_contexts:  # version 2: readers compute the contexts from the voxels
+        del arrays["samples/shape_context"]
     attrs = {"key": task["key"], "subject": task["subject"], "sequence": task["sequence"], "split": task["split"],
              "seed": 0, "config_sha256": "0" * 64, "voxel_size": VOXEL_SIZE, "orientation_convention": CONVENTION}
+    if not stored_contexts:
+        attrs["descriptors"] = {"n_samples": n_samples}
     data = fmt.shard_bytes(arrays, attrs)
     fmt.write_shard(root, task["file"], data)
     return fmt.shard_entry(data)
 
 
 def write_dataset(root, *, name: str = "synthetic", frames_per_task: int = 12, n_samples: int = 120,
-                  noise: float = 1.0, seed: int = 0, sc_dim: int = 1600, cyl_dim: int = 400) -> Path:
+                  noise: float = 1.0, seed: int = 0, sc_dim: int = 1600, cyl_dim: int = 400,
+                  stored_contexts: bool = True) -> Path:
     """Write a dataset folder under ``root`` (manifest.json + shards/*.h5); return its path.
 
     Tasks: every (subject, sequence) whose splits agree, one shard each, ``frames_per_task`` frames of
     ``n_samples`` sampled voxels. ``noise`` scales the shape-context noise (higher = harder).
+    ``stored_contexts=False`` writes version-2 shards (contexts computed from the random voxels on read).
     """
     root = Path(root)
     rng = np.random.default_rng(seed)
@@ -107,7 +113,7 @@ def write_dataset(root, *, name: str = "synthetic", frames_per_task: int = 12, n
                 task = {"key": key, "split": split, "subject": subj, "sequence": seq, "start": 0,
                         "stop": frames_per_task, "file": fmt.shard_file(key), "n_frames": frames_per_task}
                 task.update(_write_shard(root, task, np.random.default_rng([seed, len(tasks)]), means, cyl_map,
-                                         n_samples, noise))
+                                         n_samples, noise, stored_contexts))
                 tasks.append(task)
     manifest = {"format": fmt.MANIFEST_FORMAT, "id": f"{name}-{cfg_sha[:12]}", "name": name, "config": config,
                 "config_sha256": cfg_sha, "seed": seed,

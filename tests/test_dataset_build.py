@@ -86,11 +86,15 @@ def test_build_contents(reference, tiny_config):
     with h5py.File(reference / "dataset.h5", "r") as f:
         F = f["frames/subject"].shape[0]
         assert F == sum(t["n_frames"] for t in man["tasks"])
-        assert f["samples/shape_context"].shape == (F, 200, 1600)
+        assert "samples/shape_context" not in f  # version 2: computed from the voxels when read
+        assert f["samples/index"].shape == (F, 200)
         assert f["frames/voxel_offset_global"][-1] == f["voxels/ijk"].shape[0]
-        sc = f["samples/shape_context"][:].astype(np.float64)
-        assert np.allclose(sc.sum(axis=2), 1.0, atol=2e-2)
         assert f["voxels/label"][:].max() < N_PARTS
+    with fmt.open_shard(reference, man["tasks"][0]) as h:
+        assert h.attrs["format"] == fmt.SHARD_FORMAT
+        sc = fmt.shape_contexts(h).astype(np.float64)
+        assert sc.shape == (man["tasks"][0]["n_frames"], 200, 1600)
+        assert np.allclose(sc.sum(axis=2), 1.0, atol=2e-2)
     with fmt.open_merged(reference, man) as f:
         d = fmt.read_frame(f, 1)
     assert np.array_equal(d["sample_label"], d["label"][d["sample_index"]])
@@ -100,7 +104,7 @@ def test_build_contents(reference, tiny_config):
     assert gap.max() < 0.06, gap
     # shard checks
     with h5py.File(reference / man["tasks"][0]["file"], "r") as f:
-        assert f.attrs["format"] == "hullforge-shard/1"
+        assert f.attrs["format"] == "hullforge-shard/2"
         assert "extrinsic xyz" in f.attrs["orientation_convention"]
         assert f["frames/root"].attrs["units"] == "metres, world"
 

@@ -263,3 +263,54 @@ def test_pose_eval_frames_go_through_the_reader_checks(dataset, tmp_path):
     p.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="sha256"):
         list(pose_frames(open_dataset(bad), "test"))
+
+
+# ------------------------------------------------------------------------------------- version 2
+@pytest.fixture(scope="module")
+def dataset_v2(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("ds2") / "synthetic", frames_per_task=3, n_samples=80,
+                         stored_contexts=False)
+
+
+def test_v2_contexts_are_computed_from_the_voxels_and_cached(dataset_v2, monkeypatch):
+    from models import dataset_format as fmt
+    from models.descriptors import shape_context
+
+    ds = open_dataset(dataset_v2)
+    task = ds.tasks("train")[0]
+    with ds.open_shard(task, "train") as h:
+        assert h.attrs["format"] == fmt.SHARD_FORMAT and "samples/shape_context" not in h
+        f = fmt.read_frame(h, 1)
+    expect = shape_context(f["centres"], f["sample_index"].astype(np.int64), f["root"].astype(np.float64),
+                           float(f["orientation"][2])).astype(np.float16)
+    recs = list(iter_frames(ds, "train", ("shape_context", "label")))
+    np.testing.assert_array_equal(recs[1]["shape_context"], expect)
+    assert recs[1]["shape_context"].shape == (80, 1600)
+    np.testing.assert_allclose(recs[1]["shape_context"].astype(np.float64).sum(axis=1), 1.0, atol=1e-2)
+    cached = sorted((dataset_v2 / fmt.CACHE_DIR / "shape_context").glob("*.npy.gz"))
+    assert len(cached) == len(ds.tasks("train")) and cached[0].name.split("-")[0] in {
+        t["sha256"] for t in ds.tasks("train")}
+    calls = []
+    real = fmt.compute_shape_contexts
+    monkeypatch.setattr(fmt, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
+    a = load_split(ds, "train", ("shape_context", "label"))
+    assert calls == []  # all from the cache
+    # a damaged cache entry is recomputed, never used
+    blob = bytearray(cached[0].read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    cached[0].write_bytes(bytes(blob))
+    b = load_split(ds, "train", ("shape_context", "label"))
+    assert len(calls) == 1
+    np.testing.assert_array_equal(a["shape_context"], b["shape_context"])
+    c = load_split(open_dataset(dataset_v2, sc_cache=False), "train", ("shape_context", "label"))
+    np.testing.assert_array_equal(a["shape_context"], c["shape_context"])
+
+
+def test_v2_shard_is_verified_like_v1(dataset_v2, tmp_path):
+    bad, m = _copy(dataset_v2, tmp_path)
+    p = bad / _train_shard(m)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    p.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="sha256"):
+        load_split(bad, "train", ("shape_context",))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.dataset_format import FRAME_FIELDS, read, unpack_masks
+from models.dataset_format import FRAME_FIELDS, read, shape_contexts, unpack_masks
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
@@ -52,6 +52,7 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
             fr = {k: read(h, FRAME_FIELDS[k]) for k in ("orientation", "root", "bone_heads", "bone_tails", "joints")}
             sidx = read(h, "samples/index")
             has_masks = "silhouettes/masks" in h
+            sc = shape_contexts(h, ds.root, task, cache=ds.sc_cache) if with_shape_context else None
             for f in range(int(task["n_frames"])):
                 ijk = read(h, "voxels/ijk", slice(off[f], off[f + 1])).astype(np.int32)
                 d = {"hull": VoxelGrid(origin[f], size, ijk), "sample_index": sidx[f].astype(np.int64),
@@ -63,7 +64,7 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                     bits = unpack_masks(h, read(h, "silhouettes/masks", f))
                     d["masks"] = [bits[c, :, : widths[c]] if widths else bits[c] for c in range(len(bits))]
                 if with_shape_context:
-                    d["shape_context"] = read(h, "samples/shape_context", f).astype(np.float32)
+                    d["shape_context"] = sc[f].astype(np.float32)
                 yield d
                 n += 1
                 if max_frames is not None and n >= max_frames:

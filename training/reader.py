@@ -60,6 +60,7 @@ class Dataset:
     manifest: dict
     manifest_sha256: str
     verify: str = "full"
+    sc_cache: bool = True
 
     @property
     def id(self) -> str:
@@ -95,11 +96,12 @@ def _check_split(split: str) -> None:
         raise ValueError(f"split {split!r}: expected one of {SPLITS}")
 
 
-def open_dataset(path, verify: str = "full") -> Dataset:
+def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
     """Open ``path`` (a dataset folder or its manifest.json) and validate the manifest's structure.
 
     ``verify``: how each shard is checked when read, "full" (sha256 of its bytes) or "fast" (size and
     file times against a record of an earlier full check in ``.verified.json``; see the format module).
+    ``sc_cache``: keep shape contexts computed for version-2 shards under ``<dataset>/.cache/``.
     """
     if verify not in fmt.VERIFY_MODES:
         raise ValueError(f"verify={verify!r}: expected one of {fmt.VERIFY_MODES}")
@@ -117,7 +119,8 @@ def open_dataset(path, verify: str = "full") -> Dataset:
     except ValueError as exc:
         raise DatasetError(f"{mpath}: not valid JSON ({exc})") from exc
     fmt.validate_manifest(manifest, mpath, root)
-    return Dataset(root=root, manifest=manifest, manifest_sha256=sha256_file(mpath), verify=verify)
+    return Dataset(root=root, manifest=manifest, manifest_sha256=sha256_file(mpath), verify=verify,
+                   sc_cache=sc_cache)
 
 
 def _open_shard(ds: Dataset, task: dict, split: str):
@@ -157,6 +160,10 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
             if frame_arrays and len(next(iter(frame_arrays.values()))) != F:
                 raise DatasetError(f"{path}: {len(next(iter(frame_arrays.values())))} frames, "
                                    f"manifest says n_frames={F}")
+            # version-2 shards store no contexts: computed (and cached) for the whole shard at once
+            sc_all = None
+            if "shape_context" in fields and "samples/shape_context" not in h:
+                sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
             need_vox = "points" in fields
             if need_vox:
                 offsets = _read(h, "frames/voxel_offset", path)
@@ -176,7 +183,8 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
                     if "label" in fields:
                         out["label"] = _read(h, "samples/label", path, fi)[sel]
                     if "shape_context" in fields:
-                        out["shape_context"] = _read(h, "samples/shape_context", path, fi)[sel]
+                        out["shape_context"] = (_read(h, "samples/shape_context", path, fi) if sc_all is None
+                                                else sc_all[fi])[sel]
                     if need_vox:
                         # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
                         ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
@@ -270,10 +278,4 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
 
 def _sample_shape(ds: Dataset, task: dict, split: str) -> tuple[int, int]:
     with _open_shard(ds, task, split) as h:
-        path = ds.root / task["file"]
-        if "samples/shape_context" not in h:
-            raise DatasetError(f"{path}: dataset 'samples/shape_context' missing")
-        shp = h["samples/shape_context"].shape
-        if len(shp) != 3:
-            raise DatasetError(f"{path}: 'samples/shape_context' has shape {shp}, expected (F, S, D)")
-        return int(shp[1]), int(shp[2])
+        return fmt.sample_dims(h)

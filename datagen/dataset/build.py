@@ -227,7 +227,8 @@ def run_task(task: dict, ctx: dict) -> dict:
     meta = {"key": task["key"], "subject": s, "sequence": q, "split": task["split"], "seed": config.seed,
             "config_sha256": config.sha256()}
     t0 = time.perf_counter()
-    data = shard_bytes(frames, meta, config.carve.voxel_size, config.store_silhouettes)
+    data = shard_bytes(frames, meta, config.carve.voxel_size, config.store_silhouettes,
+                       descriptors=config.descriptors.to_dict())
     out = {"key": task["key"], **fmt.shard_entry(data)}
     if ctx.get("out") is None:
         out["data"] = data

@@ -12,7 +12,8 @@ from datagen.frame.ground_truth import ORIENTATION_CONVENTION
 from models import dataset_format as fmt
 
 
-def frame_arrays(frames: list, meta: dict, store_silhouettes: bool = False) -> tuple[dict, int | None]:
+def frame_arrays(frames: list, meta: dict, store_silhouettes: bool = False, store_shape_context: bool = True
+                 ) -> tuple[dict, int | None]:
     """(layout path -> array, silhouette width or None) for ``frames`` of one task (``meta``)."""
     if not frames:
         raise ValueError(f"shard {meta.get('key')}: no frames")
@@ -36,8 +37,9 @@ def frame_arrays(frames: list, meta: dict, store_silhouettes: bool = False) -> t
         "voxels/label": np.concatenate([fr.label for fr in frames]),
         "samples/index": np.stack([fr.sample_index for fr in frames]),
         "samples/label": np.stack([fr.sample_label for fr in frames]),
-        "samples/shape_context": np.stack([fr.shape_context for fr in frames]),
     }
+    if store_shape_context:
+        a["samples/shape_context"] = np.stack([fr.shape_context for fr in frames])
     width = None
     if store_silhouettes and frames[0].masks is not None:
         a["silhouettes/masks"] = np.stack([np.stack([np.packbits(m, axis=-1) for m in fr.masks]) for fr in frames])
@@ -45,8 +47,15 @@ def frame_arrays(frames: list, meta: dict, store_silhouettes: bool = False) -> t
     return a, width
 
 
-def shard_bytes(frames: list, meta: dict, voxel_size: float, store_silhouettes: bool = False) -> bytes:
-    """The shard bytes of ``frames``; ``meta``: key, subject, sequence, split, seed, config_sha256."""
-    arrays, width = frame_arrays(frames, meta, store_silhouettes)
+def shard_bytes(frames: list, meta: dict, voxel_size: float, store_silhouettes: bool = False,
+                descriptors: dict | None = None) -> bytes:
+    """The shard bytes of ``frames``; ``meta``: key, subject, sequence, split, seed, config_sha256.
+
+    With ``descriptors`` (the ``DescriptorConfig`` as a dict) a version-2 shard: no stored shape
+    contexts, readers recompute them from the voxels; without, version 1 (stored contexts).
+    """
+    arrays, width = frame_arrays(frames, meta, store_silhouettes, store_shape_context=descriptors is None)
     attrs = {**meta, "voxel_size": float(voxel_size), "orientation_convention": ORIENTATION_CONVENTION}
+    if descriptors is not None:
+        attrs["descriptors"] = dict(descriptors)
     return fmt.shard_bytes(arrays, attrs, silhouette_width=width)

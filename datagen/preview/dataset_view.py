@@ -69,7 +69,8 @@ def inspect_dataset(path, verify: str = "full") -> dict:
         for a in range(0, n, step):
             hist += np.bincount(f["voxels/label"][a:a + step].astype(np.int64), minlength=N_PARTS)[:N_PARTS]
         S = int(f["samples/index"].shape[1]) if F else 0
-        D = int(f["samples/shape_context"].shape[2]) if F else 0
+        D = (int(f["samples/shape_context"].shape[2]) if "samples/shape_context" in f
+             else fmt.descriptor_config(f).sc_dim) if F else 0
         vs = float(f.attrs["voxel_size"]) if "voxel_size" in f.attrs else None
     nbytes = sum(int(t.get("bytes") or 0) for t in done)
     splits = {k: {"subjects": v["subjects"], "sequences": v["sequences"],

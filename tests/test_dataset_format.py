@@ -1,0 +1,72 @@
+"""The format module's writer: deterministic bytes, layout checks, and version 2 (contexts computed on read)."""
+
+from __future__ import annotations
+
+import types
+
+import h5py
+import numpy as np
+import pytest
+
+from datagen.dataset.shards import shard_bytes
+from models import dataset_format as fmt
+from models.descriptors import DescriptorConfig, sample_voxels, shape_context
+
+META = {"key": "s000_walk_f0000-0004", "subject": 0, "sequence": "walk", "split": "train", "seed": 7,
+        "config_sha256": "a" * 64}
+
+
+def _frames(n_frames=3, n_samples=120, seed=0):
+    """Blob-shaped hulls whose stored contexts are computed the generator's way (float64 inputs)."""
+    rng = np.random.default_rng(seed)
+    cfg = DescriptorConfig(n_samples=n_samples)
+    out = []
+    for f in range(n_frames):
+        ijk = np.unique(rng.normal(15, 5, (3000, 3)).round().clip(0, 40).astype(np.int16), axis=0)
+        origin = np.array([-0.6123456789, -0.41234567, 0.0123456789]) + 0.01 * f
+        centres = origin + (ijk + 0.5) * 0.03
+        root = centres.mean(axis=0) + rng.normal(0, 0.01, 3)
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        idx = sample_voxels(len(ijk), n_samples, rng)
+        sc = shape_context(centres, idx, root, yaw, config=cfg)
+        lab = rng.integers(0, 31, len(ijk)).astype(np.int8)
+        out.append(types.SimpleNamespace(
+            frame=f, shape=rng.normal(size=10), orientation=np.array([0.01, -0.02, yaw]), root=root,
+            joints=rng.normal(size=(17, 3)), heads=rng.normal(size=(31, 3)), tails=rng.normal(size=(31, 3)),
+            rotations=np.broadcast_to(np.eye(3), (31, 3, 3)), cylindrical=rng.random(400), grid_origin=origin,
+            ijk=ijk, label=lab, sample_index=idx.astype(np.int32), sample_label=lab[idx],
+            shape_context=sc.astype(np.float16), masks=None))
+    return out, cfg
+
+
+def test_same_frames_same_bytes_both_versions():
+    frames, cfg = _frames()
+    assert shard_bytes(frames, META, 0.03) == shard_bytes(frames, META, 0.03)
+    v2 = shard_bytes(frames, META, 0.03, descriptors=cfg.to_dict())
+    assert v2 == shard_bytes(frames, META, 0.03, descriptors=cfg.to_dict())
+    assert len(v2) < 0.5 * len(shard_bytes(frames, META, 0.03))
+
+
+def test_v2_recomputes_what_v1_stored():
+    """Version 2 recomputes from the stored (float32) origin, root and yaw: the same votes except for
+    the few a float32 rounding moves across a bin edge."""
+    frames, cfg = _frames()
+    with h5py.File(h5py.h5f.open_file_image(shard_bytes(frames, META, 0.03)), "r") as h1, \
+            h5py.File(h5py.h5f.open_file_image(shard_bytes(frames, META, 0.03, descriptors=cfg.to_dict())),
+                      "r") as h2:
+        assert h1.attrs["format"] == fmt.SHARD_FORMAT_V1 and h2.attrs["format"] == fmt.SHARD_FORMAT
+        a, b = fmt.shape_contexts(h1).astype(np.float64), fmt.shape_contexts(h2).astype(np.float64)
+        assert fmt.sample_dims(h1) == fmt.sample_dims(h2) == (120, 1600)
+    assert a.shape == b.shape == (3, 120, 1600)
+    moved = np.abs(a - b).sum() / 2 / a.sum()  # fraction of the vote mass in another bin
+    assert moved < 1e-3, moved
+
+
+def test_writer_refuses_inconsistent_arrays():
+    frames, cfg = _frames(2)
+    bad = list(frames)
+    bad[1] = types.SimpleNamespace(**{**vars(frames[1]), "sample_index": frames[1].sample_index + 10**6})
+    with pytest.raises(fmt.DatasetError, match="samples/index"):
+        shard_bytes(bad, META, 0.03)
+    with pytest.raises(fmt.DatasetError, match="shard key"):
+        shard_bytes(frames, {**META, "key": "../x"}, 0.03)
