@@ -42,6 +42,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from models.errors import HullforgeError
 from models.io_utils import write_bytes_atomic, write_json_atomic
 from models.names import UnsafeNameError, check_name, path_under
 from models.skeleton import H36M_NAMES
@@ -121,7 +122,7 @@ FRAME_FIELDS = {f.path.split("/")[1]: f.path for f in LAYOUT if f.path.startswit
 _TASK_KEYS = {"key": str, "split": str, "subject": int, "file": str, "n_frames": int}
 
 
-class DatasetError(ValueError):
+class DatasetError(HullforgeError):
     """The dataset on disk does not match the documented format; the message names file and field."""
 
 

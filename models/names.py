@@ -12,6 +12,8 @@ import os
 import re
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 __all__ = ["UnsafeNameError", "PathEscapeError", "check_name", "path_under", "MAX_NAME_LEN"]
 
 MAX_NAME_LEN = 128
@@ -21,7 +23,7 @@ MAX_NAME_LEN = 128
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 
 
-class UnsafeNameError(ValueError):
+class UnsafeNameError(HullforgeError):
     """A name is not a safe single path component (a ``ValueError``: callers reporting bad input catch it)."""
 
 
