@@ -212,7 +212,7 @@ def test_inspect_names_every_bad_shard_and_show_refuses(reference, tmp_path, cap
         capsys.readouterr()
         assert main(["dataset", "inspect", str(out), *fast]) == 1
         text = capsys.readouterr().out
-        assert "3 of 6 shards bad" in text
+        assert f"3 of {len(shards)} shards bad" in text
         assert f"{shards[0].name}: sha256" in text
         assert f"{shards[1].name}: 1000 bytes" in text
         assert f"{shards[2].name}: missing" in text
