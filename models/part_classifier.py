@@ -94,9 +94,26 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
             X = self.scaler_.transform(X).astype(np.float32)
             if np.count_nonzero(X) < 0.5 * X.size:
                 X = sparse.csr_matrix(X)
-        self.estimator_ = self._make().fit(X, y)
+        self.estimator_ = self._fit_forest(X, y) if self.kind == "rf" else self._make().fit(X, y)
         self.__dict__.pop("_flat_forest", None)
         return self
+
+    def _fit_forest(self, X, y, batch: int = 25):
+        """The forest grown ``batch`` trees at a time (warm start) so a progress bar can follow it;
+        scikit-learn replays the random state, so the trees equal those of one single fit."""
+        from models.progress import progress
+
+        est = self._make()
+        n = int(est.n_estimators)
+        est.set_params(warm_start=True)
+        with progress(total=n, desc="fit forest", unit="tree") as bar:
+            for k in range(min(batch, n), n + batch, batch):
+                est.set_params(n_estimators=min(k, n))
+                est.fit(X, y)
+                bar.update(len(est.estimators_) - bar.n)
+                if k >= n:
+                    break
+        return est.set_params(warm_start=False)
 
     def __getstate__(self):
         state = super().__getstate__()

@@ -72,3 +72,18 @@ def test_part_centres_weighted_and_top_k():
     np.testing.assert_allclose(c[2], pts[40:45].mean(0))
     with pytest.raises(ValueError, match="proba"):
         part_centres(pts, proba[:, :5])
+
+
+def test_forest_grown_in_batches_equals_one_fit():
+    """The forest is grown 25 trees at a time (for its progress bar): the same trees as one fit."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    rng = np.random.default_rng(4)
+    X, y = _data(400, rng, np.arange(N_PARTS))
+    params = {"n_estimators": 60, "max_features": 10, "max_depth": 8}
+    clf = PartClassifier(kind="rf", rf_params=params, random_state=3).fit(X, y)
+    ref = RandomForestClassifier(random_state=3, **params).fit(np.asarray(X, dtype=np.float32), y)
+    assert len(clf.estimator_.estimators_) == 60 and clf.estimator_.warm_start is False
+    for a, b in zip(clf.estimator_.estimators_, ref.estimators_, strict=True):
+        np.testing.assert_array_equal(a.tree_.threshold, b.tree_.threshold)
+        np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)

@@ -31,6 +31,7 @@ import numpy as np
 from models import dataset_format as fmt
 from models.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
 from models.io_utils import sha256_file
+from models.progress import progress
 
 __all__ = ["Dataset", "DatasetError", "open_dataset", "iter_frames", "load_split", "parse_bytes",
            "FRAME_FIELDS", "SAMPLE_FIELDS", "SPLITS"]
@@ -148,7 +149,8 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     unknown = [f for f in fields if f not in FRAME_FIELDS and f not in SAMPLE_FIELDS]
     if unknown:
         raise ValueError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
-    for ti, task in enumerate(ds.tasks(split)):
+    tasks = ds.tasks(split)
+    for ti, task in enumerate(progress(tasks, desc=f"read {ds.name}/{split}", unit="shard")):
         path = ds.root / task["file"]
         with _open_shard(ds, task, split) as h:
             frame_arrays = {}
