@@ -18,7 +18,7 @@ from models.skeleton_fit import (
     params_from_pose,
     skeleton_lengths,
 )
-from tests.shared_paths import SHARED, requires_shared
+from tests.shared_paths import SHARED, USING_VENDORED, requires_shared
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +147,7 @@ def test_cmu_mocap_is_not_penalised(prior, body_model):
                     worst = (pen["limits"].max(), (m.name, f, FREE_BONES[int(pen["limits"].max(1).argmax())]))
                 if folder.name == "mb_verbatim" and f < 300:
                     inter.append((pen["intersection"].max(), m.name, f))
-    assert n > 1500
+    assert n > (60 if USING_VENDORED else 1500)  # the vendored subset: 10 files, some cut short
     assert worst[0] < 1e-6, worst
     # Self-intersection (not derived from data): the cylinders are coarse where real limbs touch the
     # body. Measured on the first 10 s of every mb_verbatim file: 0 in 95 % of the frames, at most

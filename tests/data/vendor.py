@@ -20,6 +20,8 @@ HERE = Path(__file__).resolve().parent
 BVH = {
     "mocap/cmu/mb_verbatim/01_01.bvh": 400,
     "mocap/cmu/mb_verbatim/35_17.bvh": None,
+    "mocap/cmu/mb_verbatim/05_08.bvh": 240,
+    "mocap/cmu/mb_verbatim/05_11.bvh": 240,
     "mocap/cmu/mb_converted_from_amc/02_02.bvh": None,
     "mocap/cmu/mb_converted_from_amc/13_17.bvh": 400,
     "mocap/cmu/mb_modified/02_01.bvh": None,
@@ -39,6 +41,9 @@ VERBATIM = [
     "silhouettes/middlebury_dinoSparseRing/dinoSR_par.txt",
     "silhouettes/middlebury_dinoSparseRing/dinoSR_good_silhouette_images.txt",
     *[f"silhouettes/middlebury_dinoSparseRing/silhouettes/dinoSR{i:04d}_sil.png" for i in range(1, 17)],
+    "realcapture/README.md",
+    "realcapture/tsinghua_lkB/CalibParamsB.txt",
+    *[f"realcapture/tsinghua_lkB/masks/lkB_000{i}_segmented.png" for i in range(20)],
 ]
 
 
