@@ -114,9 +114,26 @@ def _models_unpack(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from training import pose_eval
+    from training.pose_eval import evaluate
 
-    return int(pose_eval.evaluate(args) or 0)
+    res = evaluate(Path(args.dataset), parts=args.parts, orientation=args.orientation, split=args.split,
+                   artifacts=args.artifacts, report=Path(args.report) if args.report else None,
+                   calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
+                   save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames)
+    m, cal = res["models"], res["calibration"]
+    print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
+          f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"
+          + (f", saved {cal['saved']}" if cal["saved"] else ", pose_runtime not replaced"))
+    for k, v in res["parts"].items():
+        print(f"parts ({k}): accuracy {100 * v['accuracy']:.1f} %, mean per-part recall "
+              f"{100 * v['mean_part_accuracy']:.1f} %")
+    a = res["orientation"]["all"]
+    print(f"orientation error X/Y/Z {a['error_deg_x']:.1f} / {a['error_deg_y']:.1f} / {a['error_deg_z']:.1f} deg")
+    for r in res["rows"]:
+        print(f"{r['orientation']:4s} {r['sequence']:20s} before {r['before_mm']:6.1f} mm  after "
+              f"{r['after_mm']:6.1f} mm  within 0.1 m {r['pck_after']:.2f}")
+    print(f"wrote {res['report']}")
+    return 0
 
 
 def register(subparsers) -> None:
@@ -142,11 +159,26 @@ def register(subparsers) -> None:
     t.add_argument("--rvm-params", type=_json_dict, default=None, help="JSON parameters of the RVR")
     t.set_defaults(func=_train)
 
-    e = subparsers.add_parser("evaluate", help="3D pose evaluation of the trained models on a dataset")
+    e = subparsers.add_parser("evaluate", help="score chosen models on a dataset split: parts, orientation, 3D pose",
+                              description="Score a part classifier and an orientation regressor on the test (or val) "
+                                          "split of any dataset: part accuracy and per-part recall, orientation "
+                                          "error per sequence (Table 1 layout), 3D pose before/after the fit "
+                                          "(Table 2 layout), pictures. The runtime settings are calibrated on a "
+                                          "train split: the part model's own training data, or --calibrate-on.")
     e.add_argument("--dataset", required=True, help="dataset folder (with manifest.json)")
-    e.add_argument("--artifacts", default=None, help="artifacts root")
+    e.add_argument("--parts", default="rf", help="rf, svm or an artifact NAME[:VERSION] (default rf = parts_rf latest)")
+    e.add_argument("--orientation", default="rvm",
+                   help="rvm, linear or an artifact NAME[:VERSION] (default rvm = orientation_rvm latest)")
+    e.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
     e.add_argument("--split", default="test", choices=("val", "test"))
-    e.add_argument("--report", default=None, help="report folder")
+    e.add_argument("--report", default=None, help="report folder (default reports/<dataset name>)")
+    e.add_argument("--calibrate-on", default=None, metavar="DIR",
+                   help="dataset whose train split calibrates the runtime (default: the part model's training data)")
+    e.add_argument("--save-runtime", action="store_true",
+                   help="save the calibration as the newest pose_runtime artifact (what 'hullforge pose' uses)")
+    e.add_argument("--allow-mixed", action="store_true",
+                   help="combine an orientation and a part model trained on different datasets")
+    e.add_argument("--max-frames", type=int, default=None, help="score only the first N frames of the split")
     e.set_defaults(func=_evaluate)
 
     existing = subparsers.choices.get("models")

@@ -57,3 +57,36 @@ def pose_figure(path: Path, result, masks=None, truth=None, title: str = "") -> 
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
     plt.close(fig)
     return write_bytes_atomic(path, buf.getvalue())
+
+
+# ---------------------------------------------------------------- evaluation (training.pose_eval)
+def part_recall_figure(path: Path, recalls: dict, title: str = "") -> Path:
+    """PNG: per-part recall as grouped horizontal bars, one colour per scoring variant.
+
+    recalls: ``{variant: {part name: recall in [0, 1] or None}}`` (None = part absent, drawn as no bar).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from models.parts import PARTS
+    from training.evaluate import save_figure_atomic
+
+    names = list(recalls)
+    n = max(len(names), 1)
+    fig, ax = plt.subplots(figsize=(7, 0.28 * len(PARTS) * max(1.0, n / 2) + 1))
+    h = 0.8 / n
+    y = np.arange(len(PARTS))
+    for i, name in enumerate(names):
+        vals = np.array([np.nan if recalls[name].get(p) is None else recalls[name][p] for p in PARTS], float)
+        ax.barh(y + (i - (n - 1) / 2) * h, np.nan_to_num(vals), height=h, label=name)
+    ax.set_yticks(y, PARTS, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("recall (fraction of the part's voxels labelled as it)")
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return save_figure_atomic(fig, path)

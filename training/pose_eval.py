@@ -1,22 +1,32 @@
-"""3D pose evaluation on a dataset split (the paper's Table 2), and calibration of the runtime settings.
+"""Score chosen artifacts on any dataset split: parts, orientation (Table 1), 3D pose (Table 2), pictures.
 
-``hullforge evaluate --dataset DIR`` (``training.cli``) calls :func:`evaluate`:
-1. calibrate on the *train* split (:func:`calibrate`): root offset from the hull centroid, per-part
-   mean-shift bandwidths and per-part centre offsets, from the trained part classifier's probabilities
-   on the stored shape contexts; saved as the ``pose_runtime`` artifact so ``hullforge pose`` uses them;
-2. on the test split, run the pipeline from the stored hull onward (``voxels/ijk`` + ``frames/grid_origin``
+``hullforge evaluate --dataset DIR --parts rf|svm|NAME[:VERSION] --orientation rvm|linear|NAME[:VERSION]``
+(``training.cli``) calls :func:`evaluate`:
+1. load the two artifacts (sha256-verified) and refuse to combine models trained on different datasets
+   (their cards name the dataset id and manifest checksum) unless ``allow_mixed``;
+2. calibrate the runtime settings (:func:`calibrate`: root offset from the hull centroid, per-part
+   mean-shift bandwidths and centre offsets) on a *train* split only -- by default that of the dataset
+   the part model was trained on (its card's ``extra.dataset_root``, checked against the card's manifest
+   checksum), else ``calibrate_on``. A dataset without train frames is never used: calibrating on the
+   split being scored would tune the runtime to its answers. The stored ``pose_runtime`` artifact (what
+   ``hullforge pose`` uses) is replaced only with ``save_runtime``;
+3. on the chosen split, run the pipeline from the stored hull onward (``voxels/ijk`` + ``frames/grid_origin``
    rebuild exactly the carved hull; the stored sample indices are reused), once with the ground-truth
    orientation and once with the predicted one; the subject skeleton is re-estimated per sequence;
-3. report mean joint position error (mm, 17 joints, world frame, no alignment) before and after the
-   skeleton fit per sequence, the fraction of joints within 0.1 m, orientation error, pictures.
+4. report part accuracy and per-part recall (on the stored shape contexts -- true root and orientation,
+   what training scored -- and through the pipeline), orientation error per sequence with ground-truth
+   and predicted angles, mean joint error (mm, 17 joints, world frame, no alignment) before and after
+   the skeleton fit per sequence, the fraction of joints within 0.1 m, and pictures.
 
 Why from the stored hull and not re-rendered: the hull is what the silhouettes carve to (the same
 ``models.carve``), so evaluation needs no renderer and sees exactly the frames the classifiers were
-scored on.
+scored on. Descriptors are recomputed with the part model's own configuration, so a dataset built with
+other seeds, bodies, motions, rigs, image sizes or voxel sizes is scored like any capture.
 """
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from pathlib import Path
 
@@ -24,10 +34,12 @@ import numpy as np
 
 from models.dataset_format import FRAME_FIELDS, read, shape_contexts, unpack_masks
 from models.meanshift import fit_bandwidths, mean_shift
-from models.parts import part_targets
+from models.parts import PARTS, part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
 from models.rotations import yaw_matrix
 from models.voxels import VoxelGrid
+
+log = logging.getLogger(__name__)
 
 #: The paper's Table 2 (mm, before -> after the skeleton fit), HumanEva-I.
 PAPER_TABLE2 = (
@@ -36,6 +48,21 @@ PAPER_TABLE2 = (
     ("pred", "S1 jog", 90.95, 85.51),
     ("GT", "S2 box", 75.06, 81.21), ("pred", "S2 box", 88.58, 90.72),
 )
+#: Cap on sampled voxels per frame for the part scores on stored shape contexts (as ``training.fit``).
+EVAL_VOXELS_PER_FRAME = 400
+MAX_ORIENTATION_PLOTS = 12
+
+
+class EvaluateError(ValueError):
+    """The evaluation cannot be run as asked; the message says what to pass instead."""
+
+
+class MixedModelsError(EvaluateError):
+    """The orientation and part models were trained on different datasets."""
+
+
+class CalibrationError(EvaluateError):
+    """No train split is available to calibrate the runtime settings on."""
 
 
 def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: int | None = None):
@@ -81,7 +108,17 @@ def _rig_widths(ds) -> list[int] | None:
 
 
 def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dict:
-    """Runtime settings learnt on ``split`` frames (see module docstring); a dict for ``PoseEstimator``."""
+    """Runtime settings learnt on ``split`` frames (see module docstring); a dict for ``PoseEstimator``.
+
+    Only a train split may be used (anything else would tune the runtime to the answers it is scored on);
+    raises CalibrationError when it has no frames instead of silently returning the defaults.
+    """
+    if split != "train":
+        raise CalibrationError(f"calibrate: split {split!r}; runtime settings are calibrated on a train split only")
+    if ds.n_frames(split) == 0:
+        raise CalibrationError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no {split} frames; runtime "
+                               "settings are calibrated on a train split only (pass --calibrate-on DIR, a "
+                               "dataset with one)")
     frames = []
     offsets_root = []
     for fr in iter_frames(ds, split, with_shape_context=True, max_frames=max_frames):
@@ -91,8 +128,6 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dic
         proba = part_model.predict_proba(fr["shape_context"])
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
     rt = default_runtime()
-    if not frames:
-        return rt
     bw = fit_bandwidths([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw)[0]) @ Rz for p, q, t, Rz in frames]
     cfg = ds.manifest.get("config", {})
@@ -101,7 +136,7 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dic
     rt.update(root_offset=np.mean(offsets_root, axis=0).tolist(), bandwidths=bw.tolist(),
               part_offsets=np.mean(offs, axis=0).tolist(), voxel_size=voxel,
               bounds=(cfg.get("carve") or {}).get("bounds"), calibration_frames=len(frames),
-              calibration_split=split)
+              calibration_split=split, calibration_dataset=ds.id)
     return rt
 
 
@@ -109,26 +144,180 @@ def _angle_err_deg(pred, true) -> np.ndarray:
     return np.degrees(np.abs(np.mod(np.asarray(pred) - np.asarray(true) + np.pi, 2 * np.pi) - np.pi))
 
 
-def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
-              n_pictures: int = 6):
-    """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences."""
-    from training.figures import pose_figure
+# ------------------------------------------------------------------ which models, which calibration data
+def model_aliases() -> tuple[dict, dict]:
+    """(part aliases, orientation aliases): ``rf`` -> ``parts_rf`` etc., from ``training.fit.ARTIFACT_NAMES``."""
+    from training.fit import ARTIFACT_NAMES
 
+    parts = {k: v for k, v in ARTIFACT_NAMES.items() if v.startswith("parts_")}
+    orient = {k: v for k, v in ARTIFACT_NAMES.items() if v.startswith("orientation_")}
+    return parts, orient
+
+
+def parse_model_spec(spec: str, aliases: dict, what: str) -> tuple[str, str]:
+    """``"rf"`` -> ``("parts_rf", "latest")``; ``"parts_svm:3"`` / ``"svm:v0003"`` -> ``("parts_svm", "3")``."""
+    text = str(spec).strip()
+    name, _, version = text.partition(":")
+    name, version = name.strip(), version.strip() or "latest"
+    if not name:
+        raise EvaluateError(f"--{what} {spec!r}: expected {'|'.join(aliases)} or an artifact NAME[:VERSION]")
+    return aliases.get(name, name), version
+
+
+_MODEL_CLASS = {"parts": "PartClassifier", "orientation": "OrientationRegressor"}
+
+
+def load_model(name: str, version: str, what: str, artifacts_root=None):
+    """(model, card) of one artifact; the card's class is checked before the file is unpickled."""
+    from models import artifacts
+
+    try:
+        _, card = artifacts.locate(name, version, root=artifacts_root)
+    except artifacts.ArtifactNotFoundError as exc:
+        raise EvaluateError(f"--{what} {name}:{version}: {exc} (train one with 'hullforge train')") from None
+    cls = str(card.get("model_class", ""))
+    if not cls.endswith(_MODEL_CLASS[what]):
+        raise EvaluateError(f"--{what} {name} {card['version']}: artifact holds a {cls or 'model of unknown class'}, "
+                            f"expected a {_MODEL_CLASS[what]}")
+    return artifacts.load(name, card["version"], root=artifacts_root)
+
+
+def _trained_on(card: dict) -> str:
+    d = card.get("dataset") or {}
+    cs = d.get("checksum")
+    return f"dataset {d.get('id')} (manifest sha256 {cs[:12] if isinstance(cs, str) else cs})"
+
+
+def check_same_training_data(ocard: dict, pcard: dict, allow_mixed: bool = False) -> bool:
+    """True if both cards name the same training dataset; else MixedModelsError (or a warning if allowed)."""
+    od, pd = ocard.get("dataset") or {}, pcard.get("dataset") or {}
+    if (od.get("id"), od.get("checksum")) == (pd.get("id"), pd.get("checksum")):
+        return True
+    msg = (f"orientation model {ocard['name']} {ocard['version']} was trained on {_trained_on(ocard)}, part model "
+           f"{pcard['name']} {pcard['version']} on {_trained_on(pcard)}")
+    if not allow_mixed:
+        raise MixedModelsError(msg + "; pass --allow-mixed to combine them anyway")
+    log.warning("%s; combining them (--allow-mixed)", msg)
+    return False
+
+
+def calibration_dataset(pcard: dict, calibrate_on=None):
+    """The dataset whose train split calibrates the runtime: ``calibrate_on``, else the part model's own.
+
+    The part model's is found through its card (``extra.dataset_root``) and must still be the dataset the
+    card names (same manifest checksum); a folder rebuilt since is not the data the model learnt from.
+    """
+    from training.reader import open_dataset
+
+    if calibrate_on is not None:
+        ds = open_dataset(calibrate_on)
+        if ds.manifest_sha256 != (pcard.get("dataset") or {}).get("checksum"):
+            log.info("calibrating on %s (%s), not on the part model's training data %s", ds.root, ds.id,
+                     _trained_on(pcard))
+    else:
+        root = (pcard.get("extra") or {}).get("dataset_root")
+        who = f"part model {pcard['name']} {pcard['version']}"
+        if not root:
+            raise CalibrationError(f"{who}: its card names no training dataset folder (extra.dataset_root); "
+                                   "pass --calibrate-on DIR (a dataset with a train split)")
+        if not (Path(root) / "manifest.json").is_file():
+            raise CalibrationError(f"{who} was trained on {_trained_on(pcard)} at {root}, which is not there; "
+                                   "pass --calibrate-on DIR (a dataset with a train split)")
+        ds = open_dataset(root)
+        want = (pcard.get("dataset") or {}).get("checksum")
+        if want and ds.manifest_sha256 != want:
+            raise CalibrationError(f"{who} was trained on {_trained_on(pcard)}, but {root} now holds {ds.id} "
+                                   f"(manifest sha256 {ds.manifest_sha256[:12]}); pass --calibrate-on DIR")
+    if ds.n_frames("train") == 0:
+        raise CalibrationError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no train frames, and the runtime "
+                               "settings are calibrated on a train split only; pass --calibrate-on DIR (a dataset "
+                               "with a train split)")
+    return ds
+
+
+def _estimators(omodel, ocard, pmodel, pcard, runtime: dict, artifacts_root=None):
+    from models import artifacts
+    from models.body import find_body_model, load_body_model
+    from models.skeleton_fit import SkeletonPrior
+
+    try:
+        body = find_body_model(artifacts.resolve_root(artifacts_root))
+    except FileNotFoundError:
+        body = find_body_model()
+    prior = SkeletonPrior.from_body(load_body_model(body))
+    cards = {"orientation": ocard, "parts": pcard}
+    return (PoseEstimator(omodel, pmodel, prior, runtime=runtime, cards=cards),
+            PoseEstimator(omodel, pmodel, prior, runtime=runtime, cards=cards))
+
+
+# ------------------------------------------------------------------ scores
+def _same_descriptors(ds, part_model) -> bool:
+    """Were the dataset's stored shape contexts computed with the part model's descriptor layout?"""
+    from models.descriptors import DescriptorConfig
+
+    cfg = (ds.manifest.get("config") or {}).get("descriptors")
+    try:
+        dcfg = DescriptorConfig.from_dict(cfg) if isinstance(cfg, dict) else DescriptorConfig()
+    except (TypeError, ValueError):
+        return False
+    mcfg = getattr(part_model, "descriptor_config", None)
+    if isinstance(mcfg, dict):
+        mcfg = DescriptorConfig.from_dict(mcfg)
+    mcfg = mcfg or DescriptorConfig()
+    skip = {"n_samples"}
+    return all(getattr(dcfg, k) == getattr(mcfg, k) for k in dcfg.__dataclass_fields__ if k not in skip)
+
+
+def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL_VOXELS_PER_FRAME,
+                        max_memory="1GB", seed: int = 0) -> dict | None:
+    """Part scores on the stored shape contexts (true root and orientation: the classifier alone), or None
+    when the dataset's descriptor layout differs from the model's (then only the pipeline scores apply)."""
+    from training import evaluate as ev
+    from training.reader import load_split
+
+    if not _same_descriptors(ds, part_model):
+        log.info("%s: descriptor layout differs from the part model's; parts scored through the pipeline only",
+                 ds.root)
+        return None
+    h = load_split(ds, split, ("shape_context", "label"), max_memory=max_memory,
+                   rng=np.random.default_rng([seed, 1]), voxels_per_frame=voxels_per_frame)
+    return ev.part_metrics(h["label"], part_model.predict(h["shape_context"]))
+
+
+def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
+              n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None):
+    """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
+
+    ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
+    ``pred_GT`` / ``pred_pred`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
+    ``orientation_pred``, ``subject``, ``sequence``, ``frame`` (index within the sequence).
+    """
+    from training.figures import pose_figure
+    from training.reader import iter_frames as reader_frames
+
+    labels = reader_frames(ds, split, fields=("label",))
     rows = defaultdict(lambda: defaultdict(list))
     last_task = None
     pictures = []
-    for fr in iter_frames(ds, split):
+    col = defaultdict(list)
+    frame_in_seq = 0
+    for fr in iter_frames(ds, split, max_frames=max_frames):
+        lab = next(labels)
+        if lab["_task"] != fr["task"]:
+            raise RuntimeError(f"{ds.root}: frame order differs between readers ({lab['_task']} vs {fr['task']})")
         if fr["task"] != last_task:
             seq_changed = last_task is None or fr["task"].split("_f")[0] != last_task.split("_f")[0]
             if seq_changed:
                 est_gt.reset()
                 est_pred.reset()
+                frame_in_seq = 0
             last_task = fr["task"]
             first = seq_changed
         else:
             first = False
         seq = f"S{fr['subject']} {fr['sequence']}"
         gt = fr["joints"]
+        col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
         for mode, est, ori in (("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)):
             res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
             eb = np.linalg.norm(res.joints_before - gt, axis=1)
@@ -140,11 +329,22 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
             r["pck_after"].append(np.mean(ea < 0.1))
             r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
             r["fit_s"].append(res.timings["fit"])
+            col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
+            if mode == "pred":
+                col["orientation_pred"].append(np.asarray(res.orientation, dtype=np.float64))
             if mode == "pred" and first and picture_dir is not None and len(pictures) < n_pictures:
                 name = f"pose_{fr['task']}.png"
                 pose_figure(picture_dir / name, res, fr["masks"], truth=gt,
                             title=f"{seq} frame 0: after fit {1000 * ea.mean():.0f} mm (red), truth green")
                 pictures.append(name)
+        col["orientation_true"].append(fr["orientation"])
+        col["subject"].append(fr["subject"])
+        col["sequence"].append(fr["sequence"])
+        col["frame"].append(frame_in_seq)
+        frame_in_seq += 1
+    labels.close()
+    if collect is not None:
+        collect.update(col)
     table = []
     for (mode, seq), r in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         table.append({"orientation": mode, "sequence": seq, "frames": len(r["before"]),
@@ -155,26 +355,86 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
     return table, pictures
 
 
-def markdown(ds, table, pictures, runtime: dict, split: str) -> str:
-    lines = [f"# 3D pose — dataset `{ds.name}` ({ds.id}), split `{split}`", "",
-             "Mean joint position error over the 17 evaluation joints (mm, world frame, no alignment), before "
-             "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation; "
-             "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion). "
-             "Runtime settings calibrated on the train split "
-             f"({runtime.get('calibration_frames', 0)} frames).", "",
-             "| orientation | sequence | frames | before (mm) | after (mm) | within 0.1 m before | after | "
-             "orientation error X/Y/Z (deg) |", "|---|---|---|---|---|---|---|---|"]
+def _overall(table: list[dict], mode: str) -> dict | None:
+    rs = [r for r in table if r["orientation"] == mode]
+    if not rs:
+        return None
+    w = np.array([r["frames"] for r in rs], dtype=float)
+    return {"frames": int(w.sum()), "before_mm": float(np.average([r["before_mm"] for r in rs], weights=w)),
+            "after_mm": float(np.average([r["after_mm"] for r in rs], weights=w)),
+            "pck_after": float(np.average([r["pck_after"] for r in rs], weights=w))}
+
+
+def _pct(v) -> str:
+    return "-" if v is None or v != v else f"{100 * v:.1f} %"
+
+
+def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None = None) -> str:
+    """The report: models and calibration, parts, orientation (Table 1 layout), 3D pose (Table 2 layout)."""
+    from training.report import PAPER_TABLE1
+
+    x = extra or {}
+    lines = [f"# Evaluation — dataset `{ds.name}` ({ds.id}), split `{split}`", ""]
+    models = x.get("models") or {}
+    if models:
+        lines += ["| model | artifact | trained on |", "|---|---|---|"]
+        for role, m in models.items():
+            lines.append(f"| {role} | {m['name']} {m['version']} | {m['dataset_id']} |")
+        lines.append("")
+    cal = x.get("calibration") or {}
+    lines += [f"Runtime settings calibrated on the train split of `{cal.get('dataset_id', '?')}` "
+              f"({runtime.get('calibration_frames', 0)} frames, {cal.get('source', '')}); "
+              + ("saved as the newest `pose_runtime`." if cal.get("saved") else
+                 "not saved (the stored `pose_runtime` is unchanged; `--save-runtime` replaces it)."), ""]
+    parts = x.get("parts") or {}
+    if parts:
+        lines += ["## Part classification (per sampled voxel)", "",
+                  "'stored descriptors': the dataset's shape contexts (true root and orientation: the classifier "
+                  "alone); 'pipeline': shape contexts recomputed from the hull with the estimated root and the "
+                  "ground-truth (GT) or predicted orientation.", "",
+                  "| scored on | accuracy | mean per-part recall | voxels |", "|---|---|---|---|"]
+        for k, m in parts.items():
+            lines.append(f"| {k} | {_pct(m['accuracy'])} | {_pct(m['mean_part_accuracy'])} | {m['n_voxels']} |")
+        lines.append("")
+        lines += [f"![{p}]({p})" for p in x.get("part_pictures", [])] + [""]
+        keys = list(parts)
+        lines += ["Per-part recall:", "", "| part | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        for p in PARTS:
+            lines.append(f"| {p} | " + " | ".join(_pct(parts[k]["per_part"].get(p)) for k in keys) + " |")
+        lines.append("")
+    ori = x.get("orientation") or {}
+    if ori:
+        kind = ori.get("kind")
+        lines += ["## Orientation error (degrees, mean absolute wrapped difference, predicted from the hull)", "",
+                  "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
+        for seq, m in ori["by_sequence"].items():
+            lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
+                         f"{m['n_frames']} |")
+        a = ori["all"]
+        lines.append(f"| **all** | **{a['error_deg_x']:.2f}** | **{a['error_deg_y']:.2f}** | "
+                     f"**{a['error_deg_z']:.2f}** | {a['n_frames']} |")
+        paper = [(s, v) for (m, s), v in PAPER_TABLE1.items() if m == kind]
+        if paper:
+            lines += ["", f"The paper's Table 1 ({kind}, HumanEva-I):", "", "| test sequence | X | Y | Z |",
+                      "|---|---|---|---|"]
+            lines += [f"| {s} | {vx} | {vy} | {vz} |" for s, (vx, vy, vz) in paper]
+        lines.append("")
+        lines += [f"![{p}]({p})" for p in ori.get("pictures", [])] + [""]
+    lines += ["## 3D pose", "",
+              "Mean joint position error over the 17 evaluation joints (mm, world frame, no alignment), before "
+              "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation; "
+              "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion).", "",
+              "| orientation | sequence | frames | before (mm) | after (mm) | within 0.1 m before | after | "
+              "orientation error X/Y/Z (deg) |", "|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| {r['orientation']} | {r['sequence']} | {r['frames']} | {r['before_mm']:.1f} | "
                      f"{r['after_mm']:.1f} | {r['pck_before']:.2f} | {r['pck_after']:.2f} | "
                      f"{' / '.join(f'{a:.1f}' for a in r['orientation_err_deg'])} |")
     for mode in ("GT", "pred"):
-        rs = [r for r in table if r["orientation"] == mode]
-        if rs:
-            w = np.array([r["frames"] for r in rs], dtype=float)
-            b = np.average([r["before_mm"] for r in rs], weights=w)
-            a = np.average([r["after_mm"] for r in rs], weights=w)
-            lines.append(f"| {mode} | **all** | {int(w.sum())} | **{b:.1f}** | **{a:.1f}** | | | |")
+        o = _overall(table, mode)
+        if o:
+            lines.append(f"| {mode} | **all** | {o['frames']} | **{o['before_mm']:.1f}** | **{o['after_mm']:.1f}** "
+                         f"| | {o['pck_after']:.2f} | |")
     lines += ["", "The paper (Table 2, HumanEva-I real silhouettes, trained on 100 synthetic frames):", "",
               "| orientation | sequence | before (mm) | after (mm) |", "|---|---|---|---|"]
     lines += [f"| {m} | {s} | {b:.2f} | {a:.2f} |" for m, s, b, a in PAPER_TABLE2]
@@ -185,40 +445,109 @@ def markdown(ds, table, pictures, runtime: dict, split: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(args) -> int:
-    """``hullforge evaluate``: calibrate on train, evaluate ``args.split``, write the report."""
-    from models import artifacts
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: str = "test",
+             artifacts: Path | None = None, report: Path | None = None, calibrate_on: Path | None = None,
+             save_runtime: bool = False, allow_mixed: bool = False, max_frames: int | None = None,
+             n_pictures: int = 6) -> dict:
+    """Score the chosen artifacts on ``split`` of ``dataset``; write ``pose.md`` + ``pose.json`` + PNGs under
+    ``report`` (default ``reports/<dataset name>``); return the results (what ``pose.json`` holds).
+
+    parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION]``.
+    Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
+    """
+    from models import artifacts as art
     from models.io_utils import write_bytes_atomic, write_json_atomic
+    from training import evaluate as ev
+    from training.figures import part_recall_figure
     from training.reader import open_dataset
 
-    ds = open_dataset(args.dataset)
-    split = getattr(args, "split", "test") or "test"
-    root = getattr(args, "artifacts", None)
-    parts = getattr(args, "parts_model", None) or "parts_rf"
-    orient = getattr(args, "orientation_model", None) or "orientation_rvm"
-    est_gt = PoseEstimator.load(orientation=orient, parts=parts, artifacts_root=root, runtime=None)
-    runtime = calibrate(ds, est_gt.part_model)
-    artifacts.save(runtime, RUNTIME_ARTIFACT, root=root, dataset={"id": ds.id, "checksum": ds.manifest_sha256},
-                   params={"orientation": orient, "parts": parts},
-                   extra={"calibration_split": "train",
-                          "models": {k: [v.get("name"), v.get("version")] for k, v in est_gt.cards.items()}})
-    est_gt.runtime = dict(default_runtime(), **runtime)
-    est_pred = PoseEstimator(est_gt.orientation_model, est_gt.part_model, est_gt.prior, runtime=runtime,
-                             cards=est_gt.cards)
+    if split not in ("val", "test"):
+        raise EvaluateError(f"split {split!r}: expected 'val' or 'test' (the train split is what models learnt)")
+    ds = open_dataset(dataset)
+    if ds.n_frames(split) == 0:
+        raise EvaluateError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no {split} frames")
+    part_alias, ori_alias = model_aliases()
+    pname, pver = parse_model_spec(parts, part_alias, "parts")
+    oname, over = parse_model_spec(orientation, ori_alias, "orientation")
+    pmodel, pcard = load_model(pname, pver, "parts", artifacts)
+    omodel, ocard = load_model(oname, over, "orientation", artifacts)
+    same = check_same_training_data(ocard, pcard, allow_mixed)
+    cal_ds = calibration_dataset(pcard, calibrate_on)
+    log.info("calibrating the runtime on the train split of %s (%s)", cal_ds.root, cal_ds.id)
+    runtime = calibrate(cal_ds, pmodel)
+    used = {"orientation": [ocard["name"], ocard["version"]], "parts": [pcard["name"], pcard["version"]]}
+    saved = None
+    if save_runtime:
+        saved = art.save(runtime, RUNTIME_ARTIFACT, root=artifacts,
+                         dataset={"id": cal_ds.id, "checksum": cal_ds.manifest_sha256},
+                         params={"orientation": oname, "parts": pname},
+                         extra={"calibration_split": "train", "calibration_dataset_root": str(cal_ds.root),
+                                "models": used})
+        log.info("saved %s", saved)
+    est_gt, est_pred = _estimators(omodel, ocard, pmodel, pcard, runtime, artifacts)
+
     from training.report import report_dir
 
-    report = Path(getattr(args, "report", None) or report_dir(ds.name))
-    report.mkdir(parents=True, exist_ok=True)
-    table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=report)
-    write_bytes_atomic(report / "pose.md", markdown(ds, table, pictures, runtime, split).encode())
-    write_json_atomic(report / "pose.json", {"dataset": ds.id, "split": split, "rows": table,
-                                             "runtime": runtime, "models": {k: v.get("version")
-                                                                            for k, v in est_gt.cards.items()}})
-    for r in table:
-        print(f"{r['orientation']:4s} {r['sequence']:20s} before {r['before_mm']:6.1f} mm  after "
-              f"{r['after_mm']:6.1f} mm  within 0.1 m {r['pck_after']:.2f}")
-    print(f"wrote {report / 'pose.md'}")
-    return 0
+    out = Path(report) if report is not None else report_dir(ds.name)
+    out.mkdir(parents=True, exist_ok=True)
+    log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
+    col: dict = {}
+    table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=out, n_pictures=n_pictures,
+                                max_frames=max_frames, collect=col)
+
+    part_scores = {}
+    stored = stored_part_metrics(ds, split, pmodel)
+    if stored is not None:
+        part_scores["stored descriptors"] = stored
+    y = np.concatenate(col["labels"])
+    for mode in ("GT", "pred"):
+        part_scores[f"pipeline, {mode} orientation"] = ev.part_metrics(y, np.concatenate(col[f"pred_{mode}"]))
+    headline = "stored descriptors" if stored is not None else "pipeline, pred orientation"
+    part_pics = [ev.plot_confusion(part_scores[headline]["confusion"], out / "confusion_parts.png",
+                                   f"{pname} {pcard['version']} on {ds.name} {split} ({headline}): accuracy "
+                                   f"{_pct(part_scores[headline]['accuracy'])}").name,
+                 part_recall_figure(out / "recall_parts.png", {k: v["per_part"] for k, v in part_scores.items()},
+                                    f"{pname} {pcard['version']}: per-part recall, {ds.name} {split}").name]
+
+    true = np.stack(col["orientation_true"])
+    pred = np.stack(col["orientation_pred"])
+    subj, seqs, frames = np.array(col["subject"]), np.array(col["sequence"]), np.array(col["frame"])
+    by_seq = ev.orientation_by_sequence(true, pred, subj, seqs)
+    keys = np.array([f"s{int(s)} {q}" for s, q in zip(subj, seqs, strict=True)])
+    ori_pics = []
+    for k in list(by_seq)[:MAX_ORIENTATION_PLOTS]:
+        sel = keys == k
+        ori_pics.append(ev.plot_orientation(frames[sel], true[sel], {oname: pred[sel]},
+                                            out / f"orientation_{_safe(k)}.png",
+                                            f"root orientation, {split} {k}: truth vs {oname}").name)
+    kind = str((ocard.get("params") or {}).get("kind", ""))
+    ori = {"kind": kind, "all": ev.orientation_metrics(true, pred), "by_sequence": by_seq, "pictures": ori_pics}
+
+    models = {role: {"name": c["name"], "version": c["version"], "dataset_id": (c.get("dataset") or {}).get("id"),
+                     "dataset_checksum": (c.get("dataset") or {}).get("checksum")}
+              for role, c in (("orientation", ocard), ("parts", pcard))}
+    calibration = {"dataset_id": cal_ds.id, "dataset_root": str(cal_ds.root), "split": "train",
+                   "frames": runtime.get("calibration_frames", 0), "saved": str(saved) if saved else None,
+                   "source": "--calibrate-on" if calibrate_on is not None else "the part model's training data"}
+    extra = {"models": models, "calibration": calibration, "parts": part_scores, "part_pictures": part_pics,
+             "orientation": ori}
+    write_bytes_atomic(out / "pose.md", markdown(ds, table, pictures, runtime, split, extra).encode())
+    result = {"dataset": {"id": ds.id, "name": ds.name, "root": str(ds.root), "manifest_sha256": ds.manifest_sha256},
+              "split": split, "models": models, "same_training_data": same, "calibration": calibration,
+              "runtime": runtime,
+              "parts": {k: {kk: vv for kk, vv in v.items() if kk != "confusion"} for k, v in part_scores.items()},
+              "orientation": {k: v for k, v in ori.items() if k != "pictures"},
+              "rows": table, "overall": {m: _overall(table, m) for m in ("GT", "pred")},
+              "pictures": part_pics + ori_pics + pictures, "report": str(out / "pose.md")}
+    write_json_atomic(out / "pose.json", result)
+    log.info("wrote %s", out / "pose.md")
+    return result
 
 
-__all__ = ["PAPER_TABLE2", "calibrate", "evaluate", "iter_frames", "run_split"]
+__all__ = ["PAPER_TABLE2", "CalibrationError", "EvaluateError", "MixedModelsError", "calibrate",
+           "calibration_dataset", "check_same_training_data", "evaluate", "iter_frames", "parse_model_spec",
+           "run_split", "stored_part_metrics"]
