@@ -118,7 +118,8 @@ def trained(tmp_path_factory, body_model_dir):
 def test_evaluate_writes_table2_report(trained, tmp_path):
     root, ds = trained
     rep = tmp_path / "report"
-    assert main(["evaluate", "--dataset", str(ds), "--artifacts", str(root), "--report", str(rep)]) == 0
+    assert main(["evaluate", "--dataset", str(ds), "--artifacts", str(root), "--report", str(rep),
+                 "--save-runtime"]) == 0
     md = (rep / "pose.md").read_text()
     assert "| GT |" in md and "| pred |" in md and "75.03" in md          # ours beside the paper's
     rows = json.loads((rep / "pose.json").read_text())["rows"]

@@ -1,0 +1,205 @@
+"""``hullforge evaluate``: any part / orientation artifact on any dataset split, calibration only on a train
+split, ``pose_runtime`` replaced only when asked, mixed training data refused unless allowed.
+
+The slow tests build the tiny Blender dataset once (as ``tests/test_pose_cli.py`` does) and train all four
+models on it; edited copies of its manifest make the test-only and the "other dataset" cases.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from hullforge.cli import main
+from training.pose_eval import (
+    CalibrationError,
+    MixedModelsError,
+    check_same_training_data,
+    model_aliases,
+    parse_model_spec,
+)
+
+
+# ------------------------------------------------------------------ fast: argument and card logic
+def test_model_specs_map_aliases_and_versions():
+    parts, orient = model_aliases()
+    assert parts == {"rf": "parts_rf", "svm": "parts_svm"}
+    assert orient == {"rvm": "orientation_rvm", "linear": "orientation_linear"}
+    assert parse_model_spec("svm", parts, "parts") == ("parts_svm", "latest")
+    assert parse_model_spec("rf:3", parts, "parts") == ("parts_rf", "3")
+    assert parse_model_spec("my_parts:v0002", parts, "parts") == ("my_parts", "v0002")
+    with pytest.raises(ValueError, match="--parts"):
+        parse_model_spec(":2", parts, "parts")
+
+
+def _card(name, ds_id, checksum):
+    return {"name": name, "version": "v0001", "dataset": {"id": ds_id, "checksum": checksum}}
+
+
+def test_mixed_training_data_is_named_and_refused():
+    o = _card("orientation_rvm", "a-1", "aa" * 32)
+    assert check_same_training_data(o, _card("parts_rf", "a-1", "aa" * 32)) is True
+    p = _card("parts_rf", "b-2", "bb" * 32)
+    with pytest.raises(MixedModelsError) as exc:
+        check_same_training_data(o, p)
+    msg = str(exc.value)
+    assert "a-1" in msg and "b-2" in msg and "--allow-mixed" in msg
+    assert check_same_training_data(o, p, allow_mixed=True) is False
+    # the same id with another manifest (a rebuilt dataset) is other data too
+    with pytest.raises(MixedModelsError):
+        check_same_training_data(o, _card("parts_rf", "a-1", "cc" * 32))
+
+
+# ------------------------------------------------------------------ slow: the tiny dataset, real models
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, body_model_dir):
+    pytest.importorskip("bpy", reason="the tiny dataset is rendered with Blender (pip bpy)")
+    base = tmp_path_factory.mktemp("evaluate")
+    root = base / "artifacts"
+    shutil.copytree(Path(body_model_dir).parent, root / "body_pca")
+    out = base / "tiny"
+    assert main(["datasets", "build", "--config", "tiny", "--out", str(out), "--quiet"]) == 0
+    assert main(["train", "--dataset", str(out), "--models", "rf,svm,rvm,linear", "--artifacts", str(root),
+                 "--report", str(base / "train_report"), "--rf-params", '{"n_estimators": 30}']) == 0
+    return root, out
+
+
+def _copy_dataset(src: Path, dst: Path, edit) -> Path:
+    """A copy of dataset ``src`` whose manifest ``edit(manifest)`` changes (shards unchanged)."""
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    edit(m)
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def _test_only(m):
+    """Drop the train split: its subjects and tasks (a capture-like dataset with nothing to learn from)."""
+    m["id"] += "-testonly"
+    m["split"]["train"]["subjects"] = []
+    m["tasks"] = [t for t in m["tasks"] if t["split"] != "train"]
+
+
+def _versions(root: Path, name: str) -> list[str]:
+    d = root / name
+    return sorted(p.name for p in d.iterdir() if p.name.startswith("v")) if d.is_dir() else []
+
+
+def _evaluate(root, ds, report, *extra):
+    return main(["evaluate", "--dataset", str(ds), "--artifacts", str(root), "--report", str(report), *extra])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("parts", ["rf", "svm"])
+def test_rf_and_svm_are_both_evaluable(trained, tmp_path, parts):
+    root, ds = trained
+    assert _evaluate(root, ds, tmp_path, "--parts", parts, "--orientation", "linear" if parts == "svm" else "rvm") == 0
+    res = json.loads((tmp_path / "pose.json").read_text())
+    assert res["models"]["parts"]["name"] == f"parts_{parts}"
+    assert res["models"]["orientation"]["name"] == ("orientation_linear" if parts == "svm" else "orientation_rvm")
+    card = json.loads((root / f"parts_{parts}" / "v0001" / "card.json").read_text())
+    # the stored-descriptor score is the one training reported on the same test voxels
+    assert res["parts"]["stored descriptors"]["accuracy"] == pytest.approx(card["metrics"]["test"]["accuracy"])
+    for k in ("pipeline, GT orientation", "pipeline, pred orientation"):
+        assert 0.05 < res["parts"][k]["accuracy"] <= 1
+        assert set(res["parts"][k]["per_part"]) >= {"L_Knee", "R_Foot", "LU_Torso"}
+    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred"}
+    assert all(0 < r["after_mm"] < 1000 for r in res["rows"])
+    ori = res["orientation"]
+    assert set(ori["by_sequence"]) and all(0 <= ori["all"][f"error_deg_{a}"] <= 180 for a in "xyz")
+    for png in ("confusion_parts.png", "recall_parts.png"):
+        assert (tmp_path / png).stat().st_size > 5000
+    assert list(tmp_path.glob("orientation_*.png")) and list(tmp_path.glob("pose_*.png"))
+    md = (tmp_path / "pose.md").read_text()
+    assert "Per-part recall" in md and "| GT |" in md and "75.03" in md
+
+
+@pytest.mark.slow
+def test_val_split_and_pinned_versions(trained, tmp_path):
+    root, ds = trained
+    assert _evaluate(root, ds, tmp_path, "--split", "val", "--parts", "parts_rf:1", "--orientation", "rvm:v0001") == 0
+    res = json.loads((tmp_path / "pose.json").read_text())
+    assert res["split"] == "val" and res["models"]["parts"]["version"] == "v0001"
+    assert {r["sequence"].split()[1] for r in res["rows"]} == set(json.loads((ds / "manifest.json").read_text())
+                                                                    ["split"]["val"]["sequences"])
+
+
+@pytest.mark.slow
+def test_pose_runtime_replaced_only_with_save_runtime(trained, tmp_path):
+    root, ds = trained
+    before = _versions(root, "pose_runtime")
+    assert _evaluate(root, ds, tmp_path / "a") == 0
+    assert _versions(root, "pose_runtime") == before
+    assert json.loads((tmp_path / "a" / "pose.json").read_text())["calibration"]["saved"] is None
+    assert _evaluate(root, ds, tmp_path / "b", "--save-runtime") == 0
+    after = _versions(root, "pose_runtime")
+    assert len(after) == len(before) + 1
+    from models import artifacts
+
+    runtime, card = artifacts.load("pose_runtime", root=root)
+    manifest = json.loads((ds / "manifest.json").read_text())
+    assert card["dataset"]["id"] == manifest["id"] and runtime["calibration_split"] == "train"
+    assert runtime["calibration_frames"] == sum(t["n_frames"] for t in manifest["tasks"] if t["split"] == "train")
+    assert card["extra"]["models"] == {"orientation": ["orientation_rvm", "v0001"], "parts": ["parts_rf", "v0001"]}
+
+
+@pytest.mark.slow
+def test_test_only_dataset_never_calibrates_on_itself(trained, tmp_path, capsys):
+    root, ds = trained
+    only = _copy_dataset(ds, tmp_path / "testonly", _test_only)
+    # scored with the models' own training data as calibration
+    assert _evaluate(root, only, tmp_path / "r") == 0
+    res = json.loads((tmp_path / "r" / "pose.json").read_text())
+    train_id = json.loads((ds / "manifest.json").read_text())["id"]
+    assert res["dataset"]["id"].endswith("-testonly") and res["calibration"]["dataset_id"] == train_id
+    assert res["runtime"]["calibration_dataset"] == train_id
+    # asked to calibrate on it: refused, nothing saved
+    before = _versions(root, "pose_runtime")
+    capsys.readouterr()
+    assert _evaluate(root, only, tmp_path / "r2", "--calibrate-on", str(only), "--save-runtime") == 2
+    err = capsys.readouterr().err
+    assert "no train frames" in err and "testonly" in err
+    assert _versions(root, "pose_runtime") == before
+    with pytest.raises(CalibrationError):
+        from training.pose_eval import calibrate
+        from training.reader import open_dataset
+
+        calibrate(open_dataset(only), None)
+
+
+@pytest.mark.slow
+def test_missing_training_data_is_a_clear_error(trained, tmp_path, capsys):
+    root, ds = trained
+    art = tmp_path / "art"
+    shutil.copytree(root, art)
+    card_path = art / "parts_rf" / "v0001" / "card.json"
+    card = json.loads(card_path.read_text())
+    card["extra"]["dataset_root"] = str(tmp_path / "gone")
+    card_path.write_text(json.dumps(card))
+    assert _evaluate(art, ds, tmp_path / "r") == 2
+    err = capsys.readouterr().err
+    assert "gone" in err and "--calibrate-on" in err
+    assert _evaluate(art, ds, tmp_path / "r", "--calibrate-on", str(ds)) == 0
+
+
+@pytest.mark.slow
+def test_mixed_models_refused_unless_allowed(trained, tmp_path, capsys):
+    root, ds = trained
+    art = tmp_path / "art"
+    shutil.copytree(root, art)
+    other = _copy_dataset(ds, tmp_path / "other", lambda m: m.update(id=m["id"] + "-other"))
+    assert main(["train", "--dataset", str(other), "--models", "rvm", "--artifacts", str(art),
+                 "--report", str(tmp_path / "train_other")]) == 0
+    capsys.readouterr()
+    assert _evaluate(art, ds, tmp_path / "r") == 2            # latest rvm (v0002) is from the other dataset
+    err = capsys.readouterr().err
+    train_id = json.loads((ds / "manifest.json").read_text())["id"]
+    assert "orientation_rvm v0002" in err and "parts_rf v0001" in err and f"{train_id}-other" in err
+    assert "--allow-mixed" in err and not (tmp_path / "r" / "pose.json").exists()
+    assert _evaluate(art, ds, tmp_path / "r", "--orientation", "rvm:1") == 0
+    assert _evaluate(art, ds, tmp_path / "r3", "--allow-mixed") == 0
+    res = json.loads((tmp_path / "r3" / "pose.json").read_text())
+    assert res["same_training_data"] is False and res["models"]["orientation"]["version"] == "v0002"
