@@ -65,6 +65,7 @@ COMMAND_MODULES = (
     "datagen.cli",     # render contact sheets, datasets build / inspect / show
     "training.cli",    # train, evaluate, models list
     "hullforge.pose_cli",  # pose
+    "hullforge.capture_cli",  # rig import-calib, plausibility (real captures)
 )
 
 

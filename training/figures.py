@@ -90,3 +90,39 @@ def part_recall_figure(path: Path, recalls: dict, title: str = "") -> Path:
     if title:
         ax.set_title(title, fontsize=9)
     return save_figure_atomic(fig, path)
+
+
+# ---------------------------------------------------------------- real captures (training.plausibility)
+def skeleton_over_masks_figure(path: Path, masks, cameras, joint_sets: dict, colours: dict | None = None,
+                               title: str = "") -> Path:
+    """PNG: each mask with every skeleton in ``joint_sets`` ({label: (17, 3) metres}) projected into it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from training.evaluate import save_figure_atomic
+
+    n = len(masks)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.6), squeeze=False)
+    for ax, m, cam in zip(axes[0], masks, cameras, strict=True):
+        m = np.asarray(m, dtype=bool)
+        ax.imshow(m, cmap="gray", vmin=0, vmax=1.6)
+        ys, xs = np.nonzero(m)
+        for k, (label, J) in enumerate(joint_sets.items()):
+            uv = cam.project(np.asarray(J, dtype=np.float64))
+            c = (colours or {}).get(label, f"C{k}")
+            for a, b in LIMBS:
+                ax.plot(uv[[a, b], 0], uv[[a, b], 1], "-", color=c, lw=2 if k == 0 else 1.2, alpha=0.9,
+                        label=label if (a, b) == LIMBS[0] else None)
+            ax.plot(uv[:, 0], uv[:, 1], ".", color=c, ms=3)
+        if len(xs):
+            pad = 0.15 * max(np.ptp(xs), np.ptp(ys)) + 10
+            ax.set_xlim(xs.min() - pad, xs.max() + pad)
+            ax.set_ylim(ys.max() + pad, ys.min() - pad)
+        ax.set_title(cam.name, fontsize=7)
+        ax.set_axis_off()
+    axes[0][0].legend(fontsize=6, loc="lower left")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_figure_atomic(fig, path)

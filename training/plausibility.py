@@ -1,0 +1,224 @@
+"""Plausibility of a pose estimate on a real capture without ground truth.
+
+What can be checked without 3D truth, on one frame of N calibrated masks (``hullforge plausibility``):
+- the hull: its height, and per view the IoU of the hull's reprojection with the mask (a hull that does
+  not reproject onto its masks means the rig or the masks are wrong, before any model is involved);
+- the pose from all N views: fraction of fitted joints inside the hull, and projecting inside every mask;
+- agreement: the same frame estimated from disjoint camera subsets (interleaved around the rig, 4 views
+  each by default); mean per-joint distance between every pair of subset estimates, and to the all-view
+  estimate, the subsets' predicted yaw, and the fraction of their joints inside the all-view hull;
+- the skeleton: bone lengths (17-joint H3.6M limbs) and left/right symmetry (|L - R| / mean per pair);
+- a picture: the skeletons projected over the real masks from several views.
+
+Why this module is in ``training`` and not the runtime: it loads the trained artifacts, draws figures and
+writes a report, like ``training.pose_eval``; the estimate itself is ``models.pose.PoseEstimator``.
+"""
+
+from __future__ import annotations
+
+import logging
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+
+from models.skeleton import H36M_NAMES
+
+log = logging.getLogger(__name__)
+
+__all__ = ["plausibility", "hull_reprojection", "joints_inside_hull", "joints_inside_masks", "bone_lengths",
+           "disjoint_subsets", "BONES", "SYMMETRIC_BONES"]
+
+#: Bones of the 17-joint skeleton (H3.6M indices) by name.
+BONES = {
+    "pelvis-right_hip": (0, 1), "right_thigh": (1, 2), "right_shin": (2, 3),
+    "pelvis-left_hip": (0, 4), "left_thigh": (4, 5), "left_shin": (5, 6),
+    "pelvis-spine": (0, 7), "spine-thorax": (7, 8), "thorax-neck": (8, 9), "neck-head": (9, 10),
+    "thorax-left_shoulder": (8, 11), "left_upper_arm": (11, 12), "left_forearm": (12, 13),
+    "thorax-right_shoulder": (8, 14), "right_upper_arm": (14, 15), "right_forearm": (15, 16),
+}
+SYMMETRIC_BONES = (("pelvis-left_hip", "pelvis-right_hip"), ("left_thigh", "right_thigh"),
+                   ("left_shin", "right_shin"), ("thorax-left_shoulder", "thorax-right_shoulder"),
+                   ("left_upper_arm", "right_upper_arm"), ("left_forearm", "right_forearm"))
+
+
+def hull_reprojection(hull, cam) -> np.ndarray:
+    """(H, W) bool: the hull's voxels splatted into ``cam`` (each cell as a square of its projected size)."""
+    pts = hull.centres()
+    uv, z = cam.project(pts, return_depth=True)
+    ok = (z > 0) & np.all(np.isfinite(uv), axis=1)
+    uv, z = uv[ok], z[ok]
+    half = np.ceil(0.5 * cam.K[0, 0] * hull.size / z).astype(np.int64)  # half the projected cell, pixels
+    out = np.zeros((cam.height, cam.width), dtype=bool)
+    u = np.rint(uv[:, 0]).astype(np.int64)
+    v = np.rint(uv[:, 1]).astype(np.int64)
+    for r in np.unique(half):
+        sel = half == r
+        for du in range(-r, r + 1):
+            for dv in range(-r, r + 1):
+                uu, vv = u[sel] + du, v[sel] + dv
+                inside = (uu >= 0) & (uu < cam.width) & (vv >= 0) & (vv < cam.height)
+                out[vv[inside], uu[inside]] = True
+    return out
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else float("nan")
+
+
+def joints_inside_hull(joints: np.ndarray, hull) -> np.ndarray:
+    """(J,) bool: the joint's cell of the hull's lattice is occupied (or one face-neighbour of it is, so a
+    joint on the surface of a thin limb counts)."""
+    cells = np.floor((np.asarray(joints) - hull.origin) / hull.size).astype(np.int64)
+    occupied = {tuple(c) for c in hull.ijk.tolist()}
+    steps = [(0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    return np.array([any((c[0] + a, c[1] + b, c[2] + d) in occupied for a, b, d in steps) for c in cells])
+
+
+def joints_inside_masks(joints: np.ndarray, masks, cams) -> np.ndarray:
+    """(J, C) bool: joint projects in front of camera c onto a silhouette pixel."""
+    J = np.asarray(joints)
+    out = np.zeros((len(J), len(cams)), dtype=bool)
+    for c, (cam, m) in enumerate(zip(cams, masks, strict=True)):
+        uv, z = cam.project(J, return_depth=True)
+        u = np.rint(np.nan_to_num(uv[:, 0], nan=-1)).astype(np.int64)
+        v = np.rint(np.nan_to_num(uv[:, 1], nan=-1)).astype(np.int64)
+        ok = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        out[ok, c] = np.asarray(m)[v[ok], u[ok]]
+    return out
+
+
+def bone_lengths(joints: np.ndarray) -> dict:
+    """Bone lengths (m) and left/right asymmetry |L - R| / mean for each symmetric pair."""
+    J = np.asarray(joints)
+    lengths = {k: float(np.linalg.norm(J[a] - J[b])) for k, (a, b) in BONES.items()}
+    sym = {f"{left} / {right}": abs(lengths[left] - lengths[right]) / max(0.5 * (lengths[left] + lengths[right]), 1e-9)
+           for left, right in SYMMETRIC_BONES}
+    return {"lengths_m": lengths, "asymmetry": sym, "mean_asymmetry": float(np.mean(list(sym.values())))}
+
+
+def disjoint_subsets(n_cameras: int, size: int = 4) -> list[list[int]]:
+    """``n // size`` disjoint subsets of ``size`` cameras, interleaved (0, k, 2k, ...) so each spans the rig."""
+    k = n_cameras // size
+    if k < 1:
+        raise ValueError(f"need at least {size} cameras for a {size}-camera subset, got {n_cameras}")
+    return [[i + j * k for j in range(size)] for i in range(k)]
+
+
+def _mean_joint_distance(a, b) -> float:
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b), axis=1).mean())
+
+
+def _yaw_deg(res) -> float:
+    return float(np.degrees(res.orientation[2]))
+
+
+def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientation: str = "rvm",
+                 artifacts: Path | None = None, subset_size: int = 4, views: int = 4) -> dict:
+    """Estimate the pose from all views and from disjoint ``subset_size``-camera subsets; write
+    ``plausibility.json``, ``plausibility.md`` and ``skeleton_views.png`` under ``out``; return the numbers.
+
+    The models are the chosen artifacts' latest versions (``rf``/``svm``/NAME, ``rvm``/``linear``/NAME) with
+    the stored ``pose_runtime`` (what ``hullforge pose`` uses).
+    """
+    from models.io_utils import write_bytes_atomic, write_json_atomic
+    from models.pose import PoseEstimator
+    from models.silhouettes import read_silhouettes
+    from training.figures import skeleton_over_masks_figure
+    from training.pose_eval import model_aliases, parse_model_spec
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    mask_list, cams, names = read_silhouettes(Path(masks), Path(rig))
+    pa, oa = model_aliases()
+    pname, pver = parse_model_spec(parts, pa, "parts")
+    oname, over = parse_model_spec(orientation, oa, "orientation")
+    if "latest" not in (pver, over):
+        log.info("plausibility uses the latest versions; ignoring :%s / :%s", pver, over)
+    est = PoseEstimator.load(orientation=oname, parts=pname, artifacts_root=artifacts)
+
+    est.reset()
+    full = est.estimate(mask_list, cams)
+    hull = full.hull
+    z = hull.centres()[:, 2]
+    reproj = [iou(hull_reprojection(hull, c), np.asarray(m, bool)) for c, m in zip(cams, mask_list, strict=True)]
+    in_hull = joints_inside_hull(full.joints, hull)
+    in_masks = joints_inside_masks(full.joints, mask_list, cams)
+
+    subsets = disjoint_subsets(len(cams), subset_size)
+    sub_res = []
+    for s in subsets:
+        est.reset()
+        sub_res.append(est.estimate([mask_list[i] for i in s], [cams[i] for i in s]))
+    pair = [_mean_joint_distance(a.joints, b.joints) for a, b in combinations(sub_res, 2)]
+    sub_in_hull = np.concatenate([joints_inside_hull(r.joints, hull) for r in sub_res])
+    result = {
+        "rig": str(rig), "masks": str(masks), "n_cameras": len(cams), "cameras": [c.name for c in cams],
+        "models": {k: {"name": v.get("name"), "version": v.get("version"),
+                       "dataset_id": (v.get("dataset") or {}).get("id")} for k, v in est.cards.items()},
+        "runtime": {k: est.runtime.get(k) for k in ("voxel_size", "bounds", "calibration_dataset",
+                                                     "calibration_frames")},
+        "hull": {"voxels": len(hull), "voxel_size_m": hull.size,
+                 "height_m": float(z.max() - z.min() + hull.size), "lowest_m": float(z.min() - hull.size / 2),
+                 "reprojection_iou": {c.name: v for c, v in zip(cams, reproj, strict=True)},
+                 "reprojection_iou_mean": float(np.nanmean(reproj)), "reprojection_iou_min": float(np.nanmin(reproj))},
+        "all_views": {"joints": np.round(full.joints, 4).tolist(), "yaw_deg": _yaw_deg(full),
+                      "joints_inside_hull": float(in_hull.mean()),
+                      "joints_outside_hull": [H36M_NAMES[j] for j in np.flatnonzero(~in_hull)],
+                      "joints_inside_every_mask": float(in_masks.all(axis=1).mean()),
+                      "joints_inside_mask_per_view": {c.name: float(in_masks[:, i].mean()) for i, c in enumerate(cams)},
+                      "skeleton": bone_lengths(full.joints)},
+        "subsets": {"size": subset_size, "cameras": [[cams[i].name for i in s] for s in subsets],
+                    "yaw_deg": [_yaw_deg(r) for r in sub_res],
+                    "pairwise_mean_joint_distance_mm": 1000 * float(np.mean(pair)) if pair else None,
+                    "pairwise_max_mm": 1000 * float(np.max(pair)) if pair else None,
+                    "to_all_views_mm": [1000 * _mean_joint_distance(r.joints, full.joints) for r in sub_res],
+                    "joints_inside_all_view_hull": float(sub_in_hull.mean()),
+                    "mean_asymmetry": [bone_lengths(r.joints)["mean_asymmetry"] for r in sub_res]},
+    }
+    step = max(1, len(cams) // max(1, views))
+    show = list(range(0, len(cams), step))[:views]
+    colours = {"all views": "r"}
+    joint_sets = {"all views": full.joints}
+    for k, (s, r) in enumerate(zip(subsets[:3], sub_res[:3], strict=False)):
+        label = f"subset {k + 1} ({','.join(str(i) for i in s)})"
+        joint_sets[label] = r.joints
+        colours[label] = ("c", "y", "m")[k]
+    png = skeleton_over_masks_figure(out / "skeleton_views.png", [mask_list[i] for i in show], [cams[i] for i in show],
+                                     joint_sets, colours,
+                                     f"{Path(masks).resolve().parent.name}/{Path(masks).name}: fitted skeletons over the masks "
+                                     f"(all {len(cams)} views red, {subset_size}-view subsets)")
+    result["pictures"] = [png.name]
+    write_json_atomic(out / "plausibility.json", result)
+    write_bytes_atomic(out / "plausibility.md", _markdown(result).encode())
+    log.info("wrote %s", out / "plausibility.md")
+    return result
+
+
+def _markdown(r: dict) -> str:
+    h, a, s = r["hull"], r["all_views"], r["subsets"]
+    m = r["models"]
+    lines = [f"# Plausibility: `{r['masks']}` ({r['n_cameras']} cameras)", "",
+             f"Models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
+             f"{m['orientation']['version']} (trained on {m['parts']['dataset_id']}). No ground truth: these are "
+             "consistency checks.", "",
+             "| check | value |", "|---|---|",
+             f"| hull height | {h['height_m']:.3f} m ({h['voxels']} voxels of {1000 * h['voxel_size_m']:.0f} mm) |",
+             f"| hull reprojection IoU, mean / min over views | {h['reprojection_iou_mean']:.3f} / "
+             f"{h['reprojection_iou_min']:.3f} |",
+             f"| fitted joints inside the {r['n_cameras']}-view hull | {100 * a['joints_inside_hull']:.0f} % |",
+             f"| fitted joints projecting inside every mask | {100 * a['joints_inside_every_mask']:.0f} % |",
+             f"| {s['size']}-view subsets: mean per-joint distance between pairs | "
+             + ("-" if s["pairwise_mean_joint_distance_mm"] is None
+                else f"{s['pairwise_mean_joint_distance_mm']:.0f} mm")
+             + " |",
+             f"| {s['size']}-view subsets: joints inside the {r['n_cameras']}-view hull | "
+             f"{100 * s['joints_inside_all_view_hull']:.0f} % |",
+             f"| predicted yaw, all views / subsets | {a['yaw_deg']:.0f} / "
+             + ", ".join(f"{y:.0f}" for y in s["yaw_deg"]) + " deg |",
+             f"| left/right bone asymmetry (mean) | {100 * a['skeleton']['mean_asymmetry']:.1f} % |", "",
+             "Bone lengths (all views):", "", "| bone | length (m) |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in a["skeleton"]["lengths_m"].items()]
+    lines += ["", *[f"![{p}]({p})" for p in r.get("pictures", [])], ""]
+    return "\n".join(lines)
