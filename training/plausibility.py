@@ -185,9 +185,9 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
         label = f"subset {k + 1} ({','.join(str(i) for i in s)})"
         joint_sets[label] = r.joints
         colours[label] = ("c", "y", "m")[k]
+    where = f"{Path(masks).resolve().parent.name}/{Path(masks).name}"
     png = skeleton_over_masks_figure(out / "skeleton_views.png", [mask_list[i] for i in show], [cams[i] for i in show],
-                                     joint_sets, colours,
-                                     f"{Path(masks).resolve().parent.name}/{Path(masks).name}: fitted skeletons over the masks "
+                                     joint_sets, colours, f"{where}: fitted skeletons over the masks "
                                      f"(all {len(cams)} views red, {subset_size}-view subsets)")
     result["pictures"] = [png.name]
     write_json_atomic(out / "plausibility.json", result)
