@@ -13,7 +13,8 @@ reported (:func:`import_calibration` returns the report):
   long axis is reported beside it as a check (a standing person's long axis is vertical);
 - units: the hull carved in file units is measured along up; of metres, decimetres, centimetres and
   millimetres the unit that makes it closest to an adult's height (1.7 m) wins, and must give 1.0-2.3 m;
-- floor: the lowest point of the hull's largest connected part (the feet, or a skirt's hem);
+- floor: the lowest level of the hull whose cross-section is half the largest near its bottom (the
+  feet, or a hem): below the feet hangs a wedge no camera sees, which the lowest voxel would take for floor;
 - origin: the point nearest every optical axis (where the cameras look: the capture volume's centre),
   dropped onto the floor; +Y is camera 0's viewing direction made horizontal;
 - distortion: the file's ``k1 k2`` are applied if the hull carved with them is larger than without
@@ -43,6 +44,8 @@ __all__ = ["CalibrationFormatError", "RawCamera", "read_calib_params", "find_mas
 UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
 ADULT_HEIGHT_M = 1.7
 HEIGHT_RANGE_M = (1.0, 2.3)
+#: The floor is the lowest slice of the hull holding this fraction of the largest slice near its bottom.
+FLOOR_AREA_FRACTION = 0.5
 
 
 class CalibrationFormatError(ValueError):
@@ -177,6 +180,23 @@ def up_from_cameras(raw: list[RawCamera]) -> tuple[np.ndarray, dict]:
     return up, info
 
 
+def floor_level(heights: np.ndarray, cell: float, window: float) -> float:
+    """The floor under a hull, from voxel heights along up (file units).
+
+    Why not the lowest voxel: cameras above the floor cannot see under the feet, so the hull carries a wedge
+    below them (a cone ending several centimetres under the soles). Its cross-section shrinks to nothing,
+    while the feet's (or a hem's) is about constant at floor level: the floor is the lowest one-cell slice
+    holding ``FLOOR_AREA_FRACTION`` of the largest slice within ``window`` of the bottom.
+    """
+    h0 = float(heights.min()) - 0.5 * cell
+    k = np.floor((heights - h0) / cell).astype(np.int64)
+    area = np.bincount(k)
+    n_win = max(1, int(np.ceil(window / cell)))
+    ref = area[:n_win].max()
+    first = int(np.flatnonzero(area >= FLOOR_AREA_FRACTION * ref)[0])
+    return h0 + first * cell
+
+
 def _largest_component(ijk: np.ndarray) -> np.ndarray:
     from scipy import ndimage
 
@@ -270,7 +290,10 @@ def import_calibration(calib, masks_dir, units: str | None = None,
     if units is None and not HEIGHT_RANGE_M[0] <= height_m <= HEIGHT_RANGE_M[1]:
         raise ValueError(f"{calib}: the hull is {height_raw:.3g} file units tall, no unit of {list(UNITS)} makes "
                          f"that {HEIGHT_RANGE_M[0]}-{HEIGHT_RANGE_M[1]} m; pass the units explicitly")
-    floor = float(h.min() - half_leaf)
+    lowest = float(h.min() - half_leaf)
+    floor = floor_level(h, hull.size, 0.2 / s)
+    height_raw = float(h.max() + half_leaf - floor)
+    height_m = height_raw * s
 
     # Frame: Z = up, Y = camera 0's viewing direction made horizontal, X = Y x Z; origin under the focus point.
     z = up / np.linalg.norm(up)
@@ -294,7 +317,9 @@ def import_calibration(calib, masks_dir, units: str | None = None,
                "hull_axis_vs_up_deg": float(np.degrees(np.arccos(np.clip(long_axis @ z, -1, 1))))},
         "units": {"unit": unit, "metres_per_unit": s, "method": how_units, "hull_height_file_units": height_raw,
                   "hull_height_m": height_m},
-        "floor": {"method": "lowest point of the hull's largest connected part", "file_units_along_up": floor},
+        "floor": {"method": "lowest level of the hull's largest part whose cross-section is at least half the "
+                            "largest within 0.2 m of its bottom (below it: the wedge no camera sees under the feet)",
+                  "file_units_along_up": floor, "hull_below_floor_m": (floor - lowest) * s},
         "distortion": {"applied": bool(dist_on), "mode": distortion,
                        "hull_voxels_with": len(fine[True][1]) if True in fine else None,
                        "hull_voxels_without": len(fine[False][1]) if False in fine else None},
@@ -310,7 +335,8 @@ def import_calibration(calib, masks_dir, units: str | None = None,
     from models.carve import DEFAULT_BOUNDS
 
     lo_d, hi_d = DEFAULT_BOUNDS
-    report["person"]["inside_default_bounds"] = bool(np.all(pts_m.min(axis=0) >= lo_d - 1e-9)
+    # (the wedge under the feet lies below z = 0 by design: the bounds' floor cuts it off)
+    report["person"]["inside_default_bounds"] = bool(np.all(pts_m.min(axis=0)[:2] >= lo_d[:2] - 1e-9)
                                                      and np.all(pts_m.max(axis=0) <= hi_d + 1e-9))
     log.info("%s: up %s (%s), units %s (hull %.2f m), distortion %s", calib, z.round(3), up_info["method"], unit,
              height_m, "on" if dist_on else "off")
