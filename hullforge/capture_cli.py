@@ -22,8 +22,9 @@ def _import_calib(args) -> int:
     u, up = report["units"], report["up"]
     print(f"wrote {out} ({len(cams)} cameras) and {rep}")
     print(f"up: {up['method']}; hull long axis {up['hull_axis_vs_up_deg']:.1f} deg from it")
-    print(f"units: {u['unit']} ({u['method']}): hull {u['hull_height_m']:.3f} m tall; floor at the hull's "
-          f"lowest point; distortion {'applied' if report['distortion']['applied'] else 'not applied'}")
+    print(f"units: {u['unit']} ({u['method']}): hull {u['hull_height_m']:.3f} m tall above the floor "
+          f"(where its cross-section halves; {report['floor']['hull_below_floor_m']:.2f} m of unseen wedge below); "
+          f"distortion {'applied' if report['distortion']['applied'] else 'not applied'}")
     p = report["person"]
     print(f"person: x {p['hull_min_m'][0]:.2f}..{p['hull_max_m'][0]:.2f}, y {p['hull_min_m'][1]:.2f}.."
           f"{p['hull_max_m'][1]:.2f}, z {p['hull_min_m'][2]:.2f}..{p['hull_max_m'][2]:.2f} m; "
