@@ -7,8 +7,10 @@ sure. Each hypothesis (the regressor's yaw, its 180-degree flip, and a few offse
 mean log of the classifier's top probability over the sampled voxels; an optional continuity term
 penalises yaw jumps from the previous frame of a sequence. The best-scoring yaw replaces the predicted one.
 
-Hook in ``PoseEstimator.estimate_hull`` (after ``idx`` is drawn, before the shape contexts):
-``if orientation is None and self.runtime.get("yaw_hypotheses"): angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)``
+Hook in ``PoseEstimator.estimate_hull``, after ``idx`` is drawn and before the shape contexts (one line)::
+
+    if orientation is None and self.runtime.get("yaw_hypotheses"):
+        angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)
 """
 
 from __future__ import annotations
