@@ -391,7 +391,8 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines += ["## Part classification (per sampled voxel)", "",
                   "'stored descriptors': the dataset's shape contexts (true root and orientation: the classifier "
                   "alone); 'pipeline': shape contexts recomputed from the hull with the estimated root and the "
-                  "ground-truth (GT) or predicted orientation.", "",
+                  "ground-truth (GT) or predicted orientation. Stored descriptors: every frame of the split (at most "
+                  f"{EVAL_VOXELS_PER_FRAME} voxels each); pipeline: the frames of the 3D pose table.", "",
                   "| scored on | accuracy | mean per-part recall | voxels |", "|---|---|---|---|"]
         for k, m in parts.items():
             lines.append(f"| {k} | {_pct(m['accuracy'])} | {_pct(m['mean_part_accuracy'])} | {m['n_voxels']} |")
