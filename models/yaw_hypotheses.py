@@ -22,8 +22,11 @@ from models.rotations import yaw_matrix
 
 __all__ = ["DEFAULT_OFFSETS_DEG", "yaw_candidates", "score_yaws", "resolve_yaw"]
 
-#: Offsets tried around the predicted yaw and around its flip (degrees).
-DEFAULT_OFFSETS_DEG = (0.0, -30.0, 30.0)
+#: Offsets tried around the predicted yaw and around its flip (degrees): with both, a 30-degree ring, because
+#: a regressor that never saw a turn can be off by 90 degrees, not only by 180.
+DEFAULT_OFFSETS_DEG = (0.0, -30.0, 30.0, -60.0, 60.0, -90.0, 90.0)
+#: After the best hypothesis, its neighbours this many degrees either side are scored too.
+DEFAULT_REFINE_DEG = 10.0
 
 
 def _wrap(a):
@@ -31,9 +34,14 @@ def _wrap(a):
 
 
 def yaw_candidates(yaw: float, offsets_deg=DEFAULT_OFFSETS_DEG, flip: bool = True) -> np.ndarray:
-    """(K,) wrapped yaws: ``yaw + offsets`` and, with ``flip``, ``yaw + 180 deg + offsets``; the first is ``yaw``."""
+    """(K,) distinct wrapped yaws: ``yaw + offsets`` and, with ``flip``, ``yaw + 180 deg + offsets``; the first
+    is ``yaw``."""
     base = [yaw] + ([yaw + np.pi] if flip else [])
-    return _wrap([b + np.radians(o) for b in base for o in offsets_deg])
+    out: list[float] = []
+    for a in _wrap([b + np.radians(o) for b in base for o in offsets_deg]):
+        if not any(abs(_wrap(a - b)) < 1e-6 for b in out):
+            out.append(float(a))
+    return np.array(out)
 
 
 def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_offset) -> np.ndarray:
@@ -51,24 +59,35 @@ def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_o
     return out
 
 
-def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, continuity: float | None = None):
+def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, continuity: float | None = None,
+                refine_deg: float | None = None):
     """(angles, yaw, Rz, root) with the yaw of the best hypothesis (see module docstring).
 
     estimator: anything with ``part_model``, ``descriptor_config`` and ``runtime`` (``root_offset``; optional
-    ``yaw_offsets_deg``, ``yaw_continuity`` = score lost per radian of jump from the previous call's yaw,
-    which is kept on the estimator as ``_previous_yaw``; ``reset()`` should clear it).
+    ``yaw_offsets_deg``, ``yaw_refine_deg``, ``yaw_continuity`` = score lost per radian of jump from the
+    previous call's yaw, which is kept on the estimator as ``_previous_yaw``; ``reset()`` should clear it).
+    Cost: one classifier pass per hypothesis (14 by default) instead of one.
     """
     rt = estimator.runtime
     offsets = rt.get("yaw_offsets_deg", DEFAULT_OFFSETS_DEG) if offsets_deg is None else offsets_deg
     lam = float(rt.get("yaw_continuity", 0.0) if continuity is None else continuity)
     angles = np.array(angles, dtype=np.float64)
-    yaws = yaw_candidates(float(angles[2]), offsets)
-    scores = score_yaws(points, sample_index, yaws, estimator.part_model, estimator.descriptor_config,
-                        rt["root_offset"])
+    refine = float(rt.get("yaw_refine_deg", DEFAULT_REFINE_DEG) if refine_deg is None else refine_deg)
     prev = getattr(estimator, "_previous_yaw", None)
-    if prev is not None and lam > 0:
-        scores = scores - lam * np.abs(_wrap(yaws - prev))
-    best = float(yaws[int(np.argmax(scores))])
+
+    def best_of(yaws):
+        scores = score_yaws(points, sample_index, yaws, estimator.part_model, estimator.descriptor_config,
+                            rt["root_offset"])
+        if prev is not None and lam > 0:
+            scores = scores - lam * np.abs(_wrap(yaws - prev))
+        k = int(np.argmax(scores))
+        return float(yaws[k]), float(scores[k])
+
+    best, score = best_of(yaw_candidates(float(angles[2]), offsets))
+    if refine > 0:
+        near, near_score = best_of(_wrap(best + np.radians([-refine, refine])))
+        if near_score > score:
+            best = near
     estimator._previous_yaw = best
     angles[2] = best
     Rz = yaw_matrix(best)

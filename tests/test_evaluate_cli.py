@@ -118,11 +118,17 @@ def test_rf_and_svm_are_both_evaluable(trained, tmp_path, parts):
 
 
 @pytest.mark.slow
-def test_val_split_and_pinned_versions(trained, tmp_path):
+def test_val_split_pinned_versions_and_yaw_hypotheses(trained, tmp_path):
     root, ds = trained
-    assert _evaluate(root, ds, tmp_path, "--split", "val", "--parts", "parts_rf:1", "--orientation", "rvm:v0001") == 0
+    assert _evaluate(root, ds, tmp_path, "--split", "val", "--parts", "parts_rf:1", "--orientation", "rvm:v0001",
+                     "--yaw-hypotheses") == 0
     res = json.loads((tmp_path / "pose.json").read_text())
     assert res["split"] == "val" and res["models"]["parts"]["version"] == "v0001"
+    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred", "pred+yaw"}
+    hyp = res["orientation"]["with_yaw_hypotheses"]["all"]
+    assert hyp["n_frames"] == res["orientation"]["all"]["n_frames"] and 0 <= hyp["error_deg_z"] <= 180
+    assert "pipeline, pred+yaw orientation" in res["parts"] and "re-chosen among hypotheses" in (
+        tmp_path / "pose.md").read_text()
     assert {r["sequence"].split()[1] for r in res["rows"]} == set(json.loads((ds / "manifest.json").read_text())
                                                                     ["split"]["val"]["sequences"])
 

@@ -59,9 +59,11 @@ def test_true_yaw_beats_its_flip_and_resolve_turns_a_flip_around():
 
 
 def test_candidates_and_continuity():
-    c = yaw_candidates(3.0)
+    c = yaw_candidates(3.0, (0.0, -30.0, 30.0))
     assert c[0] == 3.0 and len(c) == 6 and np.all(np.abs(c) <= np.pi)
     assert np.isclose(c[3], 3.0 + np.pi - 2 * np.pi)
+    ring = yaw_candidates(0.5)                    # the default: a 30-degree ring, each yaw once
+    assert len(ring) == 12 and np.allclose(np.sort(np.mod(ring - 0.5, 2 * np.pi)), np.radians(np.arange(0, 360, 30)))
 
     class Flat:                                   # equally sure everywhere: continuity decides
         def predict_proba(self, X):
@@ -73,5 +75,5 @@ def test_candidates_and_continuity():
         _previous_yaw = 3.0 + np.pi
 
     pts = np.random.default_rng(1).uniform(-0.2, 0.2, (400, 3))
-    _, best, _, _ = resolve_yaw(Est(), pts, np.arange(100), [0, 0, 3.0])
+    _, best, _, _ = resolve_yaw(Est(), pts, np.arange(100), [0, 0, 3.0], refine_deg=0)
     assert np.isclose(np.cos(best - (3.0 + np.pi)), 1.0)

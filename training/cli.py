@@ -119,7 +119,8 @@ def _evaluate(args) -> int:
     res = evaluate(Path(args.dataset), parts=args.parts, orientation=args.orientation, split=args.split,
                    artifacts=args.artifacts, report=Path(args.report) if args.report else None,
                    calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
-                   save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames)
+                   save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
+                   yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity)
     m, cal = res["models"], res["calibration"]
     print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
           f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"
@@ -127,8 +128,11 @@ def _evaluate(args) -> int:
     for k, v in res["parts"].items():
         print(f"parts ({k}): accuracy {100 * v['accuracy']:.1f} %, mean per-part recall "
               f"{100 * v['mean_part_accuracy']:.1f} %")
-    a = res["orientation"]["all"]
-    print(f"orientation error X/Y/Z {a['error_deg_x']:.1f} / {a['error_deg_y']:.1f} / {a['error_deg_z']:.1f} deg")
+    for label, a in (("", res["orientation"]["all"]),
+                     (" with yaw hypotheses", (res["orientation"].get("with_yaw_hypotheses") or {}).get("all"))):
+        if a:
+            print(f"orientation error{label} X/Y/Z {a['error_deg_x']:.1f} / {a['error_deg_y']:.1f} / "
+                  f"{a['error_deg_z']:.1f} deg")
     for r in res["rows"]:
         print(f"{r['orientation']:4s} {r['sequence']:20s} before {r['before_mm']:6.1f} mm  after "
               f"{r['after_mm']:6.1f} mm  within 0.1 m {r['pck_after']:.2f}")
@@ -179,6 +183,11 @@ def register(subparsers) -> None:
     e.add_argument("--allow-mixed", action="store_true",
                    help="combine an orientation and a part model trained on different datasets")
     e.add_argument("--max-frames", type=int, default=None, help="score only the first N frames of the split")
+    e.add_argument("--yaw-hypotheses", action="store_true",
+                   help="also score the predicted orientation with its yaw re-chosen among hypotheses (flip, "
+                        "offsets) by part-classifier confidence (rows 'pred+yaw')")
+    e.add_argument("--yaw-continuity", type=float, default=0.0,
+                   help="with --yaw-hypotheses: score lost per radian of yaw jump between frames (default 0)")
     e.set_defaults(func=_evaluate)
 
     existing = subparsers.choices.get("models")

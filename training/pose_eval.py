@@ -51,6 +51,9 @@ PAPER_TABLE2 = (
 #: Cap on sampled voxels per frame for the part scores on stored shape contexts (as ``training.fit``).
 EVAL_VOXELS_PER_FRAME = 400
 MAX_ORIENTATION_PLOTS = 12
+#: Orientation modes of the pose table: ground truth, the regressor's, and the regressor's with the yaw
+#: re-chosen among hypotheses (front/back flips and offsets) by part-classifier confidence.
+MODES = ("GT", "pred", "pred+yaw")
 
 
 class EvaluateError(ValueError):
@@ -284,13 +287,27 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
     return ev.part_metrics(h["label"], part_model.predict(h["shape_context"]))
 
 
+def _hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
+    """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.yaw_hypotheses)."""
+    from models.descriptors import cylindrical_descriptor
+    from models.yaw_hypotheses import resolve_yaw
+
+    pts = fr["hull"].centres()
+    angles = np.asarray(est.orientation_model.predict(cylindrical_descriptor(pts, est.descriptor_config)[None]),
+                        dtype=np.float64)[0]
+    return resolve_yaw(est, pts, fr["sample_index"], angles)[0]
+
+
 def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
-              n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None):
+              n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None,
+              est_hyp: PoseEstimator | None = None):
     """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
 
     ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
     ``pred_GT`` / ``pred_pred`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
     ``orientation_pred``, ``subject``, ``sequence``, ``frame`` (index within the sequence).
+    ``est_hyp``: also run mode ``pred+yaw`` -- the regressor's orientation with the yaw re-chosen among
+    hypotheses by part confidence (``models.yaw_hypotheses``); its angles go to ``orientation_pred+yaw``.
     """
     from training.figures import pose_figure
     from training.reader import iter_frames as reader_frames
@@ -308,8 +325,10 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         if fr["task"] != last_task:
             seq_changed = last_task is None or fr["task"].split("_f")[0] != last_task.split("_f")[0]
             if seq_changed:
-                est_gt.reset()
-                est_pred.reset()
+                for e in (est_gt, est_pred, est_hyp):
+                    if e is not None:
+                        e.reset()
+                        e._previous_yaw = None
                 frame_in_seq = 0
             last_task = fr["task"]
             first = seq_changed
@@ -318,7 +337,10 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         seq = f"S{fr['subject']} {fr['sequence']}"
         gt = fr["joints"]
         col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
-        for mode, est, ori in (("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)):
+        modes = [("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)]
+        if est_hyp is not None:
+            modes.append(("pred+yaw", est_hyp, _hypothesis_orientation(est_hyp, fr)))
+        for mode, est, ori in modes:
             res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
             eb = np.linalg.norm(res.joints_before - gt, axis=1)
             ea = np.linalg.norm(res.joints - gt, axis=1)
@@ -330,8 +352,8 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
             r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
             r["fit_s"].append(res.timings["fit"])
             col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
-            if mode == "pred":
-                col["orientation_pred"].append(np.asarray(res.orientation, dtype=np.float64))
+            if mode != "GT":
+                col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
             if mode == "pred" and first and picture_dir is not None and len(pictures) < n_pictures:
                 name = f"pose_{fr['task']}.png"
                 pose_figure(picture_dir / name, res, fr["masks"], truth=gt,
@@ -414,6 +436,17 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         a = ori["all"]
         lines.append(f"| **all** | **{a['error_deg_x']:.2f}** | **{a['error_deg_y']:.2f}** | "
                      f"**{a['error_deg_z']:.2f}** | {a['n_frames']} |")
+        hyp = ori.get("with_yaw_hypotheses")
+        if hyp:
+            lines += ["", "With the yaw re-chosen among hypotheses (the regressor's, its 180-degree flip, offsets "
+                      "around both) by part-classifier confidence:", "",
+                      "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
+            for seq, m in hyp["by_sequence"].items():
+                lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
+                             f"{m['n_frames']} |")
+            h = hyp["all"]
+            lines.append(f"| **all** | **{h['error_deg_x']:.2f}** | **{h['error_deg_y']:.2f}** | "
+                         f"**{h['error_deg_z']:.2f}** | {h['n_frames']} |")
         paper = [(s, v) for (m, s), v in PAPER_TABLE1.items() if m == kind]
         if paper:
             lines += ["", f"The paper's Table 1 ({kind}, HumanEva-I):", "", "| test sequence | X | Y | Z |",
@@ -431,7 +464,7 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines.append(f"| {r['orientation']} | {r['sequence']} | {r['frames']} | {r['before_mm']:.1f} | "
                      f"{r['after_mm']:.1f} | {r['pck_before']:.2f} | {r['pck_after']:.2f} | "
                      f"{' / '.join(f'{a:.1f}' for a in r['orientation_err_deg'])} |")
-    for mode in ("GT", "pred"):
+    for mode in MODES:
         o = _overall(table, mode)
         if o:
             lines.append(f"| {mode} | **all** | {o['frames']} | **{o['before_mm']:.1f}** | **{o['after_mm']:.1f}** "
@@ -453,11 +486,13 @@ def _safe(name: str) -> str:
 def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: str = "test",
              artifacts: Path | None = None, report: Path | None = None, calibrate_on: Path | None = None,
              save_runtime: bool = False, allow_mixed: bool = False, max_frames: int | None = None,
-             n_pictures: int = 6) -> dict:
+             n_pictures: int = 6, yaw_hypotheses: bool = False, yaw_continuity: float = 0.0) -> dict:
     """Score the chosen artifacts on ``split`` of ``dataset``; write ``pose.md`` + ``pose.json`` + PNGs under
     ``report`` (default ``reports/<dataset name>``); return the results (what ``pose.json`` holds).
 
     parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION]``.
+    yaw_hypotheses: also score a third mode, ``pred+yaw`` (see :func:`run_split`); yaw_continuity: its score
+    lost per radian of yaw jump between frames of a sequence.
     Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
     """
     from models import artifacts as art
@@ -490,6 +525,10 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
                                 "models": used})
         log.info("saved %s", saved)
     est_gt, est_pred = _estimators(omodel, ocard, pmodel, pcard, runtime, artifacts)
+    est_hyp = None
+    if yaw_hypotheses:
+        est_hyp = PoseEstimator(omodel, pmodel, est_gt.prior, runtime=dict(runtime, yaw_continuity=yaw_continuity),
+                                cards=est_gt.cards)
 
     from training.report import report_dir
 
@@ -498,15 +537,16 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
     col: dict = {}
     table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=out, n_pictures=n_pictures,
-                                max_frames=max_frames, collect=col)
+                                max_frames=max_frames, collect=col, est_hyp=est_hyp)
 
     part_scores = {}
     stored = stored_part_metrics(ds, split, pmodel)
     if stored is not None:
         part_scores["stored descriptors"] = stored
     y = np.concatenate(col["labels"])
-    for mode in ("GT", "pred"):
-        part_scores[f"pipeline, {mode} orientation"] = ev.part_metrics(y, np.concatenate(col[f"pred_{mode}"]))
+    for mode in MODES:
+        if col.get(f"pred_{mode}"):
+            part_scores[f"pipeline, {mode} orientation"] = ev.part_metrics(y, np.concatenate(col[f"pred_{mode}"]))
     headline = "stored descriptors" if stored is not None else "pipeline, pred orientation"
     part_pics = [ev.plot_confusion(part_scores[headline]["confusion"], out / "confusion_parts.png",
                                    f"{pname} {pcard['version']} on {ds.name} {split} ({headline}): accuracy "
@@ -522,11 +562,19 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     ori_pics = []
     for k in list(by_seq)[:MAX_ORIENTATION_PLOTS]:
         sel = keys == k
-        ori_pics.append(ev.plot_orientation(frames[sel], true[sel], {oname: pred[sel]},
+        preds = {oname: pred[sel]}
+        if col.get("orientation_pred+yaw"):
+            preds[f"{oname} + yaw hypotheses"] = np.stack(col["orientation_pred+yaw"])[sel]
+        ori_pics.append(ev.plot_orientation(frames[sel], true[sel], preds,
                                             out / f"orientation_{_safe(k)}.png",
                                             f"root orientation, {split} {k}: truth vs {oname}").name)
     kind = str((ocard.get("params") or {}).get("kind", ""))
     ori = {"kind": kind, "all": ev.orientation_metrics(true, pred), "by_sequence": by_seq, "pictures": ori_pics}
+    if col.get("orientation_pred+yaw"):
+        hyp = np.stack(col["orientation_pred+yaw"])
+        ori["with_yaw_hypotheses"] = {"all": ev.orientation_metrics(true, hyp),
+                                      "by_sequence": ev.orientation_by_sequence(true, hyp, subj, seqs),
+                                      "continuity": yaw_continuity}
 
     models = {role: {"name": c["name"], "version": c["version"], "dataset_id": (c.get("dataset") or {}).get("id"),
                      "dataset_checksum": (c.get("dataset") or {}).get("checksum")}
@@ -542,7 +590,7 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
               "runtime": runtime,
               "parts": {k: {kk: vv for kk, vv in v.items() if kk != "confusion"} for k, v in part_scores.items()},
               "orientation": {k: v for k, v in ori.items() if k != "pictures"},
-              "rows": table, "overall": {m: _overall(table, m) for m in ("GT", "pred")},
+              "rows": table, "overall": {m: _overall(table, m) for m in MODES if _overall(table, m)},
               "pictures": part_pics + ori_pics + pictures, "report": str(out / "pose.md")}
     write_json_atomic(out / "pose.json", result)
     log.info("wrote %s", out / "pose.md")
