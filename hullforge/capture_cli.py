@@ -36,7 +36,8 @@ def _plausibility(args) -> int:
     from training.plausibility import plausibility
 
     r = plausibility(Path(args.rig), Path(args.masks), Path(args.out), parts=args.parts, orientation=args.orientation,
-                     artifacts=args.artifacts, subset_size=args.subset_size, views=args.views)
+                     artifacts=args.artifacts, subset_size=args.subset_size, views=args.views,
+                     yaw_hypotheses=args.yaw_hypotheses)
     h, a, s = r["hull"], r["all_views"], r["subsets"]
     print(json.dumps({"hull_height_m": round(h["height_m"], 3),
                       "reprojection_iou_mean": round(h["reprojection_iou_mean"], 3),
@@ -85,4 +86,6 @@ def register(subparsers) -> None:
     p.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
     p.add_argument("--subset-size", type=int, default=4, help="cameras per disjoint subset (default 4)")
     p.add_argument("--views", type=int, default=4, help="views in the picture (default 4)")
+    p.add_argument("--yaw-hypotheses", action="store_true",
+                   help="re-choose the predicted yaw among hypotheses (flip, offsets) by part-classifier confidence")
     p.set_defaults(func=_plausibility)

@@ -114,13 +114,30 @@ def _yaw_deg(res) -> float:
     return float(np.degrees(res.orientation[2]))
 
 
+def _estimate(est, masks, cams, yaw_hypotheses: bool):
+    """``est.estimate``, or with the yaw re-chosen among hypotheses by part confidence."""
+    if not yaw_hypotheses:
+        return est.estimate(masks, cams)
+    from models.descriptors import sample_voxels
+    from training.pose_eval import hypothesis_orientation
+
+    hull = est.carve(masks, cams)
+    if len(hull) < 2:
+        raise ValueError(f"the visual hull has {len(hull)} voxels: do the masks match the cameras?")
+    idx = sample_voxels(len(hull), est.descriptor_config.n_samples, np.random.default_rng(est.seed))
+    angles = hypothesis_orientation(est, {"hull": hull, "sample_index": idx})
+    return est.estimate_hull(hull, orientation=angles, sample_index=idx)
+
+
 def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientation: str = "rvm",
-                 artifacts: Path | None = None, subset_size: int = 4, views: int = 4) -> dict:
+                 artifacts: Path | None = None, subset_size: int = 4, views: int = 4,
+                 yaw_hypotheses: bool = False) -> dict:
     """Estimate the pose from all views and from disjoint ``subset_size``-camera subsets; write
     ``plausibility.json``, ``plausibility.md`` and ``skeleton_views.png`` under ``out``; return the numbers.
 
     The models are the chosen artifacts' latest versions (``rf``/``svm``/NAME, ``rvm``/``linear``/NAME) with
-    the stored ``pose_runtime`` (what ``hullforge pose`` uses).
+    the stored ``pose_runtime`` (what ``hullforge pose`` uses); ``yaw_hypotheses`` re-chooses the predicted
+    yaw among hypotheses by part confidence (``models.yaw_hypotheses``).
     """
     from models.io_utils import write_bytes_atomic, write_json_atomic
     from models.pose import PoseEstimator
@@ -139,7 +156,7 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
     est = PoseEstimator.load(orientation=oname, parts=pname, artifacts_root=artifacts)
 
     est.reset()
-    full = est.estimate(mask_list, cams)
+    full = _estimate(est, mask_list, cams, yaw_hypotheses)
     hull = full.hull
     z = hull.centres()[:, 2]
     reproj = [iou(hull_reprojection(hull, c), np.asarray(m, bool)) for c, m in zip(cams, mask_list, strict=True)]
@@ -150,11 +167,12 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
     sub_res = []
     for s in subsets:
         est.reset()
-        sub_res.append(est.estimate([mask_list[i] for i in s], [cams[i] for i in s]))
+        sub_res.append(_estimate(est, [mask_list[i] for i in s], [cams[i] for i in s], yaw_hypotheses))
     pair = [_mean_joint_distance(a.joints, b.joints) for a, b in combinations(sub_res, 2)]
     sub_in_hull = np.concatenate([joints_inside_hull(r.joints, hull) for r in sub_res])
     result = {
         "rig": str(rig), "masks": str(masks), "n_cameras": len(cams), "cameras": [c.name for c in cams],
+        "yaw_hypotheses": bool(yaw_hypotheses),
         "models": {k: {"name": v.get("name"), "version": v.get("version"),
                        "dataset_id": (v.get("dataset") or {}).get("id")} for k, v in est.cards.items()},
         "runtime": {k: est.runtime.get(k) for k in ("voxel_size", "bounds", "calibration_dataset",

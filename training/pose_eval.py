@@ -287,7 +287,7 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
     return ev.part_metrics(h["label"], part_model.predict(h["shape_context"]))
 
 
-def _hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
+def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
     """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.yaw_hypotheses)."""
     from models.descriptors import cylindrical_descriptor
     from models.yaw_hypotheses import resolve_yaw
@@ -339,7 +339,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
         modes = [("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)]
         if est_hyp is not None:
-            modes.append(("pred+yaw", est_hyp, _hypothesis_orientation(est_hyp, fr)))
+            modes.append(("pred+yaw", est_hyp, hypothesis_orientation(est_hyp, fr)))
         for mode, est, ori in modes:
             res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
             eb = np.linalg.norm(res.joints_before - gt, axis=1)
