@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from models.camera import Camera
+from models.errors import HullforgeError
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +49,7 @@ HEIGHT_RANGE_M = (1.0, 2.3)
 FLOOR_AREA_FRACTION = 0.5
 
 
-class CalibrationFormatError(ValueError):
+class CalibrationFormatError(HullforgeError):
     """The calibration file or mask folder does not match the format; the message names file and field."""
 
 
@@ -218,8 +219,8 @@ def _carve_raw(masks, cams, centre, half, target_cells: int = 80):
     lo, hi = centre - half, centre + half
     hull = carve(masks, cams, bounds=(lo, hi), leaf_size=2 * half / target_cells)
     if len(hull) == 0:
-        raise ValueError("the masks carve an empty hull in the volume the cameras look at: do the masks match "
-                         "the calibration's camera order?")
+        raise CalibrationFormatError("the masks carve an empty hull in the volume the cameras look at: do the masks "
+                                     "match the calibration's camera order?")
     pts = hull.centres()
     keep = _largest_component(hull.ijk)
     pad = 2 * hull.size
@@ -248,7 +249,7 @@ def import_calibration(calib, masks_dir, units: str | None = None,
     C = np.array([-c.R.T @ c.t for c in raw])
     half = 0.6 * float(np.median(np.linalg.norm(C - p, axis=1)))
     if distortion not in ("auto", "on", "off"):
-        raise ValueError(f"distortion={distortion!r}: expected 'auto', 'on' or 'off'")
+        raise CalibrationFormatError(f"distortion={distortion!r}: expected 'auto', 'on' or 'off'")
 
     # Coarse box around where the cameras look (file units), then a fine hull inside the person's box.
     tries = {}
@@ -283,13 +284,13 @@ def import_calibration(calib, masks_dir, units: str | None = None,
         how_units = f"the unit making the hull closest to {ADULT_HEIGHT_M} m tall"
     else:
         if units not in UNITS:
-            raise ValueError(f"units={units!r}: expected one of {list(UNITS)}")
+            raise CalibrationFormatError(f"units={units!r}: expected one of {list(UNITS)}")
         unit, how_units = units, "given"
     s = UNITS[unit]
     height_m = height_raw * s
     if units is None and not HEIGHT_RANGE_M[0] <= height_m <= HEIGHT_RANGE_M[1]:
-        raise ValueError(f"{calib}: the hull is {height_raw:.3g} file units tall, no unit of {list(UNITS)} makes "
-                         f"that {HEIGHT_RANGE_M[0]}-{HEIGHT_RANGE_M[1]} m; pass the units explicitly")
+        raise CalibrationFormatError(f"{calib}: the hull is {height_raw:.3g} file units tall, no unit of {list(UNITS)} "
+                                     f"makes that {HEIGHT_RANGE_M[0]}-{HEIGHT_RANGE_M[1]} m; pass the units explicitly")
     lowest = float(h.min() - half_leaf)
     floor = floor_level(h, hull.size, 0.2 / s)
     height_raw = float(h.max() + half_leaf - floor)

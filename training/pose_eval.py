@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from models.dataset_format import FRAME_FIELDS, read, shape_contexts, unpack_masks
+from models.errors import HullforgeError
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import PARTS, part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
@@ -56,7 +57,7 @@ MAX_ORIENTATION_PLOTS = 12
 MODES = ("GT", "pred", "pred+yaw")
 
 
-class EvaluateError(ValueError):
+class EvaluateError(HullforgeError):
     """The evaluation cannot be run as asked; the message says what to pass instead."""
 
 
