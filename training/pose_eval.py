@@ -457,7 +457,8 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines += [f"![{p}]({p})" for p in ori.get("pictures", [])] + [""]
     lines += ["## 3D pose", "",
               "Mean joint position error over the 17 evaluation joints (mm, world frame, no alignment), before "
-              "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation; "
+              "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation ('pred+yaw': "
+              "its yaw re-chosen among hypotheses by part confidence); "
               "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion).", "",
               "| orientation | sequence | frames | before (mm) | after (mm) | within 0.1 m before | after | "
               "orientation error X/Y/Z (deg) |", "|---|---|---|---|---|---|---|---|"]
