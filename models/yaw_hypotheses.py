@@ -65,7 +65,8 @@ def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, conti
 
     estimator: anything with ``part_model``, ``descriptor_config`` and ``runtime`` (``root_offset``; optional
     ``yaw_offsets_deg``, ``yaw_refine_deg``, ``yaw_continuity`` = score lost per radian of jump from the
-    previous call's yaw, which is kept on the estimator as ``_previous_yaw``; ``reset()`` should clear it).
+    previous call's yaw, which is kept on the estimator as ``_previous_yaw`` (then that yaw and its
+    +-``yaw_refine_deg`` neighbours are candidates too); ``reset()`` should clear it).
     Cost: one classifier pass per hypothesis (14 by default) instead of one.
     """
     rt = estimator.runtime
@@ -83,7 +84,10 @@ def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, conti
         k = int(np.argmax(scores))
         return float(yaws[k]), float(scores[k])
 
-    best, score = best_of(yaw_candidates(float(angles[2]), offsets))
+    cands = yaw_candidates(float(angles[2]), offsets)
+    if prev is not None and lam > 0:             # staying put must be a candidate for continuity to matter
+        cands = np.r_[cands, _wrap(prev + np.radians([0.0, -refine, refine]))]
+    best, score = best_of(cands)
     if refine > 0:
         near, near_score = best_of(_wrap(best + np.radians([-refine, refine])))
         if near_score > score:
