@@ -509,6 +509,10 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     if ds.n_frames(split) == 0:
         raise EvaluateError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no {split} frames")
     part_alias, ori_alias = model_aliases()
+    for flag, spec, other in (("parts", parts, ori_alias), ("orientation", orientation, part_alias)):
+        if str(spec).partition(":")[0].strip() in other:
+            raise EvaluateError(f"--{flag} {spec!r} names a model of the other kind; expected "
+                                f"{'rf|svm' if flag == 'parts' else 'rvm|linear'} or an artifact NAME[:VERSION]")
     pname, pver = parse_model_spec(parts, part_alias, "parts")
     oname, over = parse_model_spec(orientation, ori_alias, "orientation")
     pmodel, pcard = load_model(pname, pver, "parts", artifacts)
