@@ -185,7 +185,9 @@ def test_pose_on_real_masks_with_4_and_20_cameras(tiny_models, tmp_path, n_views
     J = np.array(res["joints_after_fit"])
     assert J.shape == (17, 3) and len(res["inputs"]["cameras"]) == n_views
     assert res["inputs"]["silhouettes"][0] == "lkB_0000_segmented.png"
-    assert -0.2 < J[:, 2].min() and J[:, 2].max() < 2.2 and np.abs(J[:, :2]).max() < 1.0   # on the person
+    # tiny models: a sanity bound (the skeleton is on the person, 1.5 m tall at the rig's centre), not accuracy
+    assert -0.4 < J[:, 2].min() and J[:, 2].max() < 2.0 and np.abs(J[:, :2]).max() < 1.0
+    assert np.linalg.norm(J.mean(axis=0)[:2] - [0.09, 0.02]) < 0.35
 
 
 @pytest.mark.slow
