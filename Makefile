@@ -38,7 +38,7 @@ train: setup
 	$(BIN)/hullforge train --dataset data/$(DATASET)
 
 evaluate: setup
-	$(BIN)/hullforge evaluate --dataset data/$(DATASET)
+	$(BIN)/hullforge evaluate --dataset data/$(DATASET) --save-runtime
 
 bench: setup
 	$(BIN)/python -m bench.run

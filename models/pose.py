@@ -236,6 +236,10 @@ class PoseEstimator:
         t0 = perf_counter()
         idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
+        if orientation is None and self.runtime.get("yaw_hypotheses"):
+            from models.yaw_hypotheses import resolve_yaw  # front/back flips of a near-symmetric hull
+
+            angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)
         sc = shape_context(pts, idx, root, yaw, config=cfg, reference=self.reference)
         t["descriptors"] += perf_counter() - t0
 
