@@ -38,6 +38,7 @@ from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import PARTS, part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
 from models.rotations import yaw_matrix
+from models.smoothing import jitter
 from models.voxels import VoxelGrid
 
 log = logging.getLogger(__name__)
@@ -352,6 +353,8 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
             r["pck_after"].append(np.mean(ea < 0.1))
             r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
             r["fit_s"].append(res.timings["fit"])
+            r["joints"].append(res.joints)
+            r["truth"].append(gt)
             col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
             if mode != "GT":
                 col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
@@ -374,7 +377,10 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
                       "before_mm": 1000 * float(np.mean(r["before"])), "after_mm": 1000 * float(np.mean(r["after"])),
                       "pck_before": float(np.mean(r["pck_before"])), "pck_after": float(np.mean(r["pck_after"])),
                       "orientation_err_deg": np.mean(r["orient_err"], axis=0).round(2).tolist(),
-                      "fit_ms": 1000 * float(np.mean(r["fit_s"]))})
+                      "fit_ms": 1000 * float(np.mean(r["fit_s"])),
+                      # mean frame-to-frame acceleration of the fitted joints vs the truth's (mm / frame^2)
+                      "jitter_mm": 1000 * jitter(np.asarray(r["joints"])),
+                      "jitter_true_mm": 1000 * jitter(np.asarray(r["truth"]))})
     return table, pictures
 
 
@@ -385,7 +391,9 @@ def _overall(table: list[dict], mode: str) -> dict | None:
     w = np.array([r["frames"] for r in rs], dtype=float)
     return {"frames": int(w.sum()), "before_mm": float(np.average([r["before_mm"] for r in rs], weights=w)),
             "after_mm": float(np.average([r["after_mm"] for r in rs], weights=w)),
-            "pck_after": float(np.average([r["pck_after"] for r in rs], weights=w))}
+            "pck_after": float(np.average([r["pck_after"] for r in rs], weights=w)),
+            "jitter_mm": float(np.average([r["jitter_mm"] for r in rs], weights=w)),
+            "jitter_true_mm": float(np.average([r["jitter_true_mm"] for r in rs], weights=w))}
 
 
 def _pct(v) -> str:
@@ -459,18 +467,21 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
               "Mean joint position error over the 17 evaluation joints (mm, world frame, no alignment), before "
               "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation ('pred+yaw': "
               "its yaw re-chosen among hypotheses by part confidence); "
-              "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion).", "",
+              "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion); "
+              "jitter = mean frame-to-frame acceleration of the fitted joints (mm per frame^2; the truth's in "
+              "brackets).", "",
               "| orientation | sequence | frames | before (mm) | after (mm) | within 0.1 m before | after | "
-              "orientation error X/Y/Z (deg) |", "|---|---|---|---|---|---|---|---|"]
+              "orientation error X/Y/Z (deg) | jitter |", "|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| {r['orientation']} | {r['sequence']} | {r['frames']} | {r['before_mm']:.1f} | "
                      f"{r['after_mm']:.1f} | {r['pck_before']:.2f} | {r['pck_after']:.2f} | "
-                     f"{' / '.join(f'{a:.1f}' for a in r['orientation_err_deg'])} |")
+                     f"{' / '.join(f'{a:.1f}' for a in r['orientation_err_deg'])} | "
+                     f"{r['jitter_mm']:.1f} ({r['jitter_true_mm']:.1f}) |")
     for mode in MODES:
         o = _overall(table, mode)
         if o:
             lines.append(f"| {mode} | **all** | {o['frames']} | **{o['before_mm']:.1f}** | **{o['after_mm']:.1f}** "
-                         f"| | {o['pck_after']:.2f} | |")
+                         f"| | {o['pck_after']:.2f} | | {o['jitter_mm']:.1f} ({o['jitter_true_mm']:.1f}) |")
     lines += ["", "The paper (Table 2, HumanEva-I real silhouettes, trained on 100 synthetic frames):", "",
               "| orientation | sequence | before (mm) | after (mm) |", "|---|---|---|---|"]
     lines += [f"| {m} | {s} | {b:.2f} | {a:.2f} |" for m, s, b, a in PAPER_TABLE2]
@@ -521,6 +532,8 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     cal_ds = calibration_dataset(pcard, calibrate_on)
     log.info("calibrating the runtime on the train split of %s (%s)", cal_ds.root, cal_ds.id)
     runtime = calibrate(cal_ds, pmodel)
+    if yaw_hypotheses:  # a saved runtime then makes `hullforge pose` score the yaw hypotheses too
+        runtime = dict(runtime, yaw_hypotheses=True, yaw_continuity=yaw_continuity)
     used = {"orientation": [ocard["name"], ocard["version"]], "parts": [pcard["name"], pcard["version"]]}
     saved = None
     if save_runtime:
