@@ -8,12 +8,20 @@ are recycled after ``jobs.tasks_per_worker`` tasks (Blender grows when one proce
 
 Motions stay inside the capture volume: each frame's root x, y is wrapped into [-WRAP_M, WRAP_M) (a
 walk leaves the area within seconds; frames are independent samples, so a jump in position between
-frames is harmless and keeps every body inside the carve bounds).
+frames is harmless and keeps every body inside the carve bounds: the default bounds leave 1 m around it).
+
+The training world (config ``motions.mirror / yaw_* / start_spread_m``, ``camera.jitter_* / ring_*``):
+each (subject, sequence) gets its own yaw, drift, start offset and rig from ``task_rng(seed,
+"world:..." / "rig:...")``, applied to the retargeted motion (``datagen.mocap.transforms``) before the
+wrap, so the stored root, orientation and joints (world frame) include them. A shard records what was
+applied in its ``world`` attribute and its cameras in ``cameras`` (hullforge-rig/1 JSON); its stored
+silhouettes are padded to the dataset's largest rig (``datagen.dataset.rigs.mask_canvas``).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import sys
@@ -24,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.dataset import manifest as mf
+from datagen.dataset import rigs
 from datagen.dataset.config import DatasetConfig, check_plan_size
 from models import dataset_format as fmt
 from models.names import UnsafeNameError, check_name, path_under
@@ -93,6 +102,52 @@ def load_motion(config: DatasetConfig, seq: dict, rest_heads, rest_tails):
 
 
 # ------------------------------------------------------------------------------------- planning
+def sequence_stride(config: DatasetConfig, n: int, subject: int, base_stride: int) -> tuple[int, int]:
+    """(stride, first frame) of a sequence of ``n`` (capped) frames for ``subject``.
+
+    Without ``motions.frames_per_sequence``: (base stride, 0). With it: a stride that keeps about that
+    many frames whatever the trial's length, and a per-subject phase within the stride (the golden-ratio
+    sequence), so different subjects see different frames of one motion.
+    """
+    k = config.frames_per_sequence()
+    if not k:
+        return base_stride, 0
+    stride = max(base_stride, n // k, 1)
+    phase = int(((subject * 0.6180339887498949) % 1.0) * stride) if stride > 1 else 0
+    return stride, min(phase, max(n - 1, 0))
+
+
+def world_params(config: DatasetConfig, subject: int, sequence: str) -> dict:
+    """The yaw (deg), drift (deg/s) and start offset (m) of one (subject, sequence), from its own seed."""
+    m = config.motions
+    rng = task_rng(config.seed, f"world:s{subject:03d}:{sequence}")
+    u = rng.uniform(size=4)  # drawn even when an option is off, so switching one on does not move the others
+    return {"yaw_deg": float(u[0] * m.yaw_range_deg),
+            "yaw_drift_deg_per_s": float((2 * u[1] - 1) * m.yaw_drift_deg_per_s),
+            "offset_m": [float((2 * u[2] - 1) * m.start_spread_m), float((2 * u[3] - 1) * m.start_spread_m)]}
+
+
+def task_cameras(config: DatasetConfig, subject: int, sequence: str, base=None) -> list:
+    """The rig one (subject, sequence) is rendered with (``datagen.dataset.rigs.task_rig``)."""
+    base = rigs.base_rig(config) if base is None else base
+    return rigs.task_rig(config, base, task_rng(config.seed, f"rig:s{subject:03d}:{sequence}"), WRAP_M)
+
+
+def place(config: DatasetConfig, motion, seq: dict, world: dict):
+    """The motion mirrored (if the sequence is a mirror copy), turned and moved as ``world`` says."""
+    from datagen.mocap.transforms import mirror_motion, place_motion
+
+    if seq.get("mirror"):
+        motion = mirror_motion(motion)
+    yaw = np.radians(world["yaw_deg"])
+    if world["yaw_drift_deg_per_s"]:
+        t = np.arange(len(motion.rotations)) / float(config.motions.fps)
+        yaw = yaw + np.radians(world["yaw_drift_deg_per_s"]) * t
+    if not np.any(yaw) and not any(world["offset_m"]):
+        return motion
+    return place_motion(motion, yaw=yaw, offset=world["offset_m"])
+
+
 def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
     """(tasks, split, sequences, errors). Tasks in subject-major order (workers reuse their scene)."""
     seqs, errors = list_sequences(config)
@@ -101,7 +156,15 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
                            f" ({len(errors)} errors: {errors[:3]})")
     seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed)
     m = config.motions
-    stride = config.frame_stride()
+    if m.mirror:  # a mirror copy stays in its source's split: held-out motions never leak into train
+        for q in list(seqs):
+            name = f"{q}_mirror"
+            if name in seqs:
+                continue
+            seqs[name] = {**seqs[q], "mirror": True, "mirror_of": q}
+            seq_split[name] = seq_split[q]
+        seqs = dict(sorted(seqs.items()))
+    base_stride = config.frame_stride()
     split = {k: {"subjects": [s for s in range(config.subjects.count) if config.subject_split(s) == k],
                  "sequences": sorted(q for q, v in seq_split.items() if v == k)} for k in ("train", "val", "test")}
     tasks = []
@@ -111,7 +174,8 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
             n = seqs[q]["n_frames"]
             if m.max_frames_per_sequence:
                 n = min(n, m.max_frames_per_sequence)
-            idx = list(range(0, n, stride))
+            stride, phase = sequence_stride(config, n, s, base_stride)
+            idx = list(range(phase, n, stride))
             for a in range(0, len(idx), m.frames_per_task):
                 chunk = idx[a:a + m.frames_per_task]
                 start, stop = chunk[0], chunk[-1] + 1
@@ -127,18 +191,8 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
 
 # ------------------------------------------------------------------------------------- one task
 def _cameras(config: DatasetConfig):
-    c = config.camera
-    if c.rig == "default":
-        from models.camera_rigs import default_rig
-
-        return default_rig(c.width, c.height, f=560.0 * c.width / 640.0)
-    from models.camera_rigs import load_any
-
-    cams = load_any(c.rig)
-    bad = [cam.name for cam in cams if (cam.width, cam.height) != (c.width, c.height)]
-    if bad:
-        raise ValueError(f"camera rig {c.rig}: cameras {bad} are not {c.width}x{c.height} (config camera.*)")
-    return cams
+    """The base rig (rig.json). A real rig keeps its cameras' own sizes, mixed ones included."""
+    return rigs.base_rig(config)
 
 
 def _clean_bpy_path() -> None:
@@ -206,14 +260,21 @@ def run_task(task: dict, ctx: dict) -> dict:
         if "scene" in _STATE:
             _STATE.pop("scene").close()
         coeffs = subject_coefficients(body, config.seed, s, config.subjects.shape_bound)
-        _STATE["scene"] = SubjectScene(body, coeffs, _cameras(config), config.renderer, threads=1)
+        _STATE["base_rig"] = _cameras(config)
+        _STATE["scene"] = SubjectScene(body, coeffs, _STATE["base_rig"], config.renderer, threads=1)
         _STATE["subject"] = (s, config.sha256())
         _STATE["motions"] = {}
     scene = _STATE["scene"]
     q = task["sequence"]
-    if q not in _STATE["motions"]:
-        _STATE["motions"] = {q: load_motion(config, ctx["sequences"][q], scene.rest_heads, scene.rest_tails)}
-    motion = _STATE["motions"][q]
+    seq = ctx["sequences"][q]
+    src = (seq["source"], seq.get("root"))  # a mirror copy reuses its source's retargeted motion
+    if src not in _STATE["motions"]:
+        _STATE["motions"] = {src: load_motion(config, seq, scene.rest_heads, scene.rest_tails)}
+    world = world_params(config, s, q)
+    motion = place(config, _STATE["motions"][src], seq, world)
+    cams = task_cameras(config, s, q, _STATE["base_rig"])
+    scene.cameras = cams
+    canvas = rigs.mask_canvas(config, _STATE["base_rig"]) if config.store_silhouettes else None
     rng = task_rng(config.seed, task["key"])
     frames, timings = [], {}
     for f in range(task["start"], task["stop"], task["stride"]):
@@ -221,11 +282,14 @@ def run_task(task: dict, ctx: dict) -> dict:
         root[:2] = (root[:2] + WRAP_M) % (2 * WRAP_M) - WRAP_M
         fr = process_frame(scene, f, motion.rotations[f], root, rng, config.noise, config.carve,
                            config.descriptors, keep_masks=config.store_silhouettes)
+        if canvas is not None and fr.masks is not None:
+            fr.masks = rigs.pad_masks(fr.masks, canvas)
         frames.append(fr)
         for k, v in fr.timings.items():
             timings[k] = timings.get(k, 0.0) + v
     meta = {"key": task["key"], "subject": s, "sequence": q, "split": task["split"], "seed": config.seed,
-            "config_sha256": config.sha256()}
+            "config_sha256": config.sha256(), "cameras": rigs.rig_json(cams),
+            "world": json.dumps({**world, "mirror": bool(seq.get("mirror", False))}, sort_keys=True)}
     t0 = time.perf_counter()
     data = shard_bytes(frames, meta, config.carve.voxel_size, config.store_silhouettes,
                        descriptors=config.descriptors.to_dict())

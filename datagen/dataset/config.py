@@ -56,6 +56,13 @@ class MotionsConfig:
     frames per sequence (0 = all); builtin_seconds: length of each built-in motion;
     builtin_frame_stride: stride used instead when the source resolves to the built-in library;
     sequence_split: fractions of the (seeded, shuffled) sequences per split.
+    frames_per_sequence: when > 0, each sequence keeps about this many frames spread over its (capped)
+    length: its stride is max(stride, length // frames_per_sequence), and each subject starts at its own
+    phase within the stride (long and short trials weigh alike; subjects see different frames);
+    mirror: also generate each sequence's left/right mirror image, ``<seq>_mirror``, in its source's split;
+    yaw_range_deg: each (subject, sequence) is turned about +Z by a yaw uniform in [0, yaw_range_deg);
+    yaw_drift_deg_per_s: plus a slow turn at a rate uniform in [-d, +d] deg/s along the sequence;
+    start_spread_m: and moved by an offset uniform in [-s, s]^2 metres (then wrapped into the volume).
     """
 
     source: str = "auto"
@@ -66,15 +73,45 @@ class MotionsConfig:
     builtin_seconds: float = 2.0
     builtin_frame_stride: int = 0  # stride for the built-in library (0 = frame_stride): it is shorter than CMU
     sequence_split: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.2, "test": 0.2})
+    frames_per_sequence: int = 0
+    builtin_frames_per_sequence: int = 0  # instead, for the built-in library (0 = frames_per_sequence)
+    mirror: bool = False
+    yaw_range_deg: float = 0.0
+    yaw_drift_deg_per_s: float = 0.0
+    start_spread_m: float = 0.0
 
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """rig: "default" (HumanEva-like ring, f scaled with width) or a name/path for ``load_any``."""
+    """rig: "default" (HumanEva-like ring, f scaled with width) or a name/path for ``load_any``; width and
+    height apply to "default" only (a real rig keeps its own, mixed sizes included).
+
+    Varied rigs, drawn per (subject, sequence) from the task seed (``datagen.dataset.rigs``):
+    ring_probability: chance of a ring rig of ring_cameras [min, max] cameras at ring_radius_m and
+    ring_height_m [min, max] (each camera its own height) aimed near the volume's centre, image size one of
+    ``sizes`` ([[w, h], ...]; empty = width x height); otherwise the base rig, jittered: each camera's
+    centre by jitter_position_m horizontally and jitter_height_m vertically, its aim by up to
+    jitter_aim_deg, its focal length by a factor in [1 - jitter_focal, 1 + jitter_focal]. A varied camera's
+    focal length is lowered where needed so the whole capture volume stays in its image.
+    """
 
     rig: str = "default"
     width: int = 640
     height: int = 480
+    jitter_position_m: float = 0.0
+    jitter_height_m: float = 0.0
+    jitter_aim_deg: float = 0.0
+    jitter_focal: float = 0.0
+    ring_probability: float = 0.0
+    ring_cameras: tuple = (3, 8)
+    ring_radius_m: tuple = (3.0, 5.0)
+    ring_height_m: tuple = (0.8, 2.8)
+    sizes: tuple = ()
+
+    @property
+    def varied(self) -> bool:
+        return bool(self.ring_probability or self.jitter_position_m or self.jitter_height_m
+                    or self.jitter_aim_deg or self.jitter_focal)
 
 
 @dataclass(frozen=True)
@@ -139,6 +176,12 @@ class DatasetConfig:
         builtin = self.resolved_motion_source() == "builtin"
         return m.builtin_frame_stride if builtin and m.builtin_frame_stride else m.frame_stride
 
+    def frames_per_sequence(self) -> int:
+        """The frames-per-sequence target that applies to the resolved motion source (0 = stride only)."""
+        m = self.motions
+        builtin = self.resolved_motion_source() == "builtin"
+        return m.builtin_frames_per_sequence if builtin and m.builtin_frames_per_sequence else m.frames_per_sequence
+
     def resolved_motion_source(self) -> str:
         """"builtin" or an existing folder of BVH files (``${HULLFORGE_SHARED}`` expanded)."""
         src = self.motions.source
@@ -163,8 +206,22 @@ LIMITS: dict[str, tuple[float, float]] = {
     "motions.max_frames_per_sequence": (0, 10_000_000),
     "motions.builtin_seconds": (1e-3, 3600.0),
     "motions.builtin_frame_stride": (0, 100_000),
+    "motions.frames_per_sequence": (0, 10_000_000),
+    "motions.builtin_frames_per_sequence": (0, 10_000_000),
+    "motions.yaw_range_deg": (0.0, 360.0),
+    "motions.yaw_drift_deg_per_s": (0.0, 360.0),
+    "motions.start_spread_m": (0.0, 100.0),
     "camera.width": (16, 4096),
     "camera.height": (16, 4096),
+    "camera.jitter_position_m": (0.0, 5.0),
+    "camera.jitter_height_m": (0.0, 5.0),
+    "camera.jitter_aim_deg": (0.0, 45.0),
+    "camera.jitter_focal": (0.0, 0.9),
+    "camera.ring_probability": (0.0, 1.0),
+    "camera.ring_cameras": (2, 64),
+    "camera.ring_radius_m": (0.5, 100.0),
+    "camera.ring_height_m": (-10.0, 100.0),
+    "camera.sizes": (16, 4096),
     "noise.dilation_radius": (0, 64),
     "noise.erosion_radius": (0, 64),
     "noise.jitter_px": (0.0, 100.0),
@@ -333,6 +390,12 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     if motions.builtin_frame_stride < 0:
         raise ConfigError(path, "motions.builtin_frame_stride", "an integer >= 0 (0 = frame_stride)",
                           motions.builtin_frame_stride)
+    for k in ("frames_per_sequence", "builtin_frames_per_sequence"):
+        if getattr(motions, k) < 0:
+            raise ConfigError(path, f"motions.{k}", "an integer >= 0 (0 = use the stride)", getattr(motions, k))
+    for k in ("yaw_range_deg", "yaw_drift_deg_per_s", "start_spread_m"):
+        if getattr(motions, k) < 0:
+            raise ConfigError(path, f"motions.{k}", "a number >= 0", getattr(motions, k))
     if motions.max_frames_per_sequence < 0:
         raise ConfigError(path, "motions.max_frames_per_sequence", "an integer >= 0 (0 = all)",
                           motions.max_frames_per_sequence)
@@ -344,6 +407,7 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     if not (16 <= camera.width <= 4096 and 16 <= camera.height <= 4096):
         raise ConfigError(path, "camera.width/height", "integers in [16, 4096] pixels",
                           (camera.width, camera.height))
+    camera = _check_camera(camera, path)
 
     carve = _typed(CarveConfig, _section(doc, "carve", path), "carve", path)
     try:
@@ -402,6 +466,34 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     return DatasetConfig(name=name, seed=seed, renderer=renderer, store_silhouettes=sil, body_model=body_model,
                          subjects=subjects, motions=motions, camera=camera, carve=carve, noise=noise,
                          descriptors=descriptors, jobs=jobs, source_path=str(path))
+
+
+def _range(path, name: str, v, kind: type) -> tuple:
+    """A [min, max] pair of numbers (integers for ``kind`` int) with min <= max, within LIMITS."""
+    ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and (kind is float or x == int(x)) for x in v)
+    if not ok or v[0] > v[1]:
+        raise ConfigError(path, name, f"[min, max] {'integers' if kind is int else 'numbers'} with min <= max", v)
+    _check_limits(path, name, v)
+    return (kind(v[0]), kind(v[1]))
+
+
+def _check_camera(camera: CameraConfig, path) -> CameraConfig:
+    _check_section_limits(path, "camera", camera)
+    for k in ("jitter_position_m", "jitter_height_m", "jitter_aim_deg", "jitter_focal", "ring_probability"):
+        if getattr(camera, k) < 0:
+            raise ConfigError(path, f"camera.{k}", "a number >= 0", getattr(camera, k))
+    kw = {"ring_cameras": _range(path, "camera.ring_cameras", camera.ring_cameras, int),
+          "ring_radius_m": _range(path, "camera.ring_radius_m", camera.ring_radius_m, float),
+          "ring_height_m": _range(path, "camera.ring_height_m", camera.ring_height_m, float)}
+    sizes = []
+    for i, wh in enumerate(camera.sizes):
+        if not (isinstance(wh, (list, tuple)) and len(wh) == 2 and all(
+                isinstance(x, int) and not isinstance(x, bool) and 16 <= x <= 4096 for x in wh)):
+            raise ConfigError(path, f"camera.sizes[{i}]", "[width, height] integers in [16, 4096] pixels", wh)
+        sizes.append((int(wh[0]), int(wh[1])))
+    return CameraConfig(**{**{f.name: getattr(camera, f.name) for f in fields(camera)}, **kw,
+                           "sizes": tuple(sizes)})
 
 
 def config_path(name_or_path: str | os.PathLike) -> Path:
