@@ -708,3 +708,19 @@ def open_merged(folder, manifest: dict, verify: str | None = "full") -> h5py.Fil
         h.close()
         raise
     return h
+
+
+# ------------------------------------------------------------------------------------- per-shard rig
+def shard_cameras(h: h5py.File) -> list | None:
+    """The cameras a shard was rendered with (its ``cameras`` attribute, hullforge-rig/1 JSON), or None for
+    a shard written before rigs varied per task (then the dataset's ``rig.json`` applies). Its stored
+    silhouettes may be padded to a larger canvas: camera c's mask is ``masks[c, :height_c, :width_c]``."""
+    from models.camera import Camera
+
+    text = _attr(h, "cameras")
+    if text is None:
+        return None
+    try:
+        return [Camera.from_dict(d) for d in json.loads(text)["cameras"]]
+    except (TypeError, KeyError, ValueError) as exc:
+        raise ShardError(h.filename, f"attribute 'cameras' is not a rig ({exc})") from None

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.dataset_format import FRAME_FIELDS, read, shape_contexts, unpack_masks
+from models.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
@@ -53,6 +53,7 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
             sidx = read(h, "samples/index")
             has_masks = "silhouettes/masks" in h
             sc = shape_contexts(h, ds.root, task, cache=ds.sc_cache) if with_shape_context else None
+            cams = shard_cameras(h) if has_masks else None  # per-task rigs: sizes and count per shard
             for f in range(int(task["n_frames"])):
                 ijk = read(h, "voxels/ijk", slice(off[f], off[f + 1])).astype(np.int32)
                 d = {"hull": VoxelGrid(origin[f], size, ijk), "sample_index": sidx[f].astype(np.int64),
@@ -62,7 +63,10 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                      "sequence": str(task["sequence"]), "task": task["key"], "masks": None}
                 if has_masks:
                     bits = unpack_masks(h, read(h, "silhouettes/masks", f))
-                    d["masks"] = [bits[c, :, : widths[c]] if widths else bits[c] for c in range(len(bits))]
+                    if cams is not None:
+                        d["masks"] = [bits[c, : cam.height, : cam.width] for c, cam in enumerate(cams)]
+                    else:
+                        d["masks"] = [bits[c, :, : widths[c]] if widths else bits[c] for c in range(len(bits))]
                 if with_shape_context:
                     d["shape_context"] = sc[f].astype(np.float32)
                 yield d
