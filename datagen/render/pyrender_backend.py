@@ -93,9 +93,10 @@ class PyrenderRenderer:
         """See ``Renderer.render``: (H, W) bool masks, one per camera."""
         pr = _pyrender()
         v, f = check_mesh(vertices, faces)
-        scene = self._scene(v, f)
+        scenes: dict = {}  # one scene per image size: a mesh binds to the one GL context it is drawn in
         out = []
         for cam in cameras:
+            scene = scenes.get(cam.size) or scenes.setdefault(cam.size, self._scene(v, f))
             node = scene.add(self._camera(cam), pose=gl_camera_pose(cam))
             depth = self._renderer(cam.width, cam.height).render(scene, flags=pr.RenderFlags.DEPTH_ONLY)
             scene.remove_node(node)
