@@ -154,6 +154,7 @@ class DatasetConfig:
         d.pop("jobs")
         d["carve"]["bounds"] = [list(map(float, b)) for b in self.carve.bounds]
         d["noise"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["noise"].items()}
+        d["camera"] = {k: json.loads(json.dumps(v)) for k, v in d["camera"].items()}  # tuples as lists
         return d
 
     def sha256(self) -> str:
