@@ -83,7 +83,7 @@ def rendered_masks(config_name: str, frames: int, size: tuple[int, int]) -> list
         scene = SubjectScene(body, subject_coefficients(body, c.seed, s, 1.5), cams, "pyrender")
         m = make_motion(motion, 60, 30.0)
         for f in np.linspace(0, 59, max(frames // 4, 1)).astype(int):
-            v, _ = scene.blender.pose(m.rotations[f], m.root_position[f])
+            v = scene.pose(m.rotations[f], m.root_position[f])
             out += scene.renderer.render(v, body.faces, cams)
         scene.close()
     return out
