@@ -140,6 +140,9 @@ def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
     i = int(np.searchsorted(starts, frame, side="right") - 1)
     with fmt.open_shard(folder, done[i]) as h:  # the frame's own shard, verified
         d = fmt.read_frame(h, frame - int(starts[i]))
+        cams = fmt.shard_cameras(h) if "masks" in d else None
+    if cams is not None:  # per-task rigs: the masks are padded to the dataset's largest rig
+        d["masks"] = [d["masks"][c][: cam.height, : cam.width] for c, cam in enumerate(cams)]
     c, lab = d["centres"], d["label"]
     lo, hi = c.min(axis=0) - 0.1, c.max(axis=0) + 0.1
     front = splat(c, lab, (0, 2), 1, height, ((lo[0], hi[0]), (lo[2], hi[2])), towards=-1)
