@@ -62,11 +62,10 @@ def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
     src = config.resolved_motion_source()
     m = config.motions
     if src == "builtin":
-        from datagen.mocap.motions import BUILTIN
+        from datagen.mocap.motions import BUILTIN, builtin_n_frames
 
         n = max(int(round(m.builtin_seconds * m.fps)), 2)
-        return {k: {"source": f"builtin:{k}", "n_frames": int(n * 1.5) if k == "turn" else n}
-                for k in BUILTIN}, []
+        return {k: {"source": f"builtin:{k}", "n_frames": builtin_n_frames(k, n)} for k in BUILTIN}, []
     from datagen.mocap.motions import motion_source
 
     motions, errors = motion_source(src, m.fps)
