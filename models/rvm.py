@@ -8,10 +8,10 @@ maximisation for sparse Bayesian models"): start from one basis function, and at
 single add / re-estimate / delete that increases the marginal likelihood most, with rank-one updates
 of the posterior. The posterior is only ever over the m active basis functions, so a step costs
 O(n * m) (plus O(n^2) to add a basis) rather than O(n^3). Memory is the (n, n) kernel matrix, fine
-for the orientation regressor (the paper trains on 100 frames; n=2000 is 32 MB). Measured here:
-n=2000 x 400-d x 3 outputs fits in ~2 s with ~120 relevance vectors (learnt noise).
+for the orientation regressor (the paper trains on 100 frames; n=2000 is 32 MB). Fit times are in
+the README (``bench/bench_train.py``).
 
-Why our own and not a dependency (FIELD_NOTES, "Relevance Vector Machine options"): ``fastrvm``
+Why our own and not a dependency (each was tried on this machine): ``fastrvm``
 is single-output only and at defaults its noise estimate collapses (n=2000: > 25 min, ~all vectors
 kept); ``sklearn-rvm`` fails estimator checks, is barely sparse and pickles the whole kernel (211 MB
 at n=2000); scikit-learn's ``ARDRegression`` on a kernel matrix inverts the full basis every
@@ -66,12 +66,12 @@ class RVR(RegressorMixin, BaseEstimator):
         RBF width. "scale": ``1 / (n_features * X.var())`` (as in ``SVC``); "auto": ``1 / n_features``.
     noise : "learn" or float > 0
         Noise variance in units of the standardised targets (``var(y) == 1``). "learn" re-estimates it
-        every few steps; a float fixes it, which is faster and the cure FIELD_NOTES recommends when
-        the learnt noise collapses on nearly noise-free data.
+        every few steps; a float fixes it, which is faster and the cure when the learnt noise
+        collapses on nearly noise-free data.
     min_noise : float > 0
         Floor on the learnt noise variance (standardised units, so 1e-3 is a noise std of ~3% of
         std(y)). Without it, on near noise-free targets the noise estimate collapses and nearly every
-        training point becomes a relevance vector (FIELD_NOTES); the floor trades that for sparsity.
+        training point becomes a relevance vector; the floor trades that for sparsity.
     alpha_threshold : float
         A basis function whose re-estimated precision exceeds this is pruned (its weight is ~0).
     max_iter : int
