@@ -1,6 +1,7 @@
 """Space carving: silhouettes + calibrated cameras -> visual hull voxels.
 
-`carve` is the octree carver (Kanaujia et al., footprints tested on integral images); `carve_dense` projects every leaf centre and is the
+`carve` is the octree carver (cube footprints tested on integral images); `carve_dense` projects
+every leaf centre and is the
 reference it is tested against. Both return the same lattice (origin = bounds low corner,
 cell = leaf_size), so their outputs compare index for index.
 
