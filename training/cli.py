@@ -45,7 +45,7 @@ def _train(args) -> int:
     ds = open_dataset(args.dataset)
     results = train(ds, args.models, max_memory=args.max_memory, backend=args.backend, scheduler=args.scheduler,
                     artifacts=args.artifacts, voxels_per_frame=args.voxels_per_frame or None, seed=args.seed,
-                    rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params)
+                    rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params, log=print)
     from training.report import report_dir as default_report_dir
 
     report_dir = Path(args.report) if args.report else default_report_dir(ds.name)

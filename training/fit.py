@@ -19,6 +19,7 @@ drawn from ``random_state`` before any tree is fitted, so the forest is the same
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
 from pathlib import Path
 
@@ -120,12 +121,13 @@ def _descriptor_config(manifest: dict):
 def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "local", scheduler: str | None = None,
           artifacts=None, voxels_per_frame: int | None = DEFAULT_VOXELS_PER_FRAME,
           eval_voxels_per_frame: int = EVAL_VOXELS_PER_FRAME, seed: int = 0, rf_params: dict | None = None,
-          svm_params: dict | None = None, rvm_params: dict | None = None, log=print) -> dict:
+          svm_params: dict | None = None, rvm_params: dict | None = None, log=None) -> dict:
     """Fit ``models`` on the train split of ``dataset``, score on val/test, save; return the results.
 
     Returns ``{"dataset": {...}, "models": {name: {"artifact", "fit_seconds", "params", "metrics"}},
     "eval": {...arrays for the report...}}``.
     """
+    log = log or logging.getLogger(__name__).info  # the CLI passes print: these lines are its output
     from models import artifacts as art
 
     models = tuple(models)
