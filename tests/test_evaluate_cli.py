@@ -133,6 +133,22 @@ def test_val_split_pinned_versions_and_yaw_hypotheses(trained, tmp_path):
                                                                     ["split"]["val"]["sequences"])
 
 
+def test_yaw_hypotheses_leave_the_regressor_rows_alone(trained, tmp_path):
+    """--yaw-hypotheses adds 'pred+yaw' rows and (with --save-runtime) a runtime that uses them; the 'pred'
+    rows stay the regressor alone (they once silently took the hypotheses too)."""
+    from models import artifacts
+
+    root, ds = trained
+    assert _evaluate(root, ds, tmp_path / "plain", "--split", "val") == 0
+    assert _evaluate(root, ds, tmp_path / "hyp", "--split", "val", "--yaw-hypotheses", "--save-runtime") == 0
+    rows = {d: {(r["orientation"], r["sequence"]): r for r in json.loads((tmp_path / d / "pose.json").read_text())
+                ["rows"]} for d in ("plain", "hyp")}
+    for key, r in rows["plain"].items():
+        assert rows["hyp"][key]["after_mm"] == r["after_mm"], key
+    rt, _ = artifacts.load("pose_runtime", root=root)
+    assert rt.get("yaw_hypotheses") is True
+
+
 @pytest.mark.slow
 def test_pose_runtime_replaced_only_with_save_runtime(trained, tmp_path):
     root, ds = trained

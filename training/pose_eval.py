@@ -536,12 +536,13 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     cal_ds = calibration_dataset(pcard, calibrate_on)
     log.info("calibrating the runtime on the train split of %s (%s)", cal_ds.root, cal_ds.id)
     runtime = calibrate(cal_ds, pmodel)
-    if yaw_hypotheses:  # a saved runtime then makes `hullforge pose` score the yaw hypotheses too
-        runtime = dict(runtime, yaw_hypotheses=True, yaw_continuity=yaw_continuity)
     used = {"orientation": [ocard["name"], ocard["version"]], "parts": [pcard["name"], pcard["version"]]}
     saved = None
     if save_runtime:
-        saved = art.save(runtime, RUNTIME_ARTIFACT, root=artifacts,
+        # with --yaw-hypotheses the saved runtime makes `hullforge pose` score them too; the evaluation's
+        # own "pred" estimator keeps the regressor's yaw, so its rows stay the regressor alone
+        saved_rt = dict(runtime, yaw_hypotheses=True, yaw_continuity=yaw_continuity) if yaw_hypotheses else runtime
+        saved = art.save(saved_rt, RUNTIME_ARTIFACT, root=artifacts,
                          dataset={"id": cal_ds.id, "checksum": cal_ds.manifest_sha256},
                          params={"orientation": oname, "parts": pname},
                          extra={"calibration_split": "train", "calibration_dataset_root": str(cal_ds.root),
