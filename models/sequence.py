@@ -109,6 +109,26 @@ def _refit(est: PoseEstimator, fitter: SkeletonFitter, res):
     return replace(res, joints=fit.joints, fit=fit, timings=t)
 
 
+def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool], path, fps: float) -> Path:
+    """One sequence's PoseResults as a BVH on one rest skeleton, as :func:`run_sequence` writes it.
+
+    Frames fitted before the subject skeleton was known (``on_subject`` False) are fitted again on it,
+    so every frame's rotations belong to the skeleton the file declares. If the estimator never reached
+    the subject skeleton (a sequence shorter than the warm-up), it is fitted from these frames now.
+    """
+    from models.bvh_export import write_bvh
+
+    coeffs = est.subject_coeffs
+    if coeffs is None:
+        coeffs = fit_subject_skeleton(est.prior, np.stack([r.joints_before for r in results]))
+    fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config)
+    final = [r if ok and est.subject_coeffs is not None else _refit(est, fitter, r)
+             for r, ok in zip(results, on_subject, strict=True)]
+    heads, tails = est.prior.skeleton(coeffs)
+    return write_bvh(path, heads, tails, np.stack([r.fit.rotations for r in final]),
+                     np.stack([r.fit.root for r in final]), fps)
+
+
 def _chunk_range(k: int, chunk: int, n: int) -> range:
     return range(k * chunk, min(n, (k + 1) * chunk))
 

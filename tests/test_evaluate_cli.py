@@ -11,6 +11,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hullforge.cli import main
@@ -225,3 +226,45 @@ def test_mixed_models_refused_unless_allowed(trained, tmp_path, capsys):
     assert _evaluate(art, ds, tmp_path / "r3", "--allow-mixed") == 0
     res = json.loads((tmp_path / "r3" / "pose.json").read_text())
     assert res["same_training_data"] is False and res["models"]["orientation"]["version"] == "v0002"
+
+
+
+def _bvh_joints(path):
+    """(F, 17, 3) evaluation joints of a BVH written by ``models.bvh_export`` (the head top is its End Site)."""
+    from datagen.mocap.bvh import load_bvh
+    from datagen.preview.rerender import motion_from_bvh
+    from models.bvh_export import M_BVH
+    from models.skeleton import BONE_INDEX, h36m_from_bones, pose_skeleton
+
+    heads, R, root = motion_from_bvh(path)
+    bvh = load_bvh(path)
+    tails = heads.copy()
+    tails[BONE_INDEX["Head"]] += M_BVH @ bvh.end_sites[bvh.index("Head")]
+    ph, pt = pose_skeleton(heads, tails, R, root)
+    return h36m_from_bones(ph, pt)
+
+
+@pytest.mark.slow
+def test_evaluate_writes_each_sequence_as_bvh(trained, tmp_path):
+    from datagen.mocap.bvh import load_bvh
+    from training.pose_eval import iter_frames
+    from training.reader import open_dataset
+
+    root, ds = trained
+    assert _evaluate(root, ds, tmp_path, "--bvh") == 0
+    res = json.loads((tmp_path / "pose.json").read_text())
+    rows = {r["sequence"]: r for r in res["rows"] if r["orientation"] == "pred"}
+    files = res["bvh"]["files"]
+    assert len(files) == len(rows) and res["bvh"]["dir"] == str(tmp_path / "bvh")
+    truth: dict[str, list] = {}
+    for fr in iter_frames(open_dataset(ds), "test"):
+        truth.setdefault(f"s{fr['subject']:03d}_{fr['sequence']}.bvh", []).append(fr["joints"])
+    for seq, row in rows.items():
+        subject, sequence = seq.split(" ", 1)
+        name = f"s{int(subject[1:]):03d}_{sequence}.bvh"
+        assert name in files
+        assert load_bvh(tmp_path / "bvh" / name).n_frames == row["frames"] == len(truth[name])
+        # the file's own motion has the evaluation's error against the truth (warm-up frames are refitted
+        # on the subject skeleton, so not to the millimetre)
+        err = 1000 * np.linalg.norm(_bvh_joints(tmp_path / "bvh" / name) - np.stack(truth[name]), axis=2).mean()
+        assert abs(err - row["after_mm"]) < max(15.0, 0.25 * row["after_mm"]), (name, err, row["after_mm"])

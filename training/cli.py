@@ -120,7 +120,8 @@ def _evaluate(args) -> int:
                    artifacts=args.artifacts, report=Path(args.report) if args.report else None,
                    calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
                    save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
-                   yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity)
+                   yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity,
+                   bvh_dir=_bvh_dir(args))
     m, cal = res["models"], res["calibration"]
     print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
           f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"
@@ -136,8 +137,15 @@ def _evaluate(args) -> int:
     for r in res["rows"]:
         print(f"{r['orientation']:4s} {r['sequence']:20s} before {r['before_mm']:6.1f} mm  after "
               f"{r['after_mm']:6.1f} mm  within 0.1 m {r['pck_after']:.2f}")
+    if res.get("bvh"):
+        print(f"wrote {len(res['bvh']['files'])} BVH files to {res['bvh']['dir']}")
     print(f"wrote {res['report']}")
     return 0
+
+
+def _bvh_dir(args):
+    """``--bvh`` alone: True (``<report>/bvh``); ``--bvh DIR``: there; absent: no BVH."""
+    return None if args.bvh is None else (Path(args.bvh) if args.bvh else True)
 
 
 def register(subparsers) -> None:
@@ -188,6 +196,9 @@ def register(subparsers) -> None:
                         "offsets) by part-classifier confidence (rows 'pred+yaw')")
     e.add_argument("--yaw-continuity", type=float, default=0.0,
                    help="with --yaw-hypotheses: score lost per radian of yaw jump between frames (default 0)")
+    e.add_argument("--bvh", nargs="?", const="", default=None, metavar="DIR",
+                   help="also write each sequence's estimated motion (predicted orientation) as BVH, "
+                        "in DIR (default <report>/bvh)")
     e.set_defaults(func=_evaluate)
 
     existing = subparsers.choices.get("models")

@@ -306,8 +306,12 @@ def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
 
 def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
               n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None,
-              est_hyp: PoseEstimator | None = None):
+              est_hyp: PoseEstimator | None = None, bvh_dir: Path | None = None):
     """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
+
+    ``bvh_dir``: write each sequence's estimated motion (mode ``pred``) there as
+    ``<subject>_<sequence>.bvh`` on the subject skeleton (``models.sequence.write_results_bvh``), at the
+    dataset's frame rate divided by the sequence's frame stride; the file names go to ``collect["bvh"]``.
 
     ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
     ``pred_GT`` / ``pred_pred`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
@@ -324,6 +328,21 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
     pictures = []
     col = defaultdict(list)
     frame_in_seq = 0
+    motion: dict = {"results": [], "on_subject": [], "key": None}
+    strides = {t["key"]: int(t.get("stride") or 1) for t in ds.manifest["tasks"]}
+    base_fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
+
+    def flush_motion():
+        if bvh_dir is not None and motion["results"]:
+            from models.sequence import write_results_bvh
+
+            subject, sequence, task = motion["key"]
+            path = Path(bvh_dir) / f"s{subject:03d}_{_safe(sequence)}.bvh"
+            write_results_bvh(est_pred, motion["results"], motion["on_subject"], path,
+                              base_fps / strides.get(task, 1))
+            col["bvh"].append(path.name)
+        motion.update(results=[], on_subject=[])
+
     for fr in iter_frames(ds, split, max_frames=max_frames):
         lab = next(labels)
         if lab["_task"] != fr["task"]:
@@ -331,6 +350,8 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         if fr["task"] != last_task:
             seq_changed = last_task is None or fr["task"].split("_f")[0] != last_task.split("_f")[0]
             if seq_changed:
+                flush_motion()
+                motion["key"] = (fr["subject"], fr["sequence"], fr["task"])
                 for e in (est_gt, est_pred, est_hyp):
                     if e is not None:
                         e.reset()
@@ -347,7 +368,11 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         if est_hyp is not None:
             modes.append(("pred+yaw", est_hyp, hypothesis_orientation(est_hyp, fr)))
         for mode, est, ori in modes:
+            on_subject = est.subject_coeffs is not None
             res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
+            if mode == "pred" and bvh_dir is not None:
+                motion["results"].append(res)
+                motion["on_subject"].append(on_subject)
             eb = np.linalg.norm(res.joints_before - gt, axis=1)
             ea = np.linalg.norm(res.joints - gt, axis=1)
             r = rows[(mode, seq)]
@@ -372,6 +397,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         col["sequence"].append(fr["sequence"])
         col["frame"].append(frame_in_seq)
         frame_in_seq += 1
+    flush_motion()
     labels.close()
     if collect is not None:
         collect.update(col)
@@ -503,13 +529,15 @@ def _safe(name: str) -> str:
 def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: str = "test",
              artifacts: Path | None = None, report: Path | None = None, calibrate_on: Path | None = None,
              save_runtime: bool = False, allow_mixed: bool = False, max_frames: int | None = None,
-             n_pictures: int = 6, yaw_hypotheses: bool = False, yaw_continuity: float = 0.0) -> dict:
+             n_pictures: int = 6, yaw_hypotheses: bool = False, yaw_continuity: float = 0.0,
+             bvh_dir: Path | bool | None = None) -> dict:
     """Score the chosen artifacts on ``split`` of ``dataset``; write ``pose.md`` + ``pose.json`` + PNGs under
     ``report`` (default ``reports/<dataset name>``); return the results (what ``pose.json`` holds).
 
     parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION]``.
     yaw_hypotheses: also score a third mode, ``pred+yaw`` (see :func:`run_split`); yaw_continuity: its score
-    lost per radian of yaw jump between frames of a sequence.
+    lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every sequence's
+    estimated motion (predicted orientation) there as BVH (see :func:`run_split`); True: ``<report>/bvh``.
     Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
     """
     from models import artifacts as art
@@ -558,10 +586,12 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
 
     out = Path(report) if report is not None else report_dir(ds.name)
     out.mkdir(parents=True, exist_ok=True)
+    if bvh_dir is True:
+        bvh_dir = out / "bvh"
     log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
     col: dict = {}
     table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=out, n_pictures=n_pictures,
-                                max_frames=max_frames, collect=col, est_hyp=est_hyp)
+                                max_frames=max_frames, collect=col, est_hyp=est_hyp, bvh_dir=bvh_dir)
 
     part_scores = {}
     stored = stored_part_metrics(ds, split, pmodel)
@@ -607,11 +637,11 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
                    "frames": runtime.get("calibration_frames", 0), "saved": str(saved) if saved else None,
                    "source": "--calibrate-on" if calibrate_on is not None else "the part model's training data"}
     extra = {"models": models, "calibration": calibration, "parts": part_scores, "part_pictures": part_pics,
-             "orientation": ori}
+             "orientation": ori, "bvh": {"dir": str(bvh_dir), "files": col.get("bvh", [])} if bvh_dir else None}
     write_bytes_atomic(out / "pose.md", markdown(ds, table, pictures, runtime, split, extra).encode())
     result = {"dataset": {"id": ds.id, "name": ds.name, "root": str(ds.root), "manifest_sha256": ds.manifest_sha256},
               "split": split, "models": models, "same_training_data": same, "calibration": calibration,
-              "runtime": runtime,
+              "runtime": runtime, "bvh": extra["bvh"],
               "parts": {k: {kk: vv for kk, vv in v.items() if kk != "confusion"} for k, v in part_scores.items()},
               "orientation": {k: v for k, v in ori.items() if k != "pictures"},
               "rows": table, "overall": {m: _overall(table, m) for m in MODES if _overall(table, m)},
