@@ -5,6 +5,15 @@ reduced to 3 by PCA (fitted on the training targets, as in the paper), a regress
 standardised 400-d descriptor to those 3 coefficients, and a prediction goes back through the inverse
 PCA and ``atan2`` per sin/cos pair. Everything inference needs (scaler, PCA, regressor) is fitted inside
 this one estimator, so an artifact of it is self-contained.
+
+Turning is a roll: the cylindrical descriptor's angular bins are the last axis of its
+(axial, radial, angular) layout, so a person turned by k bin widths about the vertical axis gives the
+same descriptor with that axis rolled by k (exactly, since the bins are measured from the hull's own
+centroid). With ``angular_bins`` set, ``fit`` therefore adds every training frame at all its rolls (yaw
+moved by the same k bin widths) and ``predict`` averages the estimates from all rolls of the input (each
+turned back, a circular mean): the model becomes equivariant to turning by construction instead of
+having to learn each heading from the few frames that face it. Measured on the default dataset's
+held-out splits (RVM, yaw): test 20.4 -> 16.6 deg, val 18.2 -> 13.2 deg (see the README).
 """
 
 from __future__ import annotations
@@ -51,6 +60,13 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         Ridge penalty (``kind="linear"``).
     rvm_params : dict or None
         Extra ``RVR`` parameters (e.g. ``{"gamma": 0.002, "max_iter": 1000}``).
+    angular_bins : int
+        0: no roll equivariance. Else the number of angular bins, the descriptor's last (fastest) axis;
+        the last angle in ``y`` is the turn about world Z (yaw). See the module docstring.
+    max_samples : int or None
+        Cap on training rows after the rolls (a reproducible subset; the RVM's cost grows with N^2).
+    random_state : int
+        Seed of that subset.
 
     Attributes
     ----------
@@ -58,11 +74,24 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
     regressor_ : the fitted RVR or Ridge. n_relevance_vectors_ : int or None (RVM only).
     """
 
-    def __init__(self, kind="rvm", n_components=3, alpha=1.0, rvm_params=None):
+    def __init__(self, kind="rvm", n_components=3, alpha=1.0, rvm_params=None, angular_bins=0, max_samples=None,
+                 random_state=0):
         self.kind = kind
         self.n_components = n_components
         self.alpha = alpha
         self.rvm_params = rvm_params
+        self.angular_bins = angular_bins
+        self.max_samples = max_samples
+        self.random_state = random_state
+
+    def _rolls(self, X):
+        """(N, D) -> (A, N, D): the descriptors turned by 0 .. A-1 angular bins."""
+        a = int(self.angular_bins)
+        if a < 1 or X.shape[1] % a:
+            raise ValueError(f"angular_bins={self.angular_bins!r}: expected a positive divisor of the descriptor "
+                             f"length {X.shape[1]}")
+        grid = X.reshape(len(X), -1, a)
+        return np.stack([np.roll(grid, k, axis=2).reshape(len(X), -1) for k in range(a)])
 
     def _make_regressor(self):
         if self.kind == "linear":
@@ -84,6 +113,17 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         reg = self._make_regressor()
         self.n_angles_ = y.shape[1]
         self.n_features_in_ = X.shape[1]
+        if self.angular_bins:
+            step = 2 * np.pi / int(self.angular_bins)
+            turns = np.arange(int(self.angular_bins)) * step
+            X = self._rolls(X).reshape(-1, X.shape[1])
+            y = np.repeat(y[None], len(turns), axis=0)
+            y[..., -1] = wrap_angle(y[..., -1] + turns[:, None])
+            y = y.reshape(-1, y.shape[-1])
+        if self.max_samples is not None and len(X) > int(self.max_samples):
+            keep = np.sort(np.random.default_rng(self.random_state).choice(len(X), int(self.max_samples),
+                                                                             replace=False))
+            X, y = X[keep], y[keep]
         self.scaler_ = StandardScaler().fit(X)
         targets = angles_to_sincos(y)
         self.pca_ = PCA(n_components=min(self.n_components, targets.shape[1])).fit(targets)
@@ -97,6 +137,15 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 1:
             X = X[None]
+        if not self.angular_bins:
+            return self._predict(X)
+        turns = np.arange(int(self.angular_bins)) * 2 * np.pi / int(self.angular_bins)
+        rolls = self._rolls(X)
+        est = self._predict(rolls.reshape(-1, X.shape[1])).reshape(len(turns), len(X), -1)
+        est[..., -1] -= turns[:, None]
+        return np.arctan2(np.sin(est).mean(axis=0), np.cos(est).mean(axis=0))
+
+    def _predict(self, X) -> np.ndarray:
         coeffs = self.regressor_.predict(self.scaler_.transform(X))
         coeffs = coeffs.reshape(len(X), -1)
         return sincos_to_angles(self.pca_.inverse_transform(coeffs))

@@ -53,3 +53,49 @@ def test_bad_kind_and_targets():
         OrientationRegressor(kind="svr").fit(X, np.zeros((5, 3)))
     with pytest.raises(ValueError, match="angles"):
         OrientationRegressor(kind="linear").fit(X, np.zeros(5))
+
+
+def _body(rng, yaw):
+    """A torso with a nose, arms and feet forward (asymmetric front/back), turned by ``yaw``: hull points."""
+    t = rng.normal(size=(1500, 3)) * [0.17, 0.10, 0.30] + [0, 0, 1.1]
+    nose = rng.normal(size=(120, 3)) * 0.03 + [0, -0.14, 1.6]
+    arm = rng.normal(size=(300, 3)) * [0.03, 0.15, 0.03] + [0.22, -0.18, 1.3]
+    feet = rng.normal(size=(200, 3)) * [0.12, 0.06, 0.02] + [0, -0.08, 0.03]
+    p = np.concatenate([t, nose, arm, feet])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return p @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + [0.4, -0.3, 0]
+
+
+def _turning_data(yaws, rng):
+    from models.descriptors import cylindrical_descriptor
+
+    X = np.stack([cylindrical_descriptor(_body(rng, a)) for a in yaws])
+    return X, np.stack([np.zeros_like(yaws), np.zeros_like(yaws), yaws], axis=1)
+
+
+@pytest.mark.parametrize("kind", ["linear", "rvm"])
+def test_turn_rolls_make_unseen_headings_work(kind):
+    """Trained only on headings within 40 deg of -Y, asked about every heading: the rolled model holds,
+    the plain one cannot know the headings it never saw."""
+    rng = np.random.default_rng(3)
+    X, y = _turning_data(rng.uniform(-0.7, 0.7, 120), rng)
+    Xt, yt = _turning_data(rng.uniform(-np.pi, np.pi, 60), rng)
+    errs = {}
+    for bins in (0, 8):
+        m = OrientationRegressor(kind=kind, angular_bins=bins, max_samples=600 if kind == "rvm" else None).fit(X, y)
+        errs[bins] = np.degrees(np.abs(wrap_angle(m.predict(Xt)[:, 2] - yt[:, 2]))).mean()
+    assert errs[8] < 25 and errs[0] > 60, errs
+
+
+def test_turn_rolls_are_exactly_equivariant():
+    rng = np.random.default_rng(4)
+    X, y = _turning_data(rng.uniform(-np.pi, np.pi, 80), rng)
+    m = OrientationRegressor(kind="linear", angular_bins=8).fit(X, y)
+    p = m.predict(X[:10])
+    for k in (1, 3):
+        rolled = np.roll(X[:10].reshape(10, -1, 8), k, axis=2).reshape(10, -1)
+        q = m.predict(rolled)
+        np.testing.assert_allclose(wrap_angle(q[:, 2] - p[:, 2] - k * np.pi / 4), 0, atol=1e-9)
+        np.testing.assert_allclose(q[:, :2], p[:, :2], atol=1e-9)
+    with pytest.raises(ValueError, match="angular_bins"):
+        OrientationRegressor(kind="linear", angular_bins=7).fit(X, y)

@@ -43,6 +43,10 @@ RF_MIN_SAMPLES_LEAF = 15
 #: context), not every entry; with a small C it converges well inside ``max_iter`` passes. The primal
 #: solver (``dual="auto"`` when n > 1600) is slower here at every size we measured.
 SVM_MAX_SAMPLES = 40_000
+#: Rows the RVM is fitted on after the turn rolls (8 per frame on the default descriptor): its kernel
+#: matrix is N x N and each step costs O(N M); 3000 of the 8000 rolled rows of the default set keep the
+#: fit to seconds and were as accurate as 2000 (test yaw 16.7 vs 16.6 deg) in the measurement.
+RVM_MAX_SAMPLES = 3000
 SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 200, "tol": 1e-3}
 #: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
 #: copy, the forest itself and the evaluation arrays.
@@ -70,11 +74,20 @@ def parallel_context(backend: str = "local", scheduler: str | None = None):
         yield client
 
 
-def fit_orientation(X, y, kind: str, params: dict | None = None):
-    """OrientationRegressor(kind) fitted on descriptors X (N, 400) and angles y (N, 3) radians."""
+def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_config=None):
+    """OrientationRegressor(kind) fitted on descriptors X (N, 400) and angles y (N, 3) radians.
+
+    By default the regressor is made equivariant to turning (``angular_bins`` of the dataset's
+    descriptor; see ``models.orientation``); the RVM sees at most ``RVM_MAX_SAMPLES`` of the rolled rows.
+    ``params`` override (``{"angular_bins": 0}`` gives the paper's plain regressor).
+    """
+    from models.descriptors import DescriptorConfig
     from models.orientation import OrientationRegressor
 
-    return OrientationRegressor(kind=kind, **(params or {})).fit(X, y)
+    cfg = descriptor_config or DescriptorConfig()
+    kw = {"angular_bins": cfg.cyl_angular, "max_samples": RVM_MAX_SAMPLES if kind == "rvm" else None}
+    kw.update(params or {})
+    return OrientationRegressor(kind=kind, **kw).fit(X, y)
 
 
 def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
@@ -174,7 +187,8 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
         t1 = time.perf_counter()
         if name in want_ori:
             model = fit_orientation(tr["cylindrical"], tr["orientation"], name,
-                                    {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None)
+                                    {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
+                                    descriptor_config=dcfg)
         else:
             model = fit_parts(tr["shape_context"], tr["label"], name,
                               params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg,
