@@ -253,39 +253,117 @@ def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> 
     return out
 
 
+def _reference_angle_bins(dx, dy, dz, c: DescriptorConfig):
+    """(e, a) float32 elevation / azimuth bins of offsets (m,) float32, by the reference's operations."""
+    e_scale = np.float32(c.sc_elevation / np.pi)
+    a_scale = np.float32(c.sc_azimuth / (2 * np.pi))
+    half_pi, pi = np.float32(np.pi / 2), np.float32(np.pi)
+    h2 = dx * dx
+    h2 += dy * dy
+    az = np.arctan2(dy, dx)
+    el = np.arctan2(dz, np.sqrt(h2))
+    el += half_pi
+    el *= e_scale
+    np.floor(el, out=el)
+    np.minimum(el, c.sc_elevation - 1, out=el)
+    az += pi
+    az *= a_scale
+    np.floor(az, out=az)
+    np.minimum(az, c.sc_azimuth - 1, out=az)
+    return el, az
+
+
+def _radial_bins(r, log_c, inv, n_r):
+    """The reference's float32 radial bins of distances r (float32)."""
+    with np.errstate(divide="ignore"):
+        v = np.log(r)
+    v -= log_c
+    v *= inv
+    np.floor(v, out=v)
+    np.clip(v, 0, n_r - 1, out=v)
+    return v
+
+
+#: float32 steps searched on each side of a radial edge (see ``_radial_thresholds``).
+_WINDOW = 1 << 14
+
+
+def _radial_thresholds(log_c, inv, n_r):
+    """(n_r - 1,) float32 t_k: the smallest float32 distance the reference puts in radial bin >= k.
+
+    The reference's bin of r (float32 log, subtract, multiply, floor, clip) is computed for every float32
+    within ``_WINDOW`` steps of each ideal edge exp(log_c + k / inv), and must rise monotonically from
+    k - 1 to k there. Outside the windows it cannot change: 2**14 float32 steps move log r by >= 2**-10,
+    i.e. (log r - log_c) * inv by >= 2e-3 bins, against float32 errors of ~1e-5 bins. Then bin(r) =
+    #{k: r >= t_k} for every r. None when the search does not apply (the reference then runs)."""
+    out = []
+    for k in range(1, n_r):
+        with np.errstate(over="ignore", under="ignore"):
+            guess = np.float32(np.exp(float(log_c) + k / float(inv)))
+        if not (np.isfinite(guess) and guess > 1e-30 and guess < 1e30):
+            return None
+        b = int(guess.view(np.int32))
+        cand = np.arange(b - _WINDOW, b + _WINDOW + 1, dtype=np.int32).view(np.float32)
+        bins = _radial_bins(cand, log_c, inv, n_r)
+        if not (np.all(np.diff(bins) >= 0) and bins[0] < k <= bins[-1]):
+            return None
+        out.append(cand[np.argmax(bins >= k)])
+    t = np.array(out, dtype=np.float32)
+    return t if np.all(np.diff(t) > 0) else None
+
+
+def _zero_bins(c: DescriptorConfig):
+    """Exact bins of the reference's atan2 on signed zeros: the elevation bin of dz = +-0 (or -1 if the
+    signs of zero disagree) and the azimuth bins of (dy, dx) = (+-0, +-0), index 2 signbit(dy) + signbit(dx)."""
+    z = np.array([0.0, -0.0, 0.0, -0.0], dtype=np.float32)
+    h = np.array([1.0, 1.0, 0.0, 0.0], dtype=np.float32)
+    e, _ = _reference_angle_bins(h, np.zeros(4, np.float32), z, c)       # dx = h, dy = 0: horizontal h
+    e_zero = int(e[0]) if np.all(e == e[0]) else -1
+    sy = np.array([0.0, 0.0, -0.0, -0.0], dtype=np.float32)
+    sx = np.array([0.0, -0.0, 0.0, -0.0], dtype=np.float32)
+    _, a = _reference_angle_bins(sx, sy, np.ones(4, np.float32), c)
+    return e_zero, a.astype(np.int32)
+
+
 def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
-    """`_shape_context_reference` with the elementwise steps and the histogram compiled: the same
-    float32 operations in the same order (so the same bins), arctan2 / sqrt / log still numpy's, and
-    the scale summed chunk by chunk as the reference sums it. None without numba."""
+    """`_shape_context_reference`'s exact float32 result without a transcendental function per pair.
+
+    The mean pairwise distance is summed in another order (``kernels.pair_distance_sum``); used only if
+    its float32 log does not depend on that order (the two sums differ by < 1e-9 relative). Radial bins
+    by exact distance thresholds (`_radial_thresholds`), angle bins by a polynomial atan2 with the pairs
+    near a bin edge recomputed by the reference's own numpy operations (``kernels.shape_context_counts``).
+    None without numba or when a condition fails (the reference then runs)."""
     try:
         from models import kernels
     except ImportError:  # numba missing: the reference path is always available
         return None
     n = len(X)
+    if c.sc_radial > 16:
+        return None
     EA = c.sc_elevation * c.sc_azimuth
-    e_scale = np.float32(c.sc_elevation / np.pi)
-    a_scale = np.float32(c.sc_azimuth / (2 * np.pi))
-    half_pi, pi = np.float32(np.pi / 2), np.float32(np.pi)
-    ea = np.empty((n, n), dtype=np.int16)
-    logr = np.empty((n, n), dtype=np.float32)
-    rows = max(1, chunk_pairs // n)
-    bufs = [np.empty((min(rows, n), n), dtype=np.float32) for _ in range(5)]
-    rsum = 0.0
-    with np.errstate(divide="ignore"):
-        for a in range(0, n, rows):
-            b = min(a + rows, n)
-            dx, dy, dz, h2, r2 = (buf[: b - a] for buf in bufs)
-            kernels.pair_offsets(X, Y, Z, a, b, dx, dy, dz, h2, r2)
-            az = np.arctan2(dy, dx)
-            np.sqrt(h2, out=dx)
-            el = np.arctan2(dz, dx)
-            np.sqrt(r2, out=dy)
-            rsum += float(dy.sum(dtype=np.float64))
-            np.log(dy, out=logr[a:b])
-            kernels.angle_bins(el, az, half_pi, e_scale, pi, a_scale, c.sc_elevation, c.sc_azimuth, ea[a:b])
-    scale = rsum / (n * (n - 1))
-    if scale <= 0:
-        raise ValueError("shape_context: all sampled points coincide (mean pairwise distance is 0)")
-    log_c = np.float32(np.log(scale * c.r_min))
+    D = c.sc_dim
+    scale = kernels.pair_distance_sum(X, Y, Z) / (n * (n - 1))
+    if not scale > 0:
+        return None  # the reference raises its error
     inv = np.float32(c.sc_radial / np.log(c.r_max / c.r_min))
-    return kernels.radial_histogram(logr, ea, log_c, inv, c.sc_radial, EA, c.sc_dim)
+    log_c, lo, hi = (np.float32(np.log(scale * f * c.r_min)) for f in (1.0, 1 - 1e-9, 1 + 1e-9))
+    if not log_c == lo == hi:
+        return None
+    thr = _radial_thresholds(log_c, inv, c.sc_radial)
+    if thr is None:
+        return None
+    e_zero, a_zero = _zero_bins(c)
+    amb = np.empty((2, n * n // 64 + 64), dtype=np.int64)  # ~1e-4 of the pairs are near an edge
+    counts, m = kernels.shape_context_counts(X, Y, Z, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
+                                             kernels.SC_TOL, amb)
+    if m < 0:
+        return None
+    I, J = amb[0, :m], amb[1, :m]
+    dx, dy, dz = X[J] - X[I], Y[J] - Y[I], Z[J] - Z[I]
+    r = np.sqrt((dx * dx + dy * dy) + dz * dz)
+    rb = (r[:, None] >= thr[None, :]).sum(axis=1)
+    e, a = _reference_angle_bins(dx, dy, dz, c)
+    flat = I * D + rb * EA + e.astype(np.int64) * c.sc_azimuth + a.astype(np.int64)
+    if m and flat.min() < 0:
+        return None  # an uncapped -1 bin in row 0: the reference's behaviour (an error) decides
+    return kernels.counts_to_rows(counts, flat, n - 1)

@@ -1,14 +1,15 @@
-"""Compiled (numba) inner loops of the hull front end: the shape context's binning and the octree carve's
-footprint tests.
+"""Compiled (numba) inner loops of the runtime: the shape context's binning, the octree carve's footprint
+tests, the skeleton fit's kinematics and mean-shift.
 
 Imported lazily by ``models.descriptors`` and ``models.carve`` (numba is the one dependency beyond the
 runtime's numpy / scipy stack); each has a numpy reference path beside it that the tests compare with.
 
 Why own loops and not a library: the shape context must reproduce the float32 numpy pipeline of
-``descriptors._shape_context_reference`` bit for bit (datasets store it). So the transcendental functions
-(arctan2, sqrt, log) stay numpy's own float32 ufuncs, and only the exactly rounded elementwise steps
-(differences, products, sums, floor, clip) and the histogram are fused here: IEEE float32 + and * round
-the same in numba (no fused multiply-add without fastmath) as in numpy, so the bins are identical.
+``descriptors._shape_context_reference`` bit for bit (datasets store it), yet the float32 arctan2 / log per
+pair are most of its cost. So the exactly rounded elementwise steps (differences, products, sums, sqrt)
+are the reference's own (IEEE float32 + * sqrt round the same in numba, no fused multiply-add without
+fastmath), the log is replaced by exact distance thresholds, and the arctan2 by a polynomial whose bin
+is trusted only away from bin edges; the few pairs near an edge are binned by numpy's own operations.
 """
 
 from __future__ import annotations
@@ -17,71 +18,6 @@ import math
 
 import numpy as np
 from numba import njit
-
-
-@njit(cache=True)
-def pair_offsets(X, Y, Z, a, b, dx, dy, dz, h2, r2):
-    """Rows a..b of the pair tables: d = p_j - p_i (float32), h2 = dx^2 + dy^2, r2 = h2 + dz^2, rounded
-    step by step in float32 exactly as the reference's ``h2 = dx*dx; h2 += dy*dy; dz *= dz; h2 += dz``."""
-    n = X.shape[0]
-    for i in range(a, b):
-        xi, yi, zi = X[i], Y[i], Z[i]
-        for j in range(n):
-            ex = X[j] - xi
-            ey = Y[j] - yi
-            ez = Z[j] - zi
-            hh = ex * ex + ey * ey
-            dx[i - a, j] = ex
-            dy[i - a, j] = ey
-            dz[i - a, j] = ez
-            h2[i - a, j] = hh
-            r2[i - a, j] = hh + ez * ez
-
-
-@njit(cache=True)
-def angle_bins(el, az, half_pi, e_scale, pi, a_scale, n_el, n_az, out):
-    """out = e * A + a from float32 elevation / azimuth angles, as the reference: floor((angle + offset)
-    * scale) capped at n - 1 (no lower clip: the reference has none)."""
-    rows, n = el.shape
-    for i in range(rows):
-        for j in range(n):
-            e = math.floor((el[i, j] + half_pi) * e_scale)
-            t = math.floor((az[i, j] + pi) * a_scale)
-            out[i, j] = min(e, n_el - 1) * n_az + min(t, n_az - 1)
-
-
-@njit(cache=True)
-def radial_histogram(logr, ea, log_c, inv, n_r, EA, D):
-    """(n, D) float32 shape contexts: counts of the pairs i != j in bin r*EA + ea[i, j] of row i,
-    r = clip(floor((log r - log_c) * inv), 0, n_r - 1) in float32, divided by float32(n - 1) as the
-    reference divides its float32 counts. An index outside the row (the reference's uncapped azimuth -1
-    at e = r = 0) lands in the previous row, as in the reference's flat bincount (row 0: dropped)."""
-    n = logr.shape[0]
-    out = np.empty((n, D), dtype=np.float32)
-    cur = np.zeros(D + 1, dtype=np.int32)   # cur[0]: an index -1, which belongs to the previous row
-    prev = np.zeros(D + 1, dtype=np.int32)
-    top = np.float32(n_r - 1)
-    zero = np.float32(0)
-    den = np.float32(n - 1)
-    k = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        for j in range(n):  # branch-free, so it vectorises
-            v = np.floor((logr[i, j] - log_c) * inv)
-            v = max(zero, min(top, v))  # -inf (a duplicate sample, r = 0) -> 0
-            k[j] = np.int64(v) * EA + ea[i, j] + 1
-        k[i] = -1  # the self-pair
-        cur[:] = 0
-        for j in range(n):
-            if k[j] >= 0:
-                cur[k[j]] += 1
-        if i > 0:
-            prev[D] += cur[0]
-            for b in range(D):
-                out[i - 1, b] = np.float32(prev[b + 1]) / den
-        prev, cur = cur, prev
-    for b in range(D):
-        out[n - 1, b] = np.float32(prev[b + 1]) / den
-    return out
 
 
 @njit(cache=True)
@@ -272,3 +208,162 @@ def mean_shift_modes(x, w, h, floor, start, n_iter, tol):
             f += w[p, j] * math.exp(-math.sqrt(dx * dx + dy * dy + dz * dz) * inv_h)
         conf[p] = f / N
     return out, conf
+
+
+#: Odd minimax-like polynomial for atan on [0, 1] (degree 13): |error| < 3.3e-7 rad evaluated in float32,
+#: far inside ``SC_TOL`` (the tests measure it).
+ATAN_COEFFS = (0.99999611, -0.33317368, 0.19807816, -0.13233342, 0.07962367, -0.03360422, 0.00681179)
+#: Half-width, in bin units, of the band around a bin edge where the polynomial's angle does not decide
+#: the bin: such pairs go back to numpy's float32 arctan2 (``descriptors._edge_pairs``). 1e-4 of a bin is
+#: ~3e-5 rad, 100x the polynomial's error plus the reference's own float32 rounding (~1e-6 rad).
+SC_TOL = 1e-4
+
+
+@njit(cache=True, inline="always")
+def _atan_ratio(y, x):
+    """atan2 for |y|, |x| (float32, not both 0) in [0, pi/2], by the polynomial on min / max."""
+    mn, mx = min(y, x), max(y, x)
+    a = mn / max(mx, np.float32(1e-30))  # both 0: 0 (the callers replace that case)
+    s = a * a
+    c0, c1, c2, c3, c4, c5, c6 = ATAN_COEFFS
+    p = np.float32(c6)
+    p = p * s + np.float32(c5)
+    p = p * s + np.float32(c4)
+    p = p * s + np.float32(c3)
+    p = p * s + np.float32(c2)
+    p = p * s + np.float32(c1)
+    p = p * s + np.float32(c0)
+    p = p * a
+    return np.float32(math.pi / 2) - p if y > x else p
+
+
+@njit(cache=True, fastmath={"reassoc"})
+def _sum64(v, m):
+    """float64 sum of v[:m] in any order (vectorised; ``reassoc`` here only, never on the pair maths)."""
+    s = 0.0
+    for j in range(m):
+        s += np.float64(v[j])
+    return s
+
+
+@njit(cache=True)
+def pair_distance_sum(X, Y, Z):
+    """Sum over ordered pairs i != j of the reference's float32 distance sqrt((dx^2 + dy^2) + dz^2),
+    in float64: each unordered pair once, doubled (d_ji = -d_ij exactly, so both distances are equal)."""
+    n = X.shape[0]
+    r = np.empty(n, dtype=np.float32)
+    total = 0.0
+    for i in range(n - 1):
+        xi, yi, zi = X[i], Y[i], Z[i]
+        m = n - i - 1
+        for j in range(m):
+            ex = X[i + 1 + j] - xi
+            ey = Y[i + 1 + j] - yi
+            ez = Z[i + 1 + j] - zi
+            r[j] = np.sqrt((ex * ex + ey * ey) + ez * ez)
+        total += _sum64(r, m)
+    return 2.0 * total
+
+
+@njit(cache=True)
+def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
+    """(n, D) uint16 shape-context counts of the reference's bins, and the pairs it could not decide.
+
+    Per pair (float32, as the reference): d = p_j - p_i, h = sqrt(dx^2 + dy^2), r = sqrt(h^2 + dz^2).
+    Radial bin = number of thresholds ``r_thr`` (16, padded with +inf) at or below r: the thresholds are
+    where the reference's float32 log binning steps (``descriptors._radial_thresholds``), so this is exact.
+    Angles: the polynomial atan2 (``_atan_ratio``) to ~3e-7 rad; its bin is the reference's unless the
+    angle lies within ``tol`` bins of an edge (interior edges for elevation, every edge for azimuth,
+    whose first and last meet at +-pi): those pairs are written to ``amb`` (2, cap) as (i, j) and left
+    out of the counts. Exact cases: dz == 0 gives elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0),
+    dx == dy == 0 gives azimuth bin ``a_zero[2 * signbit(dy) + signbit(dx)]`` (atan2 of signed zeros);
+    -1 in either means "no shortcut" (undecided). Returns (counts, number of undecided pairs), or
+    (counts, -1) when ``amb`` overflowed.
+    """
+    n = X.shape[0]
+    EA = n_el * n_az
+    D = (r_thr.shape[0] + 1) * EA
+    counts = np.zeros((n, D), dtype=np.uint16)
+    k = np.empty(n, dtype=np.int32)
+    e_sc = np.float32(n_el / math.pi)
+    a_sc = np.float32(n_az / (2.0 * math.pi))
+    hp, pi = np.float32(math.pi / 2), np.float32(math.pi)
+    half = np.float32(0.5)
+    e_top = np.float32(n_el - 0.5)
+    e_last, a_last, n_az32 = np.int32(n_el - 1), np.int32(n_az - 1), np.int32(n_az)
+    EA = np.int32(EA)
+    e_zero, e_zero_amb = np.int32(e_zero), e_zero < 0
+    a_z0, a_z1, a_z2, a_z3 = (np.int32(a_zero[0]), np.int32(a_zero[1]), np.int32(a_zero[2]),
+                              np.int32(a_zero[3]))
+    ftol = np.float32(tol)
+    zero = np.float32(0)
+    t = np.empty(16, dtype=np.float32)
+    t[:] = np.inf
+    t[: r_thr.shape[0]] = r_thr
+    t0, t1, t2, t3, t4, t5, t6, t7 = t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7]
+    t8, t9, t10, t11, t12, t13, t14, t15 = t[8], t[9], t[10], t[11], t[12], t[13], t[14], t[15]
+    cap = amb.shape[1]
+    m = 0
+    for i in range(n):
+        xi, yi, zi = X[i], Y[i], Z[i]
+        for j in range(n):  # branch-free (selects), so it vectorises
+            ex = X[j] - xi
+            ey = Y[j] - yi
+            ez = Z[j] - zi
+            hh = ex * ex + ey * ey
+            h = np.sqrt(hh)
+            r = np.sqrt(hh + ez * ez)
+            rb = (np.int32(r >= t0) + np.int32(r >= t1) + np.int32(r >= t2) + np.int32(r >= t3)
+                  + np.int32(r >= t4) + np.int32(r >= t5) + np.int32(r >= t6) + np.int32(r >= t7)
+                  + np.int32(r >= t8) + np.int32(r >= t9) + np.int32(r >= t10) + np.int32(r >= t11)
+                  + np.int32(r >= t12) + np.int32(r >= t13) + np.int32(r >= t14) + np.int32(r >= t15))
+            # elevation: atan2(dz, h), h >= 0 (selects, not branches, keep the loop vectorisable)
+            th = _atan_ratio(abs(ez), h)
+            th = -th if ez < zero else th
+            ve = (th + hp) * e_sc
+            ie = min(max(np.int32(np.floor(ve)), np.int32(0)), e_last)
+            e_amb = (abs(ve - np.floor(ve + half)) < ftol) & (ve > half) & (ve < e_top)
+            ez0 = ez == zero
+            ie = e_zero if ez0 else ie
+            e_amb = e_zero_amb if ez0 else e_amb
+            # azimuth: atan2(dy, dx)
+            ta = _atan_ratio(abs(ey), abs(ex))
+            ta = pi - ta if ex < zero else ta
+            ta = -ta if ey < zero else ta
+            va = (ta + pi) * a_sc
+            ia = min(max(np.int32(np.floor(va)), np.int32(0)), a_last)
+            a_amb = abs(va - np.floor(va + half)) < ftol
+            sy = math.copysign(1.0, ey) < 0
+            sx = math.copysign(1.0, ex) < 0
+            a0 = (a_z3 if sx else a_z2) if sy else (a_z1 if sx else a_z0)
+            both0 = (ex == zero) & (ey == zero)
+            ia = a0 if both0 else ia
+            a_amb = (a0 < 0) if both0 else a_amb
+            kk = rb * EA + ie * n_az32 + ia
+            k[j] = np.int32(-1) if (e_amb | a_amb) else kk
+        k[i] = -2  # the self-pair
+        for j in range(n):
+            kk = k[j]
+            if kk >= 0:
+                counts[i, kk] += 1
+            elif kk == -1:
+                if m == cap:
+                    return counts, -1  # a lattice-aligned frame (e.g. yaw 0): the reference is faster
+                amb[0, m] = i
+                amb[1, m] = j
+                m += 1
+    return counts, m
+
+
+@njit(cache=True)
+def counts_to_rows(counts, extra, den):
+    """float32 rows (counts + one per flat index in ``extra``) / den, as the reference divides."""
+    flat = counts.ravel()
+    for q in range(extra.shape[0]):
+        flat[extra[q]] += 1
+    out = np.empty(counts.shape, dtype=np.float32)
+    d = np.float32(den)
+    for i in range(counts.shape[0]):
+        for b in range(counts.shape[1]):
+            out[i, b] = np.float32(counts[i, b]) / d
+    return out

@@ -165,3 +165,63 @@ def test_compiled_shape_context_equals_numpy_reference_bit_for_bit(yaw):
         assert ref.dtype == fast.dtype == np.float32
         assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
         assert np.allclose(fast.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_exactly(monkeypatch):
+    """A generic yaw on a voxel lattice (plus scattered points) with duplicate samples: the compiled path
+    must decide every pair
+    itself (the reference never runs), must meet pairs near a bin edge (handed to numpy's operations)
+    and the exact zero cases (dz = 0, dx = dy = 0, r = 0), and give the reference's bits."""
+    pytest.importorskip("numba")
+    from models import descriptors, kernels
+
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(7), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
+    pts = np.r_[(g + 0.5) * 0.015, _body(np.random.default_rng(6), 1200) * 0.2]   # lattice + continuous
+    sample = np.sort(np.r_[sample_voxels(len(pts), 1500, np.random.default_rng(5)), [3, 3, 40]])
+    origin = pts.mean(axis=0)
+    ref = shape_context(pts, sample, origin, 0.61, reference=True)
+    seen = []
+    counts = kernels.shape_context_counts
+
+    def spy(*args):
+        out = counts(*args)
+        seen.append(out[1])
+        return out
+
+    def no_reference(*args):
+        raise AssertionError("the reference ran")
+
+    monkeypatch.setattr(kernels, "shape_context_counts", spy)
+    monkeypatch.setattr(descriptors, "_shape_context_reference", no_reference)
+    fast = shape_context(pts, sample, origin, 0.61)
+    assert seen and seen[0] > 0
+    assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
+
+
+def test_polynomial_atan_is_far_inside_the_edge_band():
+    """The compiled angle must be within a small fraction of SC_TOL bins of the true angle (float32)."""
+    pytest.importorskip("numba")
+    from numba import njit
+
+    from models import kernels
+
+    f = njit(lambda y, x: kernels._atan_ratio(y, x))
+    rng = np.random.default_rng(0)
+    y = np.abs(rng.normal(size=3000)).astype(np.float32)
+    x = np.abs(rng.normal(size=3000)).astype(np.float32)
+    y[:3], x[:3] = [0, 1, 1], [1, 0, 1]
+    got = np.array([f(a, b) for a, b in zip(y, x, strict=True)], dtype=np.float64)
+    err = np.abs(got - np.arctan2(y.astype(np.float64), x.astype(np.float64))).max()
+    bin_rad = np.pi / 10
+    assert err < kernels.SC_TOL * bin_rad / 30
+
+
+def test_radial_thresholds_reproduce_the_reference_bins():
+    from models.descriptors import _radial_bins, _radial_thresholds
+
+    log_c, inv = np.float32(-3.3), np.float32(10 / np.log(64))
+    t = _radial_thresholds(log_c, inv, 10)
+    assert t.shape == (9,) and np.all(np.diff(t) > 0)
+    near = (t.view(np.int32)[:, None] + np.arange(-300, 301)[None]).ravel().view(np.float32)
+    r = np.r_[near, np.float32(0), np.random.default_rng(1).uniform(0, 10, 5000).astype(np.float32)]
+    np.testing.assert_array_equal((r[:, None] >= t[None]).sum(1), _radial_bins(r, log_c, inv, 10))
