@@ -6,6 +6,7 @@ Both are used at data time and at inference time, so their settings travel insid
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -312,17 +313,26 @@ def _radial_thresholds(log_c, inv, n_r):
     return t if np.all(np.diff(t) > 0) else None
 
 
+@functools.cache
 def _zero_bins(c: DescriptorConfig):
-    """Exact bins of the reference's atan2 on signed zeros: the elevation bin of dz = +-0 (or -1 if the
-    signs of zero disagree) and the azimuth bins of (dy, dx) = (+-0, +-0), index 2 signbit(dy) + signbit(dx)."""
+    """Bins of the reference's atan2 where an offset component is (signed) zero, whose value C99 Annex F
+    fixes whatever the other magnitude: the elevation bin of dz = +-0 (-1: the signs of zero disagree),
+    and (16,) azimuth bins indexed 8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx) (-1: entries
+    12..15, never special, or values that vary with the magnitude here)."""
     z = np.array([0.0, -0.0, 0.0, -0.0], dtype=np.float32)
     h = np.array([1.0, 1.0, 0.0, 0.0], dtype=np.float32)
     e, _ = _reference_angle_bins(h, np.zeros(4, np.float32), z, c)       # dx = h, dy = 0: horizontal h
     e_zero = int(e[0]) if np.all(e == e[0]) else -1
-    sy = np.array([0.0, 0.0, -0.0, -0.0], dtype=np.float32)
-    sx = np.array([0.0, -0.0, 0.0, -0.0], dtype=np.float32)
-    _, a = _reference_angle_bins(sx, sy, np.ones(4, np.float32), c)
-    return e_zero, a.astype(np.int32)
+    mags = np.geomspace(1e-7, 1e3, 64).astype(np.float32)
+    table = np.full(16, -1, dtype=np.int32)
+    for k in range(12):
+        sy, sx = (-1.0 if k & 2 else 1.0), (-1.0 if k & 1 else 1.0)
+        dy = np.float32(sy) * (mags if k & 4 else np.zeros_like(mags))
+        dx = np.float32(sx) * (mags if k & 8 else np.zeros_like(mags))
+        _, a = _reference_angle_bins(dx, dy, np.ones_like(mags), c)
+        if np.all(a == a[0]):
+            table[k] = int(a[0])
+    return e_zero, table
 
 
 def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
@@ -353,7 +363,8 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
     if thr is None:
         return None
     e_zero, a_zero = _zero_bins(c)
-    amb = np.empty((2, n * n // 64 + 64), dtype=np.int64)  # ~1e-4 of the pairs are near an edge
+    # ~1e-4 of the pairs lie near an edge; a lattice-aligned frame (yaw exactly 0) puts ~10% on one
+    amb = np.empty((2, n * n // 4 + 64), dtype=np.int32)
     counts, m = kernels.shape_context_counts(X, Y, Z, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
                                              kernels.SC_TOL, amb)
     if m < 0:

@@ -275,9 +275,10 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
     Angles: the polynomial atan2 (``_atan_ratio``) to ~3e-7 rad; its bin is the reference's unless the
     angle lies within ``tol`` bins of an edge (interior edges for elevation, every edge for azimuth,
     whose first and last meet at +-pi): those pairs are written to ``amb`` (2, cap) as (i, j) and left
-    out of the counts. Exact cases: dz == 0 gives elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0),
-    dx == dy == 0 gives azimuth bin ``a_zero[2 * signbit(dy) + signbit(dx)]`` (atan2 of signed zeros);
-    -1 in either means "no shortcut" (undecided). Returns (counts, number of undecided pairs), or
+    out of the counts. Exact cases (C99 Annex F values of atan2, whatever the magnitudes): dz == 0 gives
+    elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0); dx == 0 or dy == 0 gives azimuth bin
+    ``a_zero[8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx)]`` (``descriptors._zero_bins``); -1 in
+    either means "no shortcut" (undecided). Returns (counts, number of undecided pairs), or
     (counts, -1) when ``amb`` overflowed.
     """
     n = X.shape[0]
@@ -293,8 +294,9 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
     e_last, a_last, n_az32 = np.int32(n_el - 1), np.int32(n_az - 1), np.int32(n_az)
     EA = np.int32(EA)
     e_zero, e_zero_amb = np.int32(e_zero), e_zero < 0
-    a_z0, a_z1, a_z2, a_z3 = (np.int32(a_zero[0]), np.int32(a_zero[1]), np.int32(a_zero[2]),
-                              np.int32(a_zero[3]))
+    s0, s1, s2, s3 = np.int32(a_zero[0]), np.int32(a_zero[1]), np.int32(a_zero[2]), np.int32(a_zero[3])
+    s4, s5, s6, s7 = np.int32(a_zero[4]), np.int32(a_zero[5]), np.int32(a_zero[6]), np.int32(a_zero[7])
+    s8, s9, s10, s11 = np.int32(a_zero[8]), np.int32(a_zero[9]), np.int32(a_zero[10]), np.int32(a_zero[11])
     ftol = np.float32(tol)
     zero = np.float32(0)
     t = np.empty(16, dtype=np.float32)
@@ -333,12 +335,14 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
             va = (ta + pi) * a_sc
             ia = min(max(np.int32(np.floor(va)), np.int32(0)), a_last)
             a_amb = abs(va - np.floor(va + half)) < ftol
-            sy = math.copysign(1.0, ey) < 0
-            sx = math.copysign(1.0, ex) < 0
-            a0 = (a_z3 if sx else a_z2) if sy else (a_z1 if sx else a_z0)
-            both0 = (ex == zero) & (ey == zero)
-            ia = a0 if both0 else ia
-            a_amb = (a0 < 0) if both0 else a_amb
+            zx, zy = ex == zero, ey == zero
+            sy, sx = math.copysign(1.0, ey) < 0, math.copysign(1.0, ex) < 0
+            a_b = (s3 if sx else s2) if sy else (s1 if sx else s0)       # both zero
+            a_x = (s7 if sx else s6) if sy else (s5 if sx else s4)       # dx == 0 only
+            a_y = (s11 if sx else s10) if sy else (s9 if sx else s8)     # dy == 0 only
+            a0 = (a_b if zy else a_x) if zx else a_y
+            ia = a0 if (zx | zy) else ia
+            a_amb = (a0 < 0) if (zx | zy) else a_amb
             kk = rb * EA + ie * n_az32 + ia
             k[j] = np.int32(-1) if (e_amb | a_amb) else kk
         k[i] = -2  # the self-pair
@@ -348,7 +352,7 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
                 counts[i, kk] += 1
             elif kk == -1:
                 if m == cap:
-                    return counts, -1  # a lattice-aligned frame (e.g. yaw 0): the reference is faster
+                    return counts, -1  # most pairs on an edge: the reference is as fast
                 amb[0, m] = i
                 amb[1, m] = j
                 m += 1
