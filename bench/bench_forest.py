@@ -68,7 +68,7 @@ def _measure(model_path: str, rows: tuple[int, ...]) -> dict:
         onnx = ort.InferenceSession(onx.SerializeToString(), opts, providers=["CPUExecutionProvider"])
         onnx_note = "onnxruntime, 1 thread"
     out = {"load_seconds": round(load_s, 2), "flat_build_seconds": round(flat_build_s, 2),
-           "flat_mb": round(flat.nbytes / 2**20, 1), "nodes": int(len(flat.feature)),
+           "flat_mb": round(flat.nbytes / 2**20, 1), "nodes": flat.n_nodes,
            "mean_depth": float(flat.depth.mean()), "onnx": onnx_note, "rows": []}
     for n in rows:
         X, _ = _part_data(n, 1)

@@ -1,16 +1,22 @@
-"""Latency of the pose runtime per frame and stage on one core, the compiled paths against the numpy
-reference paths in the same run (``PoseEstimator(reference=True)``: numpy octree carve, numpy shape
-context, numpy kinematics in the fit), and frames/s over a 100-frame sequence (also with warm starts).
+"""Latency of the pose runtime per frame and stage on one core, the compiled paths against the reference
+paths in the same run, and frames/s over a 100-frame sequence (with and without warm starts).
+
+Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
+mean-shift and kinematics in the fit) with scikit-learn's own ``predict_proba`` for the parts; compiled
+path: the numba kernels and ``models.forest.FlatForest``. Frames are interleaved between the paths (a load
+change on the shared machine hits both alike); the shape contexts and part probabilities of the two
+paths are compared bit for bit.
 
 Input: the body model's mean body posed by built-in motions (numpy skinning), silhouettes rendered with
 pyrender into the default 4-view rig at 640 x 480, carved at 15 mm (the paper's setting), 2000 samples.
 Models: the trained ``orientation_rvm`` + ``parts_rf`` under the artifacts root when they load. Without
 them (``trained_models: false``) orientation and classification are not measured: the true orientation
 is given and the part probabilities are the sampled voxels' true labels (nearest posed vertex) blurred
-by seeded noise (0.8 one-hot + 0.2 sparse Dirichlet(0.1)), so carve, descriptors, mean-shift and the fit run on
-realistic inputs; the forest's latency is the artifacts benchmark's.
+by seeded noise (0.8 one-hot + 0.2 sparse Dirichlet(0.1)), so carve, descriptors, mean-shift and the fit
+run on realistic inputs; the forest's latency is then bench_forest's.
 
-Medians over frames (the machine is shared: the 1-minute load average is recorded beside the numbers).
+Medians over frames; run under ``taskset -c 0`` for one core (the 1-minute load average is recorded
+beside the numbers: above ~1.5 they are not the machine's).
 
     python -m bench.bench_pose [--artifacts DIR] [--frames N] [--sequence N]  -> bench/results/pose.json
 """
@@ -92,10 +98,10 @@ def _run_frames(ests, body, cams, frames, trained: bool, seed: int = 0):
     from models.descriptors import sample_voxels
 
     rng = np.random.default_rng(seed)
-    out = [([], [], []) for _ in ests]
+    out = [([], [], [], []) for _ in ests]
     for masks, R, root, verts in frames:
         probs = None
-        for (est, oracle), (times, errs, hulls) in zip(ests, out, strict=True):
+        for (est, oracle), (times, errs, hulls, proba) in zip(ests, out, strict=True):
             t0 = time.perf_counter()
             if trained:
                 res = est.estimate(masks, cams)
@@ -116,6 +122,7 @@ def _run_frames(ests, body, cams, frames, trained: bool, seed: int = 0):
             times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
             errs.append(float(np.linalg.norm(res.joints - _truth(body, R, root), axis=1).mean()))
             hulls.append(res.hull.ijk)
+            proba.append(res.probabilities)
     return out
 
 
@@ -147,10 +154,16 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         prior = SkeletonPrior.from_body(body)
         zeros = np.zeros(body.n_components)
 
+        if trained:
+            import copy
+
+            sklearn_parts = copy.copy(base.part_model)
+            sklearn_parts._forest = lambda: None  # PartClassifier without the FlatForest: scikit-learn's walk
+
         def make(reference: bool, warm: bool = False):
             if trained:
-                e = PoseEstimator(base.orientation_model, base.part_model, prior, runtime=base.runtime,
-                                  subject_coeffs=zeros, warm_start=warm, reference=reference)
+                e = PoseEstimator(base.orientation_model, sklearn_parts if reference else base.part_model, prior,
+                                  runtime=base.runtime, subject_coeffs=zeros, warm_start=warm, reference=reference)
                 return e, None
             oracle = _OracleParts()
             e = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=zeros, warm_start=warm,
@@ -160,8 +173,10 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         cams, frames = _scene(body, n_frames + 1)
         names = ("reference", "compiled")
         runs = _run_frames([make(True), make(False)], body, cams, frames, trained)
-        paths = {n: (t[1:], e[1:], h[1:]) for n, (t, e, h) in zip(names, runs, strict=True)}  # frame 0 warms up
+        paths = {n: (t[1:], e[1:], h[1:], p[1:]) for n, (t, e, h, p) in zip(names, runs, strict=True)}  # 0: warm-up
         same_hulls = all(np.array_equal(a, b) for a, b in zip(paths["reference"][2], paths["compiled"][2],
+                                                              strict=True))
+        same_proba = all(np.array_equal(a, b) for a, b in zip(paths["reference"][3], paths["compiled"][3],
                                                               strict=True))
         # Shape contexts, bit for bit, on the frames' hulls.
         from models.voxels import VoxelGrid
@@ -177,7 +192,7 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
 
         measured = [s for s in STAGES if trained or s not in ("orientation", "classification")]
         per_path = {}
-        for name, (times, errs, _) in paths.items():
+        for name, (times, errs, _, _) in paths.items():
             st = {s: _median_ms(times, s) for s in measured}
             per_path[name] = {"per_frame_ms": st, "sum_of_measured_stages_ms": round(sum(st.values()), 2),
                               "wall_ms": _median_ms(times, "wall"),
@@ -186,22 +201,21 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
                                                                          1e-9), 2)
                  for s in measured}
 
-        # A 100-frame sequence (consecutive walk frames at 30 fps).
+        # A 100-frame sequence (consecutive walk frames at 30 fps); the reference path is left out (~3x the time).
         _, seq = _scene(body, n_sequence, motion="walk")
         sequence = {}
-        kinds = (("reference", True, False), ("compiled", False, False), ("compiled_warm_start", False, True))
+        kinds = (("compiled", False, False), ("compiled_warm_start", False, True))
         ests = [make(ref, warm) for _, ref, warm in kinds]
         _run_frames(ests, body, cams, seq[:1], trained)  # compile / warm caches, then reset
         for e, _ in ests:
             e.reset()
         t0 = time.perf_counter()
         runs = _run_frames(ests, body, cams, seq, trained)
-        for (name, _, _), (times, errs, _) in zip(kinds, runs, strict=True):
+        for (name, _, _), (times, errs, _, _) in zip(kinds, runs, strict=True):
             total = sum(t["wall"] for t in times)
             sequence[name] = {"frames": len(seq), "frames_per_second": round(len(seq) / total, 2),
                               "wall_ms_median": _median_ms(times, "wall"),
-                              "fit_ms_median": _median_ms(times, "fit"),
-                              "mean_shift_ms_median": _median_ms(times, "mean_shift"),
+                              "per_frame_ms_median": {st: _median_ms(times, st) for st in measured},
                               "joint_error_mm": round(1000 * float(np.mean(errs)), 3)}
         sequence["bench_wall_s"] = round(time.perf_counter() - t0, 1)
     out = {
@@ -213,8 +227,11 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         "voxels_median": int(np.median([t["voxels"] for t in paths["compiled"][0]])),
         "paths": per_path, "speedup_reference_over_compiled": ratio,
         "hulls_identical": bool(same_hulls), "shape_contexts_bit_identical": bool(sc_equal),
+        "part_probabilities_identical_sklearn_vs_flat_forest": bool(same_proba) if trained else None,
         "sequence": sequence, "goal_ms": GOAL_MS, "kinect_fps_reference": KINECT_FPS,
         "timing": "median over frames, one thread (threadpool_limits(1)); run under `taskset -c 0` for one core",
+        "classification": ("reference: scikit-learn predict_proba (n_jobs=1); compiled: models.forest.FlatForest"
+                           if trained else None),
         "load_average_1min": round(os.getloadavg()[0], 2), "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(), "python": platform.python_version(),
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

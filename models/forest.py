@@ -30,40 +30,46 @@ _KERNEL = None
 #: Rows walked together through one tree: their next nodes are independent loads, so the CPU overlaps
 #: them instead of waiting on one unpredictable branch at a time.
 BLOCK = 16
+#: nodes[:, 0] holds the feature in its low bits and scikit-learn's missing_go_to_left in this bit.
+_NAN_LEFT_BIT = 30
 
 
-def _accumulate(X, feature, threshold, children, nan_left, roots, depth, leaf_row, leaf_start, leaf_class,
-                leaf_value, out, block):
+def _accumulate(X, nodes, thresholds, roots, depth, leaves, out, block):
     """out[i] += leaf value of row i in every tree (plain Python; compiled by ``_kernel``).
 
-    Leaves point to themselves, so a block of rows steps through tree t together (at most ``depth[t]``
-    steps, fewer once all its rows sit at leaves) with no per-row loop exit. A leaf's distribution is
-    stored sparse (its non-zero classes only): adding the zeros would not change a bit, and the table is
-    several times smaller, so it stays in cache."""
+    Tree by tree, all rows: one tree's nodes (~100 kB) stay in cache while every row walks it, where
+    row by row the whole forest (tens of MB) would stream through the cache for each block of rows; each
+    row still adds its trees in tree order, so the sums are the same. A node is one 16-byte record
+    (feature | nan bit, threshold, left, right; ``thresholds`` is the float32 view of the same memory),
+    one cache line per step. Leaves point to themselves, so a block of rows steps through a tree together
+    (at most ``depth[t]`` steps, fewer once all sit at leaves) with no per-row exit; a leaf's column 1
+    is the row of its entry count in ``leaves``, followed by its non-zero (value, class) pairs."""
     n = X.shape[0]
-    nodes = np.empty(block, np.int64)
-    for b0 in range(0, n, block):
-        m = min(n, b0 + block) - b0
-        for t in range(roots.shape[0]):
+    nodes_k = np.empty(block, np.int64)
+    mask = (1 << _NAN_LEFT_BIT) - 1
+    for t in range(roots.shape[0]):
+        for b0 in range(0, n, block):
+            m = min(n, b0 + block) - b0
             for k in range(m):
-                nodes[k] = roots[t]
+                nodes_k[k] = roots[t]
             for _ in range(depth[t]):
                 moved = False
                 for k in range(m):
-                    nd = nodes[k]
-                    x = X[b0 + k, feature[nd]]
-                    go = 1 if x > threshold[nd] else 0
+                    nd = nodes_k[k]
+                    fv = nodes[nd, 0]
+                    x = X[b0 + k, fv & mask]
+                    go = 1 if x > thresholds[nd, 1] else 0
                     if x != x:                          # NaN: scikit-learn's missing_go_to_left
-                        go = 0 if nan_left[nd] else 1
-                    nxt = children[nd, go]
+                        go = 0 if fv >> _NAN_LEFT_BIT else 1
+                    nxt = nodes[nd, 2 + go]
                     moved |= nxt != nd
-                    nodes[k] = nxt
+                    nodes_k[k] = nxt
                 if not moved:                           # every row of the block is at its leaf
                     break
             for k in range(m):
-                r = leaf_row[nodes[k]]
-                for j in range(leaf_start[r], leaf_start[r + 1]):
-                    out[b0 + k, leaf_class[j]] += leaf_value[j]
+                s = nodes[nodes_k[k], 1]
+                for j in range(s + 1, s + 1 + np.int64(leaves[s, 0])):
+                    out[b0 + k, np.int64(leaves[j, 1])] += leaves[j, 0]
 
 
 def _depths(children, roots, n_nodes):
@@ -105,24 +111,18 @@ def numba_available() -> bool:
 class FlatForest:
     """All trees of a single-output forest classifier as flat arrays (global node numbers).
 
-    feature, nan_left: (N,) per node; threshold: (N,) float32, scikit-learn's float64 threshold rounded
-    down to float32 (for a float32 input ``x <= t`` then holds exactly when scikit-learn's test does);
-    children: (N, 2) int32 left/right, a leaf's own number twice; roots: (T,) the first node of each
-    tree; depth: (T,) steps from root to the deepest leaf; leaf_row: (N,) leaf number of a leaf (-1 for a
-    split); leaf ``r``'s non-zero class fractions (its ``tree_.value`` row) are ``leaf_value[j]`` for classes
-    ``leaf_class[j]``, ``j`` in ``leaf_start[r]:leaf_start[r + 1]``.
+    nodes: (N, 4) int32 records [feature | missing_go_to_left << 30, threshold, left, right]; the
+    threshold is scikit-learn's float64 threshold rounded down to float32 (for a float32 input ``x <= t``
+    then holds exactly when scikit-learn's test does), stored as float32 bits; a leaf is [0, row, own,
+    own]: its children are itself and ``row`` indexes ``leaves``. leaves: (E, 2) float64, per leaf a row
+    [count, 0] then ``count`` rows [fraction, class] of its non-zero ``tree_.value`` entries, classes
+    ascending. roots: (T,) the first node of each tree; depth: (T,) steps from root to the deepest leaf.
     """
 
-    feature: np.ndarray
-    threshold: np.ndarray
-    children: np.ndarray
-    nan_left: np.ndarray
+    nodes: np.ndarray
     roots: np.ndarray
     depth: np.ndarray
-    leaf_row: np.ndarray
-    leaf_start: np.ndarray
-    leaf_class: np.ndarray
-    leaf_value: np.ndarray
+    leaves: np.ndarray
     n_features: int
     n_classes: int
 
@@ -132,8 +132,8 @@ class FlatForest:
         if getattr(forest, "n_outputs_", 1) != 1:
             raise ValueError("FlatForest: only single-output forests")
         n_classes = int(forest.n_classes_)
-        parts = {k: [] for k in ("feature", "threshold", "children", "nan_left", "leaf_row", "values")}
-        roots, offset, n_leaves = [], 0, 0
+        parts = {k: [] for k in ("feature", "threshold", "children", "nan_left", "leaf", "values")}
+        roots, offset = [], 0
         for est in forest.estimators_:
             t = est.tree_
             left, right = t.children_left, t.children_right
@@ -144,52 +144,60 @@ class FlatForest:
             parts["children"].append(np.stack([np.where(leaf, own, left + offset),
                                                np.where(leaf, own, right + offset)], axis=1))
             parts["nan_left"].append(t.missing_go_to_left)
-            rows = np.full(t.node_count, -1, dtype=np.int64)
-            rows[leaf] = n_leaves + np.arange(int(leaf.sum()))
-            parts["leaf_row"].append(rows)
+            parts["leaf"].append(leaf)
             parts["values"].append(t.value[leaf, 0, :n_classes])
             roots.append(offset)
             offset += t.node_count
-            n_leaves += int(leaf.sum())
         cat = {k: np.concatenate(v) for k, v in parts.items()}
-        if offset >= 2**31 or n_leaves >= 2**31:
-            raise ValueError("FlatForest: more than 2**31 nodes")
+        n_features = int(forest.n_features_in_)
         children = np.ascontiguousarray(cat["children"], dtype=np.int64)
         own = np.arange(offset)
         inner = children[:, 0] != own
         sizes = np.diff(np.append(roots, offset))
         tree_end = np.repeat(np.asarray(roots) + sizes, sizes)   # children must stay inside their own tree
-        n_features = int(forest.n_features_in_)
         # The kernel does not bounds-check: every walk must stay inside the table and end.
         if (inner & ((children.min(1) <= own) | (children.max(1) >= tree_end))).any() or \
                 (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
             raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
-        roots = np.asarray(roots, dtype=np.int64)
+        values = np.asarray(cat["values"], dtype=np.float64)
+        nz = values != 0
+        per_leaf = nz.sum(axis=1)
+        header = np.zeros(len(values) + 1, dtype=np.int64)       # row of each leaf's count in ``leaves``
+        np.cumsum(per_leaf + 1, out=header[1:])
+        if offset >= 2**31 or header[-1] >= 2**31 or n_features >= 2**_NAN_LEFT_BIT:
+            raise ValueError("FlatForest: more than 2**31 nodes or leaf entries")
+        leaves = np.zeros((header[-1], 2), dtype=np.float64)
+        leaves[header[:-1], 0] = per_leaf
+        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
+        rows = np.arange(len(leaf_idx)) + leaf_idx + 1           # entry q of leaf l: after l + 1 headers
+        leaves[rows, 0] = values[leaf_idx, leaf_cls]
+        leaves[rows, 1] = leaf_cls
         thr = cat["threshold"].astype(np.float64)
         with np.errstate(over="ignore"):
             t32 = thr.astype(np.float32)
         up = t32.astype(np.float64) > thr
         t32[up] = np.nextafter(t32[up], np.float32(-np.inf))     # round down: x <= t32 iff x <= thr
-        values = np.asarray(cat["values"], dtype=np.float64)
-        nz = values != 0
-        leaf_start = np.zeros(len(values) + 1, dtype=np.int64)
-        np.cumsum(nz.sum(axis=1), out=leaf_start[1:])
-        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
-        return cls(
-            feature=cat["feature"].astype(np.int32), threshold=t32, children=children.astype(np.int32),
-            nan_left=cat["nan_left"].astype(np.uint8), roots=roots, depth=_kernel()[1](children, roots, offset),
-            leaf_row=cat["leaf_row"].astype(np.int32), leaf_start=leaf_start, leaf_class=leaf_cls.astype(np.int32),
-            leaf_value=np.ascontiguousarray(values[leaf_idx, leaf_cls]), n_features=n_features, n_classes=n_classes,
-        )
+        nodes = np.empty((offset, 4), dtype=np.int32)
+        nodes[:, 0] = cat["feature"].astype(np.int32) | (cat["nan_left"].astype(np.int32) << _NAN_LEFT_BIT)
+        nodes[:, 1] = t32.view(np.int32)
+        nodes[cat["leaf"], 0] = 0
+        nodes[cat["leaf"], 1] = header[:-1]
+        nodes[:, 2:] = children
+        roots = np.asarray(roots, dtype=np.int64)
+        return cls(nodes=nodes, roots=roots, depth=_kernel()[1](children, roots, offset), leaves=leaves,
+                   n_features=n_features, n_classes=n_classes)
 
     @property
     def n_trees(self) -> int:
         return int(len(self.roots))
 
     @property
+    def n_nodes(self) -> int:
+        return int(len(self.nodes))
+
+    @property
     def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in ("feature", "threshold", "children", "nan_left", "roots", "depth",
-                                                     "leaf_row", "leaf_start", "leaf_class", "leaf_value"))
+        return sum(getattr(self, k).nbytes for k in ("nodes", "roots", "depth", "leaves"))
 
     def predict_proba(self, X) -> np.ndarray:
         """(n, n_features) -> (n, n_classes) float64: the mean of the trees' leaf class distributions."""
@@ -197,7 +205,6 @@ class FlatForest:
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
         out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
-        _kernel()[0](X, self.feature, self.threshold, self.children, self.nan_left, self.roots, self.depth,
-                     self.leaf_row, self.leaf_start, self.leaf_class, self.leaf_value, out, BLOCK)
+        _kernel()[0](X, self.nodes, self.nodes.view(np.float32), self.roots, self.depth, self.leaves, out, BLOCK)
         out /= self.n_trees
         return out

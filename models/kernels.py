@@ -168,32 +168,88 @@ def pose_batch(params, rest_heads, offsets, parents, free_index):
     return G, stack, rot
 
 
+#: exp by Cody-Waite reduction to |r| <= ln 2 / 2 and a degree-13 Taylor polynomial (relative error
+#: < 1e-15): libm's exp is a call per value, this vectorises.
+_LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 0.6931471803691238, 1.9082149292705877e-10
+_EXP_COEFFS = tuple(1.0 / math.factorial(k) for k in range(14))
+
+
+@njit(cache=True)
+def exp_nonpositive(a, out, bits):
+    """out[:m] = exp(a[:m]) for a <= 0 (m = len(a)); values below -708 give 0 (libm: < 3e-308)."""
+    m = a.shape[0]
+    c = _EXP_COEFFS
+    for j in range(m):
+        x = max(a[j], -708.0)
+        k = np.floor(x * _LOG2E + 0.5)
+        r = (x - k * _LN2_HI) - k * _LN2_LO
+        p = c[13]
+        p = p * r + c[12]
+        p = p * r + c[11]
+        p = p * r + c[10]
+        p = p * r + c[9]
+        p = p * r + c[8]
+        p = p * r + c[7]
+        p = p * r + c[6]
+        p = p * r + c[5]
+        p = p * r + c[4]
+        p = p * r + c[3]
+        p = p * r + c[2]
+        p = p * r + c[1]
+        p = p * r + c[0]
+        out[j] = p if a[j] >= -708.0 else 0.0
+        bits[j] = (np.int64(k) + 1023) << 52  # 2**k
+    scale = bits[:m].view(np.float64)
+    for j in range(m):
+        out[j] *= scale[j]
+
+
+@njit(cache=True, fastmath={"reassoc"})
+def _moments(px, py, pz, g, m):
+    """(sum g, sum g x, sum g y, sum g z) over the first m entries, in any order (vectorised)."""
+    s = sx = sy = sz = 0.0
+    for j in range(m):
+        s += g[j]
+        sx += g[j] * px[j]
+        sy += g[j] * py[j]
+        sz += g[j] * pz[j]
+    return s, sx, sy, sz
+
+
 @njit(cache=True)
 def mean_shift_modes(x, w, h, floor, start, n_iter, tol):
     """Weighted Laplacian-kernel mean-shift of ``models.meanshift.mean_shift``, one part at a time.
 
     x (N, 3); w (P, N) weights; h, floor (P,); start (P, 3). Each part iterates until its step is below
     ``tol`` or ``n_iter`` steps, as the numpy version; voxels of weight exactly 0 (most of a forest's
-    probabilities) are skipped, which changes nothing. Returns (centres (P, 3), confidence (P,)).
+    probabilities) are skipped, which changes nothing. A part's voxels are packed contiguous and the
+    kernel's exp is ``exp_nonpositive``, so the loops vectorise; sums run in another order than numpy's.
+    Returns (centres (P, 3), confidence (P,)).
     """
     P, N = w.shape
     out = start.copy()
     conf = np.zeros(P)
+    px, py, pz, pw = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    d, a, e, g = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    bits = np.empty(N, dtype=np.int64)
     for p in range(P):
         cx, cy, cz = out[p, 0], out[p, 1], out[p, 2]
         inv_h = 1.0 / h[p]
         fl = floor[p]
-        nz = np.flatnonzero(w[p])
+        m = 0
+        for j in range(N):
+            if w[p, j] != 0.0:
+                px[m], py[m], pz[m], pw[m] = x[j, 0], x[j, 1], x[j, 2], w[p, j]
+                m += 1
         for _ in range(n_iter):
-            s = sx = sy = sz = 0.0
-            for j in nz:
-                dx, dy, dz = x[j, 0] - cx, x[j, 1] - cy, x[j, 2] - cz
-                d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                g = w[p, j] * math.exp(-d * inv_h) / max(d, fl)
-                s += g
-                sx += g * x[j, 0]
-                sy += g * x[j, 1]
-                sz += g * x[j, 2]
+            for j in range(m):
+                dx, dy, dz = px[j] - cx, py[j] - cy, pz[j] - cz
+                d[j] = math.sqrt(dx * dx + dy * dy + dz * dz)
+                a[j] = -d[j] * inv_h
+            exp_nonpositive(a[:m], e, bits)
+            for j in range(m):
+                g[j] = pw[j] * e[j] / max(d[j], fl)
+            s, sx, sy, sz = _moments(px, py, pz, g, m)
             if not s > 1e-300:
                 break
             nx, ny, nz_ = sx / s, sy / s, sz / s
@@ -202,10 +258,13 @@ def mean_shift_modes(x, w, h, floor, start, n_iter, tol):
             if step < tol:
                 break
         out[p, 0], out[p, 1], out[p, 2] = cx, cy, cz
+        for j in range(m):
+            dx, dy, dz = px[j] - cx, py[j] - cy, pz[j] - cz
+            a[j] = -math.sqrt(dx * dx + dy * dy + dz * dz) * inv_h
+        exp_nonpositive(a[:m], e, bits)
         f = 0.0
-        for j in nz:
-            dx, dy, dz = x[j, 0] - cx, x[j, 1] - cy, x[j, 2] - cz
-            f += w[p, j] * math.exp(-math.sqrt(dx * dx + dy * dy + dz * dz) * inv_h)
+        for j in range(m):
+            f += pw[j] * e[j]
         conf[p] = f / N
     return out, conf
 
@@ -370,4 +429,67 @@ def counts_to_rows(counts, extra, den):
     for i in range(counts.shape[0]):
         for b in range(counts.shape[1]):
             out[i, b] = np.float32(counts[i, b]) / d
+    return out
+
+
+@njit(cache=True)
+def fit_residuals(params, stack, part_refs, part_w, centres, sw, cyl_refs, pairs, radii, frames, limits, ref,
+                  a3, a4, damp, intersect, with_limits):
+    """``SkeletonFitter._residuals`` for a batch (B, N_PARAMS) whose kinematics ``stack`` (B, 62, 3) is
+    known: the same terms, in the same order, with the same operation order per value.
+
+    Data: part p's target is part_w[p, 0] stack[part_refs[p, 0]] + part_w[p, 1] stack[part_refs[p, 1]]
+    (weights 1 / 0, or 0.5 / 0.5: exactly the averaging matrix product, whose other terms are zeros).
+    Intersection: closest points of the cylinder axes (``skeleton_fit._closest_params``), hinge on the
+    tapered radii; limits: hinge on each bone's (flexion, abduction, twist); damping on the bones."""
+    B = stack.shape[0]
+    P = part_refs.shape[0]
+    F = ref.shape[0]
+    NP = pairs.shape[0] if intersect else 0
+    NL = 3 * F if with_limits else 0
+    out = np.empty((B, 3 * P + NP + NL + 3 * F))
+    for b in range(B):
+        for p in range(P):
+            k1, k2 = part_refs[p, 0], part_refs[p, 1]
+            for a in range(3):
+                v = part_w[p, 0] * stack[b, k1, a] + part_w[p, 1] * stack[b, k2, a]
+                out[b, 3 * p + a] = (v - centres[p, a]) * sw[p]
+        o = 3 * P
+        for q in range(NP):
+            i, j = pairs[q, 0], pairs[q, 1]
+            p1, q1 = stack[b, cyl_refs[i, 0]], stack[b, cyl_refs[i, 1]]
+            p2, q2 = stack[b, cyl_refs[j, 0]], stack[b, cyl_refs[j, 1]]
+            d1 = q1 - p1
+            d2 = q2 - p2
+            r = p1 - p2
+            aa = (d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]) + 1e-12
+            e = (d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]) + 1e-12
+            f = d2[0] * r[0] + d2[1] * r[1] + d2[2] * r[2]
+            c = d1[0] * r[0] + d1[1] * r[1] + d1[2] * r[2]
+            bb = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+            den = aa * e - bb * bb
+            s = min(max((bb * f - c * e) / max(den, 1e-12), 0.0), 1.0) if den > 1e-12 else 0.0
+            t = (bb * s + f) / e
+            t_c = min(max(t, 0.0), 1.0)
+            if t != t_c:
+                s = min(max((bb * t_c - c) / aa, 0.0), 1.0)
+            dist2 = 0.0
+            for a in range(3):
+                g = p1[a] + s * d1[a] - p2[a] - t_c * d2[a]
+                dist2 += g * g
+            R1 = radii[i, 0] + s * (radii[i, 1] - radii[i, 0])
+            R2 = radii[j, 0] + t_c * (radii[j, 1] - radii[j, 0])
+            out[b, o + q] = a3 * max(0.0, R1 + R2 - math.sqrt(dist2))
+        o += NP
+        for n in range(F if with_limits else 0):
+            for i in range(3):
+                comp = 0.0
+                for j in range(3):
+                    comp += frames[n, i, j] * params[b, 6 + 3 * n + j]
+                over = max(0.0, comp - limits[n, i, 1]) + max(0.0, limits[n, i, 0] - comp)
+                out[b, o + 3 * n + i] = a4 * over
+        o += NL
+        for n in range(F):
+            for j in range(3):
+                out[b, o + 3 * n + j] = damp * (params[b, 6 + 3 * n + j] - ref[n, j])
     return out

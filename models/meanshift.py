@@ -59,10 +59,9 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     the number of voxels — about "how much confident mass sits within a bandwidth", comparable across
     frames, used to weight the skeleton fit.
 
-    When at least half the weights are exactly 0 (a forest's probabilities) it runs compiled
-    (``models.kernels.mean_shift_modes``: the same iteration per part over the non-zero weights only,
-    distances summed in another order, so centres agree to ~1e-12 m); with dense weights numpy's vector
-    exp is faster. ``reference=True`` always runs the numpy version.
+    It runs compiled (``models.kernels.mean_shift_modes``: the same iteration per part over the non-zero
+    weights only, with a vectorised exp and the sums in another order, so centres agree to ~1e-12 m);
+    ``reference=True`` (or no numba) runs the numpy version.
     """
     x = np.asarray(points, dtype=np.float64)
     p = np.asarray(probs, dtype=np.float64)
@@ -75,7 +74,7 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     w = np.where(p >= min_prob, p, 0.0).T if min_prob > 0 else p.T       # (P, N)
     c = start_points(x, p) if start is None else np.array(start, dtype=np.float64, copy=True)
     floor = (h / 4.0 if eps is None else np.full(n_parts, float(eps)))[:, None]
-    if not reference and np.count_nonzero(w) <= w.size // 2:
+    if not reference:
         try:
             from models import kernels
         except ImportError:

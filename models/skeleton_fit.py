@@ -304,6 +304,21 @@ def _kernels():
 _PARENTS = np.asarray(PARENTS, dtype=np.int64)
 
 
+def _part_refs():
+    """PART_MATRIX as (31, 2) stack rows and (31, 2) weights (a single-ref part: its row twice, weight 0)."""
+    refs = np.zeros((N_PARTS, 2), dtype=np.int64)
+    w = np.zeros((N_PARTS, 2))
+    for p, row in enumerate(PART_MATRIX):
+        nz = np.flatnonzero(row)
+        refs[p] = nz[0], nz[-1]
+        w[p] = (row[nz[0]], 0.0) if len(nz) == 1 else (row[nz[0]], row[nz[1]])
+    assert len({len(np.flatnonzero(r)) for r in PART_MATRIX} - {1, 2}) == 0
+    return refs, w
+
+
+_PART_REFS, _PART_W = _part_refs()
+
+
 class SkeletonFitter:
     """Fits one rest skeleton to part centres frame by frame (eq. 3)."""
 
@@ -321,6 +336,8 @@ class SkeletonFitter:
         self._pair_idx = np.array([(cyl.index(a), cyl.index(b)) for a, b in PAIRS])
         self._cyl_refs = np.array([(_ref_index(a), _ref_index(b)) for a, b, _ in CYLINDERS.values()])
         self._lim_bones = np.array([BONE_INDEX[b] for b in FREE_BONES])
+        self._lim_frames = np.ascontiguousarray(prior.limit_frames[self._lim_bones], dtype=np.float64)
+        self._lim_limits = np.ascontiguousarray(prior.limits[self._lim_bones], dtype=np.float64)
         alpha = np.full(N_PARTS, self.config.alpha1)
         alpha[list(SEGMENT_PARTS)] = 2.0 * self.config.alpha1
         self._alpha = alpha
@@ -346,6 +363,14 @@ class SkeletonFitter:
 
     def _residuals(self, params, centres, sw, terms):
         G, stack, _ = self.pose(params)
+        if not self.reference and _kernels() is not None:
+            cfg = self.config
+            return _kernels().fit_residuals(
+                np.ascontiguousarray(params, dtype=np.float64), stack, _PART_REFS, _PART_W,
+                np.ascontiguousarray(centres, dtype=np.float64), np.ascontiguousarray(sw, dtype=np.float64),
+                self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames, self._lim_limits,
+                np.ascontiguousarray(self._ref, dtype=np.float64), np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4),
+                np.sqrt(cfg.damping), "intersect" in terms, "limits" in terms)
         B = len(stack)
         out = [((PART_MATRIX @ stack - centres) * sw[None, :, None]).reshape(B, -1)]
         if "intersect" in terms:

@@ -93,3 +93,16 @@ def test_compiled_mean_shift_equals_numpy_reference():
         b, cb = mean_shift(x, probs, np.linspace(0.03, 0.1, 31), start=start, reference=True)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
         np.testing.assert_allclose(ca, cb, rtol=1e-10, atol=1e-300)
+
+
+def test_compiled_exp_matches_libm():
+    """The kernel's vectorised exp: relative error < 1e-14 on [-708, 0], 0 below (libm: < 3e-308)."""
+    pytest.importorskip("numba")
+    from models import kernels
+
+    a = np.r_[0.0, -1e-300, -np.geomspace(1e-12, 708, 20000), -708.0, -709.0, -1e4]
+    out, bits = np.empty_like(a), np.empty(len(a), dtype=np.int64)
+    kernels.exp_nonpositive(a, out, bits)
+    ok = a >= -708
+    np.testing.assert_allclose(out[ok], np.exp(a[ok]), rtol=1e-14, atol=0)
+    assert out[0] == 1.0 and np.all(out[~ok] == 0.0)

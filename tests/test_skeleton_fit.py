@@ -244,3 +244,26 @@ def test_compiled_forward_kinematics_equals_numpy(prior, frames):
     P[1, 6:9] = 1e-10  # Rodrigues' small-angle branch
     for a, b in zip(fitter.pose(P), fitter.pose(P, reference=True), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_compiled_residuals_equal_numpy(prior, frames):
+    """The fit's compiled residuals (every term, and the data-only stage) equal the numpy version on the
+    same kinematics: the data term to the bit (an average of at most two stack rows), the rest to 1e-15."""
+    pytest.importorskip("numba")
+    h, t, _ = frames
+    fast, ref = SkeletonFitter(prior, h, t), SkeletonFitter(prior, h, t, reference=True)
+    ref.pose = fast.pose                # the same kinematics for both (they differ by ~1e-15 on their own)
+    rng = np.random.default_rng(5)
+    P = rng.normal(0, 0.6, size=(12, N_PARAMS))
+    P[2, 6:] = 0.0                      # rest pose: limbs touch (intersection hinge on), no limit violated
+    centres = rng.normal(0, 0.5, size=(31, 3)) + [0, 0, 1]
+    sw = rng.uniform(0.2, 1.5, 31)
+    fast._ref = ref._ref = P[3, 6:].reshape(-1, 3).copy()
+    for terms in ((), ("intersect", "limits")):
+        a = fast._residuals(P, centres, sw, terms)
+        b = ref._residuals(P, centres, sw, terms)
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a[:, :93], b[:, :93])
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
+    n_int = b.shape[1] - 93 - 2 * 3 * (N_PARAMS - 6) // 3
+    assert (b[:, 93:93 + n_int] > 0).any() and (b[:, 93 + n_int:] != 0).any()   # the hinges are exercised
