@@ -1,10 +1,11 @@
 """Forest inference benchmark: scikit-learn's ``predict_proba`` vs ``models.forest.FlatForest`` (numba), one core.
 
-The forest is the training default (``training.fit``: 300 trees, 10 features per node, depth 20, leaves of
-at least 15, at most 40k bootstrap voxels per tree) grown on the synthetic shape contexts of
-``bench.bench_train`` (real shapes; they grow full-depth trees, so this is a worst case for depth). It
-is fitted on all cores, written with ``models.serialize`` and timed in a fresh process pinned to one
-core with one BLAS/OpenMP thread, on 2000 rows (one frame) and 30k rows. Both paths are checked to give
+The forest is the trained ``parts_rf`` of the artifact store when there is one; otherwise the training
+default (``training.fit``: 300 trees, 10 features per node, depth 20, leaves of at least 15, at most 40k
+bootstrap voxels per tree) grown on the synthetic shape contexts of ``bench.bench_train`` (real shapes;
+they grow full-depth trees, so this is a worst case for depth), fitted on all cores. It is written with
+``models.serialize`` and timed in a fresh process pinned to one core with one BLAS/OpenMP thread, on 2000
+rows (one frame) and 30k rows. Both paths are checked to give
 identical probabilities. onnxruntime is timed too when it is installed (it is not a dependency).
 Results go atomically to ``bench/results/forest.json``.
 """
@@ -89,17 +90,33 @@ def _measure(model_path: str, rows: tuple[int, ...]) -> dict:
     return out
 
 
-def run(n_train: int = N_TRAIN, rows=ROWS, out: Path | None = OUT) -> dict:
-    """Fit the default forest on ``n_train`` synthetic voxels, time inference on one core, write JSON."""
+def _trained_forest(artifacts_root=None):
+    """The trained ``parts_rf`` classifier when the artifact store has one (else None)."""
+    from models import artifacts
+
+    try:
+        clf, card = artifacts.load("parts_rf", root=artifacts_root)
+    except Exception:  # noqa: BLE001 - no store, no artifact, unreadable: fit the synthetic one
+        return None, None
+    return (clf, card.get("version")) if getattr(clf, "kind", None) == "rf" else (None, None)
+
+
+def run(n_train: int = N_TRAIN, rows=ROWS, out: Path | None = OUT, artifacts_root=None) -> dict:
+    """Time inference on one core of the trained ``parts_rf`` if there is one, else of the default forest
+    fitted on ``n_train`` synthetic voxels; write JSON."""
     from bench.bench_train import _part_data
     from models import serialize
-    from training.fit import fit_parts
 
-    X, y = _part_data(n_train, 0)
-    t0 = time.perf_counter()
-    clf = fit_parts(X, y, "rf", random_state=0)
-    fit_s = time.perf_counter() - t0
-    del X, y
+    clf, version = _trained_forest(artifacts_root)
+    fit_s = None
+    if clf is None:
+        from training.fit import fit_parts
+
+        X, y = _part_data(n_train, 0)
+        t0 = time.perf_counter()
+        clf = fit_parts(X, y, "rf", random_state=0)
+        fit_s = time.perf_counter() - t0
+        del X, y
     with tempfile.TemporaryDirectory() as tmp:
         path = serialize.dump(clf.estimator_, Path(tmp) / "forest.npz")
         size_mb = path.stat().st_size / 2**20
@@ -117,7 +134,9 @@ def run(n_train: int = N_TRAIN, rows=ROWS, out: Path | None = OUT) -> dict:
     result = {
         "bench": "forest",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "forest": {"n_train": n_train, "n_estimators": len(clf.estimator_.estimators_), "fit_seconds": round(fit_s, 1),
+        "forest": {"source": f"trained parts_rf {version}" if fit_s is None else "synthetic (no trained parts_rf)",
+                   "n_train": None if fit_s is None else n_train, "n_estimators": len(clf.estimator_.estimators_),
+                   "fit_seconds": None if fit_s is None else round(fit_s, 1),
                    "model_file_mb": round(size_mb, 1), **{k: res.pop(k) for k in ("nodes", "mean_depth")}},
         "notes": "one core (sched_setaffinity) and 1 BLAS/OpenMP thread; sklearn predict_proba with n_jobs=1; "
                  "best of 5 (2000 rows) or 2 (30k rows) after a warm-up; synthetic shape contexts",

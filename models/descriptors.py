@@ -254,24 +254,24 @@ def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> 
     return out
 
 
-def _reference_angle_bins(dx, dy, dz, c: DescriptorConfig):
-    """(e, a) float32 elevation / azimuth bins of offsets (m,) float32, by the reference's operations."""
-    e_scale = np.float32(c.sc_elevation / np.pi)
-    a_scale = np.float32(c.sc_azimuth / (2 * np.pi))
-    half_pi, pi = np.float32(np.pi / 2), np.float32(np.pi)
+def _reference_elevation_bins(dx, dy, dz, c: DescriptorConfig):
+    """float32 elevation bins of offsets (m,) float32 each, by the reference's operations."""
     h2 = dx * dx
     h2 += dy * dy
-    az = np.arctan2(dy, dx)
     el = np.arctan2(dz, np.sqrt(h2))
-    el += half_pi
-    el *= e_scale
+    el += np.float32(np.pi / 2)
+    el *= np.float32(c.sc_elevation / np.pi)
     np.floor(el, out=el)
-    np.minimum(el, c.sc_elevation - 1, out=el)
-    az += pi
-    az *= a_scale
+    return np.minimum(el, c.sc_elevation - 1, out=el)
+
+
+def _reference_azimuth_bins(dx, dy, c: DescriptorConfig):
+    """float32 azimuth bins of offsets (m,) float32 each, by the reference's operations."""
+    az = np.arctan2(dy, dx)
+    az += np.float32(np.pi)
+    az *= np.float32(c.sc_azimuth / (2 * np.pi))
     np.floor(az, out=az)
-    np.minimum(az, c.sc_azimuth - 1, out=az)
-    return el, az
+    return np.minimum(az, c.sc_azimuth - 1, out=az)
 
 
 def _radial_bins(r, log_c, inv, n_r):
@@ -321,7 +321,7 @@ def _zero_bins(c: DescriptorConfig):
     12..15, never special, or values that vary with the magnitude here)."""
     z = np.array([0.0, -0.0, 0.0, -0.0], dtype=np.float32)
     h = np.array([1.0, 1.0, 0.0, 0.0], dtype=np.float32)
-    e, _ = _reference_angle_bins(h, np.zeros(4, np.float32), z, c)       # dx = h, dy = 0: horizontal h
+    e = _reference_elevation_bins(h, np.zeros(4, np.float32), z, c)      # dx = h, dy = 0: horizontal h
     e_zero = int(e[0]) if np.all(e == e[0]) else -1
     mags = np.geomspace(1e-7, 1e3, 64).astype(np.float32)
     table = np.full(16, -1, dtype=np.int32)
@@ -329,7 +329,7 @@ def _zero_bins(c: DescriptorConfig):
         sy, sx = (-1.0 if k & 2 else 1.0), (-1.0 if k & 1 else 1.0)
         dy = np.float32(sy) * (mags if k & 4 else np.zeros_like(mags))
         dx = np.float32(sx) * (mags if k & 8 else np.zeros_like(mags))
-        _, a = _reference_angle_bins(dx, dy, np.ones_like(mags), c)
+        a = _reference_azimuth_bins(dx, dy, c)
         if np.all(a == a[0]):
             table[k] = int(a[0])
     return e_zero, table
@@ -350,7 +350,6 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
     n = len(X)
     if c.sc_radial > 16:
         return None
-    EA = c.sc_elevation * c.sc_azimuth
     D = c.sc_dim
     scale = kernels.pair_distance_sum(X, Y, Z) / (n * (n - 1))
     if not scale > 0:
@@ -364,17 +363,21 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
         return None
     e_zero, a_zero = _zero_bins(c)
     # ~1e-4 of the pairs lie near an edge; a lattice-aligned frame (yaw exactly 0) puts ~10% on one
-    amb = np.empty((2, n * n // 4 + 64), dtype=np.int32)
+    amb = np.empty((3, n * n // 4 + 64), dtype=np.int32)
     counts, m = kernels.shape_context_counts(X, Y, Z, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
                                              kernels.SC_TOL, amb)
     if m < 0:
         return None
-    I, J = amb[0, :m], amb[1, :m]
-    dx, dy, dz = X[J] - X[I], Y[J] - Y[I], Z[J] - Z[I]
-    r = np.sqrt((dx * dx + dy * dy) + dz * dz)
-    rb = (r[:, None] >= thr[None, :]).sum(axis=1)
-    e, a = _reference_angle_bins(dx, dy, dz, c)
-    flat = I * D + rb * EA + e.astype(np.int64) * c.sc_azimuth + a.astype(np.int64)
+    I, J, code = amb[0, :m], amb[1, :m], amb[2, :m]
+    flat = I.astype(np.int64) * D + (code >> 2)
+    e_pairs, a_pairs = np.flatnonzero(code & 1), np.flatnonzero(code & 2)
+    if len(e_pairs):
+        i, j = I[e_pairs], J[e_pairs]
+        flat[e_pairs] += _reference_elevation_bins(X[j] - X[i], Y[j] - Y[i], Z[j] - Z[i], c).astype(np.int64) \
+            * c.sc_azimuth
+    if len(a_pairs):
+        i, j = I[a_pairs], J[a_pairs]
+        flat[a_pairs] += _reference_azimuth_bins(X[j] - X[i], Y[j] - Y[i], c).astype(np.int64)
     if m and flat.min() < 0:
         return None  # an uncapped -1 bin in row 0: the reference's behaviour (an error) decides
     return kernels.counts_to_rows(counts, flat, n - 1)

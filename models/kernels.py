@@ -333,12 +333,13 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
     where the reference's float32 log binning steps (``descriptors._radial_thresholds``), so this is exact.
     Angles: the polynomial atan2 (``_atan_ratio``) to ~3e-7 rad; its bin is the reference's unless the
     angle lies within ``tol`` bins of an edge (interior edges for elevation, every edge for azimuth,
-    whose first and last meet at +-pi): those pairs are written to ``amb`` (2, cap) as (i, j) and left
-    out of the counts. Exact cases (C99 Annex F values of atan2, whatever the magnitudes): dz == 0 gives
-    elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0); dx == 0 or dy == 0 gives azimuth bin
-    ``a_zero[8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx)]`` (``descriptors._zero_bins``); -1 in
-    either means "no shortcut" (undecided). Returns (counts, number of undecided pairs), or
-    (counts, -1) when ``amb`` overflowed.
+    whose first and last meet at +-pi): those pairs are written to ``amb`` (3, cap) as (i, j, 4 * known
+    + code) and left out of the counts; ``known`` is the bin index without the undecided angle's term,
+    code bit 0 / 1: elevation / azimuth undecided. Exact cases (C99 Annex F values of atan2, whatever the
+    magnitudes): dz == 0 gives elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0); dx == 0 or dy == 0
+    gives azimuth bin ``a_zero[8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx)]``
+    (``descriptors._zero_bins``); -1 in either means "no shortcut" (undecided). Returns (counts, number
+    of undecided pairs), or (counts, -1) when ``amb`` overflowed.
     """
     n = X.shape[0]
     EA = n_el * n_az
@@ -402,18 +403,20 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
             a0 = (a_b if zy else a_x) if zx else a_y
             ia = a0 if (zx | zy) else ia
             a_amb = (a0 < 0) if (zx | zy) else a_amb
-            kk = rb * EA + ie * n_az32 + ia
-            k[j] = np.int32(-1) if (e_amb | a_amb) else kk
-        k[i] = -2  # the self-pair
+            kk = rb * EA + (np.int32(0) if e_amb else ie * n_az32) + (np.int32(0) if a_amb else ia)
+            code = np.int32(e_amb) + 2 * np.int32(a_amb)
+            k[j] = -1 - (kk * 4 + code) if (e_amb | a_amb) else kk
+        k[i] = -1  # the self-pair (code 0: never an undecided pair)
         for j in range(n):
             kk = k[j]
             if kk >= 0:
                 counts[i, kk] += 1
-            elif kk == -1:
+            elif kk != -1:
                 if m == cap:
                     return counts, -1  # most pairs on an edge: the reference is as fast
                 amb[0, m] = i
                 amb[1, m] = j
+                amb[2, m] = -1 - kk
                 m += 1
     return counts, m
 
