@@ -2,9 +2,10 @@
 
 Why: scikit-learn's ``predict_proba`` walks each tree in Cython but pays per tree for the Python call,
 the ``(n, n_classes)`` gather of leaf values and the accumulation under a lock; on one frame (2000 rows)
-and 300 trees that overhead dominates. Here every tree's nodes sit in one set of arrays (the layout the
-artifact stores, ``models.serialize``) and one numba kernel (no threads, ``cache=True``) walks all trees
-for all rows and adds each leaf's class distribution into the output.
+and 300 trees that overhead dominates. Here every tree's nodes sit in one table of 16-byte records and
+one numba kernel (no threads, ``cache=True``) walks all trees for all rows and adds each leaf's class
+distribution into the output. The walk is bound by memory latency (a real forest is tens of MB): on a
+frame's rows it is ~2x scikit-learn's speed, not more.
 
 Same numbers: the kernel takes the same path through each tree (``x <= threshold`` on the float32 input
 promoted to float64, NaN following ``missing_go_to_left``), adds the trees' leaf values in tree order and
@@ -30,46 +31,51 @@ _KERNEL = None
 #: Rows walked together through one tree: their next nodes are independent loads, so the CPU overlaps
 #: them instead of waiting on one unpredictable branch at a time.
 BLOCK = 16
+#: Rows that walk every tree before the next rows start (see ``_accumulate``).
+ROWS_PER_PASS = 64
 #: nodes[:, 0] holds the feature in its low bits and scikit-learn's missing_go_to_left in this bit.
 _NAN_LEFT_BIT = 30
 
 
-def _accumulate(X, nodes, thresholds, roots, depth, leaves, out, block):
+def _accumulate(X, nodes, thresholds, roots, depth, leaves, out, block, rows_per_pass):
     """out[i] += leaf value of row i in every tree (plain Python; compiled by ``_kernel``).
 
-    Tree by tree, all rows: one tree's nodes (~100 kB) stay in cache while every row walks it, where
-    row by row the whole forest (tens of MB) would stream through the cache for each block of rows; each
-    row still adds its trees in tree order, so the sums are the same. A node is one 16-byte record
-    (feature | nan bit, threshold, left, right; ``thresholds`` is the float32 view of the same memory),
-    one cache line per step. Leaves point to themselves, so a block of rows steps through a tree together
-    (at most ``depth[t]`` steps, fewer once all sit at leaves) with no per-row exit; a leaf's column 1
-    is the row of its entry count in ``leaves``, followed by its non-zero (value, class) pairs."""
+    ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree, ``block`` rows at a
+    time; each row adds its trees in tree order, so the sums are scikit-learn's. (All rows per tree keeps
+    a tree in cache but streams every row's features from memory per tree: slower on a frame's rows,
+    whose neighbours are neighbouring voxels with similar paths.) A node is one 16-byte record (feature
+    | nan bit, threshold, left, right; ``thresholds`` is the float32 view of the same memory): one cache
+    line per step. Leaves point to themselves, so a block steps through a tree together (at most
+    ``depth[t]`` steps, fewer once all its rows sit at leaves) with no per-row exit; a leaf's column 1 is
+    the row of its entry count in ``leaves``, followed by its non-zero (value, class) pairs."""
     n = X.shape[0]
     nodes_k = np.empty(block, np.int64)
     mask = (1 << _NAN_LEFT_BIT) - 1
-    for t in range(roots.shape[0]):
-        for b0 in range(0, n, block):
-            m = min(n, b0 + block) - b0
-            for k in range(m):
-                nodes_k[k] = roots[t]
-            for _ in range(depth[t]):
-                moved = False
+    for r0 in range(0, n, rows_per_pass):
+        r1 = min(n, r0 + rows_per_pass)
+        for t in range(roots.shape[0]):
+            for b0 in range(r0, r1, block):
+                m = min(r1, b0 + block) - b0
                 for k in range(m):
-                    nd = nodes_k[k]
-                    fv = nodes[nd, 0]
-                    x = X[b0 + k, fv & mask]
-                    go = 1 if x > thresholds[nd, 1] else 0
-                    if x != x:                          # NaN: scikit-learn's missing_go_to_left
-                        go = 0 if fv >> _NAN_LEFT_BIT else 1
-                    nxt = nodes[nd, 2 + go]
-                    moved |= nxt != nd
-                    nodes_k[k] = nxt
-                if not moved:                           # every row of the block is at its leaf
-                    break
-            for k in range(m):
-                s = nodes[nodes_k[k], 1]
-                for j in range(s + 1, s + 1 + np.int64(leaves[s, 0])):
-                    out[b0 + k, np.int64(leaves[j, 1])] += leaves[j, 0]
+                    nodes_k[k] = roots[t]
+                for _ in range(depth[t]):
+                    moved = False
+                    for k in range(m):
+                        nd = nodes_k[k]
+                        fv = nodes[nd, 0]
+                        x = X[b0 + k, fv & mask]
+                        go = 1 if x > thresholds[nd, 1] else 0
+                        if x != x:                      # NaN: scikit-learn's missing_go_to_left
+                            go = 0 if fv >> _NAN_LEFT_BIT else 1
+                        nxt = nodes[nd, 2 + go]
+                        moved |= nxt != nd
+                        nodes_k[k] = nxt
+                    if not moved:                       # every row of the block is at its leaf
+                        break
+                for k in range(m):
+                    s = nodes[nodes_k[k], 1]
+                    for j in range(s + 1, s + 1 + np.int64(leaves[s, 0])):
+                        out[b0 + k, np.int64(leaves[j, 1])] += leaves[j, 0]
 
 
 def _depths(children, roots, n_nodes):
@@ -205,6 +211,7 @@ class FlatForest:
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
         out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
-        _kernel()[0](X, self.nodes, self.nodes.view(np.float32), self.roots, self.depth, self.leaves, out, BLOCK)
+        _kernel()[0](X, self.nodes, self.nodes.view(np.float32), self.roots, self.depth, self.leaves, out, BLOCK,
+                     ROWS_PER_PASS)
         out /= self.n_trees
         return out
