@@ -64,10 +64,9 @@ def _accumulate(X, nodes, thresholds, roots, depth, leaves, out, block, rows_per
                         nd = nodes_k[k]
                         fv = nodes[nd, 0]
                         x = X[b0 + k, fv & mask]
-                        go = 1 if x > thresholds[nd, 1] else 0
-                        if x != x:                      # NaN: scikit-learn's missing_go_to_left
-                            go = 0 if fv >> _NAN_LEFT_BIT else 1
-                        nxt = nodes[nd, 2 + go]
+                        # branch-free: right if x > t, or x is NaN and missing values go right
+                        go = (x > thresholds[nd, 1]) | ((x != x) & ((fv >> _NAN_LEFT_BIT) == 0))
+                        nxt = nodes[nd, 2 + np.int64(go)]
                         moved |= nxt != nd
                         nodes_k[k] = nxt
                     if not moved:                       # every row of the block is at its leaf
