@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FlatForest", "numba_available"]
+__all__ = ["FlatForest", "LeafValuesNotCounts", "numba_available"]
 
 logger = logging.getLogger(__name__)
 _KERNEL = None
 
 
-#: Rows walked together through one tree: their next nodes are independent loads, so the CPU overlaps
+#: Rows walking one tree together (lanes): their next nodes are independent loads, so the CPU overlaps
 #: them instead of waiting on one unpredictable branch at a time.
 BLOCK = 16
 #: Rows that walk every tree before the next rows start (see ``_accumulate``).
@@ -37,44 +37,61 @@ ROWS_PER_PASS = 64
 _NAN_LEFT_BIT = 30
 
 
-def _accumulate(X, nodes, thresholds, roots, depth, leaves, out, block, rows_per_pass):
+def _accumulate(X, nodes, thresholds, roots, leaves, out, block, rows_per_pass):
     """out[i] += leaf value of row i in every tree (plain Python; compiled by ``_kernel``).
 
-    ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree, ``block`` rows at a
-    time; each row adds its trees in tree order, so the sums are scikit-learn's. (All rows per tree keeps
+    ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree before the next rows
+    start; each row adds its trees in tree order, so the sums are scikit-learn's. (All rows per tree keeps
     a tree in cache but streams every row's features from memory per tree: slower on a frame's rows,
-    whose neighbours are neighbouring voxels with similar paths.) A node is one 16-byte record (feature
-    | nan bit, threshold, left, right; ``thresholds`` is the float32 view of the same memory): one cache
-    line per step. Leaves point to themselves, so a block steps through a tree together (at most
-    ``depth[t]`` steps, fewer once all its rows sit at leaves) with no per-row exit; a leaf's column 1 is
-    the row of its entry count in ``leaves``, followed by its non-zero (value, class) pairs."""
+    whose neighbours are neighbouring voxels with similar paths.) ``block`` lanes walk a tree at once, one
+    step each in turn: their loads are independent, so the CPU overlaps them; a lane whose row reached
+    its leaf adds it and takes the next row (no lane idles while a deeper row finishes). A node is one
+    16-byte record (feature | nan bit, threshold, left, right; ``thresholds`` is the float32 view of the
+    same memory): one cache line per step; a leaf points to itself and its column 1 is its offset in
+    ``leaves`` (see ``FlatForest``): 4 bytes per class, one cache line per leaf."""
     n = X.shape[0]
-    nodes_k = np.empty(block, np.int64)
+    lane_node = np.empty(block, np.int64)
+    lane_row = np.empty(block, np.int64)
     mask = (1 << _NAN_LEFT_BIT) - 1
     for r0 in range(0, n, rows_per_pass):
         r1 = min(n, r0 + rows_per_pass)
         for t in range(roots.shape[0]):
-            for b0 in range(r0, r1, block):
-                m = min(r1, b0 + block) - b0
-                for k in range(m):
-                    nodes_k[k] = roots[t]
-                for _ in range(depth[t]):
-                    moved = False
-                    for k in range(m):
-                        nd = nodes_k[k]
-                        fv = nodes[nd, 0]
-                        x = X[b0 + k, fv & mask]
-                        # branch-free: right if x > t, or x is NaN and missing values go right
-                        go = (x > thresholds[nd, 1]) | ((x != x) & ((fv >> _NAN_LEFT_BIT) == 0))
-                        nxt = nodes[nd, 2 + np.int64(go)]
-                        moved |= nxt != nd
-                        nodes_k[k] = nxt
-                    if not moved:                       # every row of the block is at its leaf
-                        break
-                for k in range(m):
-                    s = nodes[nodes_k[k], 1]
-                    for j in range(s + 1, s + 1 + np.int64(leaves[s, 0])):
-                        out[b0 + k, np.int64(leaves[j, 1])] += leaves[j, 0]
+            root = roots[t]
+            nxt_row = r0
+            active = 0
+            for k in range(block):
+                if nxt_row < r1:
+                    lane_row[k] = nxt_row
+                    lane_node[k] = root
+                    nxt_row += 1
+                    active += 1
+                else:
+                    lane_row[k] = -1
+            while active > 0:
+                for k in range(block):
+                    r = lane_row[k]
+                    if r < 0:
+                        continue
+                    nd = lane_node[k]
+                    if nodes[nd, 2] == nd:                  # at its leaf: add it, take the next row
+                        s = nodes[nd, 1]
+                        den = np.float64(leaves[s + 1])
+                        for j in range(s + 2, s + 2 + leaves[s]):
+                            e = leaves[j]
+                            out[r, e & 255] += np.float64(e >> 8) / den
+                        if nxt_row < r1:
+                            lane_row[k] = nxt_row
+                            lane_node[k] = root
+                            nxt_row += 1
+                        else:
+                            lane_row[k] = -1
+                            active -= 1
+                        continue
+                    fv = nodes[nd, 0]
+                    x = X[r, fv & mask]
+                    # branch-free: right if x > t, or x is NaN and missing values go right
+                    go = (x > thresholds[nd, 1]) | ((x != x) & ((fv >> _NAN_LEFT_BIT) == 0))
+                    lane_node[k] = nodes[nd, 2 + np.int64(go)]
 
 
 def _depths(children, roots, n_nodes):
@@ -104,6 +121,11 @@ def _kernel():
     return _KERNEL
 
 
+class LeafValuesNotCounts(ValueError):
+    """A leaf's class fractions are not integer counts over the leaf weight (e.g. a forest grown with
+    ``class_weight``): its values cannot be stored exactly as integers; use scikit-learn's own walk."""
+
+
 def numba_available() -> bool:
     try:
         import numba  # noqa: F401
@@ -119,8 +141,9 @@ class FlatForest:
     nodes: (N, 4) int32 records [feature | missing_go_to_left << 30, threshold, left, right]; the
     threshold is scikit-learn's float64 threshold rounded down to float32 (for a float32 input ``x <= t``
     then holds exactly when scikit-learn's test does), stored as float32 bits; a leaf is [0, row, own,
-    own]: its children are itself and ``row`` indexes ``leaves``. leaves: (E, 2) float64, per leaf a row
-    [count, 0] then ``count`` rows [fraction, class] of its non-zero ``tree_.value`` entries, classes
+    own]: its children are itself and ``row`` indexes ``leaves``. leaves: (E,) int32, per leaf [count,
+    weight, entries]: ``count`` entries num << 8 | class for its non-zero ``tree_.value`` fractions
+    num / weight (weighted class count over the leaf's weighted sample count), classes
     ascending. roots: (T,) the first node of each tree; depth: (T,) steps from root to the deepest leaf.
     """
 
@@ -137,7 +160,7 @@ class FlatForest:
         if getattr(forest, "n_outputs_", 1) != 1:
             raise ValueError("FlatForest: only single-output forests")
         n_classes = int(forest.n_classes_)
-        parts = {k: [] for k in ("feature", "threshold", "children", "nan_left", "leaf", "values")}
+        parts = {k: [] for k in ("feature", "threshold", "children", "nan_left", "leaf", "values", "weight")}
         roots, offset = [], 0
         for est in forest.estimators_:
             t = est.tree_
@@ -151,6 +174,7 @@ class FlatForest:
             parts["nan_left"].append(t.missing_go_to_left)
             parts["leaf"].append(leaf)
             parts["values"].append(t.value[leaf, 0, :n_classes])
+            parts["weight"].append(t.weighted_n_node_samples[leaf])
             roots.append(offset)
             offset += t.node_count
         cat = {k: np.concatenate(v) for k, v in parts.items()}
@@ -165,18 +189,25 @@ class FlatForest:
                 (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
             raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
         values = np.asarray(cat["values"], dtype=np.float64)
+        den = np.asarray(cat["weight"], dtype=np.float64)
         nz = values != 0
+        num = np.round(values * den[:, None])
+        # A leaf's fractions are its (bootstrap-)weighted class counts over its weight: stored as integers,
+        # they give back scikit-learn's float64 values exactly by one division (checked here, value by value).
+        if not (np.all(den == np.round(den)) and den.max(initial=0) < 2**31 and num.max(initial=0) < 2**23
+                and n_classes <= 256 and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])):
+            raise LeafValuesNotCounts("FlatForest: leaf values are not integer counts over the leaf weight")
         per_leaf = nz.sum(axis=1)
-        header = np.zeros(len(values) + 1, dtype=np.int64)       # row of each leaf's count in ``leaves``
-        np.cumsum(per_leaf + 1, out=header[1:])
-        if offset >= 2**31 or header[-1] >= 2**31 or n_features >= 2**_NAN_LEFT_BIT:
+        start = np.zeros(len(values) + 1, dtype=np.int64)         # offset of each leaf in ``leaves``
+        np.cumsum(per_leaf + 2, out=start[1:])
+        if offset >= 2**31 or start[-1] >= 2**31 or n_features >= 2**_NAN_LEFT_BIT:
             raise ValueError("FlatForest: more than 2**31 nodes or leaf entries")
-        leaves = np.zeros((header[-1], 2), dtype=np.float64)
-        leaves[header[:-1], 0] = per_leaf
+        leaves = np.zeros(start[-1], dtype=np.int32)
+        leaves[start[:-1]] = per_leaf
+        leaves[start[:-1] + 1] = den
         leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
-        rows = np.arange(len(leaf_idx)) + leaf_idx + 1           # entry q of leaf l: after l + 1 headers
-        leaves[rows, 0] = values[leaf_idx, leaf_cls]
-        leaves[rows, 1] = leaf_cls
+        rows = np.arange(len(leaf_idx)) + 2 * leaf_idx + 2        # entry q of leaf l: after l + 1 headers of 2
+        leaves[rows] = (num[leaf_idx, leaf_cls].astype(np.int32) << 8) | leaf_cls
         thr = cat["threshold"].astype(np.float64)
         with np.errstate(over="ignore"):
             t32 = thr.astype(np.float32)
@@ -186,7 +217,7 @@ class FlatForest:
         nodes[:, 0] = cat["feature"].astype(np.int32) | (cat["nan_left"].astype(np.int32) << _NAN_LEFT_BIT)
         nodes[:, 1] = t32.view(np.int32)
         nodes[cat["leaf"], 0] = 0
-        nodes[cat["leaf"], 1] = header[:-1]
+        nodes[cat["leaf"], 1] = start[:-1]
         nodes[:, 2:] = children
         roots = np.asarray(roots, dtype=np.int64)
         return cls(nodes=nodes, roots=roots, depth=_kernel()[1](children, roots, offset), leaves=leaves,
@@ -210,7 +241,6 @@ class FlatForest:
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
         out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
-        _kernel()[0](X, self.nodes, self.nodes.view(np.float32), self.roots, self.depth, self.leaves, out, BLOCK,
-                     ROWS_PER_PASS)
+        _kernel()[0](X, self.nodes, self.nodes.view(np.float32), self.roots, self.leaves, out, BLOCK, ROWS_PER_PASS)
         out /= self.n_trees
         return out

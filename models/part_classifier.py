@@ -126,11 +126,14 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
             return None
         flat = self.__dict__.get("_flat_forest")
         if flat is None:
-            from models.forest import FlatForest, numba_available
+            from models.forest import FlatForest, LeafValuesNotCounts, numba_available
 
             if not numba_available():
                 return None
-            flat = self._flat_forest = FlatForest.from_sklearn(self.estimator_)
+            try:
+                flat = self._flat_forest = FlatForest.from_sklearn(self.estimator_)
+            except LeafValuesNotCounts:
+                return None
         return flat
 
     def _transform(self, X):

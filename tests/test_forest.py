@@ -80,3 +80,32 @@ def test_inconsistent_node_table_is_refused(rf):
     t.__setstate__(state)
     with pytest.raises(ValueError, match="inconsistent"):
         FlatForest.from_sklearn(bad)
+
+
+def test_leaves_not_counts_are_refused_and_the_classifier_falls_back(rf, monkeypatch):
+    """A leaf fraction that is not an integer count over the leaf weight has no exact integer entry:
+    FlatForest refuses it, and PartClassifier then uses scikit-learn's walk."""
+    import copy
+
+    bad = copy.deepcopy(rf)
+    t = bad.estimators_[2].tree_
+    state = t.__getstate__()
+    leaf = int(np.flatnonzero(state["nodes"]["left_child"] == -1)[0])
+    state["values"][leaf, 0, :2] = [1 / 3 - 1e-9, 2 / 3 + 1e-9]
+    t.__setstate__(state)
+    with pytest.raises(forest_mod.LeafValuesNotCounts):
+        FlatForest.from_sklearn(bad)
+    rng = np.random.default_rng(3)
+    means = rng.gamma(0.5, 1.0, (31, 1600))
+    yy = rng.integers(0, 31, 300)
+    XX = (means[yy] + 0.5 * rng.standard_normal((300, 1600))).astype(np.float32)
+    clf = PartClassifier(rf_params={"n_estimators": 4}, n_jobs=1).fit(XX, yy)
+    p = clf.predict_proba(XX[:50])
+
+    def refuse(forest):
+        raise forest_mod.LeafValuesNotCounts("test")
+
+    clf2 = PartClassifier(rf_params={"n_estimators": 4}, n_jobs=1).fit(XX, yy)
+    monkeypatch.setattr(FlatForest, "from_sklearn", staticmethod(refuse))
+    assert clf2._forest() is None
+    np.testing.assert_array_equal(clf2.predict_proba(XX[:50]), p)
