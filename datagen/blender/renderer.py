@@ -49,17 +49,47 @@ def _valid(idblock) -> bool:
         return False
 
 
+def body_border(vertices: np.ndarray, cam, margin_px: int = 2):
+    """(x0, x1, y0, y1) render border (fractions, y from the bottom) holding the projection of every
+    vertex, or None for the whole image (a vertex at or behind the camera plane, or a box covering most
+    of the image).
+
+    Why it is exact: a triangle in front of the camera projects inside the convex hull of its vertices'
+    projections, so no pixel centre outside their bounding box sees the body; the margin covers Blender's
+    rounding of the border to whole pixels. Missed pixels cost Cycles as much as hits, so the mask of a
+    ~100 px person in a 320 x 240 view costs a fraction of the full render.
+    """
+    pc = vertices @ cam.R.T + cam.t
+    z = pc[:, 2]
+    if len(z) == 0 or z.min() <= 1e-6:
+        return None
+    K = cam.K
+    u = K[0, 0] * pc[:, 0] / z + K[0, 1] * pc[:, 1] / z + K[0, 2]
+    v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    W, H = cam.width, cam.height
+    c0, c1 = max(np.floor(u.min()) - margin_px, 0), min(np.ceil(u.max()) + margin_px + 1, W)
+    r0, r1 = max(np.floor(v.min()) - margin_px, 0), min(np.ceil(v.max()) + margin_px + 1, H)
+    if c0 >= c1 or r0 >= r1:  # nothing in view: a one-pixel corner region renders an empty mask
+        c0, c1, r0, r1 = 0, 1, 0, 1
+    if (c1 - c0) * (r1 - r0) > 0.8 * W * H:
+        return None
+    return c0 / W, c1 / W, (H - r1) / H, (H - r0) / H
+
+
 class BlenderRenderer:
     """``Renderer`` backed by Blender. ``threads``: 0 = all cores; ``quiet`` hides the progress lines.
 
     ``engine``: "CYCLES" (the reference) or "BLENDER_WORKBENCH" (rasterised, anti-aliasing off; faster
     on a loaded machine, held to the same projection test).
+    ``crop``: trace only the pixels of the mesh's projected bounding box (:func:`body_border`); False
+    renders every pixel (the reference, same masks).
     """
 
-    def __init__(self, threads: int = 0, quiet: bool = True, engine: str = "CYCLES"):
+    def __init__(self, threads: int = 0, quiet: bool = True, engine: str = "CYCLES", crop: bool = True):
         if engine not in ("CYCLES", "BLENDER_WORKBENCH"):
             raise ValueError(f"BlenderRenderer: engine must be CYCLES or BLENDER_WORKBENCH, got {engine!r}")
         self.engine = engine
+        self.crop = crop
         self.threads = threads
         self.quiet = quiet
         self._tmp = tempfile.TemporaryDirectory(prefix="hf_blender_")
@@ -138,6 +168,7 @@ class BlenderRenderer:
         path = os.path.join(self._tmp.name, "view.png")
         for cam in cameras:
             blender_cam.apply_camera(cam, self._cam_obj, self._scene)
+            self._set_border(body_border(v, cam) if self.crop else None)
             self._scene.render.filepath = path
             with _quiet_stdout() if self.quiet else contextlib.nullcontext():
                 bpy.ops.render.render(write_still=True, scene=self._scene.name)
@@ -148,6 +179,16 @@ class BlenderRenderer:
                                    f"expected {(cam.height, cam.width)}")
             out.append(alpha > 127)
         return out
+
+    def _set_border(self, box) -> None:
+        """Render region (Blender's border, y up, fractions of the image) or the whole image (None)."""
+        r = self._scene.render
+        if box is None:
+            r.use_border = False
+            return
+        x0, x1, y0, y1 = box
+        r.use_border, r.use_crop_to_border = True, False  # full-size image, transparent outside
+        r.border_min_x, r.border_max_x, r.border_min_y, r.border_max_y = x0, x1, y0, y1
 
     def close(self) -> None:
         import bpy

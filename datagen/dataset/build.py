@@ -238,7 +238,9 @@ def _worker_init(parent_pid: int) -> None:
 def run_task(task: dict, ctx: dict) -> dict:
     """Generate one shard. ctx: config, body_model (path), sequences, out (folder, or None to return
     the bytes instead of writing them: remote workers need no shared filesystem). Returns the manifest
-    fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
+    fields + "timings" (seconds per stage, summed over frames; "setup": imports, scene, motion and rig
+    of the task) [+ "data"]."""
+    t_setup = time.perf_counter()
     if ctx.get("parent_pid"):
         _exit_with_parent(int(ctx["parent_pid"]))
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -275,12 +277,12 @@ def run_task(task: dict, ctx: dict) -> dict:
     scene.cameras = cams
     canvas = rigs.mask_canvas(config, _STATE["base_rig"]) if config.store_silhouettes else None
     rng = task_rng(config.seed, task["key"])
-    frames, timings = [], {}
+    frames, timings = [], {"setup": time.perf_counter() - t_setup}  # scene, motion, rig: once per task
     for f in range(task["start"], task["stop"], task["stride"]):
         root = motion.root_position[f].copy()
         root[:2] = (root[:2] + WRAP_M) % (2 * WRAP_M) - WRAP_M
         fr = process_frame(scene, f, motion.rotations[f], root, rng, config.noise, config.carve,
-                           config.descriptors, keep_masks=config.store_silhouettes)
+                           config.descriptors, keep_masks=config.store_silhouettes, shape_contexts=False)
         if canvas is not None and fr.masks is not None:
             fr.masks = rigs.pad_masks(fr.masks, canvas)
         frames.append(fr)

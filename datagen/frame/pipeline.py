@@ -40,7 +40,7 @@ class FrameResult:
     label: np.ndarray            # (N,) int8
     sample_index: np.ndarray     # (S,) int32 rows within this frame's voxels
     sample_label: np.ndarray     # (S,) int8
-    shape_context: np.ndarray    # (S, sc_dim) float16
+    shape_context: np.ndarray | None  # (S, sc_dim) float16; None when not computed (format 2)
     masks: list | None = None    # per camera (H, W) bool, when silhouettes are stored
     timings: dict = field(default_factory=dict)
 
@@ -89,8 +89,13 @@ class SubjectScene:
 
 
 def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng: np.random.Generator,
-                  noise, carve_cfg, descriptors, keep_masks: bool = False, reference: bool = False) -> FrameResult:
+                  noise, carve_cfg, descriptors, keep_masks: bool = False, reference: bool = False,
+                  shape_contexts: bool = True) -> FrameResult:
     """rotations (31, 3, 3) project convention; root_position (3,) metres; rng drives noise + sampling.
+
+    shape_contexts: compute them (``FrameResult.shape_context``). Format-2 shards do not store them
+    (readers recompute them from the voxels and sample indices), so the builder passes False; they draw
+    nothing from ``rng``, so every stored array is the same either way.
 
     reference: every stage on its numpy reference path (whole-image noise, numpy octree, scipy's default
     KD-tree, numpy shape context): the same frame, for the benchmark's before / after comparison."""
@@ -125,13 +130,15 @@ def process_frame(scene: SubjectScene, frame: int, rotations, root_position, rng
     t0 = time.perf_counter()
     cyl = cylindrical_descriptor(centres, descriptors)
     idx = sample_voxels(len(grid), descriptors.n_samples, rng)
-    sc = shape_context(centres, idx, gt.root, gt.yaw, config=descriptors, reference=reference)
+    sc = shape_context(centres, idx, gt.root, gt.yaw, config=descriptors, reference=reference) \
+        if shape_contexts else None
     t["descriptors"] = time.perf_counter() - t0
 
     return FrameResult(
         frame=int(frame), shape=gt.shape, orientation=gt.orientation, root=gt.root, joints=gt.joints,
         heads=gt.heads, tails=gt.tails, rotations=np.asarray(rotations, dtype=np.float64),
         cylindrical=cyl, grid_origin=grid.origin, ijk=grid.ijk.astype(np.int16), label=labels,
-        sample_index=idx.astype(np.int32), sample_label=labels[idx], shape_context=sc.astype(np.float16),
+        sample_index=idx.astype(np.int32), sample_label=labels[idx],
+        shape_context=None if sc is None else sc.astype(np.float16),
         masks=[np.asarray(m, dtype=bool) for m in masks] if keep_masks else None, timings=t,
     )
