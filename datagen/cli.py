@@ -57,7 +57,7 @@ def register(sub) -> None:
     b.add_argument("--config", default="default", help="packaged name (default, full, tiny) or a TOML path")
     b.add_argument("--out", default=None, help="dataset folder (default data/<name>)")
     b.add_argument("--backend", choices=("local", "dask"), default="local",
-                   help="local joblib processes, or a Dask distributed cluster")
+                   help="local worker processes, or a Dask distributed cluster")
     b.add_argument("--scheduler", default=None,
                    help="Dask scheduler address, e.g. tcp://HOST:8786 (default: start a LocalCluster)")
     b.add_argument("--workers", type=int, default=None, help="local processes / LocalCluster workers "

@@ -136,7 +136,7 @@ def test_resume_after_sigkill(reference, tiny_config, tmp_path):
             assert proc.poll() is None, "build finished or failed before the first shard"
             time.sleep(0.02)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its joblib worker processes
+        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its worker processes
         proc.wait()
     n_total = len(list((reference / "shards").glob("*.h5")))
     n_done = len(list((out / "shards").glob("*.h5")))
@@ -251,7 +251,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
-    """SIGKILL only the build process: its loky workers notice (watchdog on getppid) and exit."""
+    """SIGKILL only the build process: its pool workers notice (watchdog on getppid) and exit."""
     out = tmp_path / "tiny"
     proc = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -260,7 +260,7 @@ def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
         workers: list[int] = []
         while time.time() < deadline and len(workers) < 2:
             assert proc.poll() is None, "build finished before its workers were seen"
-            workers = [c for c in _children(proc.pid) if "popen_loky" in Path(f"/proc/{c}/cmdline").read_text()]
+            workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
             time.sleep(0.02)
         assert len(workers) >= 2
         time.sleep(1.0)  # let them start working (the kill may also land before a worker started)

@@ -1,4 +1,4 @@
-"""Plan a dataset into tasks and run them locally (joblib processes) or on Dask; resume by checksum.
+"""Plan a dataset into tasks and run them locally (spawned processes) or on Dask; resume by checksum.
 
 A task is (subject, sequence, frame range) and writes one shard. Everything random in a task comes from
 ``task_rng(seed, key)`` (a SeedSequence over the dataset seed and a hash of the key) and the subject's
@@ -208,13 +208,13 @@ def _clean_bpy_path() -> None:
 def _exit_with_parent(parent_pid: int, local: bool = False, poll_s: float = 1.0) -> None:
     """In a worker process: exit as soon as the build process that started it is gone.
 
-    Why: loky workers outlive a SIGKILLed parent, finish their task and write
+    Why: pool workers outlive a SIGKILLed parent, finish their task and write
     shards nobody records, then idle holding their memory. A daemon thread polls ``os.getppid()``
     (reparenting changes it) rather than ``PR_SET_PDEATHSIG``, which fires when the *thread* that forked
     the worker exits and so can kill healthy workers of a thread-spawning executor.
     """
     if _STATE.get("watchdog") or os.getpid() == parent_pid:
-        return  # already watching, or in the build process itself (n_jobs=1)
+        return  # already watching, or in the build process itself (one worker)
     if os.getppid() != parent_pid:
         if local:  # a local worker whose build died before the worker started
             os._exit(3)
@@ -231,7 +231,7 @@ def _exit_with_parent(parent_pid: int, local: bool = False, poll_s: float = 1.0)
 
 
 def _worker_init(parent_pid: int) -> None:
-    """loky initializer: every worker watches its parent from start-up (idle workers too)."""
+    """Pool initializer: every worker watches its parent from start-up (idle workers too)."""
     _exit_with_parent(parent_pid, local=True)
 
 
@@ -307,22 +307,59 @@ def run_task(task: dict, ctx: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------- executors
-def _run_local(pending, ctx, workers: int, per_worker: int):
-    """Yield results as tasks finish; joblib/loky processes, recycled every ``per_worker`` tasks each."""
-    from joblib import Parallel, delayed, parallel_config
-    from joblib.externals.loky import get_reusable_executor
+def task_groups(pending: list[dict], seqs: dict, limit: int) -> list[list[dict]]:
+    """Consecutive tasks of one subject and one source motion (a sequence and its mirror copy), at most
+    ``limit`` per group: one worker runs a group, so it retargets the motion and builds the scene once."""
+    groups: list[list[dict]] = []
+    last = None
+    for t in pending:
+        seq = seqs[t["sequence"]]
+        key = (t["subject"], seq.get("mirror_of", t["sequence"]))
+        if groups and key == last and len(groups[-1]) < limit:
+            groups[-1].append(t)
+        else:
+            groups.append([t])
+        last = key
+    return groups
 
-    wave = max(1, workers * per_worker)
-    for a in range(0, len(pending), wave):
-        chunk = pending[a:a + wave]
-        with parallel_config(backend="loky", initializer=_worker_init, initargs=(os.getpid(),)):
-            par = Parallel(n_jobs=min(workers, len(chunk)), return_as="generator_unordered", batch_size=1,
-                           pre_dispatch="2*n_jobs")
-            yield from par(delayed(run_task)(t, ctx) for t in chunk)
-        get_reusable_executor().shutdown(wait=True)  # recycle: fresh Blender processes for the next wave
+
+def run_tasks(group: list[dict], ctx: dict) -> list[dict]:
+    """:func:`run_task` over one group, in order."""
+    return [run_task(t, ctx) for t in group]
 
 
-def _run_dask(pending, ctx, scheduler: str | None, workers: int):
+def _run_local(groups, ctx, workers: int, per_worker: int):
+    """Yield results as groups finish, from ``workers`` spawned processes, each replaced after about
+    ``per_worker`` tasks (Blender grows when one process renders many scenes). The pool replaces one
+    worker at a time (``max_tasks_per_child``), so no worker waits for the others at a recycle."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    if workers <= 1:  # in this process: no start-up, the scene stays built
+        for g in groups:
+            yield from run_tasks(g, ctx)
+        return
+    mean = sum(len(g) for g in groups) / max(len(groups), 1)
+    per_child = max(1, round(per_worker / mean))
+    with ProcessPoolExecutor(max_workers=min(workers, len(groups)), mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init, initargs=(os.getpid(),),
+                             max_tasks_per_child=per_child) as pool:
+        todo = iter(groups)
+        running = set()
+        while True:
+            while len(running) < 2 * workers:  # a few queued ahead, so a free worker never waits
+                g = next(todo, None)
+                if g is None:
+                    break
+                running.add(pool.submit(run_tasks, g, ctx))
+            if not running:
+                return
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield from fut.result()
+
+
+def _run_dask(groups, ctx, scheduler: str | None, workers: int):
     """Yield results from a Dask cluster (``scheduler`` address) or a LocalCluster of ``workers``.
 
     Workers must run one thread each (bpy holds one global scene per process) and have the repository
@@ -334,10 +371,10 @@ def _run_dask(pending, ctx, scheduler: str | None, workers: int):
     from models.cluster import dask_client
 
     with dask_client(scheduler, workers) as client:
-        rctx = dict(ctx, out=None)
-        futs = client.map(run_task, pending, ctx=rctx, pure=False, key=[f"hf-{t['key']}" for t in pending])
+        rctx = client.scatter(dict(ctx, out=None), broadcast=True)
+        futs = client.map(run_tasks, groups, ctx=rctx, pure=False, key=[f"hf-{g[0]['key']}" for g in groups])
         for fut in as_completed(futs):
-            yield fut.result()
+            yield from fut.result()
             fut.release()
 
 
@@ -426,8 +463,9 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
                disable=not progress, smoothing=0.05)
     t_run = time.perf_counter()
     if pending:
-        results = _run_dask(pending, ctx, scheduler, workers) if backend == "dask" else \
-            _run_local(pending, ctx, workers, config.jobs.tasks_per_worker)
+        groups = task_groups(pending, seqs, config.jobs.tasks_per_worker)
+        results = _run_dask(groups, ctx, scheduler, workers) if backend == "dask" else \
+            _run_local(groups, ctx, workers, config.jobs.tasks_per_worker)
         for r in results:
             t = by_key[r["key"]]
             if "data" in r:
