@@ -1,15 +1,23 @@
-"""Dataset generation cost: per-stage wall time per frame, end-to-end frames/s on 2 cores, memory, bytes.
+"""Dataset generation cost: end-to-end frames/s on 2 cores (Blender, pyrender), per-stage ms, bytes per
+frame of the current shard format, and the ``full`` config's throughput on a Dask LocalCluster of 1 and
+2 workers with the projected wall time and disk for the whole of it on N machines.
 
-Settings are the default dataset's (320 x 240, 4 views, 15 mm voxels, 2000 x 1600 shape contexts,
-silhouette noise, bit-packed silhouettes). Two measurements per renderer (Blender Cycles, pyrender):
-- stages: one process, ``FRAMES`` frames of built-in motions after a warm-up frame; median ms per stage
-  (pose, render, noise, carve, label, descriptors, write = shard serialisation incl. gzip), for the
-  compiled paths and the numpy reference paths on the same frames (``frames_identical`` checks they agree);
-- end to end: ``datasets build`` of a small built-in-motion dataset with 2 worker processes, wall time
-  from the call to the last shard (includes worker start-up, Blender import and scene builds).
-The machine is shared; the 1-minute load average is recorded beside the numbers.
+- end to end: ``datasets build`` of a slice (the first ``E2E_TASKS`` shards in plan order, ``max_tasks``)
+  of the *default* config itself (its CMU motions, rigs, noise, 15 mm voxels), 2 worker processes; wall
+  time from the call to the merged ``dataset.h5`` (plan, worker start-up, Blender import, scene builds,
+  merge: everything a user waits for), and the same run's per-stage ms per frame summed in the workers
+  ("setup" = per-task imports, scene, motion retarget and rig; "write" = shard serialisation).
+- bytes per frame: the slice's shard files (format ``models.dataset_format.SHARD_FORMAT``, no stored
+  shape contexts) over its frames.
+- Dask: a slice of the ``full`` config on ``models.cluster.dask_client`` LocalClusters of 1 and 2
+  worker processes (``DASK_TASKS`` shards each, 25 frames per shard); throughput = frames / wall of the
+  run phase. Projection for the whole ``full`` plan = its frames / (2-worker throughput x machines),
+  assuming each 2-core machine runs like this one and the client is not the bottleneck (it only
+  writes the shards it receives). ``python -m bench.bench_datasets 80 8`` runs only the Dask slice
+  (80 shards = 2000 frames on 2 workers, 8 on 1) into ``bench/results/datasets_dask_slice.json``.
+The machine is shared; the 1-minute load average is recorded beside every number.
 
-    python -m bench.bench_datasets   -> bench/results/datasets.json
+    python -m bench.run datasets   -> bench/results/datasets.json
 """
 
 from __future__ import annotations
@@ -17,123 +25,118 @@ from __future__ import annotations
 import dataclasses
 import os
 import platform
-import resource
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results" / "datasets.json"
-FRAMES = 12
+RESULTS = Path(__file__).resolve().parent / "results"
+E2E_TASKS = {"blender": 80, "pyrender": 80}   # x 3 frames (default config: 3 frames per shard)
+DASK_TASKS = {1: 2, 2: 4}                    # x 25 frames (full config)
+MACHINES = (1, 4, 16)
 
 
-def _config(renderer: str, name: str):
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _shard_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in (folder / "shards").glob("*.h5"))
+
+
+def end_to_end(renderer: str, n_tasks: int) -> dict:
+    """A ``max_tasks`` slice of the default config with 2 local workers."""
+    from datagen.dataset.build import build
     from datagen.dataset.config import load_config
 
-    c = load_config("default")
-    m = dataclasses.replace(c.motions, source="builtin", builtin_seconds=4.0, builtin_frame_stride=4,
-                            frames_per_task=10, sequence_split={"train": 1.0, "val": 0.0, "test": 0.0})
-    s = dataclasses.replace(c.subjects, count=2, split={"train": 2, "val": 0, "test": 0})
-    return dataclasses.replace(c, name=name, renderer=renderer, motions=m, subjects=s)
-
-
-def _frames(scene, cfg, motion, reference: bool):
-    from datagen.dataset.build import task_rng
-    from datagen.frame.pipeline import process_frame
-
-    rng = task_rng(0, "bench")
-    return [process_frame(scene, i, motion.rotations[4 * i], motion.root_position[4 * i] * [1, 0, 1], rng,
-                          cfg.noise, cfg.carve, cfg.descriptors, keep_masks=True, reference=reference)
-            for i in range(FRAMES + 1)]
-
-
-def _same_frames(a, b) -> bool:
-    """Every stored array of the two frame lists equal (bit for bit)."""
-    keys = ("ijk", "label", "sample_index", "sample_label", "shape_context", "cylindrical", "joints")
-    return all(np.array_equal(getattr(x, k), getattr(y, k)) for x, y in zip(a, b, strict=True) for k in keys) and \
-        all(np.array_equal(m, n) for x, y in zip(a, b, strict=True) for m, n in zip(x.masks, y.masks, strict=True))
-
-
-def _stages(renderer: str) -> dict:
-    """Median ms per stage of FRAMES frames (after one warm-up frame), the compiled paths and the numpy
-    reference paths (``process_frame(reference=True)``) on the same frames, and whether they are equal."""
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-    from datagen.dataset.build import _cameras, subject_coefficients
-    from datagen.dataset.shards import shard_bytes
-    from datagen.frame.pipeline import SubjectScene
-    from datagen.mocap.motions import make_motion
-    from models.body import load_body_model
-
-    cfg = _config(renderer, f"bench_{renderer}")
-    body = load_body_model()
-    t0 = time.perf_counter()
-    scene = SubjectScene(body, subject_coefficients(body, 0, 0, 1.5), _cameras(cfg), renderer, threads=1)
-    build_s = time.perf_counter() - t0
-    motion = make_motion("walk", 4 * (FRAMES + 1), 30.0)
-    out = {}
-    runs = {}
-    for name, ref in (("compiled", False), ("reference", True)):
-        frames = _frames(scene, cfg, motion, ref)[1:]  # the first frame warms caches (Blender, numba)
-        runs[name] = frames
-        stages = {}
-        for fr in frames:
-            for k, v in fr.timings.items():
-                stages.setdefault(k, []).append(v)
-        ms = {k: round(1000 * float(np.median(v)), 1) for k, v in stages.items()}
+    cfg = dataclasses.replace(load_config("default"), renderer=renderer, name=f"bench_e2e_{renderer}")
+    with tempfile.TemporaryDirectory(prefix="hf_bench_ds_") as tmp:
+        load0 = _load()
         t0 = time.perf_counter()
-        data = shard_bytes(frames, {"key": "bench", "subject": 0, "sequence": "walk", "split": "train", "seed": 0,
-                                    "config_sha256": cfg.sha256()}, cfg.carve.voxel_size, True)
-        ms["write"] = round(1000 * (time.perf_counter() - t0) / len(frames), 1)
-        ms["total"] = round(sum(ms.values()), 1)
-        out[f"ms_per_frame_{name}"] = ms
-        out["shard_bytes_per_frame"] = len(data) // len(frames)
-    scene.close()
-    out["frames_identical"] = _same_frames(runs["compiled"], runs["reference"])
-    out["scene_build_s"] = round(build_s, 2)
-    out["voxels_per_frame"] = int(np.mean([len(f.ijk) for f in runs["compiled"]]))
+        s = build(cfg, out=Path(tmp) / cfg.name, workers=2, progress=False, max_tasks=n_tasks)
+        wall = time.perf_counter() - t0
+        nbytes = _shard_bytes(Path(tmp) / cfg.name)
+    n = s["frames_generated"]
+    return {"frames": n, "tasks": s["generated"], "workers": 2, "wall_s": round(wall, 2),
+            "frames_per_second": round(n / wall, 2), "frames_per_second_run_phase": s["frames_per_second"],
+            "plan_s": s["plan_seconds"], "run_s": s["run_seconds"], "merge_s": s["merge_seconds"],
+            "ms_per_frame_in_workers": {k: round(1000 * v, 1) for k, v in s["stage_seconds_per_frame"].items()},
+            "worker_ms_per_frame_total": round(1000 * sum(s["stage_seconds_per_frame"].values()), 1),
+            "bytes_per_frame": nbytes // max(n, 1), "load_1min": [load0, _load()]}
+
+
+def dask_slice(n_tasks: dict, config: str = "full") -> dict:
+    """The first ``n_tasks[w]`` shards of ``config`` on a LocalCluster of ``w`` workers, for each w."""
+    from datagen.dataset.build import build, plan
+    from datagen.dataset.config import load_config
+
+    cfg = load_config(config)
+    tasks = plan(cfg)[0]
+    total = sum(t["n_frames"] for t in tasks)
+    out: dict = {"config": config, "plan": {"tasks": len(tasks), "frames": total}, "runs": {}}
+    for w, k in sorted(n_tasks.items()):
+        with tempfile.TemporaryDirectory(prefix="hf_bench_dask_") as tmp:
+            load0 = _load()
+            t0 = time.perf_counter()
+            s = build(cfg, out=Path(tmp) / "full", backend="dask", workers=w, progress=False, max_tasks=k)
+            wall = time.perf_counter() - t0
+            nbytes = _shard_bytes(Path(tmp) / "full")
+        n = s["frames_generated"]
+        out["runs"][str(w)] = {"workers": w, "tasks": s["generated"], "frames": n, "wall_s": round(wall, 2),
+                               "run_s": s["run_seconds"], "frames_per_second": s["frames_per_second"],
+                               "ms_per_frame_in_workers": {kk: round(1000 * v, 1)
+                                                           for kk, v in s["stage_seconds_per_frame"].items()},
+                               "bytes_per_frame": nbytes // max(n, 1), "load_1min": [load0, _load()]}
+    runs = out["runs"]
+    if "1" in runs and "2" in runs:
+        out["speedup_2_vs_1"] = round(runs["2"]["frames_per_second"] / runs["1"]["frames_per_second"], 2)
+    best = runs[max(runs, key=int)]
+    fps, bpf = best["frames_per_second"], best["bytes_per_frame"]
+    out["projection_full"] = {
+        "basis": f"{best['workers']}-worker throughput of this slice per 2-core machine, linear in machines",
+        "disk_gb": round(total * bpf / 1e9, 1),
+        "wall_hours_by_machines": {str(m): round(total / (fps * m) / 3600, 1) for m in MACHINES}}
     return out
 
 
-def _end_to_end(renderer: str) -> dict:
-    from datagen.dataset.build import build
-
-    cfg = _config(renderer, f"bench_e2e_{renderer}")
-    with tempfile.TemporaryDirectory(prefix="hf_bench_ds_") as tmp:
-        t0 = time.perf_counter()
-        summary = build(cfg, out=Path(tmp) / cfg.name, workers=2, progress=False)
-        wall = time.perf_counter() - t0
-        nbytes = sum(p.stat().st_size for p in (Path(tmp) / cfg.name / "shards").glob("*.h5"))
-    return {"frames": summary["frames"], "workers": 2, "wall_s": round(wall, 2),
-            "frames_per_second": round(summary["frames"] / wall, 2),
-            "bytes_per_frame": nbytes // summary["frames"],
-            "stage_seconds_per_frame_in_workers": summary["stage_seconds_per_frame"]}
-
-
-def run(renderers=("blender", "pyrender"), end_to_end: bool = True) -> dict:
+def run(renderers=("blender", "pyrender")) -> dict:
     from models.io_utils import write_json_atomic
 
-    res = {"benchmark": "datasets", "settings": "default dataset config (320x240, 15 mm, 2000x1600 SC, noise)",
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    res = {"benchmark": "datasets", "settings": "default config slices (2 workers); full config on Dask",
            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
                        "platform": platform.platform()},
-           "load_average_1min_before": round(os.getloadavg()[0], 2)}
+           "load_average_1min_before": _load()}
     for r in renderers:
-        res[f"stages_{r}"] = _stages(r)
-        if end_to_end:
-            res[f"end_to_end_{r}"] = _end_to_end(r)
-    res["peak_rss_mb"] = {
-        "this_process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "largest_worker": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)}
-    res["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+        res[f"end_to_end_{r}"] = end_to_end(r, E2E_TASKS[r])
+    res["dask_full"] = dask_slice(DASK_TASKS)
+    res["load_average_1min_after"] = _load()
     res["aims"] = {"blender_fps_2_cores": 8, "pyrender_fps_2_cores": 16}
-    res["before"] = {"end_to_end_fps": {"blender": 4.2, "pyrender": 4.4},
-                     "source": "README / issue 11, main before the compiled paths, idle machine"}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(RESULTS, res)
+    res["before"] = {"end_to_end_fps": {"blender": 4.7},
+                     "source": "issue 11: the lead's default build (1480 frames in 5 min 27 s, idle), main 482e0bc"}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(RESULTS / "datasets.json", res)
+    return res
+
+
+def record_dask_slice(n_tasks: int, n_tasks_1: int | None = None) -> dict:
+    """The long measurement: ``n_tasks`` full-config shards on 2 workers, ``n_tasks_1`` (default half as
+    many) on 1; written to ``bench/results/datasets_dask_slice.json``."""
+    from models.io_utils import write_json_atomic
+
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    res = {"load_average_1min_before": _load(), **dask_slice({1: n_tasks_1 or max(1, n_tasks // 2), 2: n_tasks})}
+    res["load_average_1min_after"] = _load()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(RESULTS / "datasets_dask_slice.json", res)
     return res
 
 
 if __name__ == "__main__":
     import json
+    import sys
 
-    print(json.dumps(run(), indent=1))
+    # python -m bench.bench_datasets [TASKS_2_WORKERS [TASKS_1_WORKER]]: with numbers, only the Dask slice
+    n = [int(a) for a in sys.argv[1:3]]
+    print(json.dumps(record_dask_slice(*n) if n else run(), indent=1))

@@ -15,7 +15,7 @@ def _datasets_build(args) -> int:
 
     config = load_config(args.config)
     summary = build(config, out=args.out, backend=args.backend, scheduler=args.scheduler,
-                    workers=args.workers, progress=not args.quiet)
+                    workers=args.workers, progress=not args.quiet, max_tasks=args.max_tasks)
     print(json.dumps(summary, indent=1))
     return 0
 
@@ -56,6 +56,9 @@ def register(sub) -> None:
                                   "sha256 matches the manifest are kept, the rest regenerated.")
     b.add_argument("--config", default="default", help="packaged name (default, full, tiny) or a TOML path")
     b.add_argument("--out", default=None, help="dataset folder (default data/<name>)")
+    b.add_argument("--max-tasks", type=int, default=None, metavar="N",
+                   help="build at most N of the missing shards, in plan order (a slice, e.g. to measure "
+                        "throughput); the manifest stays incomplete and a later run builds the rest")
     b.add_argument("--backend", choices=("local", "dask"), default="local",
                    help="local worker processes, or a Dask distributed cluster")
     b.add_argument("--scheduler", default=None,

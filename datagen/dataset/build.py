@@ -396,8 +396,14 @@ def ensure_body_model(config: DatasetConfig) -> Path:
 
 
 def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "local",
-          scheduler: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
-    """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
+          scheduler: str | None = None, workers: int | None = None, progress: bool = True,
+          max_tasks: int | None = None) -> dict:
+    """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict.
+
+    max_tasks: build at most this many of the missing shards (the first in plan order); the rest stay
+    missing and a later build makes them."""
+    if max_tasks is not None and max_tasks < 1:
+        raise ValueError(f"build: max_tasks must be >= 1, got {max_tasks}")
     from models.folder_lock import folder_lock
 
     try:  # the name goes into the manifest (readers refuse an unsafe one) and names the default folder
@@ -409,11 +415,11 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     # One build per folder: the read-check-write of the manifest, the stray clean-up and every shard
     # write happen under the lock, so two builds never mix (the second refuses, naming the first).
     with folder_lock(folder, f"hullforge datasets build {config.dataset_id}"):
-        return _build_locked(config, folder, backend, scheduler, workers, progress)
+        return _build_locked(config, folder, backend, scheduler, workers, progress, max_tasks)
 
 
 def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: str | None,
-                  workers: int | None, progress: bool) -> dict:
+                  workers: int | None, progress: bool, max_tasks: int | None = None) -> dict:
     from tqdm import tqdm
 
     from models.body import load_body_model
@@ -453,6 +459,8 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
                 log.info("regenerating %s", exc)
             pending.append(t)
     mf.write_manifest(folder, manifest)
+    if max_tasks is not None:
+        pending = pending[:max_tasks]
     by_key = {t["key"]: t for t in tasks}
     ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder),
            "parent_pid": os.getpid()}
@@ -479,11 +487,15 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
     run_s = time.perf_counter() - t_run
     manifest["complete"] = all(t["sha256"] for t in tasks)
     mf.write_manifest(folder, manifest)
+    t_merge = time.perf_counter()
     mf.build_merged(folder, manifest)
+    merge_s = time.perf_counter() - t_merge
     done = sum(t["n_frames"] for t in pending)
     return {"folder": str(folder), "id": config.dataset_id, "tasks": len(tasks), "generated": len(pending),
             "skipped": len(tasks) - len(pending), "frames": sum(t["n_frames"] for t in tasks),
             "frames_generated": done, "seconds": round(time.perf_counter() - t_start, 2),
             "frames_per_second": round(done / run_s, 3) if done and run_s > 0 else None,
+            "plan_seconds": round(t_run - t_start, 2), "run_seconds": round(run_s, 2),
+            "merge_seconds": round(merge_s, 2),
             "stage_seconds_per_frame": {k: round(v / done, 4) for k, v in stage.items()} if done else {},
             "split_frames": {k: sum(t["n_frames"] for t in tasks if t["split"] == k) for k in split}}

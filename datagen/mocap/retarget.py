@@ -316,19 +316,36 @@ def source_fps(m: BvhMotion, scheme: str, cfg: RetargetConfig) -> float:
     return 1.0 / m.frame_time
 
 
-def resample(rotations: np.ndarray, root: np.ndarray, fps_in: float, fps_out: float):
-    """Resample (F, B, 3, 3) rotations (slerp per bone) and (F, 3) positions (linear) to fps_out."""
+def resample(rotations: np.ndarray, root: np.ndarray, fps_in: float, fps_out: float, reference: bool = False):
+    """Resample (F, B, 3, 3) rotations (slerp per bone) and (F, 3) positions (linear) to fps_out.
+
+    reference: one scipy ``Slerp`` per bone (the definition; the fast path equals it bit for bit)."""
     F = rotations.shape[0]
     if F < 2 or abs(fps_in - fps_out) < 1e-9:
         return rotations, root
     t_in = np.arange(F) / fps_in
     n_out = int(np.floor(t_in[-1] * fps_out + 1e-9)) + 1
     t_out = np.arange(n_out) / fps_out
-    rot = np.empty((n_out,) + rotations.shape[1:])
-    for b in range(rotations.shape[1]):
-        rot[:, b] = Slerp(t_in, Rotation.from_matrix(rotations[:, b]))(t_out).as_matrix()
     pos = np.stack([np.interp(t_out, t_in, root[:, k]) for k in range(3)], axis=1)
-    return rot, pos
+    if reference or t_out[-1] > t_in[-1]:  # (the latter: let scipy's Slerp raise its range error)
+        rot = np.empty((n_out,) + rotations.shape[1:])
+        for b in range(rotations.shape[1]):
+            rot[:, b] = Slerp(t_in, Rotation.from_matrix(rotations[:, b]))(t_out).as_matrix()
+        return rot, pos
+    # scipy's Slerp, step for step, over every bone at once (one Rotation of B x F instead of B Slerps):
+    # the same elementwise operations on the same values, so the same bits, ~10x faster.
+    B = rotations.shape[1]
+    ind = np.searchsorted(t_in, t_out) - 1
+    ind[t_out == t_in[0]] = 0
+    alpha = (t_out - t_in[ind]) / np.diff(t_in)[ind]
+    r = Rotation.from_matrix(np.swapaxes(rotations, 0, 1).reshape(-1, 3, 3))   # bone-major (B * F)
+    start = (np.arange(B)[:, None] * F + np.arange(F - 1)[None]).ravel()
+    r0 = r[start]
+    rotvecs = (r0.inv() * r[start + 1]).as_rotvec()                            # (B * (F - 1), 3)
+    sel = (np.arange(B)[:, None] * (F - 1) + ind[None]).ravel()
+    steps = Rotation.from_rotvec(rotvecs[sel] * np.tile(alpha, B)[:, None])
+    rot = (r0[sel] * steps).as_matrix().reshape(B, n_out, 3, 3)
+    return np.ascontiguousarray(np.swapaxes(rot, 0, 1)), pos
 
 
 def hip_height(heads: np.ndarray, tails: np.ndarray | None = None, root: int = 0) -> float:
