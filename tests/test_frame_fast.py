@@ -33,6 +33,32 @@ def test_cropped_jitter_equals_whole_image(centre):
         assert np.array_equal(_jitter(m, field), ref)
 
 
+@pytest.mark.parametrize("centre", [(120, 160), (0, 0), (239, 319), (120, 0)])  # middle, corners, an edge
+def test_boxed_pixel_scans_equal_whole_image(centre):
+    from scipy import ndimage
+
+    from datagen.frame.noise import _argwhere_boxed, _edge_pixels
+
+    m = _blob_mask((240, 320), centre, (30, 12)) | _blob_mask((240, 320), (centre[0], 300), (3, 3))
+    assert np.array_equal(_argwhere_boxed(m), np.argwhere(m))
+    assert np.array_equal(_edge_pixels(m), np.argwhere(m & ~ndimage.binary_erosion(m)))
+    empty = np.zeros((20, 30), bool)
+    assert _argwhere_boxed(empty).shape == _edge_pixels(empty).shape == (0, 2)
+
+
+def test_noise_fast_path_equals_reference():
+    """Every effect at once, many seeds and places: the cropped paths draw the same numbers from the rng
+    and give the same masks as the whole-image reference."""
+    cfg = NoiseConfig(jitter_px=1.0, jitter_scale_px=3.0, holes=3, hole_radius_px=(1.0, 3.0), blobs=3,
+                      blob_radius_px=(1.0, 4.0))
+    for seed, centre in enumerate([(120, 160), (2, 3), (237, 316), (60, 318)] * 3):
+        m = _blob_mask((240, 320), centre, (50, 15))
+        a_rng, b_rng = np.random.default_rng(seed), np.random.default_rng(seed)
+        a, b = apply_noise(m, cfg, a_rng), apply_noise(m, cfg, b_rng, reference=True)
+        assert np.array_equal(a, b) and not np.array_equal(a, m)
+        assert a_rng.integers(1 << 62) == b_rng.integers(1 << 62)
+
+
 def test_noise_zero_field_is_identity_and_seeded():
     m = _blob_mask((60, 80), (30, 40), (20, 10))
     assert np.array_equal(_jitter(m, np.zeros(m.shape)), m)

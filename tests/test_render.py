@@ -123,6 +123,33 @@ def test_blender_and_pyrender_agree(renderers, posed_body):
         assert iou >= 0.99, f"{cam.name}: IoU {iou:.4f}"
 
 
+@pytest.mark.blender
+@pytest.mark.skipif(not _have("bpy"), reason="no bpy")
+def test_blender_cropped_render_equals_full_frame(renderers, posed_body):
+    """Tracing only the body's projected box gives the full render's masks, pixel for pixel: probe
+    cameras (off-centre principal points, fx != fy), a body cut by the image edge, and one out of view."""
+    from datagen.blender.renderer import body_border
+    from models.camera_rigs import default_rig
+
+    verts, faces = posed_body
+    r = renderers("blender")
+    cams = probe_cameras() + default_rig(W, H, f=200.0) + default_rig(W, H, f=600.0)[:2]
+    away = look_at([0.0, 3.0, 1.0], [0.0, 9.0, 1.0], size=(W, H))  # looks away from the body
+    cams.append(Camera("away", cams[0].K, away.R, away.t, width=W, height=H))
+    assert sum(body_border(verts, c) is not None for c in cams) >= 6  # most views really are cropped
+    r.crop = True
+    a = r.render(verts, faces, cams)
+    r.crop = False
+    try:
+        b = r.render(verts, faces, cams)
+    finally:
+        r.crop = True
+    assert any(m[:, 0].any() or m[:, -1].any() or m[0].any() or m[-1].any() for m in b)  # an edge is cut
+    assert a[-1].sum() == 0 and all(m.sum() > 50 for m in b[:-1])
+    for cam, ma, mb in zip(cams, a, b, strict=True):
+        assert np.array_equal(ma, mb), f"{cam.name}: {np.sum(ma != mb)} pixels differ"
+
+
 def _square():
     m = np.zeros((H, W), dtype=bool)
     m[30:90, 50:110] = True

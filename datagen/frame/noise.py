@@ -96,9 +96,37 @@ def _jitter_reference(m: np.ndarray, field: np.ndarray) -> np.ndarray:
     return ndimage.distance_transform_edt(m) - ndimage.distance_transform_edt(~m) + field > 0
 
 
+def _box(m: np.ndarray, pad: int = 0):
+    """(r0, r1, c0, c1) bounding box of the True pixels grown by ``pad`` (clipped), or None if none."""
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    if not len(rows):
+        return None
+    return (max(rows[0] - pad, 0), min(rows[-1] + pad + 1, m.shape[0]),
+            max(cols[0] - pad, 0), min(cols[-1] + pad + 1, m.shape[1]))
+
+
+def _argwhere_boxed(m: np.ndarray) -> np.ndarray:
+    """``np.argwhere(m)`` (same rows, same row-major order) scanning only the mask's bounding box."""
+    b = _box(m)
+    if b is None:
+        return np.zeros((0, 2), dtype=np.intp)
+    return np.argwhere(m[b[0]:b[1], b[2]:b[3]]) + [b[0], b[2]]
+
+
+def _edge_pixels(m: np.ndarray) -> np.ndarray:
+    """``np.argwhere(m & ~binary_erosion(m))`` on the bounding box grown by one pixel: erosion outside
+    the image counts as background (border_value 0), as the one-pixel rim of background does here."""
+    b = _box(m, pad=1)
+    if b is None:
+        return np.zeros((0, 2), dtype=np.intp)
+    sub = m[b[0]:b[1], b[2]:b[3]]
+    return np.argwhere(sub & ~ndimage.binary_erosion(sub)) + [b[0], b[2]]
+
+
 def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, reference: bool = False) -> np.ndarray:
     """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified. ``reference``: the
-    jitter's distance transforms on the whole image (same result; the benchmark's comparison path)."""
+    jitter's distance transforms and the hole / blob pixel scans on the whole image (same result; the
+    benchmark's and the tests' comparison path)."""
     m = np.array(mask, dtype=bool)  # a copy: the in-place steps below must not touch the input
     if m.ndim != 2:
         raise ValueError(f"apply_noise: mask must be (H, W), got {m.shape}")
@@ -119,14 +147,14 @@ def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, re
         m = _jitter_reference(m, field) if reference else _jitter(m, field)
     if cfg.holes > 0:
         n = rng.poisson(cfg.holes)
-        inside = np.argwhere(m)
+        inside = np.argwhere(m) if reference else _argwhere_boxed(m)
         if n and len(inside):
             centres = inside[rng.integers(0, len(inside), size=n)].astype(np.float64)
             radii = rng.uniform(*cfg.hole_radius_px, size=n)
             m &= ~_paint_disks(m.shape, centres, radii)
     if cfg.blobs > 0:
         n = rng.poisson(cfg.blobs)
-        edge = np.argwhere(m & ~ndimage.binary_erosion(m))
+        edge = np.argwhere(m & ~ndimage.binary_erosion(m)) if reference else _edge_pixels(m)
         if n and len(edge):
             centres = edge[rng.integers(0, len(edge), size=n)].astype(np.float64)
             radii = rng.uniform(*cfg.blob_radius_px, size=n)
