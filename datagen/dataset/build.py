@@ -307,18 +307,25 @@ def run_task(task: dict, ctx: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------- executors
+#: frames a task group stops growing at: a retarget shared by a few shards, groups small enough to balance
+GROUP_FRAMES = 50
+
+
 def task_groups(pending: list[dict], seqs: dict, limit: int) -> list[list[dict]]:
-    """Consecutive tasks of one subject and one source motion (a sequence and its mirror copy), at most
-    ``limit`` per group: one worker runs a group, so it retargets the motion and builds the scene once."""
+    """Consecutive tasks of one subject and one source motion (a sequence and its mirror copy), up to
+    ``GROUP_FRAMES`` frames and at most ``limit`` tasks per group: one worker runs a group, so it
+    retargets the motion once for all of them (default config: a sequence's 3 frames and its mirror's)."""
     groups: list[list[dict]] = []
-    last = None
+    last, frames = None, 0
     for t in pending:
         seq = seqs[t["sequence"]]
         key = (t["subject"], seq.get("mirror_of", t["sequence"]))
-        if groups and key == last and len(groups[-1]) < limit:
+        if groups and key == last and len(groups[-1]) < limit and frames < GROUP_FRAMES:
             groups[-1].append(t)
+            frames += t["n_frames"]
         else:
             groups.append([t])
+            frames = t["n_frames"]
         last = key
     return groups
 
