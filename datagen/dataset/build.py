@@ -337,8 +337,12 @@ def run_tasks(group: list[dict], ctx: dict) -> list[dict]:
 
 def _run_local(groups, ctx, workers: int, per_worker: int):
     """Yield results as groups finish, from ``workers`` spawned processes, each replaced after about
-    ``per_worker`` tasks (Blender grows when one process renders many scenes). The pool replaces one
-    worker at a time (``max_tasks_per_child``), so no worker waits for the others at a recycle."""
+    ``per_worker`` tasks (Blender grows when one process renders many scenes).
+
+    One single-process executor per worker slot, replaced on its own when it has done its share, so no
+    worker waits for the others at a recycle. (Not ``ProcessPoolExecutor(max_tasks_per_child=...)``:
+    on Python 3.11-3.13 it can stop spawning replacements and hang, CPython gh-115634.)
+    """
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -348,22 +352,35 @@ def _run_local(groups, ctx, workers: int, per_worker: int):
         return
     mean = sum(len(g) for g in groups) / max(len(groups), 1)
     per_child = max(1, round(per_worker / mean))
-    with ProcessPoolExecutor(max_workers=min(workers, len(groups)), mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init, initargs=(os.getpid(),),
-                             max_tasks_per_child=per_child) as pool:
-        todo = iter(groups)
-        running = set()
-        while True:
-            while len(running) < 2 * workers:  # a few queued ahead, so a free worker never waits
+    spawn = mp.get_context("spawn")
+
+    def new_pool():
+        return ProcessPoolExecutor(1, mp_context=spawn, initializer=_worker_init, initargs=(os.getpid(),))
+
+    todo = iter(groups)
+    slots = [{"pool": new_pool(), "done": 0} for _ in range(min(workers, len(groups)))]
+    running = {}
+    try:
+        for s in slots:
+            g = next(todo, None)
+            if g is not None:
+                running[s["pool"].submit(run_tasks, g, ctx)] = s
+        while running:
+            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                s = running.pop(fut)
+                yield from fut.result()
+                s["done"] += 1
                 g = next(todo, None)
                 if g is None:
-                    break
-                running.add(pool.submit(run_tasks, g, ctx))
-            if not running:
-                return
-            done, running = wait(running, return_when=FIRST_COMPLETED)
-            for fut in done:
-                yield from fut.result()
+                    continue
+                if s["done"] >= per_child:  # recycle this worker only
+                    s["pool"].shutdown(wait=True)
+                    s["pool"], s["done"] = new_pool(), 0
+                running[s["pool"].submit(run_tasks, g, ctx)] = s
+    finally:
+        for s in slots:
+            s["pool"].shutdown(wait=True, cancel_futures=True)
 
 
 def _run_dask(groups, ctx, scheduler: str | None, workers: int):
