@@ -183,6 +183,26 @@ def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
     _assert_same(reference, out2)
 
 
+def test_recycled_workers_and_slices_give_the_same_bytes(tiny_config, tmp_path):
+    """Workers replaced after every group (tasks_per_worker = 1) give the in-process bytes; a
+    ``max_tasks`` slice builds only the first shards in plan order, and resuming completes it."""
+    import dataclasses
+
+    from datagen.dataset import manifest as mf
+    from datagen.dataset.build import build
+
+    cfg = load_config(tiny_config)
+    cfg = dataclasses.replace(cfg, jobs=dataclasses.replace(cfg.jobs, tasks_per_worker=1))
+    one = build(cfg, out=tmp_path / "one", workers=1, progress=False)
+    part = build(cfg, out=tmp_path / "two", workers=2, progress=False, max_tasks=5)
+    assert part["generated"] == 5 and not mf.read_manifest(tmp_path / "two")["complete"]
+    built = [t["key"] for t in mf.read_manifest(tmp_path / "two")["tasks"] if t["sha256"]]
+    assert built == [t["key"] for t in mf.read_manifest(tmp_path / "one")["tasks"][:5]]
+    rest = build(cfg, out=tmp_path / "two", workers=2, progress=False)
+    assert rest["generated"] == one["tasks"] - 5 and rest["skipped"] == 5
+    _assert_same(tmp_path / "one", tmp_path / "two")
+
+
 def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):
     from datagen.dataset.build import build
 
