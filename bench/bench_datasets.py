@@ -68,13 +68,11 @@ def end_to_end(renderer: str, n_tasks: int) -> dict:
 
 def dask_slice(n_tasks: dict, config: str = "full") -> dict:
     """The first ``n_tasks[w]`` shards of ``config`` on a LocalCluster of ``w`` workers, for each w."""
-    from datagen.dataset.build import build, plan
+    from datagen.dataset.build import build
     from datagen.dataset.config import load_config
 
     cfg = load_config(config)
-    tasks = plan(cfg)[0]
-    total = sum(t["n_frames"] for t in tasks)
-    out: dict = {"config": config, "plan": {"tasks": len(tasks), "frames": total}, "runs": {}}
+    out: dict = {"config": config, "runs": {}}
     for w, k in sorted(n_tasks.items()):
         with tempfile.TemporaryDirectory(prefix="hf_bench_dask_") as tmp:
             load0 = _load()
@@ -83,6 +81,7 @@ def dask_slice(n_tasks: dict, config: str = "full") -> dict:
             wall = time.perf_counter() - t0
             nbytes = _shard_bytes(Path(tmp) / "full")
         n = s["frames_generated"]
+        out["plan"] = {"tasks": s["tasks"], "frames": s["frames"]}  # the whole config's
         out["runs"][str(w)] = {"workers": w, "tasks": s["generated"], "frames": n, "wall_s": round(wall, 2),
                                "run_s": s["run_seconds"], "frames_per_second": s["frames_per_second"],
                                "ms_per_frame_in_workers": {kk: round(1000 * v, 1)
@@ -92,7 +91,7 @@ def dask_slice(n_tasks: dict, config: str = "full") -> dict:
     if "1" in runs and "2" in runs:
         out["speedup_2_vs_1"] = round(runs["2"]["frames_per_second"] / runs["1"]["frames_per_second"], 2)
     best = runs[max(runs, key=int)]
-    fps, bpf = best["frames_per_second"], best["bytes_per_frame"]
+    fps, bpf, total = best["frames_per_second"], best["bytes_per_frame"], out["plan"]["frames"]
     out["projection_full"] = {
         "basis": f"{best['workers']}-worker throughput of this slice per 2-core machine, linear in machines",
         "disk_gb": round(total * bpf / 1e9, 1),

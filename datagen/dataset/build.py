@@ -57,9 +57,30 @@ def subject_coefficients(body, seed: int, subject: int, bound: float) -> np.ndar
 
 
 # ------------------------------------------------------------------------------------- motions
+#: list_sequences results of this process by (source, fps, BVH files' path / size / mtime): listing a
+#: folder retargets every file, seconds per build, and a process building several datasets (the
+#: benchmark, default then full) lists the same folder once
+_LISTINGS: dict = {}
+
+
 def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
     """name -> {"source": "builtin:<name>" | BVH path, "n_frames": resampled frame count}; and errors."""
+    import copy
+
     src = config.resolved_motion_source()
+    m = config.motions
+    if src != "builtin":
+        files = sorted(Path(src).expanduser().rglob("*")) if Path(src).expanduser().is_dir() else []
+        key = (src, float(m.fps), tuple((str(p), st.st_size, st.st_mtime_ns) for p in files
+                                        for st in [p.stat()] if p.is_file()))
+        if key not in _LISTINGS:
+            _LISTINGS.clear()
+            _LISTINGS[key] = _list_sequences(config, src)
+        return copy.deepcopy(_LISTINGS[key])
+    return _list_sequences(config, src)
+
+
+def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
     m = config.motions
     if src == "builtin":
         from datagen.mocap.motions import BUILTIN, builtin_n_frames
