@@ -136,7 +136,7 @@ def test_resume_after_sigkill(reference, tiny_config, tmp_path):
             assert proc.poll() is None, "build finished or failed before the first shard"
             time.sleep(0.02)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its joblib worker processes
+        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its worker processes
         proc.wait()
     n_total = len(list((reference / "shards").glob("*.h5")))
     n_done = len(list((out / "shards").glob("*.h5")))
@@ -181,6 +181,26 @@ def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
                         progress=False)
     assert summary["generated"] == summary["tasks"]
     _assert_same(reference, out2)
+
+
+def test_recycled_workers_and_slices_give_the_same_bytes(tiny_config, tmp_path):
+    """Workers replaced after every group (tasks_per_worker = 1) give the in-process bytes; a
+    ``max_tasks`` slice builds only the first shards in plan order, and resuming completes it."""
+    import dataclasses
+
+    from datagen.dataset import manifest as mf
+    from datagen.dataset.build import build
+
+    cfg = load_config(tiny_config)
+    cfg = dataclasses.replace(cfg, jobs=dataclasses.replace(cfg.jobs, tasks_per_worker=1))
+    one = build(cfg, out=tmp_path / "one", workers=1, progress=False)
+    part = build(cfg, out=tmp_path / "two", workers=2, progress=False, max_tasks=5)
+    assert part["generated"] == 5 and not mf.read_manifest(tmp_path / "two")["complete"]
+    built = [t["key"] for t in mf.read_manifest(tmp_path / "two")["tasks"] if t["sha256"]]
+    assert built == [t["key"] for t in mf.read_manifest(tmp_path / "one")["tasks"][:5]]
+    rest = build(cfg, out=tmp_path / "two", workers=2, progress=False)
+    assert rest["generated"] == one["tasks"] - 5 and rest["skipped"] == 5
+    _assert_same(tmp_path / "one", tmp_path / "two")
 
 
 def test_resume_refuses_another_body_model(reference, tiny_config, tmp_path):
@@ -251,7 +271,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
-    """SIGKILL only the build process: its loky workers notice (watchdog on getppid) and exit."""
+    """SIGKILL only the build process: its pool workers notice (watchdog on getppid) and exit."""
     out = tmp_path / "tiny"
     proc = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -260,7 +280,7 @@ def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
         workers: list[int] = []
         while time.time() < deadline and len(workers) < 2:
             assert proc.poll() is None, "build finished before its workers were seen"
-            workers = [c for c in _children(proc.pid) if "popen_loky" in Path(f"/proc/{c}/cmdline").read_text()]
+            workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
             time.sleep(0.02)
         assert len(workers) >= 2
         time.sleep(1.0)  # let them start working (the kill may also land before a worker started)

@@ -1,4 +1,4 @@
-"""Plan a dataset into tasks and run them locally (joblib processes) or on Dask; resume by checksum.
+"""Plan a dataset into tasks and run them locally (spawned processes) or on Dask; resume by checksum.
 
 A task is (subject, sequence, frame range) and writes one shard. Everything random in a task comes from
 ``task_rng(seed, key)`` (a SeedSequence over the dataset seed and a hash of the key) and the subject's
@@ -57,9 +57,30 @@ def subject_coefficients(body, seed: int, subject: int, bound: float) -> np.ndar
 
 
 # ------------------------------------------------------------------------------------- motions
+#: list_sequences results of this process by (source, fps, BVH files' path / size / mtime): listing a
+#: folder retargets every file, seconds per build, and a process building several datasets (the
+#: benchmark, default then full) lists the same folder once
+_LISTINGS: dict = {}
+
+
 def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
     """name -> {"source": "builtin:<name>" | BVH path, "n_frames": resampled frame count}; and errors."""
+    import copy
+
     src = config.resolved_motion_source()
+    m = config.motions
+    if src != "builtin":
+        files = sorted(Path(src).expanduser().rglob("*")) if Path(src).expanduser().is_dir() else []
+        key = (src, float(m.fps), tuple((str(p), st.st_size, st.st_mtime_ns) for p in files
+                                        for st in [p.stat()] if p.is_file()))
+        if key not in _LISTINGS:
+            _LISTINGS.clear()
+            _LISTINGS[key] = _list_sequences(config, src)
+        return copy.deepcopy(_LISTINGS[key])
+    return _list_sequences(config, src)
+
+
+def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
     m = config.motions
     if src == "builtin":
         from datagen.mocap.motions import BUILTIN, builtin_n_frames
@@ -208,13 +229,13 @@ def _clean_bpy_path() -> None:
 def _exit_with_parent(parent_pid: int, local: bool = False, poll_s: float = 1.0) -> None:
     """In a worker process: exit as soon as the build process that started it is gone.
 
-    Why: loky workers outlive a SIGKILLed parent, finish their task and write
+    Why: pool workers outlive a SIGKILLed parent, finish their task and write
     shards nobody records, then idle holding their memory. A daemon thread polls ``os.getppid()``
     (reparenting changes it) rather than ``PR_SET_PDEATHSIG``, which fires when the *thread* that forked
     the worker exits and so can kill healthy workers of a thread-spawning executor.
     """
     if _STATE.get("watchdog") or os.getpid() == parent_pid:
-        return  # already watching, or in the build process itself (n_jobs=1)
+        return  # already watching, or in the build process itself (one worker)
     if os.getppid() != parent_pid:
         if local:  # a local worker whose build died before the worker started
             os._exit(3)
@@ -231,14 +252,16 @@ def _exit_with_parent(parent_pid: int, local: bool = False, poll_s: float = 1.0)
 
 
 def _worker_init(parent_pid: int) -> None:
-    """loky initializer: every worker watches its parent from start-up (idle workers too)."""
+    """Pool initializer: every worker watches its parent from start-up (idle workers too)."""
     _exit_with_parent(parent_pid, local=True)
 
 
 def run_task(task: dict, ctx: dict) -> dict:
     """Generate one shard. ctx: config, body_model (path), sequences, out (folder, or None to return
     the bytes instead of writing them: remote workers need no shared filesystem). Returns the manifest
-    fields + "timings" (seconds per stage, summed over frames) [+ "data"]."""
+    fields + "timings" (seconds per stage, summed over frames; "setup": imports, scene, motion and rig
+    of the task) [+ "data"]."""
+    t_setup = time.perf_counter()
     if ctx.get("parent_pid"):
         _exit_with_parent(int(ctx["parent_pid"]))
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -275,12 +298,12 @@ def run_task(task: dict, ctx: dict) -> dict:
     scene.cameras = cams
     canvas = rigs.mask_canvas(config, _STATE["base_rig"]) if config.store_silhouettes else None
     rng = task_rng(config.seed, task["key"])
-    frames, timings = [], {}
+    frames, timings = [], {"setup": time.perf_counter() - t_setup}  # scene, motion, rig: once per task
     for f in range(task["start"], task["stop"], task["stride"]):
         root = motion.root_position[f].copy()
         root[:2] = (root[:2] + WRAP_M) % (2 * WRAP_M) - WRAP_M
         fr = process_frame(scene, f, motion.rotations[f], root, rng, config.noise, config.carve,
-                           config.descriptors, keep_masks=config.store_silhouettes)
+                           config.descriptors, keep_masks=config.store_silhouettes, shape_contexts=False)
         if canvas is not None and fr.masks is not None:
             fr.masks = rigs.pad_masks(fr.masks, canvas)
         frames.append(fr)
@@ -305,22 +328,83 @@ def run_task(task: dict, ctx: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------- executors
-def _run_local(pending, ctx, workers: int, per_worker: int):
-    """Yield results as tasks finish; joblib/loky processes, recycled every ``per_worker`` tasks each."""
-    from joblib import Parallel, delayed, parallel_config
-    from joblib.externals.loky import get_reusable_executor
-
-    wave = max(1, workers * per_worker)
-    for a in range(0, len(pending), wave):
-        chunk = pending[a:a + wave]
-        with parallel_config(backend="loky", initializer=_worker_init, initargs=(os.getpid(),)):
-            par = Parallel(n_jobs=min(workers, len(chunk)), return_as="generator_unordered", batch_size=1,
-                           pre_dispatch="2*n_jobs")
-            yield from par(delayed(run_task)(t, ctx) for t in chunk)
-        get_reusable_executor().shutdown(wait=True)  # recycle: fresh Blender processes for the next wave
+#: frames a task group stops growing at: a retarget shared by a few shards, groups small enough to balance
+GROUP_FRAMES = 50
 
 
-def _run_dask(pending, ctx, scheduler: str | None, workers: int):
+def task_groups(pending: list[dict], seqs: dict, limit: int) -> list[list[dict]]:
+    """Consecutive tasks of one subject and one source motion (a sequence and its mirror copy), up to
+    ``GROUP_FRAMES`` frames and at most ``limit`` tasks per group: one worker runs a group, so it
+    retargets the motion once for all of them (default config: a sequence's 3 frames and its mirror's)."""
+    groups: list[list[dict]] = []
+    last, frames = None, 0
+    for t in pending:
+        seq = seqs[t["sequence"]]
+        key = (t["subject"], seq.get("mirror_of", t["sequence"]))
+        if groups and key == last and len(groups[-1]) < limit and frames < GROUP_FRAMES:
+            groups[-1].append(t)
+            frames += t["n_frames"]
+        else:
+            groups.append([t])
+            frames = t["n_frames"]
+        last = key
+    return groups
+
+
+def run_tasks(group: list[dict], ctx: dict) -> list[dict]:
+    """:func:`run_task` over one group, in order."""
+    return [run_task(t, ctx) for t in group]
+
+
+def _run_local(groups, ctx, workers: int, per_worker: int):
+    """Yield results as groups finish, from ``workers`` spawned processes, each replaced after about
+    ``per_worker`` tasks (Blender grows when one process renders many scenes).
+
+    One single-process executor per worker slot, replaced on its own when it has done its share, so no
+    worker waits for the others at a recycle. (Not ``ProcessPoolExecutor(max_tasks_per_child=...)``:
+    on Python 3.11-3.13 it can stop spawning replacements and hang, CPython gh-115634.)
+    """
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    if workers <= 1:  # in this process: no start-up, the scene stays built
+        for g in groups:
+            yield from run_tasks(g, ctx)
+        return
+    mean = sum(len(g) for g in groups) / max(len(groups), 1)
+    per_child = max(1, round(per_worker / mean))
+    spawn = mp.get_context("spawn")
+
+    def new_pool():
+        return ProcessPoolExecutor(1, mp_context=spawn, initializer=_worker_init, initargs=(os.getpid(),))
+
+    todo = iter(groups)
+    slots = [{"pool": new_pool(), "done": 0} for _ in range(min(workers, len(groups)))]
+    running = {}
+    try:
+        for s in slots:
+            g = next(todo, None)
+            if g is not None:
+                running[s["pool"].submit(run_tasks, g, ctx)] = s
+        while running:
+            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                s = running.pop(fut)
+                yield from fut.result()
+                s["done"] += 1
+                g = next(todo, None)
+                if g is None:
+                    continue
+                if s["done"] >= per_child:  # recycle this worker only
+                    s["pool"].shutdown(wait=True)
+                    s["pool"], s["done"] = new_pool(), 0
+                running[s["pool"].submit(run_tasks, g, ctx)] = s
+    finally:
+        for s in slots:
+            s["pool"].shutdown(wait=True, cancel_futures=True)
+
+
+def _run_dask(groups, ctx, scheduler: str | None, workers: int):
     """Yield results from a Dask cluster (``scheduler`` address) or a LocalCluster of ``workers``.
 
     Workers must run one thread each (bpy holds one global scene per process) and have the repository
@@ -332,10 +416,10 @@ def _run_dask(pending, ctx, scheduler: str | None, workers: int):
     from models.cluster import dask_client
 
     with dask_client(scheduler, workers) as client:
-        rctx = dict(ctx, out=None)
-        futs = client.map(run_task, pending, ctx=rctx, pure=False, key=[f"hf-{t['key']}" for t in pending])
+        rctx = client.scatter(dict(ctx, out=None), broadcast=True)
+        futs = client.map(run_tasks, groups, ctx=rctx, pure=False, key=[f"hf-{g[0]['key']}" for g in groups])
         for fut in as_completed(futs):
-            yield fut.result()
+            yield from fut.result()
             fut.release()
 
 
@@ -357,8 +441,14 @@ def ensure_body_model(config: DatasetConfig) -> Path:
 
 
 def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "local",
-          scheduler: str | None = None, workers: int | None = None, progress: bool = True) -> dict:
-    """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict."""
+          scheduler: str | None = None, workers: int | None = None, progress: bool = True,
+          max_tasks: int | None = None) -> dict:
+    """Build (or resume) the dataset in ``out`` (default ``data/<name>``). Returns a summary dict.
+
+    max_tasks: build at most this many of the missing shards (the first in plan order); the rest stay
+    missing and a later build makes them."""
+    if max_tasks is not None and max_tasks < 1:
+        raise ValueError(f"build: max_tasks must be >= 1, got {max_tasks}")
     from models.folder_lock import folder_lock
 
     try:  # the name goes into the manifest (readers refuse an unsafe one) and names the default folder
@@ -370,11 +460,11 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     # One build per folder: the read-check-write of the manifest, the stray clean-up and every shard
     # write happen under the lock, so two builds never mix (the second refuses, naming the first).
     with folder_lock(folder, f"hullforge datasets build {config.dataset_id}"):
-        return _build_locked(config, folder, backend, scheduler, workers, progress)
+        return _build_locked(config, folder, backend, scheduler, workers, progress, max_tasks)
 
 
 def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: str | None,
-                  workers: int | None, progress: bool) -> dict:
+                  workers: int | None, progress: bool, max_tasks: int | None = None) -> dict:
     from tqdm import tqdm
 
     from models.body import load_body_model
@@ -414,6 +504,8 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
                 log.info("regenerating %s", exc)
             pending.append(t)
     mf.write_manifest(folder, manifest)
+    if max_tasks is not None:
+        pending = pending[:max_tasks]
     by_key = {t["key"]: t for t in tasks}
     ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder),
            "parent_pid": os.getpid()}
@@ -424,8 +516,9 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
                disable=not progress, smoothing=0.05)
     t_run = time.perf_counter()
     if pending:
-        results = _run_dask(pending, ctx, scheduler, workers) if backend == "dask" else \
-            _run_local(pending, ctx, workers, config.jobs.tasks_per_worker)
+        groups = task_groups(pending, seqs, config.jobs.tasks_per_worker)
+        results = _run_dask(groups, ctx, scheduler, workers) if backend == "dask" else \
+            _run_local(groups, ctx, workers, config.jobs.tasks_per_worker)
         for r in results:
             t = by_key[r["key"]]
             if "data" in r:
@@ -439,11 +532,15 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
     run_s = time.perf_counter() - t_run
     manifest["complete"] = all(t["sha256"] for t in tasks)
     mf.write_manifest(folder, manifest)
+    t_merge = time.perf_counter()
     mf.build_merged(folder, manifest)
+    merge_s = time.perf_counter() - t_merge
     done = sum(t["n_frames"] for t in pending)
     return {"folder": str(folder), "id": config.dataset_id, "tasks": len(tasks), "generated": len(pending),
             "skipped": len(tasks) - len(pending), "frames": sum(t["n_frames"] for t in tasks),
             "frames_generated": done, "seconds": round(time.perf_counter() - t_start, 2),
             "frames_per_second": round(done / run_s, 3) if done and run_s > 0 else None,
+            "plan_seconds": round(t_run - t_start, 2), "run_seconds": round(run_s, 2),
+            "merge_seconds": round(merge_s, 2),
             "stage_seconds_per_frame": {k: round(v / done, 4) for k, v in stage.items()} if done else {},
             "split_frames": {k: sum(t["n_frames"] for t in tasks if t["split"] == k) for k in split}}
