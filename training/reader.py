@@ -133,8 +133,8 @@ def _read(h, name: str, path: Path, sl=slice(None)):
     return fmt.read(h, name, sl)
 
 
-def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), sample_select=None
-                ) -> Iterator[dict]:
+def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), sample_select=None,
+                workers: int = 1, sc_rows: bool = True) -> Iterator[dict]:
     """Yield one dict per frame of ``split``: each requested field as a numpy array.
 
     Frame fields have their per-frame shape (``orientation`` (3,) radians); sample fields are (S, ...)
@@ -142,6 +142,9 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     ``sample_select(task_index, frame_index, S) -> row indices`` chooses a subset of the S samples.
     Also yields ``_task`` (the manifest key) and ``_frame`` (index within the shard). Only one frame's
     arrays are in memory at a time (plus the shard's small per-frame arrays).
+    ``workers``: processes that compute a version-2 shard's selected shape-context rows (frames in
+    parallel; the rows do not depend on it). ``sc_rows=False``: compute (and cache) every row of a
+    version-2 shard, as before row selection existed (the benchmark's old path; same values).
     """
     ds = open_dataset(dataset)
     _check_split(split)
@@ -150,48 +153,116 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     if unknown:
         raise ValueError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
     tasks = ds.tasks(split)
-    for ti, task in enumerate(progress(tasks, desc=f"read {ds.name}/{split}", unit="shard")):
-        path = ds.root / task["file"]
-        with _open_shard(ds, task, split) as h:
-            frame_arrays = {}
-            for f in fields:
-                if f in FRAME_FIELDS:
-                    a = _read(h, FRAME_FIELDS[f], path)
-                    frame_arrays[f] = a.astype(str) if f == "sequence" else a
-            F = int(task["n_frames"])
-            if frame_arrays and len(next(iter(frame_arrays.values()))) != F:
-                raise DatasetError(f"{path}: {len(next(iter(frame_arrays.values())))} frames, "
-                                   f"manifest says n_frames={F}")
-            # version-2 shards store no contexts: computed (and cached) for the whole shard at once
-            sc_all = None
-            if "shape_context" in fields and "samples/shape_context" not in h:
-                sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
-            need_vox = "points" in fields
-            if need_vox:
-                offsets = _read(h, "frames/voxel_offset", path)
-                origin = _read(h, "frames/grid_origin", path)
-                vsize = float(h.attrs["voxel_size"])
-            for fi in range(F):
-                out = {"_task": task["key"], "_frame": fi}
-                for f, a in frame_arrays.items():
-                    out[f] = a[fi]
-                sel = None
-                if any(f in SAMPLE_FIELDS for f in fields):
-                    index = _read(h, "samples/index", path, fi)
-                    sel = (np.arange(len(index)) if sample_select is None
-                           else np.asarray(sample_select(ti, fi, len(index))))
-                    if "index" in fields:
-                        out["index"] = index[sel]
-                    if "label" in fields:
-                        out["label"] = _read(h, "samples/label", path, fi)[sel]
-                    if "shape_context" in fields:
-                        out["shape_context"] = (_read(h, "samples/shape_context", path, fi) if sc_all is None
-                                                else sc_all[fi])[sel]
-                    if need_vox:
-                        # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
-                        ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
-                        out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
-                yield out
+    pool = None
+    try:
+        for ti, task in enumerate(progress(tasks, desc=f"read {ds.name}/{split}", unit="shard")):
+            path = ds.root / task["file"]
+            with _open_shard(ds, task, split) as h:
+                frame_arrays = {}
+                for f in fields:
+                    if f in FRAME_FIELDS:
+                        a = _read(h, FRAME_FIELDS[f], path)
+                        frame_arrays[f] = a.astype(str) if f == "sequence" else a
+                F = int(task["n_frames"])
+                if frame_arrays and len(next(iter(frame_arrays.values()))) != F:
+                    raise DatasetError(f"{path}: {len(next(iter(frame_arrays.values())))} frames, "
+                                       f"manifest says n_frames={F}")
+                # version-2 shards store no contexts: computed (and cached) for the whole shard at once, or
+                # only the selected rows when a selection leaves some out and no full cache exists
+                sc_all = sc_sel = None
+                if "shape_context" in fields and "samples/shape_context" not in h:
+                    sels = None
+                    if sample_select is not None and sc_rows:
+                        S = int(h["samples/index"].shape[1])
+                        sels = [np.asarray(sample_select(ti, fi, S)) for fi in range(F)]
+                        if all(len(s) == S for s in sels) or (ds.sc_cache and task.get("sha256")
+                                                              and _full_cache(ds, task, h).is_file()):
+                            sels = None
+                    if sels is None:
+                        sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
+                    else:
+                        if pool is None and workers > 1:
+                            pool = _pool(workers)
+                        sc_sel = _selected_contexts(ds, h, task, sels, pool)
+                need_vox = "points" in fields
+                if need_vox:
+                    offsets = _read(h, "frames/voxel_offset", path)
+                    origin = _read(h, "frames/grid_origin", path)
+                    vsize = float(h.attrs["voxel_size"])
+                for fi in range(F):
+                    out = {"_task": task["key"], "_frame": fi}
+                    for f, a in frame_arrays.items():
+                        out[f] = a[fi]
+                    sel = None
+                    if any(f in SAMPLE_FIELDS for f in fields):
+                        index = _read(h, "samples/index", path, fi)
+                        sel = (np.arange(len(index)) if sample_select is None
+                               else np.asarray(sample_select(ti, fi, len(index))))
+                        if "index" in fields:
+                            out["index"] = index[sel]
+                        if "label" in fields:
+                            out["label"] = _read(h, "samples/label", path, fi)[sel]
+                        if sc_sel is not None:
+                            out["shape_context"] = sc_sel[fi]
+                        elif "shape_context" in fields:
+                            out["shape_context"] = (_read(h, "samples/shape_context", path, fi) if sc_all is None
+                                                    else sc_all[fi])[sel]
+                        if need_vox:
+                            # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
+                            ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
+                            out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
+                    yield out
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _full_cache(ds: Dataset, task: dict, h) -> Path:
+    return fmt._cache_path(ds.root, task, h)
+
+
+def _pool(workers: int):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn: the parent may hold threads (BLAS, tqdm) that a fork would copy mid-state
+    return ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"))
+
+
+def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarray:
+    """(F, k, D) float16: frame f's shape-context rows ``sels[f]`` of a version-2 shard, equal to the
+    full computation's (``training.sc_rows``); cached per shard and selection under ``.cache/``."""
+    import hashlib
+
+    from training.sc_rows import frame_rows
+
+    sel = np.stack([np.asarray(s, dtype=np.int64) for s in sels])
+    cfg = fmt.descriptor_config(h)
+    shape = sel.shape + (cfg.sc_dim,)
+    use_cache = ds.sc_cache and task.get("sha256")
+    if use_cache:
+        full = _full_cache(ds, task, h)
+        digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
+        path = full.with_name(full.name.replace(".npy.gz", f"-rows-{digest}.npy.gz"))
+        a = fmt._read_cache(path, shape)
+        if a is not None:
+            return a
+    off = fmt.read(h, "frames/voxel_offset")
+    origin = fmt.read(h, "frames/grid_origin").astype(np.float64)
+    root = fmt.read(h, "frames/root")
+    yaw = fmt.read(h, "frames/orientation")[:, 2]
+    index = fmt.read(h, "samples/index")
+    vs = float(h.attrs["voxel_size"])
+    ijk = fmt.read(h, "voxels/ijk")
+    jobs = []
+    for f in range(len(sel)):
+        pts = origin[f] + (ijk[off[f]:off[f + 1]][index[f]].astype(np.float64) + 0.5) * vs
+        jobs.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f]), cfg))
+    rows = list(map(frame_rows, jobs) if pool is None else pool.map(frame_rows, jobs, chunksize=4))
+    a = np.stack(rows) if rows else np.empty(shape, np.float16)
+    if use_cache:
+        fmt._write_cache(path, a)
+    return a
 
 
 def _sample_nbytes(fields, sc_dim: int) -> int:
@@ -202,7 +273,7 @@ def _sample_nbytes(fields, sc_dim: int) -> int:
 
 def load_split(dataset, split: str, fields=("shape_context", "label"), max_memory=None,
                rng: np.random.Generator | None = None, voxels_per_frame: int | None = None,
-               max_frames: int | None = None) -> dict:
+               max_frames: int | None = None, workers: int = 1, sc_rows: bool = True) -> dict:
     """Stack a split into arrays, subsampling each frame's sampled voxels to fit ``max_memory``.
 
     Returns a dict: frame fields stacked to (F, ...); sample fields concatenated to (n, ...) with
@@ -211,7 +282,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     ``voxels_per_frame`` (the k used). The k voxels of a frame are the same for the same ``rng`` seed
     whatever the iteration order (each frame's choice derives from the seed, its task and frame index).
     ``max_memory``: bytes or "4GB"; ``voxels_per_frame`` caps k further; ``max_frames`` keeps an
-    evenly spaced subset of frames (for benchmarks).
+    evenly spaced subset of frames (for benchmarks). ``workers``, ``sc_rows``: see ``iter_frames``.
     """
     ds = open_dataset(dataset)
     _check_split(split)
@@ -253,7 +324,8 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     keys, fos = [], []
     g_index = 0
     row = 0
-    for rec in iter_frames(ds, split, fields, sample_select=select if sample_fields else None):
+    for rec in iter_frames(ds, split, fields, sample_select=select if sample_fields else None,
+                           workers=workers, sc_rows=sc_rows):
         g_index += 1
         if keep_frames is not None and (g_index - 1) not in keep_frames:
             continue
