@@ -102,6 +102,12 @@ def fit_logistic_irls(
     return float(A), float(B)
 
 
+def _fit_binary(svm, X, positive):
+    """One class against the rest: (1, d) weights, (1,) bias, passes (a joblib job)."""
+    svm.fit(X, positive)
+    return svm.coef_, svm.intercept_, int(np.max(svm.n_iter_))
+
+
 class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
     """One-vs-rest linear SVMs, each calibrated to a probability by a logistic fit (IRLS).
 
@@ -116,13 +122,19 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
     dual, tol, max_iter, random_state — passed to ``sklearn.svm.LinearSVC``
         (``dual="auto"`` solves the primal when n_samples > n_features, much faster here).
         No ``class_weight``: the calibration refits each class's prior, which would undo it.
+    per_class : bool — fit the one-vs-rest problems as separate binary SVMs (a progress bar per class,
+        ``n_jobs`` processes); False: one liblinear multi-class call (the same problems, but its
+        random pass order runs on across classes, so the hyperplanes differ within ``tol``).
+    n_jobs : int or None — processes for ``per_class`` (joblib; None = 1). Not threads: liblinear's
+        random generator is global to the process, so threads would make the fit irreproducible.
 
     Attributes
     ----------
     classes_ : (n_classes,) — sorted labels. present_ : (n_classes,) bool — seen in training.
     coef_ : (n_classes, n_features) float64; intercept_ : (n_classes,) — SVM hyperplanes, 0 if absent.
     calibration_ : (n_classes, 2) float64 — (A, B) per class, NaN if absent.
-    n_iter_ : int — liblinear iterations of the final SVM fit.
+    n_iter_ : int — liblinear iterations of the final SVM fit (the slowest class).
+    n_iter_per_class_ : (n_present,) int or None — per class with ``per_class``.
     """
 
     def __init__(
@@ -135,6 +147,8 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
         tol=1e-4,
         max_iter=1000,
         random_state=None,
+        per_class=True,
+        n_jobs=None,
     ):
         self.C = C
         self.classes = classes
@@ -144,6 +158,8 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
         self.tol = tol
         self.max_iter = max_iter
         self.random_state = random_state
+        self.per_class = per_class
+        self.n_jobs = n_jobs
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -159,15 +175,24 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
             random_state=self.random_state,
         )
 
-    @staticmethod
-    def _fit_hyperplanes(svm, X, y, labels):
-        """Fit ``svm`` on (X, y); return (len(labels), d) weights, (len(labels),) biases, iterations."""
-        svm.fit(X, y)
+    def _fit_hyperplanes(self, X, y, labels, bar: bool = False):
+        """SVMs on (X, y); return (len(labels), d) weights, (len(labels),) biases, iterations per class."""
+        if self.per_class and len(labels) > 2:
+            from joblib import Parallel, delayed
+
+            from models.progress import progress
+
+            jobs = (delayed(_fit_binary)(self._svm(), X, y == c) for c in labels)
+            out = Parallel(n_jobs=self.n_jobs, return_as="generator")(jobs)
+            res = list(progress(out, total=len(labels), desc="fit svm", unit="class") if bar else out)
+            W = np.vstack([r[0] for r in res])
+            b = np.concatenate([r[1] for r in res])
+            return W, b, np.array([r[2] for r in res])
+        svm = self._svm().fit(X, y)
         W, b = svm.coef_, svm.intercept_
-        svm_iter = int(np.max(svm.n_iter_))
         if len(labels) == 2:  # liblinear returns one hyperplane for two classes (positive = labels[1])
             W, b = np.vstack([-W, W]), np.concatenate([-b, b])
-        return W, b, svm_iter
+        return W, b, np.atleast_1d(svm.n_iter_)
 
     def fit(self, X, y):
         """Fit on ``X`` (n, n_features) float and labels ``y`` (n,); return self."""
@@ -196,9 +221,12 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
         if len(present) == 1:  # nothing to separate: that label always, with probability 1
             self.calibration_[cols[0]] = (0.0, -np.inf)
             self.n_iter_ = 0
+            self.n_iter_per_class_ = None
             return self
 
-        W, b, self.n_iter_ = self._fit_hyperplanes(self._svm(), X, y, present)
+        W, b, iters = self._fit_hyperplanes(X, y, present, bar=True)
+        self.n_iter_ = int(np.max(iters))
+        self.n_iter_per_class_ = iters if self.per_class and len(present) > 2 else None
         self.coef_[cols], self.intercept_[cols] = W, b
         if cv is None:
             F = X @ W.T + b  # (n, n_present) training decisions
@@ -209,7 +237,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
                 fold_labels = np.unique(y[tr])
                 if len(fold_labels) < 2:
                     continue
-                Wf, bf, _ = self._fit_hyperplanes(self._svm(), X[tr], y[tr], fold_labels)
+                Wf, bf, _ = self._fit_hyperplanes(X[tr], y[tr], fold_labels)
                 F[np.ix_(te, np.searchsorted(present, fold_labels))] = X[te] @ Wf.T + bf
         for j, label in enumerate(present):
             ok = ~np.isnan(F[:, j])  # a class missing from a fold's training part has no decision there

@@ -13,6 +13,8 @@ built from the fitted trees on first use and is not part of the saved state.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.preprocessing import StandardScaler
@@ -21,7 +23,7 @@ from sklearn.utils.validation import check_is_fitted
 from models.descriptors import DescriptorConfig
 from models.parts import N_PARTS, PARTS
 
-__all__ = ["PartClassifier", "part_centres", "RF_DEFAULTS"]
+__all__ = ["PartClassifier", "part_centres", "tempered_class_weight", "RF_DEFAULTS"]
 
 #: The paper's forest: 300 trees, 10 features tried per node, depth 20.
 RF_DEFAULTS = {"n_estimators": 300, "max_features": 10, "max_depth": 20}
@@ -33,7 +35,8 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     Parameters
     ----------
     kind : {"rf", "svm"}
-        "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``);
+        "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``; there a
+        number ``class_weight`` = a is the tempered weighting ``tempered_class_weight(y, a)``);
         "svm": ``models.calibrated_svm.OneVsRestCalibratedSVM`` on inputs scaled to unit variance
         (not centred, so they stay sparse) (``svm_params``).
     descriptor_config : DescriptorConfig, dict or None
@@ -50,12 +53,15 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
-    def _make(self):
+    def _make(self, y=None):
         if self.kind == "rf":
             from sklearn.ensemble import RandomForestClassifier
 
             params = dict(RF_DEFAULTS)
             params.update(self.rf_params or {})
+            cw = params.get("class_weight")
+            if isinstance(cw, numbers.Real) and not isinstance(cw, bool):
+                params["class_weight"] = tempered_class_weight(y, float(cw))
             return RandomForestClassifier(random_state=self.random_state, n_jobs=self.n_jobs, **params)
         if self.kind == "svm":
             from models.calibrated_svm import OneVsRestCalibratedSVM
@@ -103,7 +109,7 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         scikit-learn replays the random state, so the trees equal those of one single fit."""
         from models.progress import progress
 
-        est = self._make()
+        est = self._make(y)
         n = int(est.n_estimators)
         est.set_params(warm_start=True)
         with progress(total=n, desc="fit forest", unit="tree") as bar:
@@ -161,6 +167,17 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
         """See ``part_centres``."""
         return part_centres(points, proba, k=k)
+
+
+def tempered_class_weight(y, power: float) -> dict:
+    """``{class: w_c}`` with ``w_c = (n_c / mean n)^-power``: 0 = unweighted, 1 = scikit-learn's "balanced".
+
+    Why a dict and not "balanced_subsample": the forest is grown in warm-start batches, for which
+    scikit-learn warns on the string presets; a fixed dict gives every batch the same weights.
+    """
+    cls, n = np.unique(np.asarray(y), return_counts=True)
+    w = (n / n.mean()) ** -float(power)
+    return {int(c): float(v) for c, v in zip(cls, w, strict=True)}
 
 
 def part_centres(points, proba, k: int = 5) -> np.ndarray:

@@ -39,6 +39,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.metrics.pairwise import linear_kernel, rbf_kernel
 from sklearn.utils.validation import check_is_fitted
 
+from models.progress import progress
+
 try:  # a scikit-learn dependency; optional so that a missing copy only costs speed
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover
@@ -281,7 +283,11 @@ def _sparse_bayes(Phi, T, beta, learn_noise, max_beta, alpha_threshold, max_iter
     converged = False
     beta_every, since_beta = 5, 0
     n_iter = 0
+    bar = progress(total=max_iter, desc="fit rvm", unit="step")
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
+        bar.update(1)
+        if n_iter % 50 == 0:
+            bar.set_postfix(basis=len(idx), refresh=False)
         # s, q: candidate i left out of the model (for inactive ones that is S, Q themselves).
         s, q = S.copy(), Q.copy()
         ia = np.asarray(idx)
@@ -389,6 +395,7 @@ def _sparse_bayes(Phi, T, beta, learn_noise, max_beta, alpha_threshold, max_iter
             since_beta = 0
             beta_every = min(beta_every + 1, 25) if not learn_noise else beta_every
 
+    bar.close()
     Sigma, Mu, S, Q = full_stats(alpha, C, beta)
     ia = np.asarray(idx)
     scale = norms[ia]

@@ -112,3 +112,19 @@ def test_sklearn_check_estimator():
     results = check_estimator(OneVsRestCalibratedSVM(), on_fail=None)
     failed = [r["check_name"] for r in results if r["status"] == "failed"]
     assert not failed, failed
+
+
+def test_per_class_fits_match_the_multiclass_call_and_are_reproducible_across_processes():
+    """Per-class binary SVMs solve liblinear's own one-vs-rest problems (only the random pass order
+    differs, so within tol), and the result does not depend on the number of processes."""
+    rng = np.random.default_rng(8)
+    X, y = _parts(1500, rng)
+    kw = {"C": 0.05, "dual": True, "tol": 1e-6, "max_iter": 5000, "random_state": 0}
+    one = OneVsRestCalibratedSVM(per_class=False, **kw).fit(X, y)
+    per = OneVsRestCalibratedSVM(per_class=True, **kw).fit(X, y)
+    par = OneVsRestCalibratedSVM(per_class=True, n_jobs=2, **kw).fit(X, y)
+    np.testing.assert_allclose(per.coef_, one.coef_, atol=1e-3 * np.abs(one.coef_).max())
+    assert np.mean(per.predict(X) == one.predict(X)) > 0.995
+    np.testing.assert_array_equal(par.coef_, per.coef_)
+    np.testing.assert_array_equal(par.calibration_, per.calibration_)
+    assert per.n_iter_per_class_.shape == (N_PARTS,) and per.n_iter_ == per.n_iter_per_class_.max()

@@ -87,3 +87,24 @@ def test_forest_grown_in_batches_equals_one_fit():
     for a, b in zip(clf.estimator_.estimators_, ref.estimators_, strict=True):
         np.testing.assert_array_equal(a.tree_.threshold, b.tree_.threshold)
         np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)
+
+
+def test_tempered_class_weight_power_one_is_sklearns_balanced_forest():
+    from sklearn.ensemble import RandomForestClassifier
+
+    from models.part_classifier import tempered_class_weight
+
+    rng = np.random.default_rng(6)
+    present = np.arange(N_PARTS)
+    X, y = _data(500, rng, present)
+    y[:200] = 3  # one class dominates
+    w0, w1 = tempered_class_weight(y, 0.0), tempered_class_weight(y, 1.0)
+    assert set(w0.values()) == {1.0}
+    counts = np.bincount(y, minlength=N_PARTS)
+    assert w1[3] == pytest.approx(len(y) / (N_PARTS * counts[3])) and w1[3] < tempered_class_weight(y, 0.5)[3] < 1
+    params = {"n_estimators": 30, "max_features": 10, "max_depth": 8}
+    clf = PartClassifier(kind="rf", rf_params={**params, "class_weight": 1.0}, random_state=2).fit(X, y)
+    ref = RandomForestClassifier(random_state=2, class_weight="balanced", **params).fit(np.asarray(X, np.float32), y)
+    for a, b in zip(clf.estimator_.estimators_, ref.estimators_, strict=True):
+        np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)
+        np.testing.assert_allclose(a.tree_.value, b.tree_.value, rtol=1e-12)

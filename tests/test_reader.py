@@ -314,3 +314,54 @@ def test_v2_shard_is_verified_like_v1(dataset_v2, tmp_path):
     p.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="sha256"):
         load_split(bad, "train", ("shape_context",))
+
+
+def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp_path, monkeypatch):
+    """Only the kept voxels' rows are computed (in 2 worker processes): the same float16 values as the
+    full computation, cached per selection, and the full cache is preferred once it exists."""
+    import shutil
+
+    from models import dataset_format as fmt
+
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(dataset_v2, ds_dir, ignore=shutil.ignore_patterns(fmt.CACHE_DIR))
+    calls = []
+    real = fmt.compute_shape_contexts
+    monkeypatch.setattr(fmt, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
+    fields = ("shape_context", "label")
+
+    def kw(seed=5):
+        return {"voxels_per_frame": 17, "rng": np.random.default_rng(seed)}
+
+    full = load_split(open_dataset(ds_dir, sc_cache=False), "train", fields, sc_rows=False, **kw())
+    assert len(calls) == len(open_dataset(ds_dir).tasks("train"))
+    calls.clear()
+    a = load_split(ds_dir, "train", fields, workers=2, **kw())
+    assert calls == [] and a["voxels_per_frame"] == 17
+    np.testing.assert_array_equal(a["shape_context"], full["shape_context"])
+    np.testing.assert_array_equal(a["label"], full["label"])
+    cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*.npy.gz"))
+    assert len(cached) == len(open_dataset(ds_dir).tasks("train"))
+    monkeypatch.setattr("training.sc_rows.frame_rows", lambda job: pytest.fail("recomputed"))
+    b = load_split(ds_dir, "train", fields, **kw())   # from the rows cache
+    np.testing.assert_array_equal(b["shape_context"], full["shape_context"])
+    load_split(ds_dir, "train", fields)             # every row: the full cache is written ...
+    c = load_split(ds_dir, "train", fields, **kw(6))  # ... and then used
+    assert len(calls) == len(open_dataset(ds_dir).tasks("train"))
+    assert c["shape_context"].shape == (len(c["label"]), 1600)
+
+
+def test_shape_context_rows_match_every_row_with_duplicates_and_spill_check():
+    from models.descriptors import DescriptorConfig, shape_context
+    from training.sc_rows import frame_rows
+
+    rng = np.random.default_rng(2)
+    pts = np.round(rng.normal(size=(3000, 3)) * [0.2, 0.2, 0.5] / 0.02) * 0.02  # a grid: ties on bin edges
+    idx = np.sort(rng.choice(3000, 400, replace=False))
+    idx[7] = idx[6]  # a duplicate sample votes at r = 0
+    root, yaw = np.array([0.01, -0.02, 0.1]), 0.7
+    cfg = DescriptorConfig()
+    expect = shape_context(pts, idx, root, yaw, config=cfg, reference=True).astype(np.float16)
+    rows = np.unique(np.r_[rng.choice(400, 60, replace=False), 0, 6, 7, 399])
+    np.testing.assert_array_equal(frame_rows((pts[idx], rows, root, yaw, cfg)), expect[rows])
+    np.testing.assert_array_equal(frame_rows((pts[idx], np.arange(400), root, yaw, cfg)), expect)

@@ -37,6 +37,7 @@ from models.errors import HullforgeError
 from models.meanshift import fit_bandwidths, mean_shift
 from models.parts import PARTS, part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
+from models.progress import progress
 from models.rotations import yaw_matrix
 from models.smoothing import jitter
 from models.voxels import VoxelGrid
@@ -343,7 +344,9 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
             col["bvh"].append(path.name)
         motion.update(results=[], on_subject=[])
 
-    for fr in iter_frames(ds, split, max_frames=max_frames):
+    n_frames = ds.n_frames(split) if max_frames is None else min(int(max_frames), ds.n_frames(split))
+    for fr in progress(iter_frames(ds, split, max_frames=max_frames), total=n_frames, desc=f"evaluate {split}",
+                       unit="frame"):
         lab = next(labels)
         if lab["_task"] != fr["task"]:
             raise RuntimeError(f"{ds.root}: frame order differs between readers ({lab['_task']} vs {fr['task']})")
