@@ -9,8 +9,8 @@ global to the frame and are computed exactly as ``models.descriptors.shape_conte
   ``chunk_pairs // n``-row chunks (the sum's rounding depends on the chunking); it needs only the
   distances (``models.kernels.pair_offsets`` + one sqrt), a few % of a full frame;
 * the reference's flat histogram lets an index of -1 (azimuth bin -1 at elevation and radial bin 0)
-  of row i+1 land in the last bin of row i; so the azimuths of row i+1 are checked too and, should one
-  fall below bin 0, that row's pairs are binned and the spill added.
+  of row i+1 land in the last bin of row i; so row i+1 is checked for azimuths within rounding of -pi
+  and, should one fall below bin 0, that row's pairs are binned and the spill added.
 
 The binning repeats ``models.descriptors._shape_context_reference``'s float32 operations on the chosen
 rows (the definition of the result); ``tests/test_reader.py`` checks equality with ``shape_context``.
@@ -57,6 +57,22 @@ def _azimuth_bins(X, Y, rows, c: DescriptorConfig):
     np.floor(az, out=az)
     np.minimum(az, c.sc_azimuth - 1, out=az)
     return dx, dy, az
+
+
+def _below_first_azimuth_bin(X, Y, rows, c: DescriptorConfig) -> np.ndarray:
+    """(len(rows),) bool: does any pair of the row fall in azimuth bin -1? Only an azimuth within
+    float32 rounding of -pi can (dy <= 0 and |dy| << -dx); arctan2 runs on those pairs only, so the
+    check costs two subtractions per pair instead of a row's binning."""
+    dx = X[None, :] - X[rows, None]
+    dy = Y[None, :] - Y[rows, None]
+    near = (dx < 0) & (dy <= 0) & (dy > -1e-3 * -dx) | ~np.isfinite(dx) | ~np.isfinite(dy)
+    out = np.zeros(len(rows), dtype=bool)
+    for i in np.flatnonzero(near.any(axis=1)):
+        az = np.arctan2(dy[i], dx[i])  # the whole row, contiguous, as the full computation calls it
+        az += np.float32(np.pi)
+        az *= np.float32(c.sc_azimuth / (2 * np.pi))
+        out[i] = bool((np.floor(az) < 0).any())
+    return out
 
 
 def _local_bins(X, Y, Z, rows, c: DescriptorConfig, log_c, inv_dlog) -> np.ndarray:
@@ -109,8 +125,7 @@ def shape_context_rows(X, Y, Z, rows, config: DescriptorConfig = DEFAULT_CONFIG,
         nxt = r + 1
         nxt_ok = nxt < n
         if nxt_ok.any():  # the reference's spill of row i+1's index -1 into row i's last bin
-            _, _, az = _azimuth_bins(X, Y, nxt[nxt_ok], c)
-            maybe = (az < 0).any(axis=1)
+            maybe = _below_first_azimuth_bin(X, Y, nxt[nxt_ok], c)
             if maybe.any():
                 cand = nxt[nxt_ok][maybe]
                 kn = _local_bins(X, Y, Z, cand, c, log_c, inv_dlog)
