@@ -22,9 +22,11 @@ SVM; its ``predict_proba`` column is exactly 0 and it is never predicted.
 from __future__ import annotations
 
 import numbers
+import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.model_selection import StratifiedKFold
 from sklearn.svm import LinearSVC
 from sklearn.utils.multiclass import check_classification_targets
@@ -103,8 +105,11 @@ def fit_logistic_irls(
 
 
 def _fit_binary(svm, X, positive):
-    """One class against the rest: (1, d) weights, (1,) bias, passes (a joblib job)."""
-    svm.fit(X, positive)
+    """One class against the rest: (1, d) weights, (1,) bias, passes (a joblib job; its convergence
+    warning is left to the caller, which issues one for all classes)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        svm.fit(X, positive)
     return svm.coef_, svm.intercept_, int(np.max(svm.n_iter_))
 
 
@@ -187,7 +192,12 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
             res = list(progress(out, total=len(labels), desc="fit svm", unit="class") if bar else out)
             W = np.vstack([r[0] for r in res])
             b = np.concatenate([r[1] for r in res])
-            return W, b, np.array([r[2] for r in res])
+            iters = np.array([r[2] for r in res])
+            slow = labels[iters >= self.max_iter]
+            if slow.size:
+                warnings.warn(f"liblinear did not converge in max_iter={self.max_iter} passes for classes "
+                              f"{slow.tolist()}; raise max_iter or tol", ConvergenceWarning, stacklevel=3)
+            return W, b, iters
         svm = self._svm().fit(X, y)
         W, b = svm.coef_, svm.intercept_
         if len(labels) == 2:  # liblinear returns one hyperplane for two classes (positive = labels[1])

@@ -45,7 +45,8 @@ def _train(args) -> int:
     ds = open_dataset(args.dataset)
     results = train(ds, args.models, max_memory=args.max_memory, backend=args.backend, scheduler=args.scheduler,
                     artifacts=args.artifacts, voxels_per_frame=args.voxels_per_frame or None, seed=args.seed,
-                    rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params, log=print)
+                    rf_params=args.rf_params, svm_params=args.svm_params, rvm_params=args.rvm_params,
+                    workers=args.workers, sc_rows=not args.all_rows, overlap=not args.no_overlap, log=print)
     from training.report import report_dir as default_report_dir
 
     report_dir = Path(args.report) if args.report else default_report_dir(ds.name)
@@ -169,6 +170,12 @@ def register(subparsers) -> None:
                    help='JSON overrides for the forest, e.g. \'{"n_estimators": 100}\'')
     t.add_argument("--svm-params", type=_json_dict, default=None, help="JSON parameters of the calibrated SVM")
     t.add_argument("--rvm-params", type=_json_dict, default=None, help="JSON parameters of the RVR")
+    t.add_argument("--workers", type=int, default=2,
+                   help="processes for shape contexts, the SVM's classes and the background RVM (default 2; "
+                        "results do not depend on it)")
+    t.add_argument("--all-rows", action="store_true",
+                   help="compute every shape-context row, not just the kept voxels' (the old path; same values)")
+    t.add_argument("--no-overlap", action="store_true", help="fit the RVM after the classifiers, not alongside")
     t.set_defaults(func=_train)
 
     e = subparsers.add_parser("evaluate", help="score chosen models on a dataset split: parts, orientation, 3D pose",

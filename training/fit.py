@@ -99,8 +99,9 @@ def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
 
 
 def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
-              backend: str = "local", scheduler: str | None = None):
-    """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``."""
+              backend: str = "local", scheduler: str | None = None, n_jobs: int | None = None):
+    """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``;
+    ``n_jobs``: processes for the SVM's classes (the result does not depend on it)."""
     from models.part_classifier import PartClassifier
 
     if kind == "rf":
@@ -111,6 +112,8 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
     svm_params = dict(SVM_DEFAULTS)
     svm_params.update(params or {})
     max_n = svm_params.pop("max_samples", SVM_MAX_SAMPLES)
+    if n_jobs is not None:
+        svm_params.setdefault("n_jobs", n_jobs)
     if max_n is not None and len(X) > max_n:
         keep = np.sort(np.random.default_rng([random_state, 2]).choice(len(X), int(max_n), replace=False))
         X, y = X[keep], np.asarray(y)[keep]
@@ -131,23 +134,68 @@ def _descriptor_config(manifest: dict):
     return DescriptorConfig()
 
 
+def _fit_orientation_timed(X, y, kind: str, params: dict | None, descriptor_config, quiet: bool = False):
+    """(fitted OrientationRegressor, seconds): a job for the background process (its bar stays quiet)."""
+    if quiet:
+        logging.getLogger().setLevel(logging.ERROR)
+    t = time.perf_counter()
+    model = fit_orientation(X, y, kind, params, descriptor_config=descriptor_config)
+    return model, time.perf_counter() - t
+
+
+@contextlib.contextmanager
+def _background_rvm(ds, models, rvm_params, enabled: bool):
+    """An ``AsyncResult`` of the RVM fitted in a spawned process on the train frames' descriptors, or
+    None (not asked for, or ``enabled`` false); the process is terminated on leaving."""
+    if "rvm" not in models or not enabled:
+        yield None
+        return
+    import multiprocessing as mp
+
+    ori = _load(ds, "train", ("cylindrical", "orientation"), None, np.random.default_rng(0), None)
+    pool = mp.get_context("spawn").Pool(1)
+    try:
+        yield pool.apply_async(_fit_orientation_timed, (ori["cylindrical"], ori["orientation"], "rvm",
+                                                        {"rvm_params": rvm_params} if rvm_params else None,
+                                                        _descriptor_config(ds.manifest), True))
+    finally:
+        pool.terminate()
+        pool.join()
+
+
 def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "local", scheduler: str | None = None,
           artifacts=None, voxels_per_frame: int | None = DEFAULT_VOXELS_PER_FRAME,
           eval_voxels_per_frame: int = EVAL_VOXELS_PER_FRAME, seed: int = 0, rf_params: dict | None = None,
-          svm_params: dict | None = None, rvm_params: dict | None = None, log=None) -> dict:
+          svm_params: dict | None = None, rvm_params: dict | None = None, workers: int = 2,
+          sc_rows: bool = True, overlap: bool = True, log=None) -> dict:
     """Fit ``models`` on the train split of ``dataset``, score on val/test, save; return the results.
+
+    ``workers``: processes for the shape contexts of a read and for the SVM's classes (results do not
+    depend on it). ``sc_rows``: compute only the kept voxels' shape-context rows (False: every row, the
+    old path; same values). ``overlap``: fit the RVM in a background process while the shape contexts
+    are read and the classifiers fitted (it needs only the frames' descriptors, and is one core's work).
 
     Returns ``{"dataset": {...}, "models": {name: {"artifact", "fit_seconds", "params", "metrics"}},
     "eval": {...arrays for the report...}}``.
     """
-    log = log or logging.getLogger(__name__).info  # the CLI passes print: these lines are its output
-    from models import artifacts as art
-
     models = tuple(models)
     bad = [m for m in models if m not in MODEL_NAMES]
     if bad:
         raise ValueError(f"unknown model(s) {bad}; expected some of {MODEL_NAMES}")
     ds = open_dataset(dataset)
+    with _background_rvm(ds, models, rvm_params, overlap and workers > 1) as rvm_job:
+        return _train(ds, models, max_memory=max_memory, backend=backend, scheduler=scheduler, artifacts=artifacts,
+                      voxels_per_frame=voxels_per_frame, eval_voxels_per_frame=eval_voxels_per_frame, seed=seed,
+                      rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params, workers=workers,
+                      sc_rows=sc_rows, rvm_job=rvm_job, log=log)
+
+
+def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_frame, eval_voxels_per_frame, seed,
+           rf_params, svm_params, rvm_params, workers, sc_rows, rvm_job, log) -> dict:
+    """``train`` after its checks, inside the background RVM's lifetime (``rvm_job``: its result or None)."""
+    log = log or logging.getLogger(__name__).info  # the CLI passes print: these lines are its output
+    from models import artifacts as art
+
     budget = parse_bytes(max_memory)
     rng = np.random.default_rng(seed)
     dcfg = _descriptor_config(ds.manifest)
@@ -158,7 +206,6 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
     want_parts = [m for m in models if m in ("rf", "svm")]
     want_ori = [m for m in models if m in ("rvm", "linear")]
     frame_fields = ("cylindrical", "orientation", "subject", "sequence", "frame")
-
     # Held-out data first (small: voxels capped per frame), so the train arrays are the last big allocation.
     held = {}
     for split in ("val", "test"):
@@ -166,13 +213,14 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
             continue
         fields = frame_fields + (("shape_context", "label") if want_parts else ())
         held[split] = _load(ds, split, fields, None if budget is None else budget * 0.15,
-                            np.random.default_rng([seed, 1]), eval_voxels_per_frame)
+                            np.random.default_rng([seed, 1]), eval_voxels_per_frame, workers, sc_rows)
         log(f"{split}: {len(held[split]['orientation'])} frames"
             + (f", {len(held[split]['label'])} voxels" if want_parts else ""))
 
     t0 = time.perf_counter()
     fields = frame_fields + (("shape_context", "label") if want_parts else ())
-    tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame)
+    tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame,
+               workers, sc_rows)
     results["dataset"]["train_voxels_per_frame"] = tr.get("voxels_per_frame")
     results["dataset"]["train_voxels"] = int(len(tr["label"])) if want_parts else 0
     log(f"train: {len(tr['orientation'])} frames" + (f", {len(tr['label'])} voxels "
@@ -185,15 +233,19 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
 
     for name in models:
         t1 = time.perf_counter()
-        if name in want_ori:
-            model = fit_orientation(tr["cylindrical"], tr["orientation"], name,
-                                    {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
-                                    descriptor_config=dcfg)
+        if name == "rvm" and rvm_job is not None:
+            model, fit_s = rvm_job.get()  # its own process's time; waited for only if still running
         else:
-            model = fit_parts(tr["shape_context"], tr["label"], name,
-                              params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg,
-                              random_state=seed, backend=backend if name == "rf" else "local", scheduler=scheduler)
-        fit_s = time.perf_counter() - t1
+            if name in want_ori:
+                model = fit_orientation(tr["cylindrical"], tr["orientation"], name,
+                                        {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
+                                        descriptor_config=dcfg)
+            else:
+                model = fit_parts(tr["shape_context"], tr["label"], name,
+                                  params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg,
+                                  random_state=seed, backend=backend if name == "rf" else "local",
+                                  scheduler=scheduler, n_jobs=workers)
+            fit_s = time.perf_counter() - t1
         metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
         ev_out = {}
         for split, h in held.items():
@@ -258,11 +310,11 @@ def _summary(name: str, metrics: dict) -> str:
     return "no held-out split"
 
 
-def _load(ds, split, fields, budget, rng, voxels_per_frame):
+def _load(ds, split, fields, budget, rng, voxels_per_frame, workers: int = 1, sc_rows: bool = True):
     from training.reader import load_split
 
     return load_split(ds, split, fields, max_memory=None if budget is None else int(budget), rng=rng,
-                      voxels_per_frame=voxels_per_frame)
+                      voxels_per_frame=voxels_per_frame, workers=workers, sc_rows=sc_rows)
 
 
 def default_report_dir(dataset_name: str) -> Path:
