@@ -116,8 +116,69 @@ def _rf_defaults():
     return RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF
 
 
+#: ``hullforge train`` options that restore the path before issue 11 (every shape-context row, one
+#: process, the RVM after the classifiers, one multi-class liblinear call at the old settings, the RVM
+#: stopped at 1000 steps with learnt noise). The values are the same as the new path's for the rows.
+OLD_PATH = ["--all-rows", "--workers", "1", "--no-overlap",
+            "--svm-params", json.dumps({"per_class": False, "tol": 1e-3, "max_iter": 200}),
+            "--rvm-params", json.dumps({"max_iter": 1000, "noise": "learn"})]
+
+
+def _cli_train(dataset: Path, extra: list[str], tmp: Path) -> dict:
+    """``hullforge train`` on a cold copy of ``dataset`` (no shape-context cache): wall time, the per-model
+    fit times and scores it saved, and the load average around it."""
+    import shutil
+    import subprocess
+    import sys
+
+    from models.dataset_format import CACHE_DIR
+
+    cold = tmp / "dataset"
+    shutil.rmtree(cold, ignore_errors=True)
+    shutil.copytree(dataset, cold, ignore=shutil.ignore_patterns(CACHE_DIR, "*.lock"))
+    art, rep = tmp / "artifacts", tmp / "report"
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "hullforge", "-q", "train", "--dataset", str(cold), "--artifacts",
+                           str(art), "--report", str(rep), *extra], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        raise RuntimeError(f"hullforge train failed: {proc.stderr[-2000:]}")
+    models = {}
+    for meta in sorted(art.glob("*/v*/card.json")):
+        m = json.loads(meta.read_text())
+        met = m.get("metrics") or {}
+        row = {"fit_seconds": met.get("fit_seconds"), "solver": met.get("solver")}
+        for split in ("val", "test"):
+            sm = met.get(split) or {}
+            row[split] = {k: sm[k] for k in ("accuracy", "mean_part_accuracy", "error_deg_x", "error_deg_y",
+                                            "error_deg_z") if k in sm}
+        models[meta.parent.parent.name] = row
+    shutil.rmtree(cold, ignore_errors=True)
+    return {"options": extra, "wall_seconds": round(wall, 1), "load_average_before": load0,
+            "load_average_after": os.getloadavg(), "models": models,
+            "convergence_warnings": proc.stderr.count("ConvergenceWarning") + proc.stdout.count("did not converge")}
+
+
+def run_cli(dataset, out: Path | None = None, before: bool = True) -> dict:
+    """``hullforge train`` wall time on ``dataset``, new path and (``before``) the old one, back to back."""
+    import tempfile
+
+    res = {}
+    with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
+        res["after"] = _cli_train(Path(dataset), [], Path(tmp) / "after")
+        print(json.dumps(res["after"]), flush=True)
+        if before:
+            res["before"] = _cli_train(Path(dataset), OLD_PATH, Path(tmp) / "before")
+            print(json.dumps(res["before"]), flush=True)
+    return res
+
+
 def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT) -> dict:
-    """Measure every model at every size; write JSON to ``out`` (None: do not write); return the dict."""
+    """Measure every model at every size; write JSON to ``out`` (None: do not write); return the dict.
+
+    With ``HULLFORGE_BENCH_DATASET`` set, also the whole ``hullforge train`` on it (cold cache), after and
+    before issue 11 (``OLD_PATH``; skip the old one with ``HULLFORGE_BENCH_TRAIN_BEFORE=0``: ~4 min idle)."""
     import importlib.util
 
     kinds = ["rf", "rvm", "linear"]
@@ -146,6 +207,9 @@ def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT
         "models_unavailable": [m for m in ("svm",) if m not in kinds],
         "results": rows,
     }
+    real = os.environ.get("HULLFORGE_BENCH_DATASET")
+    if real:
+        result["hullforge_train"] = run_cli(real, before=os.environ.get("HULLFORGE_BENCH_TRAIN_BEFORE", "1") != "0")
     if out is not None:
         write_json_atomic(out, result)
     return result

@@ -120,3 +120,21 @@ def test_train_on_real_tiny_dataset(tmp_path):
     assert card["metrics"]["test"]["accuracy"] > 1 / 31
     assert np.isfinite(card["metrics"]["test"]["accuracy"])
     assert (tmp_path / "report" / "README.md").exists()
+
+
+def test_workers_and_background_rvm_do_not_change_the_models(trained, tmp_path):
+    """Two processes for the shape contexts and the SVM's classes, and the RVM fitted alongside in its
+    own process, give the same models as one process doing everything in turn."""
+    _, ds, _ = trained
+    common = ["train", "--dataset", str(ds), "--models", MODELS, "--max-memory", "200MB", "--voxels-per-frame", "20",
+              "--rf-params", '{"n_estimators": 20}']
+    for name, extra in (("one", ["--workers", "1", "--no-overlap"]), ("two", ["--workers", "2"])):
+        assert main([*common, "--artifacts", str(tmp_path / name), "--report", str(tmp_path / f"rep_{name}"),
+                     *extra]) == 0
+    for model in ("parts_rf", "orientation_rvm", "orientation_linear") + (("parts_svm",) if HAVE_SVM else ()):
+        (a, ca), (b, cb) = artifacts.load(model, root=tmp_path / "one"), artifacts.load(model, root=tmp_path / "two")
+        for split in ("val", "test"):
+            ma, mb = ca["metrics"][split], cb["metrics"][split]
+            assert {k: v for k, v in ma.items() if "ms" not in k} == {k: v for k, v in mb.items() if "ms" not in k}
+        x = np.linspace(0, 1, 3 * a.n_features_in_).reshape(3, -1)
+        np.testing.assert_array_equal(a.predict(x), b.predict(x))

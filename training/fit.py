@@ -40,14 +40,16 @@ RF_MIN_SAMPLES_LEAF = 15
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
 #: fitted on a reproducible random subset. The inputs are scaled but not centred and passed as CSR
 #: (``models.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
-#: context), not every entry; with a small C it converges well inside ``max_iter`` passes. The primal
-#: solver (``dual="auto"`` when n > 1600) is slower here at every size we measured.
+#: context), not every entry. The primal solver (``dual="auto"`` when n > 1600) is slower here at every
+#: size we measured. ``tol`` is liblinear's own default for the dual solvers (0.1, its projected-gradient
+#: range): at 1e-3 every class ran out of 200 passes; at 0.1 they stop after ~110-190 with the same
+#: accuracy. One binary problem per class (``per_class``), on ``workers`` processes.
 SVM_MAX_SAMPLES = 40_000
+SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 1000, "tol": 0.1, "per_class": True}
 #: Rows the RVM is fitted on after the turn rolls (8 per frame on the default descriptor): its kernel
 #: matrix is N x N and each step costs O(N M); 3000 of the 8000 rolled rows of the default set keep the
 #: fit to seconds and were as accurate as 2000 (test yaw 16.7 vs 16.6 deg) in the measurement.
 RVM_MAX_SAMPLES = 3000
-SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 200, "tol": 1e-3}
 #: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
 #: copy, the forest itself and the evaluation arrays.
 TRAIN_MEMORY_SHARE = 0.4
@@ -283,6 +285,8 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
                 svm = model.estimator_
                 metrics["solver"] = {"passes": int(svm.n_iter_), "max_iter": int(svm.max_iter),
                                      "converged": bool(int(svm.n_iter_) < int(svm.max_iter))}
+                if getattr(svm, "n_iter_per_class_", None) is not None:
+                    metrics["solver"]["passes_per_class"] = [int(v) for v in svm.n_iter_per_class_]
         params = model.get_params(deep=False)
         if name == "rf":
             params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
