@@ -53,15 +53,19 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
-    def _make(self, y=None):
+    def _class_weight_power(self):
+        """The forest's tempered-weight power when ``rf_params["class_weight"]`` is a number, else None."""
+        cw = (self.rf_params or {}).get("class_weight")
+        return float(cw) if isinstance(cw, numbers.Real) and not isinstance(cw, bool) else None
+
+    def _make(self):
         if self.kind == "rf":
             from sklearn.ensemble import RandomForestClassifier
 
             params = dict(RF_DEFAULTS)
             params.update(self.rf_params or {})
-            cw = params.get("class_weight")
-            if isinstance(cw, numbers.Real) and not isinstance(cw, bool):
-                params["class_weight"] = tempered_class_weight(y, float(cw))
+            if self._class_weight_power() is not None:  # applied as sample weights in _fit_forest
+                params.pop("class_weight")
             return RandomForestClassifier(random_state=self.random_state, n_jobs=self.n_jobs, **params)
         if self.kind == "svm":
             from models.calibrated_svm import OneVsRestCalibratedSVM
@@ -109,13 +113,20 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         scikit-learn replays the random state, so the trees equal those of one single fit."""
         from models.progress import progress
 
-        est = self._make(y)
+        est = self._make()
         n = int(est.n_estimators)
         est.set_params(warm_start=True)
+        power = self._class_weight_power()
+        sw = None
+        if power is not None:  # what class_weight=<dict> does inside the forest, kept out of its params
+            w = tempered_class_weight(y, power)
+            lut = np.zeros(int(y.max()) + 1)
+            lut[list(w)] = list(w.values())
+            sw = lut[y]
         with progress(total=n, desc="fit forest", unit="tree") as bar:
             for k in range(min(batch, n), n + batch, batch):
                 est.set_params(n_estimators=min(k, n))
-                est.fit(X, y)
+                est.fit(X, y, sample_weight=sw)
                 bar.update(len(est.estimators_) - bar.n)
                 if k >= n:
                     break
@@ -172,8 +183,9 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
 def tempered_class_weight(y, power: float) -> dict:
     """``{class: w_c}`` with ``w_c = (n_c / mean n)^-power``: 0 = unweighted, 1 = scikit-learn's "balanced".
 
-    Why a dict and not "balanced_subsample": the forest is grown in warm-start batches, for which
-    scikit-learn warns on the string presets; a fixed dict gives every batch the same weights.
+    Why not "balanced_subsample": the forest is grown in warm-start batches, for which scikit-learn warns
+    on the string presets. ``PartClassifier`` passes these as sample weights (the same trees as
+    ``class_weight=<this dict>``), which keeps the forest's saved parameters JSON-serialisable.
     """
     cls, n = np.unique(np.asarray(y), return_counts=True)
     w = (n / n.mean()) ** -float(power)

@@ -89,7 +89,7 @@ def test_forest_grown_in_batches_equals_one_fit():
         np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)
 
 
-def test_tempered_class_weight_power_one_is_sklearns_balanced_forest():
+def test_tempered_class_weight_power_one_is_sklearns_balanced_forest(tmp_path):
     from sklearn.ensemble import RandomForestClassifier
 
     from models.part_classifier import tempered_class_weight
@@ -108,3 +108,6 @@ def test_tempered_class_weight_power_one_is_sklearns_balanced_forest():
     for a, b in zip(clf.estimator_.estimators_, ref.estimators_, strict=True):
         np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)
         np.testing.assert_allclose(a.tree_.value, b.tree_.value, rtol=1e-12)
+    from models import serialize
+
+    assert serialize.dump(clf, tmp_path / "m.npz").stat().st_size > 0  # the saved parameters stay JSON
