@@ -7,7 +7,7 @@ global to the frame and are computed exactly as ``models.descriptors.shape_conte
 
 * the radial scale, the mean of all n^2 pair distances, summed in float64 chunk by chunk over the same
   ``chunk_pairs // n``-row chunks (the sum's rounding depends on the chunking); it needs only the
-  distances (``models.kernels.pair_offsets`` + one sqrt), a few % of a full frame;
+  distances, no angle;
 * the reference's flat histogram lets an index of -1 (azimuth bin -1 at elevation and radial bin 0)
   of row i+1 land in the last bin of row i; so row i+1 is checked for azimuths within rounding of -pi
   and, should one fall below bin 0, that row's pairs are binned and the spill added.
@@ -32,19 +32,20 @@ def _body_frame(points, origin, yaw):
 
 
 def _scale(X, Y, Z, chunk_pairs: int) -> float:
-    """Mean pairwise distance, summed exactly as the full computation sums it."""
-    from models import kernels
-
+    """Mean pairwise distance, summed exactly as ``descriptors._shape_context_reference`` sums it."""
     n = len(X)
     rows = max(1, chunk_pairs // n)
-    bufs = [np.empty((min(rows, n), n), dtype=np.float32) for _ in range(5)]
     rsum = 0.0
     for a in range(0, n, rows):
         b = min(a + rows, n)
-        dx, dy, dz, h2, r2 = (buf[: b - a] for buf in bufs)
-        kernels.pair_offsets(X, Y, Z, a, b, dx, dy, dz, h2, r2)
-        np.sqrt(r2, out=dy)
-        rsum += float(dy.sum(dtype=np.float64))
+        dx = X[None, :] - X[a:b, None]
+        dy = Y[None, :] - Y[a:b, None]
+        dz = Z[None, :] - Z[a:b, None]
+        h2 = dx * dx
+        h2 += dy * dy
+        dz *= dz
+        h2 += dz
+        rsum += float(np.sqrt(h2).sum(dtype=np.float64))
     return rsum / (n * (n - 1))
 
 
