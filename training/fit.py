@@ -37,6 +37,11 @@ ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm"
 #: keeps the artifact in the low hundreds of MB for a point or two of accuracy.
 RF_MAX_SAMPLES = 40_000
 RF_MIN_SAMPLES_LEAF = 15
+#: Class weights n_c^-0.5 (``models.part_classifier.tempered_class_weight``): unweighted, the forest's
+#: leaves of 15 voxels starve the joint parts (wrists 0 %, feet 1 %, knees 11 % recall). Measured on the
+#: default set (test / val): accuracy 69.3 -> 73.2 / 70.4 -> 74.8 %, mean per-part recall 38.3 -> 55.5 /
+#: 40.6 -> 59.0 %; power 1 ("balanced") costs overall accuracy (seen on a partial set: 67 -> 64 %).
+RF_CLASS_WEIGHT_POWER = 0.5
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
 #: fitted on a reproducible random subset. The inputs are scaled but not centred and passed as CSR
 #: (``models.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
@@ -95,7 +100,7 @@ def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_conf
 def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
     """Forest parameters for a training set of ``n_samples`` voxels (see module docstring)."""
     params = {"max_samples": (RF_MAX_SAMPLES if n_samples > RF_MAX_SAMPLES else None),
-              "min_samples_leaf": RF_MIN_SAMPLES_LEAF}
+              "min_samples_leaf": RF_MIN_SAMPLES_LEAF, "class_weight": RF_CLASS_WEIGHT_POWER}
     params.update(overrides or {})
     return params
 
