@@ -13,6 +13,8 @@ built from the fitted trees on first use and is not part of the saved state.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.preprocessing import StandardScaler
@@ -21,7 +23,7 @@ from sklearn.utils.validation import check_is_fitted
 from models.descriptors import DescriptorConfig
 from models.parts import N_PARTS, PARTS
 
-__all__ = ["PartClassifier", "part_centres", "RF_DEFAULTS"]
+__all__ = ["PartClassifier", "part_centres", "tempered_class_weight", "RF_DEFAULTS"]
 
 #: The paper's forest: 300 trees, 10 features tried per node, depth 20.
 RF_DEFAULTS = {"n_estimators": 300, "max_features": 10, "max_depth": 20}
@@ -33,7 +35,8 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     Parameters
     ----------
     kind : {"rf", "svm"}
-        "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``);
+        "rf": scikit-learn RandomForestClassifier (``RF_DEFAULTS`` updated by ``rf_params``; there a
+        number ``class_weight`` = a is the tempered weighting ``tempered_class_weight(y, a)``);
         "svm": ``models.calibrated_svm.OneVsRestCalibratedSVM`` on inputs scaled to unit variance
         (not centred, so they stay sparse) (``svm_params``).
     descriptor_config : DescriptorConfig, dict or None
@@ -50,12 +53,19 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
+    def _class_weight_power(self):
+        """The forest's tempered-weight power when ``rf_params["class_weight"]`` is a number, else None."""
+        cw = (self.rf_params or {}).get("class_weight")
+        return float(cw) if isinstance(cw, numbers.Real) and not isinstance(cw, bool) else None
+
     def _make(self):
         if self.kind == "rf":
             from sklearn.ensemble import RandomForestClassifier
 
             params = dict(RF_DEFAULTS)
             params.update(self.rf_params or {})
+            if self._class_weight_power() is not None:  # applied as sample weights in _fit_forest
+                params.pop("class_weight")
             return RandomForestClassifier(random_state=self.random_state, n_jobs=self.n_jobs, **params)
         if self.kind == "svm":
             from models.calibrated_svm import OneVsRestCalibratedSVM
@@ -106,10 +116,17 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         est = self._make()
         n = int(est.n_estimators)
         est.set_params(warm_start=True)
+        power = self._class_weight_power()
+        sw = None
+        if power is not None:  # what class_weight=<dict> does inside the forest, kept out of its params
+            w = tempered_class_weight(y, power)
+            lut = np.zeros(int(y.max()) + 1)
+            lut[list(w)] = list(w.values())
+            sw = lut[y]
         with progress(total=n, desc="fit forest", unit="tree") as bar:
             for k in range(min(batch, n), n + batch, batch):
                 est.set_params(n_estimators=min(k, n))
-                est.fit(X, y)
+                est.fit(X, y, sample_weight=sw)
                 bar.update(len(est.estimators_) - bar.n)
                 if k >= n:
                     break
@@ -161,6 +178,18 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
     def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
         """See ``part_centres``."""
         return part_centres(points, proba, k=k)
+
+
+def tempered_class_weight(y, power: float) -> dict:
+    """``{class: w_c}`` with ``w_c = (n_c / mean n)^-power``: 0 = unweighted, 1 = scikit-learn's "balanced".
+
+    Why not "balanced_subsample": the forest is grown in warm-start batches, for which scikit-learn warns
+    on the string presets. ``PartClassifier`` passes these as sample weights (the same trees as
+    ``class_weight=<this dict>``), which keeps the forest's saved parameters JSON-serialisable.
+    """
+    cls, n = np.unique(np.asarray(y), return_counts=True)
+    w = (n / n.mean()) ** -float(power)
+    return {int(c): float(v) for c, v in zip(cls, w, strict=True)}
 
 
 def part_centres(points, proba, k: int = 5) -> np.ndarray:
