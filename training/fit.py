@@ -8,8 +8,9 @@ are read afterwards, for scores only.
 Forest size: the paper's forest (300 trees, depth 20) grown on hundreds of thousands of voxels with
 leaves of one sample would be gigabytes (each node stores 31 class fractions in float64). So by
 default each tree is grown on a bootstrap of at most ``RF_MAX_SAMPLES`` voxels and leaves hold at
-least ``RF_MIN_SAMPLES_LEAF``: 300 such trees together still see all the data, train several times
-faster, and keep the artifact to a few hundred MB. Both are parameters.
+least ``RF_MIN_SAMPLES_LEAF``: the trees together still see all the data, train several times faster,
+and keep the artifact to a few hundred MB. The forest is 100 trees testing 40 features per node, not
+the paper's 300 x 10 (``RF_TREES``): as accurate as 300 and a third of the cost per frame at run time.
 
 Parallelism: the forest's trees are fitted through joblib, so ``backend="dask"`` only wraps the same
 ``fit`` in ``joblib.parallel_backend("dask")`` with a ``distributed.Client``. The per-tree seeds are
@@ -36,7 +37,12 @@ ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm"
 #: many: a depth-20 forest on every voxel is several GB on disk and ~0.5 s per frame to evaluate; this
 #: keeps the artifact in the low hundreds of MB for a point or two of accuracy.
 RF_MAX_SAMPLES = 40_000
-RF_MIN_SAMPLES_LEAF = 15
+RF_MIN_SAMPLES_LEAF = 5
+#: Trees and features tested per node. Measured on the default set's val split (249 train voxels per
+#: frame, unweighted, leaves of 15): 300 x 10 features 70.4 %, 100 x 10 70.4 % (same accuracy, a third
+#: of the run-time cost), 100 x 40 73.5 %, 100 x 10 with leaves of 5 72.9 %, 100 x 40 with leaves of 5
+#: 75.3 % (mean per-part recall 40.9 -> 53.0 %); fitting 100 x 40 costs about what 300 x 10 did.
+RF_TREES = {"n_estimators": 100, "max_features": 40}
 #: Class weights n_c^-0.5 (``models.part_classifier.tempered_class_weight``): unweighted, the forest's
 #: leaves of 15 voxels starve the joint parts (wrists 0 %, feet 1 %, knees 11 % recall). Measured on the
 #: default set (test / val): accuracy 69.3 -> 73.2 / 70.4 -> 74.8 %, mean per-part recall 38.3 -> 55.5 /
@@ -99,7 +105,7 @@ def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_conf
 
 def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
     """Forest parameters for a training set of ``n_samples`` voxels (see module docstring)."""
-    params = {"max_samples": (RF_MAX_SAMPLES if n_samples > RF_MAX_SAMPLES else None),
+    params = {**RF_TREES, "max_samples": (RF_MAX_SAMPLES if n_samples > RF_MAX_SAMPLES else None),
               "min_samples_leaf": RF_MIN_SAMPLES_LEAF, "class_weight": RF_CLASS_WEIGHT_POWER}
     params.update(overrides or {})
     return params
