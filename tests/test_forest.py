@@ -40,6 +40,7 @@ def test_equals_sklearn_bitwise_including_nan_and_ties(rf):
     np.testing.assert_array_equal(got, ref)
     assert got.dtype == np.float64 and got.shape == (700, 7)
     np.testing.assert_array_equal(flat.depth, [e.tree_.max_depth for e in rf.estimators_])
+    assert not flat.wide and flat.n_nodes == sum(e.tree_.node_count for e in rf.estimators_)
     assert flat.predict_proba(X[:0]).shape == (0, 7)
     with pytest.raises(ValueError, match="expected"):
         flat.predict_proba(X[:, :5])
@@ -109,3 +110,56 @@ def test_leaves_not_counts_are_refused_and_the_classifier_falls_back(rf, monkeyp
     monkeypatch.setattr(FlatForest, "from_sklearn", staticmethod(refuse))
     assert clf2._forest() is None
     np.testing.assert_array_equal(clf2.predict_proba(XX[:50]), p)
+
+
+def test_layout_left_child_is_next_slot_and_leaves_inline(rf):
+    """Each tree depth first: walking the table by its own rule (left = next slot, right = + offset)
+    visits scikit-learn's nodes in its preorder, and every leaf holds its integer counts inline."""
+    flat = FlatForest.from_sklearn(rf)
+    fmask = (1 << (flat.shift - 1)) - 1
+    e16 = flat.table.view(np.uint16).reshape(-1)
+    for est, root in zip(rf.estimators_[:5], flat.roots[:5], strict=True):
+        t = est.tree_
+        stack, slots = [(0, int(root))], []
+        while stack:
+            nd, s = stack.pop()
+            slots.append(s)
+            meta = int(flat.table[s, 1])
+            if t.children_left[nd] == -1:
+                assert meta >> flat.shift == 0
+                counts = np.zeros(flat.n_classes)
+                for e in e16[4 * s + 4: 4 * s + 4 + meta]:
+                    counts[int(e) & ((1 << flat.cbits) - 1)] = int(e) >> flat.cbits
+                np.testing.assert_array_equal(counts / flat.table[s, 0], t.value[nd, 0])
+                continue
+            assert meta & fmask == t.feature[nd]
+            assert np.float32(flat.table[s:s + 1, 0].view(np.float32)[0]) <= t.threshold[nd]
+            stack += [(t.children_right[nd], s + (meta >> flat.shift)), (t.children_left[nd], s + 1)]
+        assert slots == sorted(slots) and len(slots) == t.node_count
+
+
+def test_wide_leaf_counts_equal_sklearn():
+    """Leaf counts too large for 16-bit entries (shallow trees, big leaves) take 32-bit entries."""
+    rng = np.random.default_rng(4)
+    X = rng.random((40000, 4), dtype=np.float32)
+    y = (X[:, 0] > 0.9) + (X[:, 1] > 0.95)                  # most rows class 0: leaves of > 2**14 rows of it
+    big = RandomForestClassifier(n_estimators=6, max_depth=2, random_state=0, n_jobs=1).fit(X, y)
+    flat = FlatForest.from_sklearn(big)
+    assert flat.wide
+    Xt = rng.random((500, 4), dtype=np.float32)
+    np.testing.assert_array_equal(flat.predict_proba(Xt), big.predict_proba(Xt))
+
+
+def test_node_with_two_parents_is_refused(rf):
+    import copy
+
+    bad = copy.deepcopy(rf)
+    t = bad.estimators_[1].tree_
+    state = t.__getstate__()
+    nodes = state["nodes"]
+    inner = np.flatnonzero(nodes["left_child"] != -1)
+    a = int(inner[1])                                       # node 1's subtree, and its right sibling:
+    nodes["right_child"][0] = nodes["right_child"][a]       # the root's right child is now inside it
+    t.__setstate__(state)
+    with pytest.raises(ValueError, match="two parents"):
+        FlatForest.from_sklearn(bad)
