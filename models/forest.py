@@ -7,7 +7,8 @@ kernel (no threads, ``cache=True``) walks all trees for all rows and adds each l
 into the output. The walk is bound by memory latency (a real forest is tens of MB), so the table is made
 small and local: each tree in depth-first order (a node's left child is the next slot, only the offset of
 the right child is stored) with every leaf's class counts inline after it (the leaf a walk ends on shares
-the cache line of its parent half the time).
+the cache line of its parent half the time), and each of the 32 rows walking a tree together prefetches
+its next node, so their cache misses overlap.
 
 Same numbers: the kernel takes the same path through each tree (``x <= threshold`` on the float32 input
 promoted to float64, NaN following ``missing_go_to_left``), adds the trees' leaf values in tree order and
@@ -32,109 +33,18 @@ _KERNEL = None
 
 #: Rows walking one tree together (lanes): their next nodes are independent loads, so the CPU overlaps
 #: them instead of waiting on one unpredictable branch at a time.
-BLOCK = 16
-#: Rows that walk every tree before the next rows start (see ``_accumulate``).
+BLOCK = 32
+#: Rows that walk every tree before the next rows start (see ``models.kernels.forest_accumulate``).
 ROWS_PER_PASS = 64
 
 
-def _accumulate(X, table, thr, e16, e32, roots, out, block, rows_per_pass, shift, cbits, wide):
-    """out[i] += leaf value of row i in every tree (plain Python; compiled by ``_kernel``).
-
-    ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree before the next rows
-    start; each row adds its trees in tree order, so the sums are scikit-learn's. (All rows per tree keeps
-    a tree in cache but streams every row's features from memory per tree: slower on a frame's rows,
-    whose neighbours are neighbouring voxels with similar paths.) ``block`` lanes walk a tree at once, one
-    step each in turn: their loads are independent, so the CPU overlaps them; a lane whose row reached
-    its leaf adds it and takes the next row (no lane idles while a deeper row finishes). Slots are
-    ``FlatForest.table`` rows (``thr``, ``e16``, ``e32``: float32 / uint16 / int32 views of it)."""
-    n = X.shape[0]
-    lane_node = np.empty(block, np.int64)
-    lane_row = np.empty(block, np.int64)
-    fmask = (1 << (shift - 1)) - 1
-    cmask = (1 << cbits) - 1
-    for r0 in range(0, n, rows_per_pass):
-        r1 = min(n, r0 + rows_per_pass)
-        for t in range(roots.shape[0]):
-            root = roots[t]
-            nxt_row = r0
-            active = 0
-            for k in range(block):
-                if nxt_row < r1:
-                    lane_row[k] = nxt_row
-                    lane_node[k] = root
-                    nxt_row += 1
-                    active += 1
-                else:
-                    lane_row[k] = -1
-            while active > 0:
-                for k in range(block):
-                    r = lane_row[k]
-                    if r < 0:
-                        continue
-                    nd = lane_node[k]
-                    meta = np.int64(table[nd, 1])
-                    delta = meta >> shift
-                    if delta == 0:                          # at its leaf: add it, take the next row
-                        den = np.float64(table[nd, 0])
-                        if wide:
-                            for j in range(2 * nd + 2, 2 * nd + 2 + meta):
-                                e = np.int64(e32[j])
-                                out[r, e & cmask] += np.float64(e >> cbits) / den
-                        else:
-                            for j in range(4 * nd + 4, 4 * nd + 4 + meta):
-                                e = np.int64(e16[j])
-                                out[r, e & cmask] += np.float64(e >> cbits) / den
-                        if nxt_row < r1:
-                            lane_row[k] = nxt_row
-                            lane_node[k] = root
-                            nxt_row += 1
-                        else:
-                            lane_row[k] = -1
-                            active -= 1
-                        continue
-                    x = X[r, meta & fmask]
-                    # branch-free: right if x > t, or x is NaN and missing values go right
-                    go = (x > thr[nd, 0]) | ((x != x) & (((meta >> (shift - 1)) & 1) == 0))
-                    lane_node[k] = nd + 1 + np.int64(go) * (delta - 1)
-
-
-def _layout(left, right, size, roots, n_nodes):
-    """Depth-first slot of every node (left subtree first, node ``size`` slots long) and each tree's depth.
-
-    Returns (pos (N,) slot or -1 if unreachable, depth (T,), total slots), or total = -1 when a node is
-    reached twice (the trees are not trees)."""
-    pos = np.full(n_nodes, -1, np.int64)
-    depth = np.zeros(roots.shape[0], np.int64)
-    stack = np.empty(n_nodes + 1, np.int64)
-    lvl = np.empty(n_nodes + 1, np.int64)
-    cur = 0
-    for t in range(roots.shape[0]):
-        sp = 0
-        stack[0], lvl[0] = roots[t], 0
-        sp = 1
-        while sp > 0:
-            sp -= 1
-            nd, d = stack[sp], lvl[sp]
-            if pos[nd] >= 0 or sp + 2 > n_nodes + 1:
-                return pos, depth, -1
-            pos[nd] = cur
-            cur += size[nd]
-            if left[nd] < 0:
-                depth[t] = max(depth[t], d)
-                continue
-            stack[sp], lvl[sp] = right[nd], d + 1
-            stack[sp + 1], lvl[sp + 1] = left[nd], d + 1
-            sp += 2
-    return pos, depth, cur
-
-
 def _kernel():
-    """The compiled traversal and layout (compiled on first use; numba caches the machine code on disk)."""
+    """(walk, layout): ``models.kernels.forest_accumulate`` / ``forest_layout`` (numba, imported on first use)."""
     global _KERNEL
     if _KERNEL is None:
-        import numba
+        from models import kernels
 
-        _KERNEL = (numba.njit(cache=True, nogil=True)(_accumulate), numba.njit(cache=True, nogil=True)(_layout))
+        _KERNEL = (kernels.forest_accumulate, kernels.forest_layout)
     return _KERNEL
 
 
@@ -198,8 +108,8 @@ class FlatForest:
             parts["left"].append(np.where(leaf, -1, left + offset))
             parts["right"].append(np.where(leaf, -1, right + offset))
             parts["nan_left"].append(t.missing_go_to_left)
-            parts["values"].append(t.value[:, 0, :n_classes])
-            parts["weight"].append(t.weighted_n_node_samples)
+            parts["values"].append(t.value[leaf, 0, :n_classes])
+            parts["weight"].append(t.weighted_n_node_samples[leaf])
             roots.append(offset)
             offset += t.node_count
         cat = {k: np.concatenate(v) for k, v in parts.items()}
@@ -216,8 +126,8 @@ class FlatForest:
         if (inner & ((lo <= own) | (hi >= tree_end))).any() or \
                 (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
             raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
-        values = np.asarray(cat["values"][leaf], dtype=np.float64)
-        den = np.asarray(cat["weight"][leaf], dtype=np.float64)
+        values = np.asarray(cat["values"], dtype=np.float64)
+        den = np.asarray(cat["weight"], dtype=np.float64)
         nz = values != 0
         num = np.round(values * den[:, None])
         cbits = _bits(n_classes)
@@ -279,7 +189,7 @@ class FlatForest:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
         out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
         t = self.table
-        _kernel()[0](X, t, t.view(np.float32), t.view(np.uint16).reshape(-1), t.reshape(-1), self.roots, out,
-                     BLOCK, ROWS_PER_PASS, self.shift, self.cbits, self.wide)
+        _kernel()[0](X, t.view(np.uint32).reshape(-1), t.view(np.float32).reshape(-1), t.view(np.uint16).reshape(-1),
+                     t.reshape(-1), self.roots, out, BLOCK, ROWS_PER_PASS, self.shift, self.cbits, self.wide)
         out /= self.n_trees
         return out
