@@ -197,7 +197,7 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
         if level == 0 and compiled is not None:
             # A leaf's footprint holds the pixel its centre projects to, so the footprint tests can only
             # agree with the centre rule that decides the undecided leaves anyway: skip them.
-            kept.append(cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks)])
+            kept.append(cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks, compiled)])
             break
         if compiled is not None:
             undecided, full_all = compiled.cube_states(lo_w, ext, *packed)
@@ -240,12 +240,19 @@ def _level_states(lo_w, ext, cameras, tables):
     return undecided, full_all & undecided
 
 
-def _inside_all(centres: np.ndarray, cameras, masks) -> np.ndarray:
-    """(N,) bool: the centres (N, 3) project inside every silhouette (tested only while still inside)."""
+def _inside_all(centres: np.ndarray, cameras, masks, compiled=None) -> np.ndarray:
+    """(N,) bool: the centres (N, 3) project inside every silhouette (tested only while still inside).
+
+    With ``compiled`` (models.kernels) the per-point steps after ``Camera.to_camera`` run in
+    ``centres_in_mask``; the matrix product stays numpy's (BLAS), so every value is the reference's."""
     inside = np.ones(len(centres), dtype=bool)
     for cam, m in zip(cameras, masks, strict=True):
         idx = np.flatnonzero(inside)
-        inside[idx] = _centres_inside(centres[idx], cam, m)
+        if compiled is None:
+            inside[idx] = _centres_inside(centres[idx], cam, m)
+        else:
+            inside[idx] = compiled.centres_in_mask(cam.to_camera(centres[idx]), cam.K, cam.dist,
+                                                   bool(np.any(cam.dist)), m)
     return inside
 
 

@@ -107,6 +107,24 @@ def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
 
 
 @njit(cache=True)
+def centres_in_mask(pc, K, dist, has_dist, mask):
+    """(N,) bool: camera-frame points pc (N, 3) in front of the camera whose pixel (nearest pixel centre)
+    is silhouette: ``carve._centres_inside`` after its ``to_camera``, the same operations per point."""
+    H, W = mask.shape
+    out = np.zeros(pc.shape[0], dtype=np.bool_)
+    for i in range(pc.shape[0]):
+        z = pc[i, 2]
+        if not z > 0:
+            continue
+        u, v = _to_pixels(pc[i, 0] / z, pc[i, 1] / z, K, dist, has_dist)
+        col = np.floor(u + 0.5)
+        row = np.floor(v + 0.5)
+        if col >= 0 and col < W and row >= 0 and row < H:
+            out[i] = mask[np.int64(row), np.int64(col)]
+    return out
+
+
+@njit(cache=True)
 def pose_batch(params, rest_heads, offsets, parents, free_index):
     """Forward kinematics of the skeleton fit for B parameter vectors at once (the Jacobian's batch).
 

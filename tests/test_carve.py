@@ -174,3 +174,36 @@ def test_middlebury_dino_real_carve():
         assert np.all((col >= 0) & (col < 640) & (row >= 0) & (row < 480)), cam.name
         assert np.all(m[row, col]), cam.name
     assert as_set(g) == as_set(carve_dense(masks, cams, bbox, leaf))
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_compiled_centre_test_equals_numpy(distorted):
+    """kernels.centres_in_mask after to_camera is carve._centres_inside point for point: behind the
+    camera, off the image, next to pixel edges, with and without lens distortion."""
+    from models import kernels
+    from models.carve import _centres_inside
+
+    cam = default_rig()[0]
+    if distorted:
+        cam = Camera(cam.name, cam.K, cam.R, cam.t, [-0.25, 0.1, 0.002, -0.001, 0.0], cam.width, cam.height)
+    rng = np.random.default_rng(0)
+    mask = rng.random((cam.height, cam.width)) < 0.5
+    pts = rng.uniform(-3, 3, (20000, 3)) + [0, 0, 1]
+    pts[:5] = cam.center                                     # z == 0
+    edge = np.stack([np.arange(100) - 0.5, np.arange(100) * 3.0 - 0.5], 1) + [200, 100]
+    z = rng.uniform(1, 4, 100)
+    ray = np.linalg.solve(cam.K, np.c_[edge, np.ones(100)].T).T * z[:, None]
+    pts = np.r_[pts, (ray - cam.t) @ cam.R]                  # points on (or next to) pixel edges
+    ref = _centres_inside(pts, cam, mask)
+    got = kernels.centres_in_mask(cam.to_camera(pts), cam.K, cam.dist, bool(np.any(cam.dist)), mask)
+    assert 0 < ref.sum() < len(pts)
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_compiled_carve_equals_numpy_with_distortion():
+    cams = [Camera(c.name, c.K, c.R, c.t, [-0.25, 0.1, 0.002, -0.001, 0.0], c.width, c.height)
+            for c in default_rig()]
+    masks = [sphere_mask(c, (0.05, 0.0, 1.0), 0.35) for c in cams]
+    a, b = carve(masks, cams, BOUNDS, LEAF), carve(masks, cams, BOUNDS, LEAF, reference=True)
+    assert len(a) > 500
+    np.testing.assert_array_equal(a.ijk, b.ijk)
