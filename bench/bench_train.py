@@ -110,6 +110,12 @@ def _measure(kind: str, n: int) -> dict:
     return out
 
 
+def _rf_trees() -> str:
+    from training.fit import RF_TREES
+
+    return f"{RF_TREES['n_estimators']} trees, {RF_TREES['max_features']} features/node"
+
+
 def _rf_defaults():
     from training.fit import RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF
 
@@ -200,7 +206,7 @@ def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT
         "data": os.environ.get("HULLFORGE_BENCH_DATASET") or "synthetic",
         "notes": "inputs: HULLFORGE_BENCH_DATASET's train split if set, else synthetic; "
                  "real shapes (1600-d shape contexts, 400-d cylindrical); forest = "
-                 f"training.fit defaults (300 trees, 10 features/node, depth 20, <= {RF_MAX_SAMPLES} bootstrap "
+                 f"training.fit defaults ({_rf_trees()}, depth 20, <= {RF_MAX_SAMPLES} bootstrap "
                  f"voxels/tree, min {RF_MIN_SAMPLES_LEAF} per leaf), n_jobs=-1; "
                  "prediction = one frame of 2000 voxels, best of 3",
         "load_average_1min": os.getloadavg()[0],
