@@ -512,8 +512,10 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
     n_frames = sum(t["n_frames"] for t in pending)
     stage: dict = {}
     workers = workers or config.jobs.workers
+    # quiet off a terminal or with the CLI's -q, like every other bar (models.progress)
+    quiet = not progress or not sys.stderr.isatty() or logging.getLogger().getEffectiveLevel() > logging.WARNING
     bar = tqdm(total=n_frames, unit="frame", desc=f"{config.name} ({len(pending)}/{len(tasks)} shards)",
-               disable=not progress, smoothing=0.05)
+               disable=quiet, smoothing=0.05)
     t_run = time.perf_counter()
     if pending:
         groups = task_groups(pending, seqs, config.jobs.tasks_per_worker)
