@@ -258,7 +258,8 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarr
     for f in range(len(sel)):
         pts = origin[f] + (ijk[off[f]:off[f + 1]][index[f]].astype(np.float64) + 0.5) * vs
         jobs.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f]), cfg))
-    rows = list(map(frame_rows, jobs) if pool is None else pool.map(frame_rows, jobs, chunksize=4))
+    # one frame per job: the default's shards hold ~3 frames, so chunks of 4 kept one worker busy
+    rows = list(map(frame_rows, jobs) if pool is None else pool.map(frame_rows, jobs, chunksize=1))
     a = np.stack(rows) if rows else np.empty(shape, np.float16)
     if use_cache:
         fmt._write_cache(path, a)
