@@ -264,7 +264,9 @@ def test_evaluate_writes_each_sequence_as_bvh(trained, tmp_path):
         name = f"s{int(subject[1:]):03d}_{sequence}.bvh"
         assert name in files
         assert load_bvh(tmp_path / "bvh" / name).n_frames == row["frames"] == len(truth[name])
-        # the file's own motion has the evaluation's error against the truth (warm-up frames are refitted
-        # on the subject skeleton, so not to the millimetre)
+        # the file's own motion is as close to the truth as the evaluation's estimate (warm-up frames are
+        # refitted on the subject skeleton, which can only bring them closer; measured 50 vs 67 mm on the
+        # built-in data); wrong axes or rotation order would put it hundreds of millimetres off
         err = 1000 * np.linalg.norm(_bvh_joints(tmp_path / "bvh" / name) - np.stack(truth[name]), axis=2).mean()
-        assert abs(err - row["after_mm"]) < max(15.0, 0.25 * row["after_mm"]), (name, err, row["after_mm"])
+        assert err < row["after_mm"] + max(15.0, 0.25 * row["after_mm"]), (name, err, row["after_mm"])
+        assert err < 250.0, (name, err)
