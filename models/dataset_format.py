@@ -55,7 +55,8 @@ __all__ = [
     "SPLITS", "LAYOUT", "FRAME_FIELDS", "SHARD_ATTRS", "VERIFY_MODES", "DatasetError", "ShardError", "Field",
     "shard_bytes", "shard_entry", "write_shard", "shard_file", "shard_path", "open_shard", "verify_shard",
     "check_split", "read", "read_frame", "unpack_masks", "validate_manifest", "write_merged", "open_merged",
-    "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts",
+    "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts", "read_cached_array",
+    "write_cached_array",
 ]
 
 MANIFEST_FORMAT = "hullforge-dataset/1"
@@ -491,7 +492,7 @@ def _cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
     return Path(root) / CACHE_DIR / "shape_context" / f"{task['sha256']}-{key}.npy.gz"
 
 
-def _read_cache(path: Path, shape: tuple) -> np.ndarray | None:
+def read_cached_array(path: Path, shape: tuple) -> np.ndarray | None:
     """The cached array, or None if absent or not exactly what was written (it is then recomputed)."""
     import gzip
 
@@ -511,7 +512,9 @@ def _read_cache(path: Path, shape: tuple) -> np.ndarray | None:
     return a if a.shape == shape and a.dtype == np.float16 else None
 
 
-def _write_cache(path: Path, a: np.ndarray) -> None:
+def write_cached_array(path: Path, a: np.ndarray) -> None:
+    """Write a derived float16 array (gzip, its sha256 in front) that ``read_cached_array`` checks;
+    a read-only dataset just goes uncached."""
     import gzip
 
     bio = io.BytesIO()
@@ -536,12 +539,12 @@ def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: 
     F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
     if use_cache:
         path = _cache_path(Path(root), task, h)
-        a = _read_cache(path, (F, S, D))
+        a = read_cached_array(path, (F, S, D))
         if a is not None:
             return a
     a = compute_shape_contexts(h)
     if use_cache:
-        _write_cache(path, a)
+        write_cached_array(path, a)
     return a
 
 

@@ -142,12 +142,15 @@ def _orientation(orientation) -> np.ndarray:
 
 def shape_context(points, sample, origin, orientation, n_samples: int | None = None,
                   config: DescriptorConfig = DEFAULT_CONFIG, chunk_pairs: int = 1 << 18,
-                  reference: bool = False) -> np.ndarray:
+                  reference: bool = False, rows=None) -> np.ndarray:
     """3D shape context of sampled hull voxels: (n_samples, sc_dim) float32, each row sums to 1.
 
     points: (N, 3) metres, world. sample: (n,) indices into points, or a Generator (then
     `sample_voxels` draws ``n_samples``, default ``config.n_samples``). origin: (3,) metres, the root
-    estimate. orientation: yaw (radians about +Z) or (3, 3) body -> world rotation.
+    estimate. orientation: yaw (radians about +Z) or (3, 3) body -> world rotation. rows: only these
+    rows (indices into the samples, any order, repeats allowed) of the full result, bit-identical to
+    them; each row bins its own pairs only, so training, which keeps ~15 % of a frame's samples, pays
+    ~15 % of the frame's pairs (the scale, the mean of all pair distances, is still global).
 
     Each sampled voxel votes every OTHER sampled voxel (not all N: 2000^2 pairs keep a frame < 100 ms)
     into log-radial x elevation x azimuth bins of the offset expressed in the body frame
@@ -187,11 +190,18 @@ def shape_context(points, sample, origin, orientation, n_samples: int | None = N
         raise ValueError(f"shape_context: origin must be 3 finite numbers (metres), got {origin}")
     q = ((pts[idx] - origin) @ _orientation(orientation)).astype(np.float32)  # (n, 3) body frame
     X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
+    want = None
+    if rows is not None:
+        want = np.asarray(rows)
+        if want.ndim != 1 or not np.issubdtype(want.dtype, np.integer) or (
+                len(want) and (want.min() < 0 or want.max() >= n)):
+            raise ValueError(f"shape_context: rows must be a 1-D integer array of sample rows in [0, {n})")
     if not reference:
-        out = _shape_context_fast(X, Y, Z, c, chunk_pairs)
+        out = _shape_context_fast(X, Y, Z, c, want)
         if out is not None:
             return out
-    return _shape_context_reference(X, Y, Z, c, chunk_pairs)
+    out = _shape_context_reference(X, Y, Z, c, chunk_pairs)
+    return out if want is None else out[want]
 
 
 def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> np.ndarray:
@@ -335,8 +345,9 @@ def _zero_bins(c: DescriptorConfig):
     return e_zero, table
 
 
-def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
-    """`_shape_context_reference`'s exact float32 result without a transcendental function per pair.
+def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None):
+    """`_shape_context_reference`'s exact float32 result (rows ``want``, None: all) without a
+    transcendental function per pair.
 
     The mean pairwise distance is summed in another order (``kernels.pair_distance_sum``); used only if
     its float32 log does not depend on that order (the two sums differ by < 1e-9 relative). Radial bins
@@ -362,22 +373,49 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, chunk_pairs: int):
     if thr is None:
         return None
     e_zero, a_zero = _zero_bins(c)
+    if want is None:
+        R = np.arange(n, dtype=np.int64)
+    else:  # and the next rows that spill into a wanted one (see `_spill_rows`)
+        R = np.unique(want).astype(np.int64)
+        R = np.union1d(R, _spill_rows(X, Y, np.setdiff1d(R + 1, R), c))
     # ~1e-4 of the pairs lie near an edge; a lattice-aligned frame (yaw exactly 0) puts ~10% on one
-    amb = np.empty((3, n * n // 4 + 64), dtype=np.int32)
-    counts, m = kernels.shape_context_counts(X, Y, Z, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
+    amb = np.empty((3, len(R) * n // 4 + 64), dtype=np.int32)
+    counts, m = kernels.shape_context_counts(X, Y, Z, R, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
                                              kernels.SC_TOL, amb)
     if m < 0:
         return None
-    I, J, code = amb[0, :m], amb[1, :m], amb[2, :m]
-    flat = I.astype(np.int64) * D + (code >> 2)
+    P, J, code = amb[0, :m].astype(np.int64), amb[1, :m], amb[2, :m]
+    I = R[P]
+    bins = (code >> 2).astype(np.int64)
     e_pairs, a_pairs = np.flatnonzero(code & 1), np.flatnonzero(code & 2)
     if len(e_pairs):
         i, j = I[e_pairs], J[e_pairs]
-        flat[e_pairs] += _reference_elevation_bins(X[j] - X[i], Y[j] - Y[i], Z[j] - Z[i], c).astype(np.int64) \
+        bins[e_pairs] += _reference_elevation_bins(X[j] - X[i], Y[j] - Y[i], Z[j] - Z[i], c).astype(np.int64) \
             * c.sc_azimuth
     if len(a_pairs):
         i, j = I[a_pairs], J[a_pairs]
-        flat[a_pairs] += _reference_azimuth_bins(X[j] - X[i], Y[j] - Y[i], c).astype(np.int64)
-    if m and flat.min() < 0:
-        return None  # an uncapped -1 bin in row 0: the reference's behaviour (an error) decides
-    return kernels.counts_to_rows(counts, flat, n - 1)
+        bins[a_pairs] += _reference_azimuth_bins(X[j] - X[i], Y[j] - Y[i], c).astype(np.int64)
+    flat = P * D + bins
+    spill = np.flatnonzero(bins < 0)  # the reference's flat histogram: bin -1 of row i is row i-1's last
+    if len(spill):
+        if I[spill].min() == 0:
+            return None  # an uncapped -1 bin in row 0: the reference's behaviour (an error) decides
+        to = np.searchsorted(R, I[spill] - 1)
+        kept = R[np.minimum(to, len(R) - 1)] == I[spill] - 1
+        flat[spill] = np.where(kept, to * D + D - 1, -1)
+        flat = flat[flat >= 0]
+    out = kernels.counts_to_rows(counts, flat, n - 1)
+    return out if want is None else out[np.searchsorted(R, want)]
+
+
+def _spill_rows(X, Y, rows, c: DescriptorConfig) -> np.ndarray:
+    """The rows among ``rows`` (< n kept) with a pair in the reference's azimuth bin -1, which its flat
+    histogram counts in the previous row's last bin. Only an azimuth within float32 rounding of -pi can
+    fall there (dx < 0, dy <= 0, |dy| << |dx|): two subtractions per pair find the candidates, and the
+    reference's own atan2 on the candidate's whole row (as the full computation calls it) decides."""
+    rows = rows[rows < len(X)]
+    dx = X[None, :] - X[rows, None]
+    dy = Y[None, :] - Y[rows, None]
+    near = (dx < 0) & (dy <= 0) & (dy > -1e-3 * -dx) | ~np.isfinite(dx) | ~np.isfinite(dy)
+    hit = [i for i in np.flatnonzero(near.any(axis=1)) if (_reference_azimuth_bins(dx[i], dy[i], c) < 0).any()]
+    return rows[np.asarray(hit, dtype=np.int64)]

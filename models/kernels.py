@@ -347,26 +347,28 @@ def pair_distance_sum(X, Y, Z):
 
 
 @njit(cache=True)
-def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
-    """(n, D) uint16 shape-context counts of the reference's bins, and the pairs it could not decide.
+def shape_context_counts(X, Y, Z, rows, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
+    """(len(rows), D) uint16 shape-context counts of rows ``rows`` (int64 sample indices) of the
+    reference's bins, and the pairs it could not decide.
 
     Per pair (float32, as the reference): d = p_j - p_i, h = sqrt(dx^2 + dy^2), r = sqrt(h^2 + dz^2).
     Radial bin = number of thresholds ``r_thr`` (16, padded with +inf) at or below r: the thresholds are
     where the reference's float32 log binning steps (``descriptors._radial_thresholds``), so this is exact.
     Angles: the polynomial atan2 (``_atan_ratio``) to ~3e-7 rad; its bin is the reference's unless the
     angle lies within ``tol`` bins of an edge (interior edges for elevation, every edge for azimuth,
-    whose first and last meet at +-pi): those pairs are written to ``amb`` (3, cap) as (i, j, 4 * known
-    + code) and left out of the counts; ``known`` is the bin index without the undecided angle's term,
-    code bit 0 / 1: elevation / azimuth undecided. Exact cases (C99 Annex F values of atan2, whatever the
-    magnitudes): dz == 0 gives elevation bin ``e_zero`` (atan2(+-0, h >= 0) = +-0); dx == 0 or dy == 0
-    gives azimuth bin ``a_zero[8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx)]``
+    whose first and last meet at +-pi): those pairs are written to ``amb`` (3, cap) as (p, j, 4 * known
+    + code), p the pair's row's position in ``rows``, and left out of the counts; ``known`` is the bin
+    index without the undecided angle's term, code bit 0 / 1: elevation / azimuth undecided. Exact cases
+    (C99 Annex F values of atan2, whatever the magnitudes): dz == 0 gives elevation bin ``e_zero``
+    (atan2(+-0, h >= 0) = +-0); dx == 0 or dy == 0 gives azimuth bin
+    ``a_zero[8 (dx != 0) + 4 (dy != 0) + 2 signbit(dy) + signbit(dx)]``
     (``descriptors._zero_bins``); -1 in either means "no shortcut" (undecided). Returns (counts, number
     of undecided pairs), or (counts, -1) when ``amb`` overflowed.
     """
     n = X.shape[0]
     EA = n_el * n_az
     D = (r_thr.shape[0] + 1) * EA
-    counts = np.zeros((n, D), dtype=np.uint16)
+    counts = np.zeros((rows.shape[0], D), dtype=np.uint16)
     k = np.empty(n, dtype=np.int32)
     e_sc = np.float32(n_el / math.pi)
     a_sc = np.float32(n_az / (2.0 * math.pi))
@@ -388,7 +390,8 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
     t8, t9, t10, t11, t12, t13, t14, t15 = t[8], t[9], t[10], t[11], t[12], t[13], t[14], t[15]
     cap = amb.shape[1]
     m = 0
-    for i in range(n):
+    for p in range(rows.shape[0]):
+        i = rows[p]
         xi, yi, zi = X[i], Y[i], Z[i]
         for j in range(n):  # branch-free (selects), so it vectorises
             ex = X[j] - xi
@@ -432,11 +435,11 @@ def shape_context_counts(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
         for j in range(n):
             kk = k[j]
             if kk >= 0:
-                counts[i, kk] += 1
+                counts[p, kk] += 1
             elif kk != -1:
                 if m == cap:
                     return counts, -1  # most pairs on an edge: the reference is as fast
-                amb[0, m] = i
+                amb[0, m] = p
                 amb[1, m] = j
                 amb[2, m] = -1 - kk
                 m += 1

@@ -225,3 +225,51 @@ def test_radial_thresholds_reproduce_the_reference_bins():
     near = (t.view(np.int32)[:, None] + np.arange(-300, 301)[None]).ravel().view(np.float32)
     r = np.r_[near, np.float32(0), np.random.default_rng(1).uniform(0, 10, 5000).astype(np.float32)]
     np.testing.assert_array_equal((r[:, None] >= t[None]).sum(1), _radial_bins(r, log_c, inv, 10))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.61])
+def test_shape_context_rows_are_the_full_results_rows(yaw):
+    """rows= bins only the chosen rows' pairs, bit-identical to those rows of the full result, in any order
+    with repeats; on a lattice at yaw 0 many pairs sit on bin edges (the reference decides them)."""
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(7), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
+    pts = np.r_[(g + 0.5) * 0.015, _body(np.random.default_rng(6), 1200) * 0.2]
+    sample = np.sort(np.r_[sample_voxels(len(pts), 900, np.random.default_rng(5)), [3, 3, 40]])
+    origin = pts.mean(axis=0)
+    full = shape_context(pts, sample, origin, yaw, reference=True)
+    rows = np.r_[np.random.default_rng(1).choice(len(sample), 120, replace=False), 0, len(sample) - 1, 7, 7]
+    for reference in (False, True):
+        got = shape_context(pts, sample, origin, yaw, rows=rows, reference=reference)
+        assert got.shape == (len(rows), full.shape[1])
+        assert np.array_equal(got.view(np.uint32), full[rows].view(np.uint32))
+    with pytest.raises(ValueError, match="rows must be"):
+        shape_context(pts, sample, origin, yaw, rows=[len(sample)])
+
+
+def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
+    """The reference's flat histogram puts row i+1's bin -1 into row i's last bin: rows= must count it
+    when row i is wanted and row i+1 is not. float32 rounding makes that (nearly) never happen, so the
+    reference's azimuth bin is forced to -1 within 3e-4 rad of -pi and the kernel made to hand those pairs
+    back (wide tol); companions placed just below and behind some samples (first radial and elevation
+    bins) give such pairs."""
+    pytest.importorskip("numba")
+    from models import descriptors, kernels
+
+    base = _body(np.random.default_rng(3), 600) * 0.2
+    rows_with = np.arange(20, 600, 37)  # these rows get a companion at (-1 mm, -0.1 um, -6 mm)
+    pts = np.r_[base, base[rows_with] + [-0.001, -1e-7, -0.006]]
+    sample, origin, yaw = np.arange(len(pts)), np.zeros(3), 0.0
+    real = descriptors._reference_azimuth_bins
+    clean = shape_context(pts, sample, origin, yaw)
+
+    def forced(dx, dy, c):
+        a = real(dx, dy, c)
+        return np.where((dx < 0) & (dy < 0) & (dy > -3e-4 * -dx), -1, a).astype(a.dtype)
+
+    monkeypatch.setattr(descriptors, "_reference_azimuth_bins", forced)
+    monkeypatch.setattr(kernels, "SC_TOL", 0.01)
+    full = shape_context(pts, sample, origin, yaw)
+    moved = np.flatnonzero((full != clean).any(axis=1))
+    assert set(rows_with - 1) <= set(moved)  # the forced spill moved counts into the previous rows
+    rows = np.r_[rows_with - 1, 5]
+    got = shape_context(pts, sample, origin, yaw, rows=rows)
+    assert np.array_equal(got.view(np.uint32), full[rows].view(np.uint32))

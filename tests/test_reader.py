@@ -342,7 +342,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
     np.testing.assert_array_equal(a["label"], full["label"])
     cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*.npy.gz"))
     assert len(cached) == len(open_dataset(ds_dir).tasks("train"))
-    monkeypatch.setattr("training.sc_rows.frame_rows", lambda job: pytest.fail("recomputed"))
+    monkeypatch.setattr("training.reader._frame_rows", lambda job: pytest.fail("recomputed"))
     b = load_split(ds_dir, "train", fields, **kw())   # from the rows cache
     np.testing.assert_array_equal(b["shape_context"], full["shape_context"])
     load_split(ds_dir, "train", fields)             # every row: the full cache is written ...
@@ -353,7 +353,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
 
 def test_shape_context_rows_match_every_row_with_duplicates_and_spill_check():
     from models.descriptors import DescriptorConfig, shape_context
-    from training.sc_rows import frame_rows
+    from training.reader import _frame_rows as frame_rows
 
     rng = np.random.default_rng(2)
     pts = np.round(rng.normal(size=(3000, 3)) * [0.2, 0.2, 0.5] / 0.02) * 0.02  # a grid: ties on bin edges

@@ -231,10 +231,8 @@ def _pool(workers: int):
 
 def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarray:
     """(F, k, D) float16: frame f's shape-context rows ``sels[f]`` of a version-2 shard, equal to the
-    full computation's (``training.sc_rows``); cached per shard and selection under ``.cache/``."""
+    full computation's (``shape_context(..., rows=)``); cached per shard and selection under ``.cache/``."""
     import hashlib
-
-    from training.sc_rows import frame_rows
 
     sel = np.stack([np.asarray(s, dtype=np.int64) for s in sels])
     cfg = fmt.descriptor_config(h)
@@ -244,7 +242,7 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarr
         full = _full_cache(ds, task, h)
         digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
         path = full.with_name(full.name.replace(".npy.gz", f"-rows-{digest}.npy.gz"))
-        a = fmt._read_cache(path, shape)
+        a = fmt.read_cached_array(path, shape)
         if a is not None:
             return a
     off = fmt.read(h, "frames/voxel_offset")
@@ -259,11 +257,20 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarr
         pts = origin[f] + (ijk[off[f]:off[f + 1]][index[f]].astype(np.float64) + 0.5) * vs
         jobs.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f]), cfg))
     # one frame per job: the default's shards hold ~3 frames, so chunks of 4 kept one worker busy
-    rows = list(map(frame_rows, jobs) if pool is None else pool.map(frame_rows, jobs, chunksize=1))
+    rows = list(map(_frame_rows, jobs) if pool is None else pool.map(_frame_rows, jobs, chunksize=1))
     a = np.stack(rows) if rows else np.empty(shape, np.float16)
     if use_cache:
-        fmt._write_cache(path, a)
+        fmt.write_cached_array(path, a)
     return a
+
+
+def _frame_rows(job) -> np.ndarray:
+    """Picklable job: ``(sampled points (n, 3) metres, rows, root (3,), yaw, config)`` -> float16 rows,
+    as the dataset's ``shape_context(...).astype(float16)`` gives them."""
+    from models.descriptors import shape_context
+
+    points, rows, root, yaw, cfg = job
+    return shape_context(points, np.arange(len(points)), root, yaw, config=cfg, rows=rows).astype(np.float16)
 
 
 def _sample_nbytes(fields, sc_dim: int) -> int:
