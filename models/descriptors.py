@@ -197,11 +197,37 @@ def shape_context(points, sample, origin, orientation, n_samples: int | None = N
                 len(want) and (want.min() < 0 or want.max() >= n)):
             raise ValueError(f"shape_context: rows must be a 1-D integer array of sample rows in [0, {n})")
     if not reference:
-        out = _shape_context_fast(X, Y, Z, c, want)
+        out = _shape_context_fast(X, Y, Z, c, want, chunk_pairs)
         if out is not None:
             return out
     out = _shape_context_reference(X, Y, Z, c, chunk_pairs)
     return out if want is None else out[want]
+
+
+def _chunks(n: int, chunk_pairs: int):
+    """The reference's row chunks (a, b): the float64 sum of the distances depends on them."""
+    rows = max(1, chunk_pairs // n)
+    return [(a, min(a + rows, n)) for a in range(0, n, rows)]
+
+
+def _reference_offsets(X, Y, Z, a: int, b: int):
+    """float32 (b - a, n) offsets dx, dy, dz of rows a:b to every sample, the horizontal distance h and
+    the distance r, by the reference's operations (r = sqrt((dx^2 + dy^2) + dz^2))."""
+    dx = X[None, :] - X[a:b, None]
+    dy = Y[None, :] - Y[a:b, None]
+    dz = Z[None, :] - Z[a:b, None]
+    h2 = dx * dx
+    h2 += dy * dy
+    h = np.sqrt(h2)
+    h2 += dz * dz
+    return dx, dy, dz, h, np.sqrt(h2, out=h2)
+
+
+def _reference_scale(X, Y, Z, chunk_pairs: int) -> float:
+    """The reference's mean pairwise distance, summed in its order (chunk by chunk, numpy's sum)."""
+    n = len(X)
+    return sum(float(_reference_offsets(X, Y, Z, a, b)[4].sum(dtype=np.float64))
+               for a, b in _chunks(n, chunk_pairs)) / (n * (n - 1))
 
 
 def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> np.ndarray:
@@ -216,23 +242,13 @@ def _shape_context_reference(X, Y, Z, c: DescriptorConfig, chunk_pairs: int) -> 
     partial = np.empty((n, n), dtype=np.float32)  # row*D + e*A + a
     logr = np.empty((n, n), dtype=np.float32)
     rsum = 0.0
-    rows = max(1, chunk_pairs // n)
     with np.errstate(divide="ignore"):
-        for a in range(0, n, rows):
-            b = min(a + rows, n)
-            dx = X[None, :] - X[a:b, None]
-            dy = Y[None, :] - Y[a:b, None]
-            dz = Z[None, :] - Z[a:b, None]
-            h2 = dx * dx
-            h2 += dy * dy
+        for a, b in _chunks(n, chunk_pairs):
+            dx, dy, dz, h, r = _reference_offsets(X, Y, Z, a, b)
             az = np.arctan2(dy, dx)
-            np.sqrt(h2, out=dx)  # horizontal distance
-            el = np.arctan2(dz, dx)
-            dz *= dz
-            h2 += dz  # r^2
-            np.sqrt(h2, out=dy)
-            rsum += float(dy.sum(dtype=np.float64))
-            np.log(dy, out=logr[a:b])
+            el = np.arctan2(dz, h)
+            rsum += float(r.sum(dtype=np.float64))
+            np.log(r, out=logr[a:b])
             el += half_pi
             el *= e_scale
             np.floor(el, out=el)
@@ -345,12 +361,13 @@ def _zero_bins(c: DescriptorConfig):
     return e_zero, table
 
 
-def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None):
+def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None, chunk_pairs: int = 1 << 18):
     """`_shape_context_reference`'s exact float32 result (rows ``want``, None: all) without a
     transcendental function per pair.
 
-    The mean pairwise distance is summed in another order (``kernels.pair_distance_sum``); used only if
-    its float32 log does not depend on that order (the two sums differ by < 1e-9 relative). Radial bins
+    The mean pairwise distance is summed in another order (``kernels.pair_distance_sum``); when its
+    float32 log could depend on that order (the two sums differ by < 1e-9 relative; ~1 % of frames), the
+    reference's own sum is taken (`_reference_scale`, one numpy pass over the pairs). Radial bins
     by exact distance thresholds (`_radial_thresholds`), angle bins by a polynomial atan2 with the pairs
     near a bin edge recomputed by the reference's own numpy operations (``kernels.shape_context_counts``).
     None without numba or when a condition fails (the reference then runs)."""
@@ -368,7 +385,7 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None):
     inv = np.float32(c.sc_radial / np.log(c.r_max / c.r_min))
     log_c, lo, hi = (np.float32(np.log(scale * f * c.r_min)) for f in (1.0, 1 - 1e-9, 1 + 1e-9))
     if not log_c == lo == hi:
-        return None
+        log_c = np.float32(np.log(_reference_scale(X, Y, Z, chunk_pairs) * c.r_min))
     thr = _radial_thresholds(log_c, inv, c.sc_radial)
     if thr is None:
         return None
@@ -411,11 +428,11 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None):
 def _spill_rows(X, Y, rows, c: DescriptorConfig) -> np.ndarray:
     """The rows among ``rows`` (< n kept) with a pair in the reference's azimuth bin -1, which its flat
     histogram counts in the previous row's last bin. Only an azimuth within float32 rounding of -pi can
-    fall there (dx < 0, dy <= 0, |dy| << |dx|): two subtractions per pair find the candidates, and the
-    reference's own atan2 on the candidate's whole row (as the full computation calls it) decides."""
-    rows = rows[rows < len(X)]
-    dx = X[None, :] - X[rows, None]
-    dy = Y[None, :] - Y[rows, None]
-    near = (dx < 0) & (dy <= 0) & (dy > -1e-3 * -dx) | ~np.isfinite(dx) | ~np.isfinite(dy)
-    hit = [i for i in np.flatnonzero(near.any(axis=1)) if (_reference_azimuth_bins(dx[i], dy[i], c) < 0).any()]
-    return rows[np.asarray(hit, dtype=np.int64)]
+    fall there (dx < 0, dy <= 0, |dy| < 1e-4 |dx|): ``kernels.near_minus_pi_rows`` finds the candidates, and
+    the reference's own atan2 on the candidate's whole row (as the full computation calls it) decides."""
+    from models import kernels
+
+    rows = np.ascontiguousarray(rows[rows < len(X)], dtype=np.int64)
+    hit = [i for i in rows[kernels.near_minus_pi_rows(X, Y, rows)]
+           if (_reference_azimuth_bins(X - X[i], Y - Y[i], c) < 0).any()]
+    return np.asarray(hit, dtype=np.int64)

@@ -347,6 +347,26 @@ def pair_distance_sum(X, Y, Z):
 
 
 @njit(cache=True)
+def near_minus_pi_rows(X, Y, rows):
+    """(len(rows),) bool: does row i have a pair with an azimuth within ~1e-4 rad of -pi (dx < 0,
+    dy <= 0, |dy| < 1e-4 |dx|) or a non-finite offset? The candidates for the reference's azimuth bin -1
+    (``descriptors._spill_rows`` decides them): float32 arctan2 can step below -pi only within a few
+    ulp (~1e-6 rad) of it. float32 offsets as the reference computes them."""
+    out = np.zeros(rows.shape[0], dtype=np.bool_)
+    zero, eps = np.float32(0), np.float32(1e-4)
+    for p in range(rows.shape[0]):
+        i = rows[p]
+        xi, yi = X[i], Y[i]
+        hit = False
+        for j in range(X.shape[0]):
+            dx = X[j] - xi
+            dy = Y[j] - yi
+            hit |= ((dx < zero) & (dy <= zero) & (dy > eps * dx)) | ~np.isfinite(dx) | ~np.isfinite(dy)
+        out[p] = hit
+    return out
+
+
+@njit(cache=True)
 def shape_context_counts(X, Y, Z, rows, r_thr, n_el, n_az, e_zero, a_zero, tol, amb):
     """(len(rows), D) uint16 shape-context counts of rows ``rows`` (int64 sample indices) of the
     reference's bins, and the pairs it could not decide.

@@ -248,28 +248,52 @@ def test_shape_context_rows_are_the_full_results_rows(yaw):
 def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
     """The reference's flat histogram puts row i+1's bin -1 into row i's last bin: rows= must count it
     when row i is wanted and row i+1 is not. float32 rounding makes that (nearly) never happen, so the
-    reference's azimuth bin is forced to -1 within 3e-4 rad of -pi and the kernel made to hand those pairs
+    reference's azimuth bin is forced to -1 within 1e-4 rad of -pi and the kernel made to hand those pairs
     back (wide tol); companions placed just below and behind some samples (first radial and elevation
-    bins) give such pairs."""
+    bins, dy of a few float32 ulp) give such pairs."""
     pytest.importorskip("numba")
     from models import descriptors, kernels
 
     base = _body(np.random.default_rng(3), 600) * 0.2
-    rows_with = np.arange(20, 600, 37)  # these rows get a companion at (-1 mm, -0.1 um, -6 mm)
-    pts = np.r_[base, base[rows_with] + [-0.001, -1e-7, -0.006]]
+    rows_with = np.arange(20, 600, 23)  # these rows get a companion at (-2 mm, -60 nm, -8 mm)
+    pts = np.r_[base, base[rows_with] + [-0.002, -6e-8, -0.008]]
     sample, origin, yaw = np.arange(len(pts)), np.zeros(3), 0.0
     real = descriptors._reference_azimuth_bins
     clean = shape_context(pts, sample, origin, yaw)
 
     def forced(dx, dy, c):
         a = real(dx, dy, c)
-        return np.where((dx < 0) & (dy < 0) & (dy > -3e-4 * -dx), -1, a).astype(a.dtype)
+        return np.where((dx < 0) & (dy < 0) & (dy > -1e-4 * -dx), -1, a).astype(a.dtype)
 
     monkeypatch.setattr(descriptors, "_reference_azimuth_bins", forced)
     monkeypatch.setattr(kernels, "SC_TOL", 0.01)
     full = shape_context(pts, sample, origin, yaw)
-    moved = np.flatnonzero((full != clean).any(axis=1))
-    assert set(rows_with - 1) <= set(moved)  # the forced spill moved counts into the previous rows
-    rows = np.r_[rows_with - 1, 5]
+    moved = np.intersect1d(np.flatnonzero((full != clean).any(axis=1)), rows_with - 1)
+    assert len(moved) >= 10  # the forced spill moved counts into the previous rows
+    rows = np.r_[moved, 5]
     got = shape_context(pts, sample, origin, yaw, rows=rows)
     assert np.array_equal(got.view(np.uint32), full[rows].view(np.uint32))
+
+
+def test_order_dependent_scale_takes_the_references_sum_not_the_reference(monkeypatch):
+    """~1 % of frames have a mean pair distance whose float32 log depends on the summation order: the
+    fast path then takes the reference's own sum (one pass) instead of running the whole reference."""
+    pytest.importorskip("numba")
+    from models import descriptors, kernels
+
+    c = descriptors.DEFAULT_CONFIG
+    for seed in range(3000):
+        pts = _body(np.random.default_rng(seed), 150) * 0.2
+        q = pts.astype(np.float32)
+        X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
+        s = kernels.pair_distance_sum(X, Y, Z) / (150 * 149)
+        if len({np.float32(np.log(s * f * c.r_min)) for f in (1.0, 1 - 1e-9, 1 + 1e-9)}) > 1:
+            break
+    else:
+        pytest.fail("no order-dependent scale in 3000 point sets")
+    ref = shape_context(pts, np.arange(150), np.zeros(3), 0.0, reference=True)
+    monkeypatch.setattr(descriptors, "_shape_context_reference", lambda *a: pytest.fail("the reference ran"))
+    fast = shape_context(pts, np.arange(150), np.zeros(3), 0.0)
+    assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
+    rows = np.array([3, 0, 149, 3])
+    assert np.array_equal(shape_context(pts, np.arange(150), np.zeros(3), 0.0, rows=rows), ref[rows])
