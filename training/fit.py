@@ -51,12 +51,13 @@ RF_CLASS_WEIGHT_POWER = 0.5
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
 #: fitted on a reproducible random subset. The inputs are scaled but not centred and passed as CSR
 #: (``models.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
-#: context), not every entry. The primal solver (``dual="auto"`` when n > 1600) is slower here at every
-#: size we measured. ``tol`` is liblinear's own default for the dual solvers (0.1, its projected-gradient
-#: range): at 1e-3 every class ran out of 200 passes; at 0.1 they stop after ~110-190 with the same
-#: accuracy. One binary problem per class (``per_class``), on ``workers`` processes.
+#: context), not every entry. Solver: liblinear's primal trust-region Newton at its own default for that
+#: solver (``tol=0.01``; scikit-learn's 1e-4 is what made the primal look slow): on the default set's
+#: 40k rows (one run, both under load), 62 s, val 70.6 %, at most 106 Newton steps of 1000, against
+#: the dual's 100 s, val 70.2 %, 742 passes at its default ``tol=0.1`` (and at the primal's tol 1e-3,
+#: 160 s, 70.3 %). One binary problem per class (``per_class``), on ``workers`` processes.
 SVM_MAX_SAMPLES = 40_000
-SVM_DEFAULTS = {"dual": True, "C": 0.01, "max_iter": 1000, "tol": 0.1, "per_class": True}
+SVM_DEFAULTS = {"dual": False, "C": 0.01, "max_iter": 1000, "tol": 0.01, "per_class": True}
 #: Rows the RVM is fitted on after the turn rolls (8 per frame on the default descriptor): its kernel
 #: matrix is N x N and each step costs O(N M); 3000 of the 8000 rolled rows of the default set keep the
 #: fit to seconds and were as accurate as 2000 (test yaw 16.7 vs 16.6 deg) in the measurement.
@@ -292,12 +293,12 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
                 cap = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}["max_samples"]
                 n_fit = n_fit if cap is None else min(n_fit, int(cap))
             metrics["train_voxels"] = int(n_fit)
-            if name == "svm":                  # liblinear passes of the slowest class vs the cap
+            if name == "svm":                  # liblinear iterations (Newton steps) of the slowest class vs the cap
                 svm = model.estimator_
-                metrics["solver"] = {"passes": int(svm.n_iter_), "max_iter": int(svm.max_iter),
+                metrics["solver"] = {"iterations": int(svm.n_iter_), "max_iter": int(svm.max_iter),
                                      "converged": bool(int(svm.n_iter_) < int(svm.max_iter))}
                 if getattr(svm, "n_iter_per_class_", None) is not None:
-                    metrics["solver"]["passes_per_class"] = [int(v) for v in svm.n_iter_per_class_]
+                    metrics["solver"]["iterations_per_class"] = [int(v) for v in svm.n_iter_per_class_]
         params = model.get_params(deep=False)
         if name == "rf":
             params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -154,67 +155,107 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
         raise ValueError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
     tasks = ds.tasks(split)
     pool = None
+    window: deque = deque()  # shards read, their shape-context rows computing in the pool
     try:
         for ti, task in enumerate(progress(tasks, desc=f"read {ds.name}/{split}", unit="shard")):
-            path = ds.root / task["file"]
-            with _open_shard(ds, task, split) as h:
-                frame_arrays = {}
-                for f in fields:
-                    if f in FRAME_FIELDS:
-                        a = _read(h, FRAME_FIELDS[f], path)
-                        frame_arrays[f] = a.astype(str) if f == "sequence" else a
-                F = int(task["n_frames"])
-                if frame_arrays and len(next(iter(frame_arrays.values()))) != F:
-                    raise DatasetError(f"{path}: {len(next(iter(frame_arrays.values())))} frames, "
-                                       f"manifest says n_frames={F}")
-                # version-2 shards store no contexts: computed (and cached) for the whole shard at once, or
-                # only the selected rows when a selection leaves some out and no full cache exists
-                sc_all = sc_sel = None
-                if "shape_context" in fields and "samples/shape_context" not in h:
-                    sels = None
-                    if sample_select is not None and sc_rows:
-                        S = int(h["samples/index"].shape[1])
-                        sels = [np.asarray(sample_select(ti, fi, S)) for fi in range(F)]
-                        if all(len(s) == S for s in sels) or (ds.sc_cache and task.get("sha256")
-                                                              and _full_cache(ds, task, h).is_file()):
-                            sels = None
-                    if sels is None:
-                        sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
-                    else:
-                        if pool is None and workers > 1:
-                            pool = _pool(workers)
-                        sc_sel = _selected_contexts(ds, h, task, sels, pool)
-                need_vox = "points" in fields
-                if need_vox:
-                    offsets = _read(h, "frames/voxel_offset", path)
-                    origin = _read(h, "frames/grid_origin", path)
-                    vsize = float(h.attrs["voxel_size"])
-                for fi in range(F):
-                    out = {"_task": task["key"], "_frame": fi}
-                    for f, a in frame_arrays.items():
-                        out[f] = a[fi]
-                    sel = None
-                    if any(f in SAMPLE_FIELDS for f in fields):
-                        index = _read(h, "samples/index", path, fi)
-                        sel = (np.arange(len(index)) if sample_select is None
-                               else np.asarray(sample_select(ti, fi, len(index))))
-                        if "index" in fields:
-                            out["index"] = index[sel]
-                        if "label" in fields:
-                            out["label"] = _read(h, "samples/label", path, fi)[sel]
-                        if sc_sel is not None:
-                            out["shape_context"] = sc_sel[fi]
-                        elif "shape_context" in fields:
-                            out["shape_context"] = (_read(h, "samples/shape_context", path, fi) if sc_all is None
-                                                    else sc_all[fi])[sel]
-                        if need_vox:
-                            # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
-                            ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
-                            out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
-                    yield out
+            if pool is None and workers > 1 and sample_select is not None and sc_rows and "shape_context" in fields:
+                pool = _pool(workers)
+            window.append(_prepare(ds, split, ti, task, fields, sample_select, sc_rows, pool))
+            # workers + 1 shards in flight keep every worker busy while this process reads and yields
+            if len(window) > (workers if pool is not None else 0):
+                yield from _emit(window.popleft(), fields, sample_select)
+        while window:
+            yield from _emit(window.popleft(), fields, sample_select)
     finally:
+        for shard in window:
+            shard.h.close()
         if pool is not None:
-            pool.shutdown()
+            pool.shutdown(cancel_futures=True)
+
+
+@dataclass
+class _Shard:
+    """One open, verified shard between `_prepare` and `_emit`."""
+
+    ti: int
+    task: dict
+    path: Path
+    h: object
+    frame_arrays: dict
+    sc_all: np.ndarray | None = None
+    sc_sel: object = None  # (F, k, D) float16, or a Future of it
+
+
+def _prepare(ds: Dataset, split: str, ti: int, task: dict, fields, sample_select, sc_rows: bool, pool) -> _Shard:
+    """Open and verify a shard, read its per-frame arrays and start its shape-context rows (in ``pool``)."""
+    path = ds.root / task["file"]
+    h = _open_shard(ds, task, split)
+    try:
+        frame_arrays = {}
+        for f in fields:
+            if f in FRAME_FIELDS:
+                a = _read(h, FRAME_FIELDS[f], path)
+                frame_arrays[f] = a.astype(str) if f == "sequence" else a
+        F = int(task["n_frames"])
+        if frame_arrays and len(next(iter(frame_arrays.values()))) != F:
+            raise DatasetError(f"{path}: {len(next(iter(frame_arrays.values())))} frames, "
+                               f"manifest says n_frames={F}")
+        shard = _Shard(ti, task, path, h, frame_arrays)
+        # version-2 shards store no contexts: computed (and cached) for the whole shard at once, or
+        # only the selected rows when a selection leaves some out and no full cache exists
+        if "shape_context" in fields and "samples/shape_context" not in h:
+            sels = None
+            if sample_select is not None and sc_rows:
+                S = int(h["samples/index"].shape[1])
+                sels = [np.asarray(sample_select(ti, fi, S)) for fi in range(F)]
+                if all(len(s) == S for s in sels) or (ds.sc_cache and task.get("sha256")
+                                                      and _full_cache(ds, task, h).is_file()):
+                    sels = None
+            if sels is None:
+                shard.sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
+            else:
+                shard.sc_sel = _selected_contexts(ds, h, task, sels, pool)
+        return shard
+    except BaseException:
+        h.close()
+        raise
+
+
+def _emit(shard: _Shard, fields, sample_select) -> Iterator[dict]:
+    """Yield the frames of a `_prepare`d shard, then close it."""
+    h, path, task = shard.h, shard.path, shard.task
+    try:
+        sc_sel = shard.sc_sel.result() if hasattr(shard.sc_sel, "result") else shard.sc_sel
+        need_vox = "points" in fields
+        if need_vox:
+            offsets = _read(h, "frames/voxel_offset", path)
+            origin = _read(h, "frames/grid_origin", path)
+            vsize = float(h.attrs["voxel_size"])
+        for fi in range(int(task["n_frames"])):
+            out = {"_task": task["key"], "_frame": fi}
+            for f, a in shard.frame_arrays.items():
+                out[f] = a[fi]
+            sel = None
+            if any(f in SAMPLE_FIELDS for f in fields):
+                index = _read(h, "samples/index", path, fi)
+                sel = (np.arange(len(index)) if sample_select is None
+                       else np.asarray(sample_select(shard.ti, fi, len(index))))
+                if "index" in fields:
+                    out["index"] = index[sel]
+                if "label" in fields:
+                    out["label"] = _read(h, "samples/label", path, fi)[sel]
+                if sc_sel is not None:
+                    out["shape_context"] = sc_sel[fi]
+                elif "shape_context" in fields:
+                    out["shape_context"] = (_read(h, "samples/shape_context", path, fi) if shard.sc_all is None
+                                            else shard.sc_all[fi])[sel]
+                if need_vox:
+                    # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
+                    ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
+                    out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
+            yield out
+    finally:
+        h.close()
 
 
 def _full_cache(ds: Dataset, task: dict, h) -> Path:
@@ -229,16 +270,18 @@ def _pool(workers: int):
     return ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"))
 
 
-def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarray:
+def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool):
     """(F, k, D) float16: frame f's shape-context rows ``sels[f]`` of a version-2 shard, equal to the
-    full computation's (``shape_context(..., rows=)``); cached per shard and selection under ``.cache/``."""
+    full computation's (``shape_context(..., rows=)``); cached per shard and selection under ``.cache/``.
+    With a ``pool``, a Future of it: the shard is one job, which also writes the cache, so this process
+    only reads while the workers bin pairs and compress."""
     import hashlib
 
     sel = np.stack([np.asarray(s, dtype=np.int64) for s in sels])
     cfg = fmt.descriptor_config(h)
     shape = sel.shape + (cfg.sc_dim,)
-    use_cache = ds.sc_cache and task.get("sha256")
-    if use_cache:
+    path = None
+    if ds.sc_cache and task.get("sha256"):
         full = _full_cache(ds, task, h)
         digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
         path = full.with_name(full.name.replace(".npy.gz", f"-rows-{digest}.npy.gz"))
@@ -252,14 +295,20 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool) -> np.ndarr
     index = fmt.read(h, "samples/index")
     vs = float(h.attrs["voxel_size"])
     ijk = fmt.read(h, "voxels/ijk")
-    jobs = []
+    frames = []
     for f in range(len(sel)):
         pts = origin[f] + (ijk[off[f]:off[f + 1]][index[f]].astype(np.float64) + 0.5) * vs
-        jobs.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f]), cfg))
-    # one frame per job: the default's shards hold ~3 frames, so chunks of 4 kept one worker busy
-    rows = list(map(_frame_rows, jobs) if pool is None else pool.map(_frame_rows, jobs, chunksize=1))
-    a = np.stack(rows) if rows else np.empty(shape, np.float16)
-    if use_cache:
+        frames.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f])))
+    job = (frames, cfg, shape, path)
+    return _shard_rows(job) if pool is None else pool.submit(_shard_rows, job)
+
+
+def _shard_rows(job) -> np.ndarray:
+    """Picklable job: a shard's ``(frames, config, shape, cache path or None)`` -> (F, k, D) float16 rows;
+    writes the cache (atomically; a read-only dataset just goes uncached)."""
+    frames, cfg, shape, path = job
+    a = np.stack([_frame_rows((*f[:4], cfg)) for f in frames]) if frames else np.empty(shape, np.float16)
+    if path is not None:
         fmt.write_cached_array(path, a)
     return a
 
