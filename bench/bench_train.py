@@ -102,7 +102,7 @@ def _measure(kind: str, n: int) -> dict:
         with tempfile.TemporaryDirectory() as tmp:   # the artifact's model file (arrays + JSON)
             out["model_mb"] = round(serialize.dump(model, Path(tmp) / "m.npz").stat().st_size / 2**20, 1)
         if kind == "svm":
-            out["solver_passes"] = int(model.estimator_.n_iter_)
+            out["solver_iterations"] = int(model.estimator_.n_iter_)
     else:
         out["n_relevance_vectors"] = model.n_relevance_vectors_
         if kind == "rvm":
