@@ -355,6 +355,37 @@ def _open_h5(path: Path, data: bytes | None) -> h5py.File:
         raise ShardError(path, f"not a readable HDF5 file ({exc})") from None
 
 
+def _outside_reads(h: h5py.File, allowed: Mapping[str, str] | None = None) -> list[str]:
+    """What in ``h`` would read another file: external links, external raw storage, virtual datasets.
+
+    ``allowed`` (dataset.h5): dataset name -> nothing; a virtual dataset named there may view only the
+    files in ``allowed[name]`` (the verified shards), each at its own name. Without it nothing may: a
+    shard is self-contained, and a link to a file outside the dataset would be read (or a missing one
+    read as zeros) past every sha256 check."""
+    bad: list[str] = []
+
+    def link(name, lk):
+        if isinstance(lk, h5py.ExternalLink):
+            bad.append(f"{name!r} is an external link to {lk.filename!r}")
+
+    def obj(name, o):
+        if not isinstance(o, h5py.Dataset):
+            return
+        if o.external:
+            bad.append(f"dataset {name!r} keeps its data in another file ({o.external[0][0]!r})")
+        if o.is_virtual:
+            files = None if allowed is None else allowed.get(name)
+            for src in o.virtual_sources():
+                if files is None or src.file_name not in files or src.dset_name.lstrip("/") != name:
+                    bad.append(f"dataset {name!r} views {src.file_name!r}:{src.dset_name!r}"
+                               + ("" if allowed is None else ", not one of the dataset's verified shards"))
+                    break
+
+    h.visititems_links(link)
+    h.visititems(obj)
+    return bad
+
+
 def _attr(h: h5py.File, name: str):
     v = h.attrs.get(name)
     return v.decode() if isinstance(v, bytes) else v
@@ -373,6 +404,9 @@ def open_shard(root, task: Mapping, split: str | None = None, verify: str = "ful
     path = shard_path(root, task["file"])
     h = _open_h5(path, _read_verified(root, task, path, verify))
     try:
+        bad = _outside_reads(h)
+        if bad:
+            raise ShardError(path, f"reads outside the shard: {bad[0]}; refusing it")
         fmt = _attr(h, "format")
         if fmt not in SHARD_FORMATS:
             raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
@@ -704,6 +738,12 @@ def open_merged(folder, manifest: dict, verify: str | None = "full") -> h5py.Fil
                     raise ShardError(folder / str(tasks[i]["file"]), "viewed by dataset.h5 but not built")
             else:
                 verify_shard(folder, tasks[i], verify)
+        files = {str(tasks[i]["file"]) for i in used}
+        bad = _outside_reads(h, {p: files for p in _MERGED_PATHS})
+        bad += [f"dataset {p!r} is stored, not a view of the shards" for p in _MERGED_PATHS
+                if p in h and not h[p].is_virtual]
+        if bad:
+            raise DatasetError(f"{path}: {bad[0]}; rebuild it with 'hullforge datasets build'")
         n = sum(int(tasks[i]["n_frames"]) for i in used)
         if n != h["frames/subject"].shape[0]:
             raise DatasetError(f"{path}: {h['frames/subject'].shape[0]} frames, its shards hold {n}; rebuild")

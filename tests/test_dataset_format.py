@@ -70,3 +70,50 @@ def test_writer_refuses_inconsistent_arrays():
         shard_bytes(bad, META, 0.03)
     with pytest.raises(fmt.DatasetError, match="shard key"):
         shard_bytes(frames, {**META, "key": "../x"}, 0.03)
+
+
+def _tiny_dataset(tmp_path):
+    from tests.dataset_fixture import write_dataset
+
+    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
+    man = __import__("json").loads((root / fmt.MANIFEST).read_text())
+    fmt.write_merged(root, man)
+    return root, man
+
+
+def test_a_shard_that_links_to_another_file_is_refused_even_with_its_sha256_in_the_manifest(tmp_path):
+    """An external link would read a file outside the dataset (or zeros, if it is missing) past the sha256."""
+    import hashlib
+
+    root, man = _tiny_dataset(tmp_path)
+    with h5py.File(tmp_path / "outside.h5", "w") as o:
+        o["secret"] = np.arange(2, dtype=np.int32) + 1000
+    task = man["tasks"][0]
+    with h5py.File(root / task["file"], "a") as h:
+        del h["frames/subject"]
+        h["frames/subject"] = h5py.ExternalLink(str(tmp_path / "outside.h5"), "secret")
+    data = (root / task["file"]).read_bytes()
+    task.update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    for verify in ("full", "fast", "fast"):
+        with pytest.raises(fmt.ShardError, match=r"external link to .*outside\.h5"):
+            fmt.open_shard(root, task, verify=verify)
+
+
+def test_a_merged_view_of_a_missing_or_outside_file_is_refused_not_read_as_zeros(tmp_path):
+    root, man = _tiny_dataset(tmp_path)
+    with fmt.open_merged(root, man) as h:
+        labels = h["voxels/label"][:]
+    assert labels.any()
+    with h5py.File(root / fmt.MERGED, "a") as h:
+        shape, dtype = h["voxels/label"].shape, h["voxels/label"].dtype
+        del h["voxels/label"]
+        lay = h5py.VirtualLayout(shape=shape, dtype=dtype)
+        lay[:] = h5py.VirtualSource(str(tmp_path / "nowhere.h5"), "voxels/label", shape=shape)
+        h["voxels"].create_virtual_dataset("label", lay, fillvalue=0)
+    with pytest.raises(fmt.DatasetError, match=r"dataset.h5: dataset 'voxels/label' views .*nowhere\.h5"):
+        fmt.open_merged(root, man)
+    with h5py.File(root / fmt.MERGED, "a") as h:       # a stored copy instead of the view: not the shards
+        del h["voxels/label"]
+        h["voxels"].create_dataset("label", data=np.zeros(shape, dtype))
+    with pytest.raises(fmt.DatasetError, match="'voxels/label' is stored, not a view"):
+        fmt.open_merged(root, man)
