@@ -209,8 +209,8 @@ def _read_card(version_dir: Path) -> dict:
         card = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ArtifactNotFoundError(f"{path}: card missing") from None
-    except (OSError, ValueError) as exc:
-        raise ArtifactError(f"{path}: unreadable card ({exc})") from exc
+    except (OSError, ValueError, RecursionError) as exc:       # RecursionError: JSON nested too deeply
+        raise ArtifactError(f"{path}: unreadable card ({exc})") from None
     if not isinstance(card, dict):
         raise ArtifactError(f"{path}: expected a JSON object")
     for key in ("name", "version", "sha256", "model_file"):

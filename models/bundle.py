@@ -147,7 +147,7 @@ def read_manifest(tf: tarfile.TarFile, where: Path) -> dict:
         raise BundleError(f"{where}: {MANIFEST} is {m.size} bytes")
     try:
         manifest = json.loads(tf.extractfile(m).read().decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise BundleError(f"{where}: {MANIFEST} is not JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise BundleError(f"{where}: {MANIFEST}: field 'format' must be {FORMAT!r}")

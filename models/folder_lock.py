@@ -33,7 +33,7 @@ def _holder(text: str) -> str:
     try:
         d = json.loads(text)
         return f"pid {d.get('pid')} on {d.get('host')} since {d.get('since')} ({d.get('purpose')})"
-    except ValueError:
+    except (ValueError, RecursionError, AttributeError):   # not JSON, or not an object
         return "an unknown holder"
 
 

@@ -168,14 +168,20 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     if prog_path.exists():
         try:
             prog = json.loads(prog_path.read_text())
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, RecursionError) as e:
             raise SequenceError(f"{prog_path}: cannot read the progress record: {e}") from None
+        if not isinstance(prog, dict):
+            raise SequenceError(f"{prog_path}: expected a JSON object (the progress record); delete it to start over")
         if prog.get("version") != FORMAT_VERSION or prog.get("input") != fp:
             raise SequenceError(f"{out}: holds results of another run (other inputs, models or settings); "
                                 "choose another output folder or delete it")
-        digests = {int(k): v for k, v in (prog.get("chunk_digests") or {}).items()}
-        done = {int(k) for k in prog.get("chunks_done", [])
-                if (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
+        try:
+            digests = {int(k): str(v) for k, v in (prog.get("chunk_digests") or {}).items()}
+            done = {int(k) for k in prog.get("chunks_done", [])
+                    if 0 <= int(k) and (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
+        except (TypeError, ValueError, AttributeError, OverflowError):
+            raise SequenceError(f"{prog_path}: fields 'chunks_done' / 'chunk_digests': expected chunk numbers "
+                                "(and their digests); delete the file to start over") from None
         changed = {k for k in done if digests.get(k) != _chunk_digest(seq, _chunk_range(k, chunk, len(seq)))}
         if changed:
             log.warning("%s: the masks of chunk(s) %s changed since they were posed: posing them again", out,

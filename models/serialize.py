@@ -341,8 +341,8 @@ def load(path: str | os.PathLike) -> Any:
             raise SerializationError(f"{path}: no {STATE_MEMBER} member: not a hullforge model file")
         try:
             state = json.loads(npz[STATE_MEMBER].tobytes().decode("utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise SerializationError(f"{path}: {STATE_MEMBER} is not JSON ({exc})") from exc
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            raise SerializationError(f"{path}: {STATE_MEMBER} is not JSON ({exc})") from None
         if not isinstance(state, dict) or state.get("format") != FORMAT:
             raise SerializationError(f"{path}: format {state.get('format') if isinstance(state, dict) else None!r},"
                                      f" expected {FORMAT!r}")

@@ -181,7 +181,7 @@ def parse_camera_map(spec) -> dict[str, str]:
         p = Path(spec)
         try:
             out = json.loads(p.read_text())
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, RecursionError) as e:
             raise MaskError(f"{p}: cannot read the camera map: {e}") from None
         if not isinstance(out, dict):
             raise MaskError(f"{p}: the camera map must be a JSON object camera -> file or folder name")

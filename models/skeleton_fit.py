@@ -76,7 +76,7 @@ def load_joint_limits(path=JOINT_LIMITS_FILE) -> dict[str, tuple[tuple[float, fl
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, RecursionError) as e:
         raise JointLimitsError(f"{path}: cannot read joint limits ({e})") from None
     if not isinstance(doc, dict) or doc.get("format") != JOINT_LIMITS_FORMAT:
         raise JointLimitsError(f"{path}: field 'format': expected {JOINT_LIMITS_FORMAT!r}")

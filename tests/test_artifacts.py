@@ -15,6 +15,7 @@ import pytest
 
 from models import artifacts
 from models.artifacts import (
+    ArtifactError,
     ArtifactFormatError,
     ArtifactIntegrityError,
     ArtifactUnsafeError,
@@ -224,3 +225,24 @@ def test_params_default_from_get_params(tmp_path):
     card = json.loads((path / "card.json").read_text())
     assert card["params"]["alpha"] == 3.0
     assert card["model_class"] == "sklearn.linear_model._ridge.Ridge"
+
+
+def test_deeply_nested_json_in_a_card_or_model_file_is_an_artifact_error(tmp_path):
+    """json.loads raises RecursionError (not ValueError) on deep nesting: still one error naming the file."""
+    from models import serialize
+
+    deep = "[" * 100_000 + "]" * 100_000
+    p1 = save(1, "m", tmp_path)
+    p2 = save(2, "m", tmp_path)
+    (p2 / "card.json").write_text(deep, encoding="utf-8")
+    with pytest.raises(ArtifactError, match=r"v0002/card.json: unreadable card"):
+        load("m", 2, root=tmp_path)
+    assert load("m", root=tmp_path)[0] == 1                       # latest skips the broken card
+    assert [r["version"] for r in artifacts.list_artifacts(tmp_path)] == ["v0001"]
+    arrays = {serialize.STATE_MEMBER: np.frombuffer(
+        ('{"format": "hullforge-npz/1", "root": ' + deep + "}").encode(), np.uint8)}
+    np.savez(p1 / "model.npz", **arrays)
+    card = json.loads((p1 / "card.json").read_text())
+    write_json_atomic(p1 / "card.json", {**card, "sha256": sha256_file(p1 / "model.npz")})
+    with pytest.raises(ArtifactFormatError, match=r"v0001/model.npz: __state__ is not JSON"):
+        load("m", 1, root=tmp_path)

@@ -257,3 +257,12 @@ def test_conflicting_version_is_refused_and_nothing_moves(good, store):
     with pytest.raises(artifacts.ArtifactUnsafeError):
         unpack(res["path"], target)
     assert list((tmp / "outside").iterdir()) == []
+
+
+def test_deeply_nested_manifest_is_a_bundle_error(good):
+    res, tmp = good
+    members = [(i, ("[" * 100_000 + "]" * 100_000).encode() if i.name == MANIFEST else d)
+               for i, d in _bundle_members(Path(res["path"]))]
+    with pytest.raises(BundleError, match=f"{MANIFEST} is not JSON"):
+        unpack(_write(tmp / "deep.tar", members), tmp / "root")
+    assert not (tmp / "root" / "pose_runtime").exists()

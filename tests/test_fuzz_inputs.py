@@ -333,3 +333,24 @@ def test_config_random_bytes(data, base):
             _check_config(load_config(p))
         except ConfigError as exc:
             _one_line(exc)
+
+
+def test_deeply_nested_json_gives_the_file_s_own_error(tmp_path):
+    """json.loads raises RecursionError, not ValueError, on deep nesting: every JSON reader turns it into its
+    one-line error naming the file, like any other malformed JSON."""
+    from datagen.dataset.manifest import read_manifest
+    from models import folder_lock
+    from models.dataset_format import DatasetError
+    from models.silhouettes import MaskError, parse_camera_map
+    from models.skeleton_fit import JointLimitsError, load_joint_limits
+
+    deep = "[" * 100_000 + "]" * 100_000
+    (tmp_path / "manifest.json").write_text(deep)
+    with pytest.raises(DatasetError, match="manifest.json: not valid JSON"):
+        read_manifest(tmp_path)
+    (tmp_path / "map.json").write_text(deep)
+    with pytest.raises(MaskError, match="map.json: cannot read the camera map"):
+        parse_camera_map(str(tmp_path / "map.json"))
+    with pytest.raises(JointLimitsError, match="map.json: cannot read joint limits"):
+        load_joint_limits(tmp_path / "map.json")
+    assert folder_lock._holder(deep) == folder_lock._holder("[1]") == "an unknown holder"

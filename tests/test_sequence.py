@@ -185,3 +185,16 @@ def test_one_frame_folder_is_a_sequence_of_one(body_model, rendered, tmp_path):
     assert z["joints"].shape == (1, 17, 3) and np.allclose(z["joints_smoothed"], z["joints"], atol=1e-9)
     assert load_bvh(res.bvh).n_frames == 1 and res.summary["jitter_m_per_s2"] == 0.0
     assert z["subject_skeleton"].all() and np.abs(z["subject_coeffs"]).sum() > 0
+
+
+def test_a_damaged_progress_record_is_one_error_naming_it(body_model, rendered, tmp_path):
+    from models.sequence import SequenceError
+
+    out = tmp_path / "o"
+    _run(body_model, rendered, out, chunk=2, frames=(100, 103, 1))
+    prog = json.loads((out / "progress.json").read_text())
+    for bad, field in (([], "expected a JSON object"), ({**prog, "chunks_done": ["x"]}, "chunks_done"),
+                       ({**prog, "chunk_digests": [1]}, "chunk_digests"), ("[" * 100_000, "progress record")):
+        (out / "progress.json").write_text(bad if isinstance(bad, str) else json.dumps(bad))
+        with pytest.raises(SequenceError, match=f"progress.json: .*{field}"):
+            _run(body_model, rendered, out, chunk=2, frames=(100, 103, 1))

@@ -83,7 +83,7 @@ def read_manifest(folder) -> dict | None:
         return None
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise fmt.DatasetError(f"{p}: not valid JSON ({exc}); delete it to rebuild the dataset") from None
     fmt.validate_manifest(doc, p, Path(folder), require_files=False)
     return doc
