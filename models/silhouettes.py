@@ -57,10 +57,12 @@ class MaskError(HullforgeError):
 
 
 # ---------------------------------------------------------------------------------------- one mask
-def _check_png(data: bytes, path) -> None:
+def _check_png(data: bytes, path) -> tuple[bytes, list[bytes]]:
+    """Raise MaskError unless every chunk is whole with its CRC and IEND is there; return (IHDR data, IDATs)."""
     if data[:8] != PNG_SIGNATURE:
         raise MaskError(f"{path}: not a PNG file (bad signature)")
     pos, seen_end = 8, False
+    ihdr, idat = b"", []
     while pos < len(data):
         if pos + 12 > len(data):
             raise MaskError(f"{path}: corrupt PNG: truncated chunk header at byte {pos}")
@@ -72,11 +74,55 @@ def _check_png(data: bytes, path) -> None:
         if zlib.crc32(data[pos + 4:end - 4]) != crc:
             raise MaskError(f"{path}: corrupt PNG: CRC mismatch in chunk {ctype!r} at byte {pos}")
         pos = end
-        if ctype == b"IEND":
+        if ctype == b"IHDR":
+            ihdr = data[pos - length - 4:pos - 4]
+        elif ctype == b"IDAT":
+            idat.append(data[pos - length - 4:pos - 4])
+        elif ctype == b"IEND":
             seen_end = True
             break
     if not seen_end:
         raise MaskError(f"{path}: corrupt PNG: no IEND chunk (truncated?)")
+    return ihdr, idat
+
+
+_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}   # PNG colour type -> samples per pixel
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _check_png_rows(ihdr: bytes, idat: list[bytes]) -> None:
+    """Raise MaskError unless the IDAT stream inflates to exactly the rows IHDR promises.
+
+    Pillow decodes a zlib stream that ends early (whole chunks, good CRCs) without complaint, leaving the
+    missing rows black: half a silhouette, silently. Run after ``Image.open`` has bounded the pixel count
+    (decompression bombs), inflating in bounded pieces."""
+    try:
+        w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", ihdr)
+        bits = depth * _CHANNELS[ctype]
+    except (struct.error, KeyError):
+        return                                    # Pillow has refused or will refuse this header
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    expected = 0
+    for x0, y0, dx, dy in passes:
+        pw, ph = -(-(w - x0) // dx) if w > x0 else 0, -(-(h - y0) // dy) if h > y0 else 0
+        if pw and ph:
+            expected += ph * (1 + -(-pw * bits // 8))
+    z, total = zlib.decompressobj(), 0
+    try:
+        for buf in idat:
+            while buf and total <= expected:
+                total += len(z.decompress(buf, 1 << 20))
+                buf = z.unconsumed_tail
+        while not z.eof and total <= expected:
+            out = z.decompress(b"", 1 << 20)
+            if not out:
+                break
+            total += len(out)
+    except zlib.error as e:
+        raise MaskError(f"corrupt PNG: image data does not inflate ({e})") from None
+    if total != expected or not z.eof:
+        raise MaskError(f"corrupt PNG: image data holds {'more than ' if total > expected else ''}"
+                        f"{total} bytes, the {w} x {h} header needs {expected} (truncated or damaged)")
 
 
 def _values(im) -> tuple[np.ndarray, float, str]:
@@ -111,10 +157,11 @@ def read_mask(path) -> np.ndarray:
         data = path.read_bytes()
     except OSError as e:
         raise MaskError(f"{path}: cannot read: {e.strerror or e}") from None
-    if path.suffix.lower() == ".png" or data[:4] == PNG_SIGNATURE[:4]:
-        _check_png(data, path)
+    png = _check_png(data, path) if path.suffix.lower() == ".png" or data[:4] == PNG_SIGNATURE[:4] else None
     try:
         with Image.open(io.BytesIO(data)) as im:
+            if png is not None and im.format == "PNG":
+                _check_png_rows(*png)
             im.load()
             v, full, source = _values(im)
     except MaskError as e:

@@ -198,3 +198,44 @@ def test_mask_size_must_match_the_camera(tmp_path):
     seq = discover(_folder(tmp_path, [f"{c.name}.png" for c in cams]), cams)
     with pytest.raises(MaskError, match=r"C1\.png: image is 64 x 48, camera 'C1' expects 65 x 48"):
         seq.read(0)
+
+
+def _png(w, h, rows: bytes, depth=8, ctype=0, interlace=0, split=1) -> bytes:
+    """A PNG written by hand (whole chunks, good CRCs) with exactly the raw scanline bytes given."""
+    import struct
+    import zlib
+
+    def chunk(t, d):
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
+
+    z = zlib.compress(rows)
+    parts = [z[i * len(z) // split:(i + 1) * len(z) // split] for i in range(split)]
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, depth, ctype, 0, 0, interlace))
+            + b"".join(chunk(b"IDAT", p) for p in parts) + chunk(b"IEND", b""))
+
+
+def test_a_png_whose_image_data_ends_early_is_refused_not_read_as_black_rows(tmp_path):
+    """Pillow decodes a zlib stream that stops after half the rows and leaves the rest black."""
+    w, h = 30, 40
+    row = b"\x00" + b"\x00" * 10 + b"\xff" * 10 + b"\x00" * 10
+    (tmp_path / "whole.png").write_bytes(_png(w, h, row * h, split=3))
+    assert read_mask(tmp_path / "whole.png").sum() == 10 * h
+    (tmp_path / "half.png").write_bytes(_png(w, h, row * (h // 2)))
+    with pytest.raises(MaskError, match=r"half.png: corrupt PNG: image data holds 620 bytes, the 30 x 40 header "
+                                        r"needs 1240"):
+        read_mask(tmp_path / "half.png")
+    (tmp_path / "long.png").write_bytes(_png(w, h, row * (h + 1)))
+    with pytest.raises(MaskError, match="more than"):
+        read_mask(tmp_path / "long.png")
+    # Adam7 interlacing: seven passes of smaller rows (1-bit grey, all white)
+    w, h = 13, 11
+    passes = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+    def ceil(a, b):
+        return -(-a // b)
+
+    rows = [b"\x00" + b"\xff" * ceil(ceil(w - x0, dx), 8) for x0, y0, dx, dy in passes for _ in range(ceil(h - y0, dy))]
+    (tmp_path / "adam7.png").write_bytes(_png(w, h, b"".join(rows), depth=1, interlace=1))
+    assert read_mask(tmp_path / "adam7.png").all()
+    (tmp_path / "adam7_short.png").write_bytes(_png(w, h, b"".join(rows[:-2]), depth=1, interlace=1))
+    with pytest.raises(MaskError, match="adam7_short.png: corrupt PNG: image data"):
+        read_mask(tmp_path / "adam7_short.png")
