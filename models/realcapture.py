@@ -45,6 +45,7 @@ __all__ = ["CalibrationFormatError", "RawCamera", "read_calib_params", "find_mas
 UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
 ADULT_HEIGHT_M = 1.7
 HEIGHT_RANGE_M = (1.0, 2.3)
+MAX_ABS_VALUE = 1e6             # any number in a calibration file (pixels, file units)
 #: The floor is the lowest slice of the hull holding this fraction of the largest slice near its bottom.
 FLOOR_AREA_FRACTION = 0.5
 
@@ -91,6 +92,9 @@ def read_calib_params(path) -> list[RawCamera]:
             if a.shape != shape:
                 raise CalibrationFormatError(f"{where} (camera {index}): field {name} has shape {a.shape}, "
                                              f"expected {shape}")
+            if not np.isfinite(a).all() or np.abs(a).max() > MAX_ABS_VALUE:
+                raise CalibrationFormatError(f"{where} (camera {index}): field {name} must hold finite numbers "
+                                             f"with |x| <= {MAX_ABS_VALUE:g}, got {a.ravel().tolist()}")
         R = Rt[:, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise CalibrationFormatError(f"{where} (camera {index}): field R is not a rotation")
@@ -131,6 +135,11 @@ def find_masks(folder, indices) -> dict[int, Path]:
     if missing:
         raise CalibrationFormatError(f"{folder}: no mask for camera index(es) {missing} (found {len(files)} PNGs, "
                                      f"names like {files[0].name})")
+    extra = sorted(set(best) - set(indices))
+    if extra:       # a camera block lost from the file would otherwise vanish from the rig silently
+        raise CalibrationFormatError(f"{folder}: mask {best[extra[0]].name} (index {extra[0]}) has no camera block "
+                                     f"in the calibration ({len(extra)} such); expected one mask per camera: "
+                                     "move masks of uncalibrated cameras elsewhere")
     return {i: best[i] for i in indices}
 
 
@@ -142,9 +151,18 @@ def _common_prefix(names: list[str]) -> str:
     return a[:n]
 
 
-def _cameras(raw: list[RawCamera], names, sizes, distortion: bool) -> list[Camera]:
-    return [Camera(name=n, K=c.K, R=c.R, t=c.t, dist=np.r_[c.dist, 0.0, 0.0, 0.0] if distortion else np.zeros(5),
-                   width=w, height=h) for c, n, (w, h) in zip(raw, names, sizes, strict=True)]
+def _camera(calib, index: int, **kw) -> Camera:
+    """A Camera, its checks (focal lengths, distortion ranges...) reported against the calibration file."""
+    try:
+        return Camera(**kw)
+    except ValueError as exc:
+        raise CalibrationFormatError(f"{calib}: camera {index}: {exc}") from None
+
+
+def _cameras(raw: list[RawCamera], names, sizes, distortion: bool, calib) -> list[Camera]:
+    return [_camera(calib, c.index, name=n, K=c.K, R=c.R, t=c.t,
+                    dist=np.r_[c.dist, 0.0, 0.0, 0.0] if distortion else np.zeros(5), width=w, height=h)
+            for c, n, (w, h) in zip(raw, names, sizes, strict=True)]
 
 
 def focus_point(raw: list[RawCamera]) -> np.ndarray:
@@ -254,7 +272,7 @@ def import_calibration(calib, masks_dir, units: str | None = None,
     # Coarse box around where the cameras look (file units), then a fine hull inside the person's box.
     tries = {}
     for dist_on in ((True, False) if distortion == "auto" else (distortion == "on",)):
-        cams = _cameras(raw, names, sizes, dist_on)
+        cams = _cameras(raw, names, sizes, dist_on, calib)
         lo, hi = _carve_raw(masks, cams, p, half)
         tries[dist_on] = (cams, lo, hi)
     lo = np.min([t[1] for t in tries.values()], axis=0)
@@ -305,8 +323,8 @@ def import_calibration(calib, masks_dir, units: str | None = None,
     x = np.cross(y, z)
     M = np.stack([x, y, z])                                # rows: new axes in the file frame
     origin = p + (floor - p @ z) * z
-    cams = [Camera(name=c.name, K=c.K, R=c.R @ M.T, t=s * (c.R @ origin + c.t), dist=c.dist,
-                   width=c.width, height=c.height) for c in cams_raw]
+    cams = [_camera(calib, r.index, name=c.name, K=c.K, R=c.R @ M.T, t=s * (c.R @ origin + c.t), dist=c.dist,
+                    width=c.width, height=c.height) for r, c in zip(raw, cams_raw, strict=True)]
     to_new = lambda X: s * (np.asarray(X) - origin) @ M.T  # noqa: E731
     pts_m = to_new(pts)
     centres_m = np.array([c.center for c in cams])

@@ -209,3 +209,30 @@ def test_plausibility_report_on_the_real_capture(tiny_models, tmp_path):
     assert len(r["all_views"]["skeleton"]["lengths_m"]) == 16
     assert (out / "skeleton_views.png").stat().st_size > 10_000
     assert "reprojection IoU" in (out / "plausibility.md").read_text()
+
+
+def test_calibration_values_are_checked_naming_the_file_and_a_camera_without_a_block_is_refused(tmp_path):
+    """NaN / huge numbers are refused at parse time and a camera's own checks (focal length...) name the
+    calibration file; a mask whose camera block is missing is an error, not a rig quietly one camera short."""
+    from PIL import Image
+
+    ring = [look_at([2.5 * np.cos(a), 2.5 * np.sin(a), 1.5], [0.3, -0.2, 1.0], size=(160, 120), name=f"c{k}")
+            for k, a in enumerate(np.linspace(0, 2 * np.pi, 6, endpoint=False))]
+    (tmp_path / "m").mkdir()
+    for k, m in enumerate(_box_masks(ring, np.array([0.1, -0.35, 0.0]), np.array([0.5, -0.05, 1.75]), step=0.02)):
+        Image.fromarray((m * 255).astype(np.uint8)).save(tmp_path / "m" / f"shot_{k}_mask.png")
+    _write_calib(tmp_path / "calib.txt", ring)
+    import_calibration(tmp_path / "calib.txt", tmp_path / "m")
+    text = (tmp_path / "calib.txt").read_text()
+    blocks = text.strip().split("\n\n")
+    fy = blocks[1].splitlines()[2].split()[1]
+    for name, bad, match in (
+            ("nan", text.replace(fy, "nan", 1), r"nan.txt: camera block 1 \(camera 0\): field K must hold finite"),
+            ("huge", text.replace(fy, "1e300", 1), r"huge.txt: camera block 1 \(camera 0\): field K must hold finite"),
+            ("negative", text.replace(fy, "-" + fy, 1), r"negative.txt: camera 0: Camera 'shot_0_mask': field 'K' "
+                                                        "needs focal lengths"),
+            ("dropped", "\n\n".join(blocks[:2] + blocks[3:]) + "\n", r"mask shot_2_mask.png \(index 2\) has no "
+                                                                     "camera block")):
+        (tmp_path / f"{name}.txt").write_text(bad)
+        with pytest.raises(CalibrationFormatError, match=match):
+            import_calibration(tmp_path / f"{name}.txt", tmp_path / "m")
