@@ -36,7 +36,7 @@ import joblib
 
 from models import names, serialize
 from models.errors import HullforgeError
-from models.io_utils import sha256_file, write_json_atomic
+from models.io_utils import set_default_mode, sha256_file, write_json_atomic
 
 __all__ = [
     "ArtifactError",
@@ -300,6 +300,7 @@ def save_file(
     path_under(root, name)  # not swapped for a symlink meanwhile
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=name_dir))
     try:
+        set_default_mode(tmp)          # published as the version folder: the umask's mode, not mkdtemp's 0700
         write(tmp / model_file)
         card = {
             "format": CARD_FORMAT,

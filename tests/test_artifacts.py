@@ -246,3 +246,16 @@ def test_deeply_nested_json_in_a_card_or_model_file_is_an_artifact_error(tmp_pat
     write_json_atomic(p1 / "card.json", {**card, "sha256": sha256_file(p1 / "model.npz")})
     with pytest.raises(ArtifactFormatError, match=r"v0001/model.npz: __state__ is not JSON"):
         load("m", 1, root=tmp_path)
+
+
+def test_a_saved_version_folder_gets_the_umask_s_mode_not_0700(tmp_path):
+    """Versions are assembled in a mkdtemp folder (0700) and renamed: others sharing the store must read them."""
+    old = os.umask(0o022)
+    try:
+        vdir = save({"w": np.arange(3)}, "m", tmp_path)
+        os.umask(0o027)
+        vdir2 = save({"w": np.arange(3)}, "m", tmp_path)
+    finally:
+        os.umask(old)
+    assert (vdir.stat().st_mode & 0o777, (vdir / "model.npz").stat().st_mode & 0o777) == (0o755, 0o644)
+    assert ((vdir2.stat().st_mode & 0o777, (vdir2 / "card.json").stat().st_mode & 0o777)) == (0o750, 0o640)
