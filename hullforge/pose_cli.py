@@ -97,12 +97,16 @@ def _pose(args) -> int:
 
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise ValueError(f"--fps: expected a positive frame rate, found {args.fps}")
+    if args.chunk < 1:
+        raise ValueError(f"--chunk: expected a number of frames >= 1, found {args.chunk}")
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     cams = load_rig(Path(args.cameras))
     seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
     smooth = _smooth_arg(args.smooth)
     out = Path(args.out)
     est = PoseEstimator.load(orientation=args.orientation_model, parts=args.parts_model,
-                             artifacts_root=args.artifacts)
+                             artifacts_root=args.artifacts, seed=args.seed)     # one frame: its voxel sample
     if out.suffix.lower() == ".json":
         if len(seq) != 1:
             raise ValueError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")

@@ -156,3 +156,33 @@ def test_atomic_writes_use_the_umask_not_0600(tmp_path):
         assert a.stat().st_mode & 0o777 == 0o600 and json.loads(a.read_text()) == {"x": 2}
     finally:
         os.umask(old)
+
+
+def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, capsys, tmp_path):
+    """--chunk 0 / --seed -1 are named before any model loads; --seed reaches the one-frame estimator (it
+    used to be honoured only for sequences, so one frame silently ran with seed 0)."""
+    from PIL import Image
+
+    from models.pose import PoseEstimator
+
+    cams = default_rig(64, 48, f=50.0)
+    rig = save_rig(tmp_path / "rig.json", cams)
+    for c in cams:
+        m = np.zeros((48, 64), np.uint8)
+        m[10:40, 25:40] = 255
+        Image.fromarray(m).save(tmp_path / f"{c.name}.png")
+    seen = {}
+
+    def fake_load(*a, **kw):
+        seen.update(kw)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(PoseEstimator, "load", staticmethod(fake_load))
+    base = ["pose", "--silhouettes", str(tmp_path), "--cameras", str(rig), "--out", str(tmp_path / "p.json")]
+    for extra, msg in ((["--chunk", "0"], "--chunk: expected a number of frames >= 1, found 0"),
+                       (["--seed", "-1"], "--seed: expected an integer in [0, 2**63), found -1"),
+                       (["--seed", str(2**64)], "--seed: expected an integer in [0, 2**63)")):
+        assert cli.main(base + extra) == 2
+        assert msg in capsys.readouterr().err and not seen
+    assert cli.main(base + ["--seed", "5"]) == 2 and "stop here" in capsys.readouterr().err
+    assert seen["seed"] == 5
