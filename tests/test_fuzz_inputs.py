@@ -354,3 +354,13 @@ def test_deeply_nested_json_gives_the_file_s_own_error(tmp_path):
     with pytest.raises(JointLimitsError, match="map.json: cannot read joint limits"):
         load_joint_limits(tmp_path / "map.json")
     assert folder_lock._holder(deep) == folder_lock._holder("[1]") == "an unknown holder"
+
+
+@pytest.mark.parametrize("seed", [2**63, 2**64 - 1, 10**30])
+def test_a_seed_beyond_64_bits_is_refused(tmp_path, seed):
+    """tomllib reads integers of any size; a seed past LIMITS used to pass and fail deep inside a build."""
+    p = tmp_path / "c.toml"
+    p.write_text((CONFIG_DIR / "tiny.toml").read_text().replace("seed = 7", f"seed = {seed}"))
+    with pytest.raises(ConfigError, match=r"c.toml: field 'seed': expected a value in \[0, 9.22337e\+18\]"):
+        load_config(p)
+    assert load_config(CONFIG_DIR / "tiny.toml").seed == 7

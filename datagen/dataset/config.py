@@ -358,6 +358,7 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(path, "seed", "a non-negative integer", seed)
+    _check_limits(path, "seed", seed)        # TOML integers are 64-bit, but tomllib reads any size
     renderer = doc.get("renderer", "blender")
     if renderer not in RENDERERS:
         raise ConfigError(path, "renderer", f"one of {RENDERERS}", renderer)
