@@ -424,9 +424,14 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
             LibraryVersionWarning(f"{vdir}: library versions differ: " + "; ".join(diffs)), stacklevel=2
         )
     try:
-        return serialize.load(model_path), card
+        model = serialize.load(model_path)
     except serialize.SerializationError as exc:
         raise ArtifactFormatError(str(exc)) from None
+    got = f"{type(model).__module__}.{type(model).__qualname__}"
+    if card.get("model_class") and got != card["model_class"]:
+        raise ArtifactFormatError(f"{model_path}: holds a {got}, its card says {card['model_class']!r} (another "
+                                  "artifact's model file?); refusing it")
+    return model, card
 
 
 def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:

@@ -29,6 +29,7 @@ import importlib
 import json
 import math
 import os
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -217,7 +218,8 @@ def _decode_tree(spec: dict, r: _Reader):
         _fail(r, f"tree description incomplete ({exc!r})")
     if set(fields) != set(NODE_DTYPE.names):
         _fail(r, f"tree node fields {sorted(fields)} differ from this scikit-learn's {sorted(NODE_DTYPE.names)}")
-    if n_classes.shape != (n_outputs,) or n_outputs < 1 or (n_classes < 1).any() or n_features < 1:
+    if (n_classes.shape != (n_outputs,) or n_outputs < 1 or (n_classes < 1).any() or n_features < 1
+            or node_count < 1 or max_depth < 0):
         _fail(r, "tree sizes out of range")
     nodes = np.empty(node_count, dtype=NODE_DTYPE)
     for f in NODE_DTYPE.names:
@@ -268,8 +270,12 @@ def decode(node: Any, r: _Reader) -> Any:
             dt = np.dtype(dtype)
             if dt.kind not in "biuf":
                 raise TypeError(dtype)
-            a = np.array(values, dtype=dt).reshape(shape)
-        except (TypeError, ValueError) as exc:
+            with warnings.catch_warnings():     # numpy 1.x wraps 300 into int8 (44) with only a warning
+                warnings.simplefilter("ignore", DeprecationWarning)
+                a = np.array(values, dtype=dt).reshape(shape)
+            if a.ravel().tolist() != values:
+                raise ValueError(f"values do not fit dtype {dt}")
+        except (TypeError, ValueError, OverflowError) as exc:
             _fail(r, f"bad inline array ({exc})")
         return a[()] if scalar else a
     if "$scalar" in node:

@@ -259,3 +259,14 @@ def test_a_saved_version_folder_gets_the_umask_s_mode_not_0700(tmp_path):
         os.umask(old)
     assert (vdir.stat().st_mode & 0o777, (vdir / "model.npz").stat().st_mode & 0o777) == (0o755, 0o644)
     assert ((vdir2.stat().st_mode & 0o777, (vdir2 / "card.json").stat().st_mode & 0o777)) == (0o750, 0o640)
+
+
+def test_a_model_file_of_another_class_than_its_card_says_is_refused(tmp_path):
+    """E.g. a parts model copied over an orientation model and the card's sha256 "fixed" by hand."""
+    vdir = save({"w": np.arange(3)}, "m", tmp_path)
+    card = json.loads((vdir / "card.json").read_text())
+    assert card["model_class"] == "builtins.dict"
+    write_json_atomic(vdir / "card.json", {**card, "model_class": "models.orientation.OrientationRegressor"})
+    with pytest.raises(ArtifactFormatError, match=r"model.npz: holds a builtins.dict, its card says "
+                                                  r"'models.orientation.OrientationRegressor'"):
+        load("m", root=tmp_path)

@@ -147,3 +147,24 @@ def test_not_an_npz(tmp_path):
     (tmp_path / "z.npz").write_bytes(b"PK\x03\x04garbage")
     with pytest.raises(SerializationError, match="unreadable"):
         serialize.load(tmp_path / "z.npz")
+
+
+def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refused(tmp_path):
+    """numpy 1.x casts 300 into int8 as 44 with only a warning: a silently different model, so refuse it;
+    a negative node count is a SerializationError naming the file, not numpy's bare ValueError."""
+    from sklearn.tree import DecisionTreeClassifier
+
+    path = serialize.dump({"a": np.arange(3, dtype=np.int8)}, tmp_path / "s.npz")
+    assert serialize.load(path)["a"].tolist() == [0, 1, 2]
+    for values in ([0, 1, 300], [0, 1, 2**70], [0, 1, 1.5]):
+        def edit(state, values=values):
+            state["root"]["$dict"]["a"]["$inline"][2] = values
+        with pytest.raises(SerializationError, match=r"bad.npz: bad inline array"):
+            serialize.load(_rewrite(path, tmp_path / "bad.npz", edit))
+    X, y = _parts_data(100, 1)
+    tree = serialize.dump(DecisionTreeClassifier(max_depth=3, random_state=0).fit(X, y), tmp_path / "t.npz")
+    for field, value in (("node_count", -5), ("node_count", 0), ("max_depth", -1)):
+        def edit(state, field=field, value=value):
+            state["root"]["state"]["$dict"]["tree_"]["$sklearn_tree"][field] = value
+        with pytest.raises(SerializationError, match="bad.npz: tree sizes out of range"):
+            serialize.load(_rewrite(tree, tmp_path / "bad.npz", edit))
