@@ -186,3 +186,19 @@ def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, cap
         assert msg in capsys.readouterr().err and not seen
     assert cli.main(base + ["--seed", "5"]) == 2 and "stop here" in capsys.readouterr().err
     assert seen["seed"] == 5
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["train", "--voxels-per-frame", "-5"], "--voxels-per-frame: expected a number of voxels >= 0"),
+    (["train", "--seed", "-1"], "--seed: expected an integer in [0, 2**63), found -1"),
+    (["evaluate", "--max-frames", "0"], "--max-frames: expected a number of frames >= 1, found 0"),
+    (["evaluate", "--max-frames", "-1"], "--max-frames: expected a number of frames >= 1, found -1"),
+    (["evaluate", "--yaw-continuity", "nan"], "--yaw-continuity: expected a finite score per radian >= 0"),
+    (["evaluate", "--yaw-continuity", "-2"], "--yaw-continuity: expected a finite score per radian >= 0"),
+])
+def test_train_and_evaluate_numbers_are_checked_before_any_work(capsys, tmp_path, argv, msg):
+    """These used to run: --max-frames 0 / -1 scored one frame, a NaN continuity failed at the end writing
+    the report ("Out of range float values are not JSON compliant"), a negative voxel cap was passed on."""
+    code = cli.main([argv[0], "--dataset", str(tmp_path / "no-such-dataset"), *argv[1:]])
+    err = capsys.readouterr().err
+    assert code == 2 and msg in err and err.count("\n") == 1, err

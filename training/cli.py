@@ -38,6 +38,11 @@ def _train(args) -> int:
     from training.reader import open_dataset
     from training.report import write_report
 
+    if args.voxels_per_frame < 0:
+        raise ValueError(f"--voxels-per-frame: expected a number of voxels >= 0 (0 = all that fit), found "
+                         f"{args.voxels_per_frame}")
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     if args.backend == "dask" and not args.scheduler:
         print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
               file=sys.stderr)
@@ -115,8 +120,14 @@ def _models_unpack(args) -> int:
 
 
 def _evaluate(args) -> int:
+    import math
+
     from training.pose_eval import evaluate
 
+    if args.max_frames is not None and args.max_frames < 1:       # 0 or -1 used to score one frame
+        raise ValueError(f"--max-frames: expected a number of frames >= 1, found {args.max_frames}")
+    if not (math.isfinite(args.yaw_continuity) and args.yaw_continuity >= 0):
+        raise ValueError(f"--yaw-continuity: expected a finite score per radian >= 0, found {args.yaw_continuity}")
     res = evaluate(Path(args.dataset), parts=args.parts, orientation=args.orientation, split=args.split,
                    artifacts=args.artifacts, report=Path(args.report) if args.report else None,
                    calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
