@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from models.parts import N_PARTS
+
 N_BODY = 13380
 N_BONES = 31
 NAME = "body_pca"
@@ -81,6 +83,35 @@ def find_body_model(root: str | Path | None = None, version: str = "latest") -> 
     return path.parent
 
 
+_D = (N_BODY + 2 * N_BONES) * 3
+#: field -> (shape with "K" / "F" / "k" free, kind: "f" finite numbers, else (lo, hi) integer range)
+_FIELDS = {"mean": ((_D,), "f"), "components": (("K", _D), "f"), "sigma": (("K",), "f"),
+           "explained_variance_ratio": (("K",), "f"), "faces": (("F", 3), (0, N_BODY - 1)),
+           "weights_idx": ((N_BODY, "k"), (0, N_BONES - 1)), "weights_val": ((N_BODY, "k"), "f"),
+           "labels": ((N_BODY,), (0, N_PARTS - 1)), "roll": ((N_BONES,), "f")}
+
+
+def _check_fields(z, npz) -> None:
+    """ValueError naming the field unless every array has its shape, dtype and range: the skinning and the
+    renderers index with faces / weights_idx / labels, where a negative index wraps round silently."""
+    free: dict[str, int] = {}
+    for name, (shape, kind) in _FIELDS.items():
+        a = z[name]
+        ok = a.ndim == len(shape) and all(
+            free.setdefault(d, n) == n if isinstance(d, str) else d == n for d, n in zip(shape, a.shape, strict=True))
+        if kind == "f":
+            ok = ok and a.dtype.kind in "fiu" and bool(np.isfinite(a).all())
+        else:
+            ok = ok and a.dtype.kind in "iu" and (a.size == 0 or kind[0] <= a.min() and a.max() <= kind[1])
+        if not ok or 0 in a.shape:
+            want = "finite numbers" if kind == "f" else f"integers in [{kind[0]}, {kind[1]}]"
+            raise ValueError(f"{npz}: body model field {name!r}: expected shape {shape} of {want}, got "
+                             f"shape {a.shape} of {a.dtype}")
+    if (z["weights_val"] < 0).any() or not (z["weights_val"].sum(axis=1) > 0).all():
+        raise ValueError(f"{npz}: body model field 'weights_val': expected weights >= 0 with a positive sum per "
+                         "vertex")
+
+
 def load_body_model(path: str | Path | None = None) -> BodyModel:
     """Load from a version folder (``.../body_pca/vNNNN``) or the latest version under the artifacts root.
 
@@ -98,9 +129,10 @@ def load_body_model(path: str | Path | None = None) -> BodyModel:
     npz, card = artifacts.locate(NAME, vdir.name, vdir.parent.parent)
     card = dict(card.get("extra", {}), **{k: card[k] for k in ("name", "version", "sha256", "created")})
     with np.load(npz, allow_pickle=False) as z:
-        missing = {"mean", "components", "sigma", "faces", "weights_idx", "weights_val", "labels"} - set(z)
+        missing = set(_FIELDS) - set(z)
         if missing:
             raise ValueError(f"{npz}: body model lacks fields {sorted(missing)}")
+        _check_fields(z, npz)
         wv = z["weights_val"].astype(np.float64)
         wv /= wv.sum(axis=1, keepdims=True)  # stored as float32: renormalise so rest is exact
         return BodyModel(

@@ -74,3 +74,38 @@ def test_tampered_body_model_is_refused(body_model_dir, tmp_path):
     (copy / FILE).write_bytes(bytes(data))
     with pytest.raises(ArtifactIntegrityError, match="sha256 mismatch"):
         load_body_model(copy)
+
+
+def test_body_model_arrays_are_checked_naming_the_field(body_model_dir, tmp_path):
+    """A body file whose card hash was rewritten with it: wrong shapes or indices are refused by field, not
+    left to wrap round (a negative face index) or fail later as a KeyError."""
+    import json
+    import shutil
+
+    import numpy as np
+    import pytest
+
+    from models.body import FILE, load_body_model
+    from models.io_utils import sha256_file, write_json_atomic
+
+    with np.load(body_model_dir / FILE) as z:
+        good = {k: z[k] for k in z.files}
+    cases = {"faces": ("faces", lambda a: np.where(a == a.max(), -1, a)),
+             "labels": ("labels", lambda a: a + 1),
+             "weights_idx": ("weights_idx", lambda a: a[:, :0]),
+             "components": ("components", lambda a: np.where(a == a.max(), np.nan, a)),
+             "mean": ("mean", lambda a: a[:-3]),
+             "roll": ("roll", None)}
+    for i, (field, edit) in cases.items():
+        copy = tmp_path / i / "body_pca" / body_model_dir.name
+        shutil.copytree(body_model_dir, copy)
+        arrays = dict(good)
+        if edit is None:
+            del arrays[field]
+        else:
+            arrays[field] = edit(arrays[field])
+        np.savez(copy / FILE, **arrays)
+        card = json.loads((copy / "card.json").read_text())
+        write_json_atomic(copy / "card.json", {**card, "sha256": sha256_file(copy / FILE)})
+        with pytest.raises(ValueError, match=rf"{FILE}: body model (lacks fields \['{field}'\]|field '{field}')"):
+            load_body_model(copy)
