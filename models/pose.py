@@ -55,6 +55,37 @@ def default_runtime() -> dict:
             "voxel_size": 0.015, "bounds": None, "subject_frames": 10}
 
 
+def check_runtime(rt, where: str = "runtime settings") -> None:
+    """ValueError naming the field unless ``rt`` (a ``pose_runtime`` dict) holds what the pipeline reads:
+    a NaN bandwidth or a 1e-9 m voxel would otherwise surface deep inside carving or mean-shift."""
+    if not isinstance(rt, dict):
+        raise ValueError(f"{where}: expected a dict of runtime settings, got {type(rt).__name__}")
+
+    def arr(key, shape, lo=-np.inf, hi=np.inf):
+        try:
+            a = np.asarray(rt[key], dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            a = None
+        if a is None or a.shape != shape or not (np.isfinite(a) & (a >= lo) & (a <= hi)).all():
+            raise ValueError(f"{where}: field {key!r}: expected {shape or 'a number'} finite in [{lo:g}, {hi:g}], "
+                             f"got {str(rt[key])[:80]}")
+        return a
+
+    arr("root_offset", (3,), -2.0, 2.0)
+    arr("bandwidths", (N_PARTS,), 1e-4, 10.0)
+    arr("part_offsets", (N_PARTS, 3), -2.0, 2.0)
+    arr("voxel_size", (), 0.002, 0.2)
+    if rt.get("bounds") is not None:
+        b = arr("bounds", (2, 3), -1000.0, 1000.0)
+        if not (b[0] < b[1]).all():
+            raise ValueError(f"{where}: field 'bounds': expected [[x0, y0, z0], [x1, y1, z1]] with x0 < x1 etc.")
+    n = rt["subject_frames"]
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= 10**6:
+        raise ValueError(f"{where}: field 'subject_frames': expected an integer in [1, 1000000], got {n!r}")
+    if "yaw_continuity" in rt:
+        arr("yaw_continuity", (), 0.0)
+
+
 @dataclass
 class PoseResult:
     """One frame's estimate.
@@ -118,7 +149,10 @@ class PoseEstimator:
         self.orientation_model = orientation_model
         self.part_model = part_model
         self.prior = prior
+        if runtime is not None and not isinstance(runtime, dict):
+            raise ValueError(f"runtime settings: expected a dict, got {type(runtime).__name__}")
         self.runtime = dict(default_runtime(), **(runtime or {}))
+        check_runtime(self.runtime)
         self.fit_config = fit_config or FitConfig()
         cfg = getattr(part_model, "descriptor_config", None)
         self.descriptor_config = (cfg if isinstance(cfg, DescriptorConfig)
@@ -158,6 +192,7 @@ class PoseEstimator:
             except artifacts.ArtifactNotFoundError:
                 rt = None
             else:
+                check_runtime(rt, f"artifact {runtime} {rcard.get('version')}")
                 used = (rcard.get("extra") or {}).get("models") or {}
                 now = {"orientation": [ocard.get("name"), ocard.get("version")],
                        "parts": [pcard.get("name"), pcard.get("version")]}

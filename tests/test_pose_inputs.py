@@ -239,3 +239,20 @@ def test_a_png_whose_image_data_ends_early_is_refused_not_read_as_black_rows(tmp
     (tmp_path / "adam7_short.png").write_bytes(_png(w, h, b"".join(rows[:-2]), depth=1, interlace=1))
     with pytest.raises(MaskError, match="adam7_short.png: corrupt PNG: image data"):
         read_mask(tmp_path / "adam7_short.png")
+
+
+def test_runtime_settings_are_checked_naming_the_field():
+    """A pose_runtime dict with NaN / absurd values is refused up front, not inside carving or mean-shift."""
+    from models.pose import PoseEstimator, check_runtime, default_runtime
+
+    check_runtime(default_runtime())
+    check_runtime(dict(default_runtime(), bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5))
+    bad = {"voxel_size": 1e-9, "bandwidths": [0.065] * 30, "root_offset": [0, float("nan"), 0],
+           "part_offsets": "x", "bounds": [[2, 2, 2], [-2, -2, 0]], "subject_frames": 2.5, "yaw_continuity": -1}
+    for key, value in bad.items():
+        with pytest.raises(ValueError, match=f"artifact pose_runtime v0009: field '{key}'"):
+            check_runtime(dict(default_runtime(), **{key: value}), "artifact pose_runtime v0009")
+        with pytest.raises(ValueError, match=f"runtime settings: field '{key}'"):
+            PoseEstimator(None, None, None, runtime={key: value})     # refused before the prior is used
+    with pytest.raises(ValueError, match="expected a dict"):
+        PoseEstimator(None, None, None, runtime=[1, 2])
