@@ -308,7 +308,7 @@ def _save_record(root: Path, file: str, sha256: str, st: os.stat_result, verifie
 
 def _check_task_entry(task: Mapping, path: Path) -> tuple[str, int | None]:
     sha = task.get("sha256")
-    if not isinstance(sha, str) or len(sha) != 64:
+    if not isinstance(sha, str) or len(sha) != 64 or sha.strip("0123456789abcdef"):   # it names cache files
         raise ShardError(path, f"task {task.get('key')!r} has no sha256 in the manifest (not built; rerun "
                                "'hullforge datasets build')")
     size = task.get("bytes")
@@ -620,6 +620,10 @@ def validate_manifest(m, mpath: Path, root: Path, require_files: bool = True) ->
                 raise DatasetError(f"{mpath}: tasks[{i}].{key} missing or not {typ.__name__} (got {t.get(key)!r})")
         if t["split"] not in SPLITS:
             raise DatasetError(f"{mpath}: tasks[{i}].split is {t['split']!r}, expected one of {SPLITS}")
+        try:        # readers name files after the key (evaluate's pictures): one safe path component
+            check_name("shard key", t["key"])
+        except UnsafeNameError as exc:
+            raise DatasetError(f"{mpath}: tasks[{i}].key: {exc}") from None
         if owner.get(t["subject"]) != t["split"]:
             raise DatasetError(f"{mpath}: tasks[{i}] ({t['key']}) has split {t['split']!r} but subject "
                                f"{t['subject']} belongs to split {owner.get(t['subject'])!r}")

@@ -34,3 +34,24 @@ def test_build_refuses_an_unsafe_dataset_name_before_writing(tmp_path, monkeypat
         with pytest.raises(ValueError, match="field 'name'"):
             build(config, out=out, progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_manifest_task_key_or_sha256_that_would_leave_the_dataset_is_refused(tmp_path):
+    """``hullforge evaluate`` names its pictures after the task key (``pose_<key>.png``) and the shape-context
+    cache after the sha256: a key of ``../../x`` wrote a PNG outside the report folder."""
+    import json
+
+    from models import dataset_format as fmt
+    from tests.dataset_fixture import write_dataset
+
+    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
+    man = json.loads((root / fmt.MANIFEST).read_text())
+    fmt.validate_manifest(man, root / fmt.MANIFEST, root)
+    for key in ("../../../outside", "a/b", "..", ".hidden"):
+        bad = json.loads(json.dumps(man))
+        bad["tasks"][3]["key"] = key
+        with pytest.raises(fmt.DatasetError, match=r"manifest.json: tasks\[3\].key: shard key"):
+            fmt.validate_manifest(bad, root / fmt.MANIFEST, root)
+    task = dict(man["tasks"][0], sha256="../../" + "a" * 58)
+    with pytest.raises(fmt.ShardError, match="has no sha256"):
+        fmt.open_shard(root, task)
