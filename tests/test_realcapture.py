@@ -236,3 +236,36 @@ def test_calibration_values_are_checked_naming_the_file_and_a_camera_without_a_b
         (tmp_path / f"{name}.txt").write_text(bad)
         with pytest.raises(CalibrationFormatError, match=match):
             import_calibration(tmp_path / f"{name}.txt", tmp_path / "m")
+
+
+def test_plausibility_checks_its_numbers_and_loads_the_versions_asked_for(tmp_path, monkeypatch):
+    """--subset-size 0 was a ZeroDivisionError and --views 0 a matplotlib error; ``--parts parts_svm:v0001``
+    was silently replaced by the latest version (an INFO line nobody sees)."""
+    from PIL import Image
+
+    from models.pose import PoseEstimator
+    from training.plausibility import plausibility
+
+    cams = [look_at([2.5 * np.cos(a), 2.5 * np.sin(a), 1.5], [0, 0, 1], size=(64, 48), name=f"c{k}")
+            for k, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False))]
+    save_rig(tmp_path / "rig.json", cams)
+    for c in cams:
+        m = np.zeros((48, 64), np.uint8)
+        m[10:40, 25:40] = 255
+        Image.fromarray(m).save(tmp_path / f"{c.name}.png")
+    args = (tmp_path / "rig.json", tmp_path, tmp_path / "out")
+    for kw, msg in (({"subset_size": 0}, "--subset-size 0: expected at least 2"),
+                    ({"subset_size": -2}, "--subset-size -2: expected at least 2"),
+                    ({"views": 0}, "--views 0: expected at least 1")):
+        with pytest.raises(ValueError, match=msg):
+            plausibility(*args, **kw)
+    seen = {}
+
+    def fake_load(**kw):
+        seen.update(kw)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(PoseEstimator, "load", staticmethod(fake_load))
+    with pytest.raises(ValueError, match="stop here"):
+        plausibility(*args, parts="parts_svm:v0001", orientation="linear")
+    assert (seen["parts"], seen["orientation"]) == ("parts_svm:v0001", "orientation_linear:latest")

@@ -145,15 +145,17 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
     from training.figures import skeleton_over_masks_figure
     from training.pose_eval import model_aliases, parse_model_spec
 
+    if isinstance(subset_size, bool) or not isinstance(subset_size, int) or subset_size < 2:
+        raise ValueError(f"--subset-size {subset_size}: expected at least 2 cameras per subset")
+    if isinstance(views, bool) or not isinstance(views, int) or views < 1:
+        raise ValueError(f"--views {views}: expected at least 1 view in the picture")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     mask_list, cams, names = read_silhouettes(Path(masks), Path(rig))
     pa, oa = model_aliases()
     pname, pver = parse_model_spec(parts, pa, "parts")
     oname, over = parse_model_spec(orientation, oa, "orientation")
-    if "latest" not in (pver, over):
-        log.info("plausibility uses the latest versions; ignoring :%s / :%s", pver, over)
-    est = PoseEstimator.load(orientation=oname, parts=pname, artifacts_root=artifacts)
+    est = PoseEstimator.load(orientation=f"{oname}:{over}", parts=f"{pname}:{pver}", artifacts_root=artifacts)
 
     est.reset()
     full = _estimate(est, mask_list, cams, yaw_hypotheses)
