@@ -32,3 +32,12 @@ def test_sheet_cmu_boxing_frame(tmp_path, body_model_dir, monkeypatch):
     assert main(["render", "sheet", str(out), "--bvh", str(bvh), "--frame", "300", "--posing", "numpy",
                  "--width", "160", "--height", "120"]) == 0
     _check_sheet(out)
+
+
+def test_sheet_numbers_are_checked_before_any_work(tmp_path, capsys):
+    """--frame -1 used to render the last frame titled "frame -1"; --width 0 failed as a camera's focal length."""
+    for argv, msg in ((["--frame", "-1"], "--frame -1: expected a frame number >= 0"),
+                      (["--width", "0"], "--width 0: expected pixels in [16, 4096]"),
+                      (["--height", "5000"], "--height 5000: expected pixels in [16, 4096]")):
+        assert main(["render", "sheet", str(tmp_path / "x.png"), "--motion", "box", *argv]) == 2
+        assert msg in capsys.readouterr().err and not (tmp_path / "x.png").exists()

@@ -125,6 +125,11 @@ def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
 def render_sheet(out: str | Path, bvh: str | None = None, motion: str | None = None, frame: int = 0,
                  posing: str = "blender", backend: str = "pyrender", width: int = 320, height: int = 240) -> Path:
     """One frame (a BVH file's or a built-in motion's, or the rest pose) rendered through the default rig."""
+    if frame < 0:          # a frame past the end is clamped to the last (the title says which); -1 was not
+        raise ValueError(f"--frame {frame}: expected a frame number >= 0")
+    for name, v in (("width", width), ("height", height)):
+        if not 16 <= v <= 4096:
+            raise ValueError(f"--{name} {v}: expected pixels in [16, 4096]")
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     from datagen.render import make_renderer
     from models.camera_rigs import default_rig
