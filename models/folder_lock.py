@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import fcntl
 import json
 import logging
 import os
 import socket
+import stat
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -41,7 +43,18 @@ def _holder(text: str) -> str:
 def folder_lock(folder, purpose: str):
     """Hold ``folder``'s lock for the ``with`` block or raise ``FolderLockedError`` naming the holder."""
     path = Path(folder) / LOCK_NAME
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:        # never through a symlink (or a hard link): the note below truncates the file it opens
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        if exc.errno != errno.ELOOP:
+            raise
+        raise FolderLockedError(f"{folder}: lock file {path} is a symbolic link; refusing to write through it "
+                                "(remove it)") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        raise FolderLockedError(f"{folder}: lock file {path} is not a plain file of its own (a hard link or a "
+                                "special file); refusing to write to it (remove it)")
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -57,3 +57,20 @@ def test_lock_is_exclusive_within_a_process_and_released_after(tmp_path):
                 pass
     with folder_lock(tmp_path, "third"):  # released on exit: free again
         pass
+
+
+def test_a_lock_file_that_links_elsewhere_is_refused_and_its_target_kept(tmp_path):
+    """Taking the lock truncates the lock file: a planted ``.lock`` symlink (or hard link) to a file outside
+    the folder used to wipe that file."""
+    outside = tmp_path / "precious.txt"
+    outside.write_text("keep me\n")
+    for kind in ("symlink", "hardlink"):
+        folder = tmp_path / kind
+        folder.mkdir()
+        (os.symlink if kind == "symlink" else os.link)(outside, folder / LOCK_NAME)
+        with pytest.raises(FolderLockedError, match=r"lock file .*\.lock is (a symbolic link|not a plain file)"):
+            with folder_lock(folder, "test"):
+                pass
+        assert outside.read_text() == "keep me\n"
+    with folder_lock(tmp_path / "symlink" / "..", "test"):     # a plain lock file is still fine
+        pass
