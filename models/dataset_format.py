@@ -684,7 +684,8 @@ def write_merged(folder, manifest: dict, verify: str = "full") -> Path:
     for p in [p for p in shapes if any(p not in s["shapes"] for s in per_shard)]:
         del shapes[p]
     tmp = folder / f".{MERGED}.tmp"
-    with h5py.File(tmp, "w", libver=LIBVER, track_order=True) as out:
+    tmp.unlink(missing_ok=True)     # a leftover (or planted symlink) is replaced, never written through
+    with h5py.File(tmp, "x", libver=LIBVER, track_order=True) as out:
         out.attrs["format"] = MERGED_FORMAT
         out.attrs["dataset_id"] = manifest["id"]
         for k, v in attrs.items():

@@ -117,3 +117,16 @@ def test_a_merged_view_of_a_missing_or_outside_file_is_refused_not_read_as_zeros
         h["voxels"].create_dataset("label", data=np.zeros(shape, dtype))
     with pytest.raises(fmt.DatasetError, match="'voxels/label' is stored, not a view"):
         fmt.open_merged(root, man)
+
+
+def test_rewriting_dataset_h5_never_writes_through_a_planted_temp_file_link(tmp_path):
+    import os
+
+    root, man = _tiny_dataset(tmp_path)
+    outside = tmp_path / "precious.txt"
+    outside.write_text("keep me\n")
+    os.symlink(outside, root / f".{fmt.MERGED}.tmp")
+    fmt.write_merged(root, man)
+    assert outside.read_text() == "keep me\n" and not (root / fmt.MERGED).is_symlink()
+    with fmt.open_merged(root, man) as h:
+        assert h["frames/subject"].shape[0] == sum(t["n_frames"] for t in man["tasks"])
