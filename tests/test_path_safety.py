@@ -55,3 +55,20 @@ def test_a_manifest_task_key_or_sha256_that_would_leave_the_dataset_is_refused(t
     task = dict(man["tasks"][0], sha256="../../" + "a" * 58)
     with pytest.raises(fmt.ShardError, match="has no sha256"):
         fmt.open_shard(root, task)
+
+
+def test_dataset_show_replaces_a_planted_picture_link_instead_of_writing_through_it(tmp_path):
+    import json
+
+    from datagen.preview.dataset_view import show_frame
+    from models import dataset_format as fmt
+    from tests.dataset_fixture import write_dataset
+
+    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
+    fmt.write_merged(root, json.loads((root / fmt.MANIFEST).read_text()))
+    outside = tmp_path / "precious.txt"
+    outside.write_text("keep me\n")
+    os.symlink(outside, root / "show_frame0.png")
+    out = show_frame(root, 0)
+    assert outside.read_text() == "keep me\n"
+    assert out == root / "show_frame0.png" and not out.is_symlink() and out.read_bytes()[:4] == b"\x89PNG"

@@ -168,7 +168,12 @@ def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
     seq = d["sequence"].decode() if isinstance(d["sequence"], bytes) else str(d["sequence"])
     ImageDraw.Draw(sheet).text((gap, 3), f"frame {frame}: subject {int(d['subject'])}, {seq} #{int(d['frame'])}, "
                                          f"{len(c)} voxels, parts by colour; silhouettes", fill="black")
+    import io
+
+    from models.io_utils import write_bytes_atomic
+
     out = Path(out) if out else folder / f"show_frame{frame}.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    buf = io.BytesIO()
+    sheet.save(buf, format="PNG")
+    write_bytes_atomic(out, buf.getvalue())     # replaces a file (or planted symlink), never writes through it
     return out
