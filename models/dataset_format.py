@@ -522,7 +522,12 @@ def compute_shape_contexts(h: h5py.File) -> np.ndarray:
 
 
 def _cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
+    """The cache file of a shard; DatasetError if the cache folder leads out of the dataset (a symlink)."""
     key = hashlib.sha256(_attr(h, "descriptors").encode()).hexdigest()[:16]
+    try:
+        path_under(root, CACHE_DIR, "shape_context", f"{task['sha256']}-{key}.npy.gz")
+    except UnsafeNameError as exc:
+        raise DatasetError(f"shape-context cache: {exc}; remove the link (the cache is rebuilt)") from None
     return Path(root) / CACHE_DIR / "shape_context" / f"{task['sha256']}-{key}.npy.gz"
 
 

@@ -72,3 +72,23 @@ def test_dataset_show_replaces_a_planted_picture_link_instead_of_writing_through
     out = show_frame(root, 0)
     assert outside.read_text() == "keep me\n"
     assert out == root / "show_frame0.png" and not out.is_symlink() and out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_shape_context_cache_folder_linked_out_of_the_dataset_is_refused(tmp_path):
+    import json
+
+    from models import dataset_format as fmt
+    from tests.dataset_fixture import write_dataset
+
+    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, stored_contexts=False)
+    task = json.loads((root / fmt.MANIFEST).read_text())["tasks"][0]
+    with fmt.open_shard(root, task) as h:
+        a = fmt.shape_contexts(h, root, task)                   # written to <root>/.cache
+        assert list((root / fmt.CACHE_DIR / "shape_context").iterdir())
+        (tmp_path / "outside").mkdir()
+        __import__("shutil").rmtree(root / fmt.CACHE_DIR)
+        os.symlink(tmp_path / "outside", root / fmt.CACHE_DIR)
+        with pytest.raises(fmt.DatasetError, match="shape-context cache: .* resolves outside"):
+            fmt.shape_contexts(h, root, task)
+        assert not list((tmp_path / "outside").iterdir())
+        assert (fmt.shape_contexts(h, root, task, cache=False) == a).all()
