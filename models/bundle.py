@@ -258,7 +258,7 @@ def unpack(bundle: str | os.PathLike, root=None, *, sha256: str | None = None) -
             target = artifacts.path_under(root, a["name"], a["version"])
             status = "added"
             if target.exists() or target.is_symlink():
-                if target.is_symlink() or not _same_version(vdir, target):
+                if target.is_symlink() or not target.is_dir() or not _same_version(vdir, target):
                     raise BundleError(f"{target} already exists with other content; nothing was unpacked "
                                       "(move it away or unpack into another --artifacts root)")
                 status = "present"

@@ -266,3 +266,11 @@ def test_deeply_nested_manifest_is_a_bundle_error(good):
     with pytest.raises(BundleError, match=f"{MANIFEST} is not JSON"):
         unpack(_write(tmp / "deep.tar", members), tmp / "root")
     assert not (tmp / "root" / "pose_runtime").exists()
+
+
+def test_a_file_where_a_version_folder_goes_is_a_conflict(good):
+    res, tmp = good
+    (tmp / "root" / "pose_runtime").mkdir(parents=True)
+    (tmp / "root" / "pose_runtime" / res["artifacts"][0]["version"]).write_text("not a folder")
+    with pytest.raises(BundleError, match="already exists with other content; nothing was unpacked"):
+        unpack(res["path"], tmp / "root")
