@@ -248,6 +248,20 @@ def save_rig(path, cameras: list[Camera]) -> Path:
     return path
 
 
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs: list) -> dict:
+    """``json.loads`` hook: a key given twice (a hand edit pasted in) is an error, not "the last one wins"."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
 def load_rig(path) -> list[Camera]:
     """Read a hullforge-rig/1 JSON file; errors (:class:`RigError`) name the file, the camera and the field.
 
@@ -263,7 +277,10 @@ def load_rig(path) -> list[Camera]:
     if len(data) > MAX_RIG_BYTES:
         raise RigError(f"rig file {path}: {len(data)} bytes; expected at most {MAX_RIG_BYTES}")
     try:
-        doc = json.loads(data.decode("utf-8-sig"))
+        doc = json.loads(data.decode("utf-8-sig"), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise RigError(f"rig file {path}: field {exc.args[0]!r} appears twice in one object; expected it once "
+                       "(JSON keeps only the last silently)") from None
     except UnicodeDecodeError:
         raise RigError(f"rig file {path}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:

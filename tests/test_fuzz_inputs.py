@@ -364,3 +364,14 @@ def test_a_seed_beyond_64_bits_is_refused(tmp_path, seed):
     with pytest.raises(ConfigError, match=r"c.toml: field 'seed': expected a value in \[0, 9.22337e\+18\]"):
         load_config(p)
     assert load_config(CONFIG_DIR / "tiny.toml").seed == 7
+
+
+def test_a_rig_field_given_twice_is_refused_not_last_one_wins(tmp_path):
+    from models.camera import RigError, save_rig
+
+    path = save_rig(tmp_path / "rig.json", default_rig(64, 48, f=50.0))
+    text = path.read_text()
+    assert load_rig(path)
+    (tmp_path / "dup.json").write_text(text.replace('"width": 64', '"width": 64, "width": 640', 1))
+    with pytest.raises(RigError, match=r"dup.json: field 'width' appears twice in one object"):
+        load_rig(tmp_path / "dup.json")
