@@ -216,6 +216,9 @@ def _read_card(version_dir: Path) -> dict:
     for key in ("name", "version", "sha256", "model_file"):
         if not isinstance(card.get(key), str):
             raise ArtifactError(f"{path}: field {key!r} missing or not a string")
+    for key in ("dataset", "params", "metrics", "extra", "libraries"):
+        if card.get(key) is not None and not isinstance(card[key], dict):
+            raise ArtifactError(f"{path}: field {key!r} must be a JSON object, got {type(card[key]).__name__}")
     if card["version"] != version_dir.name or card["name"] != version_dir.parent.name:
         raise ArtifactError(
             f"{path}: card says {card['name']}/{card['version']}, "

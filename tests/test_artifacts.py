@@ -270,3 +270,19 @@ def test_a_model_file_of_another_class_than_its_card_says_is_refused(tmp_path):
     with pytest.raises(ArtifactFormatError, match=r"model.npz: holds a builtins.dict, its card says "
                                                   r"'models.orientation.OrientationRegressor'"):
         load("m", root=tmp_path)
+
+
+def test_card_fields_of_the_wrong_type_make_the_card_invalid(tmp_path, capsys):
+    """``models list`` crashed (AttributeError) on a card whose 'dataset' or 'metrics' was not an object."""
+    from hullforge.cli import main
+
+    v1 = save(1, "m", tmp_path)
+    v2 = save(2, "m", tmp_path, metrics={"test": {"error_deg_x": "n/a", "error_deg_y": 1, "error_deg_z": 2}})
+    card = json.loads((v1 / "card.json").read_text())
+    write_json_atomic(v1 / "card.json", {**card, "dataset": "x"})
+    with pytest.raises(ArtifactError, match=r"v0001/card.json: field 'dataset' must be a JSON object, got str"):
+        load("m", 1, root=tmp_path)
+    assert main(["models", "list", "--artifacts", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "v0001" not in out and "v0002" in out and out.splitlines()[-1].rstrip().endswith("?")
+    assert load("m", root=tmp_path)[1]["version"] == v2.name

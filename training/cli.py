@@ -62,6 +62,13 @@ def _train(args) -> int:
 
 
 def _fmt_metrics(metrics: dict) -> str:
+    try:
+        return _fmt_known_metrics(metrics)
+    except (AttributeError, TypeError, ValueError, KeyError):   # a card's metrics are free-form JSON
+        return "?"
+
+
+def _fmt_known_metrics(metrics: dict) -> str:
     t = metrics.get("test") or metrics.get("val") or {}
     split = "test" if metrics.get("test") else "val"
     if "accuracy" in t:
