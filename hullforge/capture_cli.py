@@ -12,12 +12,16 @@ __all__ = ["register"]
 
 def _import_calib(args) -> int:
     from models.camera import save_rig
-    from models.io_utils import write_json_atomic
+    from models.io_utils import check_outputs, write_json_atomic
     from models.realcapture import import_calibration
 
-    cams, report = import_calibration(Path(args.calib), Path(args.masks), units=args.units, distortion=args.distortion)
-    out = save_rig(Path(args.out), cams)
+    out = Path(args.out)
     rep = Path(args.report) if args.report else out.with_suffix(".report.json")
+    masks = Path(args.masks)
+    check_outputs({"--out": out, "--report": rep},
+                  [Path(args.calib), *(sorted(masks.iterdir()) if masks.is_dir() else [])])
+    cams, report = import_calibration(Path(args.calib), masks, units=args.units, distortion=args.distortion)
+    save_rig(out, cams)
     write_json_atomic(rep, report)
     u, up = report["units"], report["up"]
     print(f"wrote {out} ({len(cams)} cameras) and {rep}")

@@ -92,6 +92,7 @@ def _pose(args) -> int:
     import math
 
     from models.camera import load_rig
+    from models.io_utils import check_outputs
     from models.pose import PoseEstimator
     from models.silhouettes import discover, parse_frames
 
@@ -103,8 +104,12 @@ def _pose(args) -> int:
         raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     cams = load_rig(Path(args.cameras))
     seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
-    smooth = _smooth_arg(args.smooth)
     out = Path(args.out)
+    if out.suffix.lower() == ".json":      # one frame: the result (and picture) must not replace an input
+        map_file = [Path(args.camera_map)] if str(args.camera_map or "").lower().endswith(".json") else []
+        check_outputs({"--out": out, **({"--png": out.with_suffix(".png")} if args.png else {})},
+                      [Path(args.cameras), *map_file, *(f for frame in seq.files for f in frame)])
+    smooth = _smooth_arg(args.smooth)
     est = PoseEstimator.load(orientation=args.orientation_model, parts=args.parts_model,
                              artifacts_root=args.artifacts, seed=args.seed)     # one frame: its voxel sample
     if out.suffix.lower() == ".json":

@@ -16,7 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["default_mode", "set_default_mode", "sha256_file", "write_json_atomic", "write_bytes_atomic"]
+__all__ = ["default_mode", "set_default_mode", "sha256_file", "write_json_atomic", "write_bytes_atomic",
+           "check_outputs"]
 
 _CHUNK = 1 << 20
 
@@ -89,3 +90,24 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> 
     """
     text = json.dumps(obj, indent=indent, sort_keys=True, ensure_ascii=False, allow_nan=False) + "\n"
     return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def check_outputs(outputs: dict, inputs) -> None:
+    """ValueError unless the output files (``{"--out": path, ...}``) are distinct from each other and from
+    every input file: ``--out calib.txt`` or ``--out rig.json`` would replace an input with a result."""
+    def same(a: Path, b: Path) -> bool:
+        try:
+            return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+        except OSError:
+            return False
+
+    seen: list[tuple[str, Path]] = []
+    for flag, out in outputs.items():
+        out = Path(out)
+        for src in inputs:
+            if same(out, Path(src)):
+                raise ValueError(f"{flag} {out}: that is an input ({src}); choose another output path")
+        for other, prev in seen:
+            if same(out, prev):
+                raise ValueError(f"{flag} {out}: the same file as {other}; choose two output paths")
+        seen.append((flag, out))

@@ -202,3 +202,30 @@ def test_train_and_evaluate_numbers_are_checked_before_any_work(capsys, tmp_path
     code = cli.main([argv[0], "--dataset", str(tmp_path / "no-such-dataset"), *argv[1:]])
     err = capsys.readouterr().err
     assert code == 2 and msg in err and err.count("\n") == 1, err
+
+
+def test_an_output_path_that_is_an_input_is_refused_and_the_input_kept(tmp_path, capsys):
+    """Careless paths: ``pose --out rig.json`` (the rig), ``--png`` next to a mask named like the result, and
+    ``rig import-calib --out calib.txt`` / ``--report`` = ``--out`` used to replace the input or the rig."""
+    from PIL import Image
+
+    cams = default_rig(64, 48, f=50.0)
+    rig = save_rig(tmp_path / "rig.json", cams)
+    for c in cams:
+        m = np.zeros((48, 64), np.uint8)
+        m[10:40, 25:40] = 255
+        Image.fromarray(m).save(tmp_path / f"{c.name}.png")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    pose = ["pose", "--silhouettes", str(tmp_path), "--cameras", str(rig), "--artifacts", str(tmp_path / "none")]
+    calib = tmp_path / "calib.txt"
+    calib.write_text("0\n")
+    before["calib.txt"] = calib.read_bytes()
+    for argv, msg in ((pose + ["--out", str(rig)], f"--out {rig}: that is an input"),
+                      (pose + ["--out", str(tmp_path / f"{cams[0].name}.json"), "--png"], "--png "),
+                      (["rig", "import-calib", str(calib), "--masks", str(tmp_path), "--out", str(calib)],
+                       f"--out {calib}: that is an input"),
+                      (["rig", "import-calib", str(calib), "--masks", str(tmp_path), "--out", str(tmp_path / "r.json"),
+                        "--report", str(tmp_path / "r.json")], "the same file as --out")):
+        assert cli.main(argv) == 2
+        assert msg in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
