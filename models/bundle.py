@@ -29,7 +29,7 @@ from pathlib import Path
 
 from models import artifacts
 from models.errors import HullforgeError
-from models.io_utils import sha256_file
+from models.io_utils import check_outputs, sha256_file
 
 __all__ = ["BundleError", "MANIFEST", "FORMAT", "pack", "unpack", "read_manifest"]
 
@@ -85,6 +85,10 @@ def pack(out: str | os.PathLike, refs=None, root=None) -> dict:
     manifest = {"format": FORMAT,
                 "artifacts": [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]}
     out = Path(out)
+    try:                      # `pack artifacts/x/v0001/model.npz` would replace the artifact with the bundle
+        check_outputs({"bundle": out}, [p for e in entries for p in e["_paths"].values()])
+    except ValueError as exc:
+        raise BundleError(str(exc)) from None
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
     try:

@@ -274,3 +274,12 @@ def test_a_file_where_a_version_folder_goes_is_a_conflict(good):
     (tmp / "root" / "pose_runtime" / res["artifacts"][0]["version"]).write_text("not a folder")
     with pytest.raises(BundleError, match="already exists with other content; nothing was unpacked"):
         unpack(res["path"], tmp / "root")
+
+
+def test_packing_onto_one_of_the_packed_files_is_refused(store, tmp_path):
+    root, _, _ = store
+    model_path, _ = artifacts.locate("pose_runtime", root=root)
+    before = model_path.read_bytes()
+    with pytest.raises(BundleError, match="bundle .*model.npz: that is an input"):
+        pack(model_path, ["pose_runtime"], root)
+    assert model_path.read_bytes() == before
