@@ -92,3 +92,26 @@ def test_a_shape_context_cache_folder_linked_out_of_the_dataset_is_refused(tmp_p
             fmt.shape_contexts(h, root, task)
         assert not list((tmp_path / "outside").iterdir())
         assert (fmt.shape_contexts(h, root, task, cache=False) == a).all()
+
+
+def test_build_into_a_folder_of_ones_own_files_is_refused_before_replacing_any(tmp_path):
+    """``--out`` at a non-empty folder that is not a dataset (no manifest): its rig.json was replaced."""
+    from datagen.dataset.build import _cameras, _refuse_foreign_files, build
+    from datagen.dataset.config import load_config
+    from models.camera import save_rig
+
+    config = load_config("tiny")
+    mine = tmp_path / "captures"
+    mine.mkdir()
+    (mine / "rig.json").write_text('{"my": "calibrated rig"}')
+    with pytest.raises(ValueError, match=r"captures: not a dataset folder \(no manifest.json\) and not empty "
+                                         r"\(rig.json\)"):
+        build(config, out=mine, progress=False)
+    assert (mine / "rig.json").read_text() == '{"my": "calibrated rig"}'
+    assert sorted(p.name for p in mine.iterdir()) == [".lock", "rig.json"]
+    killed = tmp_path / "killed"                          # what a build killed before its manifest leaves
+    (killed / "shards").mkdir(parents=True)
+    (killed / ".lock").write_text("")
+    (killed / ".manifest.json.x.tmp").write_text("{")
+    save_rig(killed / "rig.json", _cameras(config))
+    _refuse_foreign_files(killed, config)

@@ -210,6 +210,25 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
 
 
 # ------------------------------------------------------------------------------------- one task
+def _refuse_foreign_files(folder: Path, config: DatasetConfig) -> None:
+    """A folder without a manifest may hold only what a killed build of this config left: ``--out`` pointed at
+    a folder of one's own would otherwise have its ``rig.json`` / ``dataset.h5`` replaced."""
+    from models.camera import load_rig
+    from models.folder_lock import LOCK_NAME
+
+    for p in sorted(folder.iterdir()):
+        if p.name in (LOCK_NAME, fmt.SHARD_DIR) or (p.name.startswith(".") and p.name.endswith(".tmp")):
+            continue
+        if p.name == fmt.RIG and p.is_file() and not p.is_symlink():
+            try:
+                if [c.to_dict() for c in load_rig(p)] == [c.to_dict() for c in _cameras(config)]:
+                    continue                                   # ours: written just before the manifest
+            except ValueError:
+                pass
+        raise ValueError(f"{folder}: not a dataset folder (no {fmt.MANIFEST}) and not empty ({p.name}); "
+                         "building would replace files in it: choose a new or empty --out")
+
+
 def _cameras(config: DatasetConfig):
     """The base rig (rig.json). A real rig keeps its cameras' own sizes, mixed ones included."""
     return rigs.base_rig(config)
@@ -471,6 +490,8 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
     from models.camera import save_rig
 
     t_start = time.perf_counter()
+    if not (folder / fmt.MANIFEST).exists():
+        _refuse_foreign_files(folder, config)
     (folder / fmt.SHARD_DIR).mkdir(parents=True, exist_ok=True)
     for stray in (folder / fmt.SHARD_DIR).glob(".*.tmp"):
         stray.unlink()  # temp files of a killed run (no other build can be writing: we hold the lock)
