@@ -96,22 +96,20 @@ def test_a_shape_context_cache_folder_linked_out_of_the_dataset_is_refused(tmp_p
 
 def test_build_into_a_folder_of_ones_own_files_is_refused_before_replacing_any(tmp_path):
     """``--out`` at a non-empty folder that is not a dataset (no manifest): its rig.json was replaced."""
-    from datagen.dataset.build import _cameras, _refuse_foreign_files, build
+    from datagen.dataset.build import _refuse_foreign_files, build
     from datagen.dataset.config import load_config
-    from models.camera import save_rig
 
-    config = load_config("tiny")
     mine = tmp_path / "captures"
     mine.mkdir()
     (mine / "rig.json").write_text('{"my": "calibrated rig"}')
-    with pytest.raises(ValueError, match=r"captures: not a dataset folder \(no manifest.json\) and not empty "
-                                         r"\(rig.json\)"):
-        build(config, out=mine, progress=False)
+    with pytest.raises(ValueError, match=r"captures: not a dataset folder \(no manifest.json, no shards/\) and not "
+                                         r"empty \(rig.json\)"):
+        build(load_config("tiny"), out=mine, progress=False)
     assert (mine / "rig.json").read_text() == '{"my": "calibrated rig"}'
     assert sorted(p.name for p in mine.iterdir()) == [".lock", "rig.json"]
-    killed = tmp_path / "killed"                          # what a build killed before its manifest leaves
+    killed = tmp_path / "killed"              # a build killed before its manifest, or one whose manifest was deleted
     (killed / "shards").mkdir(parents=True)
-    (killed / ".lock").write_text("")
-    (killed / ".manifest.json.x.tmp").write_text("{")
-    save_rig(killed / "rig.json", _cameras(config))
-    _refuse_foreign_files(killed, config)
+    for name in (".lock", "rig.json", "dataset.h5", ".manifest.json.x.tmp"):
+        (killed / name).write_text("")
+    _refuse_foreign_files(killed)
+    _refuse_foreign_files(tmp_path / "killed" / "shards")      # empty

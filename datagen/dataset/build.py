@@ -210,23 +210,18 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
 
 
 # ------------------------------------------------------------------------------------- one task
-def _refuse_foreign_files(folder: Path, config: DatasetConfig) -> None:
-    """A folder without a manifest may hold only what a killed build of this config left: ``--out`` pointed at
-    a folder of one's own would otherwise have its ``rig.json`` / ``dataset.h5`` replaced."""
-    from models.camera import load_rig
+def _refuse_foreign_files(folder: Path) -> None:
+    """A folder that no build has used (no manifest, no ``shards/``: a build makes that first) must be empty
+    but for the lock: ``--out`` pointed at a folder of one's own would have its ``rig.json`` or
+    ``dataset.h5`` replaced. (A dataset whose manifest was deleted to rebuild it keeps its ``shards/``.)"""
     from models.folder_lock import LOCK_NAME
 
+    if (folder / fmt.SHARD_DIR).is_dir():
+        return
     for p in sorted(folder.iterdir()):
-        if p.name in (LOCK_NAME, fmt.SHARD_DIR) or (p.name.startswith(".") and p.name.endswith(".tmp")):
-            continue
-        if p.name == fmt.RIG and p.is_file() and not p.is_symlink():
-            try:
-                if [c.to_dict() for c in load_rig(p)] == [c.to_dict() for c in _cameras(config)]:
-                    continue                                   # ours: written just before the manifest
-            except ValueError:
-                pass
-        raise ValueError(f"{folder}: not a dataset folder (no {fmt.MANIFEST}) and not empty ({p.name}); "
-                         "building would replace files in it: choose a new or empty --out")
+        if p.name != LOCK_NAME and not (p.name.startswith(".") and p.name.endswith(".tmp")):
+            raise ValueError(f"{folder}: not a dataset folder (no {fmt.MANIFEST}, no {fmt.SHARD_DIR}/) and not "
+                             f"empty ({p.name}); building would replace files in it: choose a new or empty --out")
 
 
 def _cameras(config: DatasetConfig):
@@ -491,7 +486,7 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
 
     t_start = time.perf_counter()
     if not (folder / fmt.MANIFEST).exists():
-        _refuse_foreign_files(folder, config)
+        _refuse_foreign_files(folder)
     (folder / fmt.SHARD_DIR).mkdir(parents=True, exist_ok=True)
     for stray in (folder / fmt.SHARD_DIR).glob(".*.tmp"):
         stray.unlink()  # temp files of a killed run (no other build can be writing: we hold the lock)
