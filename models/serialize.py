@@ -186,7 +186,7 @@ class _Reader:
         if not isinstance(key, str) or key == STATE_MEMBER or key not in self.npz.files:
             raise SerializationError(f"{self.path}: array {key!r} missing")
         if key not in self.cache:
-            a = self.npz[key]   # allow_pickle=False: an object array raises here
+            a = _read_member(self.npz, key, self.path)
             if a.dtype.kind not in _KINDS and not a.dtype.names:
                 raise SerializationError(f"{self.path}: array {key!r} has dtype {a.dtype}")
             self.cache[key] = a
@@ -200,6 +200,15 @@ class _Reader:
         if not 0 <= start <= stop <= len(a):
             raise SerializationError(f"{self.path}: rows {start}:{stop} out of range for {ref[0]!r} ({len(a)} rows)")
         return a[start:stop]
+
+
+def _read_member(npz, key: str, path) -> np.ndarray:
+    """One array of the zip; a damaged member, header or an unsupported zip compression is a
+    SerializationError naming it (allow_pickle=False: an object array is refused here too)."""
+    try:
+        return npz[key]
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, NotImplementedError) as exc:
+        raise SerializationError(f"{path}: member {key!r} unreadable ({exc})") from None
 
 
 def _fail(r: _Reader, msg: str):
@@ -345,8 +354,9 @@ def load(path: str | os.PathLike) -> Any:
     with npz:
         if STATE_MEMBER not in npz.files:
             raise SerializationError(f"{path}: no {STATE_MEMBER} member: not a hullforge model file")
+        raw = _read_member(npz, STATE_MEMBER, path).tobytes()
         try:
-            state = json.loads(npz[STATE_MEMBER].tobytes().decode("utf-8"))
+            state = json.loads(raw.decode("utf-8"))
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             raise SerializationError(f"{path}: {STATE_MEMBER} is not JSON ({exc})") from None
         if not isinstance(state, dict) or state.get("format") != FORMAT:

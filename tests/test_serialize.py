@@ -168,3 +168,27 @@ def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refuse
             state["root"]["state"]["$dict"]["tree_"]["$sklearn_tree"][field] = value
         with pytest.raises(SerializationError, match="bad.npz: tree sizes out of range"):
             serialize.load(_rewrite(tree, tmp_path / "bad.npz", edit))
+
+
+def test_a_member_zip_cannot_read_is_a_serialization_error_naming_it(tmp_path):
+    """An unsupported compression method (or a broken .npy header) raised NotImplementedError / a bare
+    ValueError from zipfile and numpy: an internal error instead of the file's own."""
+    import struct
+
+    path = serialize.dump({"w": np.arange(100)}, tmp_path / "s.npz")
+    data = bytearray(path.read_bytes())
+    for sig, at in ((b"PK\x03\x04", 8), (b"PK\x01\x02", 10)):     # local and central headers: method 99
+        i = data.find(sig)
+        while i >= 0:
+            data[i + at:i + at + 2] = struct.pack("<H", 99)
+            i = data.find(sig, i + 4)
+    (tmp_path / "bad.npz").write_bytes(bytes(data))
+    with pytest.raises(SerializationError, match=r"bad.npz: member '__state__' unreadable \(That compression"):
+        serialize.load(tmp_path / "bad.npz")
+    key = json.loads(np.load(path)[serialize.STATE_MEMBER].tobytes())["root"]["$dict"]["w"]["$array"]
+    with zipfile.ZipFile(path) as zin, zipfile.ZipFile(tmp_path / "hdr.npz", "w") as zout:
+        for info in zin.infolist():
+            blob = zin.read(info)
+            zout.writestr(info, blob.replace(b"'descr'", b"'dexcr'") if info.filename == f"{key}.npy" else blob)
+    with pytest.raises(SerializationError, match=rf"hdr.npz: member '{key}' unreadable"):
+        serialize.load(tmp_path / "hdr.npz")
