@@ -348,6 +348,9 @@ def test_deeply_nested_json_gives_the_file_s_own_error(tmp_path):
     (tmp_path / "manifest.json").write_text(deep)
     with pytest.raises(DatasetError, match="manifest.json: not valid JSON"):
         read_manifest(tmp_path)
+    from training.reader import open_dataset
+    with pytest.raises(DatasetError, match="manifest.json: not valid JSON"):
+        open_dataset(tmp_path)
     (tmp_path / "map.json").write_text(deep)
     with pytest.raises(MaskError, match="map.json: cannot read the camera map"):
         parse_camera_map(str(tmp_path / "map.json"))

@@ -118,8 +118,8 @@ def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
                                 f"'hullforge datasets build')")
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise DatasetError(f"{mpath}: not valid JSON ({exc})") from exc
+    except (ValueError, RecursionError) as exc:  # RecursionError: nested too deeply for the parser
+        raise DatasetError(f"{mpath}: not valid JSON ({type(exc).__name__}: {str(exc)[:100]})") from None
     fmt.validate_manifest(manifest, mpath, root)
     return Dataset(root=root, manifest=manifest, manifest_sha256=sha256_file(mpath), verify=verify,
                    sc_cache=sc_cache)
