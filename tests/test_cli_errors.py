@@ -191,6 +191,7 @@ def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, cap
 @pytest.mark.parametrize("argv, msg", [
     (["train", "--voxels-per-frame", "-5"], "--voxels-per-frame: expected a number of voxels >= 0"),
     (["train", "--seed", "-1"], "--seed: expected an integer in [0, 2**63), found -1"),
+    (["train", "--workers", "0"], "--workers: expected a number of processes in [1, 256], found 0"),
     (["evaluate", "--max-frames", "0"], "--max-frames: expected a number of frames >= 1, found 0"),
     (["evaluate", "--max-frames", "-1"], "--max-frames: expected a number of frames >= 1, found -1"),
     (["evaluate", "--yaw-continuity", "nan"], "--yaw-continuity: expected a finite score per radian >= 0"),

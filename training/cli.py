@@ -43,6 +43,8 @@ def _train(args) -> int:
                          f"{args.voxels_per_frame}")
     if not 0 <= args.seed < 2**63:
         raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
+    if not 1 <= args.workers <= 256:
+        raise ValueError(f"--workers: expected a number of processes in [1, 256], found {args.workers}")
     if args.backend == "dask" and not args.scheduler:
         print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
               file=sys.stderr)
