@@ -287,7 +287,7 @@ def test_v2_contexts_are_computed_from_the_voxels_and_cached(dataset_v2, monkeyp
     np.testing.assert_array_equal(recs[1]["shape_context"], expect)
     assert recs[1]["shape_context"].shape == (80, 1600)
     np.testing.assert_allclose(recs[1]["shape_context"].astype(np.float64).sum(axis=1), 1.0, atol=1e-2)
-    cached = sorted((dataset_v2 / fmt.CACHE_DIR / "shape_context").glob("*.npy.gz"))
+    cached = sorted((dataset_v2 / fmt.CACHE_DIR / "shape_context").glob("*" + fmt.CACHE_SUFFIX))
     assert len(cached) == len(ds.tasks("train")) and cached[0].name.split("-")[0] in {
         t["sha256"] for t in ds.tasks("train")}
     calls = []
@@ -340,7 +340,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
     assert calls == [] and a["voxels_per_frame"] == 17
     np.testing.assert_array_equal(a["shape_context"], full["shape_context"])
     np.testing.assert_array_equal(a["label"], full["label"])
-    cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*.npy.gz"))
+    cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*" + fmt.CACHE_SUFFIX))
     assert len(cached) == len(open_dataset(ds_dir).tasks("train"))
     monkeypatch.setattr("training.reader._frame_rows", lambda job: pytest.fail("recomputed"))
     b = load_split(ds_dir, "train", fields, **kw())   # from the rows cache

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from training import evaluate as ev
-from training.reader import open_dataset, parse_bytes
+from training.reader import open_dataset, parse_bytes, shared_workers
 
 __all__ = ["train", "fit_orientation", "fit_parts", "parallel_context", "MODEL_NAMES", "ARTIFACT_NAMES"]
 
@@ -197,7 +197,7 @@ def train(dataset, models=MODEL_NAMES, *, max_memory="4GB", backend: str = "loca
     if bad:
         raise ValueError(f"unknown model(s) {bad}; expected some of {MODEL_NAMES}")
     ds = open_dataset(dataset)
-    with _background_rvm(ds, models, rvm_params, overlap and workers > 1) as rvm_job:
+    with _background_rvm(ds, models, rvm_params, overlap and workers > 1) as rvm_job, shared_workers(workers):
         return _train(ds, models, max_memory=max_memory, backend=backend, scheduler=scheduler, artifacts=artifacts,
                       voxels_per_frame=voxels_per_frame, eval_voxels_per_frame=eval_voxels_per_frame, seed=seed,
                       rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params, workers=workers,

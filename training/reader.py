@@ -20,6 +20,7 @@ changed shard is a ``DatasetError`` naming it. Paths come from ``models.dataset_
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 from collections import deque
@@ -154,12 +155,14 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     if unknown:
         raise ValueError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
     tasks = ds.tasks(split)
-    pool = None
+    pool = own = None
     window: deque = deque()  # shards read, their shape-context rows computing in the pool
     try:
         for ti, task in enumerate(progress(tasks, desc=f"read {ds.name}/{split}", unit="shard")):
             if pool is None and workers > 1 and sample_select is not None and sc_rows and "shape_context" in fields:
-                pool = _pool(workers)
+                pool = _SHARED.get(int(workers))
+                if pool is None:
+                    pool = own = _pool(workers)
             window.append(_prepare(ds, split, ti, task, fields, sample_select, sc_rows, pool))
             # workers + 1 shards in flight keep every worker busy while this process reads and yields
             if len(window) > (workers if pool is not None else 0):
@@ -169,8 +172,8 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     finally:
         for shard in window:
             shard.h.close()
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+        if own is not None:
+            own.shutdown(cancel_futures=True)
 
 
 @dataclass
@@ -262,6 +265,25 @@ def _full_cache(ds: Dataset, task: dict, h) -> Path:
     return fmt._cache_path(ds.root, task, h)
 
 
+#: workers -> the pool of an enclosing `shared_workers`
+_SHARED: dict = {}
+
+
+@contextlib.contextmanager
+def shared_workers(workers: int):
+    """Reads inside the block share one pool of ``workers`` processes instead of spawning one per read
+    (``train`` reads val, test and train; each spawn re-imports numpy and the kernels, ~2 s)."""
+    if workers <= 1 or int(workers) in _SHARED:
+        yield
+        return
+    pool = _SHARED[int(workers)] = _pool(workers)
+    try:
+        yield
+    finally:
+        del _SHARED[int(workers)]
+        pool.shutdown(cancel_futures=True)
+
+
 def _pool(workers: int):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -284,7 +306,7 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool):
     if ds.sc_cache and task.get("sha256"):
         full = _full_cache(ds, task, h)
         digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
-        path = full.with_name(full.name.replace(".npy.gz", f"-rows-{digest}.npy.gz"))
+        path = full.with_name(full.name.replace(fmt.CACHE_SUFFIX, f"-rows-{digest}{fmt.CACHE_SUFFIX}"))
         a = fmt.read_cached_array(path, shape)
         if a is not None:
             return a
@@ -320,6 +342,22 @@ def _frame_rows(job) -> np.ndarray:
 
     points, rows, root, yaw, cfg = job
     return shape_context(points, np.arange(len(points)), root, yaw, config=cfg, rows=rows).astype(np.float16)
+
+
+#: float16 bit pattern -> its float32 value (numpy's own conversion, tabulated: a lookup is ~2x faster)
+_F16_TO_F32 = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
+
+
+def _to_float32(parts: list) -> np.ndarray:
+    """float16 (k, D) blocks -> one (n, D) float32 array, converted straight into place (no float32 copy
+    per frame, then a second one for the concatenation)."""
+    n = sum(len(p) for p in parts)
+    out = np.empty((n,) + parts[0].shape[1:], dtype=np.float32)
+    row = 0
+    for p in parts:
+        np.take(_F16_TO_F32, np.asarray(p, dtype=np.float16).view(np.uint16), out=out[row:row + len(p)])
+        row += len(p)
+    return out
 
 
 def _sample_nbytes(fields, sc_dim: int) -> int:
@@ -389,8 +427,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
         for f in frame_fields:
             frame_out[f].append(rec[f])
         for f in sample_fields:
-            a = rec[f]
-            sample_out[f].append(a.astype(np.float32) if f == "shape_context" else a)
+            sample_out[f].append(rec[f])
         if sample_fields:
             fos.append(np.full(len(rec[sample_fields[0]]), row, np.int64))
         keys.append(rec["_task"])
@@ -398,7 +435,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     assert all(key in task_ids for key in keys)
     out = {f: np.stack(v) for f, v in frame_out.items()}
     for f, v in sample_out.items():
-        out[f] = np.concatenate(v)
+        out[f] = _to_float32(v) if f == "shape_context" else np.concatenate(v)
     if sample_fields:
         out["frame_of_sample"] = np.concatenate(fos)
     out["task"] = np.array(keys)
