@@ -25,6 +25,7 @@ import os
 import platform
 import re
 import shutil
+import stat
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -301,6 +302,7 @@ def save_file(
     name_dir = path_under(root, name)
     name_dir.mkdir(exist_ok=True)
     path_under(root, name)  # not swapped for a symlink meanwhile
+    _remove_stale_temps(name_dir)
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=name_dir))
     try:
         set_default_mode(tmp)          # published as the version folder: the umask's mode, not mkdtemp's 0700
@@ -339,6 +341,25 @@ def save_file(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+#: A save's temp folder untouched this long belongs to a killed save (a save writes for seconds).
+STALE_TEMP_SECONDS = 6 * 3600
+
+
+def _remove_stale_temps(name_dir: Path) -> None:
+    """Delete ``.tmp-*`` folders a killed save left (each can hold a 290 MB forest); only real folders
+    (never through a symlink) not modified for ``STALE_TEMP_SECONDS``, so a concurrent save keeps its own."""
+    import time
+
+    now = time.time()
+    for p in name_dir.glob(".tmp-*"):
+        try:
+            st = p.lstat()
+        except OSError:
+            continue
+        if stat.S_ISDIR(st.st_mode) and now - st.st_mtime > STALE_TEMP_SECONDS:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _find_version_dir(name: str, version: str | int, root: Path) -> Path:

@@ -7,6 +7,7 @@ import os
 import pickle
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -286,3 +287,26 @@ def test_card_fields_of_the_wrong_type_make_the_card_invalid(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "v0001" not in out and "v0002" in out and out.splitlines()[-1].rstrip().endswith("?")
     assert load("m", root=tmp_path)[1]["version"] == v2.name
+
+
+def test_a_killed_saves_temp_folder_is_removed_by_the_next_save_but_not_a_fresh_one_or_a_link(tmp_path):
+    """A save killed mid-write leaves ``.tmp-*`` (a forest is ~290 MB); the next save of that name removes
+    the stale ones, never a concurrent save's fresh folder nor anything a planted link points at."""
+    root = tmp_path / "store"
+    save({"w": np.arange(3)}, "m", root)
+    stale, fresh = root / "m" / ".tmp-killed", root / "m" / ".tmp-running"
+    for d in (stale, fresh):
+        d.mkdir()
+        (d / "model.npz").write_bytes(b"partial")
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("mine")
+    (root / "m" / ".tmp-link").symlink_to(outside, target_is_directory=True)
+    old = time.time() - 7 * 3600
+    os.utime(stale, (old, old))
+    os.utime(root / "m" / ".tmp-link", (old, old), follow_symlinks=False)
+    os.utime(outside, (old, old))
+    vdir = save({"w": np.arange(4)}, "m", root)
+    assert vdir.name == "v0002" and load("m", root=root)[0]["w"].tolist() == [0, 1, 2, 3]
+    assert not stale.exists() and (fresh / "model.npz").read_bytes() == b"partial"
+    assert (outside / "keep.txt").read_text() == "mine" and (root / "m" / ".tmp-link").is_symlink()
