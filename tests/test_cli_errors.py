@@ -158,19 +158,25 @@ def test_atomic_writes_use_the_umask_not_0600(tmp_path):
         os.umask(old)
 
 
-def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, capsys, tmp_path):
-    """--chunk 0 / --seed -1 are named before any model loads; --seed reaches the one-frame estimator (it
-    used to be honoured only for sequences, so one frame silently ran with seed 0)."""
+def _rig_and_masks(folder: Path):
+    """A 64 x 48 default rig saved as ``folder/rig.json`` and one valid mask PNG per camera beside it."""
     from PIL import Image
 
-    from models.pose import PoseEstimator
-
     cams = default_rig(64, 48, f=50.0)
-    rig = save_rig(tmp_path / "rig.json", cams)
+    rig = save_rig(folder / "rig.json", cams)
     for c in cams:
         m = np.zeros((48, 64), np.uint8)
         m[10:40, 25:40] = 255
-        Image.fromarray(m).save(tmp_path / f"{c.name}.png")
+        Image.fromarray(m).save(folder / f"{c.name}.png")
+    return cams, rig
+
+
+def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, capsys, tmp_path):
+    """--chunk 0 / --seed -1 are named before any model loads; --seed reaches the one-frame estimator (it
+    used to be honoured only for sequences, so one frame silently ran with seed 0)."""
+    from models.pose import PoseEstimator
+
+    cams, rig = _rig_and_masks(tmp_path)
     seen = {}
 
     def fake_load(*a, **kw):
@@ -208,14 +214,7 @@ def test_train_and_evaluate_numbers_are_checked_before_any_work(capsys, tmp_path
 def test_an_output_path_that_is_an_input_is_refused_and_the_input_kept(tmp_path, capsys):
     """Careless paths: ``pose --out rig.json`` (the rig), ``--png`` next to a mask named like the result, and
     ``rig import-calib --out calib.txt`` / ``--report`` = ``--out`` used to replace the input or the rig."""
-    from PIL import Image
-
-    cams = default_rig(64, 48, f=50.0)
-    rig = save_rig(tmp_path / "rig.json", cams)
-    for c in cams:
-        m = np.zeros((48, 64), np.uint8)
-        m[10:40, 25:40] = 255
-        Image.fromarray(m).save(tmp_path / f"{c.name}.png")
+    cams, rig = _rig_and_masks(tmp_path)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     pose = ["pose", "--silhouettes", str(tmp_path), "--cameras", str(rig), "--artifacts", str(tmp_path / "none")]
     calib = tmp_path / "calib.txt"
