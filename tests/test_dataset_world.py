@@ -62,6 +62,27 @@ def test_mirror_copies_stay_in_their_sources_split():
     assert not any(q.endswith("_mirror") for q in seqs0)
 
 
+def test_builtin_split_trains_on_every_kind_of_motion():
+    from datagen.dataset.manifest import split_sequences
+    from datagen.mocap.motions import BUILTIN, FAMILY
+
+    fractions = {"train": 0.5, "val": 0.25, "test": 0.25}
+    for seed in range(12):
+        sp = split_sequences(list(BUILTIN), fractions, seed, families=FAMILY)
+        assert sorted(sp) == sorted(BUILTIN)
+        assert [list(sp.values()).count(k) for k in ("train", "val", "test")] == [10, 5, 5], seed
+        assert {FAMILY[q] for q, k in sp.items() if k == "train"} == set(FAMILY.values()), seed
+        assert sp == split_sequences(list(BUILTIN), fractions, seed, families=FAMILY)
+    # the plan uses it for the built-in library, mirrors following their sources
+    _, split, seqs, _ = B.plan(_cfg())
+    assert {seqs[q]["family"] for q in split["train"]["sequences"]} == set(FAMILY.values())
+    # without families the split is the plain seeded cut, unchanged (BVH datasets keep their splits)
+    plain = split_sequences(list(BUILTIN), fractions, 0)
+    assert sorted(q for q, k in plain.items() if k == "test") == ["jog", "jog_diagonal", "jump", "run", "squat"]
+    with pytest.raises(ValueError, match="no family"):
+        split_sequences(["a", "b"], fractions, 0, families={"a": "x"})
+
+
 def test_yaw_covers_the_circle_and_is_reproducible():
     c = _cfg()
     yaws = np.array([B.world_params(c, s, f"seq{i}")["yaw_deg"] for s in range(3) for i in range(40)])

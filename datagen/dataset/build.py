@@ -83,10 +83,11 @@ def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
 def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
     m = config.motions
     if src == "builtin":
-        from datagen.mocap.motions import BUILTIN, builtin_n_frames
+        from datagen.mocap.motions import BUILTIN, FAMILY, builtin_n_frames
 
         n = max(int(round(m.builtin_seconds * m.fps)), 2)
-        return {k: {"source": f"builtin:{k}", "n_frames": builtin_n_frames(k, n)} for k in BUILTIN}, []
+        return {k: {"source": f"builtin:{k}", "n_frames": builtin_n_frames(k, n), "family": FAMILY[k]}
+                for k in BUILTIN}, []
     from datagen.mocap.motions import motion_source
 
     motions, errors = motion_source(src, m.fps)
@@ -174,7 +175,9 @@ def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
     if not seqs:
         raise RuntimeError(f"dataset {config.name}: no usable motion under {config.resolved_motion_source()}"
                            f" ({len(errors)} errors: {errors[:3]})")
-    seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed)
+    families = {q: v["family"] for q, v in seqs.items() if "family" in v}
+    seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed,
+                                   families=families if len(families) == len(seqs) else None)
     m = config.motions
     if m.mirror:  # a mirror copy stays in its source's split: held-out motions never leak into train
         for q in list(seqs):

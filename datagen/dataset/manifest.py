@@ -46,14 +46,22 @@ def code_versions(body_card: dict) -> dict:
             "pyrender": _version("pyrender")}
 
 
-def split_sequences(names: list[str], fractions: dict, seed: int) -> dict[str, str]:
+def split_sequences(names: list[str], fractions: dict, seed: int, families: dict | None = None) -> dict[str, str]:
     """Sequence name -> split. Sorted names are shuffled by the dataset seed, then cut by fractions;
-    every split with a non-zero fraction gets at least one sequence when there are enough."""
+    every split with a non-zero fraction gets at least one sequence when there are enough.
+
+    families (name -> kind of motion, e.g. the built-in library's ``FAMILY``): stratify instead. The
+    families (and the names within each) are shuffled by the seed; the first of every family goes to
+    train, the others to whichever split is furthest below its share of the names dealt so far, so the
+    totals still follow the fractions and no kind of motion is held out entirely.
+    """
     names = sorted(names)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
+    want = {k: fractions[k] for k in ("train", "val", "test")}
+    if families is not None:
+        return _split_stratified(names, want, families, rng)
     order = [names[i] for i in rng.permutation(len(names))]
     n = len(order)
-    want = {k: fractions[k] for k in ("train", "val", "test")}
     counts = {k: int(round(v * n)) for k, v in want.items()}
     for k in ("val", "test"):
         if want[k] > 0 and counts[k] == 0 and n >= 3:
@@ -65,6 +73,26 @@ def split_sequences(names: list[str], fractions: dict, seed: int) -> dict[str, s
             out[name] = k
         i += counts[k]
     return out
+
+
+def _split_stratified(names: list[str], want: dict, families: dict, rng) -> dict[str, str]:
+    missing = [q for q in names if q not in families]
+    if missing:
+        raise ValueError(f"split_sequences: no family for {missing[:3]}")
+    kinds = sorted({str(families[q]) for q in names})
+    total = sum(want.values())
+    share = {k: v / total for k, v in want.items()} if total > 0 else {"train": 1.0, "val": 0.0, "test": 0.0}
+    dealt = {k: 0 for k in share}
+    out: dict[str, str] = {}
+    for kind in (kinds[i] for i in rng.permutation(len(kinds))):
+        members = [q for q in names if str(families[q]) == kind]
+        for j, q in enumerate(members[i] for i in rng.permutation(len(members))):
+            n = sum(dealt.values()) + 1
+            k = ("train" if j == 0 and share["train"] > 0
+                 else max(share, key=lambda s: (share[s] * n - dealt[s], s == "train")))
+            out[q] = k
+            dealt[k] += 1
+    return dict(sorted(out.items()))
 
 
 def new_manifest(config, body_card: dict, split: dict, tasks: list[dict], sequences: dict) -> dict:

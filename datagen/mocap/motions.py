@@ -388,6 +388,15 @@ BUILTIN: dict[str, Callable[[int, float], RigMotion]] = {
     "run": run, "turn": turn, "turn_right": turn_right, "jump": jump, "kick": kick, "squat": squat,
     "bend": bend, "reach": reach, "wave": wave, "box": box, "sit_down": sit_down, "arm_raise": arm_raise,
 }
+#: name -> family: the kind of motion, so a split can keep every kind in its train part (a seeded shuffle
+#: of 20 names once sent all four running gaits to val and test, and the models never saw a run).
+FAMILY: dict[str, str] = {
+    **dict.fromkeys(("walk", "walk_slow", "walk_fast", "walk_curve_left", "walk_curve_right"), "walk"),
+    **dict.fromkeys(("jog", "jog_slow", "jog_diagonal", "run"), "run"),
+    **dict.fromkeys(("turn", "turn_right"), "turn"),
+    **dict.fromkeys(("jump", "kick", "squat", "bend", "sit_down"), "legs"),
+    **dict.fromkeys(("reach", "wave", "box", "arm_raise"), "arms"),
+}
 #: Motions that need longer than the default sequence to show what they are (a full turn; sitting down
 #: and staying seated): their frame count is this times the default.
 DURATION_FACTOR: dict[str, float] = {"turn": 1.5, "turn_right": 1.5, "sit_down": 1.5}
