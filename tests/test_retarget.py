@@ -118,6 +118,18 @@ def test_resample_and_amc2bvh_rate(rest):
     assert not np.allclose(kept.root_position[0, :2], 0)
 
 
+@needs_cmu
+def test_resample_fast_path_is_scipys_slerp_bit_for_bit(rest):
+    """The fast path slerps only the source frames each output frame needs, all bones at once."""
+    H, T = rest
+    r = rt.retarget(load_bvh(CMU / "mb_verbatim" / "01_01.bvh", max_frames=400), H, T, rt.RetargetConfig(fps=None))
+    for fps_out in (30.0, 24.0, 50.0):
+        fast = rt.resample(r.rotations, r.root_position, r.fps, fps_out)
+        ref = rt.resample(r.rotations, r.root_position, r.fps, fps_out, reference=True)
+        assert fast[0].shape == ref[0].shape and fast[0].shape[0] > 50
+        assert np.array_equal(fast[0], ref[0]) and np.array_equal(fast[1], ref[1])
+
+
 def test_resample_slerps_midpoints():
     R = Rotation.from_euler("z", [[0.0], [90.0]], degrees=True).as_matrix().reshape(2, 1, 3, 3)
     root = np.array([[0.0, 0, 0], [1.0, 2, 3]])

@@ -332,19 +332,17 @@ def resample(rotations: np.ndarray, root: np.ndarray, fps_in: float, fps_out: fl
         for b in range(rotations.shape[1]):
             rot[:, b] = Slerp(t_in, Rotation.from_matrix(rotations[:, b]))(t_out).as_matrix()
         return rot, pos
-    # scipy's Slerp, step for step, over every bone at once (one Rotation of B x F instead of B Slerps):
-    # the same elementwise operations on the same values, so the same bits, ~10x faster.
+    # scipy's Slerp, step for step, over every bone at once (one Rotation of B x n_out instead of B Slerps),
+    # on only the source frames each output frame interpolates between (a quarter of them from 120 to
+    # 30 fps): the same elementwise operations on the same values, so the same bits, ~40x faster.
     B = rotations.shape[1]
     ind = np.searchsorted(t_in, t_out) - 1
     ind[t_out == t_in[0]] = 0
     alpha = (t_out - t_in[ind]) / np.diff(t_in)[ind]
-    r = Rotation.from_matrix(np.swapaxes(rotations, 0, 1).reshape(-1, 3, 3))   # bone-major (B * F)
-    start = (np.arange(B)[:, None] * F + np.arange(F - 1)[None]).ravel()
-    r0 = r[start]
-    rotvecs = (r0.inv() * r[start + 1]).as_rotvec()                            # (B * (F - 1), 3)
-    sel = (np.arange(B)[:, None] * (F - 1) + ind[None]).ravel()
-    steps = Rotation.from_rotvec(rotvecs[sel] * np.tile(alpha, B)[:, None])
-    rot = (r0[sel] * steps).as_matrix().reshape(B, n_out, 3, 3)
+    r0 = Rotation.from_matrix(np.swapaxes(rotations[ind], 0, 1).reshape(-1, 3, 3))       # bone-major
+    r1 = Rotation.from_matrix(np.swapaxes(rotations[ind + 1], 0, 1).reshape(-1, 3, 3))
+    steps = Rotation.from_rotvec((r0.inv() * r1).as_rotvec() * np.tile(alpha, B)[:, None])
+    rot = (r0 * steps).as_matrix().reshape(B, n_out, 3, 3)
     return np.ascontiguousarray(np.swapaxes(rot, 0, 1)), pos
 
 
@@ -427,7 +425,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
         lowest = np.minimum(heads[..., 2].min(axis=-1), tails[..., 2].min(axis=-1))
         sunk = below_floor(lowest, margin)
     else:
-        sunk = np.zeros(0, bool)
+        lowest, sunk = np.zeros(0), np.zeros(0, bool)
     keep &= ~sunk
     kept = np.flatnonzero(keep)
     if len(kept) and np.any(np.diff(kept) > 1):
@@ -442,7 +440,9 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     if cfg.ground and F:                    # at the source rate: the shift does not depend on fps
         clearance = rest_lowest_joint(rest_heads, rest_tails) if cfg.floor_clearance is None \
             else float(cfg.floor_clearance)
-        shift = clearance - lowest_joint_percentile(rest_heads, rest_tails, R, root)
+        # = lowest_joint_percentile(rest_heads, rest_tails, R, root): a joint's z does not depend on the
+        # root's x, y, so the kept frames' lowest z above are those numbers, bit for bit
+        shift = clearance - float(np.percentile(lowest[kept], GROUND_PERCENTILE))
         root[:, 2] += shift
 
     fps = cfg.fps or fps_in
