@@ -157,3 +157,16 @@ def test_huge_plan_refused_quickly(monkeypatch, tmp_path):
     pattern = rf"big\.toml: field 'subjects.count': expected a plan of at most {MAX_TASKS}"
     with pytest.raises(ConfigError, match=pattern):
         plan(c)
+
+
+def test_auto_source_that_falls_back_to_builtin_is_another_dataset_id(tmp_path, monkeypatch):
+    """Same config, other data: the id tells a fresh clone's default (built-in motions) from the CMU one."""
+    monkeypatch.setenv("HULLFORGE_SHARED", str(tmp_path))
+    c = load_config("default")
+    assert c.motions.source == "auto" and c.resolved_motion_source() == "builtin"
+    assert c.dataset_id == f"default-{c.sha256()[:12]}-builtin"
+    (tmp_path / "mocap" / "cmu").mkdir(parents=True)
+    c2 = load_config("default")
+    assert c2.sha256() == c.sha256() and c2.dataset_id == f"default-{c.sha256()[:12]}"
+    tiny = load_config("tiny")  # an explicit "builtin" source is in the config itself
+    assert tiny.motions.source == "builtin" and tiny.dataset_id == f"tiny-{tiny.sha256()[:12]}"

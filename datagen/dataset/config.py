@@ -163,7 +163,11 @@ class DatasetConfig:
 
     @property
     def dataset_id(self) -> str:
-        return f"{self.name}-{self.sha256()[:12]}"
+        """``name-<config sha256[:12]>``, plus ``-builtin`` where ``source = "auto"`` found no BVH folder: the
+        same config then makes other data (a fresh clone's default is not the CMU default), and the id is
+        what model cards and reports name."""
+        tag = "-builtin" if self.motions.source == "auto" and self.resolved_motion_source() == "builtin" else ""
+        return f"{self.name}-{self.sha256()[:12]}{tag}"
 
     def subject_split(self, subject: int) -> str:
         s = self.subjects.split
