@@ -137,12 +137,14 @@ def _evaluate(args) -> int:
         raise ValueError(f"--max-frames: expected a number of frames >= 1, found {args.max_frames}")
     if not (math.isfinite(args.yaw_continuity) and args.yaw_continuity >= 0):
         raise ValueError(f"--yaw-continuity: expected a finite score per radian >= 0, found {args.yaw_continuity}")
+    if not (math.isfinite(args.max_turn) and 0 <= args.max_turn <= 36000):
+        raise ValueError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
     res = evaluate(Path(args.dataset), parts=args.parts, orientation=args.orientation, split=args.split,
                    artifacts=args.artifacts, report=Path(args.report) if args.report else None,
                    calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
                    save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
                    yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity,
-                   bvh_dir=_bvh_dir(args))
+                   bvh_dir=_bvh_dir(args), max_turn_deg_s=args.max_turn)
     m, cal = res["models"], res["calibration"]
     print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
           f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"
@@ -171,6 +173,8 @@ def _bvh_dir(args):
 
 def register(subparsers) -> None:
     """Add ``train``, ``evaluate`` and ``models list`` to the ``hullforge`` parser."""
+    from models.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
+
     t = subparsers.add_parser("train", help="fit orientation regressors and part classifiers on a dataset",
                               description="Fit on the train split, score on val and test, save versioned "
                                           "artifacts and write a Markdown report.")
@@ -223,6 +227,9 @@ def register(subparsers) -> None:
                         "offsets) by part-classifier confidence (rows 'pred+yaw')")
     e.add_argument("--yaw-continuity", type=float, default=0.0,
                    help="with --yaw-hypotheses: score lost per radian of yaw jump between frames (default 0)")
+    e.add_argument("--max-turn", type=float, default=DEFAULT_MAX_TURN_DEG_S, metavar="DEG_S",
+                   help="rows 'pred+seq': front/back flips of the predicted yaw resolved along each sequence, "
+                        f"assuming no faster turn than this (default {DEFAULT_MAX_TURN_DEG_S:g} deg/s; 0: off)")
     e.add_argument("--bvh", nargs="?", const="", default=None, metavar="DIR",
                    help="also write each sequence's estimated motion (predicted orientation) as BVH, "
                         "in DIR (default <report>/bvh)")

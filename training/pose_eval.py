@@ -41,6 +41,7 @@ from models.progress import progress
 from models.rotations import yaw_matrix
 from models.smoothing import jitter
 from models.voxels import VoxelGrid
+from models.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ EVAL_VOXELS_PER_FRAME = 400
 MAX_ORIENTATION_PLOTS = 12
 #: Orientation modes of the pose table: ground truth, the regressor's, and the regressor's with the yaw
 #: re-chosen among hypotheses (front/back flips and offsets) by part-classifier confidence.
-MODES = ("GT", "pred", "pred+yaw")
+MODES = ("GT", "pred", "pred+seq", "pred+yaw")
 
 
 class EvaluateError(HullforgeError):
@@ -71,12 +72,15 @@ class CalibrationError(EvaluateError):
     """No train split is available to calibrate the runtime settings on."""
 
 
-def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: int | None = None):
+def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: int | None = None,
+                with_masks: bool = True):
     """One dict per frame of ``split``: hull (VoxelGrid), sample_index (S,), orientation (3,), root (3,),
-    heads/tails (31, 3), joints (17, 3), subject, sequence, task key, masks (C, H, W) bool or None, and
-    shape_context (S, 1600) float32 if asked. Reads one shard at a time."""
+    heads/tails (31, 3), joints (17, 3), subject, sequence, task key, time (s, in the sequence), masks
+    (C, H, W) bool or None (always None without ``with_masks``), and shape_context (S, 1600) float32 if
+    asked. Reads one shard at a time."""
     n = 0
     widths = _rig_widths(ds)
+    fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
     for task in ds.tasks(split):
         with ds.open_shard(task, split) as h:  # verified and split-checked (training.reader)
             size = float(h.attrs["voxel_size"])
@@ -84,7 +88,7 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
             origin = read(h, "frames/grid_origin").astype(np.float64)
             fr = {k: read(h, FRAME_FIELDS[k]) for k in ("orientation", "root", "bone_heads", "bone_tails", "joints")}
             sidx = read(h, "samples/index")
-            has_masks = "silhouettes/masks" in h
+            has_masks = with_masks and "silhouettes/masks" in h
             sc = shape_contexts(h, ds.root, task, cache=ds.sc_cache) if with_shape_context else None
             cams = shard_cameras(h) if has_masks else None  # per-task rigs: sizes and count per shard
             for f in range(int(task["n_frames"])):
@@ -93,7 +97,8 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                      "orientation": fr["orientation"][f].astype(np.float64), "root": fr["root"][f].astype(np.float64),
                      "heads": fr["bone_heads"][f].astype(np.float64), "tails": fr["bone_tails"][f].astype(np.float64),
                      "joints": fr["joints"][f].astype(np.float64), "subject": int(task["subject"]),
-                     "sequence": str(task["sequence"]), "task": task["key"], "masks": None}
+                     "sequence": str(task["sequence"]), "task": task["key"], "masks": None,
+                     "time": (int(task.get("start", 0)) + f * int(task.get("stride") or 1)) / fps}
                 if has_masks:
                     bits = unpack_masks(h, read(h, "silhouettes/masks", f))
                     if cams is not None:
@@ -305,9 +310,33 @@ def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
     return resolve_yaw(est, pts, fr["sample_index"], angles)[0]
 
 
+def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,
+                          max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> list[np.ndarray]:
+    """The regressor's angles of every frame (as ``est.estimate_hull`` predicts them, in ``iter_frames``
+    order) with front/back flips resolved along each (subject, sequence) (``models.yaw_sequence``)."""
+    from models.descriptors import cylindrical_descriptor
+    from models.yaw_sequence import resolve_flips
+
+    angles, times, keys = [], [], []
+    for fr in iter_frames(ds, split, max_frames=max_frames, with_masks=False):
+        cyl = cylindrical_descriptor(fr["hull"].centres(), est.descriptor_config)
+        angles.append(np.asarray(est.orientation_model.predict(cyl[None]), dtype=np.float64)[0])
+        times.append(fr["time"])
+        keys.append((fr["subject"], fr["sequence"]))
+    out = [a.copy() for a in angles]
+    for key in dict.fromkeys(keys):
+        sel = [i for i, k in enumerate(keys) if k == key]
+        order = sorted(sel, key=lambda i: times[i])
+        yaw, _ = resolve_flips([angles[i][2] for i in order], [times[i] for i in order], max_turn_deg_s)
+        for i, y in zip(order, yaw, strict=True):
+            out[i][2] = y
+    return out
+
+
 def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
               n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None,
-              est_hyp: PoseEstimator | None = None, bvh_dir: Path | None = None):
+              est_hyp: PoseEstimator | None = None, bvh_dir: Path | None = None,
+              est_seq: PoseEstimator | None = None, seq_orientations: list | None = None):
     """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
 
     ``bvh_dir``: write each sequence's estimated motion (mode ``pred``) there as
@@ -319,6 +348,8 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
     ``orientation_pred``, ``subject``, ``sequence``, ``frame`` (index within the sequence).
     ``est_hyp``: also run mode ``pred+yaw`` -- the regressor's orientation with the yaw re-chosen among
     hypotheses by part confidence (``models.yaw_hypotheses``); its angles go to ``orientation_pred+yaw``.
+    ``est_seq`` + ``seq_orientations`` (:func:`sequence_orientations`): also run mode ``pred+seq``, the
+    regressor's orientation with front/back flips resolved along the sequence.
     """
     from training.figures import pose_figure
     from training.reader import iter_frames as reader_frames
@@ -328,7 +359,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
     last_task = None
     pictures = []
     col = defaultdict(list)
-    frame_in_seq = 0
+    frame_in_seq = n_seen = 0
     motion: dict = {"results": [], "on_subject": [], "key": None}
     strides = {t["key"]: int(t.get("stride") or 1) for t in ds.manifest["tasks"]}
     base_fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
@@ -355,7 +386,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
             if seq_changed:
                 flush_motion()
                 motion["key"] = (fr["subject"], fr["sequence"], fr["task"])
-                for e in (est_gt, est_pred, est_hyp):
+                for e in (est_gt, est_pred, est_hyp, est_seq):
                     if e is not None:
                         e.reset()
                         e._previous_yaw = None
@@ -368,6 +399,8 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         gt = fr["joints"]
         col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
         modes = [("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)]
+        if est_seq is not None:
+            modes.append(("pred+seq", est_seq, seq_orientations[n_seen]))
         if est_hyp is not None:
             modes.append(("pred+yaw", est_hyp, hypothesis_orientation(est_hyp, fr)))
         for mode, est, ori in modes:
@@ -400,6 +433,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
         col["sequence"].append(fr["sequence"])
         col["frame"].append(frame_in_seq)
         frame_in_seq += 1
+        n_seen += 1
     flush_motion()
     labels.close()
     if collect is not None:
@@ -478,6 +512,17 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         a = ori["all"]
         lines.append(f"| **all** | **{a['error_deg_x']:.2f}** | **{a['error_deg_y']:.2f}** | "
                      f"**{a['error_deg_z']:.2f}** | {a['n_frames']} |")
+        sq = ori.get("with_sequence_flips")
+        if sq:
+            lines += ["", f"With front/back flips resolved along each sequence (`models.yaw_sequence`, turns up to "
+                      f"{sq['max_turn_deg_s']:g} deg/s):", "",
+                      "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
+            for seq, m in sq["by_sequence"].items():
+                lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
+                             f"{m['n_frames']} |")
+            h = sq["all"]
+            lines.append(f"| **all** | **{h['error_deg_x']:.2f}** | **{h['error_deg_y']:.2f}** | "
+                         f"**{h['error_deg_z']:.2f}** | {h['n_frames']} |")
         hyp = ori.get("with_yaw_hypotheses")
         if hyp:
             lines += ["", "With the yaw re-chosen among hypotheses (the regressor's, its 180-degree flip, offsets "
@@ -498,8 +543,9 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines += [f"![{p}]({p})" for p in ori.get("pictures", [])] + [""]
     lines += ["## 3D pose", "",
               "Mean joint position error over the 17 evaluation joints (mm, world frame, no alignment), before "
-              "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation ('pred+yaw': "
-              "its yaw re-chosen among hypotheses by part confidence); "
+              "and after the skeleton fit, with the ground-truth (GT) and the predicted orientation ('pred+seq': "
+              "front/back flips resolved along the sequence; 'pred+yaw': its yaw re-chosen among hypotheses by "
+              "part confidence); "
               "'within 0.1 m' = fraction of joints closer than 0.1 m to the truth (Shotton's criterion); "
               "jitter = mean frame-to-frame acceleration of the fitted joints (mm per frame^2; the truth's in "
               "brackets).", "",
@@ -533,7 +579,7 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
              artifacts: Path | None = None, report: Path | None = None, calibrate_on: Path | None = None,
              save_runtime: bool = False, allow_mixed: bool = False, max_frames: int | None = None,
              n_pictures: int = 6, yaw_hypotheses: bool = False, yaw_continuity: float = 0.0,
-             bvh_dir: Path | bool | None = None) -> dict:
+             bvh_dir: Path | bool | None = None, max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> dict:
     """Score the chosen artifacts on ``split`` of ``dataset``; write ``pose.md`` + ``pose.json`` + PNGs under
     ``report`` (default ``reports/<dataset name>``); return the results (what ``pose.json`` holds).
 
@@ -541,6 +587,8 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     yaw_hypotheses: also score a third mode, ``pred+yaw`` (see :func:`run_split`); yaw_continuity: its score
     lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every sequence's
     estimated motion (predicted orientation) there as BVH (see :func:`run_split`); True: ``<report>/bvh``.
+    max_turn_deg_s: also score mode ``pred+seq`` (front/back flips resolved along each sequence,
+    ``models.yaw_sequence``) with this turn rate; 0: not.
     Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
     """
     from models import artifacts as art
@@ -585,6 +633,11 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
         est_hyp = PoseEstimator(omodel, pmodel, est_gt.prior, runtime=dict(runtime, yaw_continuity=yaw_continuity),
                                 cards=est_gt.cards)
 
+    est_seq = seq_ori = None
+    if max_turn_deg_s > 0:
+        est_seq = PoseEstimator(omodel, pmodel, est_gt.prior, runtime=runtime, cards=est_gt.cards)
+        seq_ori = sequence_orientations(est_seq, ds, split, max_frames, max_turn_deg_s)
+
     from training.report import report_dir
 
     out = Path(report) if report is not None else report_dir(ds.name)
@@ -594,7 +647,8 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
     col: dict = {}
     table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=out, n_pictures=n_pictures,
-                                max_frames=max_frames, collect=col, est_hyp=est_hyp, bvh_dir=bvh_dir)
+                                max_frames=max_frames, collect=col, est_hyp=est_hyp, bvh_dir=bvh_dir,
+                                est_seq=est_seq, seq_orientations=seq_ori)
 
     part_scores = {}
     stored = stored_part_metrics(ds, split, pmodel)
@@ -620,6 +674,8 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     for k in list(by_seq)[:MAX_ORIENTATION_PLOTS]:
         sel = keys == k
         preds = {oname: pred[sel]}
+        if col.get("orientation_pred+seq"):
+            preds[f"{oname} + sequence flips"] = np.stack(col["orientation_pred+seq"])[sel]
         if col.get("orientation_pred+yaw"):
             preds[f"{oname} + yaw hypotheses"] = np.stack(col["orientation_pred+yaw"])[sel]
         ori_pics.append(ev.plot_orientation(frames[sel], true[sel], preds,
@@ -627,6 +683,11 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
                                             f"root orientation, {split} {k}: truth vs {oname}").name)
     kind = str((ocard.get("params") or {}).get("kind", ""))
     ori = {"kind": kind, "all": ev.orientation_metrics(true, pred), "by_sequence": by_seq, "pictures": ori_pics}
+    if col.get("orientation_pred+seq"):
+        sq = np.stack(col["orientation_pred+seq"])
+        ori["with_sequence_flips"] = {"all": ev.orientation_metrics(true, sq),
+                                      "by_sequence": ev.orientation_by_sequence(true, sq, subj, seqs),
+                                      "max_turn_deg_s": max_turn_deg_s}
     if col.get("orientation_pred+yaw"):
         hyp = np.stack(col["orientation_pred+yaw"])
         ori["with_yaw_hypotheses"] = {"all": ev.orientation_metrics(true, hyp),
