@@ -107,8 +107,15 @@ def test_rf_and_svm_are_both_evaluable(trained, tmp_path, parts):
     for k in ("pipeline, GT orientation", "pipeline, pred orientation"):
         assert 0.05 < res["parts"][k]["accuracy"] <= 1
         assert set(res["parts"][k]["per_part"]) >= {"L_Knee", "R_Foot", "LU_Torso"}
-    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred"}
+    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred", "pred+seq"}
     assert all(0 < r["after_mm"] < 1000 for r in res["rows"])
+    # a sequence with no flip resolved is the regressor alone, the same numbers; a flipped one is not
+    by = {(r["orientation"], r["sequence"]): r for r in res["rows"]}
+    for (mode, seq), r in by.items():
+        if mode == "pred+seq":
+            same_yaw = r["orientation_err_deg"] == by[("pred", seq)]["orientation_err_deg"]
+            assert (r["after_mm"] == by[("pred", seq)]["after_mm"]) == same_yaw, seq
+    assert res["orientation"]["with_sequence_flips"]["all"]["n_frames"] == res["orientation"]["all"]["n_frames"]
     ori = res["orientation"]
     assert set(ori["by_sequence"]) and all(0 <= ori["all"][f"error_deg_{a}"] <= 180 for a in "xyz")
     for png in ("confusion_parts.png", "recall_parts.png"):
@@ -125,7 +132,7 @@ def test_val_split_pinned_versions_and_yaw_hypotheses(trained, tmp_path):
                      "--yaw-hypotheses") == 0
     res = json.loads((tmp_path / "pose.json").read_text())
     assert res["split"] == "val" and res["models"]["parts"]["version"] == "v0001"
-    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred", "pred+yaw"}
+    assert {r["orientation"] for r in res["rows"]} == {"GT", "pred", "pred+seq", "pred+yaw"}
     hyp = res["orientation"]["with_yaw_hypotheses"]["all"]
     assert hyp["n_frames"] == res["orientation"]["all"]["n_frames"] and 0 <= hyp["error_deg_z"] <= 180
     assert "pipeline, pred+yaw orientation" in res["parts"] and "re-chosen among hypotheses" in (

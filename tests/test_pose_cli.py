@@ -119,11 +119,11 @@ def test_evaluate_writes_table2_report(trained, tmp_path):
     root, ds = trained
     rep = tmp_path / "report"
     assert main(["evaluate", "--dataset", str(ds), "--artifacts", str(root), "--report", str(rep),
-                 "--save-runtime"]) == 0
+                 "--save-runtime", "--max-turn", "0"]) == 0
     md = (rep / "pose.md").read_text()
     assert "| GT |" in md and "| pred |" in md and "75.03" in md          # ours beside the paper's
     rows = json.loads((rep / "pose.json").read_text())["rows"]
-    assert {r["orientation"] for r in rows} == {"GT", "pred"}
+    assert {r["orientation"] for r in rows} == {"GT", "pred"}                # --max-turn 0: no 'pred+seq' rows
     for r in rows:
         assert 0 < r["before_mm"] < 1000 and 0 < r["after_mm"] < 1000 and 0 <= r["pck_after"] <= 1
     assert list(rep.glob("pose_*.png"))
