@@ -31,6 +31,9 @@ def register(subparsers) -> None:
     p.add_argument("--smooth", default=None, metavar="WINDOW[,ORDER]", help="also write Savitzky-Golay smoothed "
                    "motion (e.g. 7,2; off by default)")
     p.add_argument("--seed", type=int, default=0, help="voxel sampling seed (default 0)")
+    p.add_argument("--max-turn", type=float, default=120.0, metavar="DEG_S",
+                   help="a sequence's front/back flips of the predicted yaw are resolved assuming no faster turn "
+                        "than this at --fps (default 120 deg/s; 0: each frame on its own)")
     p.add_argument("--png", action="store_true", help="pictures: <out>.png for one frame; for a folder, "
                    "figures/ of the first, middle and last frame")
     p.add_argument("--rerender", action="store_true", help="render motion.bvh with the subject's shape through "
@@ -100,6 +103,8 @@ def _pose(args) -> int:
         raise ValueError(f"--fps: expected a positive frame rate, found {args.fps}")
     if args.chunk < 1:
         raise ValueError(f"--chunk: expected a number of frames >= 1, found {args.chunk}")
+    if not (math.isfinite(args.max_turn) and 0 <= args.max_turn <= 36000):
+        raise ValueError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
     if not 0 <= args.seed < 2**63:
         raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     cams = load_rig(Path(args.cameras))
@@ -133,7 +138,7 @@ def _pose(args) -> int:
 
     try:
         result = run_sequence(est, seq, out, chunk=args.chunk, seed=args.seed, fps=args.fps, smooth=smooth,
-                              progress=not args.quiet, on_frame=on_frame)
+                              progress=not args.quiet, on_frame=on_frame, max_turn_deg_s=args.max_turn)
     except KeyboardInterrupt:
         print(f"hullforge: interrupted; finished chunks are kept in {out}: rerun the same command to resume",
               file=sys.stderr)

@@ -61,13 +61,38 @@ class SequenceOutput:
     bvh_smoothed: Path | None = None
 
 
-def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, given: bool) -> dict:
+def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, given: bool,
+                 max_turn_deg_s: float = 0.0) -> dict:
     """What must match for a rerun to continue a run (file contents are checked per chunk)."""
     files = [seq.names(k) for k in range(len(seq))]
     return {"frames": list(seq.frames), "cameras": [c.name for c in seq.cameras], "files": files,
             "models": {k: [v.get("name"), v.get("version")] for k, v in est.cards.items()},
             "chunk": int(chunk), "seed": int(seed), "given_orientation": given,
-            "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None}
+            "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None,
+            "max_turn_deg_s": float(max_turn_deg_s)}
+
+
+def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max_turn_deg_s: float,
+                          progress: bool = True) -> dict[int, np.ndarray]:
+    """{frame number: angles} for the frames whose predicted yaw is turned round by the sequence's
+    front/back resolution (``models.yaw_sequence``): a first pass of carve + cylindrical descriptor +
+    regressor over every frame (~35 ms a frame), so a rerun resolves them alike."""
+    from tqdm.auto import tqdm
+
+    from models.descriptors import cylindrical_descriptor
+    from models.yaw_sequence import resolve_flips
+
+    angles = []
+    for i in tqdm(range(len(seq)), unit="frame", desc="orientation", disable=None if progress else True):
+        hull = est.carve(seq.read(i), seq.cameras)
+        if len(hull) < 2:
+            raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
+                            "the silhouettes and the cameras match (names, calibration)?")
+        cyl = cylindrical_descriptor(hull.centres(), est.descriptor_config)
+        angles.append(np.asarray(est.orientation_model.predict(cyl[None]), dtype=np.float64)[0])
+    yaw, flipped = resolve_flips([a[2] for a in angles], np.asarray(seq.frames, dtype=np.float64) / fps,
+                                 max_turn_deg_s)
+    return {int(seq.frames[i]): np.r_[angles[i][:2], yaw[i]] for i in np.flatnonzero(flipped)}
 
 
 def _chunk_digest(seq: MaskSequence, idx) -> str:
@@ -145,13 +170,15 @@ def _stack(records: list[dict]) -> dict:
 
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
                  smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
-                 orientations=None) -> SequenceOutput:
+                 orientations=None, max_turn_deg_s: float = 0.0) -> SequenceOutput:
     """Pose every frame of ``seq`` into the folder ``out`` (see the module docstring); resumes a run.
 
     smooth: (window, order) of the Savitzky-Golay filter (``models.smoothing``) for the smoothed
     outputs, None for none. on_frame(frame number, PoseResult, masks): called once per frame when its
     result is final (pictures); not called for frames finished by an earlier run. orientations:
     {frame number: (3,) radians} to use instead of the regressor (ground truth, the paper's "GT" rows).
+    max_turn_deg_s > 0 (without ``orientations``): the regressor's front/back flips are resolved along
+    the whole sequence first (:func:`resolved_orientations`; turns up to this many deg/s at ``fps``).
     """
     out = Path(out)
     chunk = int(chunk)
@@ -160,7 +187,8 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     cams = seq.cameras
     est.reset()
     fixed = est.subject_coeffs is not None
-    fp = _fingerprint(seq, est, chunk, seed, orientations is not None)
+    max_turn = 0.0 if orientations is not None else float(max_turn_deg_s)
+    fp = _fingerprint(seq, est, chunk, seed, orientations is not None, max_turn)
     prog_path = out / "progress.json"
     done: set[int] = set()
     digests: dict[int, str] = {}
@@ -251,6 +279,8 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     from tqdm.auto import tqdm
 
     t_wall = perf_counter()
+    turned = resolved_orientations(est, seq, fps, max_turn, progress) if max_turn > 0 and todo and len(seq) > 1 \
+        else {}
     n_run = 0
     n_done = sum(len(range(k * chunk, min(len(seq), (k + 1) * chunk))) for k in done)
     bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
@@ -271,7 +301,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
             rng = np.random.default_rng([int(seed), int(n)])
             idx = sample_voxels(len(hull), n_cfg, rng)
             res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
-                                    orientation=None if orientations is None else orientations[n])
+                                    orientation=orientations[n] if orientations is not None else turned.get(n))
             n_run += 1
             in_todo = any(i in range(k * chunk, (k + 1) * chunk) for k in todo)
             if subject is None:
@@ -294,10 +324,11 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     wall = perf_counter() - t_wall
     if todo:
         raise SequenceError(f"{out}: chunks {todo} were not finished")
-    return _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall)
+    return _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall,
+                   {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)})
 
 
-def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall) -> SequenceOutput:
+def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dict | None = None) -> SequenceOutput:
     from models.bvh_export import write_bvh
     from models.smoothing import jitter, smooth_motion
 
@@ -321,6 +352,7 @@ def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall) -> Seque
         "frames_run_now": n_run, "wall_s_now": round(wall, 3),
         "jitter_m_per_s2": round(jitter(arrays["joints"], fps), 6),
         "jitter_note": "mean |x[t+1] - 2 x[t] + x[t-1]| over joints and frames, times fps^2",
+        "yaw_flips": yaw or {},
     }
     bvh = write_bvh(out / "motion.bvh", heads, tails, arrays["rotations"], arrays["fit_root"], fps)
     bvh_s = None

@@ -198,3 +198,40 @@ def test_a_damaged_progress_record_is_one_error_naming_it(body_model, rendered, 
         (out / "progress.json").write_text(bad if isinstance(bad, str) else json.dumps(bad))
         with pytest.raises(SequenceError, match=f"progress.json: .*{field}"):
             _run(body_model, rendered, out, chunk=2, frames=(100, 103, 1))
+
+
+class _FlipsSometimes:
+    """Yaw 0.2 rad, or 180 deg off for the frames first seen at the given positions (a regressor that
+    cannot tell front from back on them); the same descriptor always gets the same answer."""
+
+    def __init__(self, flip_at):
+        self.flip_at, self.seen = set(flip_at), {}
+
+    def predict(self, X):
+        out = []
+        for x in np.atleast_2d(X):
+            flip = self.seen.setdefault(x.tobytes(), len(self.seen) in self.flip_at)
+            out.append([0.0, 0.0, 0.2 + (np.pi if flip else 0.0)])
+        return np.array(out)
+
+
+def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, tmp_path):
+    from models.sequence import run_sequence
+    from models.silhouettes import discover
+
+    folder, _, cams = rendered
+    yaws = {}
+    for turn in (120.0, 0.0):
+        est = PoseEstimator(_FlipsSometimes([1, 4, 6]), _LinearParts(), SkeletonPrior.from_body(body_model),
+                            runtime={"voxel_size": 0.03, "subject_frames": 4})
+        res = run_sequence(est, discover(folder, cams), tmp_path / f"out{turn:g}", progress=False,
+                           max_turn_deg_s=turn)
+        yaws[turn] = np.load(res.npz)["orientation"][:, 2]
+        summary = json.loads((tmp_path / f"out{turn:g}" / "sequence.json").read_text())["yaw_flips"]
+        assert summary["frames_turned_round_now"] == ([101, 104, 106] if turn else [])
+    assert np.allclose(yaws[120.0], 0.2)                         # 1/30 s apart: a 180-degree jump is a flip
+    assert np.allclose(np.abs(yaws[0.0] - 0.2)[[1, 4, 6]], np.pi) and np.allclose(yaws[0.0][[0, 2, 3, 5, 7, 8]], 0.2)
+    with pytest.raises(Exception, match="another run"):          # the setting is part of what a rerun must match
+        est = PoseEstimator(_FlipsSometimes([]), _LinearParts(), SkeletonPrior.from_body(body_model),
+                            runtime={"voxel_size": 0.03, "subject_frames": 4})
+        run_sequence(est, discover(folder, cams), tmp_path / "out0", progress=False, max_turn_deg_s=120.0)
