@@ -34,6 +34,11 @@ def test_model_specs_map_aliases_and_versions():
     assert parse_model_spec("my_parts:v0002", parts, "parts") == ("my_parts", "v0002")
     with pytest.raises(ValueError, match="--parts"):
         parse_model_spec(":2", parts, "parts")
+    pin = "ab" * 32
+    assert parse_model_spec(f"rf:v0002@{pin}", parts, "parts") == ("parts_rf", f"v0002@{pin}")
+    assert parse_model_spec(f"rf@{pin}", parts, "parts") == ("parts_rf", f"latest@{pin}")
+    with pytest.raises(ValueError, match="SHA256"):
+        parse_model_spec("rf:2@", parts, "parts")
 
 
 def _card(name, ds_id, checksum):
@@ -277,3 +282,15 @@ def test_evaluate_writes_each_sequence_as_bvh(trained, tmp_path):
         err = 1000 * np.linalg.norm(_bvh_joints(tmp_path / "bvh" / name) - np.stack(truth[name]), axis=2).mean()
         assert err < row["after_mm"] + max(15.0, 0.25 * row["after_mm"]), (name, err, row["after_mm"])
         assert err < 250.0, (name, err)
+
+
+def test_a_sha256_pin_is_honoured(trained, tmp_path, capsys):
+    from training.pose_eval import load_model
+
+    root, ds = trained
+    sha = json.loads((root / "parts_rf" / "v0001" / "card.json").read_text())["sha256"]
+    model, card = load_model("parts_rf", f"v0001@{sha}", "parts", root)
+    assert card["version"] == "v0001" and card["sha256"] == sha
+    assert _evaluate(root, ds, tmp_path / "r", "--parts", f"rf:1@{'0' * 64}") == 2
+    err = capsys.readouterr().err
+    assert "0" * 64 in err and "pinned" in err and not (tmp_path / "r" / "pose.json").exists()

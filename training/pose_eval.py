@@ -170,31 +170,35 @@ def model_aliases() -> tuple[dict, dict]:
 
 
 def parse_model_spec(spec: str, aliases: dict, what: str) -> tuple[str, str]:
-    """``"rf"`` -> ``("parts_rf", "latest")``; ``"parts_svm:3"`` / ``"svm:v0003"`` -> ``("parts_svm", "3")``."""
-    text = str(spec).strip()
+    """``"rf"`` -> ``("parts_rf", "latest")``; ``"parts_svm:3"`` / ``"svm:v0003"`` -> ``("parts_svm", "3")``;
+    a sha256 pin stays on the version: ``"rf:2@<sha256>"`` -> ``("parts_rf", "2@<sha256>")`` (``load_model``
+    and ``models.artifacts.load`` refuse a model file with another hash)."""
+    text, _, pin = str(spec).strip().partition("@")
     name, _, version = text.partition(":")
-    name, version = name.strip(), version.strip() or "latest"
-    if not name:
-        raise EvaluateError(f"--{what} {spec!r}: expected {'|'.join(aliases)} or an artifact NAME[:VERSION]")
-    return aliases.get(name, name), version
+    name, version, pin = name.strip(), version.strip() or "latest", pin.strip()
+    if not name or ("@" in str(spec) and not pin):
+        raise EvaluateError(f"--{what} {spec!r}: expected {'|'.join(aliases)} or an artifact NAME[:VERSION][@SHA256]")
+    return aliases.get(name, name), version + (f"@{pin}" if pin else "")
 
 
 _MODEL_CLASS = {"parts": "PartClassifier", "orientation": "OrientationRegressor"}
 
 
 def load_model(name: str, version: str, what: str, artifacts_root=None):
-    """(model, card) of one artifact; the card's class is checked before the file is unpickled."""
+    """(model, card) of one artifact (``version`` may carry ``@<sha256>``, a pin); the card's class is checked
+    before the model file is read."""
     from models import artifacts
 
+    version, _, pin = str(version).partition("@")
     try:
-        _, card = artifacts.locate(name, version, root=artifacts_root)
+        _, card = artifacts.locate(name, version, root=artifacts_root, sha256=pin or None)
     except artifacts.ArtifactNotFoundError as exc:
         raise EvaluateError(f"--{what} {name}:{version}: {exc} (train one with 'hullforge train')") from None
     cls = str(card.get("model_class", ""))
     if not cls.endswith(_MODEL_CLASS[what]):
         raise EvaluateError(f"--{what} {name} {card['version']}: artifact holds a {cls or 'model of unknown class'}, "
                             f"expected a {_MODEL_CLASS[what]}")
-    return artifacts.load(name, card["version"], root=artifacts_root)
+    return artifacts.load(name, card["version"], root=artifacts_root, sha256=pin or None)
 
 
 def _trained_on(card: dict) -> str:
