@@ -56,7 +56,7 @@ __all__ = [
     "shard_bytes", "shard_entry", "write_shard", "shard_file", "shard_path", "open_shard", "verify_shard",
     "check_split", "read", "read_frame", "unpack_masks", "validate_manifest", "write_merged", "open_merged",
     "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts", "read_cached_array", "CACHE_SUFFIX",
-    "write_cached_array",
+    "write_cached_array", "cache_path",
 ]
 
 MANIFEST_FORMAT = "hullforge-dataset/1"
@@ -521,7 +521,7 @@ def compute_shape_contexts(h: h5py.File) -> np.ndarray:
     return out
 
 
-def _cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
+def cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
     """The cache file of a shard; DatasetError if the cache folder leads out of the dataset (a symlink)."""
     key = hashlib.sha256(_attr(h, "descriptors").encode()).hexdigest()[:16]
     try:
@@ -584,7 +584,7 @@ def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: 
     use_cache = cache and root is not None and task is not None and task.get("sha256")
     F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
     if use_cache:
-        path = _cache_path(Path(root), task, h)
+        path = cache_path(Path(root), task, h)
         a = read_cached_array(path, (F, S, D))
         if a is not None:
             return a

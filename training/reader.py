@@ -262,7 +262,7 @@ def _emit(shard: _Shard, fields, sample_select) -> Iterator[dict]:
 
 
 def _full_cache(ds: Dataset, task: dict, h) -> Path:
-    return fmt._cache_path(ds.root, task, h)
+    return fmt.cache_path(ds.root, task, h)
 
 
 #: workers -> the pool of an enclosing `shared_workers`
