@@ -136,7 +136,15 @@ def one_line(exc: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # argparse stops filling a trailing ``nargs="*"`` positional at the first option, so
+    # ``models pack OUT --artifacts DIR parts_rf`` left ``parts_rf`` over: a subcommand that names such a
+    # positional in ``intermixed`` takes what is left (anything that is not an option)
+    where = getattr(args, "intermixed", None)
+    if extra and where and not any(e.startswith("-") for e in extra):
+        setattr(args, where, [*getattr(args, where), *extra])
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     debug = args.debug or os.environ.get("HULLFORGE_DEBUG", "") not in ("", "0")
     configure_logging(args.log_verbose, args.log_quiet)
     try:

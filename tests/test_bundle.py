@@ -99,6 +99,13 @@ def test_cli_pack_chosen_versions_and_unpack(store, tmp_path, capsys):
     assert main(["models", "unpack", str(out), "--artifacts", str(tmp_path / "t"), "--sha256", digest]) == 0
     assert "parts_rf  v0001  added" in capsys.readouterr().out
     assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["orientation_rvm", "parts_rf"]
+    # the artifact names may also follow the option (argparse alone refused them there)
+    assert main(["models", "pack", str(tmp_path / "c.tar"), "--artifacts", str(root), "parts_rf"]) == 0
+    text = capsys.readouterr().out
+    assert "parts_rf  v0001" in text and "orientation_rvm" not in text
+    with pytest.raises(SystemExit):
+        main(["models", "pack", str(tmp_path / "d.tar"), "--artifacts", str(root), "parts_rf", "--bogus"])
+    assert not (tmp_path / "d.tar").exists()
 
 
 # ------------------------------------------------------------------ hostile bundles

@@ -254,7 +254,7 @@ def register(subparsers) -> None:
                     help="artifacts to include, e.g. parts_rf orientation_rvm:v0002 (default: latest of each)")
     mp.add_argument("--artifacts", default=None, help="artifacts root to read (default $HULLFORGE_ARTIFACTS or "
                                                       "./artifacts)")
-    mp.set_defaults(func=_models_pack)
+    mp.set_defaults(func=_models_pack, intermixed="refs")
 
     mu = msub.add_parser("unpack", help="verify a bundle and add its artifact versions to an artifacts root",
                          description="Checks every member's sha256 against the bundle manifest and the cards, "
