@@ -1,0 +1,37 @@
+"""Distance outside the visual hull (the fit's containment term)."""
+
+import numpy as np
+import pytest
+
+from models.hull_distance import HullDistance
+from models.voxels import VoxelGrid
+
+
+def _box(n=10, size=0.02):
+    ijk = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return VoxelGrid(np.zeros(3), size, ijk.astype(np.int32))
+
+
+def test_zero_inside_and_the_distance_outside():
+    hull = _box()                                             # a 0.2 m cube of 2 cm voxels at the origin
+    d = HullDistance(hull)
+    inside = np.random.default_rng(0).uniform(0.0, 0.2, (200, 3))
+    assert np.all(d(inside) == 0)
+    # 0.1 m beyond a face, level with a voxel centre: that centre is 0.11 m away (centres sit 1 cm in)
+    far = np.array([[0.09, 0.09, 0.3], [-0.1, 0.09, 0.09]])
+    np.testing.assert_allclose(d(far), 0.11 - np.sqrt(3) / 2 * 0.02, atol=1e-12)
+    assert d(far[None]).shape == (1, 2) and d(far[0]).shape == ()
+    # continuous across the surface: it rises from 0 as a point leaves the hull
+    z = np.linspace(0.19, 0.26, 50)
+    prof = d(np.c_[np.full(50, 0.1), np.full(50, 0.1), z])
+    assert prof[0] == 0 and np.all(np.diff(prof) >= 0) and np.abs(np.diff(prof)).max() < 0.002
+
+
+def test_tolerance_and_errors():
+    hull = _box(4)
+    assert HullDistance(hull, tolerance=0.0)(np.array([0.01, 0.01, 0.01])) == pytest.approx(0.0)
+    assert HullDistance(hull, tolerance=0.0)(np.array([0.0, 0.0, 0.0])) == pytest.approx(np.sqrt(3) * 0.01)
+    with pytest.raises(ValueError, match="tolerance"):
+        HullDistance(hull, tolerance=float("nan"))
+    with pytest.raises(ValueError, match="no voxels"):
+        HullDistance(VoxelGrid(np.zeros(3), 0.02, np.zeros((0, 3), np.int32)))
