@@ -369,7 +369,8 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None, chunk_pairs: in
     float32 log could depend on that order (the two sums differ by < 1e-9 relative; ~1 % of frames), the
     reference's own sum is taken (`_reference_scale`, one numpy pass over the pairs). Radial bins
     by exact distance thresholds (`_radial_thresholds`), angle bins by a polynomial atan2 with the pairs
-    near a bin edge recomputed by the reference's own numpy operations (``kernels.shape_context_counts``).
+    near a bin edge recomputed by the reference's own numpy operations (``kernels.shape_context_counts``;
+    all rows: ``kernels.shape_context_counts_all``, each unordered pair's shared work once).
     None without numba or when a condition fails (the reference then runs)."""
     try:
         from models import kernels
@@ -397,8 +398,12 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None, chunk_pairs: in
         R = np.union1d(R, _spill_rows(X, Y, np.setdiff1d(R + 1, R), c))
     # ~1e-4 of the pairs lie near an edge; a lattice-aligned frame (yaw exactly 0) puts ~10% on one
     amb = np.empty((3, len(R) * n // 4 + 64), dtype=np.int32)
-    counts, m = kernels.shape_context_counts(X, Y, Z, R, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
-                                             kernels.SC_TOL, amb)
+    if want is None:  # every row: each unordered pair's shared work once
+        counts, m = kernels.shape_context_counts_all(X, Y, Z, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
+                                                     kernels.SC_TOL, amb)
+    else:
+        counts, m = kernels.shape_context_counts(X, Y, Z, R, thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero,
+                                                 kernels.SC_TOL, amb)
     if m < 0:
         return None
     P, J, code = amb[0, :m].astype(np.int64), amb[1, :m], amb[2, :m]

@@ -181,7 +181,7 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
     origin = pts.mean(axis=0)
     ref = shape_context(pts, sample, origin, 0.61, reference=True)
     seen = []
-    counts = kernels.shape_context_counts
+    counts = kernels.shape_context_counts_all
 
     def spy(*args):
         out = counts(*args)
@@ -191,11 +191,41 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
     def no_reference(*args):
         raise AssertionError("the reference ran")
 
-    monkeypatch.setattr(kernels, "shape_context_counts", spy)
+    monkeypatch.setattr(kernels, "shape_context_counts_all", spy)
     monkeypatch.setattr(descriptors, "_shape_context_reference", no_reference)
     fast = shape_context(pts, sample, origin, 0.61)
     assert seen and seen[0] > 0
     assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.61])
+def test_all_rows_kernel_equals_the_per_row_kernel(yaw):
+    """``shape_context_counts_all`` (each unordered pair's shared work once, in tiles) must give the per-row
+    kernel's counts and the same set of undecided pairs: on a lattice (yaw 0: signed-zero offsets, pairs on
+    edges), with duplicate samples (offsets +0 both ways, not -0), n not a multiple of the tile."""
+    pytest.importorskip("numba")
+    from models import descriptors, kernels
+
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(7), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
+    pts = np.r_[(g + 0.5) * 0.015, _body(np.random.default_rng(6), 1200) * 0.2]
+    sample = np.sort(np.r_[sample_voxels(len(pts), 1300, np.random.default_rng(5)), [3, 3, 3, 40]])
+    assert len(sample) % kernels.SC_TILE
+    q = ((pts[sample] - pts.mean(0)) @ yaw_matrix(yaw)).astype(np.float32)
+    X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
+    c = descriptors.DEFAULT_CONFIG
+    n = len(X)
+    scale = kernels.pair_distance_sum(X, Y, Z) / (n * (n - 1))
+    thr = descriptors._radial_thresholds(np.float32(np.log(scale * c.r_min)),
+                                         np.float32(c.sc_radial / np.log(c.r_max / c.r_min)), c.sc_radial)
+    e_zero, a_zero = descriptors._zero_bins(c)
+    args = (thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero, kernels.SC_TOL)
+    amb1, amb2 = (np.empty((3, n * n // 4), dtype=np.int32) for _ in range(2))
+    c1, m1 = kernels.shape_context_counts(X, Y, Z, np.arange(n, dtype=np.int64), *args, amb1)
+    c2, m2 = kernels.shape_context_counts_all(X, Y, Z, *args, amb2)
+    assert m1 == m2 > 0 and c1.sum() > 0
+    np.testing.assert_array_equal(c1, c2)
+    assert set(map(tuple, amb1[:, :m1].T.tolist())) == set(map(tuple, amb2[:, :m2].T.tolist()))
+    assert kernels.shape_context_counts_all(X, Y, Z, *args, amb2[:, : m1 - 1])[1] == -1  # overflow reported
 
 
 def test_polynomial_atan_is_far_inside_the_edge_band():
