@@ -17,7 +17,10 @@ plus a small damping sqrt(lam) (theta - theta_init) that pins the unobservable D
 Stages (the paper adds terms and DOFs in stages): (1) root only, against the torso and head parts;
 (2) aim each limb bone at its part centres (closed form), then all DOFs with the data terms;
 (3) all DOFs with every term. The Jacobian is a forward difference computed in one batched forward
-kinematics call (all perturbations at once), so a frame fits in tens of milliseconds.
+kinematics call (all perturbations at once). With numba the solver itself runs compiled
+(``models.kernels.lm_fit``: MINPACK's lmder as scipy's ``least_squares(method="lm")`` runs it, same steps;
+scipy's per-call machinery and the Python callbacks cost as much as the algebra), so a frame fits in
+~15 ms; ``reference=True`` (or another method / loss) runs scipy.
 
 Anatomical frames (``SkeletonPrior.limit_frames``): for a bone with rest direction d, the flexion axis
 is the world X axis made orthogonal to d (the elbow: the normal of the rest upper arm and forearm), the
@@ -317,6 +320,8 @@ def _part_refs():
 
 
 _PART_REFS, _PART_W = _part_refs()
+#: Forward-difference step of the fit's Jacobian (parameters are metres and radians).
+_FD_STEP = 1e-6
 
 
 class SkeletonFitter:
@@ -392,7 +397,26 @@ class SkeletonFitter:
         out.append(np.sqrt(self.config.damping) * (bones - self._ref[None]).reshape(B, -1))
         return np.concatenate(out, axis=1)
 
+    def _compiled_lm(self) -> bool:
+        """Whether ``_solve`` runs ``kernels.lm_fit`` (scipy's lm in one compiled call) instead of scipy."""
+        cfg = self.config
+        return not self.reference and _kernels() is not None and cfg.method == "lm" and cfg.loss == "linear"
+
     def _solve(self, x0, free, centres, sw, terms):
+        if self._compiled_lm():
+            cfg = self.config
+            fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,
+                        self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64))
+            flags = np.array([np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4), np.sqrt(cfg.damping),
+                              float("intersect" in terms), float("limits" in terms)])
+            x, cost, _ = _kernels().lm_fit(
+                np.ascontiguousarray(x0[free], dtype=np.float64), np.ascontiguousarray(x0, dtype=np.float64),
+                np.ascontiguousarray(free, dtype=np.int64), self.rest_heads, self._offsets, _PARENTS, FREE_INDEX,
+                np.ascontiguousarray(centres, dtype=np.float64), np.ascontiguousarray(sw, dtype=np.float64),
+                fit_args, flags, float(cfg.tol), float(cfg.tol), 1e-8, int(cfg.max_nfev), 100.0, _FD_STEP)
+            out = x0.copy()
+            out[free] = x
+            return out, float(cost)
         base = x0.copy()
 
         def full(x):
@@ -404,7 +428,7 @@ class SkeletonFitter:
             return self._residuals(full(x[None]), centres, sw, terms)[0]
 
         def jac(x):
-            h = 1e-6
+            h = _FD_STEP
             X = np.vstack([x, x + h * np.eye(len(x))])
             r = self._residuals(full(X), centres, sw, terms)
             return ((r[1:] - r[0]) / h).T
@@ -417,7 +441,20 @@ class SkeletonFitter:
         return out, float(res.cost)
 
     def _aim(self, params, targets):
-        """Closed-form start: rotate each aimed bone (parents first) so it points at its target joint."""
+        """Closed-form start: rotate each aimed bone (parents first) so it points at its target joint.
+
+        Compiled (``kernels.aim_bones``, the same steps; ~1e-16 rad apart from this numpy / scipy loop)
+        with the compiled solver."""
+        if self._compiled_lm():
+            aimed = [(k, name) for k, name in enumerate(FREE_BONES) if name in _AIM and _AIM[name] in targets]
+            b = np.array([BONE_INDEX[name] for _, name in aimed], dtype=np.int64)
+            ends = [(self.rest_tails if _AIM[n][1] == "tail" else self.rest_heads)[BONE_INDEX[_AIM[n][0]]]
+                    for _, n in aimed]
+            child = np.array(ends).reshape(-1, 3) - self.rest_heads[b]
+            return _kernels().aim_bones(
+                np.ascontiguousarray(params, dtype=np.float64), np.array([k for k, _ in aimed], dtype=np.int64), b,
+                _PARENTS[b], np.ascontiguousarray(child), np.array([targets[_AIM[n]] for _, n in aimed]).reshape(-1, 3),
+                self.rest_heads, self._offsets, _PARENTS, FREE_INDEX)
         p = params.copy()
         for k, name in enumerate(FREE_BONES):
             if name not in _AIM or _AIM[name] not in targets:

@@ -267,3 +267,61 @@ def test_compiled_residuals_equal_numpy(prior, frames):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
     n_int = b.shape[1] - 93 - 2 * 3 * (N_PARAMS - 6) // 3
     assert (b[:, 93:93 + n_int] > 0).any() and (b[:, 93 + n_int:] != 0).any()   # the hinges are exercised
+
+
+def _noisy_fit_inputs(prior, frames, k, seed):
+    """Part centres of frame k of the fixture with 3 cm noise, uneven weights, the true root rotation."""
+    h, t, poses = frames
+    R, root = poses[k]
+    centres, _ = _truth(h, t, R, root)
+    rng = np.random.default_rng(seed)
+    return centres + rng.normal(0, 0.03, centres.shape), rng.uniform(0.1, 1.5, len(centres)), R[0]
+
+
+def test_compiled_solver_equals_scipy_least_squares(prior, frames):
+    """The compiled fit (MINPACK's lmder, its Jacobian and the limb aiming in numba) takes scipy's steps:
+    the same parameters as ``least_squares(method="lm")`` with the numpy aiming, stage by stage."""
+    pytest.importorskip("numba")
+    h, t, poses = frames
+    fast = SkeletonFitter(prior, h, t)
+    slow = SkeletonFitter(prior, h, t)
+    slow._compiled_lm = lambda: False          # scipy's least_squares and the numpy / scipy aiming
+    assert fast._compiled_lm()
+    for k in range(0, len(poses), max(1, len(poses) // 6)):
+        c, w, R0 = _noisy_fit_inputs(prior, frames, k, k)
+        a, b = fast.fit(c, weights=w, orientation=R0), slow.fit(c, weights=w, orientation=R0)
+        np.testing.assert_allclose(a.params, b.params, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.stage_costs, b.stage_costs, rtol=1e-9)
+        warm_a, warm_b = fast.fit(c, weights=w, init=a.params), slow.fit(c, weights=w, init=a.params)
+        np.testing.assert_allclose(warm_a.params, warm_b.params, rtol=0, atol=1e-9)
+
+
+def test_compiled_aim_and_rotvec_equal_numpy(prior, frames):
+    """The compiled limb aiming equals the numpy loop (align_rotation, scipy's matrix -> rotvec); its
+    align equals align_rotation for opposite directions too (the half-turn branch); matrix_rotvec equals
+    scipy's, near 0 and pi too."""
+    pytest.importorskip("numba")
+    from scipy.spatial.transform import Rotation
+
+    from models import kernels
+    from models.rotations import align_rotation
+    from models.skeleton import BONE_INDEX
+
+    h, t, _ = frames
+    fast, slow = SkeletonFitter(prior, h, t), SkeletonFitter(prior, h, t)
+    slow._compiled_lm = lambda: False
+    rng = np.random.default_rng(7)
+    p = rng.normal(0, 0.3, N_PARAMS)
+    targets = {ref: v + rng.normal(0, 0.05, 3) for ref, v in
+               joint_estimates(rng.normal(0, 0.3, (31, 3)) + [0, 0, 1], as_refs=True).items()}
+    _, stack, _ = slow.pose(p)
+    arm = BONE_INDEX["LeftArm"]
+    targets[("LeftForeArm", "head")] = 2 * stack[0, arm] - stack[0, BONE_INDEX["LeftForeArm"]]
+    np.testing.assert_allclose(fast._aim(p, targets), slow._aim(p, targets), rtol=0, atol=1e-12)
+    for u, v in (([1.0, 0, 0], [-2.0, 0, 0]), ([0.3, -0.2, 0.9], [-0.6, 0.4, -1.8]), ([0, 1.0, 0], [0, 0.5, 0]),
+                 ([0.2, 0.1, -0.4], [0.5, -0.3, 0.1])):
+        np.testing.assert_allclose(kernels._align(np.array(u), np.array(v)), align_rotation(u, v), rtol=0, atol=1e-12)
+    rv = np.r_[rng.normal(0, 1.0, (40, 3)), [[0, 0, 0], [1e-9, 0, 0], [np.pi - 1e-9, 0, 0], [0, 3.14159, 0]]]
+    for r in rv:
+        m = Rotation.from_rotvec(r).as_matrix()
+        np.testing.assert_allclose(kernels.matrix_rotvec(m), Rotation.from_matrix(m).as_rotvec(), rtol=0, atol=1e-12)
