@@ -312,7 +312,7 @@ def _radial_bins(r, log_c, inv, n_r):
 
 
 #: float32 steps searched on each side of a radial edge (see ``_radial_thresholds``).
-_WINDOW = 1 << 14
+_WINDOW = 1 << 11
 
 
 def _radial_thresholds(log_c, inv, n_r):
@@ -320,8 +320,9 @@ def _radial_thresholds(log_c, inv, n_r):
 
     The reference's bin of r (float32 log, subtract, multiply, floor, clip) is computed for every float32
     within ``_WINDOW`` steps of each ideal edge exp(log_c + k / inv), and must rise monotonically from
-    k - 1 to k there. Outside the windows it cannot change: 2**14 float32 steps move log r by >= 2**-10,
-    i.e. (log r - log_c) * inv by >= 2e-3 bins, against float32 errors of ~1e-5 bins. Then bin(r) =
+    k - 1 to k there. Outside the windows it cannot change: 2**11 float32 steps move log r by >= 2**-13,
+    i.e. (log r - log_c) * inv by >= 2.9e-4 bins, against float32 errors of ~1e-5 bins (the ideal edge,
+    rounded once, lies ~1e-6 bins from the reference's step). Then bin(r) =
     #{k: r >= t_k} for every r. None when the search does not apply (the reference then runs)."""
     out = []
     for k in range(1, n_r):

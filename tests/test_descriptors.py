@@ -327,3 +327,18 @@ def test_order_dependent_scale_takes_the_references_sum_not_the_reference(monkey
     assert np.array_equal(ref.view(np.uint32), fast.view(np.uint32))
     rows = np.array([3, 0, 149, 3])
     assert np.array_equal(shape_context(pts, np.arange(150), np.zeros(3), 0.0, rows=rows), ref[rows])
+
+
+def test_radial_threshold_window_finds_the_edges_a_wider_window_finds(monkeypatch):
+    """The search window around each ideal edge (``_WINDOW`` float32 steps) is wide enough: over many
+    scales the thresholds are those a window 8x as wide finds, never None."""
+    from models import descriptors
+
+    rng = np.random.default_rng(0)
+    inv = np.float32(10 / np.log(64))
+    cases = [np.float32(v) for v in rng.uniform(-6.0, 1.0, 150)]
+    narrow = [descriptors._radial_thresholds(c, inv, 10) for c in cases]
+    monkeypatch.setattr(descriptors, "_WINDOW", descriptors._WINDOW * 8)
+    for c, a in zip(cases, narrow, strict=True):
+        b = descriptors._radial_thresholds(c, inv, 10)
+        assert a is not None and np.array_equal(a, b)
