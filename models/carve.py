@@ -165,9 +165,9 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
     projects into every silhouette (the `carve_dense` rule). Outside the image is "not silhouette"
     (see module docstring). An all-empty silhouette gives an empty hull and a warning.
 
-    The cube tests run in a compiled kernel (``models.kernels.cube_states``, the same operations per
-    cube) when numba is there and the views share one image size; ``reference=True`` (or no numba)
-    runs the numpy version, kept for the comparison.
+    The levels run in compiled kernels (``models.kernels.octree_levels`` around ``cube_states``, the
+    same operations per cube) when numba is there and the views share one image size; ``reference=True``
+    (or no numba) runs the numpy version, kept for the comparison.
     """
     masks, cameras, lo, hi, leaf, n = _validate(masks, cameras, bounds, leaf_size)
     for m, cam in zip(masks, cameras, strict=True):
@@ -183,6 +183,13 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
     else:
         tables = [_integral(m) for m in masks]
     L = int(np.ceil(np.log2(n.max()))) if n.max() > 1 else 0
+    if compiled is not None:
+        # Levels L .. 1 in one compiled call; a leaf's footprint holds the pixel its centre projects to,
+        # so at leaf size the footprint tests can only agree with the centre rule that decides the
+        # undecided leaves anyway: skip them.
+        full, cubes = compiled.octree_levels(lo, n, leaf, L, *packed)
+        ijk = np.concatenate([full, cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks, compiled)]])
+        return VoxelGrid(lo, leaf, ijk.astype(np.int32)).sorted()
     cubes = np.zeros((1, 3), dtype=np.int64)
     kept = []
     for level in range(L, -1, -1):
@@ -194,15 +201,7 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
             break
         lo_w = lo + lo_idx * leaf  # (M, 3) metres
         ext = (np.minimum(lo_idx + s, n) - lo_idx) * leaf  # clipped to the bounds
-        if level == 0 and compiled is not None:
-            # A leaf's footprint holds the pixel its centre projects to, so the footprint tests can only
-            # agree with the centre rule that decides the undecided leaves anyway: skip them.
-            kept.append(cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks, compiled)])
-            break
-        if compiled is not None:
-            undecided, full_all = compiled.cube_states(lo_w, ext, *packed)
-        else:
-            undecided, full_all = _level_states(lo_w, ext, cameras, tables)
+        undecided, full_all = _level_states(lo_w, ext, cameras, tables)
         if full_all.any():
             off = np.stack(np.meshgrid(*(np.arange(s),) * 3, indexing="ij"), -1).reshape(-1, 3)
             leaves = (lo_idx[full_all][:, None, :] + off[None]).reshape(-1, 3)

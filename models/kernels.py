@@ -107,6 +107,73 @@ def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
 
 
 @njit(cache=True)
+def octree_levels(lo, n, leaf, L, Rs, ts, Ks, dists, has_dist, sizes, tables):
+    """``carve.carve``'s octree refinement from level L down to 1 in one call: (leaves of the cubes found
+    full in every view (F, 3), the cubes left undecided at leaf size (M, 3)), int64 cell indices.
+
+    Per level, as the numpy loop: drop cubes wholly past the bounds, corners lo + (cube * s) * leaf and
+    edges (min(cube * s + s, n) - cube * s) * leaf (the same float operations), ``cube_states``, the full
+    cubes' leaves inside the bounds kept, the mixed cubes split in 8 (``carve._CORNERS`` order)."""
+    cubes = np.zeros((1, 3), dtype=np.int64)
+    full_parts = []
+    for level in range(L, -1, -1):
+        s = np.int64(1) << level
+        M = 0
+        for c in range(cubes.shape[0]):
+            if cubes[c, 0] * s < n[0] and cubes[c, 1] * s < n[1] and cubes[c, 2] * s < n[2]:
+                cubes[M] = cubes[c]
+                M += 1
+        cubes = cubes[:M]
+        if M == 0 or level == 0:
+            break
+        lo_w = np.empty((M, 3))
+        ext = np.empty((M, 3))
+        for c in range(M):
+            for a in range(3):
+                li = cubes[c, a] * s
+                lo_w[c, a] = lo[a] + li * leaf
+                ext[c, a] = (min(li + s, n[a]) - li) * leaf
+        undecided, full_all = cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables)
+        nf = 0
+        nm = 0
+        for c in range(M):
+            if full_all[c]:
+                nf += (min(s, n[0] - cubes[c, 0] * s) * min(s, n[1] - cubes[c, 1] * s)
+                       * min(s, n[2] - cubes[c, 2] * s))
+            elif undecided[c]:
+                nm += 1
+        leaves = np.empty((nf, 3), dtype=np.int64)
+        q = 0
+        children = np.empty((8 * nm, 3), dtype=np.int64)
+        r = 0
+        for c in range(M):
+            i0, j0, k0 = cubes[c, 0] * s, cubes[c, 1] * s, cubes[c, 2] * s
+            if full_all[c]:
+                for i in range(i0, min(i0 + s, n[0])):
+                    for j in range(j0, min(j0 + s, n[1])):
+                        for k in range(k0, min(k0 + s, n[2])):
+                            leaves[q, 0], leaves[q, 1], leaves[q, 2] = i, j, k
+                            q += 1
+            elif undecided[c]:
+                for corner in range(8):
+                    children[r, 0] = 2 * cubes[c, 0] + ((corner >> 2) & 1)
+                    children[r, 1] = 2 * cubes[c, 1] + ((corner >> 1) & 1)
+                    children[r, 2] = 2 * cubes[c, 2] + (corner & 1)
+                    r += 1
+        full_parts.append(leaves)
+        cubes = children
+    total = 0
+    for part in full_parts:
+        total += part.shape[0]
+    full = np.empty((total, 3), dtype=np.int64)
+    q = 0
+    for part in full_parts:
+        full[q:q + part.shape[0]] = part
+        q += part.shape[0]
+    return full, cubes
+
+
+@njit(cache=True)
 def centres_in_mask(pc, K, dist, has_dist, mask):
     """(N,) bool: camera-frame points pc (N, 3) in front of the camera whose pixel (nearest pixel centre)
     is silhouette: ``carve._centres_inside`` after its ``to_camera``, the same operations per point."""

@@ -207,3 +207,28 @@ def test_compiled_carve_equals_numpy_with_distortion():
     a, b = carve(masks, cams, BOUNDS, LEAF), carve(masks, cams, BOUNDS, LEAF, reference=True)
     assert len(a) > 500
     np.testing.assert_array_equal(a.ijk, b.ijk)
+
+
+def test_compiled_octree_levels_equal_numpy_on_uneven_bounds(monkeypatch):
+    """The compiled level loop (``kernels.octree_levels``) gives the numpy loop's hull where cubes stick out
+    of bounds that are no power of two of leaves per axis (clipped edges, cubes dropped) and where whole
+    cubes are full in every view (their leaves kept without a test), at two leaf sizes."""
+    from models import kernels
+
+    cams = default_rig()
+    bounds = (np.array([-0.73, -0.41, 0.27]), np.array([0.58, 0.77, 1.71]))
+    masks = [box_mask(c, (-0.3, -0.25, 0.5), (0.35, 0.3, 1.45)) for c in cams]
+    seen = []
+    levels = kernels.octree_levels
+
+    def spy(*args):
+        out = levels(*args)
+        seen.append(len(out[0]))
+        return out
+
+    monkeypatch.setattr(kernels, "octree_levels", spy)
+    for leaf in (0.02, 0.013):
+        a, b = carve(masks, cams, bounds, leaf), carve(masks, cams, bounds, leaf, reference=True)
+        assert len(a) > 1000
+        np.testing.assert_array_equal(a.ijk, b.ijk)
+    assert len(seen) == 2 and min(seen) > 0  # full cubes met
