@@ -189,7 +189,7 @@ def carve(masks: Sequence[np.ndarray], cameras: Sequence[Camera], bounds=None,
         # undecided leaves anyway: skip them.
         full, cubes = compiled.octree_levels(lo, n, leaf, L, *packed)
         ijk = np.concatenate([full, cubes[_inside_all(lo + (cubes + 0.5) * leaf, cameras, masks, compiled)]])
-        return VoxelGrid(lo, leaf, ijk.astype(np.int32)).sorted()
+        return VoxelGrid(lo, leaf, compiled.lex_sorted(ijk.astype(np.int32)))  # = .sorted(), in linear time
     cubes = np.zeros((1, 3), dtype=np.int64)
     kept = []
     for level in range(L, -1, -1):

@@ -174,6 +174,32 @@ def octree_levels(lo, n, leaf, L, Rs, ts, Ks, dists, has_dist, sizes, tables):
 
 
 @njit(cache=True)
+def lex_sorted(ijk):
+    """(N, 3) int32 distinct cells in lexicographic (i, j, k) order (``VoxelGrid.sorted``'s order): three
+    stable counting sorts (by k, then j, then i), linear in N where the argsort is N log N."""
+    N = ijk.shape[0]
+    cur = ijk.copy()
+    nxt = np.empty_like(ijk)
+    for a in (2, 1, 0):
+        lo, hi = 0, -1
+        if N:
+            lo, hi = ijk[0, a], ijk[0, a]
+        for r in range(N):
+            lo, hi = min(lo, ijk[r, a]), max(hi, ijk[r, a])
+        start = np.zeros(hi - lo + 2, dtype=np.int64)
+        for r in range(N):
+            start[cur[r, a] - lo + 1] += 1
+        for b in range(1, start.shape[0]):
+            start[b] += start[b - 1]
+        for r in range(N):
+            q = start[cur[r, a] - lo]
+            start[cur[r, a] - lo] = q + 1
+            nxt[q] = cur[r]
+        cur, nxt = nxt, cur
+    return cur
+
+
+@njit(cache=True)
 def centres_in_mask(pc, K, dist, has_dist, mask):
     """(N,) bool: camera-frame points pc (N, 3) in front of the camera whose pixel (nearest pixel centre)
     is silhouette: ``carve._centres_inside`` after its ``to_camera``, the same operations per point."""

@@ -232,3 +232,15 @@ def test_compiled_octree_levels_equal_numpy_on_uneven_bounds(monkeypatch):
         assert len(a) > 1000
         np.testing.assert_array_equal(a.ijk, b.ijk)
     assert len(seen) == 2 and min(seen) > 0  # full cubes met
+
+
+def test_compiled_lex_sort_equals_voxelgrid_sorted():
+    """kernels.lex_sorted (three counting sorts) gives VoxelGrid.sorted's order, negative indices, ties
+    on i and j, one cell and none included."""
+    from models import kernels
+
+    rng = np.random.default_rng(2)
+    cells = np.unique(rng.integers(-40, 60, (5000, 3)), axis=0).astype(np.int32)
+    for ijk in (cells[rng.permutation(len(cells))], cells[:1], cells[:0]):
+        want = VoxelGrid(np.zeros(3), 0.01, ijk).sorted().ijk
+        np.testing.assert_array_equal(kernels.lex_sorted(np.ascontiguousarray(ijk)), want)
