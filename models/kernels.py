@@ -217,6 +217,67 @@ def centres_in_mask(pc, K, dist, has_dist, mask):
     return out
 
 
+@njit(cache=True, inline="always")
+def _bone_rotation(R, x, y, z):
+    """R (3, 3) = Rodrigues of the axis-angle (x, y, z) (``models.rotations.rotvec_to_matrix``)."""
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-8:
+        sa = 1.0 - th * th / 6.0
+        cb = 0.5 - th * th / 24.0
+    else:
+        sa = math.sin(th) / th
+        cb = (1.0 - math.cos(th)) / (th * th)
+    # R = I + sa K + cb K^2, K the cross-product matrix of (x, y, z)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    R[0, 0] = 1.0 - cb * (yy + zz)
+    R[1, 1] = 1.0 - cb * (xx + zz)
+    R[2, 2] = 1.0 - cb * (xx + yy)
+    R[0, 1] = -sa * z + cb * xy
+    R[1, 0] = sa * z + cb * xy
+    R[0, 2] = sa * y + cb * xz
+    R[2, 0] = -sa * y + cb * xz
+    R[1, 2] = -sa * x + cb * yz
+    R[2, 1] = sa * x + cb * yz
+
+
+@njit(cache=True)
+def _local_rotations(prm, rot, free_index):
+    """rot (31, 3, 3): identity, then each rotated bone's (root, free bones) Rodrigues of prm (N_PARAMS,)."""
+    for i in range(rot.shape[0]):
+        for r in range(3):
+            for c in range(3):
+                rot[i, r, c] = 1.0 if r == c else 0.0
+    for k in range(free_index.shape[0] + 1):
+        o = 3 + 3 * k
+        _bone_rotation(rot[0 if k == 0 else free_index[k - 1]], prm[o], prm[o + 1], prm[o + 2])
+
+
+@njit(cache=True)
+def _chain(prm, rot, G, stack, rest_heads, offsets, parents):
+    """World rotations G (31, 3, 3) and [heads; tails] stack (62, 3) from local rotations and the root."""
+    nb = rest_heads.shape[0]
+    G[0] = rot[0]
+    for a in range(3):
+        stack[0, a] = prm[a]
+    for i in range(1, nb):
+        p = parents[i]
+        Gp = G[p]
+        Ri = rot[i]
+        for r in range(3):
+            for c in range(3):
+                G[i, r, c] = Gp[r, 0] * Ri[0, c] + Gp[r, 1] * Ri[1, c] + Gp[r, 2] * Ri[2, c]
+        d0 = rest_heads[i, 0] - rest_heads[p, 0]
+        d1 = rest_heads[i, 1] - rest_heads[p, 1]
+        d2 = rest_heads[i, 2] - rest_heads[p, 2]
+        for r in range(3):
+            stack[i, r] = stack[p, r] + Gp[r, 0] * d0 + Gp[r, 1] * d1 + Gp[r, 2] * d2
+    for i in range(nb):
+        Gi = G[i]
+        for r in range(3):
+            stack[nb + i, r] = (stack[i, r] + Gi[r, 0] * offsets[i, 0] + Gi[r, 1] * offsets[i, 1]
+                                + Gi[r, 2] * offsets[i, 2])
+
+
 @njit(cache=True)
 def pose_batch(params, rest_heads, offsets, parents, free_index):
     """Forward kinematics of the skeleton fit for B parameter vectors at once (the Jacobian's batch).
@@ -229,57 +290,12 @@ def pose_batch(params, rest_heads, offsets, parents, free_index):
     """
     B = params.shape[0]
     nb = rest_heads.shape[0]
-    rot = np.zeros((B, nb, 3, 3))
+    rot = np.empty((B, nb, 3, 3))
     G = np.empty((B, nb, 3, 3))
     stack = np.empty((B, 2 * nb, 3))
     for b in range(B):
-        for i in range(nb):
-            rot[b, i, 0, 0] = 1.0
-            rot[b, i, 1, 1] = 1.0
-            rot[b, i, 2, 2] = 1.0
-        for k in range(free_index.shape[0] + 1):
-            bone = 0 if k == 0 else free_index[k - 1]
-            o = 3 + 3 * k
-            x, y, z = params[b, o], params[b, o + 1], params[b, o + 2]
-            th = math.sqrt(x * x + y * y + z * z)
-            if th < 1e-8:
-                sa = 1.0 - th * th / 6.0
-                cb = 0.5 - th * th / 24.0
-            else:
-                sa = math.sin(th) / th
-                cb = (1.0 - math.cos(th)) / (th * th)
-            # R = I + sa K + cb K^2, K the cross-product matrix of (x, y, z)
-            xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-            R = rot[b, bone]
-            R[0, 0] = 1.0 - cb * (yy + zz)
-            R[1, 1] = 1.0 - cb * (xx + zz)
-            R[2, 2] = 1.0 - cb * (xx + yy)
-            R[0, 1] = -sa * z + cb * xy
-            R[1, 0] = sa * z + cb * xy
-            R[0, 2] = sa * y + cb * xz
-            R[2, 0] = -sa * y + cb * xz
-            R[1, 2] = -sa * x + cb * yz
-            R[2, 1] = sa * x + cb * yz
-        G[b, 0] = rot[b, 0]
-        for a in range(3):
-            stack[b, 0, a] = params[b, a]
-        for i in range(1, nb):
-            p = parents[i]
-            Gp = G[b, p]
-            Ri = rot[b, i]
-            for r in range(3):
-                for c in range(3):
-                    G[b, i, r, c] = Gp[r, 0] * Ri[0, c] + Gp[r, 1] * Ri[1, c] + Gp[r, 2] * Ri[2, c]
-            d0 = rest_heads[i, 0] - rest_heads[p, 0]
-            d1 = rest_heads[i, 1] - rest_heads[p, 1]
-            d2 = rest_heads[i, 2] - rest_heads[p, 2]
-            for r in range(3):
-                stack[b, i, r] = stack[b, p, r] + Gp[r, 0] * d0 + Gp[r, 1] * d1 + Gp[r, 2] * d2
-        for i in range(nb):
-            Gi = G[b, i]
-            for r in range(3):
-                stack[b, nb + i, r] = (stack[b, i, r] + Gi[r, 0] * offsets[i, 0] + Gi[r, 1] * offsets[i, 1]
-                                       + Gi[r, 2] * offsets[i, 2])
+        _local_rotations(params[b], rot[b], free_index)
+        _chain(params[b], rot[b], G[b], stack[b], rest_heads, offsets, parents)
     return G, stack, rot
 
 
@@ -684,14 +700,17 @@ def fit_residuals(params, stack, part_refs, part_w, centres, sw, cyl_refs, pairs
             i, j = pairs[q, 0], pairs[q, 1]
             p1, q1 = stack[b, cyl_refs[i, 0]], stack[b, cyl_refs[i, 1]]
             p2, q2 = stack[b, cyl_refs[j, 0]], stack[b, cyl_refs[j, 1]]
-            d1 = q1 - p1
-            d2 = q2 - p2
-            r = p1 - p2
-            aa = (d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]) + 1e-12
-            e = (d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]) + 1e-12
-            f = d2[0] * r[0] + d2[1] * r[1] + d2[2] * r[2]
-            c = d1[0] * r[0] + d1[1] * r[1] + d1[2] * r[2]
-            bb = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+            # (scalars, not 3-vectors: no allocation per pair; the same operations)
+            d10, d11, d12 = q1[0] - p1[0], q1[1] - p1[1], q1[2] - p1[2]
+            d20, d21, d22 = q2[0] - p2[0], q2[1] - p2[1], q2[2] - p2[2]
+            r0, r1, r2 = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
+            d1 = (d10, d11, d12)
+            d2 = (d20, d21, d22)
+            aa = (d10 * d10 + d11 * d11 + d12 * d12) + 1e-12
+            e = (d20 * d20 + d21 * d21 + d22 * d22) + 1e-12
+            f = d20 * r0 + d21 * r1 + d22 * r2
+            c = d10 * r0 + d11 * r1 + d12 * r2
+            bb = d10 * d20 + d11 * d21 + d12 * d22
             den = aa * e - bb * bb
             s = min(max((bb * f - c * e) / max(den, 1e-12), 0.0), 1.0) if den > 1e-12 else 0.0
             t = (bb * s + f) / e
@@ -1085,6 +1104,7 @@ def _fit_batch(x, base, free, h, rest_heads, offsets, parents, free_index, centr
     one forward-difference step h on each free parameter in turn (rows 1 ..)."""
     nf = free.shape[0]
     B = nf + 1 if h > 0 else 1
+    nb = rest_heads.shape[0]
     P = np.empty((B, base.shape[0]))
     for b in range(B):
         P[b] = base
@@ -1092,7 +1112,19 @@ def _fit_batch(x, base, free, h, rest_heads, offsets, parents, free_index, centr
             P[b, free[k]] = x[k]
         if b > 0:
             P[b, free[b - 1]] = x[b - 1] + h
-    stack = pose_batch(P, rest_heads, offsets, parents, free_index)[1]
+    # ``pose_batch(P)[1]``, with each step's local rotations those of row 0 but for the one bone whose
+    # parameter moved (the same Rodrigues per bone, so the same bits, at 1 sin / cos per row, not 21)
+    stack = np.empty((B, 2 * nb, 3))
+    rot0 = np.empty((nb, 3, 3))
+    rot = np.empty((nb, 3, 3))
+    G = np.empty((nb, 3, 3))
+    _local_rotations(P[0], rot0, free_index)
+    for b in range(B):
+        rot[:] = rot0
+        if b > 0 and free[b - 1] >= 3:
+            o = 3 + 3 * ((free[b - 1] - 3) // 3)
+            _bone_rotation(rot[0 if o == 3 else free_index[(o - 3) // 3 - 1]], P[b, o], P[b, o + 1], P[b, o + 2])
+        _chain(P[b], rot, G, stack[b], rest_heads, offsets, parents)
     part_refs, part_w, cyl_refs, pairs, radii, frames, limits, ref = fit_args
     a3, a4, damp = flags[0], flags[1], flags[2]
     return fit_residuals(P, stack, part_refs, part_w, centres, sw, cyl_refs, pairs, radii, frames, limits, ref,
