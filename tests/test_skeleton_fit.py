@@ -325,3 +325,30 @@ def test_compiled_aim_and_rotvec_equal_numpy(prior, frames):
     for r in rv:
         m = Rotation.from_rotvec(r).as_matrix()
         np.testing.assert_allclose(kernels.matrix_rotvec(m), Rotation.from_matrix(m).as_rotvec(), rtol=0, atol=1e-12)
+
+
+def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
+    """The solver's Jacobian batch (only the moved bone re-rotated per step) gives exactly the residuals of
+    the full forward kinematics of every stepped parameter vector, for root and bone steps."""
+    pytest.importorskip("numba")
+    from models import kernels
+    from models.skeleton_fit import _PARENTS, _PART_REFS, _PART_W, FREE_INDEX
+
+    h, t, _ = frames
+    f = SkeletonFitter(prior, h, t)
+    rng = np.random.default_rng(9)
+    base = rng.normal(0, 0.4, N_PARAMS)
+    free = np.arange(N_PARAMS)
+    x = base + rng.normal(0, 0.1, N_PARAMS)
+    centres = rng.normal(0, 0.5, (31, 3)) + [0, 0, 1]
+    sw = rng.uniform(0.2, 1.5, 31)
+    ref = rng.normal(0, 0.2, (len(FREE_BONES), 3))
+    args = (_PART_REFS, _PART_W, f._cyl_refs, f._pair_idx, prior.radii, f._lim_frames, f._lim_limits, ref)
+    flags = np.array([1.0, 0.5, 0.01, 1.0, 1.0])
+    got = kernels._fit_batch(x, base, free, 1e-6, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX, centres, sw,
+                             args, flags)
+    P = np.vstack([x, x + 1e-6 * np.eye(N_PARAMS)])
+    stack = kernels.pose_batch(P, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX)[1]
+    want = kernels.fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx, prior.radii,
+                                 f._lim_frames, f._lim_limits, ref, 1.0, 0.5, 0.01, True, True)
+    assert np.array_equal(got, want)
