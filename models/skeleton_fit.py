@@ -403,8 +403,10 @@ class SkeletonFitter:
         return not self.reference and _kernels() is not None and cfg.method == "lm" and cfg.loss == "linear"
 
     def _solve(self, x0, free, centres, sw, terms):
-        if self._compiled_lm():
+        # (non-finite inputs: scipy's checks and errors)
+        if self._compiled_lm() and np.isfinite(x0).all() and np.isfinite(centres).all() and np.isfinite(sw).all():
             cfg = self.config
+            max_nfev = 100 * len(free) if cfg.max_nfev is None else int(cfg.max_nfev)  # scipy's default for lm
             fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,
                         self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64))
             flags = np.array([np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4), np.sqrt(cfg.damping),
@@ -413,7 +415,7 @@ class SkeletonFitter:
                 np.ascontiguousarray(x0[free], dtype=np.float64), np.ascontiguousarray(x0, dtype=np.float64),
                 np.ascontiguousarray(free, dtype=np.int64), self.rest_heads, self._offsets, _PARENTS, FREE_INDEX,
                 np.ascontiguousarray(centres, dtype=np.float64), np.ascontiguousarray(sw, dtype=np.float64),
-                fit_args, flags, float(cfg.tol), float(cfg.tol), 1e-8, int(cfg.max_nfev), 100.0, _FD_STEP)
+                fit_args, flags, float(cfg.tol), float(cfg.tol), 1e-8, max_nfev, 100.0, _FD_STEP)
             out = x0.copy()
             out[free] = x
             return out, float(cost)

@@ -352,3 +352,15 @@ def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
     want = kernels.fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx, prior.radii,
                                  f._lim_frames, f._lim_limits, ref, 1.0, 0.5, 0.01, True, True)
     assert np.array_equal(got, want)
+
+
+def test_non_finite_centres_raise_scipys_error_on_the_compiled_path(prior, frames):
+    """A NaN centre is not iterated on by the compiled solver: scipy's own checks raise, as on the
+    reference path (the same message)."""
+    h, t, _ = frames
+    c, w, R0 = _noisy_fit_inputs(prior, frames, 0, 1)
+    c[4, 1] = np.nan
+    with pytest.raises(ValueError) as ref:
+        SkeletonFitter(prior, h, t, reference=True).fit(c, weights=w, orientation=R0)
+    with pytest.raises(ValueError, match=str(ref.value)):
+        SkeletonFitter(prior, h, t).fit(c, weights=w, orientation=R0)
