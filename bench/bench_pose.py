@@ -2,8 +2,9 @@
 paths in the same run, and frames/s over a 100-frame sequence (with and without warm starts).
 
 Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
-mean-shift and kinematics in the fit) with scikit-learn's own ``predict_proba`` for the parts; compiled
-path: the numba kernels and ``models.forest.FlatForest``. Frames are interleaved between the paths (a load
+mean-shift, scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own
+``predict_proba`` for the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder,
+the same steps) and ``models.forest.FlatForest``. Frames are interleaved between the paths (a load
 change on the shared machine hits both alike); the shape contexts and part probabilities of the two
 paths are compared bit for bit.
 

@@ -138,7 +138,8 @@ class PoseEstimator:
     warm_start: in a sequence, start mean-shift from the previous frame's modes and the skeleton fit
     from its parameters (skipping the root-only stage and the closed-form limb aim); off by default, so
     every frame is estimated on its own. reference: run the numpy reference paths of the carve, the
-    shape context, mean-shift and the fit's kinematics (same results; kept for the benchmark's comparison).
+    shape context, mean-shift and the fit (numpy kinematics, scipy's solver) (same results; kept for the
+    benchmark's comparison).
     """
 
     def __init__(self, orientation_model, part_model, prior: SkeletonPrior, runtime: dict | None = None,
