@@ -402,9 +402,13 @@ class SkeletonFitter:
         cfg = self.config
         return not self.reference and _kernels() is not None and cfg.method == "lm" and cfg.loss == "linear"
 
+    #: The terms ``kernels.fit_residuals`` computes; a term beyond them runs on scipy's path.
+    _COMPILED_TERMS = frozenset({"intersect", "limits"})
+
     def _solve(self, x0, free, centres, sw, terms):
         # (non-finite inputs: scipy's checks and errors)
-        if self._compiled_lm() and np.isfinite(x0).all() and np.isfinite(centres).all() and np.isfinite(sw).all():
+        if (self._compiled_lm() and set(terms) <= self._COMPILED_TERMS and np.isfinite(x0).all()
+                and np.isfinite(centres).all() and np.isfinite(sw).all()):
             cfg = self.config
             max_nfev = 100 * len(free) if cfg.max_nfev is None else int(cfg.max_nfev)  # scipy's default for lm
             fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,

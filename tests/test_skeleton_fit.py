@@ -364,3 +364,24 @@ def test_non_finite_centres_raise_scipys_error_on_the_compiled_path(prior, frame
         SkeletonFitter(prior, h, t, reference=True).fit(c, weights=w, orientation=R0)
     with pytest.raises(ValueError, match=str(ref.value)):
         SkeletonFitter(prior, h, t).fit(c, weights=w, orientation=R0)
+
+
+def test_a_term_the_kernel_does_not_know_runs_on_scipys_path(prior, frames, monkeypatch):
+    """``kernels.fit_residuals`` computes the data, intersection, limit and damping terms only: a stage
+    with any other term must not run the compiled solver (it would silently leave that term out)."""
+    pytest.importorskip("numba")
+    from models import kernels
+
+    h, t, _ = frames
+    f = SkeletonFitter(prior, h, t)
+    c, w, R0 = _noisy_fit_inputs(prior, frames, 0, 2)
+    f.fit(c, weights=w, orientation=R0)                      # sets the damping reference
+
+    def no_kernel(*a):
+        raise AssertionError("the compiled solver ran")
+
+    monkeypatch.setattr(kernels, "lm_fit", no_kernel)
+    p, _ = f._solve(np.zeros(N_PARAMS), np.arange(N_PARAMS), c, np.ones(31), ("intersect", "containment"))
+    assert np.isfinite(p).all()
+    with pytest.raises(AssertionError, match="compiled solver ran"):
+        f._solve(np.zeros(N_PARAMS), np.arange(N_PARAMS), c, np.ones(31), ("intersect", "limits"))
