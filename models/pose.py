@@ -300,7 +300,7 @@ class PoseEstimator:
         t0 = perf_counter()
         weights = conf / max(np.median(conf), 1e-12)
         fit = fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles),
-                         init=None if warm is None or fitter is not self._fitter_of_previous else warm[1])
+                         init=None if warm is None or fitter is not self._fitter_of_previous else warm[1], hull=hull)
         self._update_subject(before)
         self._previous, self._fitter_of_previous = (modes, fit.params), fitter
         t["fit"] = perf_counter() - t0

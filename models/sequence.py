@@ -127,7 +127,7 @@ def _refit(est: PoseEstimator, fitter: SkeletonFitter, res):
     t0 = perf_counter()
     conf = res.part_confidence
     fit = fitter.fit(res.part_centres, weights=conf / max(np.median(conf), 1e-12),
-                     orientation=euler_to_matrix(res.orientation))
+                     orientation=euler_to_matrix(res.orientation), hull=res.hull)
     t = dict(res.timings)
     t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
     t["total"] = sum(t[k] for k in STAGES)

@@ -159,6 +159,7 @@ def _part_matrix() -> np.ndarray:
 
 PART_MATRIX = _part_matrix()
 H36M_REFS = np.array([_ref_index((bone, end)) for _, bone, end in H36M_JOINTS])
+_JOINT_REFS = H36M_REFS.astype(np.int64)
 
 
 def _mirror_axial(v: np.ndarray) -> np.ndarray:
@@ -275,6 +276,10 @@ class FitConfig:
     loss: str = "linear"
     f_scale: float = 0.05
     max_nfev: int = 15
+    #: Weight of the containment term (``models.hull_distance``: metres a fitted joint lies outside the
+    #: hull), a fourth stage when the fit is given the hull and a joint is outside it; 0: no such stage.
+    alpha_hull: float = 100.0
+    hull_max_nfev: int = 10        # its own cap: 82.2 mm for +9.5 ms, 15 steps 82.0 mm for +13.6 ms (CMU test)
     tol: float = 1e-4
     min_weight: float = 0.2
 
@@ -346,6 +351,7 @@ class SkeletonFitter:
         alpha = np.full(N_PARTS, self.config.alpha1)
         alpha[list(SEGMENT_PARTS)] = 2.0 * self.config.alpha1
         self._alpha = alpha
+        self._hull = None  # the containment stage's HullDistance, during a fit
         assert len(JOINT_PARTS) + len(SEGMENT_PARTS) == N_PARTS
 
     # -- forward kinematics ------------------------------------------------------------------------
@@ -367,6 +373,14 @@ class SkeletonFitter:
         return G, np.concatenate([heads, tails], axis=1), rot
 
     def _residuals(self, params, centres, sw, terms):
+        r = self._residuals_base(params, centres, sw, terms)
+        if "hull" not in terms:
+            return r
+        _, stack, _ = self.pose(params)
+        outside = self._hull(stack[:, H36M_REFS])                          # (B, 17) metres
+        return np.concatenate([r, np.sqrt(self.config.alpha_hull) * outside], axis=1)
+
+    def _residuals_base(self, params, centres, sw, terms):
         G, stack, _ = self.pose(params)
         if not self.reference and _kernels() is not None:
             cfg = self.config
@@ -403,18 +417,23 @@ class SkeletonFitter:
         return not self.reference and _kernels() is not None and cfg.method == "lm" and cfg.loss == "linear"
 
     #: The terms ``kernels.fit_residuals`` computes; a term beyond them runs on scipy's path.
-    _COMPILED_TERMS = frozenset({"intersect", "limits"})
+    _COMPILED_TERMS = frozenset({"intersect", "limits", "hull"})
 
     def _solve(self, x0, free, centres, sw, terms):
         # (non-finite inputs: scipy's checks and errors)
         if (self._compiled_lm() and set(terms) <= self._COMPILED_TERMS and np.isfinite(x0).all()
                 and np.isfinite(centres).all() and np.isfinite(sw).all()):
             cfg = self.config
-            max_nfev = 100 * len(free) if cfg.max_nfev is None else int(cfg.max_nfev)  # scipy's default for lm
+            cap = cfg.hull_max_nfev if "hull" in terms else cfg.max_nfev
+            max_nfev = 100 * len(free) if cap is None else int(cap)  # scipy's default for lm
+            from models.hull_distance import empty_lookup
+
+            hull = self._hull.lookup() if "hull" in terms else empty_lookup()
             fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,
-                        self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64))
+                        self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64), _JOINT_REFS, *hull)
             flags = np.array([np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4), np.sqrt(cfg.damping),
-                              float("intersect" in terms), float("limits" in terms)])
+                              float("intersect" in terms), float("limits" in terms),
+                              np.sqrt(cfg.alpha_hull) if "hull" in terms else 0.0])
             x, cost, _ = _kernels().lm_fit(
                 np.ascontiguousarray(x0[free], dtype=np.float64), np.ascontiguousarray(x0, dtype=np.float64),
                 np.ascontiguousarray(free, dtype=np.int64), self.rest_heads, self._offsets, _PARENTS, FREE_INDEX,
@@ -440,8 +459,9 @@ class SkeletonFitter:
             return ((r[1:] - r[0]) / h).T
 
         robust = {} if self.config.loss == "linear" else {"loss": self.config.loss, "f_scale": self.config.f_scale}
+        cap = self.config.hull_max_nfev if "hull" in terms else self.config.max_nfev
         res = least_squares(fun, x0[free], jac=jac, method=self.config.method, **robust,
-                            max_nfev=self.config.max_nfev, ftol=self.config.tol, xtol=self.config.tol)
+                            max_nfev=cap, ftol=self.config.tol, xtol=self.config.tol)
         out = base.copy()
         out[free] = res.x
         return out, float(res.cost)
@@ -477,11 +497,14 @@ class SkeletonFitter:
             p[6 + 3 * k: 9 + 3 * k] = matrix_to_rotvec(gp.T @ Rw @ gp)
         return p
 
-    def fit(self, centres, weights=None, orientation=None, init: np.ndarray | None = None) -> FitResult:
+    def fit(self, centres, weights=None, orientation=None, init: np.ndarray | None = None,
+            hull=None) -> FitResult:
         """Fit to part centres (31, 3) metres with per-part weights (31,) (default 1).
 
         orientation: (3, 3) root rotation estimate (body -> world) used at the start; init: a previous
-        frame's params to start from instead (tracking).
+        frame's params to start from instead (tracking); hull: the frame's VoxelGrid, for the containment
+        stage (``FitConfig.alpha_hull``), which runs only when a fitted joint lies outside it (on scipy's
+        path: the compiled solver lacks the term).
         """
         t0 = perf_counter()
         c = np.asarray(centres, dtype=np.float64)
@@ -512,6 +535,17 @@ class SkeletonFitter:
         # Stage 3: every DOF, every term.
         p, cost = self._solve(p, np.arange(N_PARAMS), c, sw, ("intersect", "limits"))
         costs.append(cost)
+        if hull is not None and self.config.alpha_hull > 0 and len(hull) > 0:
+            # Stage 4: joints outside the hull are wrong for certain (it contains the body); pull them in.
+            from models.hull_distance import HullDistance
+
+            self._hull = HullDistance(hull)
+            try:
+                if np.any(self._hull(self.pose(p)[1][0, H36M_REFS]) > 0):
+                    p, cost = self._solve(p, np.arange(N_PARAMS), c, sw, ("intersect", "limits", "hull"))
+                    costs.append(cost)
+            finally:
+                self._hull = None
         G, stack, rot = self.pose(p)
         heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
         return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, H36M_REFS], p, costs, perf_counter() - t0)

@@ -35,3 +35,18 @@ def test_tolerance_and_errors():
         HullDistance(hull, tolerance=float("nan"))
     with pytest.raises(ValueError, match="no voxels"):
         HullDistance(VoxelGrid(np.zeros(3), 0.02, np.zeros((0, 3), np.int32)))
+
+
+def test_the_compiled_lookup_is_the_same_distance():
+    """kernels.hull_outside (buckets of surface voxels + occupancy) = the KD-tree over every voxel."""
+    rng = np.random.default_rng(1)
+    ijk = np.unique(rng.integers(0, 12, (900, 3)), axis=0)              # a ragged blob with holes
+    hull = VoxelGrid(np.array([0.3, -0.2, 0.1]), 0.015, ijk.astype(np.int32))
+    d = HullDistance(hull)
+    o, e = hull.origin, 12 * 0.015
+    pts = np.concatenate([rng.uniform(o, o + e, (1500, 3)),            # in the box: inside, holes, gaps
+                          rng.uniform(o - 0.1, o + e + 0.1, (1000, 3)),  # near
+                          rng.uniform(o - 1.5, o + e + 1.5, (500, 3))])  # far, beyond the buckets' margin
+    ref, got = d(pts), d.compiled(pts)
+    assert (ref > 0).sum() > 1000 and (ref == 0).sum() > 50
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)

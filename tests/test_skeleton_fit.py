@@ -343,8 +343,12 @@ def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
     centres = rng.normal(0, 0.5, (31, 3)) + [0, 0, 1]
     sw = rng.uniform(0.2, 1.5, 31)
     ref = rng.normal(0, 0.2, (len(FREE_BONES), 3))
-    args = (_PART_REFS, _PART_W, f._cyl_refs, f._pair_idx, prior.radii, f._lim_frames, f._lim_limits, ref)
-    flags = np.array([1.0, 0.5, 0.01, 1.0, 1.0])
+    from models.hull_distance import empty_lookup
+    from models.skeleton_fit import _JOINT_REFS
+
+    args = (_PART_REFS, _PART_W, f._cyl_refs, f._pair_idx, prior.radii, f._lim_frames, f._lim_limits, ref,
+            _JOINT_REFS, *empty_lookup())
+    flags = np.array([1.0, 0.5, 0.01, 1.0, 1.0, 0.0])                  # (no containment term)
     got = kernels._fit_batch(x, base, free, 1e-6, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX, centres, sw,
                              args, flags)
     P = np.vstack([x, x + 1e-6 * np.eye(N_PARAMS)])
@@ -385,3 +389,43 @@ def test_a_term_the_kernel_does_not_know_runs_on_scipys_path(prior, frames, monk
     assert np.isfinite(p).all()
     with pytest.raises(AssertionError, match="compiled solver ran"):
         f._solve(np.zeros(N_PARAMS), np.arange(N_PARAMS), c, np.ones(31), ("intersect", "limits"))
+
+
+def _hull_around(joints, radius=0.09, size=0.015):
+    """A VoxelGrid of balls around the given joints (J, 3) (a hull that holds the true joints)."""
+    from models.voxels import VoxelGrid
+
+    origin = joints.min(0) - 0.3
+    n = np.ceil((joints.max(0) + 0.3 - origin) / size).astype(int)
+    ijk = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
+    c = origin + (ijk + 0.5) * size
+    keep = np.zeros(len(c), bool)
+    for p in joints:
+        keep |= np.linalg.norm(c - p, axis=1) < radius
+    return VoxelGrid(origin, size, ijk[keep].astype(np.int32))
+
+
+def test_the_containment_stage_pulls_joints_into_the_hull(prior, frames):
+    """Part centres that put a wrist outside the hull: with the hull given, the fitted joints come inside
+    (no joint farther than the tolerance from a voxel); alpha_hull = 0 or no hull leaves the fit as it was;
+    the compiled stage and scipy's (KD-tree distance) agree."""
+    from models.hull_distance import HullDistance
+    from models.skeleton_fit import FitConfig
+
+    h, t, poses = frames
+    R, root = poses[5]
+    centres, gt = _truth(h, t, R, root)
+    hull = _hull_around(gt)
+    moved = centres.copy()
+    moved[[13, 14, 15, 16]] += [0.25, 0.0, 0.0]                        # the wrists' and hands' centres pushed out
+    base = SkeletonFitter(prior, h, t).fit(moved, orientation=R[0])
+    with_hull = SkeletonFitter(prior, h, t).fit(moved, orientation=R[0], hull=hull)
+    off = SkeletonFitter(prior, h, t, config=FitConfig(alpha_hull=0.0)).fit(moved, orientation=R[0], hull=hull)
+    d = HullDistance(hull)
+    assert d(base.joints).max() > 0.05                                 # the plain fit follows the centres out
+    assert d(with_hull.joints).max() < 0.5 * d(base.joints).max() and len(with_hull.stage_costs) == 4
+    np.testing.assert_array_equal(off.params, base.params)
+    scipy_fit = SkeletonFitter(prior, h, t)
+    scipy_fit._compiled_lm = lambda: False
+    slow = scipy_fit.fit(moved, orientation=R[0], hull=hull)
+    np.testing.assert_allclose(slow.joints, with_hull.joints, atol=1e-4)
