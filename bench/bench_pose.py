@@ -1,7 +1,9 @@
 """Latency of the pose runtime per frame and stage on one core, the compiled paths against the reference
 paths in the same run, and frames/s over a 100-frame sequence (with and without warm starts).
 
-Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
+Paths: ``compiled`` (the default pipeline), ``compiled_no_containment`` (the same without the fit's
+containment stage, ``FitConfig(alpha_hull=0)``: the pipeline before that stage existed) and the
+reference. Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
 mean-shift, scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own
 ``predict_proba`` for the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder,
 the same steps) and ``models.forest.FlatForest``. Frames are interleaved between the paths (a load
@@ -161,19 +163,25 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             sklearn_parts = copy.copy(base.part_model)
             sklearn_parts._forest = lambda: None  # PartClassifier without the FlatForest: scikit-learn's walk
 
-        def make(reference: bool, warm: bool = False):
+        def make(reference: bool, warm: bool = False, containment: bool = True):
+            from models.skeleton_fit import FitConfig
+
+            fit = FitConfig() if containment else FitConfig(alpha_hull=0.0)
             if trained:
                 e = PoseEstimator(base.orientation_model, sklearn_parts if reference else base.part_model, prior,
-                                  runtime=base.runtime, subject_coeffs=zeros, warm_start=warm, reference=reference)
+                                  runtime=base.runtime, subject_coeffs=zeros, warm_start=warm, reference=reference,
+                                  fit_config=fit)
                 return e, None
             oracle = _OracleParts()
             e = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=zeros, warm_start=warm,
-                              reference=reference)
+                              reference=reference, fit_config=fit)
             return e, oracle
 
         cams, frames = _scene(body, n_frames + 1)
-        names = ("reference", "compiled")
-        runs = _run_frames([make(True), make(False)], body, cams, frames, trained)
+        # "compiled_no_containment": the fit without its containment stage (FitConfig.alpha_hull = 0), the
+        # pipeline as it was before the stage existed (issue 11's "same settings")
+        names = ("reference", "compiled", "compiled_no_containment")
+        runs = _run_frames([make(True), make(False), make(False, containment=False)], body, cams, frames, trained)
         paths = {n: (t[1:], e[1:], h[1:], p[1:]) for n, (t, e, h, p) in zip(names, runs, strict=True)}  # 0: warm-up
         same_hulls = all(np.array_equal(a, b) for a, b in zip(paths["reference"][2], paths["compiled"][2],
                                                               strict=True))
