@@ -63,8 +63,11 @@ def subject_coefficients(body, seed: int, subject: int, bound: float) -> np.ndar
 _LISTINGS: dict = {}
 
 
-def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
-    """name -> {"source": "builtin:<name>" | BVH path, "n_frames": resampled frame count}; and errors."""
+def list_sequences(config: DatasetConfig, workers: int = 1) -> tuple[dict, list]:
+    """name -> {"source": "builtin:<name>" | BVH path, "n_frames": resampled frame count}; and errors.
+
+    workers > 1: retarget the BVH files in that many spawned processes (the caller's main module must
+    be import-safe, as for ``build``)."""
     import copy
 
     src = config.resolved_motion_source()
@@ -75,12 +78,12 @@ def list_sequences(config: DatasetConfig) -> tuple[dict, list]:
                                         for st in [p.stat()] if p.is_file()))
         if key not in _LISTINGS:
             _LISTINGS.clear()
-            _LISTINGS[key] = _list_sequences(config, src)
+            _LISTINGS[key] = _list_sequences(config, src, workers)
         return copy.deepcopy(_LISTINGS[key])
     return _list_sequences(config, src)
 
 
-def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
+def _list_sequences(config: DatasetConfig, src: str, workers: int = 1) -> tuple[dict, list]:
     m = config.motions
     if src == "builtin":
         from datagen.mocap.motions import BUILTIN, FAMILY, builtin_n_frames
@@ -88,13 +91,29 @@ def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
         n = max(int(round(m.builtin_seconds * m.fps)), 2)
         return {k: {"source": f"builtin:{k}", "n_frames": builtin_n_frames(k, n), "family": FAMILY[k]}
                 for k in BUILTIN}, []
-    from datagen.mocap.motions import motion_source
-
-    motions, errors = motion_source(src, m.fps)
     root = Path(src)
+    if not root.is_dir():
+        return {}, [f"{root}: expected \"builtin\" or a directory of BVH files"]
+    files = [str(p) for p in sorted(root.rglob("*.bvh"))]
+    jobs = max(1, min(int(workers), len(files) // 8))   # a pool pays for itself from ~16 files
+    if jobs > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+            done = [r for part in ex.map(_bvh_lengths, [files[i::jobs] for i in range(jobs)],
+                                         [float(m.fps)] * jobs) for r in part]
+    else:
+        done = _bvh_lengths(files, float(m.fps))
+    by_path = {p: (n, err) for p, n, err in done}
+    errors: list = []
     out: dict = {}
-    for mot in motions:
-        path = Path(mot.source)
+    for p in files:
+        n_frames, err = by_path[p]
+        if err is not None:
+            errors.append(err)
+            continue
+        path = Path(p)
         name = path.stem
         if name in out:  # same trial in two folders: qualify by the folder
             name = f"{path.parent.name}_{path.stem}"
@@ -104,8 +123,30 @@ def _list_sequences(config: DatasetConfig, src: str) -> tuple[dict, list]:
             errors.append(f"{path}: {exc}")
             continue
         out[name] = {"source": str(path.relative_to(root)) if path.is_relative_to(root) else str(path),
-                     "root": str(root), "n_frames": mot.n_frames}
+                     "root": str(root), "n_frames": n_frames}
     return dict(sorted(out.items())), errors
+
+
+def _bvh_lengths(paths: list[str], fps: float) -> list[tuple[str, int | None, str | None]]:
+    """(path, frame count at ``fps``, error) per BVH file: what planning needs (a pool job; the error is
+    the message of the file's BvhError or retargeting ValueError, a string so it crosses processes).
+    Counted on the file retargeted onto the base body, as ``datagen.mocap.motions.motion_source`` does:
+    the calibration and below-floor frames it drops depend on the skeleton."""
+    from datagen.body import assets
+    from datagen.body.makehuman import floor_base_body
+    from datagen.mocap import bvh
+    from datagen.mocap.retarget import RetargetConfig, retarget
+
+    base = floor_base_body(assets.mpfb2_dir())
+    out: list[tuple[str, int | None, str | None]] = []
+    for p in paths:
+        try:
+            n = retarget(bvh.load_bvh(p), base.heads, base.tails, RetargetConfig(fps=fps)).n_frames
+        except ValueError as exc:                 # BvhError is one
+            out.append((p, None, str(exc)))
+        else:
+            out.append((p, int(n), None))
+    return out
 
 
 def load_motion(config: DatasetConfig, seq: dict, rest_heads, rest_tails):
@@ -169,9 +210,10 @@ def place(config: DatasetConfig, motion, seq: dict, world: dict):
     return place_motion(motion, yaw=yaw, offset=world["offset_m"])
 
 
-def plan(config: DatasetConfig) -> tuple[list[dict], dict, dict, list]:
-    """(tasks, split, sequences, errors). Tasks in subject-major order (workers reuse their scene)."""
-    seqs, errors = list_sequences(config)
+def plan(config: DatasetConfig, workers: int = 1) -> tuple[list[dict], dict, dict, list]:
+    """(tasks, split, sequences, errors). Tasks in subject-major order (workers reuse their scene);
+    ``workers``: processes that list the BVH files (``list_sequences``)."""
+    seqs, errors = list_sequences(config, workers)
     if not seqs:
         raise RuntimeError(f"dataset {config.name}: no usable motion under {config.resolved_motion_source()}"
                            f" ({len(errors)} errors: {errors[:3]})")
@@ -495,7 +537,7 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
         stray.unlink()  # temp files of a killed run (no other build can be writing: we hold the lock)
     body_path = ensure_body_model(config)
     body = load_body_model(body_path)
-    tasks, split, seqs, errors = plan(config)
+    tasks, split, seqs, errors = plan(config, workers or config.jobs.workers)
     for e in errors:
         log.warning("motion skipped: %s", e)
     old = mf.read_manifest(folder)
