@@ -170,3 +170,26 @@ def test_auto_source_that_falls_back_to_builtin_is_another_dataset_id(tmp_path, 
     assert c2.sha256() == c.sha256() and c2.dataset_id == f"default-{c.sha256()[:12]}"
     tiny = load_config("tiny")  # an explicit "builtin" source is in the config itself
     assert tiny.motions.source == "builtin" and tiny.dataset_id == f"tiny-{tiny.sha256()[:12]}"
+
+
+def test_bvh_listing_in_worker_processes_is_the_serial_listing(tmp_path):
+    """Planning lists a BVH folder in the build's worker processes: the same names, counts and errors."""
+    import shutil
+
+    from datagen.dataset import build as B
+    from tests.shared_paths import SHARED
+
+    files = sorted((SHARED / "mocap" / "cmu").rglob("*.bvh"))[:10]
+    assert len(files) >= 8
+    for sub in ("a", "b"):                                   # the same trials twice: names qualified by folder
+        (tmp_path / sub).mkdir()
+        for f in files:
+            shutil.copy(f, tmp_path / sub / f.name)
+    (tmp_path / "a" / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
+    cfg = config_from_dict(_doc(motions__source=str(tmp_path)), "list.toml")
+    serial = B._list_sequences(cfg, cfg.resolved_motion_source(), 1)
+    parallel = B._list_sequences(cfg, cfg.resolved_motion_source(), 2)
+    assert parallel == serial
+    seqs, errors = serial
+    assert len(seqs) == 2 * len(files) and len(errors) == 1 and "broken.bvh" in errors[0]
+    assert any(k.startswith("b_") for k in seqs) and all(v["n_frames"] > 0 for v in seqs.values())
