@@ -219,7 +219,8 @@ class PoseEstimator:
         """Use this subject skeleton from now on (e.g. a resumed sequence); None: collect frames again."""
         self._collected = []
         self.subject_coeffs = None if coeffs is None else np.asarray(coeffs, dtype=np.float64)
-        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config)
+        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
+                                      reference=self.reference)
 
     def _update_subject(self, joints_before: np.ndarray) -> None:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:

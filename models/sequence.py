@@ -146,7 +146,7 @@ def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool],
     coeffs = est.subject_coeffs
     if coeffs is None:
         coeffs = fit_subject_skeleton(est.prior, np.stack([r.joints_before for r in results]))
-    fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config)
+    fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
     final = [r if ok and est.subject_coeffs is not None else _refit(est, fitter, r)
              for r, ok in zip(results, on_subject, strict=True)]
     heads, tails = est.prior.skeleton(coeffs)
@@ -270,7 +270,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
                                               else np.asarray(subject).tolist()})
 
     def release(coeffs):
-        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config)
+        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
         for i, res, masks in buffer:
             if any(i in range(k * chunk, (k + 1) * chunk) for k in todo):
                 finalize(i, _refit(est, fitter, res), masks, True)

@@ -256,3 +256,13 @@ def test_runtime_settings_are_checked_naming_the_field():
             PoseEstimator(None, None, None, runtime={key: value})     # refused before the prior is used
     with pytest.raises(ValueError, match="expected a dict"):
         PoseEstimator(None, None, None, runtime=[1, 2])
+
+
+def test_a_reference_estimator_stays_on_the_reference_path_after_set_subject(body_model):
+    from models.pose import PoseEstimator
+    from models.skeleton_fit import SkeletonPrior
+
+    est = PoseEstimator(object(), object(), SkeletonPrior.from_body(body_model), reference=True)
+    assert est._fitter.reference
+    est.set_subject(np.zeros(body_model.n_components))
+    assert est._fitter.reference and not est._fitter._compiled_lm()
