@@ -68,18 +68,32 @@ def _run(body_model, walk_frames, **kw):
 
 
 def test_compiled_paths_give_the_reference_results(body_model, walk_frames):
+    from models.skeleton_fit import FitConfig
+
     pytest.importorskip("numba")
-    fast = _run(body_model, walk_frames)
-    ref = _run(body_model, walk_frames, reference=True)
+    plain = FitConfig(alpha_hull=0.0)
+    fast = _run(body_model, walk_frames, fit_config=plain)
+    ref = _run(body_model, walk_frames, reference=True, fit_config=plain)
     for a, b in zip(fast, ref, strict=True):
         assert np.array_equal(a.hull.ijk, b.hull.ijk)
         np.testing.assert_allclose(a.part_centres, b.part_centres, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.joints, b.joints, rtol=0, atol=1e-5)  # LM on 1e-9 m inputs
+    # with the containment stage (buckets in the kernel, scipy's KD-tree on the reference path: the same
+    # distances to 1e-12) the stage's 10 unconverged steps carry that to ~2e-5 m
+    fast = _run(body_model, walk_frames)
+    ref = _run(body_model, walk_frames, reference=True)
+    assert any(len(r.fit.stage_costs) == 4 for r in fast)                 # the stage ran on some frames
+    for a, b in zip(fast, ref, strict=True):
+        assert len(a.fit.stage_costs) == len(b.fit.stage_costs)
+        np.testing.assert_allclose(a.joints, b.joints, rtol=0, atol=1e-4)
 
 
 def test_warm_start_tracks_the_sequence(body_model, walk_frames):
-    cold = _run(body_model, walk_frames)
-    warm = _run(body_model, walk_frames, warm_start=True)
+    from models.skeleton_fit import FitConfig
+
+    plain = FitConfig(alpha_hull=0.0)   # (stage counts below: without the containment stage, which may run)
+    cold = _run(body_model, walk_frames, fit_config=plain)
+    warm = _run(body_model, walk_frames, warm_start=True, fit_config=plain)
     np.testing.assert_allclose(warm[0].joints, cold[0].joints)  # the first frame has nothing to start from
     assert warm[1].fit.stage_costs != cold[1].fit.stage_costs  # later frames start from the previous one
     assert len(warm[1].fit.stage_costs) == 2 and len(cold[1].fit.stage_costs) == 3  # no root-only stage
