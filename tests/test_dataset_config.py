@@ -2,6 +2,7 @@
 
 import tomllib
 
+import numpy as np
 import pytest
 
 from datagen.dataset.config import CONFIG_DIR, ConfigError, config_from_dict, load_config
@@ -193,3 +194,29 @@ def test_bvh_listing_in_worker_processes_is_the_serial_listing(tmp_path):
     seqs, errors = serial
     assert len(seqs) == 2 * len(files) and len(errors) == 1 and "broken.bvh" in errors[0]
     assert any(k.startswith("b_") for k in seqs) and all(v["n_frames"] > 0 for v in seqs.values())
+
+
+def test_a_worker_parses_each_bvh_once_and_sees_a_changed_file(tmp_path):
+    import os
+    import shutil
+
+    from datagen.dataset import build as B
+    from datagen.mocap.bvh import load_bvh
+    from tests.shared_paths import SHARED
+
+    src = sorted((SHARED / "mocap" / "cmu").rglob("*.bvh"))[0]
+    f = tmp_path / src.name
+    shutil.copy(src, f)
+    a = B._parsed_bvh(f)
+    assert B._parsed_bvh(f) is a and not a.frames.flags.writeable      # shared, so nobody may change it
+    np.testing.assert_array_equal(a.frames, load_bvh(f).frames)
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))           # touched: parsed again
+    assert B._parsed_bvh(f) is not a
+    old = B.BVH_CACHE_BYTES
+    try:
+        B.BVH_CACHE_BYTES = 1                                         # over budget: only the newest stays
+        B._parsed_bvh(f)
+        assert len(B._BVH_CACHE) == 1
+    finally:
+        B.BVH_CACHE_BYTES = old

@@ -156,11 +156,31 @@ def load_motion(config: DatasetConfig, seq: dict, rest_heads, rest_tails):
         from datagen.mocap.motions import make_motion
 
         return make_motion(seq["source"].split(":", 1)[1], seq["n_frames"], m.fps)
-    from datagen.mocap import bvh
     from datagen.mocap.retarget import RetargetConfig, retarget
 
     path = Path(seq["root"]) / seq["source"]
-    return retarget(bvh.load_bvh(path), rest_heads, rest_tails, RetargetConfig(fps=m.fps))
+    return retarget(_parsed_bvh(path), rest_heads, rest_tails, RetargetConfig(fps=m.fps))
+
+
+#: Parsed BVH files of this worker by (path, size, mtime): every subject retargets the same trials, and the
+#: parse is half a retarget (~35 of ~74 ms a trial); bounded by the bytes of their frame tables.
+_BVH_CACHE: dict = {}
+BVH_CACHE_BYTES = 256 * 2**20
+
+
+def _parsed_bvh(path: Path):
+    from datagen.mocap import bvh
+
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    m = _BVH_CACHE.pop(key, None)
+    if m is None:
+        m = bvh.load_bvh(path)
+        m.frames.flags.writeable = False        # shared by every later retarget: nothing may change it
+    _BVH_CACHE[key] = m                          # most recently used last
+    while len(_BVH_CACHE) > 1 and sum(v.frames.nbytes for v in _BVH_CACHE.values()) > BVH_CACHE_BYTES:
+        _BVH_CACHE.pop(next(iter(_BVH_CACHE)))
+    return m
 
 
 # ------------------------------------------------------------------------------------- planning
