@@ -503,8 +503,7 @@ class SkeletonFitter:
 
         orientation: (3, 3) root rotation estimate (body -> world) used at the start; init: a previous
         frame's params to start from instead (tracking); hull: the frame's VoxelGrid, for the containment
-        stage (``FitConfig.alpha_hull``), which runs only when a fitted joint lies outside it (on scipy's
-        path: the compiled solver lacks the term).
+        stage (``FitConfig.alpha_hull``), which runs only when a fitted joint lies outside it.
         """
         t0 = perf_counter()
         c = np.asarray(centres, dtype=np.float64)
@@ -541,7 +540,8 @@ class SkeletonFitter:
 
             self._hull = HullDistance(hull)
             try:
-                if np.any(self._hull(self.pose(p)[1][0, H36M_REFS]) > 0):
+                joints = self.pose(p)[1][0, H36M_REFS]    # (the compiled lookup: no KD-tree to build)
+                if np.any((self._hull.compiled(joints) if self._compiled_lm() else self._hull(joints)) > 0):
                     p, cost = self._solve(p, np.arange(N_PARAMS), c, sw, ("intersect", "limits", "hull"))
                     costs.append(cost)
             finally:
