@@ -471,6 +471,16 @@ def _pct(v) -> str:
     return "-" if v is None or v != v else f"{100 * v:.1f} %"
 
 
+def _orientation_table(scores: dict) -> list[str]:
+    """Markdown rows of per-sequence and overall X / Y / Z errors (``{"by_sequence": ..., "all": ...}``)."""
+    def row(name, m, bold=""):
+        return (f"| {name} | {bold}{m['error_deg_x']:.2f}{bold} | {bold}{m['error_deg_y']:.2f}{bold} | "
+                f"{bold}{m['error_deg_z']:.2f}{bold} | {m['n_frames']} |")
+
+    return (["| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
+            + [row(seq, m) for seq, m in scores["by_sequence"].items()] + [row("**all**", scores["all"], "**")])
+
+
 def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None = None) -> str:
     """The report: models and calibration, parts, orientation (Table 1 layout), 3D pose (Table 2 layout)."""
     from training.report import PAPER_TABLE1
@@ -508,36 +518,16 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
     ori = x.get("orientation") or {}
     if ori:
         kind = ori.get("kind")
-        lines += ["## Orientation error (degrees, mean absolute wrapped difference, predicted from the hull)", "",
-                  "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
-        for seq, m in ori["by_sequence"].items():
-            lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
-                         f"{m['n_frames']} |")
-        a = ori["all"]
-        lines.append(f"| **all** | **{a['error_deg_x']:.2f}** | **{a['error_deg_y']:.2f}** | "
-                     f"**{a['error_deg_z']:.2f}** | {a['n_frames']} |")
+        lines += ["## Orientation error (degrees, mean absolute wrapped difference, predicted from the hull)", ""]
+        lines += _orientation_table(ori)
         sq = ori.get("with_sequence_flips")
         if sq:
             lines += ["", f"With front/back flips resolved along each sequence (`models.yaw_sequence`, turns up to "
-                      f"{sq['max_turn_deg_s']:g} deg/s):", "",
-                      "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
-            for seq, m in sq["by_sequence"].items():
-                lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
-                             f"{m['n_frames']} |")
-            h = sq["all"]
-            lines.append(f"| **all** | **{h['error_deg_x']:.2f}** | **{h['error_deg_y']:.2f}** | "
-                         f"**{h['error_deg_z']:.2f}** | {h['n_frames']} |")
+                      f"{sq['max_turn_deg_s']:g} deg/s):", ""] + _orientation_table(sq)
         hyp = ori.get("with_yaw_hypotheses")
         if hyp:
             lines += ["", "With the yaw re-chosen among hypotheses (the regressor's, its 180-degree flip, offsets "
-                      "around both) by part-classifier confidence:", "",
-                      "| test sequence | X | Y | Z | frames |", "|---|---|---|---|---|"]
-            for seq, m in hyp["by_sequence"].items():
-                lines.append(f"| {seq} | {m['error_deg_x']:.2f} | {m['error_deg_y']:.2f} | {m['error_deg_z']:.2f} | "
-                             f"{m['n_frames']} |")
-            h = hyp["all"]
-            lines.append(f"| **all** | **{h['error_deg_x']:.2f}** | **{h['error_deg_y']:.2f}** | "
-                         f"**{h['error_deg_z']:.2f}** | {h['n_frames']} |")
+                      "around both) by part-classifier confidence:", ""] + _orientation_table(hyp)
         paper = [(s, v) for (m, s), v in PAPER_TABLE1.items() if m == kind]
         if paper:
             lines += ["", f"The paper's Table 1 ({kind}, HumanEva-I):", "", "| test sequence | X | Y | Z |",
