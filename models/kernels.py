@@ -614,7 +614,6 @@ def shape_context_counts_all(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, am
     kf = np.empty((T, T), dtype=np.int32)   # kf[a, b]: pair (i, j) = (a0 + a, b0 + b), row i
     kr = np.empty((T, T), dtype=np.int32)   # kr[a, b]: its reverse (j, i), row j
     thr, s, f, ii, e_zero_amb = _sc_consts(r_thr, n_el, n_az, e_zero, a_zero, tol)
-    cap = amb.shape[1]
     m = 0
     for a0 in range(0, n, T):
         a1 = min(n, a0 + T)
@@ -634,29 +633,30 @@ def shape_context_counts_all(X, Y, Z, r_thr, n_el, n_az, e_zero, a_zero, tol, am
                     rr[u] = _sc_code(xi - xb[u], yi - yb[u], zi - zb[u], rb, th0, ta0, s, f, ii, e_zero_amb)
             for i in range(a0, a1):
                 for j in range(max(b0, i + 1), b1):
-                    kk = kf[i - a0, j - b0]
-                    if kk >= 0:
-                        counts[i, kk] += 1
-                    else:
-                        if m == cap:
-                            return counts, -1
-                        amb[0, m] = i
-                        amb[1, m] = j
-                        amb[2, m] = -1 - kk
-                        m += 1
+                    m = _sc_tally(counts, amb, m, i, j, kf[i - a0, j - b0])
+                    if m < 0:
+                        return counts, -1
             for j in range(b0, b1):
                 for i in range(a0, min(a1, j)):
-                    kk = kr[i - a0, j - b0]
-                    if kk >= 0:
-                        counts[j, kk] += 1
-                    else:
-                        if m == cap:
-                            return counts, -1
-                        amb[0, m] = j
-                        amb[1, m] = i
-                        amb[2, m] = -1 - kk
-                        m += 1
+                    m = _sc_tally(counts, amb, m, j, i, kr[i - a0, j - b0])
+                    if m < 0:
+                        return counts, -1
     return counts, m
+
+
+@njit(cache=True, inline="always")
+def _sc_tally(counts, amb, m, row, other, kk):
+    """Count the pair (row, other) in bin kk, or, for an undecided one (kk < 0), record it as amb's m-th
+    entry; the next free entry, or -1 when amb is full."""
+    if kk >= 0:
+        counts[row, kk] += 1
+        return m
+    if m == amb.shape[1]:
+        return -1
+    amb[0, m] = row
+    amb[1, m] = other
+    amb[2, m] = -1 - kk
+    return m + 1
 
 
 @njit(cache=True)
