@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["HullDistance", "empty_lookup"]
+__all__ = ["EMPTY_LOOKUP", "HullDistance"]
 
 #: Bucket edge of the compiled lookup, in voxels (6 cm at 15 mm: a joint outside the hull is mostly
 #: within a few buckets of its surface), and how far beyond the hull's box the buckets reach.
@@ -75,7 +75,6 @@ class HullDistance:
         return self._lookup
 
 
-def empty_lookup() -> tuple:
-    """A lookup of no hull, for the compiled solver's arguments when there is no containment term."""
-    return (np.zeros((1, 1, 1), np.uint8), np.zeros((0, 3)), np.zeros(2, np.int64), np.ones(3, np.int64),
-            np.zeros(11))
+#: A lookup of no hull: the compiled solver's arguments when a stage has no containment term.
+EMPTY_LOOKUP = (np.zeros((1, 1, 1), np.uint8), np.zeros((0, 3)), np.zeros(2, np.int64), np.ones(3, np.int64),
+                np.zeros(11))

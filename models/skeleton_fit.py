@@ -43,6 +43,7 @@ from time import perf_counter
 import numpy as np
 from scipy.optimize import least_squares
 
+from models.hull_distance import EMPTY_LOOKUP, HullDistance
 from models.parts import JOINT_PARTS, N_PARTS, PART_INDEX, PART_TABLE, PARTS, SEGMENT_PARTS
 from models.rotations import align_rotation, matrix_to_rotvec, rotvec_to_matrix
 from models.skeleton import BONE_INDEX, BONES, H36M_JOINTS, PARENTS, global_transforms, mirror_name
@@ -426,9 +427,7 @@ class SkeletonFitter:
             cfg = self.config
             cap = cfg.hull_max_nfev if "hull" in terms else cfg.max_nfev
             max_nfev = 100 * len(free) if cap is None else int(cap)  # scipy's default for lm
-            from models.hull_distance import empty_lookup
-
-            hull = self._hull.lookup() if "hull" in terms else empty_lookup()
+            hull = self._hull.lookup() if "hull" in terms else EMPTY_LOOKUP
             fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,
                         self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64), _JOINT_REFS, *hull)
             flags = np.array([np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4), np.sqrt(cfg.damping),
@@ -536,8 +535,6 @@ class SkeletonFitter:
         costs.append(cost)
         if hull is not None and self.config.alpha_hull > 0 and len(hull) > 0:
             # Stage 4: joints outside the hull are wrong for certain (it contains the body); pull them in.
-            from models.hull_distance import HullDistance
-
             self._hull = HullDistance(hull)
             try:
                 joints = self.pose(p)[1][0, H36M_REFS]    # (the compiled lookup: no KD-tree to build)

@@ -343,11 +343,11 @@ def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
     centres = rng.normal(0, 0.5, (31, 3)) + [0, 0, 1]
     sw = rng.uniform(0.2, 1.5, 31)
     ref = rng.normal(0, 0.2, (len(FREE_BONES), 3))
-    from models.hull_distance import empty_lookup
+    from models.hull_distance import EMPTY_LOOKUP
     from models.skeleton_fit import _JOINT_REFS
 
     args = (_PART_REFS, _PART_W, f._cyl_refs, f._pair_idx, prior.radii, f._lim_frames, f._lim_limits, ref,
-            _JOINT_REFS, *empty_lookup())
+            _JOINT_REFS, *EMPTY_LOOKUP)
     flags = np.array([1.0, 0.5, 0.01, 1.0, 1.0, 0.0])                  # (no containment term)
     got = kernels._fit_batch(x, base, free, 1e-6, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX, centres, sw,
                              args, flags)

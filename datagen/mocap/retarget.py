@@ -334,7 +334,8 @@ def resample(rotations: np.ndarray, root: np.ndarray, fps_in: float, fps_out: fl
         return rot, pos
     # scipy's Slerp, step for step, over every bone at once (one Rotation of B x n_out instead of B Slerps),
     # on only the source frames each output frame interpolates between (a quarter of them from 120 to
-    # 30 fps): the same elementwise operations on the same values, so the same bits, ~40x faster.
+    # 30 fps): the same elementwise operations on the same values, so the same bits (68 -> 32 ms a trial
+    # against slerping every source frame, over the 79 CMU trials).
     B = rotations.shape[1]
     ind = np.searchsorted(t_in, t_out) - 1
     ind[t_out == t_in[0]] = 0
