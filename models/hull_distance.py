@@ -5,12 +5,13 @@ person in), so a fitted joint outside it is wrong for certain; the mean-shift pa
 the fit can still put one there (a mislabelled wrist, a foot under the floor). The distance of a point
 to the nearest voxel centre, less ``tolerance`` (default: the voxel's half-diagonal, so every point
 inside an occupied voxel, and one voxel's slack beyond the surface, costs nothing), is continuous in the
-point, so the Levenberg-Marquardt fit's finite-difference Jacobian sees it; a KD-tree on the voxel
-centres answers it (scipy: one tree per frame, ~5 ms for 20k voxels, then ~1 us a point).
+point, so the Levenberg-Marquardt fit's finite-difference Jacobian sees it. The compiled fit evaluates it
+through ``lookup()`` (buckets of surface voxels, ``models.kernels.hull_outside``); scipy's KD-tree over
+every voxel centre (``__call__``) is the reference path's, and the two agree to 1e-12 (tested).
 
-Measured on the CMU default's test split (240 frames; see the README): joints after
-the fit 86.5 -> 83.7 mm with the true orientation and 96.8 -> 92.4 mm with the predicted one, fitted
-joints inside the hull 71 -> 97 %.
+Measured on the CMU default's test split (240 frames, ``hullforge evaluate``; see the README): joints after
+the fit 86.5 -> 82.2 mm with the true orientation and 96.8 -> 92.5 mm with the predicted one, fitted joints
+inside the hull 71 -> 87 %.
 """
 
 from __future__ import annotations
