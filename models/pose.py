@@ -262,7 +262,7 @@ class PoseEstimator:
 
         t0 = perf_counter()
         if orientation is None:
-            angles = np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
+            angles = self._regress(cyl)
         else:
             angles = np.asarray(orientation, dtype=np.float64)
         t["orientation"] = perf_counter() - t0
@@ -285,6 +285,14 @@ class PoseEstimator:
         t["classification"] = perf_counter() - t0
 
         return self._from_probabilities(hull, pts, idx, proba, angles, root, t)
+
+    def predicted_orientation(self, points) -> np.ndarray:
+        """(3,) radians: the regressor's root angles for a hull's (N, 3) points, as ``estimate_hull`` predicts
+        them (for first passes over a sequence, hypotheses, ...)."""
+        return self._regress(cylindrical_descriptor(points, self.descriptor_config))
+
+    def _regress(self, cyl) -> np.ndarray:
+        return np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
 
     def _from_probabilities(self, hull, pts, idx, proba, angles, root, t) -> PoseResult:
         """Mean-shift and the skeleton fit (with the warm start, when on)."""

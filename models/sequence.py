@@ -79,7 +79,6 @@ def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max
     regressor over every frame (~35 ms a frame), so a rerun resolves them alike."""
     from tqdm.auto import tqdm
 
-    from models.descriptors import cylindrical_descriptor
     from models.yaw_sequence import resolve_flips
 
     angles = []
@@ -88,8 +87,7 @@ def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max
         if len(hull) < 2:
             raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
                             "the silhouettes and the cameras match (names, calibration)?")
-        cyl = cylindrical_descriptor(hull.centres(), est.descriptor_config)
-        angles.append(np.asarray(est.orientation_model.predict(cyl[None]), dtype=np.float64)[0])
+        angles.append(est.predicted_orientation(hull.centres()))
     yaw, flipped = resolve_flips([a[2] for a in angles], np.asarray(seq.frames, dtype=np.float64) / fps,
                                  max_turn_deg_s)
     return {int(seq.frames[i]): np.r_[angles[i][:2], yaw[i]] for i in np.flatnonzero(flipped)}

@@ -11,7 +11,7 @@ So the frames that agree with each other win, and the majority decides which way
 slower than ``max_turn_deg_s`` is never undone, and frames further apart than a half-turn at that rate
 are not linked at all.
 
-Measured (``python -m training.cli evaluate`` rows ``pred+seq``, see the README): a fresh clone's default
+Measured (``hullforge evaluate``, rows ``pred+seq``; see the README): a fresh clone's default
 test split yaw error 17.5 -> 5.9 deg (the kick's 64-76 -> 9-17 deg); the CMU default test split unchanged
 (its three frames per sequence are mostly seconds apart). 120 deg/s is a brisk walking turn; pirouettes
 and cartwheels turn faster, and there a flip and a turn look alike: set ``max_turn_deg_s`` higher or

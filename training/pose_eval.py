@@ -305,26 +305,21 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
 
 def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
     """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.yaw_hypotheses)."""
-    from models.descriptors import cylindrical_descriptor
     from models.yaw_hypotheses import resolve_yaw
 
     pts = fr["hull"].centres()
-    angles = np.asarray(est.orientation_model.predict(cylindrical_descriptor(pts, est.descriptor_config)[None]),
-                        dtype=np.float64)[0]
-    return resolve_yaw(est, pts, fr["sample_index"], angles)[0]
+    return resolve_yaw(est, pts, fr["sample_index"], est.predicted_orientation(pts))[0]
 
 
 def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,
                           max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> list[np.ndarray]:
     """The regressor's angles of every frame (as ``est.estimate_hull`` predicts them, in ``iter_frames``
     order) with front/back flips resolved along each (subject, sequence) (``models.yaw_sequence``)."""
-    from models.descriptors import cylindrical_descriptor
     from models.yaw_sequence import resolve_flips
 
     angles, times, keys = [], [], []
     for fr in iter_frames(ds, split, max_frames=max_frames, with_masks=False):
-        cyl = cylindrical_descriptor(fr["hull"].centres(), est.descriptor_config)
-        angles.append(np.asarray(est.orientation_model.predict(cyl[None]), dtype=np.float64)[0])
+        angles.append(est.predicted_orientation(fr["hull"].centres()))
         times.append(fr["time"])
         keys.append((fr["subject"], fr["sequence"]))
     out = [a.copy() for a in angles]
