@@ -60,6 +60,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datagen.mocap.bvh import BvhMotion
+from models.bvh_export import M_BVH
 from models.rotations import align_rotation
 from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
 
@@ -67,8 +68,8 @@ log = logging.getLogger(__name__)
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
 UNIT_CANDIDATES_M = (CMU_UNIT_M, 0.01, 0.0254, 0.001, 1.0)
-#: BVH (Y up, faces +Z) -> ours (Z up, faces -Y).
-M_BVH = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+# M_BVH (models.bvh_export): ours (Z up, faces -Y) <- conventional BVH (Y up, faces +Z); what
+# detect_axes finds on every CMU file. Other files get the signed permutation their rest skeleton shows.
 AMC2BVH_DEFAULT_FRAME_TIME = 0.033333           #: amc2bvh's header default; CMU captured at 120 fps
 CMU_FPS = 120.0
 
@@ -158,15 +159,54 @@ for _side, _S in (("Left", "l"), ("Right", "r")):
         f"{_L}Thumb": (f"{_S}Thumb1", f"{_S}Thumb2"),
     })
 
-#: scheme -> our bone -> (source joint, tail or None). cmu_mb accepts both finger namings.
+# Mixamo (and most game rigs exported from it or named like it, e.g. LaFAN1): three spine joints, no
+# hip-joint or lower-back bones, Neck -> Head -> HeadTop_End, fingers LeftHandIndex1..., names often
+# behind a namespace ("mixamorig:Hips", removed by canonical_name).
+_MIXAMO_LEFT = {
+    "LeftUpLeg": ("LeftUpLeg", None), "LeftLeg": ("LeftLeg", None), "LeftFoot": ("LeftFoot", None),
+    "LeftToeBase": ("LeftToeBase", None), "LeftShoulder": ("LeftShoulder", None), "LeftArm": ("LeftArm", None),
+    "LeftForeArm": ("LeftForeArm", None), "LeftHand": ("LeftHand", None),
+    "LeftFingerBase": ("LeftHandMiddle1", None), "LeftHandFinger1": ("LeftHandMiddle2", None),
+    "LThumb": ("LeftHandThumb1", None),
+}
+_MIXAMO = {
+    "Hips": ("Hips", None), "LowerBack": ("Spine", None), "Spine": ("Spine1", None), "Spine1": ("Spine2", None),
+    "Neck": ("Neck", "Head"), "Neck1": ("Neck", "Head"), "Head": ("Head", None), **_MIXAMO_LEFT,
+    **{mirror_name(b): (s.replace("Left", "Right"), t) for b, (s, t) in _MIXAMO_LEFT.items()},
+}
+# SMPL's 24 joints as BVH exporters of AMASS / SMPL fits name them (joint = the head of the bone it
+# rotates: L_Hip rotates the thigh, L_Shoulder the upper arm, L_Collar the clavicle).
+_SMPL_LEFT = {
+    "LeftUpLeg": "L_Hip", "LeftLeg": "L_Knee", "LeftFoot": "L_Ankle", "LeftToeBase": "L_Foot",
+    "LeftShoulder": "L_Collar", "LeftArm": "L_Shoulder", "LeftForeArm": "L_Elbow", "LeftHand": "L_Wrist",
+    "LeftFingerBase": "L_Hand",
+}
+_SMPL = {
+    "Hips": ("Pelvis", None), "LowerBack": ("Spine1", None), "Spine": ("Spine2", None), "Spine1": ("Spine3", None),
+    "Neck": ("Neck", "Head"), "Neck1": ("Neck", "Head"), "Head": ("Head", None),
+    **{b: (s, None) for b, s in _SMPL_LEFT.items()},
+    **{mirror_name(b): ("R" + s[1:], None) for b, s in _SMPL_LEFT.items()},
+}
+#: SMPL-X / smplx-package spellings of the same joints (``left_hip``, ...).
+_SMPL_LONG = {b: s.replace("L_", "left_").replace("R_", "right_").lower() for b, (s, _) in _SMPL.items()}
+
+#: scheme -> our bone -> (source joint, tail or None). cmu_mb accepts both finger namings. Names are
+#: matched by :func:`canonical_name` (case, namespaces and SMPL's ``m_avg_`` prefixes ignored).
 SCHEMES: dict[str, dict[str, tuple[str, str | None]]] = {
     "cmu_mb": _MB,
     "cmu_asf": {b: (s, None) for b, s in _ASF_NAMES.items()},
     "daz": _DAZ,
+    "mixamo": _MIXAMO,
+    "smpl": _SMPL,
 }
-_ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "root"},)}
+_ALIASES = {"cmu_mb": (_MB_NAMES_2008, _MB_NAMES_2010), "cmu_asf": ({"Hips": "root"},),
+            "mixamo": ({"LeftToeBase": "LeftToe", "RightToeBase": "RightToe"},), "smpl": (_SMPL_LONG,)}
 #: What :func:`detect_unit` finds on the CMU files of each scheme (the Daz-friendly ones are in cm).
 DEFAULT_UNIT = {"cmu_mb": CMU_UNIT_M, "cmu_asf": CMU_UNIT_M, "daz": 0.01}
+#: Prefixes some exporters put before every joint name (SMPL's Unity / FBX rigs: ``m_avg_L_Hip``).
+_NAME_PREFIXES = ("m_avg_", "f_avg_")
+#: A rest skeleton's up and left directions must lie within this angle of a file axis (module doc).
+AXIS_MAX_DEG = 30.0
 
 #: Pelvis bones that move rigidly with the source root instead of being direction-aligned (module doc),
 #: for every scheme.
@@ -203,16 +243,29 @@ def _chain_child(bone: str) -> str | None:
     return kids[0] if len(kids) == 1 else None
 
 
+def canonical_name(name: str) -> str:
+    """A joint name as the scheme tables are matched: the part after a namespace (``mixamorig:``,
+    ``Armature|``) and SMPL's ``m_avg_`` / ``f_avg_`` prefix, lower case."""
+    n = str(name).rsplit(":", 1)[-1].rsplit("|", 1)[-1]
+    for prefix in _NAME_PREFIXES:
+        if n.lower().startswith(prefix):
+            n = n[len(prefix):]
+    return n.lower()
+
+
 def bone_map(scheme: str, joints: list[str]) -> dict[str, tuple[str, str | None]]:
-    """Our bone -> (source joint, tail) for the joints present in this file (aliases resolved)."""
+    """Our bone -> (source joint, tail) for the joints present in this file (aliases resolved), with the
+    file's own spelling of both names."""
     table = dict(SCHEMES[scheme])
-    present = set(joints)
+    present: dict[str, str] = {}
+    for j in joints:
+        present.setdefault(canonical_name(j), j)
     out = {}
     for bone, (src, tail) in table.items():
         cands = [src] + [a[bone] for a in _ALIASES.get(scheme, ()) if bone in a]
-        hit = next((c for c in cands if c in present), None)
+        hit = next((present[canonical_name(c)] for c in cands if canonical_name(c) in present), None)
         if hit is not None:
-            out[bone] = (hit, tail)
+            out[bone] = (hit, tail if tail in (None, "end") else present.get(canonical_name(tail), tail))
     return out
 
 
@@ -229,13 +282,51 @@ def detect_scheme(joints: list[str], path: str = "<bvh>") -> str:
     return best
 
 
-def detect_unit(rest_positions: np.ndarray) -> float:
+def detect_axes(rest: np.ndarray, idx: dict[str, int], bmap: dict, path: str = "<bvh>") -> np.ndarray:
+    """(3, 3) signed permutation M, v_ours = M v_file, from the rest joint positions (J, 3) file units.
+
+    Up is the file axis nearest the direction from the mean of the ankles to the head joint, left the one
+    nearest the direction from the right thigh's head to the left one's (else from the right upper arm's
+    to the left's); ours is x = left, z = up, y = z x x (the body faces -Y). Both must lie within
+    :data:`AXIS_MAX_DEG` of an axis, so a conventional BVH (Y up, facing +Z) gives exactly ``M_BVH``, a
+    Z-up or sideways-facing export its own permutation, and a skeleton that is not axis-aligned at rest
+    is refused (its facing would be a guess). idx: source joint -> row; bmap: :func:`bone_map`.
+    """
+    def at(*bones):
+        rows = [rest[idx[bmap[b][0]]] for b in bones if b in bmap]
+        return np.mean(rows, axis=0) if len(rows) == len(bones) else None
+
+    head, feet = at("Head"), at("LeftFoot", "RightFoot")
+    pairs = [(at("LeftUpLeg"), at("RightUpLeg")), (at("LeftArm"), at("RightArm"))]
+    left = next((lft - rgt for lft, rgt in pairs if lft is not None and rgt is not None
+                 and np.linalg.norm(lft - rgt) > 1e-9), None)
+    if head is None or feet is None or left is None or np.linalg.norm(head - feet) < 1e-9:
+        raise RetargetError(f"{path}: cannot tell the up and left axes of the rest skeleton (needs the head, "
+                            "both ankles and both thighs or upper arms)")
+    rows = []
+    for what, v in (("left", left), ("up", head - feet)):
+        u = v / np.linalg.norm(v)
+        k = int(np.argmax(np.abs(u)))
+        if np.degrees(np.arccos(min(1.0, abs(u[k])))) > AXIS_MAX_DEG:
+            raise RetargetError(f"{path}: the rest skeleton's {what} direction {np.round(u, 3).tolist()} is more "
+                                f"than {AXIS_MAX_DEG:g} deg from every file axis; expected an axis-aligned rest pose")
+        e = np.zeros(3)
+        e[k] = np.sign(u[k])
+        rows.append(e)
+    x, z = rows
+    if abs(x @ z) > 0.5:
+        raise RetargetError(f"{path}: the rest skeleton's left and up directions lie along the same file axis")
+    return np.stack([x, np.cross(z, x), z])
+
+
+def detect_unit(rest_positions: np.ndarray, up: int = 1) -> float:
     """Metres per file unit: the candidate that makes the rest joint span closest to 1.45 m.
 
-    rest_positions: (J, 3) file units. Joints only span ankle/toe to head joint (~1.35-1.5 m in CMU and
-    Daz files), hence 1.45 m rather than a full stature.
+    rest_positions: (J, 3) file units; up: the file's up axis (1: Y, the BVH convention). Joints only
+    span ankle/toe to head joint (~1.35-1.5 m in CMU and Daz files), hence 1.45 m rather than a full
+    stature.
     """
-    span = float(np.ptp(rest_positions[:, 1]))
+    span = float(np.ptp(rest_positions[:, up]))
     return min(UNIT_CANDIDATES_M, key=lambda u: abs(np.log(max(span * u, 1e-9) / 1.45)))
 
 
@@ -276,7 +367,7 @@ def is_tpose_frame(m: BvhMotion) -> bool:
     return bool(np.all(m.frames[0, cols] == 0.0) and np.any(m.frames[1, cols] != 0.0))
 
 
-def calibration_lead(Gs: np.ndarray, seg: dict, idx: dict, fps: float) -> int:
+def calibration_lead(Gs: np.ndarray, seg: dict, idx: dict, fps: float, axes: np.ndarray = M_BVH) -> int:
     """How many leading frames are a calibration T-pose or the fast blend out of it (module doc).
 
     Gs: (F, J, 3, 3) source global rotations in our axes (synthetic frame 0 already removed); seg: our
@@ -289,7 +380,7 @@ def calibration_lead(Gs: np.ndarray, seg: dict, idx: dict, fps: float) -> int:
     rel = np.swapaxes(Gs[:, :1], -1, -2) @ Gs                     # relative to the root
     dirs, rest = [], []
     for b in bones:
-        d = M_BVH @ seg[b][2]
+        d = axes @ seg[b][2]
         d = d / np.linalg.norm(d)
         dirs.append(rel[:, idx[seg[b][0]]] @ d)
         rest.append(d)
@@ -375,7 +466,8 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     bmap = bone_map(scheme, m.joints)
     idx = {n: i for i, n in enumerate(m.joints)}
     P, ends = rest_positions(m)
-    unit = cfg.unit_m or detect_unit(P)          # CMU units for CMU skeletons, cm for Daz (tested)
+    M = detect_axes(P, idx, bmap, m.path)        # M_BVH for conventional files (every CMU one)
+    unit = cfg.unit_m or detect_unit(P, up=int(np.argmax(np.abs(M[2]))))  # CMU units, cm for Daz (tested)
     seg = source_segments(m, bmap, P, ends)
 
     rigid = RIGID_PELVIS
@@ -384,7 +476,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     for i, bone in enumerate(BONES):
         d = seg[bone][2] if bone in seg and bone not in rigid else None
         if d is not None and np.linalg.norm(d_rig[i]) > 1e-9:
-            C[i] = align_rotation(d_rig[i], M_BVH @ d)
+            C[i] = align_rotation(d_rig[i], M @ d)
         elif PARENTS[i] >= 0:
             C[i] = C[PARENTS[i]]
 
@@ -395,7 +487,7 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     Gs = np.empty_like(L)
     for j, p in enumerate(m.parents):
         Gs[:, j] = L[:, j] if p < 0 else Gs[:, p] @ L[:, j]
-    Gs = M_BVH @ Gs @ M_BVH.T                                        # (F, J, 3, 3), our axes
+    Gs = M @ Gs @ M.T                                                # (F, J, 3, 3), our axes
 
     F = Gs.shape[0]
     G = np.empty((F, len(BONES), 3, 3))
@@ -410,15 +502,15 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     R[:, 0] = G[:, 0]
     R[:, 1:] = np.swapaxes(G[:, PARENTS[1:]], -1, -2) @ G[:, 1:]
 
-    P_m = (P @ M_BVH.T) * unit
-    ends_m = np.array([e for e in ends.values()]).reshape(-1, 3) @ M_BVH.T * unit
+    P_m = (P @ M.T) * unit
+    ends_m = np.array([e for e in ends.values()]).reshape(-1, 3) @ M.T * unit
     src_h = hip_height(np.concatenate([P_m, ends_m]), None, root=0)
     ratio = hip_height(np.asarray(rest_heads), np.asarray(rest_tails)) / src_h
-    root = (m.root_positions()[first:] @ M_BVH.T) * unit * ratio
+    root = (m.root_positions()[first:] @ M.T) * unit * ratio
 
     # drop what is not human motion: a calibration lead, frames far below the floor (module doc)
     keep = np.ones(F, bool)
-    n_cal = calibration_lead(Gs, seg, idx, fps_in) if cfg.drop_calibration else 0
+    n_cal = calibration_lead(Gs, seg, idx, fps_in, M) if cfg.drop_calibration else 0
     keep[:n_cal] = False
     margin = BELOW_FLOOR_M if cfg.below_floor_m is None else float(cfg.below_floor_m)
     if F:
@@ -450,7 +542,8 @@ def retarget(m: BvhMotion, rest_heads: np.ndarray, rest_tails: np.ndarray,
     R, root = resample(R, root, fps_in, fps)
     return RigMotion(name=Path(m.path).stem, source=m.path, scheme=scheme, fps=float(fps), rotations=R,
                      root_position=root, synthetic=False,
-                     info={"unit_m": unit, "hip_ratio": ratio, "dropped_tpose": drop, "source_fps": fps_in,
+                     info={"unit_m": unit, "axes": M.astype(int).tolist(), "hip_ratio": ratio,
+                           "dropped_tpose": drop, "source_fps": fps_in,
                            "dropped_calibration": int(n_cal), "dropped_below_floor": int(sunk.sum()),
                            "source_frames": kept + first,
                            "ground_shift_m": shift,
