@@ -24,8 +24,12 @@ a constant 38-56 degrees that was skeleton design, not pose: CMU's hip joints si
 vertex skinned to L/RHipJoint (pelvis, buttocks) by ~5 cm in every frame, and made consumers that keep
 only the anatomical bones (``models.skeleton_fit.params_from_pose`` drops LHipJoint) see thighs cross.
 
-Axes: BVH here is Y up and the character faces +Z at rest; ours is Z up, facing -Y, left +X, so
-v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y)) and G_ours = M G M^T.
+Axes: a conventional BVH (every CMU file) is Y up and the character faces +Z at rest; ours is Z up,
+facing -Y, left +X, so v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y))
+and G_ours = M G M^T. Exporters that write Z up or a character facing +X get their own signed
+permutation M, read off the rest skeleton (:func:`detect_axes`: ankles -> head is up, right thigh ->
+left thigh is left). Names: :func:`canonical_name` drops case, namespaces (``mixamorig:``) and SMPL's
+``m_avg_`` before the scheme tables (CMU's three, Mixamo / LaFAN1, SMPL) are matched.
 Units: CMU units (x 0.0254 / 0.45 m) for cmu_mb and ASF names; the Daz files are centimetres. Both
 are the candidate that makes the rest skeleton human-sized (:func:`detect_unit`).
 
