@@ -170,3 +170,16 @@ def test_every_cmu_scheme_keeps_the_conventional_axes():
         bmap = rt.bone_map(rt.detect_scheme(m.joints, str(path)), m.joints)
         idx = {n: i for i, n in enumerate(m.joints)}
         assert np.array_equal(rt.detect_axes(rt.rest_positions(m)[0], idx, bmap, str(path)), rt.M_BVH), path
+
+
+def test_a_folder_of_other_rigs_is_a_motion_source(source, base_skeleton, tmp_path):
+    """What `datasets build` reads: the Mixamo file becomes a motion, the tilted one an error naming it."""
+    from datagen.mocap.motions import motion_source
+
+    (tmp_path / "jump_mixamo.bvh").write_text(variant_text(source, MIXAMO, prefix="mixamorig:"))
+    (tmp_path / "tilted.bvh").write_text(variant_text(source, SMPL, Rotation.from_euler("z", 50, degrees=True)
+                                                      .as_matrix()))
+    motions, errors = motion_source(str(tmp_path), 30.0, *base_skeleton)
+    assert [(m.name, m.scheme) for m in motions] == [("jump_mixamo", "mixamo")]
+    assert motions[0].n_frames == pytest.approx(150 * 30 / 120, abs=2)
+    assert len(errors) == 1 and "tilted.bvh" in str(errors[0]) and "left direction" in str(errors[0])
