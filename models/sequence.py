@@ -72,18 +72,30 @@ def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, g
             "max_turn_deg_s": float(max_turn_deg_s)}
 
 
+#: Bytes of hulls the orientation pre-pass keeps for the pose pass (~0.3 MB a frame: ~800 frames), so
+#: those frames are carved once; the rest are carved again.
+HULL_CACHE_BYTES = 256 * 2**20
+
+
 def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max_turn_deg_s: float,
-                          progress: bool = True) -> dict[int, np.ndarray]:
+                          progress: bool = True, keep: dict | None = None,
+                          keep_bytes: int = HULL_CACHE_BYTES) -> dict[int, np.ndarray]:
     """{frame number: angles} for the frames whose predicted yaw is turned round by the sequence's
     front/back resolution (``models.yaw_sequence``): a first pass of carve + cylindrical descriptor +
-    regressor over every frame (~35 ms a frame), so a rerun resolves them alike."""
+    regressor over every frame (~35 ms a frame), so a rerun resolves them alike. ``keep``: a dict that
+    receives {index: (hull, carve seconds)} for the first frames, up to ``keep_bytes`` of voxels."""
     from tqdm.auto import tqdm
 
     from models.yaw_sequence import resolve_flips
 
     angles = []
+    kept = 0
     for i in tqdm(range(len(seq)), unit="frame", desc="orientation", disable=None if progress else True):
+        t0 = perf_counter()
         hull = est.carve(seq.read(i), seq.cameras)
+        if keep is not None and kept + hull.ijk.nbytes <= keep_bytes:
+            keep[i] = (hull, perf_counter() - t0)
+            kept += hull.ijk.nbytes
         if len(hull) < 2:
             raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
                             "the silhouettes and the cameras match (names, calibration)?")
@@ -277,8 +289,9 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     from tqdm.auto import tqdm
 
     t_wall = perf_counter()
-    turned = resolved_orientations(est, seq, fps, max_turn, progress) if max_turn > 0 and todo and len(seq) > 1 \
-        else {}
+    carved: dict = {}                       # the pre-pass's hulls, carved once
+    turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved) \
+        if max_turn > 0 and todo and len(seq) > 1 else {}
     n_run = 0
     n_done = sum(len(range(k * chunk, min(len(seq), (k + 1) * chunk))) for k in done)
     bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
@@ -289,13 +302,13 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
             masks = seq.read(i)
             t_read = perf_counter() - t0
             t0 = perf_counter()
-            hull = est.carve(masks, cams)
+            hull, t_carve = carved.pop(i, None) or (est.carve(masks, cams), None)
             where = f"frame {n} ({seq.folder})"
             check_hull(hull, bounds, leaf, where=where)
             if len(hull) < 2:
                 raise MaskError(f"{where}: the visual hull has {len(hull)} voxels: do the silhouettes and the "
                                 "cameras match (names, calibration)?")
-            t_carve = perf_counter() - t0
+            t_carve = perf_counter() - t0 if t_carve is None else t_carve
             rng = np.random.default_rng([int(seed), int(n)])
             idx = sample_voxels(len(hull), n_cfg, rng)
             res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,

@@ -224,9 +224,12 @@ def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, 
     for turn in (120.0, 0.0):
         est = PoseEstimator(_FlipsSometimes([1, 4, 6]), _LinearParts(), SkeletonPrior.from_body(body_model),
                             runtime={"voxel_size": 0.03, "subject_frames": 4})
+        carves, carve = [], est.carve
+        est.carve = lambda *a, carve=carve, carves=carves: carves.append(1) or carve(*a)
         res = run_sequence(est, discover(folder, cams), tmp_path / f"out{turn:g}", progress=False,
                            max_turn_deg_s=turn)
         yaws[turn] = np.load(res.npz)["orientation"][:, 2]
+        assert len(carves) == len(yaws[turn]) == 9                  # once a frame: the pre-pass's hulls are reused
         summary = json.loads((tmp_path / f"out{turn:g}" / "sequence.json").read_text())["yaw_flips"]
         assert summary["frames_turned_round_now"] == ([101, 104, 106] if turn else [])
     assert np.allclose(yaws[120.0], 0.2)                         # 1/30 s apart: a 180-degree jump is a flip
