@@ -9,8 +9,9 @@ Forest size: the paper's forest (300 trees, depth 20) grown on hundreds of thous
 leaves of one sample would be gigabytes (each node stores 31 class fractions in float64). So by
 default each tree is grown on a bootstrap of at most ``RF_MAX_SAMPLES`` voxels and leaves hold at
 least ``RF_MIN_SAMPLES_LEAF``: the trees together still see all the data, train several times faster,
-and keep the artifact to a few hundred MB. The forest is 100 trees testing 40 features per node, not
-the paper's 300 x 10 (``RF_TREES``): as accurate as 300 and a third of the cost per frame at run time.
+and keep the artifact to a few hundred MB. The forest is 40 trees testing 40 features per node, not
+the paper's 300 x 10 (``RF_TREES``): fewer, larger trees for the same nodes are more accurate and a
+fraction of the cost per frame at run time.
 
 Parallelism: the forest's trees are fitted through joblib, so ``backend="dask"`` only wraps the same
 ``fit`` in ``joblib.parallel_backend("dask")`` with a ``distributed.Client``. The per-tree seeds are
@@ -33,16 +34,19 @@ __all__ = ["train", "fit_orientation", "fit_parts", "parallel_context", "MODEL_N
 
 MODEL_NAMES = ("rf", "svm", "rvm", "linear")
 ARTIFACT_NAMES = {"rf": "parts_rf", "svm": "parts_svm", "rvm": "orientation_rvm", "linear": "orientation_linear"}
-#: Each of the 300 trees grows on a bootstrap of at most this many voxels and stops at leaves of this
-#: many: a depth-20 forest on every voxel is several GB on disk and ~0.5 s per frame to evaluate; this
-#: keeps the artifact in the low hundreds of MB for a point or two of accuracy.
-RF_MAX_SAMPLES = 40_000
+#: Each tree grows on a bootstrap of at most this many voxels and stops at leaves of this many: a
+#: depth-20 forest on every voxel is several GB on disk and ~0.5 s per frame to evaluate; this keeps the
+#: artifact in the low hundreds of MB for a point or two of accuracy.
+RF_MAX_SAMPLES = 120_000
 RF_MIN_SAMPLES_LEAF = 5
 #: Trees and features tested per node. Measured on the default set's val split (249 train voxels per
 #: frame, unweighted, leaves of 15): 300 x 10 features 70.4 %, 100 x 10 70.4 % (same accuracy, a third
 #: of the run-time cost), 100 x 40 73.5 %, 100 x 10 with leaves of 5 72.9 %, 100 x 40 with leaves of 5
-#: 75.3 % (mean per-part recall 40.9 -> 53.0 %); fitting 100 x 40 costs about what 300 x 10 did.
-RF_TREES = {"n_estimators": 100, "max_features": 40}
+#: 75.3 % (mean per-part recall 40.9 -> 53.0 %). Then, with the class weights below and leaves of 5, at
+#: about the same total nodes (trees x bootstrap voxels): 100 x 40,000 76.71 % (908k nodes, 25 ms per
+#: 1000 voxels in scikit-learn), 60 x 80,000 77.15 %, 40 x 120,000 77.18 % (796k nodes, 13 ms),
+#: 30 x 160,000 76.96 %: 40 x 120,000 is kept (test 75.03 -> 75.51 %).
+RF_TREES = {"n_estimators": 40, "max_features": 40}
 #: Class weights n_c^-0.5 (``models.part_classifier.tempered_class_weight``): unweighted, the forest's
 #: leaves of 15 voxels starve the joint parts (wrists 0 %, feet 1 %, knees 11 % recall). Measured on the
 #: default set (test / val): accuracy 69.3 -> 73.2 / 70.4 -> 74.8 %, mean per-part recall 38.3 -> 55.5 /
