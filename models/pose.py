@@ -7,9 +7,11 @@ Only numpy / scipy / scikit-learn / joblib are imported (no bpy, pyrender, ``dat
 so downstream inference can ``import models.pose`` anywhere.
 
 What is learnt besides the two trained models travels in a third artifact, ``pose_runtime`` (a plain
-dict: root offset in the human frame, per-part mean-shift bandwidths, per-part centre offsets, voxel
-size, carve bounds, subject-skeleton frame count), written by ``training.pose_eval.calibrate``; without
-it the defaults are zero offsets, Shotton's 0.065 m bandwidth, and the dataset's 15 mm voxels.
+dict: root offset in the human frame, per-part mean-shift bandwidths and probability thresholds
+(``models.meanshift.fit_min_prob``), per-part centre offsets, voxel size, carve bounds, subject-skeleton
+frame count), written by ``training.pose_eval.calibrate``; without it the defaults are zero offsets,
+Shotton's 0.065 m bandwidth, no threshold, and the dataset's 15 mm voxels. A stored runtime from before
+the thresholds existed has none (its bandwidths were chosen without them).
 
 Why per-part centre offsets: a part's voxel mode is not the point eq. 3 matches it to — the mode of a
 torso quadrant sits inside the chest, not at the midpoint of neck and shoulder. The mean difference,
@@ -84,6 +86,8 @@ def check_runtime(rt, where: str = "runtime settings") -> None:
         raise ValueError(f"{where}: field 'subject_frames': expected an integer in [1, 1000000], got {n!r}")
     if "yaw_continuity" in rt:
         arr("yaw_continuity", (), 0.0)
+    if "min_prob" in rt:
+        arr("min_prob", (N_PARTS,), 0.0, 1.0)
 
 
 @dataclass
@@ -301,6 +305,7 @@ class PoseEstimator:
         fitter = self._fitter
         t0 = perf_counter()
         modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64),
+                                 min_prob=np.asarray(self.runtime.get("min_prob", 0.0), dtype=np.float64),
                                  start=None if warm is None else warm[0], reference=self.reference)
         centres = modes + np.asarray(self.runtime["part_offsets"], dtype=np.float64) @ Rz.T
         before = joint_estimates(centres)

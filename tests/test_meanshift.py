@@ -106,3 +106,32 @@ def test_compiled_exp_matches_libm():
     ok = a >= -708
     np.testing.assert_allclose(out[ok], np.exp(a[ok]), rtol=1e-14, atol=0)
     assert out[0] == 1.0 and np.all(out[~ok] == 0.0)
+
+
+def _hand_and_body(rng):
+    """A small confident cluster (a hand, 30 voxels at 0.6) and a body of 2000 voxels where the hand part
+    keeps 5 %: the thin tail outweighs the cluster (100 vs 18)."""
+    body = rng.normal(0, 0.12, (2000, 3))
+    hand = rng.normal(0, 0.02, (30, 3)) + [0.6, 0.0, 0.0]
+    x = np.vstack([body, hand])
+    p = np.zeros((len(x), 2))
+    p[:2000, 0], p[2000:, 0] = 0.05, 0.6
+    p[:, 1] = 1 - p[:, 0]
+    return x, p, np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+
+def test_probability_threshold_keeps_a_small_part_off_the_body():
+    from models.meanshift import fit_min_prob
+
+    x, p, targets = _hand_and_body(np.random.default_rng(3))
+    off, _ = mean_shift(x, p, 0.2)
+    on, _ = mean_shift(x, p, 0.2, min_prob=np.array([0.1, 0.0]))
+    assert np.linalg.norm(off[0] - targets[0]) > 0.3               # the tail wins without a threshold
+    assert np.linalg.norm(on[0] - targets[0]) < 0.03               # the cluster with one
+    scalar, _ = mean_shift(x, p, 0.2, min_prob=0.1)
+    np.testing.assert_allclose(scalar[0], on[0])                   # per part == scalar for that part
+    frames = [(x, p, targets) for x, p, targets in (_hand_and_body(np.random.default_rng(s)) for s in range(3))]
+    lo, h = fit_min_prob(frames)
+    assert lo.shape == h.shape == (2,) and lo[0] >= 0.1            # the threshold is learnt from the frames
+    c, _ = mean_shift(x, p, h, min_prob=lo)
+    assert np.linalg.norm(c[0] - targets[0]) < 0.03

@@ -246,9 +246,10 @@ def test_runtime_settings_are_checked_naming_the_field():
     from models.pose import PoseEstimator, check_runtime, default_runtime
 
     check_runtime(default_runtime())
-    check_runtime(dict(default_runtime(), bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5))
+    check_runtime(dict(default_runtime(), bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5, min_prob=[0.1] * 31))
     bad = {"voxel_size": 1e-9, "bandwidths": [0.065] * 30, "root_offset": [0, float("nan"), 0],
-           "part_offsets": "x", "bounds": [[2, 2, 2], [-2, -2, 0]], "subject_frames": 2.5, "yaw_continuity": -1}
+           "part_offsets": "x", "bounds": [[2, 2, 2], [-2, -2, 0]], "subject_frames": 2.5, "yaw_continuity": -1,
+           "min_prob": [1.5] * 31}
     for key, value in bad.items():
         with pytest.raises(ValueError, match=f"artifact pose_runtime v0009: field '{key}'"):
             check_runtime(dict(default_runtime(), **{key: value}), "artifact pose_runtime v0009")

@@ -34,7 +34,7 @@ import numpy as np
 
 from models.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
 from models.errors import HullforgeError
-from models.meanshift import fit_bandwidths, mean_shift
+from models.meanshift import fit_min_prob, mean_shift
 from models.parts import PARTS, part_targets
 from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
 from models.progress import progress
@@ -143,12 +143,12 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = 60) -> dic
         proba = part_model.predict_proba(fr["shape_context"])
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
     rt = default_runtime()
-    bw = fit_bandwidths([(p, q, t) for p, q, t, _ in frames])
-    offs = [(t - mean_shift(p, q, bw)[0]) @ Rz for p, q, t, Rz in frames]
+    lo, bw = fit_min_prob([(p, q, t) for p, q, t, _ in frames])
+    offs = [(t - mean_shift(p, q, bw, min_prob=lo)[0]) @ Rz for p, q, t, Rz in frames]
     cfg = ds.manifest.get("config", {})
     with ds.open_shard(ds.tasks(split)[0], split) as h:
         voxel = float(h.attrs["voxel_size"])
-    rt.update(root_offset=np.mean(offsets_root, axis=0).tolist(), bandwidths=bw.tolist(),
+    rt.update(root_offset=np.mean(offsets_root, axis=0).tolist(), bandwidths=bw.tolist(), min_prob=lo.tolist(),
               part_offsets=np.mean(offs, axis=0).tolist(), voxel_size=voxel,
               bounds=(cfg.get("carve") or {}).get("bounds"), calibration_frames=len(frames),
               calibration_split=split, calibration_dataset=ds.id)
