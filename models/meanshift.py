@@ -20,10 +20,13 @@ from models.parts import N_PARTS
 #: Shotton et al. 2011's mean-shift bandwidth (metres); the default for every part until fitted.
 DEFAULT_BANDWIDTH = 0.065
 
-#: Per-part probability thresholds :func:`fit_min_prob` chooses from (Shotton et al. 2011 use 0.14).
+#: Per-part bandwidths (metres) and probability thresholds the fits choose from (Shotton et al. 2011
+#: threshold at 0.14).
+BANDWIDTH_GRID = (0.02, 0.03, 0.045, 0.065, 0.09, 0.13, 0.2)
 MIN_PROB_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)
 
-__all__ = ["DEFAULT_BANDWIDTH", "MIN_PROB_GRID", "fit_bandwidths", "fit_min_prob", "mean_shift", "start_points"]
+__all__ = ["BANDWIDTH_GRID", "DEFAULT_BANDWIDTH", "MIN_PROB_GRID", "fit_bandwidths", "fit_min_prob", "mean_shift",
+           "start_points"]
 
 
 def _bandwidths(bandwidth, n_parts: int) -> np.ndarray:
@@ -113,7 +116,7 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     return c, conf
 
 
-def fit_bandwidths(frames, grid=(0.02, 0.03, 0.045, 0.065, 0.09, 0.13, 0.2), **kwargs) -> np.ndarray:
+def fit_bandwidths(frames, grid=BANDWIDTH_GRID, min_prob=0.0, **kwargs) -> np.ndarray:
     """(P,) per-part bandwidth (metres) minimising the mean centre error over training frames.
 
     frames: iterable of (points (N, 3), probs (N, P), targets (P, 3)) — predicted probabilities on
@@ -121,27 +124,19 @@ def fit_bandwidths(frames, grid=(0.02, 0.03, 0.045, 0.065, 0.09, 0.13, 0.2), **k
     Each part picks its own grid value: joint parts (small, often confused) and segment parts (long,
     confident) want different widths, which is why eq. 2 has h_i per part.
     """
-    grid = np.asarray(grid, dtype=np.float64)
-    err = _grid_errors(frames, grid, **kwargs)
-    if err is None:
-        return np.full(N_PARTS, DEFAULT_BANDWIDTH)
-    return grid[np.argmin(err, axis=0)]
+    return fit_min_prob(frames, grid=(min_prob,), bandwidth_grid=grid, **kwargs)[1]
 
 
-def _grid_errors(frames, grid, **kwargs) -> np.ndarray | None:
-    """(G, P) summed centre error over frames for each bandwidth of the grid (None without frames)."""
-    err = None
+def _grid_errors(frames, grid, **kwargs) -> np.ndarray:
+    """(G, P) summed centre error over frames for each bandwidth of the grid."""
+    err = 0.0
     for points, probs, targets in frames:
-        row = []
-        for h in grid:
-            c, _ = mean_shift(points, probs, h, **kwargs)
-            row.append(np.linalg.norm(c - targets, axis=1))
-        row = np.stack(row)                                           # (G, P)
-        err = row if err is None else err + row
+        err = err + np.stack([np.linalg.norm(mean_shift(points, probs, h, **kwargs)[0] - targets, axis=1)
+                              for h in grid])
     return err
 
 
-def fit_min_prob(frames, grid=MIN_PROB_GRID, bandwidth_grid=(0.02, 0.03, 0.045, 0.065, 0.09, 0.13, 0.2),
+def fit_min_prob(frames, grid=MIN_PROB_GRID, bandwidth_grid=BANDWIDTH_GRID,
                  **kwargs) -> tuple[np.ndarray, np.ndarray]:
     """((P,) probability thresholds, (P,) bandwidths) minimising each part's mean centre error over
     training frames (as :func:`fit_bandwidths`, jointly over both grids).

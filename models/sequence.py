@@ -79,11 +79,12 @@ HULL_CACHE_BYTES = 256 * 2**20
 
 def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max_turn_deg_s: float,
                           progress: bool = True, keep: dict | None = None,
-                          keep_bytes: int = HULL_CACHE_BYTES) -> dict[int, np.ndarray]:
+                          keep_bytes: int = HULL_CACHE_BYTES, keep_only=None) -> dict[int, np.ndarray]:
     """{frame number: angles} for the frames whose predicted yaw is turned round by the sequence's
     front/back resolution (``models.yaw_sequence``): a first pass of carve + cylindrical descriptor +
     regressor over every frame (~35 ms a frame), so a rerun resolves them alike. ``keep``: a dict that
-    receives {index: (hull, carve seconds)} for the first frames, up to ``keep_bytes`` of voxels."""
+    receives {index: (hull, carve seconds)} for the first frames (of ``keep_only``, indices, when given),
+    up to ``keep_bytes`` of voxels."""
     from tqdm.auto import tqdm
 
     from models.yaw_sequence import resolve_flips
@@ -93,7 +94,7 @@ def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max
     for i in tqdm(range(len(seq)), unit="frame", desc="orientation", disable=None if progress else True):
         t0 = perf_counter()
         hull = est.carve(seq.read(i), seq.cameras)
-        if keep is not None and kept + hull.ijk.nbytes <= keep_bytes:
+        if keep is not None and (keep_only is None or i in keep_only) and kept + hull.ijk.nbytes <= keep_bytes:
             keep[i] = (hull, perf_counter() - t0)
             kept += hull.ijk.nbytes
         if len(hull) < 2:
@@ -290,7 +291,7 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
 
     t_wall = perf_counter()
     carved: dict = {}                       # the pre-pass's hulls, carved once
-    turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved) \
+    turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved, keep_only=set(need)) \
         if max_turn > 0 and todo and len(seq) > 1 else {}
     n_run = 0
     n_done = sum(len(range(k * chunk, min(len(seq), (k + 1) * chunk))) for k in done)
