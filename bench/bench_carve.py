@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models.camera_rigs import default_rig
-from models.carve import DEFAULT_BOUNDS, carve, carve_dense
-from models.descriptors import cylindrical_descriptor, shape_context
+from models.descriptors.shape_context import cylindrical_descriptor, shape_context
+from models.hull.carve import DEFAULT_BOUNDS, carve, carve_dense
+from models.offline.camera_rigs import default_rig
 
 RESULTS = Path(__file__).resolve().parent / "results" / "carve_descriptors.json"
 

@@ -7,9 +7,9 @@ frame of the current shard format, and the ``full`` config's throughput on a Das
   time from the call to the merged ``dataset.h5`` (plan, worker start-up, Blender import, scene builds,
   merge: everything a user waits for), and the same run's per-stage ms per frame summed in the workers
   ("setup" = per-task imports, scene, motion retarget and rig; "write" = shard serialisation).
-- bytes per frame: the slice's shard files (format ``models.dataset_format.SHARD_FORMAT``, no stored
+- bytes per frame: the slice's shard files (format ``models.offline.dataset_format.SHARD_FORMAT``, no stored
   shape contexts) over its frames.
-- Dask: a slice of the ``full`` config on ``models.cluster.dask_client`` LocalClusters of 1 and 2
+- Dask: a slice of the ``full`` config on ``models.offline.cluster.dask_client`` LocalClusters of 1 and 2
   worker processes (``DASK_TASKS`` shards each, 25 frames per shard); throughput = frames / wall of the
   run phase. Projection for the whole ``full`` plan = its frames / (2-worker throughput x machines),
   assuming each 2-core machine runs like this one and the client is not the bottleneck (it only
@@ -100,7 +100,7 @@ def dask_slice(n_tasks: dict, config: str = "full") -> dict:
 
 
 def run(renderers=("blender", "pyrender")) -> dict:
-    from models.io_utils import write_json_atomic
+    from models.store.files import write_json_atomic
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     res = {"benchmark": "datasets", "settings": "default config slices (2 workers); full config on Dask",
@@ -122,7 +122,7 @@ def run(renderers=("blender", "pyrender")) -> dict:
 def record_dask_slice(n_tasks: int, n_tasks_1: int | None = None) -> dict:
     """The long measurement: ``n_tasks`` full-config shards on 2 workers, ``n_tasks_1`` (default half as
     many) on 1; written to ``bench/results/datasets_dask_slice.json``."""
-    from models.io_utils import write_json_atomic
+    from models.store.files import write_json_atomic
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     res = {"load_average_1min_before": _load(), **dask_slice({1: n_tasks_1 or max(1, n_tasks // 2), 2: n_tasks})}

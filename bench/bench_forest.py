@@ -1,10 +1,11 @@
-"""Forest inference benchmark: scikit-learn's ``predict_proba`` vs ``models.forest.FlatForest`` (numba), one core.
+"""Forest inference benchmark: scikit-learn's ``predict_proba`` vs ``models.estimators.forest.FlatForest``
+(numba), one core.
 
 The forest is the trained ``parts_rf`` of the artifact store when there is one; otherwise the training
 default (``training.fit``: 300 trees, 10 features per node, depth 20, leaves of at least 15, at most 40k
 bootstrap voxels per tree) grown on the synthetic shape contexts of ``bench.bench_train`` (real shapes;
 they grow full-depth trees, so this is a worst case for depth), fitted on all cores. It is written with
-``models.serialize`` and timed in a fresh process pinned to one core with one BLAS/OpenMP thread, on 2000
+``models.store.serialize`` and timed in a fresh process pinned to one core with one BLAS/OpenMP thread, on 2000
 rows (one frame) and 30k rows. Both paths are checked to give
 identical probabilities. onnxruntime is timed too when it is installed (it is not a dependency).
 Results go atomically to ``bench/results/forest.json``.
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.io_utils import write_json_atomic
+from models.store.files import write_json_atomic
 
 OUT = Path(__file__).parent / "results" / "forest.json"
 ROWS = (2000, 30_000)
@@ -44,8 +45,8 @@ def _measure(model_path: str, rows: tuple[int, ...]) -> dict:
     """Child process, one core: load the forest and time each path."""
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     from bench.bench_train import _part_data
-    from models import serialize
-    from models.forest import FlatForest
+    from models.estimators.forest import FlatForest
+    from models.store import serialize
 
     t0 = time.perf_counter()
     rf = serialize.load(model_path)
@@ -92,7 +93,7 @@ def _measure(model_path: str, rows: tuple[int, ...]) -> dict:
 
 def _trained_forest(artifacts_root=None):
     """The trained ``parts_rf`` classifier when the artifact store has one (else None)."""
-    from models import artifacts
+    from models.store import artifacts
 
     try:
         clf, card = artifacts.load("parts_rf", root=artifacts_root)
@@ -105,7 +106,7 @@ def run(n_train: int = N_TRAIN, rows=ROWS, out: Path | None = OUT, artifacts_roo
     """Time inference on one core of the trained ``parts_rf`` if there is one, else of the default forest
     fitted on ``n_train`` synthetic voxels; write JSON."""
     from bench.bench_train import _part_data
-    from models import serialize
+    from models.store import serialize
 
     clf, version = _trained_forest(artifacts_root)
     fit_s = None

@@ -6,7 +6,7 @@ containment stage, ``FitConfig(alpha_hull=0)``: the pipeline before that stage e
 reference. Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
 mean-shift, scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own
 ``predict_proba`` for the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder,
-the same steps) and ``models.forest.FlatForest``. Frames are interleaved between the paths (a load
+the same steps) and ``models.estimators.forest.FlatForest``. Frames are interleaved between the paths (a load
 change on the shared machine hits both alike); the shape contexts and part probabilities of the two
 paths are compared bit for bit.
 
@@ -65,8 +65,8 @@ def _scene(body, n: int, motion: str | None = None, stride: int = 7):
     """Rendered frames: list of (masks, rotations, root, posed vertices)."""
     from datagen.mocap.motions import make_motion
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
-    from models.skeleton import skin
+    from models.body.skeleton import skin
+    from models.offline.camera_rigs import default_rig
 
     cams = default_rig()
     rend = make_renderer("pyrender")
@@ -86,7 +86,7 @@ def _scene(body, n: int, motion: str | None = None, stride: int = 7):
 
 
 def _truth(body, R, root):
-    from models.skeleton import h36m_from_bones, pose_skeleton
+    from models.body.skeleton import h36m_from_bones, pose_skeleton
 
     h, t = body.bones()
     return h36m_from_bones(*pose_skeleton(h, t, R, root))
@@ -98,7 +98,7 @@ def _run_frames(ests, body, cams, frames, trained: bool, seed: int = 0):
     hull ijk list)."""
     from datagen.frame.ground_truth import orientation_angles
     from datagen.frame.labels import label_voxels
-    from models.descriptors import sample_voxels
+    from models.descriptors.shape_context import sample_voxels
 
     rng = np.random.default_rng(seed)
     out = [([], [], [], []) for _ in ests]
@@ -137,11 +137,11 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
     """Per-stage median latency (ms), both paths, and sequence frames/s; JSON to RESULTS."""
     from threadpoolctl import threadpool_limits
 
-    from models.body import find_body_model, load_body_model
-    from models.descriptors import shape_context
-    from models.io_utils import write_json_atomic
-    from models.pose import STAGES, PoseEstimator
-    from models.skeleton_fit import SkeletonPrior
+    from models.body.model import find_body_model, load_body_model
+    from models.descriptors.shape_context import shape_context
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.pose.estimator import STAGES, PoseEstimator
+    from models.store.files import write_json_atomic
 
     with threadpool_limits(1):
         try:
@@ -164,7 +164,7 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             sklearn_parts._forest = lambda: None  # PartClassifier without the FlatForest: scikit-learn's walk
 
         def make(reference: bool, warm: bool = False, containment: bool = True):
-            from models.skeleton_fit import FitConfig
+            from models.fit.skeleton_fit import FitConfig
 
             fit = FitConfig() if containment else FitConfig(alpha_hull=0.0)
             if trained:
@@ -188,7 +188,7 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         same_proba = all(np.array_equal(a, b) for a, b in zip(paths["reference"][3], paths["compiled"][3],
                                                               strict=True))
         # Shape contexts, bit for bit, on the frames' hulls.
-        from models.voxels import VoxelGrid
+        from models.hull.voxels import VoxelGrid
 
         sc_equal = True
         rng = np.random.default_rng(1)
@@ -239,8 +239,8 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         "part_probabilities_identical_sklearn_vs_flat_forest": bool(same_proba) if trained else None,
         "sequence": sequence, "goal_ms": GOAL_MS, "kinect_fps_reference": KINECT_FPS,
         "timing": "median over frames, one thread (threadpool_limits(1)); run under `taskset -c 0` for one core",
-        "classification": ("reference: scikit-learn predict_proba (n_jobs=1); compiled: models.forest.FlatForest"
-                           if trained else None),
+        "classification": ("reference: scikit-learn predict_proba (n_jobs=1); "
+                           "compiled: models.estimators.forest.FlatForest" if trained else None),
         "load_average_1min": round(os.getloadavg()[0], 2), "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(), "python": platform.python_version(),
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -62,7 +62,7 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
 
     from datagen.blender import scene as bs
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
+    from models.offline.camera_rigs import default_rig
 
     n_frames = max(int(n_frames), 21)
     bs.reset()
@@ -74,7 +74,7 @@ def _measure(n_frames: int, width: int, height: int) -> dict:
     cams = default_rig(width, height, f=560.0 * width / 640.0)
     blender, pyr = make_renderer("blender"), make_renderer("pyrender")
     workbench = make_renderer("blender", engine="BLENDER_WORKBENCH")
-    from models.skeleton import skin
+    from models.body.skeleton import skin
 
     rest = _rest_arrays()
     t_pose, t_np, np_err, t_bl, t_pr, t_wb, ious = [], [], [], [], [], [], []
@@ -140,7 +140,7 @@ def _faces(body) -> np.ndarray:
 
 
 def write(result: dict, path: Path = RESULTS) -> Path:
-    from models.io_utils import write_json_atomic
+    from models.store.files import write_json_atomic
 
     return write_json_atomic(path, result, indent=1)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.io_utils import write_json_atomic
+from models.store.files import write_json_atomic
 
 OUT = Path(__file__).parent / "results" / "train.json"
 #: Voxels in the classifier training set (frames x sampled voxels per frame at 300 per frame:
@@ -97,7 +97,7 @@ def _measure(kind: str, n: int) -> dict:
         out["predict_ms_per_frame"] = round(1000 * min(reps), 1)
         import tempfile
 
-        from models import serialize
+        from models.store import serialize
 
         with tempfile.TemporaryDirectory() as tmp:   # the artifact's model file (arrays + JSON)
             out["model_mb"] = round(serialize.dump(model, Path(tmp) / "m.npz").stat().st_size / 2**20, 1)
@@ -137,7 +137,7 @@ def _cli_train(dataset: Path, extra: list[str], tmp: Path) -> dict:
     import subprocess
     import sys
 
-    from models.dataset_format import CACHE_DIR
+    from models.offline.dataset_format import CACHE_DIR
 
     cold = tmp / "dataset"
     shutil.rmtree(cold, ignore_errors=True)
@@ -188,7 +188,7 @@ def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT
     import importlib.util
 
     kinds = ["rf", "rvm", "linear"]
-    if importlib.util.find_spec("models.calibrated_svm") is not None:
+    if importlib.util.find_spec("models.estimators.calibrated_svm") is not None:
         kinds.insert(1, "svm")
     rows = []
     ctx = mp.get_context("spawn")

@@ -98,7 +98,7 @@ def main(argv=None) -> int:
                                          if v is not None},
            "before_source": BEFORE_SOURCE, "met": sum(t["met"] for t in targets), "of": len(targets),
            "targets": targets}
-    from models.io_utils import write_bytes_atomic
+    from models.store.files import write_bytes_atomic
 
     write_bytes_atomic(a.out, (json.dumps(doc, indent=1) + "\n").encode())
     for t in targets:

@@ -1,5 +1,5 @@
 """Verbs for real captures: ``rig import-calib`` (a calibration file -> our rig JSON) and ``plausibility``
-(checks of a pose estimate without ground truth). Only parses and calls: ``models.realcapture``,
+(checks of a pose estimate without ground truth). Only parses and calls: ``models.offline.realcapture``,
 ``training.plausibility``."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ __all__ = ["register"]
 
 
 def _import_calib(args) -> int:
-    from models.camera import save_rig
-    from models.io_utils import check_outputs, write_json_atomic
-    from models.realcapture import import_calibration
+    from models.hull.camera import save_rig
+    from models.offline.realcapture import import_calibration
+    from models.store.files import check_outputs, write_json_atomic
 
     out = Path(args.out)
     rep = Path(args.report) if args.report else out.with_suffix(".report.json")

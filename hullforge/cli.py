@@ -28,7 +28,7 @@ def _body_build(args) -> int:
 
     from datagen.body.build import build_and_save
     from datagen.body.picture import parts_picture
-    from models.body import load_body_model
+    from models.body.model import load_body_model
 
     t0 = time.perf_counter()
     path = build_and_save(out_root=args.artifacts, n_population=args.population, seed=args.seed,
@@ -52,7 +52,7 @@ def _body_fetch(args) -> int:
 
 def _body_picture(args) -> int:
     from datagen.body.picture import parts_picture
-    from models.body import load_body_model
+    from models.body.model import load_body_model
 
     body = load_body_model(args.model)
     print(parts_picture(body.vertices(), body.faces, body.labels, Path(args.out)))
@@ -109,7 +109,7 @@ def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
 def _user_error_types() -> tuple[type, ...]:
     """Exception types that mean "this input is wrong", not "this program is wrong"."""
     types: list[type] = [ValueError, OSError, OverflowError, RuntimeError, EOFError, MemoryError]
-    for mod, name in (("models.artifacts", "ArtifactError"), ("pickle", "UnpicklingError"),
+    for mod, name in (("models.store.artifacts", "ArtifactError"), ("pickle", "UnpicklingError"),
                       ("zipfile", "BadZipFile"), ("tarfile", "TarError")):
         module = sys.modules.get(mod)
         if module is not None and isinstance(getattr(module, name, None), type):

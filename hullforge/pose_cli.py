@@ -6,7 +6,7 @@ Output: ``--out result.json`` for one frame (today's JSON), or ``--out FOLDER`` 
 JSON, ``pose.npz``, ``motion.bvh``, ``sequence.json`` (resumable: rerun the same command after an
 interruption). ``--rerender`` renders the BVH back through the cameras and reports silhouette IoU.
 
-Only parses and calls: masks are ``models.silhouettes``, the run ``models.sequence``, pictures
+Only parses and calls: masks are ``models.hull.silhouettes``, the run ``models.pose.sequence``, pictures
 ``training.figures``, the re-render ``datagen.preview.rerender``.
 """
 
@@ -21,7 +21,7 @@ def register(subparsers) -> None:
                               "trained models", description=__doc__)
     p.add_argument("--silhouettes", required=True, help="folder of silhouette PNGs (layouts above; a pixel >= 50 %% "
                    "of full scale is silhouette, alpha if the image has transparency)")
-    p.add_argument("--cameras", required=True, help="camera rig JSON (models.camera.save_rig format)")
+    p.add_argument("--cameras", required=True, help="camera rig JSON (models.hull.camera.save_rig format)")
     p.add_argument("--out", required=True, help="result JSON path (one frame) or output folder (any input)")
     p.add_argument("--camera-map", default=None, help="CAM=NAME[,CAM=NAME...] or a JSON file {camera: file stem "
                    "or folder name} for masks not named like the cameras")
@@ -55,7 +55,7 @@ def _smooth_arg(spec):
         raise ValueError(f"--smooth: expected WINDOW[,ORDER] integers, found {spec!r}") from None
     if len(vals) not in (1, 2):
         raise ValueError(f"--smooth: expected WINDOW[,ORDER], found {spec!r}")
-    from models.smoothing import DEFAULT_ORDER, savgol
+    from models.pose.smoothing import DEFAULT_ORDER, savgol
 
     window, order = vals[0], vals[1] if len(vals) == 2 else DEFAULT_ORDER
     savgol([0.0, 0.0, 0.0], window, order)           # validates window / order
@@ -67,10 +67,10 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     """One frame -> today's result JSON (and picture)."""
     from time import perf_counter
 
-    from models.carve import DEFAULT_BOUNDS
-    from models.io_utils import write_json_atomic
-    from models.pose import PoseEstimator
-    from models.silhouettes import MaskError, check_hull
+    from models.hull.carve import DEFAULT_BOUNDS
+    from models.hull.silhouettes import MaskError, check_hull
+    from models.pose.estimator import PoseEstimator
+    from models.store.files import write_json_atomic
 
     est = est or PoseEstimator.load(orientation=orientation, parts=parts, artifacts_root=artifacts)
     t0 = perf_counter()
@@ -94,10 +94,10 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
 def _pose(args) -> int:
     import math
 
-    from models.camera import load_rig
-    from models.io_utils import check_outputs
-    from models.pose import PoseEstimator
-    from models.silhouettes import discover, parse_frames
+    from models.hull.camera import load_rig
+    from models.hull.silhouettes import discover, parse_frames
+    from models.pose.estimator import PoseEstimator
+    from models.store.files import check_outputs
 
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise ValueError(f"--fps: expected a positive frame rate, found {args.fps}")
@@ -124,7 +124,7 @@ def _pose(args) -> int:
             raise ValueError("--rerender and --smooth write into an output folder: give --out a folder, not a .json")
         print(f"wrote {run_pose(seq.read(0), cams, seq.names(0), out, png=args.png, est=est)}")
         return 0
-    from models.sequence import run_sequence
+    from models.pose.sequence import run_sequence
 
     on_frame = None
     if args.png:
@@ -148,8 +148,8 @@ def _pose(args) -> int:
           f"{result.npz.name}; jitter {s['jitter_m_per_s2']:.3f} m/s^2")
     if args.rerender:
         from datagen.preview.rerender import rerender_report
-        from models import artifacts
-        from models.body import find_body_model, load_body_model
+        from models.body.model import find_body_model, load_body_model
+        from models.store import artifacts
 
         try:
             body = find_body_model(artifacts.resolve_root(args.artifacts))

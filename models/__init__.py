@@ -12,11 +12,11 @@ __all__ = ["load", "PoseEstimator", "PoseResult"]
 
 def __getattr__(name: str):
     if name == "load":
-        from models.artifacts import load
+        from models.store.artifacts import load
 
         return load
     if name in ("PoseEstimator", "PoseResult"):
-        from models import pose
+        from models.pose import estimator as pose
 
         return getattr(pose, name)
     raise AttributeError(f"module 'models' has no attribute {name!r}")

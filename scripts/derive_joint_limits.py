@@ -1,7 +1,7 @@
 """Derive the skeleton fit's joint limits from captured human motion and write ``models/joint_limits.json``.
 
 Why data and not a textbook: the fit's limit term works in its own parametrisation (the axis-angle of a
-bone's local rotation projected on the bone's flexion / abduction / twist axes, ``models.skeleton_fit``),
+bone's local rotation projected on the bone's flexion / abduction / twist axes, ``models.fit.skeleton_fit``),
 where anatomical ranges in degrees do not translate one to one, and hand-set ranges rejected real
 modern-dance poses. So every frame of every CMU file is retargeted onto the rig (the MakeHuman base mesh,
 floor-referenced) and onto a population of body-model skeletons (the model's mean and samples drawn as
@@ -34,11 +34,11 @@ if str(ROOT) not in sys.path:
 
 from datagen.mocap.bvh import load_bvh  # noqa: E402
 from datagen.mocap.retarget import RetargetConfig, retarget  # noqa: E402
-from models.io_utils import write_json_atomic  # noqa: E402
-from models.paths import shared_root  # noqa: E402
-from models.rotations import matrix_to_rotvec  # noqa: E402
-from models.skeleton import BONE_INDEX, mirror_name  # noqa: E402
-from models.skeleton_fit import JOINT_LIMITS_FILE, JOINT_LIMITS_FORMAT, LIMITED_BONES, limit_frames  # noqa: E402
+from models.body.rotations import matrix_to_rotvec  # noqa: E402
+from models.body.skeleton import BONE_INDEX, mirror_name  # noqa: E402
+from models.fit.skeleton_fit import JOINT_LIMITS_FILE, JOINT_LIMITS_FORMAT, LIMITED_BONES, limit_frames  # noqa: E402
+from models.offline.paths import shared_root  # noqa: E402
+from models.store.files import write_json_atomic  # noqa: E402
 
 DEFAULT_MARGIN_DEG = 5.0
 DEFAULT_BODIES = 24
@@ -63,7 +63,7 @@ def population_skeletons(n_bodies: int, seed: int = 0):
     from datagen.body import assets
     from datagen.body.build import build
     from datagen.body.makehuman import floor_base_body
-    from models.body import N_BODY, N_BONES
+    from models.body.model import N_BODY, N_BONES
 
     base = floor_base_body(assets.mpfb2_dir())
     model = build(n_population=400, seed=0, progress=False)            # the default body model's recipe
@@ -106,7 +106,7 @@ def derive(files: list[Path], skeletons, frame_skeleton, margin: float, config: 
     return {
         "format": JOINT_LIMITS_FORMAT,
         "parametrisation": "per bone: axis-angle of the local rotation (world-aligned rest frames) projected on "
-                           "the bone's (flexion, abduction, twist) axes (models.skeleton_fit.limit_frames); "
+                           "the bone's (flexion, abduction, twist) axes (models.fit.skeleton_fit.limit_frames); "
                            "radians; right bones use the mirrored frame and the left bone's row",
         "limits": {b: [[round(min(float(lo[b][k] - margin), 0.0), r), round(max(float(hi[b][k] + margin), 0.0), r)]
                        for k in range(3)] for b in LIMITED_BONES},

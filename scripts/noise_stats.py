@@ -72,8 +72,8 @@ def rendered_masks(config_name: str, frames: int, size: tuple[int, int]) -> list
     from datagen.dataset.config import load_config
     from datagen.frame.pipeline import SubjectScene
     from datagen.mocap.motions import make_motion
-    from models.body import find_body_model, load_body_model
-    from models.camera_rigs import default_rig
+    from models.body.model import find_body_model, load_body_model
+    from models.offline.camera_rigs import default_rig
 
     c = load_config(config_name)
     body = load_body_model(find_body_model())
@@ -92,7 +92,7 @@ def rendered_masks(config_name: str, frames: int, size: tuple[int, int]) -> list
 def main(argv=None) -> int:
     from datagen.dataset.config import load_config
     from datagen.frame.noise import NoiseConfig, apply_noise
-    from models.paths import shared_root
+    from models.offline.paths import shared_root
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--real", default=str(shared_root() / "realcapture" / "tsinghua_lkB" / "masks"))

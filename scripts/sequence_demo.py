@@ -34,9 +34,9 @@ def main(argv=None) -> int:
     from datagen.mocap.bvh import load_bvh
     from datagen.mocap.retarget import RetargetConfig, retarget
     from datagen.render import make_renderer
-    from models.body import load_body_model
-    from models.camera import load_rig
-    from models.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.body.model import load_body_model
+    from models.body.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.hull.camera import load_rig
 
     man = json.loads((args.dataset / "manifest.json").read_text())
     tests = [t for t in man["tasks"] if t["split"] == "test" and not t["sequence"].endswith("_mirror")]

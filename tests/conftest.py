@@ -34,7 +34,7 @@ def body_model_dir(tmp_path_factory, mpfb2):
 
 @pytest.fixture(scope="session")
 def body_model(body_model_dir):
-    from models.body import load_body_model
+    from models.body.model import load_body_model
 
     return load_body_model(body_model_dir)
 

@@ -5,7 +5,7 @@ data are random but learnable: each part has its own mean shape context (sparse,
 normalised histograms) plus noise, and the cylindrical descriptor is a fixed smooth map of the sin/cos
 of the root angles plus noise, so both the classifiers and the orientation regressors have something
 to find. Splits follow the format: train / val / test subjects *and* sequences. Written through
-``models.dataset_format`` (the generator's writer), so it cannot drift from the format the readers check.
+``models.offline.dataset_format`` (the generator's writer), so it cannot drift from the format the readers check.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models import dataset_format as fmt
-from models.io_utils import write_json_atomic
-from models.parts import N_PARTS
+from models.body.parts import N_PARTS
+from models.offline import dataset_format as fmt
+from models.store.files import write_json_atomic
 
 SPLIT = {
     "train": {"subjects": [0, 1], "sequences": ["01_01", "02_01"]},

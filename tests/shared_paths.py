@@ -1,9 +1,9 @@
 """Where the shared reference data lives for the tests, and a skip marker for it.
 
-``models.paths.shared_root()`` (``$HULLFORGE_SHARED``, else ``../shared``) when that folder exists; else
+``models.offline.paths.shared_root()`` (``$HULLFORGE_SHARED``, else ``../shared``) when that folder exists; else
 the small real subset vendored in ``tests/data`` (same relative paths, provenance in its README). In the
 fallback case ``HULLFORGE_SHARED`` is pointed at ``tests/data`` too, so library code that resolves
-shared files itself (``models.camera_rigs.load_h36m()``, ``motions.source = "auto"``) and subprocesses
+shared files itself (``models.offline.camera_rigs.load_h36m()``, ``motions.source = "auto"``) and subprocesses
 see the same files. ``conftest.py`` imports this module first, before any test module.
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from models.paths import shared_root
+from models.offline.paths import shared_root
 
 VENDORED = Path(__file__).resolve().parent / "data"
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models import artifacts
-from models.artifacts import (
+from models.store import artifacts
+from models.store.artifacts import (
     ArtifactError,
     ArtifactFormatError,
     ArtifactIntegrityError,
@@ -25,8 +25,8 @@ from models.artifacts import (
     load,
     save,
 )
-from models.io_utils import sha256_file, write_json_atomic
-from models.serialize import SerializationError
+from models.store.files import sha256_file, write_json_atomic
+from models.store.serialize import SerializationError
 
 
 class Trap:
@@ -124,7 +124,7 @@ def test_planted_pickle_in_a_fresh_process_runs_nothing(tmp_path):
     save({"w": 1}, "orientation_rvm", tmp_path)
     save({"w": 1}, "parts_rf", tmp_path)
     _plant_pickle(tmp_path / "parts_rf" / "v0002", marker, "model.joblib")
-    code = ("import sys\nfrom models import artifacts\nfrom models.pose import PoseEstimator\n"
+    code = ("import sys\nfrom models.store import artifacts\nfrom models.pose.estimator import PoseEstimator\n"
             "for f in (lambda: artifacts.load('parts_rf', root=sys.argv[1]),\n"
             "          lambda: PoseEstimator.load(artifacts_root=sys.argv[1])):\n"
             "    try:\n        f()\n    except artifacts.ArtifactFormatError as e:\n        print('refused', e)\n")
@@ -230,7 +230,7 @@ def test_params_default_from_get_params(tmp_path):
 
 def test_deeply_nested_json_in_a_card_or_model_file_is_an_artifact_error(tmp_path):
     """json.loads raises RecursionError (not ValueError) on deep nesting: still one error naming the file."""
-    from models import serialize
+    from models.store import serialize
 
     deep = "[" * 100_000 + "]" * 100_000
     p1 = save(1, "m", tmp_path)
@@ -267,9 +267,9 @@ def test_a_model_file_of_another_class_than_its_card_says_is_refused(tmp_path):
     vdir = save({"w": np.arange(3)}, "m", tmp_path)
     card = json.loads((vdir / "card.json").read_text())
     assert card["model_class"] == "builtins.dict"
-    write_json_atomic(vdir / "card.json", {**card, "model_class": "models.orientation.OrientationRegressor"})
+    write_json_atomic(vdir / "card.json", {**card, "model_class": "models.estimators.orientation.OrientationRegressor"})
     with pytest.raises(ArtifactFormatError, match=r"model.npz: holds a builtins.dict, its card says "
-                                                  r"'models.orientation.OrientationRegressor'"):
+                                                  r"'models.estimators.orientation.OrientationRegressor'"):
         load("m", root=tmp_path)
 
 

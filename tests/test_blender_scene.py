@@ -9,7 +9,7 @@ pytestmark = pytest.mark.blender
 from datagen.blender import scene as bs  # noqa: E402
 from datagen.body import assets  # noqa: E402
 from datagen.body import makehuman as mh  # noqa: E402
-from models import skeleton as sk  # noqa: E402
+from models.body import skeleton as sk  # noqa: E402
 from tests.shared_paths import SHARED, requires_shared  # noqa: E402
 
 

@@ -64,8 +64,8 @@ def test_tampered_body_model_is_refused(body_model_dir, tmp_path):
 
     import pytest
 
-    from models.artifacts import ArtifactIntegrityError
-    from models.body import FILE, load_body_model
+    from models.body.model import FILE, load_body_model
+    from models.store.artifacts import ArtifactIntegrityError
 
     copy = tmp_path / "body_pca" / body_model_dir.name
     shutil.copytree(body_model_dir, copy)
@@ -85,8 +85,8 @@ def test_body_model_arrays_are_checked_naming_the_field(body_model_dir, tmp_path
     import numpy as np
     import pytest
 
-    from models.body import FILE, load_body_model
-    from models.io_utils import sha256_file, write_json_atomic
+    from models.body.model import FILE, load_body_model
+    from models.store.files import sha256_file, write_json_atomic
 
     with np.load(body_model_dir / FILE) as z:
         good = {k: z[k] for k in z.files}

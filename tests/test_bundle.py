@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from hullforge.cli import main
-from models import artifacts
-from models.bundle import MANIFEST, BundleError, pack, unpack
-from models.io_utils import sha256_file
+from models.offline.bundle import MANIFEST, BundleError, pack, unpack
+from models.store import artifacts
+from models.store.files import sha256_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -26,9 +26,9 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def store(tmp_path_factory, body_model_dir):
     """An artifacts root with a body model, small trained models and a pose_runtime, like after training."""
-    from models.orientation import OrientationRegressor
-    from models.part_classifier import PartClassifier
-    from models.pose import default_runtime
+    from models.estimators.orientation import OrientationRegressor
+    from models.estimators.part_classifier import PartClassifier
+    from models.pose.estimator import default_runtime
 
     root = Path(body_model_dir).parent.parent
     rng = np.random.default_rng(0)
@@ -71,8 +71,8 @@ class Block(importlib.abc.MetaPathFinder):
             raise ImportError("blocked: " + name)
 sys.meta_path.insert(0, Block())
 import numpy as np
-from models.pose import PoseEstimator
-from models.voxels import VoxelGrid
+from models.pose.estimator import PoseEstimator
+from models.hull.voxels import VoxelGrid
 est = PoseEstimator.load(artifacts_root={str(target)!r})
 np.save({str(tmp_path / "p.npy")!r}, est.part_model.predict_proba(np.load({str(tmp_path / "X.npy")!r})))
 np.save({str(tmp_path / "o.npy")!r}, est.orientation_model.predict(np.load({str(tmp_path / "C.npy")!r})))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from datagen.mocap.bvh import load_bvh
-from models.bvh_export import M_BVH, write_bvh
-from models.skeleton import BONE_INDEX, BONES, pose_skeleton
+from models.body.skeleton import BONE_INDEX, BONES, pose_skeleton
+from models.pose.bvh_export import M_BVH, write_bvh
 
 
 def _known_motion(base_skeleton):

@@ -10,7 +10,7 @@ from sklearn.base import clone
 from sklearn.linear_model import LogisticRegression
 from sklearn.utils.estimator_checks import check_estimator
 
-from models.calibrated_svm import OneVsRestCalibratedSVM, fit_logistic_irls, platt_targets
+from models.estimators.calibrated_svm import OneVsRestCalibratedSVM, fit_logistic_irls, platt_targets
 
 N_PARTS = 31
 

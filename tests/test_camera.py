@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from models.camera import Camera, intrinsics, load_rig, look_at, save_rig
-from models.camera_rigs import default_rig, load_any, load_campus, load_h36m, load_shelf
+from models.hull.camera import Camera, intrinsics, load_rig, look_at, save_rig
+from models.offline.camera_rigs import default_rig, load_any, load_campus, load_h36m, load_shelf
 from tests.shared_paths import requires_shared
 
 
@@ -256,8 +256,8 @@ def test_rig_accepts_bom_and_mixed_image_sizes(tmp_path):
 
 
 def test_calibration_file_malformed_is_a_rig_error(tmp_path):
-    from models.camera_rigs import load_humaneva
     from models.errors import RigError
+    from models.offline.camera_rigs import load_humaneva
 
     p = tmp_path / "h36m.json"
     p.write_text(json.dumps({"intrinsics": [{"id": "54138969"}], "extrinsics_per_subject": {"S1": [

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from models.camera import Camera, look_at
-from models.camera_rigs import default_rig
-from models.carve import carve, carve_dense
-from models.voxels import VoxelGrid
+from models.hull.camera import Camera, look_at
+from models.hull.carve import carve, carve_dense
+from models.hull.voxels import VoxelGrid
+from models.offline.camera_rigs import default_rig
 from tests.shared_paths import SHARED, requires_shared
 
 BOUNDS = (np.array([-0.6, -0.6, 0.4]), np.array([0.6, 0.6, 1.6]))
@@ -178,10 +178,10 @@ def test_middlebury_dino_real_carve():
 
 @pytest.mark.parametrize("distorted", [False, True])
 def test_compiled_centre_test_equals_numpy(distorted):
-    """kernels.centres_in_mask after to_camera is carve._centres_inside point for point: behind the
+    """carve_kernels.centres_in_mask after to_camera is carve._centres_inside point for point: behind the
     camera, off the image, next to pixel edges, with and without lens distortion."""
-    from models import kernels
-    from models.carve import _centres_inside
+    from models.hull import _carve_kernels as carve_kernels
+    from models.hull.carve import _centres_inside
 
     cam = default_rig()[0]
     if distorted:
@@ -195,7 +195,7 @@ def test_compiled_centre_test_equals_numpy(distorted):
     ray = np.linalg.solve(cam.K, np.c_[edge, np.ones(100)].T).T * z[:, None]
     pts = np.r_[pts, (ray - cam.t) @ cam.R]                  # points on (or next to) pixel edges
     ref = _centres_inside(pts, cam, mask)
-    got = kernels.centres_in_mask(cam.to_camera(pts), cam.K, cam.dist, bool(np.any(cam.dist)), mask)
+    got = carve_kernels.centres_in_mask(cam.to_camera(pts), cam.K, cam.dist, bool(np.any(cam.dist)), mask)
     assert 0 < ref.sum() < len(pts)
     np.testing.assert_array_equal(got, ref)
 
@@ -210,23 +210,23 @@ def test_compiled_carve_equals_numpy_with_distortion():
 
 
 def test_compiled_octree_levels_equal_numpy_on_uneven_bounds(monkeypatch):
-    """The compiled level loop (``kernels.octree_levels``) gives the numpy loop's hull where cubes stick out
+    """The compiled level loop (``carve_kernels.octree_levels``) gives the numpy loop's hull where cubes stick out
     of bounds that are no power of two of leaves per axis (clipped edges, cubes dropped) and where whole
     cubes are full in every view (their leaves kept without a test), at two leaf sizes."""
-    from models import kernels
+    from models.hull import _carve_kernels as carve_kernels
 
     cams = default_rig()
     bounds = (np.array([-0.73, -0.41, 0.27]), np.array([0.58, 0.77, 1.71]))
     masks = [box_mask(c, (-0.3, -0.25, 0.5), (0.35, 0.3, 1.45)) for c in cams]
     seen = []
-    levels = kernels.octree_levels
+    levels = carve_kernels.octree_levels
 
     def spy(*args):
         out = levels(*args)
         seen.append(len(out[0]))
         return out
 
-    monkeypatch.setattr(kernels, "octree_levels", spy)
+    monkeypatch.setattr(carve_kernels, "octree_levels", spy)
     for leaf in (0.02, 0.013):
         a, b = carve(masks, cams, bounds, leaf), carve(masks, cams, bounds, leaf, reference=True)
         assert len(a) > 1000
@@ -235,12 +235,12 @@ def test_compiled_octree_levels_equal_numpy_on_uneven_bounds(monkeypatch):
 
 
 def test_compiled_lex_sort_equals_voxelgrid_sorted():
-    """kernels.lex_sorted (three counting sorts) gives VoxelGrid.sorted's order, negative indices, ties
+    """carve_kernels.lex_sorted (three counting sorts) gives VoxelGrid.sorted's order, negative indices, ties
     on i and j, one cell and none included."""
-    from models import kernels
+    from models.hull import _carve_kernels as carve_kernels
 
     rng = np.random.default_rng(2)
     cells = np.unique(rng.integers(-40, 60, (5000, 3)), axis=0).astype(np.int32)
     for ijk in (cells[rng.permutation(len(cells))], cells[:1], cells[:0]):
         want = VoxelGrid(np.zeros(3), 0.01, ijk).sorted().ijk
-        np.testing.assert_array_equal(kernels.lex_sorted(np.ascontiguousarray(ijk)), want)
+        np.testing.assert_array_equal(carve_kernels.lex_sorted(np.ascontiguousarray(ijk)), want)

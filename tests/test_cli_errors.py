@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import hullforge.cli as cli
-from models.camera import save_rig
-from models.camera_rigs import default_rig
+from models.hull.camera import save_rig
+from models.offline.camera_rigs import default_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +31,7 @@ def _run(monkeypatch, capsys, exc, argv=("body", "fetch")):
 
 
 def _artifact_error():
-    from models.artifacts import ArtifactError
+    from models.store.artifacts import ArtifactError
 
     return ArtifactError("model card parts_rf/v0001/card.json: sha256 mismatch")
 
@@ -142,7 +142,7 @@ def test_pose_with_bad_rig_is_one_line_in_a_real_process(tmp_path):
 
 
 def test_atomic_writes_use_the_umask_not_0600(tmp_path):
-    from models.io_utils import default_mode, write_bytes_atomic, write_json_atomic
+    from models.store.files import default_mode, write_bytes_atomic, write_json_atomic
 
     old = os.umask(0o022)
     try:
@@ -174,7 +174,7 @@ def _rig_and_masks(folder: Path):
 def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, capsys, tmp_path):
     """--chunk 0 / --seed -1 are named before any model loads; --seed reaches the one-frame estimator (it
     used to be honoured only for sequences, so one frame silently ran with seed 0)."""
-    from models.pose import PoseEstimator
+    from models.pose.estimator import PoseEstimator
 
     cams, rig = _rig_and_masks(tmp_path)
     seen = {}

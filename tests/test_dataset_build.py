@@ -71,9 +71,9 @@ def reference(tiny_config, tmp_path_factory):
 
 def test_build_contents(reference, tiny_config):
     from datagen.dataset import manifest as mf
-    from models import dataset_format as fmt
-    from models.camera import load_rig
-    from models.parts import N_PARTS
+    from models.body.parts import N_PARTS
+    from models.hull.camera import load_rig
+    from models.offline import dataset_format as fmt
 
     man = mf.read_manifest(reference)
     cfg = load_config(tiny_config)
@@ -164,11 +164,11 @@ def test_corrupt_truncated_missing_shards_regenerated(reference, tiny_config, tm
 
 
 def test_dask_local_cluster_same_bytes(reference, tiny_config, tmp_path):
-    """The project's own LocalCluster path (models.cluster: loopback, free ports, waits for its workers),
+    """The project's own LocalCluster path (models.offline.cluster: loopback, free ports, waits for its workers),
     and a scheduler given by address, both give the local run's bytes."""
     distributed = pytest.importorskip("distributed")
     from datagen.dataset.build import build
-    from models.cluster import dask_client
+    from models.offline.cluster import dask_client
 
     out = tmp_path / "tiny"
     summary = build(load_config(tiny_config), out=out, backend="dask", workers=2, progress=False)
@@ -243,53 +243,50 @@ def test_inspect_names_every_bad_shard_and_show_refuses(reference, tmp_path, cap
         f"shards/{shards[2].name}")])
     assert main(["dataset", "show", str(out), "--frame", str(first), "--out", str(tmp_path / "x.png")]) == 2
     assert f"{shards[2].name}: missing" in capsys.readouterr().err
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
 
     with pytest.raises(fmt.ShardError, match="missing|sha256|bytes"):
         fmt.open_merged(out, man)
 
 
-def _children(pid: int) -> list[int]:
-    out = []
+def _session(sid: int) -> set[int]:
+    """Live (not zombie) processes of session ``sid``. A process may exit between listing /proc and
+    reading its entry: it is then simply not live, never an error."""
+    out = set()
     for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d.name))
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields[0] != "Z" and int(fields[3]) == sid:
+            out.add(int(d.name))
     return out
 
 
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def test_workers_exit_when_the_build_is_killed(tiny_config, tmp_path):
-    """SIGKILL only the build process: its pool workers notice (watchdog on getppid) and exit."""
+    """SIGKILL only the build process: its pool workers notice (watchdog on getppid) and exit.
+
+    The build runs in a session of its own, so every worker it started is found after the kill by its
+    session id, wherever it was reparented: the test never has to catch a worker's /proc entry before
+    it exits."""
     out = tmp_path / "tiny"
     proc = subprocess.Popen(_build_cmd(tiny_config, out), cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 300
-        workers: list[int] = []
-        while time.time() < deadline and len(workers) < 2:
+        while time.time() < deadline and len(_session(proc.pid) - {proc.pid}) < 2:
             assert proc.poll() is None, "build finished before its workers were seen"
-            workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-            time.sleep(0.02)
-        assert len(workers) >= 2
+            time.sleep(0.05)
+        assert len(_session(proc.pid) - {proc.pid}) >= 2, "the build started no workers"
         time.sleep(1.0)  # let them start working (the kill may also land before a worker started)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.time() + 30
-        while time.time() < deadline and any(_alive(w) for w in workers):
+        while time.time() < deadline and _session(proc.pid):
             time.sleep(0.1)
-        assert not any(_alive(w) for w in workers), "workers outlived their build"
+        assert not _session(proc.pid), "workers outlived their build"
     finally:
         try:
             os.killpg(proc.pid, signal.SIGKILL)

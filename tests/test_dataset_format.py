@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from datagen.dataset.shards import shard_bytes
-from models import dataset_format as fmt
-from models.descriptors import DescriptorConfig, sample_voxels, shape_context
+from models.descriptors.shape_context import DescriptorConfig, sample_voxels, shape_context
+from models.offline import dataset_format as fmt
 
 META = {"key": "s000_walk_f0000-0004", "subject": 0, "sequence": "walk", "split": "train", "seed": 7,
         "config_sha256": "a" * 64}

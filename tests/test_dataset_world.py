@@ -14,7 +14,7 @@ import pytest
 from datagen.dataset import build as B
 from datagen.dataset import rigs
 from datagen.dataset.config import CONFIG_DIR, ConfigError, config_from_dict, load_config
-from models.skeleton import H36M_NAMES
+from models.body.skeleton import H36M_NAMES
 
 WORLD = """
 [motions]
@@ -105,7 +105,7 @@ def test_place_applies_yaw_drift_and_mirror():
     p = B.place(c, m, {"mirror": False}, w)
     # frame 0 root stays (plus offset); the root rotation turned by 90 deg, then 30 deg/s more
     assert np.allclose(p.root_position[0], m.root_position[0] + [0.5, -0.2, 0.0])
-    from models.rotations import yaw_matrix
+    from models.body.rotations import yaw_matrix
 
     for f in (0, 29):
         Q = yaw_matrix(np.radians(90.0 + 30.0 * f / 30.0))
@@ -150,7 +150,7 @@ def test_varied_rigs_differ_per_sequence_reproducibly_and_see_the_volume():
 
 
 def test_real_mixed_size_rig_is_accepted():
-    from models.paths import shared_root
+    from models.offline.paths import shared_root
 
     if not (shared_root() / "cameras").is_dir():
         pytest.skip("no shared cameras folder")
@@ -280,7 +280,7 @@ def test_mirrored_sequences_have_mirrored_joints(tmp_path, body_model_dir):
 
 @pytest.mark.slow
 def test_mixed_size_real_rig_generates(tmp_path, body_model_dir):
-    from models.paths import shared_root
+    from models.offline.paths import shared_root
 
     if not (shared_root() / "cameras").is_dir():
         pytest.skip("no shared cameras folder")

@@ -3,13 +3,13 @@ import math
 import numpy as np
 import pytest
 
-from models.descriptors import (
+from models.body.rotations import yaw_matrix
+from models.descriptors.shape_context import (
     DescriptorConfig,
     cylindrical_descriptor,
     sample_voxels,
     shape_context,
 )
-from models.rotations import yaw_matrix
 
 
 def _body(rng, n=6000):
@@ -154,7 +154,6 @@ def test_compiled_shape_context_equals_numpy_reference_bit_for_bit(yaw):
     """The numba path must give the reference's exact float32 values (datasets store them): on a voxel
     lattice (yaw 0 puts many pairs exactly on bin edges: dx = 0, dy = 0, dz = 0, |dx| = |dy|), and on a
     small hull drawn with replacement (duplicate samples vote at r = 0)."""
-    pytest.importorskip("numba")
     g = np.stack(np.meshgrid(np.arange(12), np.arange(8), np.arange(40), indexing="ij"), -1).reshape(-1, 3)
     pts = (g + 0.5) * 0.015 + np.array([-0.1, 0.2, 0.0])
     rng = np.random.default_rng(3)
@@ -172,8 +171,8 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
     must decide every pair
     itself (the reference never runs), must meet pairs near a bin edge (handed to numpy's operations)
     and the exact zero cases (dz = 0, dx = dy = 0, r = 0), and give the reference's bits."""
-    pytest.importorskip("numba")
-    from models import descriptors, kernels
+    from models.descriptors import _kernels as sc_kernels
+    from models.descriptors import shape_context as descriptors
 
     g = np.stack(np.meshgrid(np.arange(10), np.arange(7), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
     pts = np.r_[(g + 0.5) * 0.015, _body(np.random.default_rng(6), 1200) * 0.2]   # lattice + continuous
@@ -181,7 +180,7 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
     origin = pts.mean(axis=0)
     ref = shape_context(pts, sample, origin, 0.61, reference=True)
     seen = []
-    counts = kernels.shape_context_counts_all
+    counts = sc_kernels.shape_context_counts_all
 
     def spy(*args):
         out = counts(*args)
@@ -191,7 +190,7 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
     def no_reference(*args):
         raise AssertionError("the reference ran")
 
-    monkeypatch.setattr(kernels, "shape_context_counts_all", spy)
+    monkeypatch.setattr(sc_kernels, "shape_context_counts_all", spy)
     monkeypatch.setattr(descriptors, "_shape_context_reference", no_reference)
     fast = shape_context(pts, sample, origin, 0.61)
     assert seen and seen[0] > 0
@@ -203,39 +202,38 @@ def test_all_rows_kernel_equals_the_per_row_kernel(yaw):
     """``shape_context_counts_all`` (each unordered pair's shared work once, in tiles) must give the per-row
     kernel's counts and the same set of undecided pairs: on a lattice (yaw 0: signed-zero offsets, pairs on
     edges), with duplicate samples (offsets +0 both ways, not -0), n not a multiple of the tile."""
-    pytest.importorskip("numba")
-    from models import descriptors, kernels
+    from models.descriptors import _kernels as sc_kernels
+    from models.descriptors import shape_context as descriptors
 
     g = np.stack(np.meshgrid(np.arange(10), np.arange(7), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
     pts = np.r_[(g + 0.5) * 0.015, _body(np.random.default_rng(6), 1200) * 0.2]
     sample = np.sort(np.r_[sample_voxels(len(pts), 1300, np.random.default_rng(5)), [3, 3, 3, 40]])
-    assert len(sample) % kernels.SC_TILE
+    assert len(sample) % sc_kernels.SC_TILE
     q = ((pts[sample] - pts.mean(0)) @ yaw_matrix(yaw)).astype(np.float32)
     X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
     c = descriptors.DEFAULT_CONFIG
     n = len(X)
-    scale = kernels.pair_distance_sum(X, Y, Z) / (n * (n - 1))
+    scale = sc_kernels.pair_distance_sum(X, Y, Z) / (n * (n - 1))
     thr = descriptors._radial_thresholds(np.float32(np.log(scale * c.r_min)),
                                          np.float32(c.sc_radial / np.log(c.r_max / c.r_min)), c.sc_radial)
     e_zero, a_zero = descriptors._zero_bins(c)
-    args = (thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero, kernels.SC_TOL)
+    args = (thr, c.sc_elevation, c.sc_azimuth, e_zero, a_zero, sc_kernels.SC_TOL)
     amb1, amb2 = (np.empty((3, n * n // 4), dtype=np.int32) for _ in range(2))
-    c1, m1 = kernels.shape_context_counts(X, Y, Z, np.arange(n, dtype=np.int64), *args, amb1)
-    c2, m2 = kernels.shape_context_counts_all(X, Y, Z, *args, amb2)
+    c1, m1 = sc_kernels.shape_context_counts(X, Y, Z, np.arange(n, dtype=np.int64), *args, amb1)
+    c2, m2 = sc_kernels.shape_context_counts_all(X, Y, Z, *args, amb2)
     assert m1 == m2 > 0 and c1.sum() > 0
     np.testing.assert_array_equal(c1, c2)
     assert set(map(tuple, amb1[:, :m1].T.tolist())) == set(map(tuple, amb2[:, :m2].T.tolist()))
-    assert kernels.shape_context_counts_all(X, Y, Z, *args, amb2[:, : m1 - 1])[1] == -1  # overflow reported
+    assert sc_kernels.shape_context_counts_all(X, Y, Z, *args, amb2[:, : m1 - 1])[1] == -1  # overflow reported
 
 
 def test_polynomial_atan_is_far_inside_the_edge_band():
     """The compiled angle must be within a small fraction of SC_TOL bins of the true angle (float32)."""
-    pytest.importorskip("numba")
     from numba import njit
 
-    from models import kernels
+    from models.descriptors import _kernels as sc_kernels
 
-    f = njit(lambda y, x: kernels._atan_ratio(y, x))
+    f = njit(lambda y, x: sc_kernels._atan_ratio(y, x))
     rng = np.random.default_rng(0)
     y = np.abs(rng.normal(size=3000)).astype(np.float32)
     x = np.abs(rng.normal(size=3000)).astype(np.float32)
@@ -243,11 +241,11 @@ def test_polynomial_atan_is_far_inside_the_edge_band():
     got = np.array([f(a, b) for a, b in zip(y, x, strict=True)], dtype=np.float64)
     err = np.abs(got - np.arctan2(y.astype(np.float64), x.astype(np.float64))).max()
     bin_rad = np.pi / 10
-    assert err < kernels.SC_TOL * bin_rad / 30
+    assert err < sc_kernels.SC_TOL * bin_rad / 30
 
 
 def test_radial_thresholds_reproduce_the_reference_bins():
-    from models.descriptors import _radial_bins, _radial_thresholds
+    from models.descriptors.shape_context import _radial_bins, _radial_thresholds
 
     log_c, inv = np.float32(-3.3), np.float32(10 / np.log(64))
     t = _radial_thresholds(log_c, inv, 10)
@@ -281,8 +279,7 @@ def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
     reference's azimuth bin is forced to -1 within 1e-4 rad of -pi and the kernel made to hand those pairs
     back (wide tol); companions placed just below and behind some samples (first radial and elevation
     bins, dy of a few float32 ulp) give such pairs."""
-    pytest.importorskip("numba")
-    from models import descriptors, kernels
+    from models.descriptors import shape_context as descriptors
 
     base = _body(np.random.default_rng(3), 600) * 0.2
     rows_with = np.arange(20, 600, 23)  # these rows get a companion at (-2 mm, -60 nm, -8 mm)
@@ -296,7 +293,9 @@ def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
         return np.where((dx < 0) & (dy < 0) & (dy > -1e-4 * -dx), -1, a).astype(a.dtype)
 
     monkeypatch.setattr(descriptors, "_reference_azimuth_bins", forced)
-    monkeypatch.setattr(kernels, "SC_TOL", 0.01)
+    from models.descriptors import _kernels as sc_kernels
+
+    monkeypatch.setattr(sc_kernels, "SC_TOL", 0.01)
     full = shape_context(pts, sample, origin, yaw)
     moved = np.intersect1d(np.flatnonzero((full != clean).any(axis=1)), rows_with - 1)
     assert len(moved) >= 10  # the forced spill moved counts into the previous rows
@@ -308,15 +307,15 @@ def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
 def test_order_dependent_scale_takes_the_references_sum_not_the_reference(monkeypatch):
     """~1 % of frames have a mean pair distance whose float32 log depends on the summation order: the
     fast path then takes the reference's own sum (one pass) instead of running the whole reference."""
-    pytest.importorskip("numba")
-    from models import descriptors, kernels
+    from models.descriptors import _kernels as sc_kernels
+    from models.descriptors import shape_context as descriptors
 
     c = descriptors.DEFAULT_CONFIG
     for seed in range(3000):
         pts = _body(np.random.default_rng(seed), 150) * 0.2
         q = pts.astype(np.float32)
         X, Y, Z = (np.ascontiguousarray(q[:, k]) for k in range(3))
-        s = kernels.pair_distance_sum(X, Y, Z) / (150 * 149)
+        s = sc_kernels.pair_distance_sum(X, Y, Z) / (150 * 149)
         if len({np.float32(np.log(s * f * c.r_min)) for f in (1.0, 1 - 1e-9, 1 + 1e-9)}) > 1:
             break
     else:
@@ -332,7 +331,7 @@ def test_order_dependent_scale_takes_the_references_sum_not_the_reference(monkey
 def test_radial_threshold_window_finds_the_edges_a_wider_window_finds(monkeypatch):
     """The search window around each ideal edge (``_WINDOW`` float32 steps) is wide enough: over many
     scales the thresholds are those a window 8x as wide finds, never None."""
-    from models import descriptors
+    from models.descriptors import shape_context as descriptors
 
     rng = np.random.default_rng(0)
     inv = np.float32(10 / np.log(64))

@@ -149,7 +149,7 @@ def test_val_split_pinned_versions_and_yaw_hypotheses(trained, tmp_path):
 def test_yaw_hypotheses_leave_the_regressor_rows_alone(trained, tmp_path):
     """--yaw-hypotheses adds 'pred+yaw' rows and (with --save-runtime) a runtime that uses them; the 'pred'
     rows stay the regressor alone (they once silently took the hypotheses too)."""
-    from models import artifacts
+    from models.store import artifacts
 
     root, ds = trained
     assert _evaluate(root, ds, tmp_path / "plain", "--split", "val") == 0
@@ -172,7 +172,7 @@ def test_pose_runtime_replaced_only_with_save_runtime(trained, tmp_path):
     assert _evaluate(root, ds, tmp_path / "b", "--save-runtime") == 0
     after = _versions(root, "pose_runtime")
     assert len(after) == len(before) + 1
-    from models import artifacts
+    from models.store import artifacts
 
     runtime, card = artifacts.load("pose_runtime", root=root)
     manifest = json.loads((ds / "manifest.json").read_text())
@@ -242,11 +242,11 @@ def test_mixed_models_refused_unless_allowed(trained, tmp_path, capsys):
 
 
 def _bvh_joints(path):
-    """(F, 17, 3) evaluation joints of a BVH written by ``models.bvh_export`` (the head top is its End Site)."""
+    """(F, 17, 3) evaluation joints of a BVH written by ``models.pose.bvh_export`` (the head top is its End Site)."""
     from datagen.mocap.bvh import load_bvh
     from datagen.preview.rerender import motion_from_bvh
-    from models.bvh_export import M_BVH
-    from models.skeleton import BONE_INDEX, h36m_from_bones, pose_skeleton
+    from models.body.skeleton import BONE_INDEX, h36m_from_bones, pose_skeleton
+    from models.pose.bvh_export import M_BVH
 
     heads, R, root = motion_from_bvh(path)
     bvh = load_bvh(path)

@@ -10,11 +10,11 @@ import sys
 
 import pytest
 
-from models.folder_lock import LOCK_NAME, FolderLockedError, folder_lock
+from models.offline.folder_lock import LOCK_NAME, FolderLockedError, folder_lock
 
 HOLD = """
 import sys, time
-from models.folder_lock import folder_lock
+from models.offline.folder_lock import folder_lock
 with folder_lock(sys.argv[1], "test holder"):
     print("held", flush=True)
     time.sleep(60)

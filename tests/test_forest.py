@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestClassifier
 
-from models import forest as forest_mod
-from models.forest import FlatForest
-from models.part_classifier import PartClassifier
+from models.estimators import forest as forest_mod
+from models.estimators.forest import FlatForest
+from models.estimators.part_classifier import PartClassifier
 
 
 def _data(n, seed, d=60, k=7):
@@ -65,7 +65,10 @@ def test_part_classifier_uses_flat_forest_and_falls_back(monkeypatch):
     p = clf.predict_proba(X[:100])
     assert isinstance(clf.__dict__.get("_flat_forest"), FlatForest)
     assert "_flat_forest" not in clf.__getstate__()          # never saved: rebuilt from the trees
-    monkeypatch.setattr(forest_mod, "numba_available", lambda: False)
+    def refuse(forest):
+        raise forest_mod.LeafValuesNotCounts("class_weight")
+
+    monkeypatch.setattr(forest_mod.FlatForest, "from_sklearn", staticmethod(refuse))
     clf2 = PartClassifier(rf_params={"n_estimators": 10}, n_jobs=1).fit(X, y)
     np.testing.assert_array_equal(clf2.predict_proba(X[:100]), p)   # scikit-learn's own walk: same numbers
     assert clf2.__dict__.get("_flat_forest") is None

@@ -73,9 +73,9 @@ import json, sys
 import numpy as np
 from datagen.dataset.config import NoiseConfig, CarveConfig
 from datagen.frame.pipeline import SubjectScene, process_frame
-from models.body import load_body_model
-from models.camera_rigs import default_rig
-from models.descriptors import DescriptorConfig
+from models.body.model import load_body_model
+from models.offline.camera_rigs import default_rig
+from models.descriptors.shape_context import DescriptorConfig
 body = load_body_model(sys.argv[1])
 scene = SubjectScene(body, np.zeros(body.n_components), default_rig(160, 120, f=140.0), "pyrender")
 rot = np.tile(np.eye(3), (31, 1, 1))

@@ -23,9 +23,9 @@ from hypothesis import strategies as st
 
 from datagen.dataset.config import CONFIG_DIR, LIMITS, ConfigError, config_from_dict, load_config
 from datagen.mocap import bvh
-from models.camera import MAX_IMAGE_SIDE_PX, load_rig
-from models.camera_rigs import default_rig
 from models.errors import HullforgeError
+from models.hull.camera import MAX_IMAGE_SIDE_PX, load_rig
+from models.offline.camera_rigs import default_rig
 from tests.test_bvh import tiny_bvh
 
 FUZZ = settings(max_examples=120, deadline=None, database=None, derandomize=True,
@@ -339,10 +339,10 @@ def test_deeply_nested_json_gives_the_file_s_own_error(tmp_path):
     """json.loads raises RecursionError, not ValueError, on deep nesting: every JSON reader turns it into its
     one-line error naming the file, like any other malformed JSON."""
     from datagen.dataset.manifest import read_manifest
-    from models import folder_lock
-    from models.dataset_format import DatasetError
-    from models.silhouettes import MaskError, parse_camera_map
-    from models.skeleton_fit import JointLimitsError, load_joint_limits
+    from models.fit.skeleton_fit import JointLimitsError, load_joint_limits
+    from models.hull.silhouettes import MaskError, parse_camera_map
+    from models.offline import folder_lock
+    from models.offline.dataset_format import DatasetError
 
     deep = "[" * 100_000 + "]" * 100_000
     (tmp_path / "manifest.json").write_text(deep)
@@ -370,7 +370,7 @@ def test_a_seed_beyond_64_bits_is_refused(tmp_path, seed):
 
 
 def test_a_rig_field_given_twice_is_refused_not_last_one_wins(tmp_path):
-    from models.camera import RigError, save_rig
+    from models.hull.camera import RigError, save_rig
 
     path = save_rig(tmp_path / "rig.json", default_rig(64, 48, f=50.0))
     text = path.read_text()

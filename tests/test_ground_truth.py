@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from datagen.frame.ground_truth import ORIENTATION_CONVENTION, ground_truth, orientation_angles
-from models.skeleton import H36M_NAMES, pose_skeleton
+from models.body.skeleton import H36M_NAMES, pose_skeleton
 
 
 def _rest():

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from models.hull_distance import HullDistance
-from models.voxels import VoxelGrid
+from models.hull.distance import HullDistance
+from models.hull.voxels import VoxelGrid
 
 
 def _box(n=10, size=0.02):
@@ -38,7 +38,7 @@ def test_tolerance_and_errors():
 
 
 def test_the_compiled_lookup_is_the_same_distance():
-    """kernels.hull_outside (buckets of surface voxels + occupancy) = the KD-tree over every voxel."""
+    """_distance_kernels.hull_outside (buckets of surface voxels + occupancy) = the KD-tree over every voxel."""
     rng = np.random.default_rng(1)
     ijk = np.unique(rng.integers(0, 12, (900, 3)), axis=0)              # a ragged blob with holes
     hull = VoxelGrid(np.array([0.3, -0.2, 0.1]), 0.015, ijk.astype(np.int32))

@@ -1,7 +1,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from models.skeleton import BONE_INDEX, BONES, pose_skeleton, skin
+from models.body.skeleton import BONE_INDEX, BONES, pose_skeleton, skin
 
 
 def _rest(body_model):

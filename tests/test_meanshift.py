@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.meanshift import DEFAULT_BANDWIDTH, fit_bandwidths, mean_shift, start_points
+from models.fit.meanshift import DEFAULT_BANDWIDTH, fit_bandwidths, mean_shift, start_points
 
 
 def _two_blobs(rng, n_a=400, n_b=400, sep=0.4):
@@ -81,7 +81,6 @@ def test_fit_bandwidths_picks_the_width_that_minimises_error():
 def test_compiled_mean_shift_equals_numpy_reference():
     """Same iteration, other summation order: centres to 1e-10 m, confidences to 1e-10 relative, with
     dense weights, exactly-zero weights (skipped by the kernel), a part without weight and a given start."""
-    pytest.importorskip("numba")
     rng = np.random.default_rng(5)
     x = rng.normal(size=(1500, 3)) * [0.15, 0.1, 0.5] + [0, 0, 1]
     lab = rng.integers(0, 31, len(x))
@@ -97,12 +96,11 @@ def test_compiled_mean_shift_equals_numpy_reference():
 
 def test_compiled_exp_matches_libm():
     """The kernel's vectorised exp: relative error < 1e-14 on [-708, 0], 0 below (libm: < 3e-308)."""
-    pytest.importorskip("numba")
-    from models import kernels
+    from models.fit import _meanshift_kernels as meanshift_kernels
 
     a = np.r_[0.0, -1e-300, -np.geomspace(1e-12, 708, 20000), -708.0, -709.0, -1e4]
     out, bits = np.empty_like(a), np.empty(len(a), dtype=np.int64)
-    kernels.exp_nonpositive(a, out, bits)
+    meanshift_kernels.exp_nonpositive(a, out, bits)
     ok = a >= -708
     np.testing.assert_allclose(out[ok], np.exp(a[ok]), rtol=1e-14, atol=0)
     assert out[0] == 1.0 and np.all(out[~ok] == 0.0)
@@ -121,7 +119,7 @@ def _hand_and_body(rng):
 
 
 def test_probability_threshold_keeps_a_small_part_off_the_body():
-    from models.meanshift import fit_min_prob
+    from models.fit.meanshift import fit_min_prob
 
     x, p, targets = _hand_and_body(np.random.default_rng(3))
     off, _ = mean_shift(x, p, 0.2)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from datagen.mocap import motions
-from models import skeleton as sk
+from models.body import skeleton as sk
 from tests.shared_paths import SHARED, requires_shared
 
 B = sk.BONE_INDEX
@@ -73,7 +73,7 @@ def test_feet_on_floor_and_upright(posed):
 
 def test_every_frame_inside_the_joint_limits(body_model):
     """The fit's data-derived limits (and its self-intersection term) accept every built-in frame."""
-    from models.skeleton_fit import FREE_BONES, SkeletonFitter, SkeletonPrior, params_from_pose
+    from models.fit.skeleton_fit import FREE_BONES, SkeletonFitter, SkeletonPrior, params_from_pose
 
     h, t = body_model.bones()
     fitter = SkeletonFitter(SkeletonPrior.from_body(body_model), h, t)

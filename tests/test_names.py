@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from models.names import MAX_NAME_LEN, PathEscapeError, UnsafeNameError, check_name, path_under
+from models.store.names import MAX_NAME_LEN, PathEscapeError, UnsafeNameError, check_name, path_under
 
 
 @pytest.mark.parametrize("name", ["default", "tiny_v2", "cmu-13.17", "a", "A1+b", "x" * MAX_NAME_LEN])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 
-from models.orientation import OrientationRegressor, angles_to_sincos, sincos_to_angles, wrap_angle
+from models.estimators.orientation import OrientationRegressor, angles_to_sincos, sincos_to_angles, wrap_angle
 
 
 def _data(n, rng):
@@ -67,7 +67,7 @@ def _body(rng, yaw):
 
 
 def _turning_data(yaws, rng):
-    from models.descriptors import cylindrical_descriptor
+    from models.descriptors.shape_context import cylindrical_descriptor
 
     X = np.stack([cylindrical_descriptor(_body(rng, a)) for a in yaws])
     return X, np.stack([np.zeros_like(yaws), np.zeros_like(yaws), yaws], axis=1)

@@ -7,9 +7,9 @@ import pickle
 import numpy as np
 import pytest
 
-from models.descriptors import DescriptorConfig
-from models.part_classifier import PartClassifier, part_centres
-from models.parts import N_PARTS, PARTS
+from models.body.parts import N_PARTS, PARTS
+from models.descriptors.shape_context import DescriptorConfig
+from models.estimators.part_classifier import PartClassifier, part_centres
 
 
 def _data(n, rng, present):
@@ -92,7 +92,7 @@ def test_forest_grown_in_batches_equals_one_fit():
 def test_tempered_class_weight_power_one_is_sklearns_balanced_forest(tmp_path):
     from sklearn.ensemble import RandomForestClassifier
 
-    from models.part_classifier import tempered_class_weight
+    from models.estimators.part_classifier import tempered_class_weight
 
     rng = np.random.default_rng(6)
     present = np.arange(N_PARTS)
@@ -108,6 +108,6 @@ def test_tempered_class_weight_power_one_is_sklearns_balanced_forest(tmp_path):
     for a, b in zip(clf.estimator_.estimators_, ref.estimators_, strict=True):
         np.testing.assert_array_equal(a.tree_.feature, b.tree_.feature)
         np.testing.assert_allclose(a.tree_.value, b.tree_.value, rtol=1e-12)
-    from models import serialize
+    from models.store import serialize
 
     assert serialize.dump(clf, tmp_path / "m.npz").stat().st_size > 0  # the saved parameters stay JSON

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from datagen.body import makehuman as mh
-from models.parts import JOINT_PARTS, MIRROR, N_PARTS, PART_TABLE, PARTS, label_vertices, part_targets
-from models.skeleton import BONE_INDEX
+from models.body.parts import JOINT_PARTS, MIRROR, N_PARTS, PART_TABLE, PARTS, label_vertices, part_targets
+from models.body.skeleton import BONE_INDEX
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,7 @@ def test_a_manifest_task_key_or_sha256_that_would_leave_the_dataset_is_refused(t
     cache after the sha256: a key of ``../../x`` wrote a PNG outside the report folder."""
     import json
 
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
     from tests.dataset_fixture import write_dataset
 
     root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
@@ -61,7 +61,7 @@ def test_dataset_show_replaces_a_planted_picture_link_instead_of_writing_through
     import json
 
     from datagen.preview.dataset_view import show_frame
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
     from tests.dataset_fixture import write_dataset
 
     root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
@@ -77,7 +77,7 @@ def test_dataset_show_replaces_a_planted_picture_link_instead_of_writing_through
 def test_a_shape_context_cache_folder_linked_out_of_the_dataset_is_refused(tmp_path):
     import json
 
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
     from tests.dataset_fixture import write_dataset
 
     root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, stored_contexts=False)

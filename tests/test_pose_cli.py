@@ -40,13 +40,13 @@ def test_estimator_on_ground_truth_labels(body_model):
     from datagen.frame.labels import label_voxels
     from datagen.mocap.motions import builtin_motions
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
-    from models.descriptors import sample_voxels
-    from models.meanshift import mean_shift
-    from models.parts import part_targets
-    from models.pose import PoseEstimator
-    from models.skeleton import h36m_from_bones, pose_skeleton, skin
-    from models.skeleton_fit import SkeletonPrior
+    from models.body.parts import part_targets
+    from models.body.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.descriptors.shape_context import sample_voxels
+    from models.fit.meanshift import mean_shift
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.offline.camera_rigs import default_rig
+    from models.pose.estimator import PoseEstimator
 
     cams = default_rig(320, 240, f=280.0)
     rend = make_renderer("pyrender")
@@ -127,7 +127,7 @@ def test_evaluate_writes_table2_report(trained, tmp_path):
     for r in rows:
         assert 0 < r["before_mm"] < 1000 and 0 < r["after_mm"] < 1000 and 0 <= r["pck_after"] <= 1
     assert list(rep.glob("pose_*.png"))
-    from models import artifacts
+    from models.store import artifacts
 
     runtime, card = artifacts.load("pose_runtime", root=root)
     assert len(runtime["bandwidths"]) == 31 and card["dataset"]["id"]
@@ -138,8 +138,8 @@ def test_pose_cli_on_silhouettes_from_disk(trained, tmp_path, body_model):
     from PIL import Image
 
     from datagen.render import make_renderer
-    from models.camera import load_rig
-    from models.skeleton import skin
+    from models.body.skeleton import skin
+    from models.hull.camera import load_rig
 
     root, ds = trained
     manifest = json.loads((ds / "manifest.json").read_text())
@@ -184,8 +184,8 @@ def _test_sequence(ds, body_model, folder):
     from PIL import Image
 
     from datagen.render import make_renderer
-    from models.camera import load_rig
-    from models.skeleton import skin
+    from models.body.skeleton import skin
+    from models.hull.camera import load_rig
 
     manifest = json.loads((ds / "manifest.json").read_text())
     tasks = sorted((t for t in manifest["tasks"] if t["split"] == "test"), key=lambda t: t["start"])
@@ -257,10 +257,10 @@ def test_pose_cli_refuses_inverted_masks_before_estimating(trained, tmp_path, bo
 @requires_shared("realcapture/tsinghua_lkB/masks")
 def test_real_capture_masks_pair_and_read(tmp_path):
     """The Tsinghua capture's 20 masks (names unlike any rig's cameras) pair through a camera map and
-    pass the mask checks. Posing it needs its calibration loader (models.camera_rigs, another task):
+    pass the mask checks. Posing it needs its calibration loader (models.offline.camera_rigs, another task):
     until then only the inputs are checked here."""
-    from models.camera import look_at
-    from models.silhouettes import discover
+    from models.hull.camera import look_at
+    from models.hull.silhouettes import discover
 
     masks = SHARED / "realcapture" / "tsinghua_lkB" / "masks"
     cams = [look_at((3.0, 0.0, 1.0), (0, 0, 1), size=(1024, 768), name=f"cam{i:02d}") for i in range(20)]

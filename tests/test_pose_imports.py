@@ -1,4 +1,4 @@
-"""``models`` (and ``models.pose``) import with bpy, pyrender, datagen and training made unimportable."""
+"""``models`` (and ``models.pose.estimator``) import with bpy, pyrender, datagen and training made unimportable."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ def test_models_pose_imports_without_heavy_or_upstream_packages():
                 return None
 
         sys.meta_path.insert(0, Block())
-        import models, models.pose, models.meanshift, models.skeleton_fit, models.silhouettes  # noqa: E401,F401
+        import models, models.pose.estimator, models.fit.meanshift  # noqa: E401,F401
+        import models.fit.skeleton_fit, models.hull.silhouettes  # noqa: E401,F401
         bad = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
         assert not bad, bad
         print("ok")

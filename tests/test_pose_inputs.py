@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from models.camera_rigs import default_rig
-from models.silhouettes import (
+from models.hull.silhouettes import (
     MaskError,
     check_hull,
     check_masks,
@@ -19,7 +18,8 @@ from models.silhouettes import (
     parse_frames,
     read_mask,
 )
-from models.voxels import VoxelGrid
+from models.hull.voxels import VoxelGrid
+from models.offline.camera_rigs import default_rig
 
 W, H = 64, 48
 
@@ -115,7 +115,7 @@ def test_check_hull_refuses_a_hull_that_fills_or_spans_the_volume():
 
 def test_inverted_masks_of_a_real_rig_are_refused_after_carving():
     """The hull of inverted (background) silhouettes: what the check exists for."""
-    from models.carve import DEFAULT_BOUNDS, carve
+    from models.hull.carve import DEFAULT_BOUNDS, carve
 
     cams = default_rig(80, 60, f=70.0)
     inv = [np.ones((60, 80), bool) for _ in cams]
@@ -243,7 +243,7 @@ def test_a_png_whose_image_data_ends_early_is_refused_not_read_as_black_rows(tmp
 
 def test_runtime_settings_are_checked_naming_the_field():
     """A pose_runtime dict with NaN / absurd values is refused up front, not inside carving or mean-shift."""
-    from models.pose import PoseEstimator, check_runtime, default_runtime
+    from models.pose.estimator import PoseEstimator, check_runtime, default_runtime
 
     check_runtime(default_runtime())
     check_runtime(dict(default_runtime(), bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5, min_prob=[0.1] * 31))
@@ -260,8 +260,8 @@ def test_runtime_settings_are_checked_naming_the_field():
 
 
 def test_a_reference_estimator_stays_on_the_reference_path_after_set_subject(body_model):
-    from models.pose import PoseEstimator
-    from models.skeleton_fit import SkeletonPrior
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.pose.estimator import PoseEstimator
 
     est = PoseEstimator(object(), object(), SkeletonPrior.from_body(body_model), reference=True)
     assert est._fitter.reference

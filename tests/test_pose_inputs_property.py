@@ -15,8 +15,8 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from models.camera_rigs import default_rig  # noqa: E402
-from models.silhouettes import MaskError, discover, read_mask  # noqa: E402
+from models.hull.silhouettes import MaskError, discover, read_mask  # noqa: E402
+from models.offline.camera_rigs import default_rig  # noqa: E402
 
 BOUNDED = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

@@ -29,8 +29,8 @@ def walk_frames(body_model):
     from datagen.frame.labels import label_voxels
     from datagen.mocap.motions import make_motion
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
-    from models.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.body.skeleton import h36m_from_bones, pose_skeleton, skin
+    from models.offline.camera_rigs import default_rig
 
     cams = default_rig(320, 240, f=280.0)
     rend = make_renderer("pyrender")
@@ -48,9 +48,9 @@ def walk_frames(body_model):
 
 
 def _run(body_model, walk_frames, **kw):
-    from models.descriptors import sample_voxels
-    from models.pose import PoseEstimator
-    from models.skeleton_fit import SkeletonPrior
+    from models.descriptors.shape_context import sample_voxels
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.pose.estimator import PoseEstimator
 
     cams, frames, label_voxels = walk_frames
     oracle = _Oracle()
@@ -68,9 +68,8 @@ def _run(body_model, walk_frames, **kw):
 
 
 def test_compiled_paths_give_the_reference_results(body_model, walk_frames):
-    from models.skeleton_fit import FitConfig
+    from models.fit.skeleton_fit import FitConfig
 
-    pytest.importorskip("numba")
     plain = FitConfig(alpha_hull=0.0)
     fast = _run(body_model, walk_frames, fit_config=plain)
     ref = _run(body_model, walk_frames, reference=True, fit_config=plain)
@@ -89,7 +88,7 @@ def test_compiled_paths_give_the_reference_results(body_model, walk_frames):
 
 
 def test_warm_start_tracks_the_sequence(body_model, walk_frames):
-    from models.skeleton_fit import FitConfig
+    from models.fit.skeleton_fit import FitConfig
 
     plain = FitConfig(alpha_hull=0.0)   # (stage counts below: without the containment stage, which may run)
     cold = _run(body_model, walk_frames, fit_config=plain)

@@ -166,7 +166,7 @@ def test_every_flipped_byte_is_refused(dataset, tmp_path, mode):
 def test_fast_mode_skips_hashing_only_for_a_matching_old_record(dataset, tmp_path, monkeypatch):
     import os
 
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
 
     good, m = _copy(dataset, tmp_path, "good")
     ds = open_dataset(good, verify="fast")
@@ -273,8 +273,8 @@ def dataset_v2(tmp_path_factory):
 
 
 def test_v2_contexts_are_computed_from_the_voxels_and_cached(dataset_v2, monkeypatch):
-    from models import dataset_format as fmt
-    from models.descriptors import shape_context
+    from models.descriptors.shape_context import shape_context
+    from models.offline import dataset_format as fmt
 
     ds = open_dataset(dataset_v2)
     task = ds.tasks("train")[0]
@@ -321,7 +321,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
     full computation, cached per selection, and the full cache is preferred once it exists."""
     import shutil
 
-    from models import dataset_format as fmt
+    from models.offline import dataset_format as fmt
 
     ds_dir = tmp_path / "ds"
     shutil.copytree(dataset_v2, ds_dir, ignore=shutil.ignore_patterns(fmt.CACHE_DIR))
@@ -352,7 +352,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
 
 
 def test_shape_context_rows_match_every_row_with_duplicates_and_spill_check():
-    from models.descriptors import DescriptorConfig, shape_context
+    from models.descriptors.shape_context import DescriptorConfig, shape_context
     from training.reader import _frame_rows as frame_rows
 
     rng = np.random.default_rng(2)

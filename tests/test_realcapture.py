@@ -1,4 +1,4 @@
-"""Real captures in: ``models.realcapture`` (CalibParams + masks -> our rig), ``hullforge rig import-calib``,
+"""Real captures in: ``models.offline.realcapture`` (CalibParams + masks -> our rig), ``hullforge rig import-calib``,
 ``hullforge pose`` on real masks with 4 and 20 cameras, ``hullforge plausibility``.
 
 The first test needs no shared data: a known rig is written in the file's convention (world = camera 0,
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from hullforge.cli import main
-from models.camera import look_at, save_rig
-from models.realcapture import CalibrationFormatError, find_masks, import_calibration, read_calib_params
+from models.hull.camera import look_at, save_rig
+from models.offline.realcapture import CalibrationFormatError, find_masks, import_calibration, read_calib_params
 from tests.shared_paths import SHARED, requires_shared
 
 LKB = SHARED / "realcapture" / "tsinghua_lkB"
@@ -108,7 +108,7 @@ def test_bad_calibration_names_the_block_and_field(tmp_path):
 def test_opaque_rgba_mask_is_read_by_its_colour(tmp_path):
     from PIL import Image
 
-    from models.silhouettes import read_mask
+    from models.hull.silhouettes import read_mask
 
     a = np.zeros((6, 8, 4), np.uint8)
     a[..., 3] = 255                              # opaque everywhere (lkB_0002_segmented.png is like this)
@@ -123,9 +123,9 @@ def test_opaque_rgba_mask_is_read_by_its_colour(tmp_path):
 
 @requires_shared("realcapture/tsinghua_lkB/CalibParamsB.txt")
 def test_real_capture_imports_to_metres_z_up_floor_zero(tmp_path):
-    from models.camera import load_rig
-    from models.carve import carve
-    from models.silhouettes import read_silhouettes
+    from models.hull.camera import load_rig
+    from models.hull.carve import carve
+    from models.hull.silhouettes import read_silhouettes
     from training.plausibility import hull_reprojection, iou
 
     rig = tmp_path / "rig.json"
@@ -172,7 +172,7 @@ def tiny_models(tmp_path_factory, body_model_dir):
 @requires_shared("realcapture/tsinghua_lkB/CalibParamsB.txt")
 @pytest.mark.parametrize("n_views", [4, 20])
 def test_pose_on_real_masks_with_4_and_20_cameras(tiny_models, tmp_path, n_views):
-    from models.camera import load_rig
+    from models.hull.camera import load_rig
 
     root, rig = tiny_models
     cams = load_rig(rig)
@@ -243,7 +243,7 @@ def test_plausibility_checks_its_numbers_and_loads_the_versions_asked_for(tmp_pa
     was silently replaced by the latest version (an INFO line nobody sees)."""
     from PIL import Image
 
-    from models.pose import PoseEstimator
+    from models.pose.estimator import PoseEstimator
     from training.plausibility import plausibility
 
     cams = [look_at([2.5 * np.cos(a), 2.5 * np.sin(a), 1.5], [0, 0, 1], size=(64, 48), name=f"c{k}")

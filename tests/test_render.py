@@ -9,7 +9,7 @@ import pytest  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
 from datagen.frame.noise import NoiseConfig, apply_noise  # noqa: E402
-from models.camera import Camera, look_at  # noqa: E402
+from models.hull.camera import Camera, look_at  # noqa: E402
 
 W, H = 160, 120
 POINTS = np.array([[0.0, 0.0, 1.0], [0.45, 0.1, 1.35], [-0.5, 0.2, 0.6], [0.3, -0.35, 0.45],
@@ -94,7 +94,7 @@ def posed_body():
 
     from datagen.body import assets
     from datagen.body import makehuman as mh
-    from models import skeleton as sk
+    from models.body import skeleton as sk
 
     root = assets.mpfb2_dir()
     mesh = mh.load_base_mesh(root)
@@ -110,7 +110,7 @@ def posed_body():
 @pytest.mark.blender
 @pytest.mark.skipif(not (_have("bpy") and _have("pyrender")), reason="needs bpy and pyrender")
 def test_blender_and_pyrender_agree(renderers, posed_body):
-    from models.camera_rigs import default_rig
+    from models.offline.camera_rigs import default_rig
 
     verts, faces = posed_body
     cams = default_rig(W, H, f=200.0)
@@ -129,7 +129,7 @@ def test_blender_cropped_render_equals_full_frame(renderers, posed_body):
     """Tracing only the body's projected box gives the full render's masks, pixel for pixel: probe
     cameras (off-centre principal points, fx != fy), a body cut by the image edge, and one out of view."""
     from datagen.blender.renderer import body_border
-    from models.camera_rigs import default_rig
+    from models.offline.camera_rigs import default_rig
 
     verts, faces = posed_body
     r = renderers("blender")
@@ -206,7 +206,7 @@ def _rss_mb() -> float:
                                             pytest.param("blender", 20, marks=BACKENDS[0].marks)])
 def test_render_memory_flat(renderers, posed_body, backend, frames):
     """Regression: pyrender's shader cache missed on every OSMesa render and leaked ~0.4 MB per view."""
-    from models.camera_rigs import default_rig
+    from models.offline.camera_rigs import default_rig
 
     verts, faces = posed_body
     cams = default_rig(W, H, f=200.0)[:2]

@@ -15,9 +15,9 @@ def capture(body_model, tmp_path_factory):
     pytest.importorskip("pyrender")
     from datagen.mocap.motions import builtin_motions
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
-    from models.silhouettes import discover
-    from models.skeleton import skin
+    from models.body.skeleton import skin
+    from models.hull.silhouettes import discover
+    from models.offline.camera_rigs import default_rig
 
     cams = default_rig(160, 120, f=140.0)
     m = {m.name: m for m in builtin_motions()}["box"]
@@ -36,7 +36,7 @@ def capture(body_model, tmp_path_factory):
 
 def test_true_motion_re_renders_to_the_input(capture, body_model, tmp_path):
     from datagen.preview.rerender import rerender_report
-    from models.bvh_export import write_bvh
+    from models.pose.bvh_export import write_bvh
 
     seq, coeffs, h, t, R, root = capture
     write_bvh(tmp_path / "motion.bvh", h, t, R, root, 30.0)
@@ -51,7 +51,7 @@ def test_true_motion_re_renders_to_the_input(capture, body_model, tmp_path):
 
 def test_a_wrong_motion_scores_lower(capture, body_model, tmp_path):
     from datagen.preview.rerender import rerender_report
-    from models.bvh_export import write_bvh
+    from models.pose.bvh_export import write_bvh
 
     seq, coeffs, h, t, R, root = capture
     write_bvh(tmp_path / "motion.bvh", h, t, R[::-1], root + [0.08, 0.0, 0.0], 30.0)

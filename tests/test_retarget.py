@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from datagen.mocap import retarget as rt
 from datagen.mocap.bvh import BvhMotion, load_bvh
-from models import skeleton as sk
-from models.rotations import align_rotation
+from models.body import skeleton as sk
+from models.body.rotations import align_rotation
 from tests.shared_paths import SHARED, requires_shared
 
 CMU = SHARED / "mocap" / "cmu"

@@ -18,8 +18,8 @@ from scipy.spatial.transform import Rotation
 
 from datagen.mocap import retarget as rt
 from datagen.mocap.bvh import BvhMotion, load_bvh
-from models.bvh_export import euler_zxy_degrees
-from models.skeleton import BONE_INDEX
+from models.body.skeleton import BONE_INDEX
+from models.pose.bvh_export import euler_zxy_degrees
 
 SOURCE = Path(__file__).parent / "data" / "mocap" / "cmu" / "mb_verbatim" / "35_17.bvh"
 #: Bones mapped to the same source joint in every scheme below (so equal to text precision).
@@ -106,7 +106,7 @@ def original(source, base_skeleton):
 
 
 def _globals(r: rt.RigMotion):
-    from models.skeleton import PARENTS
+    from models.body.skeleton import PARENTS
 
     G = np.empty_like(r.rotations)
     for i, p in enumerate(PARENTS):

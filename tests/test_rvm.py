@@ -9,7 +9,7 @@ import pytest
 from sklearn.base import clone
 from sklearn.utils.estimator_checks import check_estimator
 
-from models.rvm import RVR
+from models.estimators.rvm import RVR
 
 
 def _sinc(n, rng, noise=0.1):

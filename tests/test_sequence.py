@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from models.descriptors import DescriptorConfig
-from models.pose import PoseEstimator
-from models.skeleton_fit import SkeletonPrior
+from models.descriptors.shape_context import DescriptorConfig
+from models.fit.skeleton_fit import SkeletonPrior
+from models.pose.estimator import PoseEstimator
 
 
 class _LinearParts:
@@ -41,9 +41,9 @@ def rendered(body_model, tmp_path_factory):
     pytest.importorskip("pyrender")
     from datagen.mocap.motions import builtin_motions
     from datagen.render import make_renderer
-    from models.camera import save_rig
-    from models.camera_rigs import default_rig
-    from models.skeleton import skin
+    from models.body.skeleton import skin
+    from models.hull.camera import save_rig
+    from models.offline.camera_rigs import default_rig
 
     cams = default_rig(120, 90, f=105.0)
     root = tmp_path_factory.mktemp("seq")
@@ -69,8 +69,8 @@ def _estimator(body_model, subject_frames=4):
 
 
 def _run(body_model, rendered, out, **kw):
-    from models.sequence import run_sequence
-    from models.silhouettes import discover
+    from models.hull.silhouettes import discover
+    from models.pose.sequence import run_sequence
 
     folder, _, cams = rendered
     subject_frames = kw.pop("subject_frames", 4)
@@ -80,7 +80,7 @@ def _run(body_model, rendered, out, **kw):
 
 def test_sequence_outputs_and_bvh_agree_with_the_joints(body_model, rendered, tmp_path):
     from datagen.preview.rerender import motion_from_bvh
-    from models.skeleton import h36m_from_bones, pose_skeleton
+    from models.body.skeleton import h36m_from_bones, pose_skeleton
 
     res = _run(body_model, rendered, tmp_path / "out", chunk=4, smooth=(5, 2))
     z = np.load(res.npz)
@@ -129,7 +129,7 @@ def test_interrupted_run_resumes_to_the_same_result(body_model, rendered, tmp_pa
 
 
 def test_other_inputs_into_the_same_folder_are_refused(body_model, rendered, tmp_path):
-    from models.sequence import SequenceError
+    from models.pose.sequence import SequenceError
 
     _run(body_model, rendered, tmp_path / "o", chunk=5, frames=(100, 103, 1))
     with pytest.raises(SequenceError, match="another run"):
@@ -170,8 +170,8 @@ def test_one_frame_folder_is_a_sequence_of_one(body_model, rendered, tmp_path):
     import shutil
 
     from datagen.mocap.bvh import load_bvh
-    from models.sequence import run_sequence
-    from models.silhouettes import discover
+    from models.hull.silhouettes import discover
+    from models.pose.sequence import run_sequence
 
     folder, _, cams = rendered
     one = tmp_path / "one"
@@ -188,7 +188,7 @@ def test_one_frame_folder_is_a_sequence_of_one(body_model, rendered, tmp_path):
 
 
 def test_a_damaged_progress_record_is_one_error_naming_it(body_model, rendered, tmp_path):
-    from models.sequence import SequenceError
+    from models.pose.sequence import SequenceError
 
     out = tmp_path / "o"
     _run(body_model, rendered, out, chunk=2, frames=(100, 103, 1))
@@ -216,8 +216,8 @@ class _FlipsSometimes:
 
 
 def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, tmp_path):
-    from models.sequence import run_sequence
-    from models.silhouettes import discover
+    from models.hull.silhouettes import discover
+    from models.pose.sequence import run_sequence
 
     folder, _, cams = rendered
     yaws = {}

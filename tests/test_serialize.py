@@ -9,10 +9,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from models import serialize
-from models.descriptors import DescriptorConfig
-from models.parts import N_PARTS
-from models.serialize import SerializationError
+from models.body.parts import N_PARTS
+from models.descriptors.shape_context import DescriptorConfig
+from models.store import serialize
+from models.store.serialize import SerializationError
 
 
 def _parts_data(n, seed):
@@ -33,7 +33,7 @@ def _roundtrip(obj, tmp_path):
 
 @pytest.mark.parametrize("kind", ["rf", "svm"])
 def test_part_classifier_roundtrip_identical(kind, tmp_path):
-    from models.part_classifier import PartClassifier
+    from models.estimators.part_classifier import PartClassifier
 
     X, y = _parts_data(800, 0)
     cfg = DescriptorConfig().to_dict() if hasattr(DescriptorConfig, "to_dict") else None
@@ -55,7 +55,7 @@ def test_part_classifier_roundtrip_identical(kind, tmp_path):
 
 @pytest.mark.parametrize("kind", ["rvm", "linear"])
 def test_orientation_roundtrip_identical(kind, tmp_path):
-    from models.orientation import OrientationRegressor
+    from models.estimators.orientation import OrientationRegressor
 
     rng = np.random.default_rng(2)
     ang = np.stack([rng.normal(0, 0.1, 300), rng.normal(0, 0.1, 300), rng.uniform(-np.pi, np.pi, 300)], 1)

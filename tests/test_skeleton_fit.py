@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.parts import part_targets
-from models.rotations import rotvec_to_matrix
-from models.skeleton import h36m_from_bones, pose_skeleton
-from models.skeleton_fit import (
+from models.body.parts import part_targets
+from models.body.rotations import rotvec_to_matrix
+from models.body.skeleton import h36m_from_bones, pose_skeleton
+from models.fit.skeleton_fit import (
     FREE_BONES,
     N_PARAMS,
     SkeletonFitter,
@@ -165,7 +165,7 @@ def test_impossible_poses_are_penalised(prior, body_model):
     """The data-derived limits still say no: knees bent backwards or sideways, elbows hyperextended, a
     head turned round, a forearm twisted past its range (the left and the mirrored right side alike)."""
     from datagen.mocap.motions import ELBOW_AXIS_L, ELBOW_AXIS_R, ELBOW_REST_DEG
-    from models.skeleton import BONE_INDEX, BONES
+    from models.body.skeleton import BONE_INDEX, BONES
 
     h, t = body_model.bones()
     fitter = SkeletonFitter(prior, h, t)
@@ -210,7 +210,7 @@ def test_joint_limits_file_is_data_with_provenance(tmp_path):
     rest pose; the loader refuses malformed files with the file and the field."""
     import json
 
-    from models import skeleton_fit as sf
+    from models.fit import skeleton_fit as sf
 
     doc = json.loads(sf.JOINT_LIMITS_FILE.read_text())
     prov = doc["provenance"]
@@ -235,7 +235,6 @@ def test_joint_limits_file_is_data_with_provenance(tmp_path):
 
 def test_compiled_forward_kinematics_equals_numpy(prior, frames):
     """The fit's compiled pose (Rodrigues + forward kinematics, batched) equals the numpy reference."""
-    pytest.importorskip("numba")
     h, t, _ = frames
     fitter = SkeletonFitter(prior, h, t)
     rng = np.random.default_rng(4)
@@ -249,7 +248,6 @@ def test_compiled_forward_kinematics_equals_numpy(prior, frames):
 def test_compiled_residuals_equal_numpy(prior, frames):
     """The fit's compiled residuals (every term, and the data-only stage) equal the numpy version on the
     same kinematics: the data term to the bit (an average of at most two stack rows), the rest to 1e-15."""
-    pytest.importorskip("numba")
     h, t, _ = frames
     fast, ref = SkeletonFitter(prior, h, t), SkeletonFitter(prior, h, t, reference=True)
     ref.pose = fast.pose                # the same kinematics for both (they differ by ~1e-15 on their own)
@@ -280,9 +278,17 @@ def _noisy_fit_inputs(prior, frames, k, seed):
 
 def test_compiled_solver_equals_scipy_least_squares(prior, frames):
     """The compiled fit (MINPACK's lmder, its Jacobian and the limb aiming in numba) takes scipy's steps:
-    the same parameters as ``least_squares(method="lm")`` with the numpy aiming, stage by stage."""
-    pytest.importorskip("numba")
+    the same parameters as ``least_squares(method="lm")`` with the numpy aiming, stage by stage.
+
+    Why the solver's own tolerance and not bit equality: the two sum the residuals and the
+    forward-difference Jacobian in different orders (step h = sqrt(eps), so a rounding difference of eps
+    in a residual is eps / h ~ 1.5e-8 relative in the Jacobian), and every LM step inherits it. Where a
+    termination test (relative step < xtol, relative reduction < ftol, both ``config.tol``) is borderline,
+    one run takes one more step than the other: they then differ by up to the resolution the solver was
+    asked for, and no less can be promised (observed 1e-7 cold and 4e-6 warm across scipy / BLAS
+    releases). A missing term or a different step moves the fit by far more than xtol."""
     h, t, poses = frames
+    atol = SkeletonFitter(prior, h, t).config.tol
     fast = SkeletonFitter(prior, h, t)
     slow = SkeletonFitter(prior, h, t)
     slow._compiled_lm = lambda: False          # scipy's least_squares and the numpy / scipy aiming
@@ -290,22 +296,21 @@ def test_compiled_solver_equals_scipy_least_squares(prior, frames):
     for k in range(0, len(poses), max(1, len(poses) // 6)):
         c, w, R0 = _noisy_fit_inputs(prior, frames, k, k)
         a, b = fast.fit(c, weights=w, orientation=R0), slow.fit(c, weights=w, orientation=R0)
-        np.testing.assert_allclose(a.params, b.params, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(a.stage_costs, b.stage_costs, rtol=1e-9)
+        np.testing.assert_allclose(a.params, b.params, rtol=0, atol=atol)
+        np.testing.assert_allclose(a.stage_costs, b.stage_costs, rtol=atol)
         warm_a, warm_b = fast.fit(c, weights=w, init=a.params), slow.fit(c, weights=w, init=a.params)
-        np.testing.assert_allclose(warm_a.params, warm_b.params, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(warm_a.params, warm_b.params, rtol=0, atol=atol)
 
 
 def test_compiled_aim_and_rotvec_equal_numpy(prior, frames):
     """The compiled limb aiming equals the numpy loop (align_rotation, scipy's matrix -> rotvec); its
     align equals align_rotation for opposite directions too (the half-turn branch); matrix_rotvec equals
     scipy's, near 0 and pi too."""
-    pytest.importorskip("numba")
     from scipy.spatial.transform import Rotation
 
-    from models import kernels
-    from models.rotations import align_rotation
-    from models.skeleton import BONE_INDEX
+    from models.body.rotations import align_rotation
+    from models.body.skeleton import BONE_INDEX
+    from models.fit import _kinematics_kernels as kinematics_kernels
 
     h, t, _ = frames
     fast, slow = SkeletonFitter(prior, h, t), SkeletonFitter(prior, h, t)
@@ -320,19 +325,21 @@ def test_compiled_aim_and_rotvec_equal_numpy(prior, frames):
     np.testing.assert_allclose(fast._aim(p, targets), slow._aim(p, targets), rtol=0, atol=1e-12)
     for u, v in (([1.0, 0, 0], [-2.0, 0, 0]), ([0.3, -0.2, 0.9], [-0.6, 0.4, -1.8]), ([0, 1.0, 0], [0, 0.5, 0]),
                  ([0.2, 0.1, -0.4], [0.5, -0.3, 0.1])):
-        np.testing.assert_allclose(kernels._align(np.array(u), np.array(v)), align_rotation(u, v), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(kinematics_kernels._align(np.array(u), np.array(v)), align_rotation(u, v),
+                                   rtol=0, atol=1e-12)
     rv = np.r_[rng.normal(0, 1.0, (40, 3)), [[0, 0, 0], [1e-9, 0, 0], [np.pi - 1e-9, 0, 0], [0, 3.14159, 0]]]
     for r in rv:
         m = Rotation.from_rotvec(r).as_matrix()
-        np.testing.assert_allclose(kernels.matrix_rotvec(m), Rotation.from_matrix(m).as_rotvec(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(kinematics_kernels.matrix_rotvec(m), Rotation.from_matrix(m).as_rotvec(),
+                                   rtol=0, atol=1e-12)
 
 
 def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
     """The solver's Jacobian batch (only the moved bone re-rotated per step) gives exactly the residuals of
     the full forward kinematics of every stepped parameter vector, for root and bone steps."""
-    pytest.importorskip("numba")
-    from models import kernels
-    from models.skeleton_fit import _PARENTS, _PART_REFS, _PART_W, FREE_INDEX
+    from models.fit import _kinematics_kernels as kinematics_kernels
+    from models.fit import _lm_kernels as lm_kernels
+    from models.fit.skeleton_fit import _PARENTS, _PART_REFS, _PART_W, FREE_INDEX
 
     h, t, _ = frames
     f = SkeletonFitter(prior, h, t)
@@ -343,17 +350,17 @@ def test_jacobian_batch_equals_full_kinematics_bit_for_bit(prior, frames):
     centres = rng.normal(0, 0.5, (31, 3)) + [0, 0, 1]
     sw = rng.uniform(0.2, 1.5, 31)
     ref = rng.normal(0, 0.2, (len(FREE_BONES), 3))
-    from models.hull_distance import EMPTY_LOOKUP
-    from models.skeleton_fit import _JOINT_REFS
+    from models.fit.skeleton_fit import _JOINT_REFS
+    from models.hull.distance import EMPTY_LOOKUP
 
     args = (_PART_REFS, _PART_W, f._cyl_refs, f._pair_idx, prior.radii, f._lim_frames, f._lim_limits, ref,
             _JOINT_REFS, *EMPTY_LOOKUP)
     flags = np.array([1.0, 0.5, 0.01, 1.0, 1.0, 0.0])                  # (no containment term)
-    got = kernels._fit_batch(x, base, free, 1e-6, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX, centres, sw,
+    got = lm_kernels._fit_batch(x, base, free, 1e-6, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX, centres, sw,
                              args, flags)
     P = np.vstack([x, x + 1e-6 * np.eye(N_PARAMS)])
-    stack = kernels.pose_batch(P, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX)[1]
-    want = kernels.fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx, prior.radii,
+    stack = kinematics_kernels.pose_batch(P, f.rest_heads, f._offsets, _PARENTS, FREE_INDEX)[1]
+    want = lm_kernels.fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx, prior.radii,
                                  f._lim_frames, f._lim_limits, ref, 1.0, 0.5, 0.01, True, True)
     assert np.array_equal(got, want)
 
@@ -371,10 +378,8 @@ def test_non_finite_centres_raise_scipys_error_on_the_compiled_path(prior, frame
 
 
 def test_a_term_the_kernel_does_not_know_runs_on_scipys_path(prior, frames, monkeypatch):
-    """``kernels.fit_residuals`` computes the data, intersection, limit and damping terms only: a stage
+    """``lm_kernels.fit_residuals`` computes the data, intersection, limit and damping terms only: a stage
     with any other term must not run the compiled solver (it would silently leave that term out)."""
-    pytest.importorskip("numba")
-    from models import kernels
 
     h, t, _ = frames
     f = SkeletonFitter(prior, h, t)
@@ -384,7 +389,9 @@ def test_a_term_the_kernel_does_not_know_runs_on_scipys_path(prior, frames, monk
     def no_kernel(*a):
         raise AssertionError("the compiled solver ran")
 
-    monkeypatch.setattr(kernels, "lm_fit", no_kernel)
+    from models.fit import skeleton_fit
+
+    monkeypatch.setattr(skeleton_fit._kernels(), "lm_fit", no_kernel)
     p, _ = f._solve(np.zeros(N_PARAMS), np.arange(N_PARAMS), c, np.ones(31), ("intersect", "containment"))
     assert np.isfinite(p).all()
     with pytest.raises(AssertionError, match="compiled solver ran"):
@@ -393,7 +400,7 @@ def test_a_term_the_kernel_does_not_know_runs_on_scipys_path(prior, frames, monk
 
 def _hull_around(joints, radius=0.09, size=0.015):
     """A VoxelGrid of balls around the given joints (J, 3) (a hull that holds the true joints)."""
-    from models.voxels import VoxelGrid
+    from models.hull.voxels import VoxelGrid
 
     origin = joints.min(0) - 0.3
     n = np.ceil((joints.max(0) + 0.3 - origin) / size).astype(int)
@@ -409,8 +416,8 @@ def test_the_containment_stage_pulls_joints_into_the_hull(prior, frames):
     """Part centres that put a wrist outside the hull: with the hull given, the fitted joints come inside
     (no joint farther than the tolerance from a voxel); alpha_hull = 0 or no hull leaves the fit as it was;
     the compiled stage and scipy's (KD-tree distance) agree."""
-    from models.hull_distance import HullDistance
-    from models.skeleton_fit import FitConfig
+    from models.fit.skeleton_fit import FitConfig
+    from models.hull.distance import HullDistance
 
     h, t, poses = frames
     R, root = poses[5]

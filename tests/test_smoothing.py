@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from models.smoothing import jitter, savgol, smooth_motion, smooth_rotations
+from models.pose.smoothing import jitter, savgol, smooth_motion, smooth_rotations
 
 
 def test_jitter_is_the_mean_second_difference():
@@ -45,7 +45,7 @@ def test_rotations_are_smoothed_on_the_sphere_through_sign_flips():
 
 def test_smooth_motion_keeps_bone_lengths(base_skeleton):
     from datagen.mocap.motions import builtin_motions
-    from models.skeleton import BONE_INDEX, pose_skeleton
+    from models.body.skeleton import BONE_INDEX, pose_skeleton
 
     heads, tails = base_skeleton
     m = {m.name: m for m in builtin_motions()}["walk"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.parts import N_PARTS
+from models.body.parts import N_PARTS
 from training.fit import fit_parts
 
 distributed = pytest.importorskip("distributed")

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from hullforge.cli import main
-from models import artifacts
+from models.store import artifacts
 from tests.dataset_fixture import write_dataset
 from training import reader
 
 HAVE_SVM = True
 try:
-    import models.calibrated_svm  # noqa: F401
+    import models.estimators.calibrated_svm  # noqa: F401
 except ModuleNotFoundError:
     HAVE_SVM = False
 MODELS = "rf,svm,rvm,linear" if HAVE_SVM else "rf,rvm,linear"

@@ -5,8 +5,8 @@ import pytest
 
 from datagen.mocap import motions
 from datagen.mocap.transforms import MIRROR_INDEX, mirror_motion, place_motion
-from models import skeleton as sk
-from models.rotations import yaw_matrix
+from models.body import skeleton as sk
+from models.body.rotations import yaw_matrix
 from tests.shared_paths import SHARED, requires_shared
 
 B = sk.BONE_INDEX

@@ -35,7 +35,7 @@ def test_empty_hull_and_bad_input():
 
 def test_body_voxels_at_vertices_take_their_part(body_model):
     """On the real body: points just off each vertex (well inside its neighbourhood) keep its label."""
-    from models.skeleton import skin
+    from models.body.skeleton import skin
 
     v = body_model.vertices()
     h, _ = body_model.bones()

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 from sklearn.ensemble import RandomForestClassifier
 
-from models.descriptors import DescriptorConfig, sample_voxels, shape_context
-from models.rotations import yaw_matrix
-from models.yaw_hypotheses import resolve_yaw, score_yaws, yaw_candidates
+from models.body.rotations import yaw_matrix
+from models.descriptors.shape_context import DescriptorConfig, sample_voxels, shape_context
+from models.pose.yaw_hypotheses import resolve_yaw, score_yaws, yaw_candidates
 
 CFG = DescriptorConfig(n_samples=150)
 

@@ -1,9 +1,9 @@
-"""Sequence front/back resolution of the predicted yaw (models.yaw_sequence)."""
+"""Sequence front/back resolution of the predicted yaw (models.pose.yaw_sequence)."""
 
 import numpy as np
 import pytest
 
-from models.yaw_sequence import resolve_flips
+from models.pose.yaw_sequence import resolve_flips
 
 
 def _wrap(a):

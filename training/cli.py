@@ -84,7 +84,7 @@ def _fmt_known_metrics(metrics: dict) -> str:
 
 
 def _models_list(args) -> int:
-    from models.artifacts import list_artifacts, resolve_root
+    from models.store.artifacts import list_artifacts, resolve_root
 
     rows = list_artifacts(args.artifacts)
     if args.json:
@@ -107,7 +107,7 @@ def _models_list(args) -> int:
 
 
 def _models_pack(args) -> int:
-    from models.bundle import pack
+    from models.offline.bundle import pack
 
     res = pack(args.out, args.refs, args.artifacts)
     for a in res["artifacts"]:
@@ -118,8 +118,8 @@ def _models_pack(args) -> int:
 
 
 def _models_unpack(args) -> int:
-    from models.artifacts import resolve_root
-    from models.bundle import unpack
+    from models.offline.bundle import unpack
+    from models.store.artifacts import resolve_root
 
     rows = unpack(args.bundle, args.artifacts, sha256=args.sha256)
     for r in rows:
@@ -173,7 +173,7 @@ def _bvh_dir(args):
 
 def register(subparsers) -> None:
     """Add ``train``, ``evaluate`` and ``models list`` to the ``hullforge`` parser."""
-    from models.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
+    from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 
     t = subparsers.add_parser("train", help="fit orientation regressors and part classifiers on a dataset",
                               description="Fit on the train split, score on val and test, save versioned "

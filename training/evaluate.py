@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.orientation import wrap_angle
-from models.parts import N_PARTS, PARTS
+from models.body.parts import N_PARTS, PARTS
+from models.estimators.orientation import wrap_angle
 
 __all__ = ["part_metrics", "orientation_metrics", "orientation_by_sequence", "plot_confusion",
            "plot_orientation", "save_figure_atomic"]
@@ -70,7 +70,7 @@ def save_figure_atomic(fig, path) -> Path:
 
     import matplotlib.pyplot as plt
 
-    from models.io_utils import write_bytes_atomic
+    from models.store.files import write_bytes_atomic
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")

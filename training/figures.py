@@ -19,8 +19,8 @@ def pose_figure(path: Path, result, masks=None, truth=None, title: str = "") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from models.io_utils import write_bytes_atomic
-    from models.parts import palette
+    from models.body.parts import palette
+    from models.store.files import write_bytes_atomic
 
     n_sil = len(masks) if masks is not None else 0
     fig = plt.figure(figsize=(2.2 * n_sil + 10, 5))
@@ -70,7 +70,7 @@ def part_recall_figure(path: Path, recalls: dict, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from models.parts import PARTS
+    from models.body.parts import PARTS
     from training.evaluate import save_figure_atomic
 
     names = list(recalls)

@@ -1,7 +1,7 @@
 """Fit the paper's models on a dataset's train split, score them on val and test, save artifacts.
 
-Models and artifact names: ``orientation_rvm`` / ``orientation_linear`` (``models.orientation``) and
-``parts_rf`` / ``parts_svm`` (``models.part_classifier``). Training data comes only from
+Models and artifact names: ``orientation_rvm`` / ``orientation_linear`` (``models.estimators.orientation``) and
+``parts_rf`` / ``parts_svm`` (``models.estimators.part_classifier``). Training data comes only from
 ``training.reader.load_split(..., "train")``, which refuses any shard that is not train; val and test
 are read afterwards, for scores only.
 
@@ -47,14 +47,14 @@ RF_MIN_SAMPLES_LEAF = 5
 #: 1000 voxels in scikit-learn), 60 x 80,000 77.15 %, 40 x 120,000 77.18 % (796k nodes, 13 ms),
 #: 30 x 160,000 76.96 %: 40 x 120,000 is kept (test 75.03 -> 75.51 %).
 RF_TREES = {"n_estimators": 40, "max_features": 40}
-#: Class weights n_c^-0.5 (``models.part_classifier.tempered_class_weight``): unweighted, the forest's
+#: Class weights n_c^-0.5 (``models.estimators.part_classifier.tempered_class_weight``): unweighted, the forest's
 #: leaves of 15 voxels starve the joint parts (wrists 0 %, feet 1 %, knees 11 % recall). Measured on the
 #: default set (test / val): accuracy 69.3 -> 73.2 / 70.4 -> 74.8 %, mean per-part recall 38.3 -> 55.5 /
 #: 40.6 -> 59.0 %; power 1 ("balanced") costs overall accuracy (seen on a partial set: 67 -> 64 %).
 RF_CLASS_WEIGHT_POWER = 0.5
 #: The SVMs' cost grows with the voxels (liblinear, 31 one-vs-rest problems); beyond this many they are
 #: fitted on a reproducible random subset. The inputs are scaled but not centred and passed as CSR
-#: (``models.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
+#: (``models.estimators.part_classifier``), so a pass of dual coordinate descent costs the non-zeros (~19 % of a shape
 #: context), not every entry. Solver: liblinear's primal trust-region Newton at its own default for that
 #: solver (``tol=0.01``; scikit-learn's 1e-4 is what made the primal look slow): on the default set's
 #: 40k rows (one run, both under load), 62 s, val 70.6 %, at most 106 Newton steps of 1000, against
@@ -86,7 +86,7 @@ def parallel_context(backend: str = "local", scheduler: str | None = None):
         raise ValueError(f"backend={backend!r}: expected 'local' or 'dask'")
     import joblib
 
-    from models.cluster import dask_client
+    from models.offline.cluster import dask_client
 
     with dask_client(scheduler, workers=2) as client, joblib.parallel_backend("dask"):
         yield client
@@ -96,11 +96,11 @@ def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_conf
     """OrientationRegressor(kind) fitted on descriptors X (N, 400) and angles y (N, 3) radians.
 
     By default the regressor is made equivariant to turning (``angular_bins`` of the dataset's
-    descriptor; see ``models.orientation``); the RVM sees at most ``RVM_MAX_SAMPLES`` of the rolled rows.
+    descriptor; see ``models.estimators.orientation``); the RVM sees at most ``RVM_MAX_SAMPLES`` of the rolled rows.
     ``params`` override (``{"angular_bins": 0}`` gives the paper's plain regressor).
     """
-    from models.descriptors import DescriptorConfig
-    from models.orientation import OrientationRegressor
+    from models.descriptors.shape_context import DescriptorConfig
+    from models.estimators.orientation import OrientationRegressor
 
     cfg = descriptor_config or DescriptorConfig()
     kw = {"angular_bins": cfg.cyl_angular, "max_samples": RVM_MAX_SAMPLES if kind == "rvm" else None}
@@ -120,7 +120,7 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
               backend: str = "local", scheduler: str | None = None, n_jobs: int | None = None):
     """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``;
     ``n_jobs``: processes for the SVM's classes (the result does not depend on it)."""
-    from models.part_classifier import PartClassifier
+    from models.estimators.part_classifier import PartClassifier
 
     if kind == "rf":
         clf = PartClassifier(kind="rf", rf_params=rf_params_for(len(X), params),
@@ -141,7 +141,7 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
 
 def _descriptor_config(manifest: dict):
     """The DescriptorConfig the dataset was built with (manifest ``config.descriptors``), else default."""
-    from models.descriptors import DescriptorConfig
+    from models.descriptors.shape_context import DescriptorConfig
 
     cfg = (manifest.get("config") or {}).get("descriptors")
     if isinstance(cfg, dict):
@@ -212,7 +212,7 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
            rf_params, svm_params, rvm_params, workers, sc_rows, rvm_job, log) -> dict:
     """``train`` after its checks, inside the background RVM's lifetime (``rvm_job``: its result or None)."""
     log = log or logging.getLogger(__name__).info  # the CLI passes print: these lines are its output
-    from models import artifacts as art
+    from models.store import artifacts as art
 
     budget = parse_bytes(max_memory)
     rng = np.random.default_rng(seed)

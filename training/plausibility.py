@@ -11,7 +11,7 @@ What can be checked without 3D truth, on one frame of N calibrated masks (``hull
 - a picture: the skeletons projected over the real masks from several views.
 
 Why this module is in ``training`` and not the runtime: it loads the trained artifacts, draws figures and
-writes a report, like ``training.pose_eval``; the estimate itself is ``models.pose.PoseEstimator``.
+writes a report, like ``training.pose_eval``; the estimate itself is ``models.pose.estimator.PoseEstimator``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.skeleton import H36M_NAMES
+from models.body.skeleton import H36M_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def _estimate(est, masks, cams, yaw_hypotheses: bool):
     """``est.estimate``, or with the yaw re-chosen among hypotheses by part confidence."""
     if not yaw_hypotheses:
         return est.estimate(masks, cams)
-    from models.descriptors import sample_voxels
+    from models.descriptors.shape_context import sample_voxels
     from training.pose_eval import hypothesis_orientation
 
     hull = est.carve(masks, cams)
@@ -137,11 +137,11 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
 
     The models are the chosen artifacts' latest versions (``rf``/``svm``/NAME, ``rvm``/``linear``/NAME) with
     the stored ``pose_runtime`` (what ``hullforge pose`` uses); ``yaw_hypotheses`` re-chooses the predicted
-    yaw among hypotheses by part confidence (``models.yaw_hypotheses``).
+    yaw among hypotheses by part confidence (``models.pose.yaw_hypotheses``).
     """
-    from models.io_utils import write_bytes_atomic, write_json_atomic
-    from models.pose import PoseEstimator
-    from models.silhouettes import read_silhouettes
+    from models.hull.silhouettes import read_silhouettes
+    from models.pose.estimator import PoseEstimator
+    from models.store.files import write_bytes_atomic, write_json_atomic
     from training.figures import skeleton_over_masks_figure
     from training.pose_eval import model_aliases, parse_model_spec
 

@@ -19,7 +19,7 @@
    the skeleton fit per sequence, the fraction of joints within 0.1 m, and pictures.
 
 Why from the stored hull and not re-rendered: the hull is what the silhouettes carve to (the same
-``models.carve``), so evaluation needs no renderer and sees exactly the frames the classifiers were
+``models.hull.carve``), so evaluation needs no renderer and sees exactly the frames the classifiers were
 scored on. Descriptors are recomputed with the part model's own configuration, so a dataset built with
 other seeds, bodies, motions, rigs, image sizes or voxel sizes is scored like any capture.
 """
@@ -32,16 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from models.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
+from models.body.parts import PARTS, part_targets
+from models.body.rotations import yaw_matrix
 from models.errors import HullforgeError
-from models.meanshift import fit_min_prob, mean_shift
-from models.parts import PARTS, part_targets
-from models.pose import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
+from models.fit.meanshift import fit_min_prob, mean_shift
+from models.hull.voxels import VoxelGrid
+from models.offline.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
+from models.pose.estimator import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
+from models.pose.smoothing import jitter
+from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 from models.progress import progress
-from models.rotations import yaw_matrix
-from models.smoothing import jitter
-from models.voxels import VoxelGrid
-from models.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ def _rig_widths(ds) -> list[int] | None:
     rig = ds.root / "rig.json"
     if not rig.exists():
         return None
-    from models.camera import load_rig
+    from models.hull.camera import load_rig
 
     return [c.size[0] for c in load_rig(rig)]
 
@@ -178,7 +178,7 @@ def model_aliases() -> tuple[dict, dict]:
 def parse_model_spec(spec: str, aliases: dict, what: str) -> tuple[str, str]:
     """``"rf"`` -> ``("parts_rf", "latest")``; ``"parts_svm:3"`` / ``"svm:v0003"`` -> ``("parts_svm", "3")``;
     a sha256 pin stays on the version: ``"rf:2@<sha256>"`` -> ``("parts_rf", "2@<sha256>")`` (``load_model``
-    and ``models.artifacts.load`` refuse a model file with another hash)."""
+    and ``models.store.artifacts.load`` refuse a model file with another hash)."""
     text, _, pin = str(spec).strip().partition("@")
     name, _, version = text.partition(":")
     name, version, pin = name.strip(), version.strip() or "latest", pin.strip()
@@ -193,7 +193,7 @@ _MODEL_CLASS = {"parts": "PartClassifier", "orientation": "OrientationRegressor"
 def load_model(name: str, version: str, what: str, artifacts_root=None):
     """(model, card) of one artifact (``version`` may carry ``@<sha256>``, a pin); the card's class is checked
     before the model file is read."""
-    from models import artifacts
+    from models.store import artifacts
 
     version, _, pin = str(version).partition("@")
     try:
@@ -261,9 +261,9 @@ def calibration_dataset(pcard: dict, calibrate_on=None):
 
 
 def _estimators(omodel, ocard, pmodel, pcard, runtime: dict, artifacts_root=None):
-    from models import artifacts
-    from models.body import find_body_model, load_body_model
-    from models.skeleton_fit import SkeletonPrior
+    from models.body.model import find_body_model, load_body_model
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.store import artifacts
 
     try:
         body = find_body_model(artifacts.resolve_root(artifacts_root))
@@ -278,7 +278,7 @@ def _estimators(omodel, ocard, pmodel, pcard, runtime: dict, artifacts_root=None
 # ------------------------------------------------------------------ scores
 def _same_descriptors(ds, part_model) -> bool:
     """Were the dataset's stored shape contexts computed with the part model's descriptor layout?"""
-    from models.descriptors import DescriptorConfig
+    from models.descriptors.shape_context import DescriptorConfig
 
     cfg = (ds.manifest.get("config") or {}).get("descriptors")
     try:
@@ -310,8 +310,8 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
 
 
 def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
-    """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.yaw_hypotheses)."""
-    from models.yaw_hypotheses import resolve_yaw
+    """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.pose.yaw_hypotheses)."""
+    from models.pose.yaw_hypotheses import resolve_yaw
 
     pts = fr["hull"].centres()
     return resolve_yaw(est, pts, fr["sample_index"], est.predicted_orientation(pts))[0]
@@ -320,8 +320,8 @@ def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
 def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,
                           max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> list[np.ndarray]:
     """The regressor's angles of every frame (as ``est.estimate_hull`` predicts them, in ``iter_frames``
-    order) with front/back flips resolved along each (subject, sequence) (``models.yaw_sequence``)."""
-    from models.yaw_sequence import resolve_flips
+    order) with front/back flips resolved along each (subject, sequence) (``models.pose.yaw_sequence``)."""
+    from models.pose.yaw_sequence import resolve_flips
 
     angles, times, keys = [], [], []
     for fr in iter_frames(ds, split, max_frames=max_frames, with_masks=False):
@@ -345,14 +345,14 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
     """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
 
     ``bvh_dir``: write each sequence's estimated motion (mode ``pred``) there as
-    ``<subject>_<sequence>.bvh`` on the subject skeleton (``models.sequence.write_results_bvh``), at the
+    ``<subject>_<sequence>.bvh`` on the subject skeleton (``models.pose.sequence.write_results_bvh``), at the
     dataset's frame rate divided by the sequence's frame stride; the file names go to ``collect["bvh"]``.
 
     ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
     ``pred_GT`` / ``pred_pred`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
     ``orientation_pred``, ``subject``, ``sequence``, ``frame`` (index within the sequence).
     ``est_hyp``: also run mode ``pred+yaw`` -- the regressor's orientation with the yaw re-chosen among
-    hypotheses by part confidence (``models.yaw_hypotheses``); its angles go to ``orientation_pred+yaw``.
+    hypotheses by part confidence (``models.pose.yaw_hypotheses``); its angles go to ``orientation_pred+yaw``.
     ``est_seq`` + ``seq_orientations`` (:func:`sequence_orientations`): also run mode ``pred+seq``, the
     regressor's orientation with front/back flips resolved along the sequence.
     """
@@ -371,7 +371,7 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
 
     def flush_motion():
         if bvh_dir is not None and motion["results"]:
-            from models.sequence import write_results_bvh
+            from models.pose.sequence import write_results_bvh
 
             subject, sequence, task = motion["key"]
             path = Path(bvh_dir) / f"s{subject:03d}_{_safe(sequence)}.bvh"
@@ -523,8 +523,8 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines += _orientation_table(ori)
         sq = ori.get("with_sequence_flips")
         if sq:
-            lines += ["", f"With front/back flips resolved along each sequence (`models.yaw_sequence`, turns up to "
-                      f"{sq['max_turn_deg_s']:g} deg/s):", ""] + _orientation_table(sq)
+            lines += ["", "With front/back flips resolved along each sequence (`models.pose.yaw_sequence`, "
+                      f"turns up to {sq['max_turn_deg_s']:g} deg/s):", ""] + _orientation_table(sq)
         hyp = ori.get("with_yaw_hypotheses")
         if hyp:
             lines += ["", "With the yaw re-chosen among hypotheses (the regressor's, its 180-degree flip, offsets "
@@ -583,11 +583,11 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
     lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every sequence's
     estimated motion (predicted orientation) there as BVH (see :func:`run_split`); True: ``<report>/bvh``.
     max_turn_deg_s: also score mode ``pred+seq`` (front/back flips resolved along each sequence,
-    ``models.yaw_sequence``) with this turn rate; 0: not.
+    ``models.pose.yaw_sequence``) with this turn rate; 0: not.
     Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
     """
-    from models import artifacts as art
-    from models.io_utils import write_bytes_atomic, write_json_atomic
+    from models.store import artifacts as art
+    from models.store.files import write_bytes_atomic, write_json_atomic
     from training import evaluate as ev
     from training.figures import part_recall_figure
     from training.reader import open_dataset

@@ -13,9 +13,9 @@ and a disagreement is an error, not a skip.
 Why every shard is verified before it is read: a flipped bit in a gzip chunk can decode to plausible
 numbers. A shard is parsed only from bytes that hashed to the manifest's sha256 (or, with
 ``verify="fast"``, whose size and file times match an earlier full check); a missing, truncated or
-changed shard is a ``DatasetError`` naming it. Paths come from ``models.dataset_format.shard_path``
+changed shard is a ``DatasetError`` naming it. Paths come from ``models.offline.dataset_format.shard_path``
 (``shards/<safe name>.h5`` under the folder), never from the manifest's ``name``. The layout itself is
-``models.dataset_format``'s.
+``models.offline.dataset_format``'s.
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from models import dataset_format as fmt
-from models.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
-from models.io_utils import sha256_file
+from models.offline import dataset_format as fmt
+from models.offline.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
 from models.progress import progress
+from models.store.files import sha256_file
 
 __all__ = ["Dataset", "DatasetError", "open_dataset", "iter_frames", "load_split", "parse_bytes",
            "FRAME_FIELDS", "SAMPLE_FIELDS", "SPLITS"]
@@ -72,7 +72,7 @@ class Dataset:
     @property
     def name(self) -> str:
         """For display; checked as a safe name at open (``check_name``), but build paths from it only
-        through ``models.names.path_under``."""
+        through ``models.store.names.path_under``."""
         return self.manifest.get("name") or self.root.resolve().name
 
     def tasks(self, split: str) -> list[dict]:
@@ -90,7 +90,7 @@ class Dataset:
             fmt.verify_shard(self.root, t, mode or self.verify)
 
     def open_shard(self, task: dict, split: str):
-        """The task's shard, verified and split-checked (``models.dataset_format.open_shard``)."""
+        """The task's shard, verified and split-checked (``models.offline.dataset_format.open_shard``)."""
         return _open_shard(self, task, split)
 
 
@@ -338,7 +338,7 @@ def _shard_rows(job) -> np.ndarray:
 def _frame_rows(job) -> np.ndarray:
     """Picklable job: ``(sampled points (n, 3) metres, rows, root (3,), yaw, config)`` -> float16 rows,
     as the dataset's ``shape_context(...).astype(float16)`` gives them."""
-    from models.descriptors import shape_context
+    from models.descriptors.shape_context import shape_context
 
     points, rows, root, yaw, cfg = job
     return shape_context(points, np.arange(len(points)), root, yaw, config=cfg, rows=rows).astype(np.float16)

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models.io_utils import write_bytes_atomic, write_json_atomic
-from models.names import UnsafeNameError, check_name, path_under
-from models.parts import PARTS
+from models.body.parts import PARTS
+from models.store.files import write_bytes_atomic, write_json_atomic
+from models.store.names import UnsafeNameError, check_name, path_under
 from training import evaluate as ev
 
 __all__ = ["write_report", "report_dir", "PAPER_PART_ACCURACY", "PAPER_TABLE1"]

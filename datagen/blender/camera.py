@@ -1,4 +1,4 @@
-"""The one place that turns a ``models.camera.Camera`` into a Blender camera.
+"""The one place that turns a ``models.hull.camera.Camera`` into a Blender camera.
 
 Blender cameras look down -Z with +Y up and describe intrinsics as lens / sensor / shift, so:
 ``sensor_fit='HORIZONTAL'``, ``lens = fx * sensor_width / W``; the principal point becomes a shift in

@@ -3,8 +3,8 @@
 Poses reach Blender through *our* parser and direct pose-bone setting, not Blender's BVH importer.
 Why: the importer builds its own armature with its own rest orientations and scale, so every BVH would
 need retargeting onto the subject's rig, and the pose convention would live in two places (Blender's
-and ours). Setting pose bones from ``models.skeleton``'s convention keeps one convention for the whole
-project; the tests hold Blender's deformed vertices to the numpy reference LBS (``models.skeleton.skin``)
+and ours). Setting pose bones from ``models.body.skeleton``'s convention keeps one convention for the whole
+project; the tests hold Blender's deformed vertices to the numpy reference LBS (``models.body.skeleton.skin``)
 to well under a millimetre.
 
 Conversion. A bone's ``matrix_local`` is ``[L | j]`` (rest rotation L, including Blender's roll, and rest
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.skeleton import BONES, PARENTS
+from models.body.skeleton import BONES, PARENTS
 
 ARMATURE_NAME = "hf_armature"
 MESH_NAME = "hf_body"
@@ -88,7 +88,7 @@ class BlenderBody:
 
     rest_vertices: (V, 3) metres, world frame (body vertices only, e.g. the first ``mh.N_BODY``).
     faces: (F, 3) int triangles over those vertices.
-    rest_heads, rest_tails: (31, 3) metres, bones in ``models.skeleton.BONES`` order.
+    rest_heads, rest_tails: (31, 3) metres, bones in ``models.body.skeleton.BONES`` order.
     rolls: (31,) radians, Blender bone rolls (``mh.load_rig(root).roll``); they change Blender's bone
         axes only, never the posed result, because :meth:`pose` converts through each bone's rest matrix.
     weights_idx, weights_val: (V, k) bone indices and normalised weights.

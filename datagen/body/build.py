@@ -16,8 +16,8 @@ from tqdm import tqdm
 from datagen.body import assets
 from datagen.body import makehuman as mh
 from datagen.body.phenotypes import Phenotype, local_target_weights, macro_target_weights, sample_adult
-from models import body as body_mod
-from models.parts import label_vertices
+from models.body import model as body_mod
+from models.body.parts import label_vertices
 
 
 class _TargetBank:
@@ -47,7 +47,7 @@ def morph(base: np.ndarray, bank: _TargetBank, p: Phenotype) -> np.ndarray:
 
 
 def build(n_population: int = 400, n_components: int = 10, seed: int = 0, progress: bool = True) -> dict:
-    """Sample, morph, PCA. Returns the arrays of the model file (see ``models.body``)."""
+    """Sample, morph, PCA. Returns the arrays of the model file (see ``models.body.model``)."""
     t0 = time.perf_counter()
     root = assets.mpfb2_dir()
     mesh = mh.load_base_mesh(root)

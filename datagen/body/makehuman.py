@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.skeleton import BONES
+from models.body.skeleton import BONES
 
 #: hm08 body vertices are the first 13380 of the base mesh (mesh_metadata/hm08_config.json).
 N_BODY = 13380
@@ -80,7 +80,7 @@ def load_target(path: Path, n_vertices: int = 19158) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Rig:
-    """cmu_mb rig: for each bone (in ``models.skeleton.BONES`` order) how its head/tail are found."""
+    """cmu_mb rig: for each bone (in ``models.body.skeleton.BONES`` order) how its head/tail are found."""
 
     head_vertices: tuple[np.ndarray, ...]  # per bone: vertex indices whose mean is the head
     tail_vertices: tuple[np.ndarray, ...]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.parts import PARTS, palette
+from models.body.parts import PARTS, palette
 
 
 def _draw(ax, vertices, faces, face_colors, view: str) -> None:
@@ -45,7 +45,7 @@ def parts_picture(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, o
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    from models.io_utils import write_bytes_atomic
+    from models.store.files import write_bytes_atomic
 
     pal = palette()
     # A face takes the part of its first vertex: labels are constant over most faces.

@@ -34,8 +34,8 @@ import numpy as np
 from datagen.dataset import manifest as mf
 from datagen.dataset import rigs
 from datagen.dataset.config import DatasetConfig, check_plan_size
-from models import dataset_format as fmt
-from models.names import UnsafeNameError, check_name, path_under
+from models.offline import dataset_format as fmt
+from models.store.names import UnsafeNameError, check_name, path_under
 
 log = logging.getLogger(__name__)
 
@@ -279,7 +279,7 @@ def _refuse_foreign_files(folder: Path) -> None:
     """A folder that no build has used (no manifest, no ``shards/``: a build makes that first) must be empty
     but for the lock: ``--out`` pointed at a folder of one's own would have its ``rig.json`` or
     ``dataset.h5`` replaced. (A dataset whose manifest was deleted to rebuild it keeps its ``shards/``.)"""
-    from models.folder_lock import LOCK_NAME
+    from models.offline.folder_lock import LOCK_NAME
 
     if (folder / fmt.SHARD_DIR).is_dir():
         return
@@ -347,7 +347,7 @@ def run_task(task: dict, ctx: dict) -> dict:
     _clean_bpy_path()
     from datagen.dataset.shards import shard_bytes
     from datagen.frame.pipeline import SubjectScene, process_frame
-    from models.body import load_body_model
+    from models.body.model import load_body_model
 
     config: DatasetConfig = ctx["config"]
     if _STATE.get("body_path") != ctx["body_model"]:
@@ -492,7 +492,7 @@ def _run_dask(groups, ctx, scheduler: str | None, workers: int):
     """
     from distributed import as_completed
 
-    from models.cluster import dask_client
+    from models.offline.cluster import dask_client
 
     with dask_client(scheduler, workers) as client:
         rctx = client.scatter(dict(ctx, out=None), broadcast=True)
@@ -505,7 +505,7 @@ def _run_dask(groups, ctx, scheduler: str | None, workers: int):
 # ------------------------------------------------------------------------------------- build
 def ensure_body_model(config: DatasetConfig) -> Path:
     """The body model folder (config.body_model or the latest artifact); built first when missing."""
-    from models.body import find_body_model
+    from models.body.model import find_body_model
 
     if config.body_model:
         return find_body_model(Path(config.body_model).parent.parent, Path(config.body_model).name) \
@@ -528,7 +528,7 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     missing and a later build makes them."""
     if max_tasks is not None and max_tasks < 1:
         raise ValueError(f"build: max_tasks must be >= 1, got {max_tasks}")
-    from models.folder_lock import folder_lock
+    from models.offline.folder_lock import folder_lock
 
     try:  # the name goes into the manifest (readers refuse an unsafe one) and names the default folder
         name = check_name("dataset name", config.name)
@@ -546,8 +546,8 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
                   workers: int | None, progress: bool, max_tasks: int | None = None) -> dict:
     from tqdm import tqdm
 
-    from models.body import load_body_model
-    from models.camera import save_rig
+    from models.body.model import load_body_model
+    from models.hull.camera import save_rig
 
     t_start = time.perf_counter()
     if not (folder / fmt.MANIFEST).exists():

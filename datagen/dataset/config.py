@@ -20,9 +20,9 @@ from pathlib import Path
 
 from datagen.frame.noise import NoiseConfig
 from datagen.render.registry import BACKENDS
-from models.descriptors import DescriptorConfig
+from models.descriptors.shape_context import DescriptorConfig
 from models.errors import HullforgeError
-from models.paths import shared_root
+from models.offline.paths import shared_root
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 SPLITS = ("train", "val", "test")

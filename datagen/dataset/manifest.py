@@ -4,7 +4,7 @@ The manifest is the single source of truth for resume: a shard counts as done on
 sha256 equals the manifest entry. It holds no timestamps or timings, so an interrupted-and-resumed
 build writes the same manifest as an uninterrupted one. ``dataset.h5`` presents all complete shards as
 one file through HDF5 virtual datasets (relative source paths, so the folder can be moved). The fields
-readers rely on and the file layouts are ``models.dataset_format``'s.
+readers rely on and the file layouts are ``models.offline.dataset_format``'s.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from models import dataset_format as fmt
-from models.io_utils import write_json_atomic
+from models.offline import dataset_format as fmt
+from models.store.files import write_json_atomic
 
 FORMAT = fmt.MANIFEST_FORMAT
 MANIFEST = fmt.MANIFEST
@@ -104,7 +104,7 @@ def new_manifest(config, body_card: dict, split: dict, tasks: list[dict], sequen
 
 
 def read_manifest(folder) -> dict | None:
-    """The folder's manifest, structure-checked (``models.dataset_format.validate_manifest``; shards
+    """The folder's manifest, structure-checked (``models.offline.dataset_format.validate_manifest``; shards
     may be missing: resume regenerates them), or None if there is none."""
     p = Path(folder) / MANIFEST
     if not p.exists():
@@ -122,5 +122,5 @@ def write_manifest(folder, manifest: dict) -> Path:
 
 
 def build_merged(folder, manifest: dict) -> Path:
-    """(Re)write ``dataset.h5`` over the built shards (``models.dataset_format.write_merged``)."""
+    """(Re)write ``dataset.h5`` over the built shards (``models.offline.dataset_format.write_merged``)."""
     return fmt.write_merged(folder, manifest)

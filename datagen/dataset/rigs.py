@@ -13,7 +13,7 @@ import json
 
 import numpy as np
 
-from models.camera import Camera, intrinsics, look_at
+from models.hull.camera import Camera, intrinsics, look_at
 
 #: Height (m) the capture volume must be visible up to, and the horizontal margin (m) around the area
 #: the root is wrapped into (a body's reach from its hips).
@@ -25,13 +25,13 @@ BORDER_PX = 2.0
 
 def base_rig(config) -> list[Camera]:
     """The config's rig: "default" at camera.width x height (f scaled with width) or a real rig as loaded
-    (``models.camera_rigs.load_any``; its cameras may differ in size)."""
+    (``models.offline.camera_rigs.load_any``; its cameras may differ in size)."""
     c = config.camera
     if c.rig == "default":
-        from models.camera_rigs import default_rig
+        from models.offline.camera_rigs import default_rig
 
         return default_rig(c.width, c.height, f=560.0 * c.width / 640.0)
-    from models.camera_rigs import load_any
+    from models.offline.camera_rigs import load_any
 
     return load_any(c.rig)
 
@@ -90,7 +90,7 @@ def jitter_rig(config, base: list[Camera], rng: np.random.Generator, corners: np
     """The base rig with each camera moved, re-aimed and its focal length scaled (camera.jitter_*)."""
     c = config.camera
     if c.rig == "default" and c.sizes:  # the default rig at another image size
-        from models.camera_rigs import default_rig
+        from models.offline.camera_rigs import default_rig
 
         w, h = _size(c, rng)
         base = default_rig(w, h, f=560.0 * w / 640.0)
@@ -182,7 +182,7 @@ def pad_masks(masks: list, canvas: tuple[int, int, int]) -> list:
 
 def rig_json(cameras: list[Camera]) -> str:
     """The rig as canonical hullforge-rig/1 JSON text (a shard's ``cameras`` attribute)."""
-    from models.camera import RIG_FORMAT
+    from models.hull.camera import RIG_FORMAT
 
     return json.dumps({"format": RIG_FORMAT, "cameras": [c.to_dict() for c in cameras]}, sort_keys=True,
                       separators=(",", ":"))

@@ -1,6 +1,6 @@
 """One task's frames (``datagen.frame.pipeline.FrameResult``) as shard arrays, written by the one writer.
 
-The layout, dtypes, attributes and the deterministic byte encoding live in ``models.dataset_format``;
+The layout, dtypes, attributes and the deterministic byte encoding live in ``models.offline.dataset_format``;
 this module only maps the generator's per-frame results onto that layout.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from datagen.frame.ground_truth import ORIENTATION_CONVENTION
-from models import dataset_format as fmt
+from models.offline import dataset_format as fmt
 
 
 def frame_arrays(frames: list, meta: dict, store_silhouettes: bool = False, store_shape_context: bool = True

@@ -1,7 +1,7 @@
 """Per-frame ground truth from a pose: root, orientation angles, the 17 evaluation joints, all bones.
 
 Orientation convention (stored in every shard): the root (Hips) rotation — in the project convention
-(``models.skeleton``) the root's local rotation is its world rotation — as extrinsic xyz Euler angles
+(``models.body.skeleton``) the root's local rotation is its world rotation — as extrinsic xyz Euler angles
 (scipy ``'xyz'``), radians, world frame Z up. R = Rz(yaw) Ry(b) Rx(a), so the Z angle is applied last
 and is the heading about the vertical: ``yaw`` = angles[2], the angle the shape context's human frame
 rotates by.
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from models.skeleton import h36m_from_bones, pose_skeleton
+from models.body.skeleton import h36m_from_bones, pose_skeleton
 
 ORIENTATION_CONVENTION = ("root rotation as extrinsic xyz Euler angles (scipy 'xyz'), radians, "
                           "world frame Z up; yaw = angle about Z")

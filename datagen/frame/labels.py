@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False, reference: bool = False):
     """centres (N, 3) metres, world; vertices (V, 3) posed mesh vertices, metres; vertex_labels (V,) int.
 
-    Returns (N,) int8 part indices (``models.parts.PARTS``), and with ``return_distance`` also (N,)
+    Returns (N,) int8 part indices (``models.body.parts.PARTS``), and with ``return_distance`` also (N,)
     float64 distances to the nearest vertex, metres. An empty hull gives empty arrays.
     """
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)

@@ -17,9 +17,9 @@ import numpy as np
 from datagen.frame.ground_truth import ground_truth
 from datagen.frame.labels import label_voxels
 from datagen.frame.noise import apply_noise
-from models.carve import carve
-from models.descriptors import cylindrical_descriptor, sample_voxels, shape_context
-from models.skeleton import skin
+from models.body.skeleton import skin
+from models.descriptors.shape_context import cylindrical_descriptor, sample_voxels, shape_context
+from models.hull.carve import carve
 
 
 @dataclass
@@ -49,7 +49,7 @@ class SubjectScene:
     """One subject in one process: its rest body, a poser, a renderer and the rig.
 
     The poser is Blender's armature for the Blender renderer (what it renders is Blender's own mesh), and
-    the numpy linear-blend skinning (``models.skeleton.skin``, equal to Blender's to 0.0005 mm) for any
+    the numpy linear-blend skinning (``models.body.skeleton.skin``, equal to Blender's to 0.0005 mm) for any
     other renderer, so pyrender generation never imports bpy. Build one per (process, subject);
     :meth:`close` resets Blender (when used) so the next subject starts clean.
     """

@@ -1,7 +1,7 @@
 """Built-in procedural motions on the cmu_mb rig, and the registry that resolves a motion source.
 
 Why: a machine without BVH files (CI, a fresh clone) still needs varied, plausible poses to render.
-These are joint-angle curves in the project convention (``models.skeleton``: local rotations in
+These are joint-angle curves in the project convention (``models.body.skeleton``: local rotations in
 world-aligned rest frames; the body faces -Y, its left is +X, Z up), not captured motion: walks, jogs and
 a run at several speeds (along -Y, along left and right curves, one diagonal), turns both ways, jumps,
 kicks, squats, bending, reaching, waving, boxing, sitting down and arm raises, built from sinusoidal and
@@ -30,8 +30,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from datagen.mocap.retarget import RetargetConfig, RigMotion, retarget
-from models.rotations import yaw_matrix
-from models.skeleton import BONE_INDEX, BONES
+from models.body.rotations import yaw_matrix
+from models.body.skeleton import BONE_INDEX, BONES
 
 ARM_DOWN_DEG = 32.0
 #: Nominal base-mesh (hm08 rest, cmu_mb rig) lengths, metres: pelvis-centre-to-hip drop, thigh, shin,

@@ -9,7 +9,7 @@ global rotations G^s (converted to our axes) drive our bones through a fixed per
 
 so that our posed bone direction G_i d^rig_i equals the source's posed direction G^s d^src_i exactly.
 Our locals are then R_i = G_parent^T G_i (the project convention: local rotations in world-aligned
-rest frames, ``models.skeleton``). A bone whose source segment has zero length (cmu_mb's Hips and
+rest frames, ``models.body.skeleton``). A bone whose source segment has zero length (cmu_mb's Hips and
 LeftHand: their children sit at the same point) inherits its parent's correction, which keeps the
 rig's own rest relation to the parent; a bone with no source joint gets the identity local.
 
@@ -22,7 +22,7 @@ a constant 38-56 degrees that was skeleton design, not pose: CMU's hip joints si
 7.7 cm beside the root, ours 2.4 cm below and 11 cm beside; the Daz thighs hang off ``hip`` via
 ``lButtock``. That put the posed hip joints 10-13 cm apart instead of the rig's ~21 cm, swung every
 vertex skinned to L/RHipJoint (pelvis, buttocks) by ~5 cm in every frame, and made consumers that keep
-only the anatomical bones (``models.skeleton_fit.params_from_pose`` drops LHipJoint) see thighs cross.
+only the anatomical bones (``models.fit.skeleton_fit.params_from_pose`` drops LHipJoint) see thighs cross.
 
 Axes: a conventional BVH (every CMU file) is Y up and the character faces +Z at rest; ours is Z up,
 facing -Y, left +X, so v_ours = M v_bvh with M = [[1,0,0],[0,0,-1],[0,1,0]] ((x, y, z) -> (x, -z, y))
@@ -41,7 +41,7 @@ differ: with the rigid pelvis and no grounding the lowest joint is off by -3 to 
 default (``ground``) the whole sequence's root z is shifted by one constant, measured on our own posed
 skeleton: the 5th percentile over frames of the per-frame lowest posed joint (bone heads and tails:
 toes and feet when standing) is put at the rig's rest lowest-joint height above the floor (the rest
-skeleton's lowest joint z when it is floor-referenced, as ``models.body`` skeletons are: feet on
+skeleton's lowest joint z when it is floor-referenced, as ``models.body.model`` skeletons are: feet on
 z = 0; ``floor_clearance`` overrides it). A constant keeps jumps as jumps.
 
 Frames that are not human motion are dropped before grounding (``info`` counts them): cgspeed's
@@ -64,15 +64,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datagen.mocap.bvh import BvhMotion
-from models.bvh_export import M_BVH
-from models.rotations import align_rotation
-from models.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
+from models.body.rotations import align_rotation
+from models.body.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
+from models.pose.bvh_export import M_BVH
 
 log = logging.getLogger(__name__)
 
 CMU_UNIT_M = 0.0254 / 0.45                      #: metres per CMU length unit (README)
 UNIT_CANDIDATES_M = (CMU_UNIT_M, 0.01, 0.0254, 0.001, 1.0)
-# M_BVH (models.bvh_export): ours (Z up, faces -Y) <- conventional BVH (Y up, faces +Z); what
+# M_BVH (models.pose.bvh_export): ours (Z up, faces -Y) <- conventional BVH (Y up, faces +Z); what
 # detect_axes finds on every CMU file. Other files get the signed permutation their rest skeleton shows.
 AMC2BVH_DEFAULT_FRAME_TIME = 0.033333           #: amc2bvh's header default; CMU captured at 120 fps
 CMU_FPS = 120.0
@@ -84,7 +84,7 @@ class RetargetError(ValueError):
 
 @dataclass
 class RigMotion:
-    """A motion on the cmu_mb rig, in the project pose convention (``models.skeleton``).
+    """A motion on the cmu_mb rig, in the project pose convention (``models.body.skeleton``).
 
     rotations: (F, 31, 3, 3) local rotations in world-aligned rest frames. root_position: (F, 3) metres,
     world frame (Z up, floor z = 0), position of the Hips head. fps: frames per second of these arrays.
@@ -450,7 +450,7 @@ def hip_height(heads: np.ndarray, tails: np.ndarray | None = None, root: int = 0
 
 def rest_lowest_joint(rest_heads, rest_tails) -> float:
     """z of the rest skeleton's lowest bone head or tail (its height above the floor when the rest
-    skeleton is floor-referenced, e.g. ``models.body``: lowest body vertex at z = 0)."""
+    skeleton is floor-referenced, e.g. ``models.body.model``: lowest body vertex at z = 0)."""
     return float(min(np.min(np.asarray(rest_heads)[:, 2]), np.min(np.asarray(rest_tails)[:, 2])))
 
 

@@ -2,7 +2,7 @@
 
 Why here and not in the renderer: they widen a motion library (every built-in motion faces -Y, every
 capture has one handedness) without new data, and they are exact in the pose convention
-(``models.skeleton``: local rotations in world-aligned rest frames). A global rotation Q of the body
+(``models.body.skeleton``: local rotations in world-aligned rest frames). A global rotation Q of the body
 changes only the root's local (R_0 -> Q R_0; every other local is relative to its parent's global and
 cancels). A reflection S = diag(-1, 1, 1) through the x = 0 plane maps bone i's local onto its mirror
 bone as S R S (a proper rotation again), and the root path as x -> -x; posed on a left/right
@@ -17,8 +17,8 @@ from dataclasses import replace
 import numpy as np
 
 from datagen.mocap.retarget import RigMotion
-from models.rotations import yaw_matrix
-from models.skeleton import BONE_INDEX, BONES, mirror_name
+from models.body.rotations import yaw_matrix
+from models.body.skeleton import BONE_INDEX, BONES, mirror_name
 
 #: Reflection through the x = 0 plane (the body's left/right: left is +X).
 MIRROR = np.diag([-1.0, 1.0, 1.0])
@@ -42,7 +42,7 @@ def place_motion(m: RigMotion, yaw=0.0, offset=(0.0, 0.0, 0.0)) -> RigMotion:
     (a scalar, or (F,) per frame for a slow drift), then move it by ``offset`` (x, y) or (x, y, z) metres.
 
     The first frame's root stays where it was plus the offset; the body faces yaw from -Y
-    (``models.rotations.yaw_matrix``, counter-clockwise seen from above).
+    (``models.body.rotations.yaw_matrix``, counter-clockwise seen from above).
     """
     R = np.asarray(m.rotations, dtype=np.float64).copy()
     root = np.asarray(m.root_position, dtype=np.float64)

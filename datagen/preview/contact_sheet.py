@@ -52,7 +52,7 @@ def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None)
     ``view_camera`` the shaded view (default: 2.4 m in front of the body, facing it).
     """
     from datagen.render.pyrender_backend import PyrenderRenderer
-    from models.camera import look_at
+    from models.hull.camera import look_at
 
     path = Path(path)
     pr = PyrenderRenderer()
@@ -65,7 +65,7 @@ def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None)
     sheet = make_sheet(masks, shaded, [c.name for c in cameras])
     import io
 
-    from models.io_utils import write_bytes_atomic
+    from models.store.files import write_bytes_atomic
 
     buf = io.BytesIO()
     sheet.save(buf, format="PNG")
@@ -75,7 +75,7 @@ def write_sheet(path, vertices, faces, cameras, renderer=None, view_camera=None)
 
 def _subject():
     """Rest vertices, faces, heads, tails, rolls, skin weights of the mean PCA body, or the base mesh."""
-    from models.body import find_body_model, load_body_model
+    from models.body.model import find_body_model, load_body_model
 
     try:
         body = load_body_model(find_body_model())
@@ -91,7 +91,7 @@ def _subject():
 
 def _posed_body(bvh: str | None, motion: str | None, frame: int, posing: str):
     """(vertices (V, 3), faces, title): the subject posed at a BVH or built-in motion frame (or at rest)."""
-    from models import skeleton as sk
+    from models.body import skeleton as sk
 
     rest, faces, heads, tails, roll, wi, wv = _subject()
     title = "rest pose"
@@ -132,7 +132,7 @@ def render_sheet(out: str | Path, bvh: str | None = None, motion: str | None = N
             raise ValueError(f"--{name} {v}: expected pixels in [16, 4096]")
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     from datagen.render import make_renderer
-    from models.camera_rigs import default_rig
+    from models.offline.camera_rigs import default_rig
 
     verts, faces, _title = _posed_body(bvh, motion, frame, posing)
     cams = default_rig(width, height, f=560.0 * width / 640.0)

@@ -1,10 +1,10 @@
 """Look at a built dataset: a text summary (``inspect``) and a Fig.-2-like picture of one frame (``show``).
 
 The picture is an orthographic splat of the voxels (front and side views, painter's order, nearer
-voxels drawn last and a little brighter), coloured with ``models.parts.palette()``, beside the frame's
+voxels drawn last and a little brighter), coloured with ``models.body.parts.palette()``, beside the frame's
 silhouettes when the dataset stores them. PIL only: no plotting library needed.
 
-Both verify before they read (``models.dataset_format``): ``inspect`` checks every shard against the
+Both verify before they read (``models.offline.dataset_format``): ``inspect`` checks every shard against the
 manifest and lists each bad one; ``show`` reads its frame from the verified shard, never through the
 virtual ``dataset.h5`` (which would show a missing shard as zeros).
 """
@@ -17,8 +17,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from datagen.dataset import manifest as mf
-from models import dataset_format as fmt
-from models.parts import N_PARTS, PARTS, palette
+from models.body.parts import N_PARTS, PARTS, palette
+from models.offline import dataset_format as fmt
 
 
 def _folder(path) -> Path:
@@ -170,7 +170,7 @@ def show_frame(path, frame: int, out=None, height: int = 360) -> Path:
                                          f"{len(c)} voxels, parts by colour; silhouettes", fill="black")
     import io
 
-    from models.io_utils import write_bytes_atomic
+    from models.store.files import write_bytes_atomic
 
     out = Path(out) if out else folder / f"show_frame{frame}.png"
     buf = io.BytesIO()

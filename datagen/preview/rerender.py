@@ -3,7 +3,7 @@ cameras and compare with the input silhouettes (IoU per view and frame), plus a 
 
 A quality figure for captures without ground truth: what is rendered is what was exported (the BVH,
 read back with ``datagen.mocap.bvh``), skinned onto the estimated subject (the body model's shape
-coefficients the estimator fitted) with the numpy LBS ``models.skeleton.skin``, rendered by a backend
+coefficients the estimator fitted) with the numpy LBS ``models.body.skeleton.skin``, rendered by a backend
 of the registry (pyrender by default: no Blender needed). An IoU well below the dataset's usual
 values points at a wrong pose, a wrong shape, or masks and cameras that do not agree.
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from datagen.mocap.bvh import load_bvh
-from models.bvh_export import M_BVH
-from models.skeleton import BONES, skin
+from models.body.skeleton import BONES, skin
+from models.pose.bvh_export import M_BVH
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ BOTH, INPUT_ONLY, RENDER_ONLY = (255, 255, 255), (230, 60, 60), (60, 200, 230)
 
 def motion_from_bvh(path, scale: float = 1.0):
     """(rest heads (31, 3), rotations (F, 31, 3, 3), root (F, 3)) in our axes and metres, from a BVH written
-    by ``models.bvh_export`` (joints named like ``models.skeleton.BONES``)."""
+    by ``models.pose.bvh_export`` (joints named like ``models.body.skeleton.BONES``)."""
     bvh = load_bvh(path)
     missing = [b for b in BONES if b not in bvh.joints]
     if missing:
@@ -113,13 +113,13 @@ def rerender_report(out, seq, body, renderer="pyrender", coeffs=None, bvh_name: 
     """Render ``out/<bvh_name>`` through ``seq``'s cameras, compare with its masks; write ``rerender.json``
     and ``rerender.png`` (contact sheet of ``sheet_frames`` frames) into ``out``; return the report.
 
-    seq: the ``models.silhouettes.MaskSequence`` that was posed; body: the ``BodyModel`` of the
+    seq: the ``models.hull.silhouettes.MaskSequence`` that was posed; body: the ``BodyModel`` of the
     estimator; coeffs: the subject's shape (default: ``subject_coeffs`` of ``out/pose.npz``).
     """
     from tqdm.auto import tqdm
 
     from datagen.render import make_renderer
-    from models.io_utils import write_bytes_atomic, write_json_atomic
+    from models.store.files import write_bytes_atomic, write_json_atomic
 
     out = Path(out)
     if coeffs is None:

@@ -1,6 +1,6 @@
 """The renderer interface and the camera-pose conversion shared by the OpenGL-convention backends.
 
-Kubric-style: cameras and meshes are plain numpy (``models.camera.Camera``); each backend translates
+Kubric-style: cameras and meshes are plain numpy (``models.hull.camera.Camera``); each backend translates
 them. Masks follow the camera's pixel convention: (height, width) bool, row v, column u, pixel centres at
 integer coordinates, so a world point projecting to (u, v) lights pixel (round(v), round(u)).
 Backends render the undistorted pinhole image (``Camera.dist`` is not applied).

@@ -1,0 +1,130 @@
+"""Compiled walk of ``models.estimators.forest.FlatForest``: every tree of the forest in one table,
+leaf values accumulated per row, and the depth-first layout that puts a left child in the next slot.
+scikit-learn's own walk is the reference the tests compare with.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models._jit import cgutils, intrinsic, ir, njit, types
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Hint the CPU to load the cache line of ``arr.ravel()[idx]`` (LLVM's prefetch: read, keep in all
+    levels); no effect on results. The forest's walk issues it for a lane's next node, so the load
+    overlaps the other lanes' steps instead of stalling when the lane comes round again."""
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0i8")
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
+        builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return types.void(arr, idx), codegen
+
+
+@njit(cache=True, nogil=True)
+def forest_accumulate(X, words, thr, e16, e32, roots, out, block, rows_per_pass, shift, cbits, wide):
+    """out[i] += leaf value of row i in every tree of a ``models.estimators.forest.FlatForest`` table.
+
+    words / thr / e16 / e32: the table's flat uint32 / float32 / uint16 / int32 views (slot s is words
+    2s, 2s + 1). ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree before the
+    next rows start; each row adds its trees in tree order, so the sums are scikit-learn's. (All rows per
+    tree keeps a tree in cache but streams every row's features from memory per tree: slower on a
+    frame's rows, whose neighbours are neighbouring voxels with similar paths.) ``block`` lanes walk a
+    tree at once, one step each in turn, each prefetching its next node: a walk is a chain of dependent
+    loads from a table of MBs, so the lanes' loads overlap; a lane whose row reached its leaf adds it and
+    takes the next row (no lane idles while a deeper row finishes). Indices are unsigned (no negative
+    index wraparound in the loop)."""
+    n, D = X.shape
+    Xf = X.reshape(-1)
+    lane_node = np.empty(block, np.uint64)
+    lane_row = np.empty(block, np.int64)
+    one, two, four = np.uint64(1), np.uint64(2), np.uint64(4)
+    fmask = np.uint64((1 << (shift - 1)) - 1)
+    ushift, nbit = np.uint64(shift), np.uint64(shift - 1)
+    cmask = (1 << cbits) - 1
+    for r0 in range(0, n, rows_per_pass):
+        r1 = min(n, r0 + rows_per_pass)
+        for t in range(roots.shape[0]):
+            root = np.uint64(roots[t])
+            nxt_row = r0
+            active = 0
+            for k in range(block):
+                if nxt_row < r1:
+                    lane_row[k] = nxt_row
+                    lane_node[k] = root
+                    nxt_row += 1
+                    active += 1
+                else:
+                    lane_row[k] = -1
+            while active > 0:
+                for k in range(block):
+                    r = lane_row[k]
+                    if r < 0:
+                        continue
+                    nd = lane_node[k]
+                    meta = np.uint64(words[two * nd + one])
+                    delta = meta >> ushift
+                    if delta == 0:                          # at its leaf: add it, take the next row
+                        den = np.float64(np.int32(words[two * nd]))
+                        if wide:
+                            b = two * nd + two
+                            for j in range(b, b + meta):
+                                e = np.int64(e32[j])
+                                out[r, e & cmask] += np.float64(e >> cbits) / den
+                        else:
+                            b = four * nd + four
+                            for j in range(b, b + meta):
+                                e = np.int64(e16[j])
+                                out[r, e & cmask] += np.float64(e >> cbits) / den
+                        if nxt_row < r1:
+                            lane_row[k] = nxt_row
+                            lane_node[k] = root
+                            nxt_row += 1
+                        else:
+                            lane_row[k] = -1
+                            active -= 1
+                        continue
+                    x = Xf[np.uint64(r * D) + (meta & fmask)]
+                    # branch-free: right if x > t, or x is NaN and missing values go right
+                    go = (x > thr[two * nd]) | ((x != x) & (((meta >> nbit) & one) == 0))
+                    nd = nd + one + np.uint64(go) * (delta - one)
+                    lane_node[k] = nd
+                    _prefetch(words, two * nd)
+
+
+@njit(cache=True, nogil=True)
+def forest_layout(left, right, size, roots, n_nodes):
+    """Depth-first slot of every node (left subtree first, node ``size`` slots long) and each tree's
+    depth, for ``models.estimators.forest.FlatForest``: a node's left child is then its next slot.
+
+    Returns (pos (N,) slot or -1 if unreachable, depth (T,), total slots), or total = -1 when a node is
+    reached twice (the trees are not trees)."""
+    pos = np.full(n_nodes, -1, np.int64)
+    depth = np.zeros(roots.shape[0], np.int64)
+    stack = np.empty(n_nodes + 1, np.int64)
+    lvl = np.empty(n_nodes + 1, np.int64)
+    cur = 0
+    for t in range(roots.shape[0]):
+        stack[0], lvl[0] = roots[t], 0
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            nd, d = stack[sp], lvl[sp]
+            if pos[nd] >= 0 or sp + 2 > n_nodes + 1:
+                return pos, depth, -1
+            pos[nd] = cur
+            cur += size[nd]
+            if left[nd] < 0:
+                depth[t] = max(depth[t], d)
+                continue
+            stack[sp], lvl[sp] = right[nd], d + 1
+            stack[sp + 1], lvl[sp + 1] = left[nd], d + 1
+            sp += 2
+    return pos, depth, cur

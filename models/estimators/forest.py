@@ -1,0 +1,189 @@
+"""Random-forest probabilities from one compact node table in compiled code, equal to scikit-learn's.
+
+Why: scikit-learn's ``predict_proba`` walks each tree in Cython but pays per tree for the Python call,
+the ``(n, n_classes)`` gather of leaf values and the accumulation under a lock; on one frame (2000 rows)
+and 300 trees that overhead dominates. Here all trees sit in one table of 8-byte slots and one numba
+kernel (no threads, ``cache=True``) walks all trees for all rows and adds each leaf's class distribution
+into the output. The walk is bound by memory latency (a real forest is tens of MB), so the table is made
+small and local: each tree in depth-first order (a node's left child is the next slot, only the offset of
+the right child is stored) with every leaf's class counts inline after it (the leaf a walk ends on shares
+the cache line of its parent half the time), and each of the 32 rows walking a tree together prefetches
+its next node, so their cache misses overlap.
+
+Same numbers: the kernel takes the same path through each tree (``x <= threshold`` on the float32 input
+promoted to float64, NaN following ``missing_go_to_left``), adds the trees' leaf values in tree order and
+divides by the number of trees, exactly as ``RandomForestClassifier.predict_proba`` does with
+``n_jobs=1``; with more jobs scikit-learn adds trees in completion order, so it differs from itself (and
+from this) in the last bit. numba is imported on first use; a forest whose leaves are not counts uses
+scikit-learn's own walk.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FlatForest", "LeafValuesNotCounts"]
+
+logger = logging.getLogger(__name__)
+_KERNEL = None
+
+
+#: Rows walking one tree together (lanes): their next nodes are independent loads, so the CPU overlaps
+#: them instead of waiting on one unpredictable branch at a time.
+BLOCK = 32
+#: Rows that walk every tree before the next rows start (see ``_forest_kernels.forest_accumulate``).
+ROWS_PER_PASS = 64
+
+
+def _kernel():
+    """(walk, layout): ``_forest_kernels.forest_accumulate`` / ``forest_layout`` (numba, imported on first use)."""
+    global _KERNEL
+    if _KERNEL is None:
+        from models.estimators import _forest_kernels as forest_kernels
+
+        _KERNEL = (forest_kernels.forest_accumulate, forest_kernels.forest_layout)
+    return _KERNEL
+
+
+class LeafValuesNotCounts(ValueError):
+    """A leaf's class fractions are not integer counts over the leaf weight (e.g. a forest grown with
+    ``class_weight``): its values cannot be stored exactly as integers; use scikit-learn's own walk."""
+
+
+
+
+def _bits(n: int) -> int:
+    """Bits to hold 0 .. n - 1 (at least 1)."""
+    return max(1, int(n - 1).bit_length())
+
+
+@dataclass
+class FlatForest:
+    """All trees of a single-output forest classifier in one table of 8-byte slots.
+
+    table: (S, 2) int32. An inner node is [threshold, right offset << shift | missing_go_to_left <<
+    (shift - 1) | feature]: the threshold is scikit-learn's float64 threshold rounded down to float32
+    (for a float32 input ``x <= t`` then holds exactly when scikit-learn's test does) stored as float32
+    bits, its left child is the next slot and its right child ``offset`` slots on. A leaf is [weight,
+    count] (offset 0) followed by ``count`` entries in the next slots, num << cbits | class for its
+    non-zero ``tree_.value`` fractions num / weight (weighted class count over the leaf's weighted sample
+    count), classes ascending; entries are uint16 (4 per slot) unless a count needs more bits (``wide``:
+    int32, 2 per slot). roots: (T,) the first slot of each tree; depth: (T,) steps from root to the
+    deepest leaf.
+    """
+
+    table: np.ndarray
+    roots: np.ndarray
+    depth: np.ndarray
+    n_features: int
+    n_classes: int
+    shift: int
+    cbits: int
+    wide: bool
+    n_nodes: int
+
+    @classmethod
+    def from_sklearn(cls, forest) -> FlatForest:
+        """From a fitted ``RandomForestClassifier`` (one output)."""
+        if getattr(forest, "n_outputs_", 1) != 1:
+            raise ValueError("FlatForest: only single-output forests")
+        n_classes = int(forest.n_classes_)
+        parts = {k: [] for k in ("feature", "threshold", "left", "right", "nan_left", "values", "weight")}
+        roots, offset = [], 0
+        for est in forest.estimators_:
+            t = est.tree_
+            left, right = t.children_left, t.children_right
+            leaf = left == -1
+            parts["feature"].append(np.where(leaf, 0, t.feature))
+            parts["threshold"].append(t.threshold)
+            parts["left"].append(np.where(leaf, -1, left + offset))
+            parts["right"].append(np.where(leaf, -1, right + offset))
+            parts["nan_left"].append(t.missing_go_to_left)
+            parts["values"].append(t.value[leaf, 0, :n_classes])
+            parts["weight"].append(t.weighted_n_node_samples[leaf])
+            roots.append(offset)
+            offset += t.node_count
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        n_features = int(forest.n_features_in_)
+        left = np.ascontiguousarray(cat["left"], dtype=np.int64)
+        right = np.ascontiguousarray(cat["right"], dtype=np.int64)
+        own = np.arange(offset)
+        leaf = left < 0
+        inner = ~leaf
+        sizes = np.diff(np.append(roots, offset))
+        tree_end = np.repeat(np.asarray(roots) + sizes, sizes)   # children must stay inside their own tree
+        lo, hi = np.minimum(left, right), np.maximum(left, right)
+        # The kernel does not bounds-check: every walk must stay inside the table and end.
+        if (inner & ((lo <= own) | (hi >= tree_end))).any() or \
+                (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
+            raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
+        values = np.asarray(cat["values"], dtype=np.float64)
+        den = np.asarray(cat["weight"], dtype=np.float64)
+        nz = values != 0
+        num = np.round(values * den[:, None])
+        cbits = _bits(n_classes)
+        # A leaf's fractions are its (bootstrap-)weighted class counts over its weight: stored as integers,
+        # they give back scikit-learn's float64 values exactly by one division (checked here, value by value).
+        if not (np.all(den == np.round(den)) and den.max(initial=0) < 2**31 and num.max(initial=0) < 2**(31 - cbits)
+                and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])):
+            raise LeafValuesNotCounts("FlatForest: leaf values are not integer counts over the leaf weight")
+        wide = bool(num.max(initial=0) >= 2**(16 - cbits))
+        per_leaf = nz.sum(axis=1)
+        size = np.ones(offset, np.int64)                          # slots per node: a leaf and its entries
+        size[leaf] += (per_leaf + (1 if wide else 3)) // (2 if wide else 4)
+        roots = np.asarray(roots, dtype=np.int64)
+        pos, depth, n_slots = _kernel()[1](left, right, size, roots, offset)
+        if n_slots < 0:
+            raise ValueError("FlatForest: a tree's node table is inconsistent (a node with two parents)")
+        shift = max(_bits(n_features), _bits(n_classes + 1)) + 1
+        ii = inner & (pos >= 0)                                   # (scikit-learn's trees reach every node)
+        delta = np.where(ii, pos[np.maximum(right, 0)] - pos, 0)
+        if n_slots >= 2**31 or delta.max(initial=0) >= 2**(31 - shift):
+            raise ValueError("FlatForest: more than 2**31 slots, or a tree too large for its right offsets")
+        thr = cat["threshold"].astype(np.float64)
+        with np.errstate(over="ignore"):
+            t32 = thr.astype(np.float32)
+        up = t32.astype(np.float64) > thr
+        t32[up] = np.nextafter(t32[up], np.float32(-np.inf))     # round down: x <= t32 iff x <= thr
+        table = np.zeros((n_slots, 2), dtype=np.int32)
+        table[pos[ii], 0] = t32[ii].view(np.int32)
+        table[pos[ii], 1] = ((delta[ii] << shift) | (cat["nan_left"][ii].astype(np.int64) << (shift - 1))
+                             | cat["feature"][ii]).astype(np.int32)
+        lp = pos[leaf]
+        ok = lp >= 0
+        table[lp[ok], 0] = den[ok]
+        table[lp[ok], 1] = per_leaf[ok]
+        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
+        first = np.cumsum(per_leaf) - per_leaf                    # entry q of a leaf: q = k - first[leaf]
+        q = np.arange(len(leaf_idx)) - first[leaf_idx]
+        e = (num[leaf_idx, leaf_cls].astype(np.int64) << cbits) | leaf_cls
+        ok = lp[leaf_idx] >= 0
+        if wide:
+            table.reshape(-1)[(2 * lp[leaf_idx] + 2 + q)[ok]] = e[ok].astype(np.int32)
+        else:
+            table.view(np.uint16).reshape(-1)[(4 * lp[leaf_idx] + 4 + q)[ok]] = e[ok].astype(np.uint16)
+        return cls(table=table, roots=pos[roots], depth=depth, n_features=n_features, n_classes=n_classes,
+                   shift=shift, cbits=cbits, wide=wide, n_nodes=int(offset))
+
+    @property
+    def n_trees(self) -> int:
+        return int(len(self.roots))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in ("table", "roots", "depth"))
+
+    def predict_proba(self, X) -> np.ndarray:
+        """(n, n_features) -> (n, n_classes) float64: the mean of the trees' leaf class distributions."""
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.n_features:
+            raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
+        out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
+        t = self.table
+        _kernel()[0](X, t.view(np.uint32).reshape(-1), t.view(np.float32).reshape(-1), t.view(np.uint16).reshape(-1),
+                     t.reshape(-1), self.roots, out, BLOCK, ROWS_PER_PASS, self.shift, self.cbits, self.wide)
+        out /= self.n_trees
+        return out

@@ -1,0 +1,156 @@
+"""Root orientation from the cylindrical descriptor (the paper's RVM regressor, and its linear variant).
+
+Angles wrap, so they are not regressed directly: each angle becomes (sin, cos), the 6 numbers are
+reduced to 3 by PCA (fitted on the training targets, as in the paper), a regressor maps the
+standardised 400-d descriptor to those 3 coefficients, and a prediction goes back through the inverse
+PCA and ``atan2`` per sin/cos pair. Everything inference needs (scaler, PCA, regressor) is fitted inside
+this one estimator, so an artifact of it is self-contained.
+
+Turning is a roll: the cylindrical descriptor's angular bins are the last axis of its
+(axial, radial, angular) layout, so a person turned by k bin widths about the vertical axis gives the
+same descriptor with that axis rolled by k (exactly, since the bins are measured from the hull's own
+centroid). With ``angular_bins`` set, ``fit`` therefore adds every training frame at all its rolls (yaw
+moved by the same k bin widths) and ``predict`` averages the estimates from all rolls of the input (each
+turned back, a circular mean): the model becomes equivariant to turning by construction instead of
+having to learn each heading from the few frames that face it. Measured on the default dataset's
+held-out splits (RVM, yaw): test 20.4 -> 16.6 deg, val 18.2 -> 13.2 deg (see the README).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin, clone
+from sklearn.decomposition import PCA
+from sklearn.linear_model import Ridge
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.validation import check_is_fitted
+
+__all__ = ["OrientationRegressor", "angles_to_sincos", "sincos_to_angles", "wrap_angle"]
+
+
+def angles_to_sincos(angles) -> np.ndarray:
+    """(N, k) radians -> (N, 2k): ``[sin a_0 .. sin a_k-1, cos a_0 .. cos a_k-1]``."""
+    a = np.asarray(angles, dtype=np.float64)
+    return np.concatenate([np.sin(a), np.cos(a)], axis=1)
+
+
+def sincos_to_angles(sc) -> np.ndarray:
+    """(N, 2k) -> (N, k) radians in (-pi, pi]; the pair need not be unit length."""
+    sc = np.asarray(sc, dtype=np.float64)
+    k = sc.shape[1] // 2
+    return np.arctan2(sc[:, :k], sc[:, k:])
+
+
+def wrap_angle(a) -> np.ndarray:
+    """Angles (radians) wrapped to [-pi, pi): the signed shortest difference when ``a = pred - true``."""
+    return np.mod(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
+
+
+class OrientationRegressor(RegressorMixin, BaseEstimator):
+    """Descriptor (N, 400) -> root angles (N, 3), radians (extrinsic xyz Euler, world frame).
+
+    Parameters
+    ----------
+    kind : {"rvm", "linear"}
+        "rvm": ``models.estimators.rvm.RVR`` with an RBF kernel (the paper's non-linear model); "linear": ridge
+        regression (the paper's linear model).
+    n_components : int
+        PCA dimensions kept from the 6 sin/cos targets (3 in the paper).
+    alpha : float
+        Ridge penalty (``kind="linear"``).
+    rvm_params : dict or None
+        Extra ``RVR`` parameters (e.g. ``{"gamma": 0.002, "max_iter": 1000}``).
+    angular_bins : int
+        0: no roll equivariance. Else the number of angular bins, the descriptor's last (fastest) axis;
+        the last angle in ``y`` is the turn about world Z (yaw). See the module docstring.
+    max_samples : int or None
+        Cap on training rows after the rolls (a reproducible subset; the RVM's cost grows with N^2).
+    random_state : int
+        Seed of that subset.
+
+    Attributes
+    ----------
+    scaler_ : StandardScaler on the descriptor. pca_ : PCA on the sin/cos targets.
+    regressor_ : the fitted RVR or Ridge. n_relevance_vectors_ : int or None (RVM only).
+    """
+
+    def __init__(self, kind="rvm", n_components=3, alpha=1.0, rvm_params=None, angular_bins=0, max_samples=None,
+                 random_state=0):
+        self.kind = kind
+        self.n_components = n_components
+        self.alpha = alpha
+        self.rvm_params = rvm_params
+        self.angular_bins = angular_bins
+        self.max_samples = max_samples
+        self.random_state = random_state
+
+    def _rolls(self, X):
+        """(N, D) -> (A, N, D): the descriptors turned by 0 .. A-1 angular bins."""
+        a = int(self.angular_bins)
+        if a < 1 or X.shape[1] % a:
+            raise ValueError(f"angular_bins={self.angular_bins!r}: expected a positive divisor of the descriptor "
+                             f"length {X.shape[1]}")
+        grid = X.reshape(len(X), -1, a)
+        return np.stack([np.roll(grid, k, axis=2).reshape(len(X), -1) for k in range(a)])
+
+    def _make_regressor(self):
+        if self.kind == "linear":
+            return Ridge(alpha=self.alpha)
+        if self.kind == "rvm":
+            from models.estimators.rvm import RVR
+
+            params = {"kernel": "rbf", "max_iter": 1000}
+            params.update(self.rvm_params or {})
+            return RVR(**params)
+        raise ValueError(f"kind={self.kind!r}: expected 'rvm' or 'linear'")
+
+    def fit(self, X, y):
+        """X: (N, 400) descriptors; y: (N, k) root angles in radians. Returns self."""
+        X = np.asarray(X, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if y.ndim != 2 or len(y) != len(X):
+            raise ValueError(f"y: expected (N, k) angles with N={len(X)}, got shape {y.shape}")
+        reg = self._make_regressor()
+        self.n_angles_ = y.shape[1]
+        self.n_features_in_ = X.shape[1]
+        if self.angular_bins:
+            step = 2 * np.pi / int(self.angular_bins)
+            turns = np.arange(int(self.angular_bins)) * step
+            X = self._rolls(X).reshape(-1, X.shape[1])
+            y = np.repeat(y[None], len(turns), axis=0)
+            y[..., -1] = wrap_angle(y[..., -1] + turns[:, None])
+            y = y.reshape(-1, y.shape[-1])
+        if self.max_samples is not None and len(X) > int(self.max_samples):
+            keep = np.sort(np.random.default_rng(self.random_state).choice(len(X), int(self.max_samples),
+                                                                             replace=False))
+            X, y = X[keep], y[keep]
+        self.scaler_ = StandardScaler().fit(X)
+        targets = angles_to_sincos(y)
+        self.pca_ = PCA(n_components=min(self.n_components, targets.shape[1])).fit(targets)
+        self.regressor_ = clone(reg).fit(self.scaler_.transform(X), self.pca_.transform(targets))
+        self.n_relevance_vectors_ = getattr(self.regressor_, "n_relevance_vectors_", None)
+        return self
+
+    def predict(self, X) -> np.ndarray:
+        """(N, 400) -> (N, k) angles in radians, each in (-pi, pi]."""
+        check_is_fitted(self, "regressor_")
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1:
+            X = X[None]
+        if not self.angular_bins:
+            return self._predict(X)
+        turns = np.arange(int(self.angular_bins)) * 2 * np.pi / int(self.angular_bins)
+        rolls = self._rolls(X)
+        est = self._predict(rolls.reshape(-1, X.shape[1])).reshape(len(turns), len(X), -1)
+        est[..., -1] -= turns[:, None]
+        return np.arctan2(np.sin(est).mean(axis=0), np.cos(est).mean(axis=0))
+
+    def _predict(self, X) -> np.ndarray:
+        coeffs = self.regressor_.predict(self.scaler_.transform(X))
+        coeffs = coeffs.reshape(len(X), -1)
+        return sincos_to_angles(self.pca_.inverse_transform(coeffs))
+
+    def score(self, X, y, sample_weight=None):
+        """Negative mean absolute wrapped angle error in radians (higher is better, as sklearn expects)."""
+        err = np.abs(wrap_angle(self.predict(X) - np.asarray(y)))
+        return -float(np.average(err.mean(axis=1), weights=sample_weight))

@@ -1,0 +1,1 @@
+"""Joints from part evidence: mean-shift part centres and the Levenberg-Marquardt skeleton fit with its priors."""

@@ -1,0 +1,287 @@
+"""Model bundles: chosen artifact versions with their cards in one tar, verified and extracted safely.
+
+Why a tar of the store's own layout (``<name>/<version>/{card.json, model file}`` plus a manifest): the
+receiving machine gets exactly the folders ``models.store.artifacts`` reads, so ``PoseEstimator.load`` works on
+the unpacked root with only the runtime dependencies, and versions keep their numbers (``pose_runtime``'s
+card names the model versions it was calibrated with).
+
+Unpacking trusts nothing in the file: members are read one by one with our own path construction (never
+``extractall``), so only regular files under ``<valid name>/<vNNNN>/<file>`` are accepted; absolute paths,
+``..``, links, devices and anything not listed in the manifest are refused before anything is written. Each
+file's sha256 must match the manifest and each model file the sha256 of its card. Everything goes to a
+temp folder under the target root first and each version is renamed into place only when all verified
+(a version already present with the same bytes is kept; one with other bytes is a conflict, refused).
+Pickled (legacy) artifacts are never packed. The manifest's hashes detect damage in transit, not a
+forged bundle: pass ``sha256=`` (``--sha256``) with the hash ``pack`` printed, obtained over a trusted channel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import tarfile
+import tempfile
+from pathlib import Path
+
+from models.errors import HullforgeError
+from models.store import artifacts
+from models.store.files import check_outputs, sha256_file
+
+__all__ = ["BundleError", "MANIFEST", "FORMAT", "pack", "unpack", "read_manifest"]
+
+logger = logging.getLogger(__name__)
+MANIFEST = "hullforge-bundle.json"
+FORMAT = "hullforge-bundle/1"
+_CHUNK = 1 << 20
+_MAX_MANIFEST = 16 << 20
+
+
+class BundleError(HullforgeError):
+    """A bundle is malformed, unsafe, damaged, or conflicts with the target root."""
+
+
+def _latest_refs(root: Path) -> list[str]:
+    latest = {}
+    for row in artifacts.list_artifacts(root):
+        latest[row["name"]] = row["version"]        # rows are sorted by version: the last one wins
+    return [f"{n}:{v}" for n, v in sorted(latest.items())]
+
+
+def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
+    info = tarfile.TarInfo(name)
+    info.size, info.mode, info.mtime, info.type = size, 0o644, 0, tarfile.REGTYPE
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info
+
+
+def pack(out: str | os.PathLike, refs=None, root=None) -> dict:
+    """Write the artifact versions ``refs`` (``name[:version][@sha256]``; default: the latest version of
+    every artifact under ``root``) into the tar ``out``; return ``{"path", "sha256", "artifacts"}``.
+
+    Each version is verified first (card, sha256, path inside the root). Same versions -> same bytes.
+    """
+    root = artifacts.resolve_root(root)
+    refs = list(refs) if refs else _latest_refs(root)
+    if not refs:
+        raise BundleError(f"{root}: no artifacts to pack")
+    entries, seen = [], set()
+    for ref in refs:
+        model_path, card = artifacts.locate(ref, root=root)
+        key = (card["name"], card["version"])
+        if key in seen:
+            continue
+        seen.add(key)
+        if model_path.suffix != ".npz":
+            raise BundleError(f"{model_path}: a pickled (legacy) artifact is never packed; retrain it")
+        card_path = model_path.parent / artifacts.CARD_FILE
+        entries.append({"name": card["name"], "version": card["version"],
+                        "files": {artifacts.CARD_FILE: sha256_file(card_path), card["model_file"]: card["sha256"]},
+                        "_paths": {artifacts.CARD_FILE: card_path, card["model_file"]: model_path}})
+    manifest = {"format": FORMAT,
+                "artifacts": [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]}
+    out = Path(out)
+    try:                      # `pack artifacts/x/v0001/model.npz` would replace the artifact with the bundle
+        check_outputs({"bundle": out}, [p for e in entries for p in e["_paths"].values()])
+    except ValueError as exc:
+        raise BundleError(str(exc)) from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh, tarfile.open(fileobj=fh, mode="w", format=tarfile.PAX_FORMAT) as tf:
+            data = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+            tf.addfile(_tarinfo(MANIFEST, len(data)), io.BytesIO(data))
+            for e in entries:
+                for fname, path in sorted(e["_paths"].items()):
+                    with open(path, "rb") as src:
+                        size = os.fstat(src.fileno()).st_size
+                        tf.addfile(_tarinfo(f"{e['name']}/{e['version']}/{fname}", size), src)
+            tf.close()
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    digest = sha256_file(out)
+    logger.info("packed %d artifact versions into %s (sha256 %s)", len(entries), out, digest)
+    return {"path": str(out), "sha256": digest, "artifacts": manifest["artifacts"]}
+
+
+def _member_parts(m: tarfile.TarInfo, where: Path) -> tuple[str, ...]:
+    """The validated path parts of a member; BundleError for anything we would not write."""
+    name = m.name
+    kinds = {tarfile.SYMTYPE: "a symbolic link", tarfile.LNKTYPE: "a hard link", tarfile.CHRTYPE: "a device",
+             tarfile.BLKTYPE: "a device", tarfile.FIFOTYPE: "a FIFO", tarfile.DIRTYPE: "a directory",
+             tarfile.GNUTYPE_SPARSE: "a sparse file", tarfile.CONTTYPE: "a contiguous file"}
+    if m.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
+        raise BundleError(f"{where}: member {name!r} is {kinds.get(m.type, f'of type {m.type!r}')}; "
+                          "only regular files are unpacked")
+    if name.startswith("/") or "\\" in name or "\x00" in name:
+        raise BundleError(f"{where}: member {name!r} has an absolute or non-portable path")
+    parts = tuple(name.split("/"))
+    if any(p in ("", ".", "..") for p in parts):
+        raise BundleError(f"{where}: member {name!r}: empty, '.' or '..' path component")
+    if parts == (MANIFEST,):
+        return parts
+    if len(parts) != 3:
+        raise BundleError(f"{where}: member {name!r}: expected NAME/vNNNN/FILE or {MANIFEST}")
+    try:
+        artifacts.check_name(parts[0])
+        if artifacts._VERSION_RE.match(parts[1]) is None:
+            raise ValueError(f"version {parts[1]!r}: expected vNNNN")
+        artifacts.check_name(parts[2], "file name")
+    except ValueError as exc:
+        raise BundleError(f"{where}: member {name!r}: {exc}") from None
+    return parts
+
+
+def read_manifest(tf: tarfile.TarFile, where: Path) -> dict:
+    """The validated manifest of an open bundle."""
+    try:
+        m = tf.getmember(MANIFEST)
+    except KeyError:
+        raise BundleError(f"{where}: no {MANIFEST}: not a hullforge model bundle") from None
+    _member_parts(m, where)
+    if m.size > _MAX_MANIFEST:
+        raise BundleError(f"{where}: {MANIFEST} is {m.size} bytes")
+    try:
+        manifest = json.loads(tf.extractfile(m).read().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise BundleError(f"{where}: {MANIFEST} is not JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise BundleError(f"{where}: {MANIFEST}: field 'format' must be {FORMAT!r}")
+    arts = manifest.get("artifacts")
+    if not isinstance(arts, list) or not arts:
+        raise BundleError(f"{where}: {MANIFEST}: field 'artifacts' must be a non-empty list")
+    for a in arts:
+        ok = (isinstance(a, dict) and isinstance(a.get("name"), str) and isinstance(a.get("version"), str)
+              and isinstance(a.get("files"), dict) and artifacts.CARD_FILE in a["files"]
+              and all(isinstance(k, str) and isinstance(v, str) and artifacts._SHA_RE.match(v)
+                      for k, v in a["files"].items()))
+        if not ok:
+            raise BundleError(f"{where}: {MANIFEST}: bad artifact entry {str(a)[:120]!r} (expected name, version, "
+                              "files: {file: sha256})")
+    return manifest
+
+
+def _copy_member(tf, m, dest: Path) -> str:
+    """Stream a member to a new file ``dest`` (never overwriting); return its sha256."""
+    h = hashlib.sha256()
+    src = tf.extractfile(m)
+    with open(dest, "xb") as out:
+        for chunk in iter(lambda: src.read(_CHUNK), b""):
+            h.update(chunk)
+            out.write(chunk)
+        out.flush()
+        os.fsync(out.fileno())
+    return h.hexdigest()
+
+
+def _same_version(a: Path, b: Path) -> bool:
+    names = sorted(p.name for p in a.iterdir())
+    return (names == sorted(p.name for p in b.iterdir())
+            and all((b / n).is_file() and not (b / n).is_symlink() and sha256_file(a / n) == sha256_file(b / n)
+                    for n in names))
+
+
+def unpack(bundle: str | os.PathLike, root=None, *, sha256: str | None = None) -> list[dict]:
+    """Verify ``bundle`` and add its artifact versions under ``root``; return one row per version
+    (``{"name", "version", "status": "added" | "present"}``). Nothing is written unless all verify."""
+    bundle = Path(bundle)
+    root = artifacts.resolve_root(root)
+    if sha256 is not None:
+        if not artifacts._SHA_RE.match(sha256):
+            raise BundleError(f"--sha256 {sha256!r}: expected 64 lower-case hex digits")
+        actual = sha256_file(bundle)
+        if actual != sha256:
+            raise BundleError(f"{bundle}: sha256 {actual} is not the expected {sha256}; refusing to open it")
+    try:
+        tf = tarfile.open(bundle, mode="r:")
+    except (tarfile.TarError, OSError) as exc:
+        raise BundleError(f"{bundle}: not a readable tar ({exc})") from None
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".unpack-", dir=root))
+    try:
+        with tf:
+            manifest = read_manifest(tf, bundle)
+            expected = {}
+            for a in manifest["artifacts"]:
+                for fname, digest in a["files"].items():
+                    key = f"{a['name']}/{a['version']}/{fname}"
+                    _member_parts(_tarinfo(key, 0), bundle)      # the manifest's names obey the same rules
+                    if key in expected:
+                        raise BundleError(f"{bundle}: {MANIFEST} lists {key!r} twice")
+                    expected[key] = digest
+            seen = set()
+            try:
+                members = tf.getmembers()
+            except tarfile.TarError as exc:
+                raise BundleError(f"{bundle}: damaged tar ({exc})") from None
+            for m in members:
+                parts = _member_parts(m, bundle)
+                if parts == (MANIFEST,):
+                    continue
+                if m.name in seen:
+                    raise BundleError(f"{bundle}: member {m.name!r} appears twice")
+                if m.name not in expected:
+                    raise BundleError(f"{bundle}: member {m.name!r} is not listed in {MANIFEST}")
+                seen.add(m.name)
+                dest = tmp.joinpath(*parts)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    digest = _copy_member(tf, m, dest)
+                except (tarfile.TarError, OSError, EOFError) as exc:
+                    raise BundleError(f"{bundle}: member {m.name!r} unreadable ({exc})") from None
+                if digest != expected[m.name]:
+                    raise BundleError(f"{bundle}: member {m.name!r}: sha256 {digest}, manifest says "
+                                      f"{expected[m.name]}")
+            missing = sorted(set(expected) - seen)
+            if missing:
+                raise BundleError(f"{bundle}: listed in {MANIFEST} but missing: {missing[:5]}")
+        rows = []
+        for a in manifest["artifacts"]:
+            vdir = tmp / a["name"] / a["version"]
+            try:
+                card = artifacts._read_card(vdir)
+            except artifacts.ArtifactError as exc:
+                raise BundleError(f"{bundle}: {a['name']}/{a['version']}: {exc}") from None
+            if card["model_file"] not in a["files"] or set(a["files"]) != {artifacts.CARD_FILE, card["model_file"]}:
+                raise BundleError(f"{bundle}: {a['name']}/{a['version']}: files {sorted(a['files'])} do not match "
+                                  f"the card's model file {card['model_file']!r}")
+            if a["files"][card["model_file"]] != card["sha256"]:
+                raise BundleError(f"{bundle}: {a['name']}/{a['version']}/{card['model_file']}: sha256 differs from "
+                                  "its card's")
+            if not card["model_file"].endswith(".npz"):
+                raise BundleError(f"{bundle}: {a['name']}/{a['version']}: {card['model_file']!r} is not an .npz "
+                                  "model file; pickles are never unpacked")
+            target = artifacts.path_under(root, a["name"], a["version"])
+            status = "added"
+            if target.exists() or target.is_symlink():
+                if target.is_symlink() or not target.is_dir() or not _same_version(vdir, target):
+                    raise BundleError(f"{target} already exists with other content; nothing was unpacked "
+                                      "(move it away or unpack into another --artifacts root)")
+                status = "present"
+            rows.append({"name": a["name"], "version": a["version"], "status": status, "_src": vdir,
+                         "_dst": target})
+        done = []
+        try:
+            for r in rows:
+                if r["status"] != "added":
+                    continue
+                r["_dst"].parent.mkdir(exist_ok=True)
+                artifacts.path_under(root, r["name"])
+                os.rename(r["_src"], r["_dst"])       # atomic per version; fails if it appeared meanwhile
+                done.append(r)
+        except OSError as exc:
+            for r in reversed(done):                  # all or nothing
+                os.rename(r["_dst"], r["_src"])
+            raise BundleError(f"{bundle}: could not move {r['name']}/{r['version']} into {root} ({exc}); "
+                              "nothing was unpacked") from None
+        return [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

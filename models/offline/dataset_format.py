@@ -1,0 +1,786 @@
+"""The on-disk dataset format (docs/dataset_format.md): its one owner.
+
+Why one module, in ``models``: the generator writes shards, training and the previews read them, and the
+test fixture fakes them; each used to spell the HDF5 paths, dtypes and attributes itself. Here are the
+layout (:data:`LAYOUT`), the manifest fields the readers rely on (:func:`validate_manifest`), the one
+deterministic shard writer (:func:`shard_bytes` + :func:`write_shard`), the shard opener that verifies
+what it opens (:func:`open_shard`), the split check and the merged ``dataset.h5`` (write and a verified
+open).
+
+Same arrays -> same bytes, on any machine: a shard is built in memory (h5py on a BytesIO) with a pinned
+file format (``libver=("v110", "v110")``), no object timestamps, attribute creation order tracked and
+fixed chunk shapes and gzip levels; written with ``write_bytes_atomic``, so the manifest's sha256 is of
+exactly what is on disk.
+
+Versions: ``hullforge-shard/1`` stores ``samples/shape_context`` (F, S, 1600) float16, ~95 % of a shard;
+``hullforge-shard/2`` (what the generator writes now) stores instead the descriptor settings in the root
+attribute ``descriptors``, and readers compute the contexts from what the shard already holds -- the
+voxels, the sample indices, root and yaw -- with ``models.descriptors.shape_context.shape_context``
+(:func:`shape_contexts`), cached per shard under ``<dataset>/.cache/`` keyed by the shard's sha256 and
+the settings. Both versions read the same through every reader.
+
+Integrity: a shard is opened only after its bytes hashed to the manifest's sha256 (``verify="full"``:
+the bytes hashed are the bytes parsed, opened from memory), or after its size, mtime, ctime and inode
+matched a record written by an earlier full verification (``verify="fast"``, records in
+``.verified.json`` in the dataset folder; a record younger than :data:`RACY_SECONDS` than the file is
+not trusted, because file times are coarse). A missing, truncated or changed shard is a
+:class:`ShardError` naming the file, never zeros and never a raw ``OSError``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from models.body.skeleton import H36M_NAMES
+from models.errors import HullforgeError
+from models.store.files import write_bytes_atomic, write_json_atomic
+from models.store.names import UnsafeNameError, check_name, path_under
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "MANIFEST_FORMAT", "SHARD_FORMAT", "SHARD_FORMAT_V1", "SHARD_FORMATS", "MERGED_FORMAT", "CACHE_DIR",
+    "MANIFEST", "MERGED", "RIG", "SHARD_DIR", "VERIFIED",
+    "SPLITS", "LAYOUT", "FRAME_FIELDS", "SHARD_ATTRS", "VERIFY_MODES", "DatasetError", "ShardError", "Field",
+    "shard_bytes", "shard_entry", "write_shard", "shard_file", "shard_path", "open_shard", "verify_shard",
+    "check_split", "read", "read_frame", "unpack_masks", "validate_manifest", "write_merged", "open_merged",
+    "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts", "read_cached_array", "CACHE_SUFFIX",
+    "write_cached_array", "cache_path",
+]
+
+MANIFEST_FORMAT = "hullforge-dataset/1"
+SHARD_FORMAT_V1 = "hullforge-shard/1"
+SHARD_FORMAT = "hullforge-shard/2"
+SHARD_FORMATS = (SHARD_FORMAT_V1, SHARD_FORMAT)
+MERGED_FORMAT = "hullforge-merged/1"
+MANIFEST = "manifest.json"
+MERGED = "dataset.h5"
+RIG = "rig.json"
+SHARD_DIR = "shards"
+VERIFIED = ".verified.json"
+CACHE_DIR = ".cache"
+SPLITS = ("train", "val", "test")
+VERIFY_MODES = ("full", "fast")
+RACY_SECONDS = 2.0
+LIBVER = ("v110", "v110")
+VOXEL_CHUNK = 1 << 16
+GZIP_LEVEL = 4
+#: Root attributes of a shard, in the order written (``format`` first, added by the writer).
+SHARD_ATTRS = ("key", "subject", "sequence", "split", "seed", "config_sha256", "voxel_size",
+               "orientation_convention")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One HDF5 dataset of a shard. ``axis``: what its leading axis counts (F frames, F+1, N voxels)."""
+
+    path: str
+    dtype: str
+    axis: str
+    units: str | None = None
+    chunk: str | None = None  # None (contiguous), "voxels" (row blocks) or "frame" (one frame a chunk)
+    optional: bool = False
+
+
+_W = "metres, world"
+#: Every dataset of a shard, in write order (the order is part of the bytes).
+LAYOUT: tuple[Field, ...] = (
+    Field("frames/subject", "int32", "F"),
+    Field("frames/sequence", "S32", "F"),
+    Field("frames/frame", "int32", "F", "frame index in the resampled sequence"),
+    Field("frames/shape", "float32", "F", "PCA coefficients"),
+    Field("frames/orientation", "float32", "F", "radians"),
+    Field("frames/root", "float32", "F", _W),
+    Field("frames/joints", "float32", "F", _W),
+    Field("frames/bone_heads", "float32", "F", _W),
+    Field("frames/bone_tails", "float32", "F", _W),
+    Field("frames/rotations", "float32", "F", "local bone rotations, models.body.skeleton convention"),
+    Field("frames/cylindrical", "float32", "F"),
+    Field("frames/grid_origin", "float32", "F", _W),
+    Field("frames/voxel_offset", "int64", "F+1"),
+    Field("voxels/ijk", "int16", "N", "grid cells; centre = origin + (ijk + 0.5) * voxel_size", "voxels"),
+    Field("voxels/label", "int8", "N", "models.body.parts.PARTS index", "voxels"),
+    Field("samples/index", "int32", "F", "rows within the frame's voxels"),
+    Field("samples/label", "int8", "F"),
+    Field("samples/shape_context", "float16", "F", "vote fractions (each row sums to 1)", "frame", optional=True),
+    Field("silhouettes/masks", "uint8", "F", "np.packbits(mask, axis=-1) per camera", "frame", optional=True),
+)
+_BY_PATH = {f.path: f for f in LAYOUT}
+#: Per-frame fields by short name -> HDF5 path (what readers ask for).
+FRAME_FIELDS = {f.path.split("/")[1]: f.path for f in LAYOUT if f.path.startswith("frames/")
+                and f.path != "frames/voxel_offset"}
+_TASK_KEYS = {"key": str, "split": str, "subject": int, "file": str, "n_frames": int}
+
+
+class DatasetError(HullforgeError):
+    """The dataset on disk does not match the documented format; the message names file and field."""
+
+
+class ShardError(DatasetError):
+    """One shard is missing, truncated, changed or malformed; ``path`` names it."""
+
+    def __init__(self, path, message: str):
+        super().__init__(f"{path}: {message}")
+        self.path = Path(path)
+
+
+# ------------------------------------------------------------------------------------- writing
+def _group(parent: h5py.Group, name: str) -> h5py.Group:
+    """A group without modification times (h5py's create_group has no track_times switch)."""
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    gcpl.set_obj_track_times(False)
+    gid = h5py.h5g.create(parent.id, name.encode(), gcpl=gcpl)
+    return h5py.Group(gid)
+
+
+def _check_arrays(arrays: Mapping[str, np.ndarray], key) -> tuple[int, int]:
+    unknown = sorted(set(arrays) - set(_BY_PATH))
+    if unknown:
+        raise DatasetError(f"shard {key}: unknown dataset(s) {unknown}; the layout has {sorted(_BY_PATH)}")
+    missing = [f.path for f in LAYOUT if not f.optional and f.path not in arrays]
+    if missing:
+        raise DatasetError(f"shard {key}: missing dataset(s) {missing}")
+    F = len(arrays["frames/subject"])
+    if F == 0:
+        raise DatasetError(f"shard {key}: no frames")
+    N = len(arrays["voxels/ijk"])
+    off = np.asarray(arrays["frames/voxel_offset"])
+    if off.shape != (F + 1,) or off[0] != 0 or off[-1] != N or np.any(np.diff(off) < 0):
+        raise DatasetError(f"shard {key}: frames/voxel_offset must be (F+1,) non-decreasing from 0 to {N}")
+    want = {"F": F, "F+1": F + 1, "N": N}
+    for p, a in arrays.items():
+        if len(a) != want[_BY_PATH[p].axis]:
+            raise DatasetError(f"shard {key}: {p} has {len(a)} rows, expected {want[_BY_PATH[p].axis]}")
+    idx = np.asarray(arrays["samples/index"])
+    if idx.size and (idx.min() < 0 or np.any(idx.max(axis=1) >= np.diff(off))):
+        raise DatasetError(f"shard {key}: samples/index must be rows within each frame's voxels")
+    return F, N
+
+
+def shard_bytes(arrays: Mapping[str, np.ndarray], attrs: Mapping[str, object],
+                silhouette_width: int | None = None) -> bytes:
+    """The HDF5 bytes of one shard: ``arrays`` by layout path (cast to the layout dtypes), root ``attrs``
+    (every name in :data:`SHARD_ATTRS`). ``silhouette_width`` (pixels before packbits) is required with
+    ``silhouettes/masks``. With ``samples/shape_context`` the shard is version 1; without, version 2
+    and ``attrs["descriptors"]`` (the ``DescriptorConfig`` as a dict) is required."""
+    key = attrs.get("key")
+    missing = [a for a in SHARD_ATTRS if a not in attrs]
+    if missing:
+        raise DatasetError(f"shard {key}: missing root attribute(s) {missing}")
+    v1 = "samples/shape_context" in arrays
+    if not v1:
+        if not isinstance(attrs.get("descriptors"), dict):
+            raise DatasetError(f"shard {key}: without samples/shape_context, attrs['descriptors'] must be the "
+                               "descriptor settings (a dict)")
+        attrs = {**attrs, "descriptors": _descriptor_json(attrs["descriptors"])}
+    try:
+        check_name("shard key", key)
+    except UnsafeNameError as exc:
+        raise DatasetError(str(exc)) from None
+    if "silhouettes/masks" in arrays and silhouette_width is None:
+        raise DatasetError(f"shard {key}: silhouettes/masks needs silhouette_width")
+    F, N = _check_arrays(arrays, key)
+    bio = io.BytesIO()
+    with h5py.File(bio, "w", libver=LIBVER, track_order=True) as f:
+        f.attrs["format"] = SHARD_FORMAT_V1 if v1 else SHARD_FORMAT
+        for k in SHARD_ATTRS:
+            f.attrs[k] = attrs[k]
+        for k, v in attrs.items():
+            if k not in SHARD_ATTRS and k != "format":
+                f.attrs[k] = v
+        groups: dict[str, h5py.Group] = {}
+        for fld in LAYOUT:
+            if fld.path not in arrays:
+                continue
+            gname, name = fld.path.split("/")
+            if gname not in groups:
+                groups[gname] = _group(f, gname)
+            data = np.ascontiguousarray(arrays[fld.path]).astype(fld.dtype, copy=False)
+            kw: dict = {"track_times": False}
+            if fld.chunk and data.size:
+                chunks = (min(VOXEL_CHUNK, max(N, 1)),) + data.shape[1:] if fld.chunk == "voxels" else \
+                    (1,) + data.shape[1:]
+                kw.update(chunks=chunks, compression="gzip", compression_opts=GZIP_LEVEL, shuffle=True)
+            d = groups[gname].create_dataset(name, data=data, **kw)
+            if fld.units:
+                d.attrs["units"] = fld.units
+            if fld.path == "frames/orientation":
+                d.attrs["convention"] = attrs["orientation_convention"]
+            elif fld.path == "frames/joints":
+                d.attrs["names"] = np.array([n.encode() for n in H36M_NAMES], dtype="S16")
+            elif fld.path == "silhouettes/masks":
+                d.attrs["width"] = int(silhouette_width)
+            # Close it now: a dataset's chunks are flushed (and their file space allocated) when it is
+            # closed, so when it closes is part of the bytes.
+            d.id.close()
+            del d
+    return bio.getvalue()
+
+
+def _descriptor_json(d: Mapping) -> str:
+    from models.descriptors.shape_context import DescriptorConfig
+
+    return json.dumps(DescriptorConfig.from_dict(dict(d)).to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+def shard_entry(data: bytes) -> dict:
+    """The manifest fields of a shard's bytes: sha256, bytes, n_frames, n_voxels (read from the bytes)."""
+    with _open_h5(Path("<shard bytes>"), data) as h:
+        n_frames, n_voxels = int(h["frames/subject"].shape[0]), int(h["voxels/ijk"].shape[0])
+    return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data), "n_frames": n_frames,
+            "n_voxels": n_voxels}
+
+
+def write_shard(root, file: str, data: bytes, sha256: str | None = None) -> Path:
+    """Write shard bytes atomically to ``root/file`` (validated, inside root); if ``sha256`` is given
+    the bytes must hash to it (bytes that travelled from a remote worker are checked on arrival)."""
+    path = shard_path(root, file)
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise ShardError(path, f"received bytes do not hash to {sha256}; not written")
+    write_bytes_atomic(path, data)
+    return path
+
+
+# ------------------------------------------------------------------------------------- paths
+def shard_file(key: str) -> str:
+    """The manifest ``file`` of a task: ``shards/<key>.h5`` (the key checked as a path component)."""
+    return f"{SHARD_DIR}/{check_name('shard key', key)}.h5"
+
+
+def shard_path(root, file: str) -> Path:
+    """``root/file`` for a manifest ``file`` entry, refused unless it is ``shards/<safe name>.h5``."""
+    parts = str(file).split("/")
+    try:
+        if len(parts) != 2 or parts[0] != SHARD_DIR or not parts[1].endswith(".h5"):
+            raise UnsafeNameError(f"shard file {file!r}: expected '{SHARD_DIR}/<name>.h5'")
+        check_name("shard file", parts[1])
+        return path_under(root, SHARD_DIR, parts[1])
+    except UnsafeNameError as exc:
+        raise DatasetError(str(exc)) from None
+
+
+# ------------------------------------------------------------------------------------- verified open
+def _records_path(root: Path) -> Path:
+    return Path(root) / VERIFIED
+
+
+def _load_records(root: Path) -> dict:
+    try:
+        doc = json.loads(_records_path(root).read_text(encoding="utf-8"))
+        return doc if isinstance(doc, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _stat_key(st: os.stat_result) -> dict:
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "ino": st.st_ino}
+
+
+def _record_ok(root: Path, file: str, sha256: str, st: os.stat_result) -> bool:
+    rec = _load_records(root).get(file)
+    if not isinstance(rec, dict) or rec.get("sha256") != sha256:
+        return False
+    if any(rec.get(k) != v for k, v in _stat_key(st).items()):
+        return False
+    # racy: a change within the file-time granularity of the verification would keep the same times
+    return int(rec.get("verified_ns", 0)) - max(st.st_mtime_ns, st.st_ctime_ns) > RACY_SECONDS * 1e9
+
+
+def _save_record(root: Path, file: str, sha256: str, st: os.stat_result, verified_ns: int) -> None:
+    recs = _load_records(root)
+    recs[file] = {"sha256": sha256, "verified_ns": verified_ns, **_stat_key(st)}
+    try:
+        write_json_atomic(_records_path(root), recs)
+    except OSError as exc:  # a read-only dataset is fine: fast mode just stays slow
+        log.debug("cannot write %s: %s", _records_path(root), exc)
+
+
+def _check_task_entry(task: Mapping, path: Path) -> tuple[str, int | None]:
+    sha = task.get("sha256")
+    if not isinstance(sha, str) or len(sha) != 64 or sha.strip("0123456789abcdef"):   # it names cache files
+        raise ShardError(path, f"task {task.get('key')!r} has no sha256 in the manifest (not built; rerun "
+                               "'hullforge datasets build')")
+    size = task.get("bytes")
+    return sha, int(size) if isinstance(size, int) and not isinstance(size, bool) else None
+
+
+def _read_verified(root: Path, task: Mapping, path: Path, verify: str) -> bytes | None:
+    """The shard's verified bytes (full mode or an untrusted record), or None when a record vouches."""
+    if verify not in VERIFY_MODES:
+        raise ValueError(f"verify={verify!r}: expected one of {VERIFY_MODES}")
+    sha, size = _check_task_entry(task, path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise ShardError(path, "missing (the manifest lists it; rebuild with 'hullforge datasets build')") from None
+    except OSError as exc:
+        raise ShardError(path, f"cannot stat ({exc.strerror})") from None
+    if size is not None and st.st_size != size:
+        raise ShardError(path, f"{st.st_size} bytes, the manifest says {size} (truncated or replaced)")
+    if verify == "fast" and _record_ok(root, task["file"], sha, st):
+        return None
+    t0 = time.time_ns()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ShardError(path, f"cannot read ({exc.strerror})") from None
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != sha:
+        raise ShardError(path, f"sha256 {actual[:16]}... differs from the manifest's {sha[:16]}... "
+                               "(corrupt or changed)")
+    if verify == "fast":
+        st2 = path.stat()
+        if _stat_key(st2) == _stat_key(st):
+            _save_record(root, task["file"], sha, st, t0)
+    return data
+
+
+def _open_h5(path: Path, data: bytes | None) -> h5py.File:
+    try:
+        if data is None:
+            return h5py.File(path, "r")
+        return h5py.File(h5py.h5f.open_file_image(data), "r")
+    except OSError as exc:
+        raise ShardError(path, f"not a readable HDF5 file ({exc})") from None
+
+
+def _outside_reads(h: h5py.File, allowed: Mapping[str, str] | None = None) -> list[str]:
+    """What in ``h`` would read another file: external links, external raw storage, virtual datasets.
+
+    ``allowed`` (dataset.h5): dataset name -> nothing; a virtual dataset named there may view only the
+    files in ``allowed[name]`` (the verified shards), each at its own name. Without it nothing may: a
+    shard is self-contained, and a link to a file outside the dataset would be read (or a missing one
+    read as zeros) past every sha256 check."""
+    bad: list[str] = []
+
+    def link(name, lk):
+        if isinstance(lk, h5py.ExternalLink):
+            bad.append(f"{name!r} is an external link to {lk.filename!r}")
+
+    def obj(name, o):
+        if not isinstance(o, h5py.Dataset):
+            return
+        if o.external:
+            bad.append(f"dataset {name!r} keeps its data in another file ({o.external[0][0]!r})")
+        if o.is_virtual:
+            files = None if allowed is None else allowed.get(name)
+            for src in o.virtual_sources():
+                if files is None or src.file_name not in files or src.dset_name.lstrip("/") != name:
+                    bad.append(f"dataset {name!r} views {src.file_name!r}:{src.dset_name!r}"
+                               + ("" if allowed is None else ", not one of the dataset's verified shards"))
+                    break
+
+    h.visititems_links(link)
+    h.visititems(obj)
+    return bad
+
+
+def _attr(h: h5py.File, name: str):
+    v = h.attrs.get(name)
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def verify_shard(root, task: Mapping, verify: str = "full") -> None:
+    """Raise ``ShardError`` unless the task's shard exists and matches the manifest (sha256 / record)."""
+    root = Path(root)
+    _read_verified(root, task, shard_path(root, task["file"]), verify)
+
+
+def open_shard(root, task: Mapping, split: str | None = None, verify: str = "full") -> h5py.File:
+    """Open a task's shard read-only after verifying it (module docstring) and checking its format and,
+    if ``split`` is given, that shard and manifest both say ``split``."""
+    root = Path(root)
+    path = shard_path(root, task["file"])
+    h = _open_h5(path, _read_verified(root, task, path, verify))
+    try:
+        bad = _outside_reads(h)
+        if bad:
+            raise ShardError(path, f"reads outside the shard: {bad[0]}; refusing it")
+        fmt = _attr(h, "format")
+        if fmt not in SHARD_FORMATS:
+            raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
+        if split is not None:
+            check_split(h, task, split, path)
+    except BaseException:
+        h.close()
+        raise
+    return h
+
+
+def check_split(h: h5py.File, task: Mapping, split: str, path) -> None:
+    """The split guard: the shard's own ``split`` attribute and its manifest task must both be ``split``."""
+    if split not in SPLITS:
+        raise ValueError(f"split {split!r}: expected one of {SPLITS}")
+    ssplit = _attr(h, "split")
+    if ssplit != split or task.get("split") != split:
+        raise DatasetError(f"{path}: shard split {ssplit!r} / manifest split {task.get('split')!r}, "
+                           f"but split {split!r} was requested; refusing to mix splits")
+
+
+def read(h: h5py.File, name: str, sl=slice(None)):
+    """``h[name][sl]``; a missing dataset or an unreadable chunk is a ``ShardError`` naming the file."""
+    try:
+        return h[name][sl]
+    except KeyError:
+        raise ShardError(h.filename, f"dataset {name!r} missing") from None
+    except OSError as exc:
+        raise ShardError(h.filename, f"dataset {name!r} unreadable ({exc})") from None
+
+
+def read_frame(h5: h5py.File, f: int) -> dict:
+    """Frame ``f`` of an open shard or of ``dataset.h5`` as a dict of numpy arrays (metres, radians).
+
+    Keys: the ``frames/*`` names, plus ``ijk``, ``label`` (its voxels), ``centres`` (N, 3) metres,
+    ``sample_index``, ``sample_label``, ``shape_context`` (S, D) float32, ``masks`` (C, H, W) bool if stored.
+    """
+    fr = h5["frames"]
+    n = fr["subject"].shape[0]
+    if not 0 <= f < n:
+        raise IndexError(f"{h5.filename}: frame {f} out of range [0, {n})")
+    out = {k: read(h5, f"frames/{k}", f) for k in fr if k not in ("voxel_offset", "voxel_offset_global")}
+    off = "frames/voxel_offset_global" if "voxel_offset_global" in fr else "frames/voxel_offset"
+    a, b = (int(x) for x in read(h5, off, slice(f, f + 2)))
+    out["ijk"] = read(h5, "voxels/ijk", slice(a, b))
+    out["label"] = read(h5, "voxels/label", slice(a, b))
+    vs = float(h5.attrs["voxel_size"])
+    out["voxel_size"] = vs
+    out["centres"] = out["grid_origin"].astype(np.float64) + (out["ijk"].astype(np.float64) + 0.5) * vs
+    out["sample_index"] = read(h5, "samples/index", f)
+    out["sample_label"] = read(h5, "samples/label", f)
+    if "samples/shape_context" in h5:
+        out["shape_context"] = read(h5, "samples/shape_context", f).astype(np.float32)
+    else:
+        out["shape_context"] = _frame_shape_context(descriptor_config(h5), out["centres"], out["sample_index"],
+                                                    out["root"], out["orientation"]).astype(np.float32)
+    if "silhouettes/masks" in h5:
+        out["masks"] = unpack_masks(h5, read(h5, "silhouettes/masks", f))
+    return out
+
+
+def unpack_masks(h5: h5py.File, packed: np.ndarray) -> np.ndarray:
+    """(C, H, ceil(W/8)) packed bits -> (C, H, W) bool, W from the dataset's (or dataset.h5's) attribute."""
+    a = h5["silhouettes/masks"].attrs
+    w = int(a["width"]) if "width" in a else int(h5.attrs["silhouette_width"])
+    return np.unpackbits(packed, axis=-1)[..., :w].astype(bool)
+
+
+# ------------------------------------------------------------------------------------- shape contexts
+def descriptor_config(h: h5py.File):
+    """The ``DescriptorConfig`` a version-2 shard (or its dataset.h5) was made with."""
+    from models.descriptors.shape_context import DescriptorConfig
+
+    text = _attr(h, "descriptors")
+    try:
+        return DescriptorConfig.from_dict(json.loads(text))
+    except (TypeError, ValueError) as exc:
+        raise ShardError(h.filename, f"attribute 'descriptors' is not a descriptor config ({exc})") from None
+
+
+def _frame_shape_context(cfg, centres, sample_index, root, orientation) -> np.ndarray:
+    from models.descriptors.shape_context import shape_context
+
+    return shape_context(centres, np.asarray(sample_index, dtype=np.int64), np.asarray(root, np.float64),
+                         float(orientation[2]), config=cfg).astype(np.float16)
+
+
+def sample_dims(h: h5py.File) -> tuple[int, int]:
+    """(S samples per frame, D shape-context bins) of a shard of either version."""
+    if "samples/shape_context" in h:
+        shp = h["samples/shape_context"].shape
+        if len(shp) != 3:
+            raise ShardError(h.filename, f"'samples/shape_context' has shape {shp}, expected (F, S, D)")
+        return int(shp[1]), int(shp[2])
+    return int(read(h, "samples/index", 0).shape[0]), int(descriptor_config(h).sc_dim)
+
+
+def compute_shape_contexts(h: h5py.File) -> np.ndarray:
+    """(F, S, D) float16 shape contexts of a version-2 shard, from its voxels, samples, root and yaw."""
+    cfg = descriptor_config(h)
+    off = read(h, "frames/voxel_offset")
+    origin = read(h, "frames/grid_origin").astype(np.float64)
+    root = read(h, "frames/root")
+    ori = read(h, "frames/orientation")
+    index = read(h, "samples/index")
+    vs = float(h.attrs["voxel_size"])
+    ijk = read(h, "voxels/ijk")
+    out = np.empty(index.shape + (cfg.sc_dim,), dtype=np.float16)
+    for f in range(len(index)):
+        centres = origin[f] + (ijk[off[f]:off[f + 1]].astype(np.float64) + 0.5) * vs
+        out[f] = _frame_shape_context(cfg, centres, index[f], root[f], ori[f])
+    return out
+
+
+def cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
+    """The cache file of a shard; DatasetError if the cache folder leads out of the dataset (a symlink)."""
+    key = hashlib.sha256(_attr(h, "descriptors").encode()).hexdigest()[:16]
+    try:
+        path_under(root, CACHE_DIR, "shape_context", f"{task['sha256']}-{key}{CACHE_SUFFIX}")
+    except UnsafeNameError as exc:
+        raise DatasetError(f"shape-context cache: {exc}; remove the link (the cache is rebuilt)") from None
+    return Path(root) / CACHE_DIR / "shape_context" / f"{task['sha256']}-{key}{CACHE_SUFFIX}"
+
+
+#: Cache files: ``.npy`` compressed by zstd level 1 (3x faster to write and read than gzip level 1 on
+#: shape-context rows, and smaller: a cold ``make train`` writes one per shard), the sha256 of the
+#: compressed bytes in front. Older ``.npy.gz`` caches are not read (rebuilt once; delete them).
+CACHE_SUFFIX = ".npy.zst"
+
+
+def read_cached_array(path: Path, shape: tuple) -> np.ndarray | None:
+    """The cached array, or None if absent or not exactly what was written (it is then recomputed)."""
+    import zstandard
+
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    digest, payload = blob[:32], blob[32:]
+    if hashlib.sha256(payload).digest() != digest:
+        log.warning("%s: cache damaged; recomputing", path)
+        return None
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=int(np.prod(shape)) * 2 + 4096)
+        a = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (OSError, ValueError, EOFError, zstandard.ZstdError) as exc:
+        log.warning("%s: cache unreadable (%s); recomputing", path, exc)
+        return None
+    return a if a.shape == shape and a.dtype == np.float16 else None
+
+
+def write_cached_array(path: Path, a: np.ndarray) -> None:
+    """Write a derived float16 array (``CACHE_SUFFIX``) that ``read_cached_array`` checks; a read-only
+    dataset just goes uncached."""
+    import zstandard
+
+    bio = io.BytesIO()
+    np.save(bio, a, allow_pickle=False)
+    payload = zstandard.ZstdCompressor(level=1).compress(bio.getvalue())
+    try:
+        write_bytes_atomic(path, hashlib.sha256(payload).digest() + payload)
+    except OSError as exc:  # read-only dataset: no cache, still correct
+        log.debug("cannot write %s: %s", path, exc)
+
+
+def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: bool = True) -> np.ndarray:
+    """(F, S, D) float16 shape contexts of an open, verified shard of either version.
+
+    Version 1: the stored array. Version 2: computed (:func:`compute_shape_contexts`); with ``cache`` and
+    the dataset ``root`` and manifest ``task``, kept in ``<root>/.cache/shape_context/<shard sha256>-
+    <settings hash>.npy.zst`` (a sha256 of its bytes in front; a damaged cache is recomputed, never used).
+    """
+    if "samples/shape_context" in h:
+        return read(h, "samples/shape_context")
+    use_cache = cache and root is not None and task is not None and task.get("sha256")
+    F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
+    if use_cache:
+        path = cache_path(Path(root), task, h)
+        a = read_cached_array(path, (F, S, D))
+        if a is not None:
+            return a
+    a = compute_shape_contexts(h)
+    if use_cache:
+        write_cached_array(path, a)
+    return a
+
+
+# ------------------------------------------------------------------------------------- manifest
+def validate_manifest(m, mpath: Path, root: Path, require_files: bool = True) -> None:
+    """Raise ``DatasetError`` (naming file and field) unless ``m`` has the structure readers rely on."""
+    if not isinstance(m, dict):
+        raise DatasetError(f"{mpath}: expected a JSON object")
+    if m.get("format") != MANIFEST_FORMAT:
+        raise DatasetError(f"{mpath}: field 'format' is {m.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    if not isinstance(m.get("id"), str):
+        raise DatasetError(f"{mpath}: field 'id' missing or not a string")
+    if m.get("name") is not None:
+        try:
+            check_name("dataset name", m["name"])
+        except UnsafeNameError as exc:
+            raise DatasetError(f"{mpath}: field 'name': {exc}") from None
+    split = m.get("split")
+    if not isinstance(split, dict) or not set(SPLITS) <= set(split):
+        raise DatasetError(f"{mpath}: field 'split' must have 'train', 'val' and 'test'")
+    owner = {}
+    for s in SPLITS:
+        subjects = (split[s] or {}).get("subjects") if isinstance(split[s], dict) else None
+        if not isinstance(subjects, list):
+            raise DatasetError(f"{mpath}: field 'split.{s}.subjects' missing or not a list")
+        for subj in subjects:
+            if subj in owner:
+                raise DatasetError(f"{mpath}: subject {subj} is in both split {owner[subj]!r} and {s!r}")
+            owner[subj] = s
+    tasks = m.get("tasks")
+    if not isinstance(tasks, list):
+        raise DatasetError(f"{mpath}: field 'tasks' missing or not a list")
+    files = {}
+    for i, t in enumerate(tasks):
+        if not isinstance(t, dict):
+            raise DatasetError(f"{mpath}: tasks[{i}] is not an object")
+        for key, typ in _TASK_KEYS.items():
+            if not isinstance(t.get(key), typ) or isinstance(t.get(key), bool):
+                raise DatasetError(f"{mpath}: tasks[{i}].{key} missing or not {typ.__name__} (got {t.get(key)!r})")
+        if t["split"] not in SPLITS:
+            raise DatasetError(f"{mpath}: tasks[{i}].split is {t['split']!r}, expected one of {SPLITS}")
+        try:        # readers name files after the key (evaluate's pictures): one safe path component
+            check_name("shard key", t["key"])
+        except UnsafeNameError as exc:
+            raise DatasetError(f"{mpath}: tasks[{i}].key: {exc}") from None
+        if owner.get(t["subject"]) != t["split"]:
+            raise DatasetError(f"{mpath}: tasks[{i}] ({t['key']}) has split {t['split']!r} but subject "
+                               f"{t['subject']} belongs to split {owner.get(t['subject'])!r}")
+        try:
+            path = shard_path(root, t["file"])
+        except DatasetError as exc:
+            raise DatasetError(f"{mpath}: tasks[{i}].file: {exc}") from None
+        if t["file"] in files:
+            raise DatasetError(f"{mpath}: tasks[{i}].file {t['file']!r} is also tasks[{files[t['file']]}].file")
+        files[t["file"]] = i
+        if require_files and not path.is_file():
+            raise ShardError(path, f"missing (manifest tasks[{i}] {t['key']}); rebuild with "
+                                   "'hullforge datasets build'")
+
+
+# ------------------------------------------------------------------------------------- dataset.h5
+def _virtual(group: h5py.Group, name: str, layout: h5py.VirtualLayout) -> None:
+    """``create_virtual_dataset`` with object time tracking off, so dataset.h5 is deterministic too."""
+    dcpl = layout._get_dcpl(group.file.filename)
+    dcpl.set_obj_track_times(False)
+    space = h5py.h5s.create_simple(layout.shape)
+    tid = h5py.h5t.py_create(np.dtype(layout.dtype), logical=1)
+    h5py.h5d.create(group.id, name=name.encode(), tid=tid, space=space, dcpl=dcpl)
+
+
+#: What dataset.h5 views, in its order (frames, samples, voxels, silhouettes; the order is in the bytes).
+_MERGED_PATHS = tuple(f.path for g in ("frames", "samples", "voxels", "silhouettes") for f in LAYOUT
+                      if f.path.startswith(g + "/") and f.path != "frames/voxel_offset")
+
+
+def write_merged(folder, manifest: dict, verify: str = "full") -> Path:
+    """(Re)write ``dataset.h5``: virtual views over the built shards (verified first), in manifest order."""
+    folder = Path(folder)
+    done = [(i, t) for i, t in enumerate(manifest["tasks"]) if t.get("sha256")]
+    shapes: dict[str, tuple] = {}
+    dtypes: dict[str, np.dtype] = {}
+    per_shard = []
+    attrs: dict = {}
+    for i, t in done:
+        with open_shard(folder, t, verify=verify) as f:
+            if not attrs:
+                attrs = {k: f.attrs[k] for k in ("voxel_size", "orientation_convention", "config_sha256")}
+                if "descriptors" in f.attrs:
+                    attrs["descriptors"] = f.attrs["descriptors"]
+            info = {"i": i, "file": t["file"], "F": f["frames/subject"].shape[0],
+                    "N": f["voxels/ijk"].shape[0], "offset": read(f, "frames/voxel_offset"), "shapes": {}}
+            for p in _MERGED_PATHS:
+                if p not in f:
+                    continue
+                d = f[p]
+                info["shapes"][p] = d.shape
+                shapes.setdefault(p, d.shape[1:])
+                dtypes.setdefault(p, d.dtype)
+                if p == "silhouettes/masks":
+                    attrs["silhouette_width"] = int(d.attrs["width"])
+            per_shard.append(info)
+    # a resumed version-1 dataset finished by version-2 code: view only what every shard has
+    for p in [p for p in shapes if any(p not in s["shapes"] for s in per_shard)]:
+        del shapes[p]
+    tmp = folder / f".{MERGED}.tmp"
+    tmp.unlink(missing_ok=True)     # a leftover (or planted symlink) is replaced, never written through
+    with h5py.File(tmp, "x", libver=LIBVER, track_order=True) as out:
+        out.attrs["format"] = MERGED_FORMAT
+        out.attrs["dataset_id"] = manifest["id"]
+        for k, v in attrs.items():
+            out.attrs[k] = v
+        groups = {g: _group(out, g) for g in ("frames", "samples", "voxels", "silhouettes")
+                  if any(name.startswith(g + "/") for name in shapes) or g in ("frames", "samples", "voxels")}
+        for name, tail in shapes.items():
+            grp, k = name.split("/")
+            lead = "N" if grp == "voxels" else "F"
+            total = sum(s[lead] for s in per_shard)
+            layout = h5py.VirtualLayout(shape=(total,) + tuple(tail), dtype=dtypes[name])
+            pos = 0
+            for s in per_shard:
+                n = s[lead]
+                if n:
+                    layout[pos:pos + n] = h5py.VirtualSource(s["file"], name, shape=s["shapes"][name])
+                pos += n
+            _virtual(groups[grp], k, layout)
+        shard = np.concatenate([np.full(s["F"], s["i"], np.int32) for s in per_shard]) if per_shard else \
+            np.zeros(0, np.int32)
+        groups["frames"].create_dataset("shard", data=shard, track_times=False)
+        glob = [np.zeros(1, np.int64)]
+        base = 0
+        for s in per_shard:
+            glob.append(s["offset"][1:] + base)
+            base += s["N"]
+        groups["frames"].create_dataset("voxel_offset_global", data=np.concatenate(glob), track_times=False)
+    tmp.replace(folder / MERGED)
+    return folder / MERGED
+
+
+def open_merged(folder, manifest: dict, verify: str | None = "full") -> h5py.File:
+    """Open ``dataset.h5`` only after every shard it views verified: a virtual dataset reads a missing or
+    damaged source as zeros (HDF5 fills it), so the check has to come first. ``verify=None``: the caller
+    has just verified every shard itself."""
+    folder = Path(folder)
+    path = folder / MERGED
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; rerun 'hullforge datasets build' to complete it")
+    try:
+        h = h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
+    try:
+        if _attr(h, "format") != MERGED_FORMAT or _attr(h, "dataset_id") != manifest.get("id"):
+            raise DatasetError(f"{path}: not the merged view of dataset {manifest.get('id')!r} "
+                               f"(format {_attr(h, 'format')!r}, dataset_id {_attr(h, 'dataset_id')!r}); rebuild")
+        used = sorted(set(int(i) for i in read(h, "frames/shard")))
+        tasks = manifest["tasks"]
+        if any(not 0 <= i < len(tasks) for i in used):
+            raise DatasetError(f"{path}: frames/shard points past the manifest's {len(tasks)} tasks; rebuild")
+        for i in used:
+            if verify is None:
+                if not tasks[i].get("sha256"):
+                    raise ShardError(folder / str(tasks[i]["file"]), "viewed by dataset.h5 but not built")
+            else:
+                verify_shard(folder, tasks[i], verify)
+        files = {str(tasks[i]["file"]) for i in used}
+        bad = _outside_reads(h, {p: files for p in _MERGED_PATHS})
+        bad += [f"dataset {p!r} is stored, not a view of the shards" for p in _MERGED_PATHS
+                if p in h and not h[p].is_virtual]
+        if bad:
+            raise DatasetError(f"{path}: {bad[0]}; rebuild it with 'hullforge datasets build'")
+        n = sum(int(tasks[i]["n_frames"]) for i in used)
+        if n != h["frames/subject"].shape[0]:
+            raise DatasetError(f"{path}: {h['frames/subject'].shape[0]} frames, its shards hold {n}; rebuild")
+    except BaseException:
+        h.close()
+        raise
+    return h
+
+
+# ------------------------------------------------------------------------------------- per-shard rig
+def shard_cameras(h: h5py.File) -> list | None:
+    """The cameras a shard was rendered with (its ``cameras`` attribute, hullforge-rig/1 JSON), or None for
+    a shard written before rigs varied per task (then the dataset's ``rig.json`` applies). Its stored
+    silhouettes may be padded to a larger canvas: camera c's mask is ``masks[c, :height_c, :width_c]``."""
+    from models.hull.camera import Camera
+
+    text = _attr(h, "cameras")
+    if text is None:
+        return None
+    try:
+        return [Camera.from_dict(d) for d in json.loads(text)["cameras"]]
+    except (TypeError, KeyError, ValueError) as exc:
+        raise ShardError(h.filename, f"attribute 'cameras' is not a rig ({exc})") from None

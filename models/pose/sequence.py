@@ -1,0 +1,381 @@
+"""Pose a whole multi-view sequence: frames in order, the subject's skeleton, chunked resumable output.
+
+Frames go through ``PoseEstimator`` in order. The first ``subject_frames`` frames (the runtime
+setting) are fitted with the mean skeleton while their joint estimates are collected; once the
+subject's skeleton is known those frames are fitted again with it, so every frame of the output (and
+the BVH, which has one skeleton) uses the same skeleton. A sequence shorter than that fits the subject
+from all its frames at the end.
+
+Each frame's voxel sample is drawn from its own generator ``(seed, frame number)``, so a frame's result
+does not depend on which frames ran before it in this process: a resumed run writes the same bytes as
+an uninterrupted one.
+
+Output folder (every file written atomically):
+- ``frames/frame_<n>.json``: the per-frame JSON of ``hullforge pose`` (plus frame number and inputs);
+- ``chunks/chunk_<k>.npz`` and ``progress.json``: the resumable record; a rerun with the same inputs
+  skips finished chunks, except a chunk whose mask files changed (sha256), which is posed again (all of
+  them when a warm-up frame changed: the skeleton comes from those); a rerun with other frames, file
+  names, cameras, models or settings into the same folder is refused;
+- ``pose.npz``: all frames (:data:`ARRAYS`), ``motion.bvh`` (and ``motion_smoothed.bvh`` when
+  smoothing), ``sequence.json``: the summary (frames/s, stage timings, jitter).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+from dataclasses import dataclass, replace
+from pathlib import Path
+from time import perf_counter
+
+import numpy as np
+
+from models.errors import HullforgeError
+from models.fit.skeleton_fit import SkeletonFitter, fit_subject_skeleton
+from models.hull.silhouettes import MaskError, MaskSequence, check_hull
+from models.pose.estimator import STAGES, PoseEstimator, euler_to_matrix
+from models.store.files import write_bytes_atomic, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+TIMING_NAMES = ("read",) + STAGES + ("total",)
+#: Per-frame arrays of ``pose.npz`` (leading axis: frames), with ``frames`` the frame numbers.
+ARRAYS = ("frames", "joints", "joints_before", "part_centres", "part_confidence", "orientation", "root",
+          "rotations", "fit_root", "params", "timings", "n_voxels", "subject_skeleton")
+
+
+class SequenceError(HullforgeError):
+    """A sequence run that cannot start or go on (e.g. the output folder holds another run)."""
+
+
+@dataclass
+class SequenceOutput:
+    """Paths and the summary of a finished run."""
+
+    folder: Path
+    npz: Path
+    bvh: Path
+    summary: dict
+    bvh_smoothed: Path | None = None
+
+
+def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, given: bool,
+                 max_turn_deg_s: float = 0.0) -> dict:
+    """What must match for a rerun to continue a run (file contents are checked per chunk)."""
+    files = [seq.names(k) for k in range(len(seq))]
+    return {"frames": list(seq.frames), "cameras": [c.name for c in seq.cameras], "files": files,
+            "models": {k: [v.get("name"), v.get("version")] for k, v in est.cards.items()},
+            "chunk": int(chunk), "seed": int(seed), "given_orientation": given,
+            "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None,
+            "max_turn_deg_s": float(max_turn_deg_s)}
+
+
+#: Bytes of hulls the orientation pre-pass keeps for the pose pass (~0.3 MB a frame: ~800 frames), so
+#: those frames are carved once; the rest are carved again.
+HULL_CACHE_BYTES = 256 * 2**20
+
+
+def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max_turn_deg_s: float,
+                          progress: bool = True, keep: dict | None = None,
+                          keep_bytes: int = HULL_CACHE_BYTES, keep_only=None) -> dict[int, np.ndarray]:
+    """{frame number: angles} for the frames whose predicted yaw is turned round by the sequence's
+    front/back resolution (``models.pose.yaw_sequence``): a first pass of carve + cylindrical descriptor +
+    regressor over every frame (~35 ms a frame), so a rerun resolves them alike. ``keep``: a dict that
+    receives {index: (hull, carve seconds)} for the first frames (of ``keep_only``, indices, when given),
+    up to ``keep_bytes`` of voxels."""
+    from tqdm.auto import tqdm
+
+    from models.pose.yaw_sequence import resolve_flips
+
+    angles = []
+    kept = 0
+    for i in tqdm(range(len(seq)), unit="frame", desc="orientation", disable=None if progress else True):
+        t0 = perf_counter()
+        hull = est.carve(seq.read(i), seq.cameras)
+        if keep is not None and (keep_only is None or i in keep_only) and kept + hull.ijk.nbytes <= keep_bytes:
+            keep[i] = (hull, perf_counter() - t0)
+            kept += hull.ijk.nbytes
+        if len(hull) < 2:
+            raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
+                            "the silhouettes and the cameras match (names, calibration)?")
+        angles.append(est.predicted_orientation(hull.centres()))
+    yaw, flipped = resolve_flips([a[2] for a in angles], np.asarray(seq.frames, dtype=np.float64) / fps,
+                                 max_turn_deg_s)
+    return {int(seq.frames[i]): np.r_[angles[i][:2], yaw[i]] for i in np.flatnonzero(flipped)}
+
+
+def _chunk_digest(seq: MaskSequence, idx) -> str:
+    """sha256 over the names and bytes of a chunk's mask files: a rerun redoes a chunk whose masks changed."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for i in idx:
+        for name, f in zip(seq.names(i), seq.files[i], strict=True):
+            try:
+                data = f.read_bytes()
+            except OSError as e:
+                raise MaskError(f"{f}: cannot read: {e.strerror or e}") from None
+            h.update(name.encode() + b"\0" + len(data).to_bytes(8, "little") + data)
+    return h.hexdigest()
+
+
+def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
+    t = dict(res.timings)
+    t["read"] = read_s
+    t["total"] = sum(t.get(k, 0.0) for k in STAGES) + read_s
+    return {"frames": frame, "joints": res.joints, "joints_before": res.joints_before,
+            "part_centres": res.part_centres, "part_confidence": res.part_confidence,
+            "orientation": res.orientation, "root": res.root, "rotations": res.fit.rotations,
+            "fit_root": res.fit.root, "params": res.fit.params,
+            "timings": np.array([t.get(k, 0.0) for k in TIMING_NAMES]), "n_voxels": len(res.hull),
+            "subject_skeleton": subject}
+
+
+def _refit(est: PoseEstimator, fitter: SkeletonFitter, res):
+    """The frame fitted again on the subject skeleton (same weights and start as ``estimate_hull``)."""
+    t0 = perf_counter()
+    conf = res.part_confidence
+    fit = fitter.fit(res.part_centres, weights=conf / max(np.median(conf), 1e-12),
+                     orientation=euler_to_matrix(res.orientation), hull=res.hull)
+    t = dict(res.timings)
+    t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
+    t["total"] = sum(t[k] for k in STAGES)
+    return replace(res, joints=fit.joints, fit=fit, timings=t)
+
+
+def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool], path, fps: float) -> Path:
+    """One sequence's PoseResults as a BVH on one rest skeleton, as :func:`run_sequence` writes it.
+
+    Frames fitted before the subject skeleton was known (``on_subject`` False) are fitted again on it,
+    so every frame's rotations belong to the skeleton the file declares. If the estimator never reached
+    the subject skeleton (a sequence shorter than the warm-up), it is fitted from these frames now.
+    """
+    from models.pose.bvh_export import write_bvh
+
+    coeffs = est.subject_coeffs
+    if coeffs is None:
+        coeffs = fit_subject_skeleton(est.prior, np.stack([r.joints_before for r in results]))
+    fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
+    final = [r if ok and est.subject_coeffs is not None else _refit(est, fitter, r)
+             for r, ok in zip(results, on_subject, strict=True)]
+    heads, tails = est.prior.skeleton(coeffs)
+    return write_bvh(path, heads, tails, np.stack([r.fit.rotations for r in final]),
+                     np.stack([r.fit.root for r in final]), fps)
+
+
+def _chunk_range(k: int, chunk: int, n: int) -> range:
+    return range(k * chunk, min(n, (k + 1) * chunk))
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def _stack(records: list[dict]) -> dict:
+    return {k: np.stack([np.asarray(r[k]) for r in records]) for k in ARRAYS}
+
+
+def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
+                 smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
+                 orientations=None, max_turn_deg_s: float = 0.0) -> SequenceOutput:
+    """Pose every frame of ``seq`` into the folder ``out`` (see the module docstring); resumes a run.
+
+    smooth: (window, order) of the Savitzky-Golay filter (``models.pose.smoothing``) for the smoothed
+    outputs, None for none. on_frame(frame number, PoseResult, masks): called once per frame when its
+    result is final (pictures); not called for frames finished by an earlier run. orientations:
+    {frame number: (3,) radians} to use instead of the regressor (ground truth, the paper's "GT" rows).
+    max_turn_deg_s > 0 (without ``orientations``): the regressor's front/back flips are resolved along
+    the whole sequence first (:func:`resolved_orientations`; turns up to this many deg/s at ``fps``).
+    """
+    out = Path(out)
+    chunk = int(chunk)
+    if chunk < 1:
+        raise SequenceError(f"chunk size must be >= 1, got {chunk}")
+    cams = seq.cameras
+    est.reset()
+    fixed = est.subject_coeffs is not None
+    max_turn = 0.0 if orientations is not None else float(max_turn_deg_s)
+    fp = _fingerprint(seq, est, chunk, seed, orientations is not None, max_turn)
+    prog_path = out / "progress.json"
+    done: set[int] = set()
+    digests: dict[int, str] = {}
+    subject = est.subject_coeffs
+    if prog_path.exists():
+        try:
+            prog = json.loads(prog_path.read_text())
+        except (OSError, ValueError, RecursionError) as e:
+            raise SequenceError(f"{prog_path}: cannot read the progress record: {e}") from None
+        if not isinstance(prog, dict):
+            raise SequenceError(f"{prog_path}: expected a JSON object (the progress record); delete it to start over")
+        if prog.get("version") != FORMAT_VERSION or prog.get("input") != fp:
+            raise SequenceError(f"{out}: holds results of another run (other inputs, models or settings); "
+                                "choose another output folder or delete it")
+        try:
+            digests = {int(k): str(v) for k, v in (prog.get("chunk_digests") or {}).items()}
+            done = {int(k) for k in prog.get("chunks_done", [])
+                    if 0 <= int(k) and (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
+        except (TypeError, ValueError, AttributeError, OverflowError):
+            raise SequenceError(f"{prog_path}: fields 'chunks_done' / 'chunk_digests': expected chunk numbers "
+                                "(and their digests); delete the file to start over") from None
+        changed = {k for k in done if digests.get(k) != _chunk_digest(seq, _chunk_range(k, chunk, len(seq)))}
+        if changed:
+            log.warning("%s: the masks of chunk(s) %s changed since they were posed: posing them again", out,
+                        sorted(changed))
+            done -= changed
+        warm_chunks = set(range(-(-min(int(est.runtime["subject_frames"]), len(seq)) // chunk)))
+        if changed & warm_chunks and not fixed:
+            log.warning("%s: warm-up frames changed, so the subject skeleton may: posing every frame again", out)
+            done = set()
+        elif prog.get("subject_coeffs") is not None and not fixed:
+            subject = np.asarray(prog["subject_coeffs"], dtype=np.float64)
+            est.set_subject(subject)
+        digests = {k: v for k, v in digests.items() if k in done}
+        if done:
+            log.info("%s: resuming, %d of %d chunks done", out, len(done), -(-len(seq) // chunk))
+    n_chunks = -(-len(seq) // chunk)
+    bounds = est.runtime.get("bounds")
+    from models.hull.carve import DEFAULT_BOUNDS
+
+    bounds = DEFAULT_BOUNDS if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds)
+    leaf = float(est.runtime["voxel_size"])
+    n_cfg = est.descriptor_config.n_samples
+    from models.descriptors.shape_context import sample_voxels
+
+    todo = [k for k in range(n_chunks) if k not in done]
+    # frames to compute: every frame of an unfinished chunk; while the subject is unknown, also the
+    # warm-up frames (their joint estimates make the skeleton) even if their chunk is done
+    warm = int(est.runtime["subject_frames"])
+    need = sorted({i for k in todo for i in range(k * chunk, min(len(seq), (k + 1) * chunk))}
+                  | (set(range(min(warm, len(seq)))) if subject is None and todo else set()))
+    final: dict[int, dict] = {}
+    buffer: list[tuple[int, object, list]] = []           # warm-up results awaiting the subject skeleton
+
+    def finalize(i, res, masks, on_subject):
+        final[i] = _frame_record(seq.frames[i], res, on_subject, res.timings.get("read", 0.0))
+        n = seq.frames[i]
+        d = res.to_dict()
+        d["frame"] = int(n)
+        d["subject_skeleton"] = bool(on_subject)
+        d["inputs"] = {"silhouettes": seq.names(i), "cameras": [c.name for c in cams]}
+        d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
+        write_json_atomic(out / "frames" / f"frame_{n:06d}.json", d)
+        if on_frame is not None:
+            on_frame(n, res, masks)
+
+    def flush_chunks():
+        for k in list(todo):
+            idx = range(k * chunk, min(len(seq), (k + 1) * chunk))
+            if all(i in final for i in idx):
+                data = _npz_bytes(_stack([final.pop(i) for i in idx]))
+                write_bytes_atomic(out / "chunks" / f"chunk_{k:05d}.npz", data)
+                done.add(k)
+                todo.remove(k)
+                digests[k] = _chunk_digest(seq, idx)
+                write_json_atomic(prog_path, {"version": FORMAT_VERSION, "input": fp, "chunks_done": sorted(done),
+                                              "chunk_digests": {str(c): digests[c] for c in sorted(done)},
+                                              "subject_coeffs": None if subject is None or fixed
+                                              else np.asarray(subject).tolist()})
+
+    def release(coeffs):
+        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
+        for i, res, masks in buffer:
+            if any(i in range(k * chunk, (k + 1) * chunk) for k in todo):
+                finalize(i, _refit(est, fitter, res), masks, True)
+        buffer.clear()
+
+    from tqdm.auto import tqdm
+
+    t_wall = perf_counter()
+    carved: dict = {}                       # the pre-pass's hulls, carved once
+    turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved, keep_only=set(need)) \
+        if max_turn > 0 and todo and len(seq) > 1 else {}
+    n_run = 0
+    n_done = sum(len(range(k * chunk, min(len(seq), (k + 1) * chunk))) for k in done)
+    bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
+    try:
+        for i in need:
+            n = seq.frames[i]
+            t0 = perf_counter()
+            masks = seq.read(i)
+            t_read = perf_counter() - t0
+            t0 = perf_counter()
+            hull, t_carve = carved.pop(i, None) or (est.carve(masks, cams), None)
+            where = f"frame {n} ({seq.folder})"
+            check_hull(hull, bounds, leaf, where=where)
+            if len(hull) < 2:
+                raise MaskError(f"{where}: the visual hull has {len(hull)} voxels: do the silhouettes and the "
+                                "cameras match (names, calibration)?")
+            t_carve = perf_counter() - t0 if t_carve is None else t_carve
+            rng = np.random.default_rng([int(seed), int(n)])
+            idx = sample_voxels(len(hull), n_cfg, rng)
+            res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
+                                    orientation=orientations[n] if orientations is not None else turned.get(n))
+            n_run += 1
+            in_todo = any(i in range(k * chunk, (k + 1) * chunk) for k in todo)
+            if subject is None:
+                buffer.append((i, res, masks if on_frame is not None else None))
+                if est.subject_coeffs is not None:                 # the warm-up just completed
+                    subject = np.asarray(est.subject_coeffs, dtype=np.float64)
+                    release(subject)
+            elif in_todo:
+                finalize(i, res, masks, True)
+            if in_todo:
+                bar.update(1)
+            flush_chunks()
+        if buffer:                                                  # shorter than the warm-up
+            subject = fit_subject_skeleton(est.prior, np.stack([r.joints_before for _, r, _ in buffer]))
+            est.set_subject(subject)
+            release(subject)
+            flush_chunks()
+    finally:
+        bar.close()
+    wall = perf_counter() - t_wall
+    if todo:
+        raise SequenceError(f"{out}: chunks {todo} were not finished")
+    return _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall,
+                   {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)})
+
+
+def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dict | None = None) -> SequenceOutput:
+    from models.pose.bvh_export import write_bvh
+    from models.pose.smoothing import jitter, smooth_motion
+
+    parts = []
+    for k in range(n_chunks):
+        with np.load(out / "chunks" / f"chunk_{k:05d}.npz", allow_pickle=False) as z:
+            parts.append({a: z[a] for a in ARRAYS})
+    arrays = {a: np.concatenate([p[a] for p in parts]) for a in ARRAYS}
+    heads, tails = est.prior.skeleton(subject)
+    arrays.update(rest_heads=heads, rest_tails=tails, timing_names=np.array(TIMING_NAMES),
+                  subject_coeffs=np.asarray(subject if subject is not None else [], dtype=np.float64),
+                  cameras=np.array([c.name for c in seq.cameras]), fps=np.float64(fps))
+    summary = {
+        "frames": len(seq), "first_frame": int(seq.frames[0]), "last_frame": int(seq.frames[-1]),
+        "layout": seq.layout, "cameras": [c.name for c in seq.cameras], "fps": float(fps),
+        "models": {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()},
+        "subject_coeffs": None if subject is None else np.round(np.asarray(subject), 6).tolist(),
+        "timings_mean_s": {n: round(float(v), 6) for n, v in zip(TIMING_NAMES, arrays["timings"].mean(0),
+                                                                  strict=True)},
+        "frames_per_s": round(len(seq) / float(arrays["timings"][:, -1].sum()), 3),
+        "frames_run_now": n_run, "wall_s_now": round(wall, 3),
+        "jitter_m_per_s2": round(jitter(arrays["joints"], fps), 6),
+        "jitter_note": "mean |x[t+1] - 2 x[t] + x[t-1]| over joints and frames, times fps^2",
+        "yaw_flips": yaw or {},
+    }
+    bvh = write_bvh(out / "motion.bvh", heads, tails, arrays["rotations"], arrays["fit_root"], fps)
+    bvh_s = None
+    if smooth is not None:
+        R, r, J = smooth_motion(heads, tails, arrays["rotations"], arrays["fit_root"], *smooth)
+        arrays.update(rotations_smoothed=R, fit_root_smoothed=r, joints_smoothed=J)
+        bvh_s = write_bvh(out / "motion_smoothed.bvh", heads, tails, R, r, fps)
+        summary["smoothing"] = {"filter": "savitzky-golay (zero-phase), quaternions + root", "window": smooth[0],
+                                "order": smooth[1], "jitter_m_per_s2": round(jitter(J, fps), 6)}
+    npz = write_bytes_atomic(out / "pose.npz", _npz_bytes(arrays))
+    summary["outputs"] = {"npz": npz.name, "bvh": bvh.name, "bvh_smoothed": bvh_s.name if bvh_s else None,
+                          "frames": "frames/frame_<n>.json"}
+    write_json_atomic(out / "sequence.json", summary)
+    return SequenceOutput(out, npz, bvh, summary, bvh_s)

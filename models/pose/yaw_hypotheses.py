@@ -1,0 +1,99 @@
+"""Front/back resolution downstream of the orientation regressor: score yaw hypotheses by part confidence.
+
+A near-symmetric hull gives the cylindrical descriptor little to tell front from back, so a regressor can
+be right up to 180 degrees. The part classifier can: its shape contexts are taken in the human frame, so
+with the wrong yaw the left arm's voxels look like a right arm seen from behind, and the forest is less
+sure. Each hypothesis (the regressor's yaw, its 180-degree flip, and a few offsets around both) gets the
+mean log of the classifier's top probability over the sampled voxels; an optional continuity term
+penalises yaw jumps from the previous frame of a sequence. The best-scoring yaw replaces the predicted one.
+
+Hook in ``PoseEstimator.estimate_hull``, after ``idx`` is drawn and before the shape contexts (one line)::
+
+    if orientation is None and self.runtime.get("yaw_hypotheses"):
+        angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models.body.rotations import yaw_matrix
+from models.descriptors.shape_context import shape_context
+
+__all__ = ["DEFAULT_OFFSETS_DEG", "yaw_candidates", "score_yaws", "resolve_yaw"]
+
+#: Offsets tried around the predicted yaw and around its flip (degrees): with both, a 30-degree ring, because
+#: a regressor that never saw a turn can be off by 90 degrees, not only by 180.
+DEFAULT_OFFSETS_DEG = (0.0, -30.0, 30.0, -60.0, 60.0, -90.0, 90.0)
+#: After the best hypothesis, its neighbours this many degrees either side are scored too.
+DEFAULT_REFINE_DEG = 10.0
+
+
+def _wrap(a):
+    return np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
+
+
+def yaw_candidates(yaw: float, offsets_deg=DEFAULT_OFFSETS_DEG, flip: bool = True) -> np.ndarray:
+    """(K,) distinct wrapped yaws: ``yaw + offsets`` and, with ``flip``, ``yaw + 180 deg + offsets``; the first
+    is ``yaw``."""
+    base = [yaw] + ([yaw + np.pi] if flip else [])
+    out: list[float] = []
+    for a in _wrap([b + np.radians(o) for b in base for o in offsets_deg]):
+        if not any(abs(_wrap(a - b)) < 1e-6 for b in out):
+            out.append(float(a))
+    return np.array(out)
+
+
+def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_offset) -> np.ndarray:
+    """(K,) mean log top-part probability of the sampled voxels, shape contexts taken with each yaw."""
+    pts = np.asarray(points, dtype=np.float64)
+    idx = np.asarray(sample_index)
+    centroid = pts.mean(axis=0)
+    off = np.asarray(root_offset, dtype=np.float64)
+    out = np.empty(len(yaws))
+    for k, yaw in enumerate(yaws):
+        root = centroid + yaw_matrix(float(yaw)) @ off
+        proba = np.asarray(part_model.predict_proba(shape_context(pts, idx, root, float(yaw),
+                                                                  config=descriptor_config)))
+        out[k] = float(np.mean(np.log(np.maximum(proba.max(axis=1), 1e-6))))
+    return out
+
+
+def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, continuity: float | None = None,
+                refine_deg: float | None = None):
+    """(angles, yaw, Rz, root) with the yaw of the best hypothesis (see module docstring).
+
+    estimator: anything with ``part_model``, ``descriptor_config`` and ``runtime`` (``root_offset``; optional
+    ``yaw_offsets_deg``, ``yaw_refine_deg``, ``yaw_continuity`` = score lost per radian of jump from the
+    previous call's yaw, which is kept on the estimator as ``_previous_yaw`` (then that yaw and its
+    +-``yaw_refine_deg`` neighbours are candidates too); ``reset()`` should clear it).
+    Cost: one classifier pass per hypothesis (14 by default) instead of one.
+    """
+    rt = estimator.runtime
+    offsets = rt.get("yaw_offsets_deg", DEFAULT_OFFSETS_DEG) if offsets_deg is None else offsets_deg
+    lam = float(rt.get("yaw_continuity", 0.0) if continuity is None else continuity)
+    angles = np.array(angles, dtype=np.float64)
+    refine = float(rt.get("yaw_refine_deg", DEFAULT_REFINE_DEG) if refine_deg is None else refine_deg)
+    prev = getattr(estimator, "_previous_yaw", None)
+
+    def best_of(yaws):
+        scores = score_yaws(points, sample_index, yaws, estimator.part_model, estimator.descriptor_config,
+                            rt["root_offset"])
+        if prev is not None and lam > 0:
+            scores = scores - lam * np.abs(_wrap(yaws - prev))
+        k = int(np.argmax(scores))
+        return float(yaws[k]), float(scores[k])
+
+    cands = yaw_candidates(float(angles[2]), offsets)
+    if prev is not None and lam > 0:             # staying put must be a candidate for continuity to matter
+        cands = np.r_[cands, _wrap(prev + np.radians([0.0, -refine, refine]))]
+    best, score = best_of(cands)
+    if refine > 0:
+        near, near_score = best_of(_wrap(best + np.radians([-refine, refine])))
+        if near_score > score:
+            best = near
+    estimator._previous_yaw = best
+    angles[2] = best
+    Rz = yaw_matrix(best)
+    root = np.asarray(points, dtype=np.float64).mean(axis=0) + Rz @ np.asarray(rt["root_offset"], dtype=np.float64)
+    return angles, best, Rz, root
