@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -47,3 +50,33 @@ def base_skeleton(mpfb2):
 
     b = floor_base_body(mpfb2)
     return b.heads, b.tails
+
+
+@dataclass(frozen=True)
+class TinyTrained:
+    artifacts: Path      # body_pca + parts_rf, parts_svm, orientation_rvm, orientation_linear
+    dataset: Path        # the tiny Blender dataset (configs/tiny.toml)
+    report: Path         # the training report
+
+
+@pytest.fixture(scope="session")
+def tiny_trained(tmp_path_factory, body_model_dir) -> TinyTrained:
+    """The tiny Blender dataset and every model trained on it, built once per session for all the slow
+    end-to-end tests. Read-only: a test that writes artifacts works on ``copy_artifacts`` of it."""
+    pytest.importorskip("bpy", reason="the tiny dataset is rendered with Blender (pip bpy)")
+    from hullforge.cli import main
+
+    base = tmp_path_factory.mktemp("tiny_trained")
+    root = base / "artifacts"
+    shutil.copytree(Path(body_model_dir).parent, root / "body_pca")
+    out = base / "tiny"
+    assert main(["datasets", "build", "--config", "tiny", "--out", str(out), "--quiet"]) == 0
+    assert main(["train", "--dataset", str(out), "--models", "rf,svm,rvm,linear", "--artifacts", str(root),
+                 "--report", str(base / "train_report"), "--rf-params", '{"n_estimators": 30}']) == 0
+    return TinyTrained(root, out, base / "train_report")
+
+
+def copy_artifacts(trained: TinyTrained, dst: Path) -> Path:
+    """A writable copy of the shared tiny artifacts root (evaluate --save-runtime and friends write)."""
+    shutil.copytree(trained.artifacts, dst)
+    return dst

@@ -15,6 +15,8 @@ import pytest
 from models.offline.paths import shared_root
 
 VENDORED = Path(__file__).resolve().parent / "data"
+#: The repository checkout the tests run from (subprocesses start here).
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _resolve() -> tuple[Path, bool]:

@@ -6,7 +6,7 @@ units of the image width, ``shift_x = (W/2 - (cx + 0.5)) / W``, ``shift_y = ((cy
 (the 0.5: our pixel centres are integers, Blender's image plane starts at the pixel's corner).
 fx != fy is expressed through the render pixel aspect. The object pose is
 ``inv([R|t]) @ diag(1, -1, -1, 1)``. Distortion is not representable and is ignored (see
-``datagen.render``). Tested against ``Camera.project`` on known points in ``tests/test_render.py``.
+``datagen.render``). Tested against ``Camera.project`` on known points in ``tests/datagen/render/test_render.py``.
 """
 
 from __future__ import annotations

@@ -10,8 +10,6 @@ original to text precision, whatever the names, units and axes.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -20,8 +18,9 @@ from datagen.mocap import retarget as rt
 from datagen.mocap.bvh import BvhMotion, load_bvh
 from models.body.skeleton import BONE_INDEX
 from models.pose.bvh_export import euler_zxy_degrees
+from tests import shared_paths
 
-SOURCE = Path(__file__).parent / "data" / "mocap" / "cmu" / "mb_verbatim" / "35_17.bvh"
+SOURCE = shared_paths.VENDORED / "mocap" / "cmu" / "mb_verbatim" / "35_17.bvh"
 #: Bones mapped to the same source joint in every scheme below (so equal to text precision).
 COMPARED = ("LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot", "LowerBack", "Spine",
             "Spine1", "LeftShoulder", "LeftArm", "LeftForeArm", "RightShoulder", "RightArm", "RightForeArm")

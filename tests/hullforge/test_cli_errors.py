@@ -15,8 +15,9 @@ import pytest
 import hullforge.cli as cli
 from models.hull.camera import save_rig
 from models.offline.camera_rigs import default_rig
+from tests import shared_paths
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = shared_paths.REPO
 
 
 def _run(monkeypatch, capsys, exc, argv=("body", "fetch")):

@@ -27,6 +27,7 @@ from models.store.artifacts import (
 )
 from models.store.files import sha256_file, write_json_atomic
 from models.store.serialize import SerializationError
+from tests import shared_paths
 
 
 class Trap:
@@ -129,7 +130,7 @@ def test_planted_pickle_in_a_fresh_process_runs_nothing(tmp_path):
             "          lambda: PoseEstimator.load(artifacts_root=sys.argv[1])):\n"
             "    try:\n        f()\n    except artifacts.ArtifactFormatError as e:\n        print('refused', e)\n")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+                         env={**os.environ, "PYTHONPATH": str(shared_paths.REPO)})
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("refused") == 2 and not marker.exists()
 

@@ -4,14 +4,14 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from datagen.frame.noise import NoiseConfig, _jitter, _jitter_reference, apply_noise
+from tests import shared_paths
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = shared_paths.REPO
 
 
 def _blob_mask(shape, centre, radii):

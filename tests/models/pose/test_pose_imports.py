@@ -5,9 +5,10 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import shared_paths
+
+ROOT = shared_paths.REPO
 
 
 def test_models_pose_imports_without_heavy_or_upstream_packages():

@@ -1,14 +1,14 @@
 """Artifacts whose cards and model files name the flat ``models.<module>`` class paths still load."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from models.store import artifacts, serialize
+from tests import shared_paths
 
-LEGACY = Path(__file__).parent / "data" / "legacy_artifacts"
+LEGACY = shared_paths.VENDORED / "legacy_artifacts"
 
 
 @pytest.mark.parametrize("name,old", [("orientation_linear", "models.orientation.OrientationRegressor"),

@@ -8,7 +8,6 @@ decimetres) with masks of a box-shaped "person", and the import must recover met
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import pytest
 from hullforge.cli import main
 from models.hull.camera import look_at, save_rig
 from models.offline.realcapture import CalibrationFormatError, find_masks, import_calibration, read_calib_params
+from tests.conftest import copy_artifacts
 from tests.shared_paths import SHARED, requires_shared
 
 LKB = SHARED / "realcapture" / "tsinghua_lkB"
@@ -153,15 +153,9 @@ def test_real_capture_imports_to_metres_z_up_floor_zero(tmp_path):
 
 # ------------------------------------------------------------------ slow: with the tiny models
 @pytest.fixture(scope="module")
-def tiny_models(tmp_path_factory, body_model_dir):
-    pytest.importorskip("bpy", reason="the tiny dataset is rendered with Blender (pip bpy)")
+def tiny_models(tmp_path_factory, tiny_trained):
     base = tmp_path_factory.mktemp("realcap")
-    root = base / "artifacts"
-    shutil.copytree(Path(body_model_dir).parent, root / "body_pca")
-    out = base / "tiny"
-    assert main(["datasets", "build", "--config", "tiny", "--out", str(out), "--quiet"]) == 0
-    assert main(["train", "--dataset", str(out), "--models", "rf,rvm", "--artifacts", str(root),
-                 "--report", str(base / "rep"), "--rf-params", '{"n_estimators": 30}']) == 0
+    root = copy_artifacts(tiny_trained, base / "artifacts")
     rig = base / "lkB.json"
     assert main(["rig", "import-calib", str(LKB / "CalibParamsB.txt"), "--masks", str(LKB / "masks"),
                  "--out", str(rig)]) == 0

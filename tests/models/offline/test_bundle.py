@@ -19,8 +19,9 @@ from hullforge.cli import main
 from models.offline.bundle import MANIFEST, BundleError, pack, unpack
 from models.store import artifacts
 from models.store.files import sha256_file
+from tests import shared_paths
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = shared_paths.REPO
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from datagen.dataset.config import CONFIG_DIR, load_config
+from tests import shared_paths
 
 pytestmark = [pytest.mark.slow, pytest.mark.blender]
-REPO = Path(__file__).resolve().parents[1]
+REPO = shared_paths.REPO
 
 
 def _files(folder: Path) -> dict[str, bytes]:

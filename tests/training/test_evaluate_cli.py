@@ -1,7 +1,7 @@
 """``hullforge evaluate``: any part / orientation artifact on any dataset split, calibration only on a train
 split, ``pose_runtime`` replaced only when asked, mixed training data refused unless allowed.
 
-The slow tests build the tiny Blender dataset once (as ``tests/test_pose_cli.py`` does) and train all four
+The slow tests build the tiny Blender dataset once (as ``tests/hullforge/test_pose_cli.py`` does) and train all four
 models on it; edited copies of its manifest make the test-only and the "other dataset" cases.
 """
 
@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from hullforge.cli import main
+from tests.conftest import copy_artifacts
 from training.pose_eval import (
     CalibrationError,
     MixedModelsError,
@@ -61,16 +62,8 @@ def test_mixed_training_data_is_named_and_refused():
 
 # ------------------------------------------------------------------ slow: the tiny dataset, real models
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, body_model_dir):
-    pytest.importorskip("bpy", reason="the tiny dataset is rendered with Blender (pip bpy)")
-    base = tmp_path_factory.mktemp("evaluate")
-    root = base / "artifacts"
-    shutil.copytree(Path(body_model_dir).parent, root / "body_pca")
-    out = base / "tiny"
-    assert main(["datasets", "build", "--config", "tiny", "--out", str(out), "--quiet"]) == 0
-    assert main(["train", "--dataset", str(out), "--models", "rf,svm,rvm,linear", "--artifacts", str(root),
-                 "--report", str(base / "train_report"), "--rf-params", '{"n_estimators": 30}']) == 0
-    return root, out
+def trained(tmp_path_factory, tiny_trained):
+    return copy_artifacts(tiny_trained, tmp_path_factory.mktemp("evaluate") / "artifacts"), tiny_trained.dataset
 
 
 def _copy_dataset(src: Path, dst: Path, edit) -> Path:

@@ -26,12 +26,13 @@ from datagen.mocap import bvh
 from models.errors import HullforgeError
 from models.hull.camera import MAX_IMAGE_SIDE_PX, load_rig
 from models.offline.camera_rigs import default_rig
-from tests.test_bvh import tiny_bvh
+from tests import shared_paths
+from tests.datagen.mocap.test_bvh import tiny_bvh
 
 FUZZ = settings(max_examples=120, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 EXAMPLE_SECONDS = 10          # far above any example's time, even on a loaded machine: a hang fails fast
-REAL_BVH = Path(__file__).resolve().parent / "data" / "mocap" / "cmu" / "mb_converted_from_amc" / "02_02.bvh"
+REAL_BVH = shared_paths.VENDORED / "mocap" / "cmu" / "mb_converted_from_amc" / "02_02.bvh"
 
 
 @contextlib.contextmanager

@@ -4,13 +4,13 @@ evaluate`` (Table 2 report) -> ``hullforge pose`` on silhouette PNGs written to 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
 from hullforge.cli import main
+from tests.conftest import copy_artifacts
 from tests.shared_paths import SHARED, requires_shared
 
 
@@ -99,17 +99,12 @@ def test_estimator_on_ground_truth_labels(body_model):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, body_model_dir):
-    pytest.importorskip("bpy", reason="the tiny dataset is rendered with Blender (pip bpy)")
-    root = Path(body_model_dir).parent.parent            # artifacts root holding body_pca/vNNNN
+def trained(tmp_path_factory, tiny_trained):
+    root = copy_artifacts(tiny_trained, tmp_path_factory.mktemp("pose_cli") / "artifacts")
     mp = pytest.MonkeyPatch()
     mp.setenv("HULLFORGE_ARTIFACTS", str(root))
-    out = tmp_path_factory.mktemp("data") / "tiny"
     try:
-        assert main(["datasets", "build", "--config", "tiny", "--out", str(out), "--quiet"]) == 0
-        assert main(["train", "--dataset", str(out), "--models", "rf,rvm", "--artifacts", str(root),
-                     "--report", str(out.parent / "train_report"), "--rf-params", '{"n_estimators": 30}']) == 0
-        yield root, out
+        yield root, tiny_trained.dataset
     finally:
         mp.undo()
 
