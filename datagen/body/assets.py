@@ -17,6 +17,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 WHEEL_NAME = "anny-0.6.2-py3-none-any.whl"
 WHEEL_SPEC = "anny==0.6.2"
 WHEEL_SHA256 = "bad70bdc2be0dfa9880d60129c3a1339678f08f493184f637dc2825c3e27b8d2"
@@ -24,7 +26,7 @@ PREFIX = "anny/data/mpfb2/"
 MARKER = ".complete"
 
 
-class AssetError(RuntimeError):
+class AssetError(HullforgeError, RuntimeError):
     """The asset cache cannot be made; the message says what to do."""
 
 

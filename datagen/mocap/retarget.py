@@ -66,6 +66,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from datagen.mocap.bvh import BvhMotion
 from models.body.rotations import align_rotation
 from models.body.skeleton import BONE_INDEX, BONES, PARENTS, mirror_name, pose_skeleton
+from models.errors import HullforgeError
 from models.pose.bvh_export import M_BVH
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ AMC2BVH_DEFAULT_FRAME_TIME = 0.033333           #: amc2bvh's header default; CMU
 CMU_FPS = 120.0
 
 
-class RetargetError(ValueError):
+class RetargetError(HullforgeError):
     """The motion cannot be mapped onto the rig (unknown naming scheme); says which file and why."""
 
 

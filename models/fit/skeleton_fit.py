@@ -47,6 +47,7 @@ from scipy.optimize import least_squares
 from models.body.parts import JOINT_PARTS, N_PARTS, PART_INDEX, PART_TABLE, PARTS, SEGMENT_PARTS
 from models.body.rotations import align_rotation, matrix_to_rotvec, rotvec_to_matrix
 from models.body.skeleton import BONE_INDEX, BONES, H36M_JOINTS, PARENTS, global_transforms, mirror_name
+from models.errors import HullforgeError
 from models.hull.distance import EMPTY_LOOKUP, HullDistance
 
 FREE_BONES: tuple[str, ...] = (
@@ -65,7 +66,7 @@ JOINT_LIMITS_FILE = Path(__file__).with_name("joint_limits.json")
 JOINT_LIMITS_FORMAT = "hullforge-joint-limits/1"
 
 
-class JointLimitsError(ValueError):
+class JointLimitsError(HullforgeError):
     """A joint-limit file is unreadable or malformed; names the file, the field and what was expected."""
 
 

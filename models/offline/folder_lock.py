@@ -20,6 +20,8 @@ import socket
 import stat
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 log = logging.getLogger(__name__)
 
 __all__ = ["FolderLockedError", "folder_lock", "LOCK_NAME"]
@@ -27,7 +29,7 @@ __all__ = ["FolderLockedError", "folder_lock", "LOCK_NAME"]
 LOCK_NAME = ".lock"
 
 
-class FolderLockedError(RuntimeError):
+class FolderLockedError(HullforgeError, RuntimeError):
     """Another live process holds the folder's lock; the message names it."""
 
 

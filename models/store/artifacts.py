@@ -72,7 +72,7 @@ _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 _CHECKED_LIBS = ("numpy", "scipy", "sklearn")
 
 
-class ArtifactError(Exception):
+class ArtifactError(HullforgeError):
     """Base class: an artifact is missing, malformed or untrustworthy."""
 
 
