@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import re
 from collections import deque
 from collections.abc import Iterator
@@ -34,12 +35,14 @@ from models.offline import dataset_format as fmt
 from models.offline.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
 from models.progress import progress
 from models.store.files import sha256_file
+from models.store.names import UnsafeNameError, path_under
 
 __all__ = ["Dataset", "DatasetError", "open_dataset", "iter_frames", "load_split", "parse_bytes",
            "FRAME_FIELDS", "SAMPLE_FIELDS", "SPLITS"]
 
 #: Per-sampled-voxel fields. ``points``: (S, 3) float32 voxel centres in metres, world frame (from ijk).
 SAMPLE_FIELDS = ("shape_context", "label", "points", "index")
+log = logging.getLogger(__name__)
 
 
 def parse_bytes(text) -> int | None:
@@ -114,6 +117,11 @@ def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
     if root.name == "manifest.json":
         root = root.parent
     mpath = root / "manifest.json"
+    try:        # a manifest linked in from elsewhere would vouch for shards nobody built here
+        path_under(root, "manifest.json")
+    except UnsafeNameError:
+        raise DatasetError(f"{mpath}: a symbolic link out of the dataset folder; expected the dataset's own "
+                           "manifest file") from None
     if not mpath.is_file():
         raise FileNotFoundError(f"{mpath}: no manifest (is {root} a dataset folder? build one with "
                                 f"'hullforge datasets build')")
@@ -299,6 +307,7 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool):
     only reads while the workers bin pairs and compress."""
     import hashlib
 
+    bind = b""
     sel = np.stack([np.asarray(s, dtype=np.int64) for s in sels])
     cfg = fmt.descriptor_config(h)
     shape = sel.shape + (cfg.sc_dim,)
@@ -307,31 +316,35 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool):
         full = _full_cache(ds, task, h)
         digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
         path = full.with_name(full.name.replace(fmt.CACHE_SUFFIX, f"-rows-{digest}{fmt.CACHE_SUFFIX}"))
-        a = fmt.read_cached_array(path, shape)
+        bind = fmt.cache_binding(task, h, sel)
+        a = fmt.read_cached_array(path, shape, bind, sel)
         if a is not None:
-            return a
+            bad = fmt.check_cached_rows(h, a, sel)
+            if bad is None:
+                return a
+            log.warning("%s: cache %s; recomputing it", path, bad)
     off = fmt.read(h, "frames/voxel_offset")
     origin = fmt.read(h, "frames/grid_origin").astype(np.float64)
     root = fmt.read(h, "frames/root")
     yaw = fmt.read(h, "frames/orientation")[:, 2]
     index = fmt.read(h, "samples/index")
     vs = float(h.attrs["voxel_size"])
-    ijk = fmt.read(h, "voxels/ijk")
     frames = []
     for f in range(len(sel)):
-        pts = origin[f] + (ijk[off[f]:off[f + 1]][index[f]].astype(np.float64) + 0.5) * vs
+        ijk = fmt.read(h, "voxels/ijk", slice(int(off[f]), int(off[f + 1])))   # one frame's voxels at a time
+        pts = origin[f] + (ijk[index[f]].astype(np.float64) + 0.5) * vs
         frames.append((pts, sel[f], np.asarray(root[f], np.float64), float(yaw[f])))
-    job = (frames, cfg, shape, path)
+    job = (frames, cfg, shape, path, bind if path is not None else b"", sel)
     return _shard_rows(job) if pool is None else pool.submit(_shard_rows, job)
 
 
 def _shard_rows(job) -> np.ndarray:
-    """Picklable job: a shard's ``(frames, config, shape, cache path or None)`` -> (F, k, D) float16 rows;
-    writes the cache (atomically; a read-only dataset just goes uncached)."""
-    frames, cfg, shape, path = job
+    """Picklable job: a shard's ``(frames, config, shape, cache path or None, binding, selection)`` ->
+    (F, k, D) float16 rows; writes the cache (atomically; a read-only dataset just goes uncached)."""
+    frames, cfg, shape, path, bind, sel = job
     a = np.stack([_frame_rows((*f[:4], cfg)) for f in frames]) if frames else np.empty(shape, np.float16)
     if path is not None:
-        fmt.write_cached_array(path, a)
+        fmt.write_cached_array(path, a, bind, sel)
     return a
 
 

@@ -29,19 +29,20 @@ def _folder(path) -> Path:
 def _manifest(folder: Path) -> dict:
     man = mf.read_manifest(folder)
     if man is None:
-        raise FileNotFoundError(f"{folder}: no {mf.MANIFEST}; not a dataset folder")
+        raise fmt.DatasetError(f"{folder}: no {mf.MANIFEST}; not a dataset folder")
     return man
 
 
 def check_shards(folder, man: dict, verify: str = "full") -> list[str]:
-    """One line per bad shard (not built, missing, truncated, changed, unreadable); empty if all good."""
+    """One line per bad shard (not built, missing, truncated, changed, unreadable), then per bad
+    shape-context cache entry (``check_caches``); empty if all good."""
     problems = []
     for t in man["tasks"]:
         try:
             fmt.verify_shard(folder, t, verify)
         except fmt.ShardError as exc:
             problems.append(str(exc))
-    return problems
+    return problems or fmt.check_caches(folder, man, verify)
 
 
 def inspect_dataset(path, verify: str = "full") -> dict:

@@ -56,7 +56,8 @@ __all__ = [
     "shard_bytes", "shard_entry", "write_shard", "shard_file", "shard_path", "open_shard", "verify_shard",
     "check_split", "read", "read_frame", "unpack_masks", "validate_manifest", "write_merged", "open_merged",
     "descriptor_config", "sample_dims", "compute_shape_contexts", "shape_contexts", "read_cached_array", "CACHE_SUFFIX",
-    "write_cached_array", "cache_path",
+    "write_cached_array", "cache_path", "cache_binding", "check_cached_rows", "check_caches", "check_declared",
+    "CACHE_CHECK_ROWS", "MAX_FRAMES_PER_SHARD", "MAX_VOXELS_PER_FRAME",
 ]
 
 MANIFEST_FORMAT = "hullforge-dataset/1"
@@ -412,10 +413,78 @@ def open_shard(root, task: Mapping, split: str | None = None, verify: str = "ful
             raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
         if split is not None:
             check_split(h, task, split, path)
+        check_declared(h, task, path)
     except BaseException:
         h.close()
         raise
     return h
+
+
+#: Bounds on what a shard may declare, checked before anything is read (a 49 KB file can declare a
+#: (10^9, 3) voxel table whose unwritten chunks read as zeros). Frames per shard: the generator's
+#: ``motions.frames_per_task`` limit; voxels per frame: far above any hull (a 2 m cube at 1 cm is 8e6).
+MAX_FRAMES_PER_SHARD = 100_000
+MAX_VOXELS_PER_FRAME = 1 << 24
+#: Stored datasets must hold their declared bytes: every chunk written, deflate's best ratio (1032:1)
+#: bounding what a chunk inflates to, so a shard's arrays decode to at most ~1000x its file size.
+MAX_INFLATE_RATIO = 1100
+_FILTERS_OK = (h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_SHUFFLE)
+
+
+def check_declared(h: h5py.File, task: Mapping, path) -> None:
+    """Raise ``ShardError`` naming the dataset unless every layout dataset's declared shape matches the
+    manifest's ``n_frames`` (and ``n_voxels``), the frame and voxel limits, and its stored bytes (all
+    chunks present, only the writer's filters): the bound on memory comes before any allocation."""
+    F = task.get("n_frames")
+    if not isinstance(F, int) or isinstance(F, bool) or not 1 <= F <= MAX_FRAMES_PER_SHARD:
+        raise ShardError(path, f"manifest n_frames {F!r}: expected an integer in [1, {MAX_FRAMES_PER_SHARD}]")
+    N = task.get("n_voxels")
+    try:
+        declared = {f.path: h[f.path] for f in LAYOUT if f.path in h}
+    except (KeyError, OSError) as exc:
+        raise ShardError(path, f"unreadable dataset header ({exc})") from None
+    for fld in LAYOUT:
+        if fld.path not in declared and not fld.optional:
+            raise ShardError(path, f"dataset {fld.path!r} missing")
+    n_vox = declared["voxels/ijk"].shape[0] if declared["voxels/ijk"].ndim else -1
+    if N is not None and N != n_vox:
+        raise ShardError(path, f"dataset 'voxels/ijk' declares {n_vox} rows, the manifest's n_voxels is {N!r}")
+    if not 0 <= n_vox <= F * MAX_VOXELS_PER_FRAME:
+        raise ShardError(path, f"dataset 'voxels/ijk' declares {n_vox} rows, expected at most "
+                               f"{MAX_VOXELS_PER_FRAME} per frame x {F} frames")
+    want = {"F": F, "F+1": F + 1, "N": n_vox}
+    for name, d in declared.items():
+        fld = _BY_PATH[name]
+        shape = d.shape or ()
+        if len(shape) < 1 or shape[0] != want[fld.axis]:
+            raise ShardError(path, f"dataset {name!r} declares shape {shape}, expected {want[fld.axis]} rows "
+                                   f"({fld.axis}, from the manifest's n_frames={F})")
+        per_row = int(np.prod(shape[1:], dtype=np.float64))
+        if per_row * d.dtype.itemsize > MAX_VOXELS_PER_FRAME * 8:
+            raise ShardError(path, f"dataset {name!r} declares rows of shape {shape[1:]}, expected at most "
+                                   f"{MAX_VOXELS_PER_FRAME * 8} bytes a row")
+        nbytes = int(np.prod(shape, dtype=np.float64)) * d.dtype.itemsize
+        if nbytes == 0:
+            continue
+        plist = d.id.get_create_plist()
+        filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+        if any(f not in _FILTERS_OK for f in filters):
+            raise ShardError(path, f"dataset {name!r} uses HDF5 filter(s) {filters}; expected only deflate "
+                                   "and shuffle")
+        stored = d.id.get_storage_size()
+        if d.chunks is not None:
+            n_chunks = int(np.prod([-(-s // c) for s, c in zip(shape, d.chunks, strict=True)], dtype=np.float64))
+            if d.id.get_num_chunks() != n_chunks:
+                raise ShardError(path, f"dataset {name!r} declares shape {shape} but stores "
+                                       f"{d.id.get_num_chunks()} of its {n_chunks} chunks")
+        if stored * (MAX_INFLATE_RATIO if filters else 1) < nbytes:
+            raise ShardError(path, f"dataset {name!r} declares shape {shape} ({nbytes} bytes) but stores "
+                                   f"{stored} bytes")
+    off = read(h, "frames/voxel_offset")
+    per = np.diff(off)
+    if off[0] != 0 or off[-1] != n_vox or per.size and (per.min() < 0 or per.max() > MAX_VOXELS_PER_FRAME):
+        raise ShardError(path, f"dataset 'frames/voxel_offset' must rise from 0 to {n_vox} by at most "
+                               f"{MAX_VOXELS_PER_FRAME} a frame")
 
 
 def check_split(h: h5py.File, task: Mapping, split: str, path) -> None:
@@ -504,6 +573,12 @@ def sample_dims(h: h5py.File) -> tuple[int, int]:
     return int(read(h, "samples/index", 0).shape[0]), int(descriptor_config(h).sc_dim)
 
 
+def _frame_centres(h: h5py.File, f: int, off, origin, vs: float) -> np.ndarray:
+    """(n, 3) float64 voxel centres of frame ``f``, metres (one frame's voxels read at a time)."""
+    ijk = read(h, "voxels/ijk", slice(int(off[f]), int(off[f + 1])))
+    return origin[f] + (ijk.astype(np.float64) + 0.5) * vs
+
+
 def compute_shape_contexts(h: h5py.File) -> np.ndarray:
     """(F, S, D) float16 shape contexts of a version-2 shard, from its voxels, samples, root and yaw."""
     cfg = descriptor_config(h)
@@ -513,11 +588,9 @@ def compute_shape_contexts(h: h5py.File) -> np.ndarray:
     ori = read(h, "frames/orientation")
     index = read(h, "samples/index")
     vs = float(h.attrs["voxel_size"])
-    ijk = read(h, "voxels/ijk")
     out = np.empty(index.shape + (cfg.sc_dim,), dtype=np.float16)
     for f in range(len(index)):
-        centres = origin[f] + (ijk[off[f]:off[f + 1]].astype(np.float64) + 0.5) * vs
-        out[f] = _frame_shape_context(cfg, centres, index[f], root[f], ori[f])
+        out[f] = _frame_shape_context(cfg, _frame_centres(h, f, off, origin, vs), index[f], root[f], ori[f])
     return out
 
 
@@ -532,13 +605,25 @@ def cache_path(root: Path, task: Mapping, h: h5py.File) -> Path:
 
 
 #: Cache files: ``.npy`` compressed by zstd level 1 (3x faster to write and read than gzip level 1 on
-#: shape-context rows, and smaller: a cold ``make train`` writes one per shard), the sha256 of the
-#: compressed bytes in front. Older ``.npy.gz`` caches are not read (rebuilt once; delete them).
+#: shape-context rows, and smaller: a cold ``make train`` writes one per shard), in front the sha256 of
+#: what the entry is of (:func:`cache_binding`) and the compressed bytes. A rows entry holds the row
+#: selection after the rows. Older ``.npy.gz`` caches are not read (rebuilt once; delete them).
 CACHE_SUFFIX = ".npy.zst"
+CACHE_FORMAT = "hullforge-sc-cache/2"
+#: Rows per frame of a cached entry recomputed bit for bit each time it is read, drawn from os.urandom so
+#: whoever writes the cache cannot know which (~5 % of computing the frame: the pair-distance scale is
+#: shared). The sha256 in front only catches damage: anyone who writes a cache can recompute it.
+CACHE_CHECK_ROWS = 16
 
 
-def read_cached_array(path: Path, shape: tuple) -> np.ndarray | None:
-    """The cached array, or None if absent or not exactly what was written (it is then recomputed)."""
+def cache_binding(task: Mapping, h: h5py.File, sel: np.ndarray | None = None) -> bytes:
+    """What a cache entry is of: the shard's verified sha256, its descriptor settings, the row selection."""
+    rows = "" if sel is None else hashlib.sha256(np.ascontiguousarray(sel, np.int64).tobytes()).hexdigest()
+    return "\n".join((CACHE_FORMAT, str(task["sha256"]), str(_attr(h, "descriptors")), rows)).encode()
+
+
+def _read_cache(path: Path, max_bytes: int) -> tuple[bytes, np.ndarray, np.ndarray | None] | None:
+    """(sha256 of the binding and payload as stored, array, selection or None); None if unreadable."""
     import zstandard
 
     try:
@@ -546,30 +631,81 @@ def read_cached_array(path: Path, shape: tuple) -> np.ndarray | None:
     except OSError:
         return None
     digest, payload = blob[:32], blob[32:]
-    if hashlib.sha256(payload).digest() != digest:
-        log.warning("%s: cache damaged; recomputing", path)
-        return None
     try:
-        raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=int(np.prod(shape)) * 2 + 4096)
-        a = np.load(io.BytesIO(raw), allow_pickle=False)
+        bio = io.BytesIO(zstandard.ZstdDecompressor().decompress(payload, max_output_size=max_bytes))
+        a = np.load(bio, allow_pickle=False)
+        sel = np.load(bio, allow_pickle=False) if bio.tell() < len(bio.getbuffer()) else None
     except (OSError, ValueError, EOFError, zstandard.ZstdError) as exc:
         log.warning("%s: cache unreadable (%s); recomputing", path, exc)
         return None
-    return a if a.shape == shape and a.dtype == np.float16 else None
+    return digest, payload, a, sel
 
 
-def write_cached_array(path: Path, a: np.ndarray) -> None:
+def read_cached_array(path: Path, shape: tuple, bind: bytes = b"", sel: np.ndarray | None = None
+                      ) -> np.ndarray | None:
+    """The cached array, or None if absent or not exactly what was written for ``bind`` (and ``sel``);
+    the caller then checks sampled rows (:func:`check_cached_rows`) before trusting it."""
+    n_sel = 0 if sel is None else int(np.asarray(sel).size) * 8 + 4096
+    got = _read_cache(path, int(np.prod(shape)) * 2 + n_sel + 4096)
+    if got is None:
+        return None
+    digest, payload, a, stored_sel = got
+    if hashlib.sha256(bind + payload).digest() != digest:
+        log.warning("%s: cache damaged or not of this shard and settings; recomputing", path)
+        return None
+    if a.shape != tuple(shape) or a.dtype != np.float16:
+        return None
+    if (sel is None) != (stored_sel is None) or (sel is not None and not np.array_equal(sel, stored_sel)):
+        return None
+    return a
+
+
+def write_cached_array(path: Path, a: np.ndarray, bind: bytes = b"", sel: np.ndarray | None = None) -> None:
     """Write a derived float16 array (``CACHE_SUFFIX``) that ``read_cached_array`` checks; a read-only
     dataset just goes uncached."""
     import zstandard
 
     bio = io.BytesIO()
     np.save(bio, a, allow_pickle=False)
+    if sel is not None:
+        np.save(bio, np.ascontiguousarray(sel, np.int64), allow_pickle=False)
     payload = zstandard.ZstdCompressor(level=1).compress(bio.getvalue())
     try:
-        write_bytes_atomic(path, hashlib.sha256(payload).digest() + payload)
+        write_bytes_atomic(path, hashlib.sha256(bind + payload).digest() + payload)
     except OSError as exc:  # read-only dataset: no cache, still correct
         log.debug("cannot write %s: %s", path, exc)
+
+
+def check_cached_rows(h: h5py.File, a: np.ndarray, sel: np.ndarray | None = None,
+                      n_rows: int = CACHE_CHECK_ROWS, rng: np.random.Generator | None = None) -> str | None:
+    """None if ``n_rows`` random rows of every frame of the cached (F, k, D) ``a`` equal their recomputation
+    from the open, verified shard ``h`` bit for bit (``sel``: the (F, k) sample rows a rows entry holds);
+    else what differs. The rows come from ``os.urandom`` unless ``rng`` is given."""
+    from models.descriptors.shape_context import shape_context
+
+    rng = np.random.default_rng(int.from_bytes(os.urandom(16), "little")) if rng is None else rng
+    cfg = descriptor_config(h)
+    off = read(h, "frames/voxel_offset")
+    origin = read(h, "frames/grid_origin").astype(np.float64)
+    root = read(h, "frames/root")
+    ori = read(h, "frames/orientation")
+    index = read(h, "samples/index")
+    vs = float(h.attrs["voxel_size"])
+    if a.shape[0] != len(index) or (sel is not None and sel.shape != a.shape[:2]):
+        return f"holds {a.shape[0]} frames, the shard {len(index)}"
+    k = a.shape[1]
+    for f in range(len(index)):
+        if k == 0:
+            break
+        js = np.sort(rng.choice(k, size=min(int(n_rows), k), replace=False))
+        rows = js if sel is None else np.asarray(sel[f], np.int64)[js]
+        got = shape_context(_frame_centres(h, f, off, origin, vs), np.asarray(index[f], np.int64),
+                            np.asarray(root[f], np.float64), float(ori[f][2]), config=cfg,
+                            rows=rows).astype(np.float16)
+        if not np.array_equal(got.view(np.uint16), a[f, js].view(np.uint16)):
+            j = int(js[np.flatnonzero((got.view(np.uint16) != a[f, js].view(np.uint16)).any(axis=1))[0]])
+            return f"frame {f} row {j} differs from its recomputation from the shard"
+    return None
 
 
 def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: bool = True) -> np.ndarray:
@@ -577,7 +713,9 @@ def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: 
 
     Version 1: the stored array. Version 2: computed (:func:`compute_shape_contexts`); with ``cache`` and
     the dataset ``root`` and manifest ``task``, kept in ``<root>/.cache/shape_context/<shard sha256>-
-    <settings hash>.npy.zst`` (a sha256 of its bytes in front; a damaged cache is recomputed, never used).
+    <settings hash>.npy.zst``. An entry is used only if it is of this shard and these settings and
+    :data:`CACHE_CHECK_ROWS` random rows of every frame recompute to it bit for bit; otherwise it is
+    recomputed and rewritten, never used.
     """
     if "samples/shape_context" in h:
         return read(h, "samples/shape_context")
@@ -585,13 +723,61 @@ def shape_contexts(h: h5py.File, root=None, task: Mapping | None = None, cache: 
     F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
     if use_cache:
         path = cache_path(Path(root), task, h)
-        a = read_cached_array(path, (F, S, D))
+        bind = cache_binding(task, h)
+        a = read_cached_array(path, (F, S, D), bind)
         if a is not None:
-            return a
+            bad = check_cached_rows(h, a)
+            if bad is None:
+                return a
+            log.warning("%s: cache %s; recomputing it", path, bad)
     a = compute_shape_contexts(h)
     if use_cache:
-        write_cached_array(path, a)
+        write_cached_array(path, a, bind)
     return a
+
+
+def check_caches(root, manifest: Mapping, verify: str = "full", n_rows: int = 4 * CACHE_CHECK_ROWS) -> list[str]:
+    """One line per shape-context cache entry under ``root`` that is not what its shard and settings give
+    (damaged, of another shard or settings, or a sampled row that does not recompute); empty if all good.
+    Entries of shards the manifest does not list are ignored (no reader would use them)."""
+    root = Path(root)
+    folder = root / CACHE_DIR / "shape_context"
+    if not folder.is_dir():
+        return []
+    problems = []
+    by_sha = {t["sha256"]: t for t in manifest.get("tasks", []) if isinstance(t, dict) and t.get("sha256")}
+    for p in sorted(folder.glob("*" + CACHE_SUFFIX)):
+        task = by_sha.get(p.name.split("-")[0])
+        if task is None:
+            continue
+        try:
+            with open_shard(root, task, verify=verify) as h:
+                full = cache_path(root, task, h).name
+                if "samples/shape_context" in h or (p.name != full and not p.name.startswith(
+                        full.replace(CACHE_SUFFIX, "-rows-"))):
+                    problems.append(f"{p}: not a cache of shard {task['file']} with its descriptor settings")
+                    continue
+                F, (S, D) = h["samples/index"].shape[0], sample_dims(h)
+                got = _read_cache(p, F * S * (2 * D + 8) + 8192)
+                if got is None:
+                    problems.append(f"{p}: unreadable")
+                    continue
+                digest, payload, a, sel = got
+                if hashlib.sha256(cache_binding(task, h, sel) + payload).digest() != digest:
+                    problems.append(f"{p}: damaged or not of shard {task['file']} and its settings")
+                    continue
+                k = S if sel is None else (sel.shape[1] if sel.ndim == 2 else -1)
+                if a.shape != (F, k, D) or a.dtype != np.float16 or (sel is not None and (
+                        sel.shape != (F, k) or sel.dtype.kind not in "iu" or sel.min(initial=0) < 0
+                        or sel.max(initial=0) >= S)):
+                    problems.append(f"{p}: holds {a.dtype} {a.shape}, expected float16 ({F}, {k}, {D})")
+                    continue
+                bad = check_cached_rows(h, a, sel, n_rows)
+                if bad is not None:
+                    problems.append(f"{p}: {bad} (forged or stale; delete it, it is recomputed)")
+        except DatasetError as exc:
+            problems.append(f"{p}: its shard cannot be checked ({exc})")
+    return problems
 
 
 # ------------------------------------------------------------------------------------- manifest
