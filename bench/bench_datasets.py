@@ -112,8 +112,6 @@ def run(renderers=("blender", "pyrender")) -> dict:
     res["dask_full"] = dask_slice(DASK_TASKS)
     res["load_average_1min_after"] = _load()
     res["aims"] = {"blender_fps_2_cores": 8, "pyrender_fps_2_cores": 16}
-    res["before"] = {"end_to_end_fps": {"blender": 4.7},
-                     "source": "issue 11: the lead's default build (1480 frames in 5 min 27 s, idle), main 482e0bc"}
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_json_atomic(RESULTS / "datasets.json", res)
     return res

@@ -2,8 +2,8 @@
 (numba), one core.
 
 The forest is the trained ``parts_rf`` of the artifact store when there is one; otherwise the training
-default (``training.fit``: 300 trees, 10 features per node, depth 20, leaves of at least 15, at most 40k
-bootstrap voxels per tree) grown on the synthetic shape contexts of ``bench.bench_train`` (real shapes;
+defaults (``training.fit``: ``RF_TREES``, depth 20, ``RF_MIN_SAMPLES_LEAF``, ``RF_MAX_SAMPLES`` bootstrap
+voxels per tree) grown on the synthetic shape contexts of ``bench.bench_train`` (real shapes;
 they grow full-depth trees, so this is a worst case for depth), fitted on all cores. It is written with
 ``models.store.serialize`` and timed in a fresh process pinned to one core with one BLAS/OpenMP thread, on 2000
 rows (one frame) and 30k rows. Both paths are checked to give

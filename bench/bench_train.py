@@ -122,9 +122,9 @@ def _rf_defaults():
     return RF_MAX_SAMPLES, RF_MIN_SAMPLES_LEAF
 
 
-#: ``hullforge train`` options that restore the path before issue 11 (every shape-context row, one
-#: process, the RVM after the classifiers, one multi-class liblinear call at the old settings, the RVM
-#: stopped at 1000 steps with learnt noise). The values are the same as the new path's for the rows.
+#: ``hullforge train`` options of the unoptimised path, timed beside the default one (every shape-context
+#: row, one process, the RVM after the classifiers, one multi-class liblinear call at tol 1e-3, the RVM
+#: stopped at 1000 steps with learnt noise). It computes the same values for the rows it keeps.
 OLD_PATH = ["--all-rows", "--workers", "1", "--no-overlap",
             "--svm-params", json.dumps({"per_class": False, "tol": 1e-3, "max_iter": 200}),
             "--rvm-params", json.dumps({"max_iter": 1000, "noise": "learn"})]
@@ -167,7 +167,7 @@ def _cli_train(dataset: Path, extra: list[str], tmp: Path) -> dict:
 
 
 def run_cli(dataset, out: Path | None = None, before: bool = True) -> dict:
-    """``hullforge train`` wall time on ``dataset``, new path and (``before``) the old one, back to back."""
+    """``hullforge train`` wall time on ``dataset``: the default path and (``before``) ``OLD_PATH``, back to back."""
     import tempfile
 
     res = {}
@@ -183,8 +183,8 @@ def run_cli(dataset, out: Path | None = None, before: bool = True) -> dict:
 def run(part_sizes=PART_SIZES, orient_sizes=ORIENT_SIZES, out: Path | None = OUT) -> dict:
     """Measure every model at every size; write JSON to ``out`` (None: do not write); return the dict.
 
-    With ``HULLFORGE_BENCH_DATASET`` set, also the whole ``hullforge train`` on it (cold cache), after and
-    before issue 11 (``OLD_PATH``; skip the old one with ``HULLFORGE_BENCH_TRAIN_BEFORE=0``: ~4 min idle)."""
+    With ``HULLFORGE_BENCH_DATASET`` set, also the whole ``hullforge train`` on it (cold cache), the default
+    path and ``OLD_PATH`` (skip the latter with ``HULLFORGE_BENCH_TRAIN_BEFORE=0``: ~4 min idle)."""
     import importlib.util
 
     kinds = ["rf", "rvm", "linear"]

@@ -1,14 +1,14 @@
-"""Issue 9's "done when" figures, before and now, from the reports that measured them -> one JSON.
+"""The pipeline's accuracy goals, checked against the reports that measure them -> one JSON.
 
-    python -m bench.targets --cmu reports/default_rf3 --fresh FRESH_CLONE/reports/default \
-        --real reports/lkB_rf3 --out bench/results/generalize.json
+    python -m bench.targets --cmu reports/default --fresh FRESH_CLONE/reports/default \
+        --real reports/lkB --out bench/results/generalize.json
 
 ``--cmu`` / ``--fresh``: ``hullforge evaluate`` report folders (their ``pose.json``) on the CMU default and
 on a fresh clone's default (built-in motions); ``--real``: a ``hullforge plausibility`` folder (its
-``plausibility.json``) on the real capture. "Before" is the figure the issue (or the first round of work
-on it, README "round 1") measured; every "now" is read from the files, and each target says whether it is
-met and by how much it is missed. Why a script and not a benchmark: the evaluations take minutes each and
-are the README's commands; this only gathers them so the JSON and the README cannot disagree.
+``plausibility.json``) on the real capture. Each goal (:data:`GOALS`) is read from its report and given
+as the goal, the measured value, and met or missed by how much. Why a script and not a benchmark: the
+evaluations take minutes each and are the docs' commands; this only gathers them, so the JSON and
+docs/results.md cannot disagree.
 """
 
 from __future__ import annotations
@@ -16,18 +16,77 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-#: Each target's "before" (units as its "now").
-BEFORE = {
-    "cmu_parts_stored": 69.4, "cmu_parts_pipeline_pred": 64.1, "cmu_orientation_x": 8.6, "cmu_orientation_y": 4.0,
-    "cmu_orientation_z": 18.5, "cmu_joints_pred": 106.5, "fresh_orientation_z": 104.0, "fresh_joints_pred": 166.0,
-    "real_subset_agreement_mm": 145.0, "real_inside_hull_pct": 65.0,
-}
-BEFORE_SOURCE = ("CMU default and real capture: README 'round 1' (the models before issue 9: the same test split; "
-                 "the same plausibility checks, whose subsets the issue's own figures, 80 mm and 71 %, did not "
-                 "name); fresh clone: the issue's figure (166-177 mm: the lower end)")
+
+@dataclass(frozen=True)
+class Goal:
+    """One goal: ``measure(report)`` compared with ``value`` by ``cmp`` (``">="`` or ``"<="``)."""
+
+    key: str
+    report: str                        # "cmu", "fresh" or "real"
+    what: str
+    cmp: str
+    value: float
+    unit: str
+    measure: Callable[[dict], float]
+
+
+def _fresh_mode(doc: dict) -> str:
+    """The fresh clone is scored with the yaw's flips resolved along each sequence when the report has it."""
+    return "pred+seq" if "pred+seq" in doc["overall"] else "pred"
+
+
+def _fresh_yaw(doc: dict) -> float:
+    o = doc["orientation"]
+    return (o.get("with_sequence_flips", {}).get("all") or o["all"])["error_deg_z"]
+
+
+GOALS: tuple[Goal, ...] = (
+    Goal("cmu_parts_stored", "cmu", "part accuracy, stored descriptors", ">=", 75, "%",
+         lambda d: 100 * d["parts"]["stored descriptors"]["accuracy"]),
+    Goal("cmu_parts_pipeline_pred", "cmu", "part accuracy through the pipeline", ">=", 75, "%",
+         lambda d: 100 * d["parts"]["pipeline, pred orientation"]["accuracy"]),
+    *(Goal(f"cmu_orientation_{ax}", "cmu", f"orientation error {ax.upper()} (RVM)", "<=", 8, "deg",
+           lambda d, ax=ax: d["orientation"]["all"][f"error_deg_{ax}"]) for ax in "xyz"),
+    Goal("cmu_joints_pred", "cmu", "joints after the fit", "<=", 55, "mm",
+         lambda d: d["overall"]["pred"]["after_mm"]),
+    Goal("fresh_orientation_z", "fresh", "orientation error Z", "<=", 15, "deg", _fresh_yaw),
+    Goal("fresh_joints_pred", "fresh", "joints after the fit", "<=", 70, "mm",
+         lambda d: d["overall"][_fresh_mode(d)]["after_mm"]),
+    Goal("real_subset_agreement_mm", "real", "disjoint 4-camera subsets: mean per-joint distance", "<=", 40, "mm",
+         lambda d: d["subsets"]["pairwise_mean_joint_distance_mm"]),
+    Goal("real_inside_hull_pct", "real", "fitted joints inside the hull", ">=", 95, "%",
+         lambda d: 100 * d["all_views"]["joints_inside_hull"]),
+)
+
+
+def _where(report: str, doc: dict) -> str:
+    if report == "cmu":
+        return f"CMU default ({doc['dataset']['id']}), {doc.get('split', 'test')} split, predicted orientation"
+    if report == "fresh":
+        return (f"fresh clone's default ({doc['dataset']['id']}), built-in motions, {doc.get('split', 'test')} "
+                f"split, {_fresh_mode(doc)}")
+    return f"real capture ({doc['masks']}, {doc['n_cameras']} cameras)"
+
+
+def check(goal: Goal, measured: float, where: str = "") -> dict:
+    """The goal against a measured value: met, and by how much it is missed (None when met)."""
+    measured = round(float(measured), 2)
+    met = measured >= goal.value if goal.cmp == ">=" else measured <= goal.value
+    return {"key": goal.key, "where": where, "what": goal.what, "goal": f"{goal.cmp} {goal.value:g} {goal.unit}",
+            "measured": measured, "unit": goal.unit, "met": bool(met),
+            "missed_by": None if met else round(abs(measured - goal.value), 2)}
+
+
+def collect(cmu: dict | None, fresh: dict | None, real: dict | None) -> list[dict]:
+    """Every goal whose report is given, in :data:`GOALS` order."""
+    docs = {"cmu": cmu, "fresh": fresh, "real": real}
+    return [check(g, g.measure(docs[g.report]), _where(g.report, docs[g.report]))
+            for g in GOALS if docs[g.report] is not None]
 
 
 def _read(folder: Path | None, name: str) -> dict | None:
@@ -40,46 +99,6 @@ def _read(folder: Path | None, name: str) -> dict | None:
         raise SystemExit(f"{path}: cannot read: {exc}") from None
 
 
-def _target(key, where, what, now, cmp, goal, unit):
-    met = now >= goal if cmp == ">=" else now <= goal
-    return {"key": key, "where": where, "what": what, "before": BEFORE.get(key), "now": round(float(now), 2),
-            "target": f"{cmp} {goal:g} {unit}", "met": bool(met),
-            "missed_by": None if met else round(abs(float(now) - goal), 2), "unit": unit}
-
-
-def collect(cmu: dict | None, fresh: dict | None, real: dict | None) -> list[dict]:
-    out = []
-    if cmu is not None:
-        where = f"CMU default ({cmu['dataset']['id']}), {cmu.get('split', 'test')} split, predicted orientation"
-        parts = cmu["parts"]
-        out.append(_target("cmu_parts_stored", where, "part accuracy, stored descriptors",
-                           100 * parts["stored descriptors"]["accuracy"], ">=", 75, "%"))
-        out.append(_target("cmu_parts_pipeline_pred", where, "part accuracy through the pipeline",
-                           100 * parts["pipeline, pred orientation"]["accuracy"], ">=", 75, "%"))
-        o = cmu["orientation"]["all"]
-        for ax in "xyz":
-            out.append(_target(f"cmu_orientation_{ax}", where, f"orientation error {ax.upper()} (RVM)",
-                               o[f"error_deg_{ax}"], "<=", 8, "deg"))
-        out.append(_target("cmu_joints_pred", where, "joints after the fit", cmu["overall"]["pred"]["after_mm"],
-                           "<=", 55, "mm"))
-    if fresh is not None:
-        where = (f"fresh clone's default ({fresh['dataset']['id']}), built-in motions, "
-                 f"{fresh.get('split', 'test')} split")
-        seq = fresh["orientation"].get("with_sequence_flips", {}).get("all") or fresh["orientation"]["all"]
-        mode = "pred+seq" if "pred+seq" in fresh["overall"] else "pred"
-        out.append(_target("fresh_orientation_z", where, f"orientation error Z ({mode})", seq["error_deg_z"],
-                           "<=", 15, "deg"))
-        out.append(_target("fresh_joints_pred", where, f"joints after the fit ({mode})",
-                           fresh["overall"][mode]["after_mm"], "<=", 70, "mm"))
-    if real is not None:
-        where = f"real capture ({real['masks']}, {real['n_cameras']} cameras)"
-        out.append(_target("real_subset_agreement_mm", where, "disjoint 4-camera subsets: mean per-joint distance",
-                           real["subsets"]["pairwise_mean_joint_distance_mm"], "<=", 40, "mm"))
-        out.append(_target("real_inside_hull_pct", where, f"fitted joints inside the {real['n_cameras']}-view hull",
-                           100 * real["all_views"]["joints_inside_hull"], ">=", 95, "%"))
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.targets", description=__doc__.split("\n")[0])
     ap.add_argument("--cmu", type=Path, help="evaluate report folder on the CMU default")
@@ -87,23 +106,21 @@ def main(argv=None) -> int:
     ap.add_argument("--real", type=Path, help="plausibility folder on the real capture")
     ap.add_argument("--out", type=Path, default=Path("bench/results/generalize.json"))
     a = ap.parse_args(argv)
-    targets = collect(_read(a.cmu, "pose.json"), _read(a.fresh, "pose.json"), _read(a.real, "plausibility.json"))
+    goals = collect(_read(a.cmu, "pose.json"), _read(a.fresh, "pose.json"), _read(a.real, "plausibility.json"))
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 check=False).stdout.strip() or None
     except OSError:
         commit = None
-    doc = {"benchmark": "issue 9 targets", "when": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-           "commit": commit, "reports": {k: str(v) for k, v in (("cmu", a.cmu), ("fresh", a.fresh), ("real", a.real))
-                                         if v is not None},
-           "before_source": BEFORE_SOURCE, "met": sum(t["met"] for t in targets), "of": len(targets),
-           "targets": targets}
+    doc = {"benchmark": "goals", "when": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"), "commit": commit,
+           "reports": {k: str(v) for k, v in (("cmu", a.cmu), ("fresh", a.fresh), ("real", a.real)) if v is not None},
+           "met": sum(g["met"] for g in goals), "of": len(goals), "goals": goals}
     from models.store.files import write_bytes_atomic
 
     write_bytes_atomic(a.out, (json.dumps(doc, indent=1) + "\n").encode())
-    for t in targets:
-        state = "met" if t["met"] else f"missed by {t['missed_by']:g} {t['unit']}"
-        print(f"{t['what']:<50} {t['before']!s:>7} -> {t['now']:>7g} {t['unit']:<3} ({t['target']}: {state})")
+    for g in goals:
+        state = "met" if g["met"] else f"missed by {g['missed_by']:g} {g['unit']}"
+        print(f"{g['what']:<50} {g['measured']:>7g} {g['unit']:<3} (goal {g['goal']}: {state})")
     print(f"wrote {a.out}")
     return 0
 
