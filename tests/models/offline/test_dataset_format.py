@@ -130,3 +130,80 @@ def test_rewriting_dataset_h5_never_writes_through_a_planted_temp_file_link(tmp_
     assert outside.read_text() == "keep me\n" and not (root / fmt.MERGED).is_symlink()
     with fmt.open_merged(root, man) as h:
         assert h["frames/subject"].shape[0] == sum(t["n_frames"] for t in man["tasks"])
+
+
+def _resigned(root, task, edit):
+    """Edit a shard in place (h5py, mode 'a') and put its new sha256 and size in the task, as a forger with
+    write access to the dataset would."""
+    import hashlib
+
+    with h5py.File(root / task["file"], "a") as h:
+        edit(h)
+    data = (root / task["file"]).read_bytes()
+    task.update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    return len(data)
+
+
+@pytest.mark.parametrize("n_voxels", ["kept", "forged"])
+def test_a_declared_billion_voxels_is_refused_before_any_read(tmp_path, n_voxels):
+    """(10^9, 3) int16 voxels in a ~30 KB file: the unwritten chunks would read as 6 GB of zeros."""
+    root, man = _tiny_dataset(tmp_path)
+    task = man["tasks"][0]
+
+    def edit(h):
+        del h["voxels/ijk"]
+        h.create_dataset("voxels/ijk", shape=(10**9, 3), dtype="int16", chunks=(65536, 3), compression="gzip")
+
+    size = _resigned(root, task, edit)
+    assert size < 100_000
+    if n_voxels == "forged":
+        task["n_voxels"] = 10**9
+    expect = "manifest's n_voxels is" if n_voxels == "kept" else r"at most 16777216 per frame x 2 frames"
+    with pytest.raises(fmt.ShardError, match=rf"{task['file']}: dataset 'voxels/ijk' declares 1000000000 rows, "
+                                             rf".*{expect}"):
+        fmt.open_shard(root, task)
+
+
+def test_declared_shapes_must_be_stored_and_agree_with_the_manifest(tmp_path):
+    root, man = _tiny_dataset(tmp_path)
+    task = dict(man["tasks"][0])
+    with fmt.open_shard(root, task) as h:                              # a valid shard passes
+        n = h["voxels/ijk"].shape[0]
+    assert n == task["n_voxels"]
+
+    def unwritten(h):          # as many rows as the manifest says, but the chunks never written
+        del h["voxels/label"]
+        h.create_dataset("voxels/label", shape=(n,), dtype="int8", chunks=(max(n // 4, 1),), compression="gzip")
+
+    t = dict(task)
+    _resigned(root, t, unwritten)
+    with pytest.raises(fmt.ShardError, match=r"dataset 'voxels/label' declares shape .* but stores 0 of its [45] "
+                                             r"chunks"):
+        fmt.open_shard(root, t)
+    with pytest.raises(fmt.ShardError, match=r"manifest n_frames 0: expected an integer in \[1, 100000\]"):
+        fmt.open_shard(root, {**t, "n_frames": 0})
+    root2, man2 = _tiny_dataset(tmp_path / "b")
+    t2 = dict(man2["tasks"][0])
+    with pytest.raises(fmt.ShardError, match=r"dataset 'frames/subject' declares shape \(2,\), expected 3 rows "
+                                             r"\(F, from the manifest's n_frames=3\)"):
+        fmt.open_shard(root2, {**t2, "n_frames": 3})
+
+    def lzf(h):
+        data = h["voxels/label"][:]
+        del h["voxels/label"]
+        h.create_dataset("voxels/label", data=data, chunks=(len(data),), compression="lzf")
+
+    _resigned(root2, t2, lzf)
+    with pytest.raises(fmt.ShardError, match=r"dataset 'voxels/label' uses HDF5 filter\(s\) \[32000\]"):
+        fmt.open_shard(root2, t2)
+
+
+def test_a_manifest_linked_out_of_the_dataset_is_refused(tmp_path):
+    from training.reader import DatasetError, open_dataset
+
+    root, man = _tiny_dataset(tmp_path)
+    (tmp_path / "elsewhere.json").write_text((root / fmt.MANIFEST).read_text())
+    (root / fmt.MANIFEST).unlink()
+    (root / fmt.MANIFEST).symlink_to(tmp_path / "elsewhere.json")
+    with pytest.raises(DatasetError, match=r"manifest.json: a symbolic link out of the dataset folder"):
+        open_dataset(root)
