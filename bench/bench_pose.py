@@ -2,13 +2,13 @@
 paths in the same run, and frames/s over a 100-frame sequence (with and without warm starts).
 
 Paths: ``compiled`` (the default pipeline), ``compiled_no_containment`` (the same without the fit's
-containment stage, ``FitConfig(alpha_hull=0)``: the pipeline before that stage existed) and the
-reference. Reference path: ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy
-mean-shift, scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own
-``predict_proba`` for the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder,
-the same steps) and ``models.estimators.forest.FlatForest``. Frames are interleaved between the paths (a load
-change on the shared machine hits both alike); the shape contexts and part probabilities of the two
-paths are compared bit for bit.
+containment stage, ``FitConfig(alpha_hull=0)``: what that stage costs) and the reference. Reference path:
+``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy mean-shift,
+scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own ``predict_proba`` for
+the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder, the same steps) and
+``models.estimators.forest.FlatForest``. Frames are interleaved between the paths (a load change on the
+shared machine hits both alike); the shape contexts and part probabilities of the two paths are compared
+bit for bit.
 
 Input: the body model's mean body posed by built-in motions (numpy skinning), silhouettes rendered with
 pyrender into the default 4-view rig at 640 x 480, carved at 15 mm (the paper's setting), 2000 samples.
@@ -178,8 +178,8 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             return e, oracle
 
         cams, frames = _scene(body, n_frames + 1)
-        # "compiled_no_containment": the fit without its containment stage (FitConfig.alpha_hull = 0), the
-        # pipeline as it was before the stage existed (issue 11's "same settings")
+        # "compiled_no_containment": the fit without its containment stage (FitConfig.alpha_hull = 0), which
+        # shows what that stage costs
         names = ("reference", "compiled", "compiled_no_containment")
         runs = _run_frames([make(True), make(False), make(False, containment=False)], body, cams, frames, trained)
         paths = {n: (t[1:], e[1:], h[1:], p[1:]) for n, (t, e, h, p) in zip(names, runs, strict=True)}  # 0: warm-up
