@@ -8,11 +8,17 @@ from __future__ import annotations
 import json
 import sys
 
+from models.errors import HullforgeError
+
 
 def _datasets_build(args) -> int:
     from datagen.dataset.build import build
     from datagen.dataset.config import load_config
 
+    if args.workers is not None and not 1 <= args.workers <= 1024:
+        raise HullforgeError(f"--workers: expected a number of processes in [1, 1024], found {args.workers}")
+    if args.max_tasks is not None and args.max_tasks < 1:
+        raise HullforgeError(f"--max-tasks: expected a number of shards >= 1, found {args.max_tasks}")
     config = load_config(args.config)
     summary = build(config, out=args.out, backend=args.backend, scheduler=args.scheduler,
                     workers=args.workers, progress=not args.quiet, max_tasks=args.max_tasks)
@@ -40,8 +46,16 @@ def _dataset_show(args) -> int:
 
 
 def _render_sheet(args) -> int:
+    from datagen.mocap.motions import BUILTIN
     from datagen.preview.contact_sheet import render_sheet
 
+    if args.frame < 0:
+        raise HullforgeError(f"--frame {args.frame}: expected a frame number >= 0")
+    for name, v in (("width", args.width), ("height", args.height)):
+        if not 16 <= v <= 4096:
+            raise HullforgeError(f"--{name} {v}: expected pixels in [16, 4096]")
+    if args.motion is not None and args.motion not in BUILTIN:
+        raise HullforgeError(f"--motion {args.motion!r}: expected one of {', '.join(BUILTIN)}")
     print(render_sheet(args.out, bvh=args.bvh, motion=args.motion, frame=args.frame, posing=args.posing,
                        backend=args.backend, width=args.width, height=args.height))
     return 0

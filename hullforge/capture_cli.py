@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 __all__ = ["register"]
 
 
@@ -18,8 +20,11 @@ def _import_calib(args) -> int:
     out = Path(args.out)
     rep = Path(args.report) if args.report else out.with_suffix(".report.json")
     masks = Path(args.masks)
-    check_outputs({"--out": out, "--report": rep},
-                  [Path(args.calib), *(sorted(masks.iterdir()) if masks.is_dir() else [])])
+    try:            # the paths are the user's flags: a clash is bad input
+        check_outputs({"--out": out, "--report": rep},
+                      [Path(args.calib), *(sorted(masks.iterdir()) if masks.is_dir() else [])])
+    except ValueError as exc:
+        raise HullforgeError(str(exc)) from None
     cams, report = import_calibration(Path(args.calib), masks, units=args.units, distortion=args.distortion)
     save_rig(out, cams)
     write_json_atomic(rep, report)
@@ -39,6 +44,10 @@ def _import_calib(args) -> int:
 def _plausibility(args) -> int:
     from training.plausibility import plausibility
 
+    if args.subset_size < 2:
+        raise HullforgeError(f"--subset-size {args.subset_size}: expected at least 2 cameras per subset")
+    if args.views < 1:
+        raise HullforgeError(f"--views {args.views}: expected at least 1 view in the picture")
     r = plausibility(Path(args.rig), Path(args.masks), Path(args.out), parts=args.parts, orientation=args.orientation,
                      artifacts=args.artifacts, subset_size=args.subset_size, views=args.views,
                      yaw_hypotheses=args.yaw_hypotheses)

@@ -1,9 +1,12 @@
 """``hullforge`` command line: a few verbs, each with ``--help``; heavy imports happen inside the verb.
 
-Errors: a bad input (any :class:`models.errors.HullforgeError` or ``ValueError``, a missing or
-unreadable file, a corrupt HDF5 file, an artifact error, an overflow) prints ``hullforge: error: <one
-line>`` on stderr and exits 2; an unexpected exception prints one line too and exits 1; ``--debug``
-(or ``HULLFORGE_DEBUG=1``) shows the traceback instead; Ctrl-C exits 130.
+Errors: exit 2 means the fix is on the user's side, exit 1 that it is in the code. A project error
+(:class:`models.errors.HullforgeError` and its subclasses: they name the file, the field and what was
+expected) prints ``hullforge: error: <one line>`` on stderr and exits 2; so does an OS error about a path
+the user named, or the disk being full (see :func:`is_user_error`). Anything else (a ``ValueError``,
+``KeyError``, ``MemoryError``... raised by a bug or by a library) is an internal error: ``hullforge:
+internal error: <Type>: <one line> (run with --debug for the traceback)``, exit 1. ``--debug`` (or
+``HULLFORGE_DEBUG=1``) prints the traceback before that line, with the same exit code; Ctrl-C exits 130.
 Logging: library modules log through ``logging.getLogger(__name__)``; ``-v`` shows INFO, ``-vv`` DEBUG,
 ``-q`` only errors (the default shows warnings). A verb's own ``--quiet`` (no progress bar) is separate.
 """
@@ -11,11 +14,13 @@ Logging: library modules log through ``logging.getLogger(__name__)``; ``-v`` sho
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
 import logging
 import os
 import sys
+import traceback
 from pathlib import Path
 
 EXIT_USER_ERROR = 2
@@ -106,24 +111,58 @@ def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
                         force=True)
 
 
-def _user_error_types() -> tuple[type, ...]:
-    """Exception types that mean "this input is wrong", not "this program is wrong"."""
-    types: list[type] = [ValueError, OSError, OverflowError, RuntimeError, EOFError, MemoryError]
-    for mod, name in (("models.store.artifacts", "ArtifactError"), ("pickle", "UnpicklingError"),
-                      ("zipfile", "BadZipFile"), ("tarfile", "TarError")):
-        module = sys.modules.get(mod)
-        if module is not None and isinstance(getattr(module, name, None), type):
-            types.append(getattr(module, name))
-    return tuple(types)
+#: OS errors about the filesystem itself: the user frees space or picks a writable place, whatever path.
+_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS})
+#: OS errors that are about one path: bad input when that path is one the user named (see is_user_error).
+_PATH_ERRNOS = frozenset({errno.ENOENT, errno.EISDIR, errno.ENOTDIR, errno.EACCES, errno.EPERM})
 
 
-def _from_h5py(exc: BaseException) -> bool:
-    tb = exc.__traceback__
-    while tb is not None:
-        if tb.tb_frame.f_globals.get("__name__", "").startswith("h5py"):
-            return True
-        tb = tb.tb_next
-    return False
+def user_paths(args: argparse.Namespace) -> list[Path]:
+    """Absolute forms of every string or path argument (flags, positionals, their defaults)."""
+    out: list[Path] = []
+    for value in vars(args).values():
+        for v in value if isinstance(value, (list, tuple)) else (value,):
+            if isinstance(v, (str, os.PathLike)) and str(v):
+                out.append(Path(os.path.abspath(os.fspath(v))))
+    return out
+
+
+def _about(filename: Path, named: Path) -> bool:
+    """``filename`` is ``named``, inside it, a folder it lives in, or the atomic-write temp file beside it."""
+    return (filename == named or named in filename.parents or filename in named.parents
+            or (filename.parent == named.parent and filename.name.startswith(f".{named.name}.")))
+
+
+def is_user_error(exc: BaseException, paths: list[Path] = ()) -> bool:
+    """True when the fix is the user's: exit 2 and one ``hullforge: error:`` line, not a bug report.
+
+    A :class:`~models.errors.HullforgeError` always is. Of the plain ``OSError`` s, a full disk, a quota or
+    a read-only filesystem always are, and a missing file, a folder where a file was expected (or the
+    reverse) and a permission refusal are when they concern a path the user named (``paths``: the
+    arguments, see :func:`user_paths`), a file inside it or the folder it should be in: ``--out
+    /root/x.json`` refused, ``--dataset data/tyni`` mistyped. The same errors on a path the program made
+    up (a module's data file, a name it derived) mean the code or the install is wrong: internal.
+    """
+    from models.errors import HullforgeError
+
+    if isinstance(exc, HullforgeError):
+        return True
+    if not isinstance(exc, OSError) or exc.errno is None:
+        return False
+    if exc.errno in _DISK_ERRNOS:
+        return True
+    if exc.errno not in _PATH_ERRNOS or exc.filename is None:
+        return False
+    names = [exc.filename] + ([exc.filename2] if exc.filename2 is not None else [])
+    files = [Path(os.path.abspath(os.fsdecode(n))) for n in names if isinstance(n, (str, bytes, os.PathLike))]
+    return any(_about(f, p) for f in files for p in paths)
+
+
+def user_message(exc: BaseException) -> str:
+    """The one line after ``hullforge: error:``; an ``OSError`` names its path first."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        return f"{os.fsdecode(exc.filename)}: {exc.strerror}"
+    return one_line(exc)
 
 
 def one_line(exc: BaseException) -> str:
@@ -159,14 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USER_ERROR
     except Exception as exc:  # noqa: BLE001 -- the one place every error becomes one line
         if debug:
-            raise
-        if isinstance(exc, _user_error_types()) or _from_h5py(exc):
-            print(f"hullforge: error: {one_line(exc)}", file=sys.stderr)
+            traceback.print_exc()
+        if is_user_error(exc, user_paths(args)):
+            print(f"hullforge: error: {user_message(exc)}", file=sys.stderr)
             return EXIT_USER_ERROR
         print(f"hullforge: internal error: {type(exc).__name__}: {one_line(exc)} "
-              "(a bug; rerun with --debug for the traceback)", file=sys.stderr)
+              "(run with --debug for the traceback)", file=sys.stderr)
         return EXIT_INTERNAL_ERROR
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -15,6 +15,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("pose", help="3D pose from silhouette PNGs (one frame or a sequence) with the "
@@ -52,13 +54,16 @@ def _smooth_arg(spec):
     try:
         vals = [int(v) for v in str(spec).split(",")]
     except ValueError:
-        raise ValueError(f"--smooth: expected WINDOW[,ORDER] integers, found {spec!r}") from None
+        raise HullforgeError(f"--smooth: expected WINDOW[,ORDER] integers, found {spec!r}") from None
     if len(vals) not in (1, 2):
-        raise ValueError(f"--smooth: expected WINDOW[,ORDER], found {spec!r}")
+        raise HullforgeError(f"--smooth: expected WINDOW[,ORDER], found {spec!r}")
     from models.pose.smoothing import DEFAULT_ORDER, savgol
 
     window, order = vals[0], vals[1] if len(vals) == 2 else DEFAULT_ORDER
-    savgol([0.0, 0.0, 0.0], window, order)           # validates window / order
+    try:
+        savgol([0.0, 0.0, 0.0], window, order)       # validates window / order
+    except ValueError as exc:
+        raise HullforgeError(f"--smooth {spec}: {exc}") from None
     return window, order
 
 
@@ -100,28 +105,32 @@ def _pose(args) -> int:
     from models.store.files import check_outputs
 
     if not (math.isfinite(args.fps) and args.fps > 0):
-        raise ValueError(f"--fps: expected a positive frame rate, found {args.fps}")
+        raise HullforgeError(f"--fps: expected a positive frame rate, found {args.fps}")
     if args.chunk < 1:
-        raise ValueError(f"--chunk: expected a number of frames >= 1, found {args.chunk}")
+        raise HullforgeError(f"--chunk: expected a number of frames >= 1, found {args.chunk}")
     if not (math.isfinite(args.max_turn) and 0 <= args.max_turn <= 36000):
-        raise ValueError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
+        raise HullforgeError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
     if not 0 <= args.seed < 2**63:
-        raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
+        raise HullforgeError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     cams = load_rig(Path(args.cameras))
     seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
     out = Path(args.out)
     if out.suffix.lower() == ".json":      # one frame: the result (and picture) must not replace an input
         map_file = [Path(args.camera_map)] if str(args.camera_map or "").lower().endswith(".json") else []
-        check_outputs({"--out": out, **({"--png": out.with_suffix(".png")} if args.png else {})},
-                      [Path(args.cameras), *map_file, *(f for frame in seq.files for f in frame)])
+        try:        # the paths are the user's flags: a clash is bad input
+            check_outputs({"--out": out, **({"--png": out.with_suffix(".png")} if args.png else {})},
+                          [Path(args.cameras), *map_file, *(f for frame in seq.files for f in frame)])
+        except ValueError as exc:
+            raise HullforgeError(str(exc)) from None
     smooth = _smooth_arg(args.smooth)
     est = PoseEstimator.load(orientation=args.orientation_model, parts=args.parts_model,
                              artifacts_root=args.artifacts, seed=args.seed)     # one frame: its voxel sample
     if out.suffix.lower() == ".json":
         if len(seq) != 1:
-            raise ValueError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")
+            raise HullforgeError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")
         if args.rerender or smooth:
-            raise ValueError("--rerender and --smooth write into an output folder: give --out a folder, not a .json")
+            raise HullforgeError("--rerender and --smooth write into an output folder: give --out a folder, "
+                                 "not a .json")
         print(f"wrote {run_pose(seq.read(0), cams, seq.names(0), out, png=args.png, est=est)}")
         return 0
     from models.pose.sequence import run_sequence

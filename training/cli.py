@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from models.errors import HullforgeError
+
 __all__ = ["register"]
 
 
@@ -31,6 +33,14 @@ def _json_dict(text: str) -> dict:
     return d
 
 
+def _check_dataset(flag: str, path) -> None:
+    """A dataset flag that names no dataset is the user's typo: say so before any model loads."""
+    p = Path(path)
+    if not (p / "manifest.json").is_file() and not (p.name == "manifest.json" and p.is_file()):
+        raise HullforgeError(f"{flag} {p}: no manifest.json there; expected a dataset folder (build one with "
+                             "'hullforge datasets build')")
+
+
 def _train(args) -> int:
     import time
 
@@ -39,15 +49,16 @@ def _train(args) -> int:
     from training.report import write_report
 
     if args.voxels_per_frame < 0:
-        raise ValueError(f"--voxels-per-frame: expected a number of voxels >= 0 (0 = all that fit), found "
-                         f"{args.voxels_per_frame}")
+        raise HullforgeError(f"--voxels-per-frame: expected a number of voxels >= 0 (0 = all that fit), found "
+                             f"{args.voxels_per_frame}")
     if not 0 <= args.seed < 2**63:
-        raise ValueError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
+        raise HullforgeError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     if not 1 <= args.workers <= 256:
-        raise ValueError(f"--workers: expected a number of processes in [1, 256], found {args.workers}")
+        raise HullforgeError(f"--workers: expected a number of processes in [1, 256], found {args.workers}")
     if args.backend == "dask" and not args.scheduler:
         print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
               file=sys.stderr)
+    _check_dataset("--dataset", args.dataset)
     t0 = time.perf_counter()
     ds = open_dataset(args.dataset)
     results = train(ds, args.models, max_memory=args.max_memory, backend=args.backend, scheduler=args.scheduler,
@@ -131,20 +142,24 @@ def _models_unpack(args) -> int:
 def _evaluate(args) -> int:
     import math
 
-    from training.pose_eval import evaluate
+    from training.pose_eval import EvalOptions, evaluate
 
     if args.max_frames is not None and args.max_frames < 1:       # 0 or -1 used to score one frame
-        raise ValueError(f"--max-frames: expected a number of frames >= 1, found {args.max_frames}")
+        raise HullforgeError(f"--max-frames: expected a number of frames >= 1, found {args.max_frames}")
     if not (math.isfinite(args.yaw_continuity) and args.yaw_continuity >= 0):
-        raise ValueError(f"--yaw-continuity: expected a finite score per radian >= 0, found {args.yaw_continuity}")
+        raise HullforgeError(f"--yaw-continuity: expected a finite score per radian >= 0, found {args.yaw_continuity}")
     if not (math.isfinite(args.max_turn) and 0 <= args.max_turn <= 36000):
-        raise ValueError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
-    res = evaluate(Path(args.dataset), parts=args.parts, orientation=args.orientation, split=args.split,
-                   artifacts=args.artifacts, report=Path(args.report) if args.report else None,
-                   calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
-                   save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
-                   yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity,
-                   bvh_dir=_bvh_dir(args), max_turn_deg_s=args.max_turn)
+        raise HullforgeError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
+    _check_dataset("--dataset", args.dataset)
+    if args.calibrate_on:
+        _check_dataset("--calibrate-on", args.calibrate_on)
+    res = evaluate(Path(args.dataset), EvalOptions(
+        parts=args.parts, orientation=args.orientation, split=args.split,
+        artifacts=args.artifacts, report=Path(args.report) if args.report else None,
+        calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
+        save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
+        yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity,
+        bvh_dir=_bvh_dir(args), max_turn_deg_s=args.max_turn))
     m, cal = res["models"], res["calibration"]
     print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
           f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"

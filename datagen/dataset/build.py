@@ -33,7 +33,8 @@ import numpy as np
 
 from datagen.dataset import manifest as mf
 from datagen.dataset import rigs
-from datagen.dataset.config import DatasetConfig, check_plan_size
+from datagen.dataset.config import ConfigError, DatasetConfig, check_plan_size
+from models.errors import HullforgeError
 from models.offline import dataset_format as fmt
 from models.store.names import UnsafeNameError, check_name, path_under
 
@@ -235,8 +236,9 @@ def plan(config: DatasetConfig, workers: int = 1) -> tuple[list[dict], dict, dic
     ``workers``: processes that list the BVH files (``list_sequences``)."""
     seqs, errors = list_sequences(config, workers)
     if not seqs:
-        raise RuntimeError(f"dataset {config.name}: no usable motion under {config.resolved_motion_source()}"
-                           f" ({len(errors)} errors: {errors[:3]})")
+        raise ConfigError(config.source_path or "<dict>", "motions.source", "a folder with usable BVH files, "
+                          f"'builtin' or 'auto' ({len(errors)} errors: {errors[:3]})",
+                          config.resolved_motion_source())
     families = {q: v["family"] for q, v in seqs.items() if "family" in v}
     seq_split = mf.split_sequences(list(seqs), config.motions.sequence_split, config.seed,
                                    families=families if len(families) == len(seqs) else None)
@@ -285,8 +287,8 @@ def _refuse_foreign_files(folder: Path) -> None:
         return
     for p in sorted(folder.iterdir()):
         if p.name != LOCK_NAME and not (p.name.startswith(".") and p.name.endswith(".tmp")):
-            raise ValueError(f"{folder}: not a dataset folder (no {fmt.MANIFEST}, no {fmt.SHARD_DIR}/) and not "
-                             f"empty ({p.name}); building would replace files in it: choose a new or empty --out")
+            raise fmt.DatasetError(f"{folder}: not a dataset folder (no {fmt.MANIFEST}, no {fmt.SHARD_DIR}/) and not "
+                                   f"empty ({p.name}); building would replace files in it: choose a new or empty --out")
 
 
 def _cameras(config: DatasetConfig):
@@ -527,14 +529,14 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
     max_tasks: build at most this many of the missing shards (the first in plan order); the rest stay
     missing and a later build makes them."""
     if max_tasks is not None and max_tasks < 1:
-        raise ValueError(f"build: max_tasks must be >= 1, got {max_tasks}")
+        raise HullforgeError(f"--max-tasks: expected a number of shards >= 1, found {max_tasks}")
     from models.offline.folder_lock import folder_lock
 
     try:  # the name goes into the manifest (readers refuse an unsafe one) and names the default folder
         name = check_name("dataset name", config.name)
         folder = Path(out) if out else path_under("data", name)
     except UnsafeNameError as exc:
-        raise ValueError(f"dataset config: field 'name': {exc}") from None
+        raise ConfigError(config.source_path or "<dict>", "name", f"a safe name ({exc})") from None
     folder.mkdir(parents=True, exist_ok=True)
     # One build per folder: the read-check-write of the manifest, the stray clean-up and every shard
     # write happen under the lock, so two builds never mix (the second refuses, naming the first).
@@ -562,13 +564,13 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
         log.warning("motion skipped: %s", e)
     old = mf.read_manifest(folder)
     if old is not None and old.get("config_sha256") != config.sha256():
-        raise ValueError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
-                         "choose another --out or delete the folder")
+        raise fmt.DatasetError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
+                               "choose another --out or delete the folder")
     old_body = (old or {}).get("versions", {}).get("body_model_sha256")
     if old_body and old_body != body.card.get("sha256"):
-        raise ValueError(f"{folder}: its shards were made with body model {old_body[:12]}, the current one is "
-                         f"{str(body.card.get('sha256'))[:12]}; resuming would mix bodies. Choose another --out, "
-                         "delete the folder, or set body_model in the config to the old artifact")
+        raise fmt.DatasetError(f"{folder}: its shards were made with body model {old_body[:12]}, the current one is "
+                               f"{str(body.card.get('sha256'))[:12]}; resuming would mix bodies. Choose another "
+                               "--out, delete the folder, or set body_model in the config to the old artifact")
     known = {t["key"]: t for t in (old or {}).get("tasks", [])}
     manifest = mf.new_manifest(config, body.card, split, tasks, seqs)
     save_rig(folder / mf.RIG, _cameras(config))

@@ -510,9 +510,9 @@ def config_path(name_or_path: str | os.PathLike) -> Path:
         if packaged.exists():
             return packaged
         names = sorted(q.stem for q in CONFIG_DIR.glob("*.toml"))
-        raise FileNotFoundError(f"dataset config {name_or_path!r}: not a file and not one of {names}")
+        raise ConfigError(name_or_path, "<file>", f"a TOML file or one of the packaged configs {names}", "not found")
     if not p.exists():
-        raise FileNotFoundError(f"dataset config {p}: file not found")
+        raise ConfigError(p, "<file>", "an existing TOML file", "not found")
     return p
 
 

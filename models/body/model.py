@@ -77,7 +77,7 @@ def find_body_model(root: str | Path | None = None, version: str = "latest") -> 
     try:
         path, _ = artifacts.locate(NAME, version, root)
     except artifacts.ArtifactNotFoundError:
-        raise FileNotFoundError(
+        raise artifacts.ArtifactNotFoundError(
             f"no body model under {artifacts.resolve_root(root) / NAME}; build one with `hullforge body build`"
         ) from None
     return path.parent

@@ -1,4 +1,5 @@
-"""``hullforge`` error handling: every project error is one ``hullforge: error:`` line and exit 2."""
+"""``hullforge`` error handling: a project error (or an OS error on the user's path, a full disk) is one
+``hullforge: error:`` line and exit 2; anything else is one ``internal error`` line and exit 1."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 import hullforge.cli as cli
+from models.errors import HullforgeError
 from models.hull.camera import save_rig
 from models.offline.camera_rigs import default_rig
 from tests import shared_paths
@@ -37,6 +39,31 @@ def _artifact_error():
     return ArtifactError("model card parts_rf/v0001/card.json: sha256 mismatch")
 
 
+def _project_errors():
+    """One instance of every project error class a verb can raise, each with a one-line message."""
+    from datagen.dataset.config import ConfigError
+    from datagen.mocap.retarget import RetargetError
+    from models.fit.skeleton_fit import JointLimitsError
+    from models.offline.folder_lock import FolderLockedError
+    from models.store.artifacts import ArtifactNotFoundError
+
+    return [ConfigError("x.toml", "seed", "a non-negative integer", -1), _artifact_error(),
+            ArtifactNotFoundError("no artifact parts_rf under artifacts/"), JointLimitsError("limits.json: field 'x'"),
+            RetargetError("walk.bvh: unknown naming scheme"), FolderLockedError("data/tiny: locked by pid 7"),
+            HullforgeError("first line\nsecond line\n  third")]
+
+
+@pytest.mark.parametrize("i", range(7))
+def test_project_errors_are_one_line_exit_2(monkeypatch, capsys, i):
+    exc = _project_errors()[i]
+    code, err = _run(monkeypatch, capsys, exc)
+    assert code == 2, err
+    assert err.startswith("hullforge: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err and len(err) > len("hullforge: error: x\n")
+    if i == 6:
+        assert err == "hullforge: error: first line; second line; third\n"
+
+
 def _h5py_key_error(tmp_path):
     import h5py
 
@@ -50,43 +77,159 @@ def _h5py_key_error(tmp_path):
     return verb
 
 
-def _h5py_garbage(tmp_path):
-    import h5py
-
-    p = tmp_path / "bad.h5"
-    p.write_bytes(b"\x89HDF\r\n\x1a\n" + os.urandom(512))
-    return lambda args: h5py.File(p, "r")
-
-
-@pytest.mark.parametrize("make", [
-    lambda t: ValueError("dataset config x.toml: field 'seed': expected an integer"),
-    lambda t: FileNotFoundError(2, "No such file or directory", "/nope/rig.json"),
-    lambda t: PermissionError(13, "Permission denied", "/root/x"),
-    lambda t: OverflowError("int too large to convert to float"),
-    lambda t: RuntimeError("dataset tiny: no usable motion"),
-    lambda t: MemoryError(),
-    lambda t: ValueError("first line\nsecond line\n  third"),
-    lambda t: _artifact_error(),
-    _h5py_key_error,
-    _h5py_garbage,
-], ids=["value", "missing", "permission", "overflow", "runtime", "memory", "multiline", "artifact",
-        "h5py_key", "h5py_garbage"])
-def test_project_errors_are_one_line_exit_2(monkeypatch, capsys, tmp_path, make):
+@pytest.mark.parametrize("make, kind", [
+    (lambda t: ValueError("dataset config x.toml: field 'seed': expected an integer"), "ValueError"),
+    (lambda t: RuntimeError("dataset tiny: no usable motion"), "RuntimeError"),
+    (lambda t: MemoryError(), "MemoryError"),
+    (lambda t: OverflowError("int too large to convert to float"), "OverflowError"),
+    (lambda t: ZeroDivisionError("division by zero"), "ZeroDivisionError"),
+    (lambda t: KeyError("voxels/label"), "KeyError"),
+    (lambda t: FileNotFoundError(2, "No such file or directory", "/usr/share/hullforge/limits.json"),
+     "FileNotFoundError"),
+    (lambda t: FileNotFoundError("a message, no path"), "FileNotFoundError"),
+    (_h5py_key_error, "KeyError"),
+], ids=["value", "runtime", "memory", "overflow", "zero", "key", "unnamed_path", "no_errno", "h5py_key"])
+def test_library_and_builtin_errors_are_internal_exit_1(monkeypatch, capsys, tmp_path, make, kind):
+    """Not a project error and not about a path the user named: the code (or a library) is wrong."""
     code, err = _run(monkeypatch, capsys, make(tmp_path))
-    assert code == 2, err
-    assert err.startswith("hullforge: error: ") and err.count("\n") == 1, err
-    assert "Traceback" not in err and len(err) > len("hullforge: error: x\n")
+    assert code == 1, err
+    assert err.startswith(f"hullforge: internal error: {kind}: ") and err.count("\n") == 1, err
+    assert err.endswith("(run with --debug for the traceback)\n") and "Traceback" not in err
+
+
+def _raise(exc):
+    def verb(args):
+        raise exc
+    return verb
+
+
+@pytest.mark.parametrize("errno_, exc_type, where, code", [
+    (2, FileNotFoundError, "named", 2),           # the path the user gave does not exist
+    (2, FileNotFoundError, "inside", 2),          # a file the verb expects inside the user's folder
+    (21, IsADirectoryError, "named", 2),
+    (13, PermissionError, "named", 2),
+    (13, PermissionError, "tempfile", 2),         # the atomic write's temp file beside the user's --out
+    (13, PermissionError, "parent", 2),           # the folder the user's --out should go in
+    (13, PermissionError, "elsewhere", 1),        # a path the program made up
+    (28, OSError, "elsewhere", 2),                # disk full: wherever it happens, the user frees space
+    (30, OSError, "elsewhere", 2),                # read-only filesystem
+    (5, OSError, "named", 1),                     # EIO: the hardware or the code, not a flag to fix
+])
+def test_os_errors_on_the_users_paths_are_bad_input(monkeypatch, capsys, tmp_path, errno_, exc_type, where, code):
+    out = tmp_path / "pics" / "parts.png"
+    path = {"named": out, "inside": out / "card.json", "tempfile": out.parent / ".parts.png.k2j3.tmp",
+            "parent": out.parent, "elsewhere": Path("/usr/lib/hullforge/data.bin")}[where]
+    exc = exc_type(errno_, os.strerror(errno_), str(path))
+    monkeypatch.setattr(cli, "_body_picture", _raise(exc))
+    got = cli.main(["body", "picture", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert got == code and err.count("\n") == 1, err
+    if code == 2:
+        assert err == f"hullforge: error: {path}: {os.strerror(errno_)}\n"
+    else:
+        assert err.startswith(f"hullforge: internal error: {exc_type.__name__}: ")
 
 
 def test_bug_is_one_line_exit_1_and_debug_shows_traceback(monkeypatch, capsys):
     code, err = _run(monkeypatch, capsys, TypeError("unsupported operand"))
     assert code == 1 and err.startswith("hullforge: internal error: TypeError: unsupported operand")
     assert err.count("\n") == 1 and "--debug" in err
-    with pytest.raises(TypeError):
-        _run(monkeypatch, capsys, TypeError("x"), argv=("--debug", "body", "fetch"))
+    code, err = _run(monkeypatch, capsys, TypeError("x"), argv=("--debug", "body", "fetch"))
+    assert code == 1 and err.startswith("Traceback (most recent call last):") and 'raise exc' in err
+    assert err.endswith("hullforge: internal error: TypeError: x (run with --debug for the traceback)\n")
     monkeypatch.setenv("HULLFORGE_DEBUG", "1")
-    with pytest.raises(ValueError):
-        _run(monkeypatch, capsys, ValueError("x"))
+    code, err = _run(monkeypatch, capsys, HullforgeError("bad flag"))
+    assert code == 2 and "Traceback" in err and err.endswith("hullforge: error: bad flag\n")
+
+
+def _tiny_config(tmp_path) -> Path:
+    from datagen.dataset.config import CONFIG_DIR
+
+    p = tmp_path / "mine.toml"
+    p.write_text((CONFIG_DIR / "tiny.toml").read_text())
+    return p
+
+
+@pytest.mark.parametrize("patch, kind", [
+    (("tomllib", "loads", ValueError("bug in the parser")), "ValueError: bug in the parser"),
+    (("math", "isfinite", ZeroDivisionError("division by zero")), "ZeroDivisionError: division by zero"),
+])
+def test_a_library_failing_inside_a_real_verb_is_internal(monkeypatch, capsys, tmp_path, patch, kind):
+    """A library function that raises (a bug, not the user's input) inside ``datasets build``: exit 1,
+    one line; ``--debug`` shows where."""
+    import importlib
+
+    module, name, exc = patch
+
+    def broken(*a, **kw):
+        raise exc
+
+    monkeypatch.setattr(importlib.import_module(module), name, broken)
+    cfg = _tiny_config(tmp_path)
+    argv = ["datasets", "build", "--config", str(cfg), "--out", str(tmp_path / "ds")]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err == f"hullforge: internal error: {kind} (run with --debug for the traceback)\n"
+    assert cli.main(["--debug", *argv]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "datagen/dataset/config.py" in err and not (tmp_path / "ds").exists()
+
+
+def test_a_bad_config_in_a_real_verb_is_bad_input(capsys, tmp_path):
+    cfg = _tiny_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("seed = 7", "seed = -3"))
+    argv = ["datasets", "build", "--config", str(cfg), "--out", str(tmp_path / "ds")]
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err == (f"hullforge: error: dataset config {cfg}: field 'seed': expected a "
+                                       "non-negative integer, got -3\n")
+    assert cli.main(["datasets", "build", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert capsys.readouterr().err == (f"hullforge: error: dataset config {tmp_path / 'nope.toml'}: field "
+                                       "'<file>': expected an existing TOML file, got 'not found'\n")
+    assert cli.main(["train", "--dataset", str(tmp_path / "nowhere")]) == 2
+    assert f"--dataset {tmp_path / 'nowhere'}: no manifest.json there" in capsys.readouterr().err
+
+
+def _project_modules() -> list[str]:
+    names = []
+    for pkg in ("models", "datagen", "training", "hullforge"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            if rel.name == "__main__":          # importing it runs the program
+                continue
+            names.append(".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts))
+    return names
+
+
+#: Exception classes that are signals between two functions of the project, never an error a user sees: each
+#: is caught by its one caller (the reason says where).
+SIGNALS = {"models.hull.camera._DuplicateKey": "json hook signal, load_rig turns it into RigError",
+           "models.estimators.forest.LeafValuesNotCounts": "PartClassifier catches it and keeps scikit-learn's "
+                                                           "own tree walk"}
+
+
+def test_every_project_exception_derives_from_the_base():
+    """Walk every module: an exception class defined in the project is a HullforgeError (warnings aside)."""
+    import importlib
+    import inspect
+
+    seen, bad = set(), []
+    for name in _project_modules():
+        module = importlib.import_module(name)
+        for obj_name, obj in vars(module).items():
+            if not (inspect.isclass(obj) and issubclass(obj, Exception) and obj.__module__ == name):
+                continue
+            qual = f"{name}.{obj_name}"
+            seen.add(qual)
+            if issubclass(obj, Warning) or qual in SIGNALS:
+                continue
+            if not issubclass(obj, HullforgeError):
+                bad.append(qual)
+    assert not bad, f"not derived from models.errors.HullforgeError: {bad}"
+    assert set(SIGNALS) <= seen
+    assert {"datagen.dataset.config.ConfigError", "models.fit.skeleton_fit.JointLimitsError",
+            "datagen.mocap.retarget.RetargetError", "models.offline.folder_lock.FolderLockedError",
+            "models.store.artifacts.ArtifactNotFoundError", "datagen.body.assets.AssetError"} <= seen
+    assert len(seen) >= 25
 
 
 def test_keyboard_interrupt_exits_130(monkeypatch, capsys):
@@ -182,7 +325,7 @@ def test_pose_checks_chunk_and_seed_and_one_frame_uses_the_seed(monkeypatch, cap
 
     def fake_load(*a, **kw):
         seen.update(kw)
-        raise ValueError("stop here")
+        raise HullforgeError("stop here")
 
     monkeypatch.setattr(PoseEstimator, "load", staticmethod(fake_load))
     base = ["pose", "--silhouettes", str(tmp_path), "--cameras", str(rig), "--out", str(tmp_path / "p.json")]

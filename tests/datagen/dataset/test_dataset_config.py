@@ -56,7 +56,8 @@ def test_errors_name_file_field_and_expectation(over, field, expected):
 
 
 def test_unknown_name_and_bad_toml(tmp_path):
-    with pytest.raises(FileNotFoundError, match="not one of"):
+    with pytest.raises(ConfigError, match=r"config no_such_config: field '<file>': expected a TOML file or one of the "
+                                          r"packaged configs \['default', 'full', 'tiny'\], got 'not found'"):
         load_config("no_such_config")
     bad = tmp_path / "bad.toml"
     bad.write_text("name = [")
