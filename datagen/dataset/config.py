@@ -5,6 +5,18 @@ descriptors, renderer, seed); inner code trusts it. Errors name the file, the fi
 expected. ``load_config("default")`` reads the packaged ``datagen/dataset/configs/default.toml``; any other
 argument is a path. ``to_dict`` is the canonical resolved form stored in the manifest (its sha256 is
 the dataset id), so two configs that resolve to the same dict make the same dataset.
+
+A config extends another (top-level ``extends``): a key it omits takes the base's value. Without
+``extends`` the base is the packaged ``default``, so a user's small config (a name, a subject count, a
+rig) gets the wide training world that ``default.toml`` switches on (mirror, yaw, drift, start spread,
+jittered and ring rigs) rather than the dataclass defaults, where every one of those is off and the
+models would learn a narrow world nobody asked for. ``extends = "none"`` is the way to say "only what I
+write, the rest at the field defaults" (the packaged ``default`` and ``tiny`` do so: the root of the
+chain, and a test fixture whose bytes must not follow changes to the default); ``extends = "full"`` or
+a path (relative to the config's folder) layers on another config. Implicit-default was chosen over
+requiring ``extends``: a required key would fail every existing small config, and an optional one that
+defaults to "none" leaves the silent narrow world in place. Which world applied, and which keys came
+from the base, are recorded beside the config (``world_summary``, in the manifest and ``dataset inspect``).
 """
 
 from __future__ import annotations
@@ -15,7 +27,7 @@ import math
 import os
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from datagen.frame.noise import NoiseConfig
@@ -145,13 +157,15 @@ class DatasetConfig:
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     jobs: JobsConfig = field(default_factory=JobsConfig)
     source_path: str = ""  # where it was read from (not part of the identity)
+    extends: tuple = ()    # the bases applied, nearest first ("default", ...); () = none (not identity)
+    inherited: tuple = ()  # dotted keys whose values came from a base, sorted (not identity)
 
     def to_dict(self) -> dict:
-        """Canonical JSON-able dict (the manifest's ``config``); excludes ``source_path`` and ``jobs``,
-        which do not change any byte of the data."""
+        """Canonical JSON-able dict (the manifest's ``config``); excludes ``source_path``, ``extends``,
+        ``inherited`` and ``jobs``, which do not change any byte of the data."""
         d = asdict(self)
-        d.pop("source_path")
-        d.pop("jobs")
+        for key in ("source_path", "extends", "inherited", "jobs"):
+            d.pop(key)
         d["carve"]["bounds"] = [list(map(float, b)) for b in self.carve.bounds]
         d["noise"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["noise"].items()}
         d["camera"] = {k: json.loads(json.dumps(v)) for k, v in d["camera"].items()}  # tuples as lists
@@ -345,17 +359,103 @@ def _split_table(d: dict, path, name: str, kind: type) -> dict:
     return {k: kind(d[k]) for k in SPLITS}
 
 
+TOP_KEYS = frozenset({"extends", "name", "seed", "renderer", "store_silhouettes", "body_model", "subjects",
+                      "motions", "camera", "carve", "noise", "descriptors", "jobs"})
+DEFAULT_BASE = "default"   # what a config without ``extends`` layers on
+NO_BASE = "none"           # ``extends = "none"``: omitted keys take the dataclass field defaults
+MAX_EXTENDS_DEPTH = 8
+#: The training world's keys (``datagen.dataset.build`` applies them per subject and sequence).
+WORLD_KEYS = ("motions.mirror", "motions.yaw_range_deg", "motions.yaw_drift_deg_per_s", "motions.start_spread_m",
+              "camera.jitter_position_m", "camera.jitter_height_m", "camera.jitter_aim_deg", "camera.jitter_focal",
+              "camera.ring_probability", "camera.ring_cameras", "camera.ring_radius_m", "camera.ring_height_m",
+              "camera.sizes")
+
+
+def _base_path(ref, path) -> Path:
+    """The file ``extends = ref`` names: a bare name is a packaged config (whatever the current folder
+    holds); anything else is a TOML path, relative to the extending file's folder."""
+    expected = f"a packaged config name {sorted(q.stem for q in CONFIG_DIR.glob('*.toml'))}, a TOML path or {NO_BASE!r}"
+    if not isinstance(ref, str) or not ref or len(ref) > MAX_STRING_LEN:
+        raise ConfigError(path, "extends", expected, ref)
+    if "/" not in ref and os.sep not in ref and not ref.endswith(".toml"):
+        p = CONFIG_DIR / f"{ref}.toml"
+    else:
+        p = Path(ref).expanduser()
+        here = Path(str(path)).parent
+        p = p if p.is_absolute() or not Path(str(path)).is_file() else here / p
+    if not p.is_file():
+        raise ConfigError(path, "extends", expected, ref)
+    return p
+
+
+def _merge(base: dict, doc: dict) -> tuple[dict, list[str]]:
+    """``doc`` over ``base``, table by table (a table's keys replace the base's one by one; a list or an
+    inline table such as ``subjects.split`` is one value). ``name`` and ``extends`` are never inherited.
+    Returns the merged document and the dotted keys taken from ``base``."""
+    out, inherited = {}, []
+    for key in sorted(set(base) | set(doc)):
+        if key in ("name", "extends") and key not in doc:
+            continue
+        if key not in doc:
+            out[key] = base[key]
+            inherited += ([f"{key}.{k}" for k in base[key]] if isinstance(base[key], dict) else [key])
+        elif isinstance(doc[key], dict) and isinstance(base.get(key), dict):
+            out[key] = {**base[key], **doc[key]}
+            inherited += [f"{key}.{k}" for k in base[key] if k not in doc[key]]
+        else:
+            out[key] = doc[key]
+    return out, inherited
+
+
+def resolve_extends(doc: dict, path="<dict>", _seen: tuple = ()) -> tuple[dict, tuple, tuple]:
+    """(document with its bases merged in, the bases applied nearest first, the dotted keys they gave).
+
+    Each base is validated under its own file name first, so an error in it names that file."""
+    ref = doc.get("extends", DEFAULT_BASE)
+    if ref == NO_BASE:
+        return {k: v for k, v in doc.items() if k != "extends"}, (), ()
+    base_file = _base_path(ref, path)
+    key = str(base_file.resolve())
+    if key in _seen or len(_seen) >= MAX_EXTENDS_DEPTH:
+        raise ConfigError(path, "extends", f"a chain of at most {MAX_EXTENDS_DEPTH} configs without a cycle",
+                          ref)
+    base_doc = _read_toml(base_file)
+    base, chain, _ = resolve_extends(base_doc, base_file, (*_seen, key))
+    _validate(base, base_file, base_doc.get("name", base_file.stem))
+    merged, inherited = _merge(base, doc)
+    merged.pop("extends", None)
+    return merged, (ref, *chain), tuple(sorted(inherited))
+
+
 def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
-    """Validate a parsed TOML document (see ``datagen/dataset/configs/default.toml`` for every field)."""
-    top = {"name", "seed", "renderer", "store_silhouettes", "body_model", "subjects", "motions", "camera",
-           "carve", "noise", "descriptors", "jobs"}
+    """Validate a parsed TOML document (see ``datagen/dataset/configs/default.toml`` for every field),
+    after merging in the config it ``extends`` (the packaged default unless it says otherwise)."""
     if not isinstance(doc, dict):
         raise ConfigError(path, "<toml>", "a table of fields", type(doc).__name__)
-    unknown = sorted(set(doc) - top)
-    if unknown:
-        raise ConfigError(path, unknown[0], f"one of {sorted(top)}", "unknown key")
-    _check_finite(doc, path)
+    _check_top(doc, path)
+    merged, chain, inherited = resolve_extends(doc, path)
     name = doc.get("name", Path(str(path)).stem)
+    cfg = _validate(merged, path, name)
+    return replace(cfg, extends=chain, inherited=inherited)
+
+
+def _check_top(doc: dict, path) -> None:
+    unknown = sorted(set(doc) - TOP_KEYS)
+    if unknown:
+        raise ConfigError(path, unknown[0], f"one of {sorted(TOP_KEYS)}", "unknown key")
+    _check_finite(doc, path)
+
+
+def _validate(doc: dict, path, name) -> DatasetConfig:
+    """One fully merged document -> a checked ``DatasetConfig`` (keys it lacks: the field defaults)."""
+    _check_top(doc, path)
+    top = _top_fields(doc, path, name)
+    return DatasetConfig(**top, subjects=_subjects(doc, path), motions=_motions(doc, path),
+                         camera=_camera(doc, path), carve=_carve(doc, path), noise=_noise(doc, path),
+                         descriptors=_descriptors(doc, path), jobs=_jobs(doc, path), source_path=str(path))
+
+
+def _top_fields(doc: dict, path, name) -> dict:
     if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         raise ConfigError(path, "name", "a non-empty string without slashes or spaces (letters, digits, "
                           "'.', '_', '-'; not starting with '.' or '-'; <= 128 characters)", name)
@@ -372,7 +472,10 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     body_model = doc.get("body_model", "")
     if not isinstance(body_model, str):
         raise ConfigError(path, "body_model", "a path string ('' = latest)", body_model)
+    return {"name": name, "seed": seed, "renderer": renderer, "store_silhouettes": sil, "body_model": body_model}
 
+
+def _subjects(doc: dict, path) -> SubjectsConfig:
     subjects = _typed(SubjectsConfig, _section(doc, "subjects", path), "subjects", path)
     _check_limits(path, "subjects.count", subjects.count)
     split = _split_table(subjects.split, path, "subjects.split", int)
@@ -380,8 +483,10 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
         raise ConfigError(path, "subjects.split", f"counts summing to subjects.count = {subjects.count}", split)
     if not 0 < subjects.shape_bound <= 3:
         raise ConfigError(path, "subjects.shape_bound", "a number in (0, 3] (sigmas)", subjects.shape_bound)
-    subjects = SubjectsConfig(subjects.count, split, subjects.shape_bound)
+    return SubjectsConfig(subjects.count, split, subjects.shape_bound)
 
+
+def _motions(doc: dict, path) -> MotionsConfig:
     motions = _typed(MotionsConfig, _section(doc, "motions", path), "motions", path)
     _check_section_limits(path, "motions", motions)
     seq_split = _split_table(motions.sequence_split, path, "motions.sequence_split", float)
@@ -405,16 +510,20 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     if motions.max_frames_per_sequence < 0:
         raise ConfigError(path, "motions.max_frames_per_sequence", "an integer >= 0 (0 = all)",
                           motions.max_frames_per_sequence)
-    motions = MotionsConfig(**{**asdict(motions), "sequence_split": seq_split})
+    return MotionsConfig(**{**asdict(motions), "sequence_split": seq_split})
 
+
+def _camera(doc: dict, path) -> CameraConfig:
     camera = _typed(CameraConfig, _section(doc, "camera", path), "camera", path)
     if not camera.rig:
         raise ConfigError(path, "camera.rig", "a rig name or path", camera.rig)
     if not (16 <= camera.width <= 4096 and 16 <= camera.height <= 4096):
         raise ConfigError(path, "camera.width/height", "integers in [16, 4096] pixels",
                           (camera.width, camera.height))
-    camera = _check_camera(camera, path)
+    return _check_camera(camera, path)
 
+
+def _carve(doc: dict, path) -> CarveConfig:
     carve = _typed(CarveConfig, _section(doc, "carve", path), "carve", path)
     try:
         b = tuple(tuple(float(x) for x in row) for row in carve.bounds)
@@ -431,8 +540,10 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
     if cells > MAX_GRID_CELLS_PER_AXIS:
         raise ConfigError(path, "carve.bounds", f"at most {MAX_GRID_CELLS_PER_AXIS} voxels of carve.voxel_size "
                           "along each axis", carve.bounds)
-    carve = CarveConfig(carve.voxel_size, b)
+    return CarveConfig(carve.voxel_size, b)
 
+
+def _noise(doc: dict, path) -> NoiseConfig:
     noise_sec = dict(_section(doc, "noise", path))
     noise_fields = {f.name: f for f in fields(NoiseConfig)}
     noise_defaults = NoiseConfig()
@@ -451,27 +562,68 @@ def config_from_dict(doc: dict, path="<dict>") -> DatasetConfig:
             raise ConfigError(path, f"noise.{k}", "a number", v)
         _check_limits(path, f"noise.{k}", noise_sec[k])
     try:
-        noise = NoiseConfig(**noise_sec)
+        return NoiseConfig(**noise_sec)
     except TypeError:
         raise ConfigError(path, "noise", f"fields of NoiseConfig {[f.name for f in fields(NoiseConfig)]}",
                           sorted(noise_sec)) from None
     except ValueError as exc:
         raise ConfigError(path, "noise", str(exc)) from None
 
+
+def _descriptors(doc: dict, path) -> DescriptorConfig:
     desc_sec = _section(doc, "descriptors", path)
     for k, v in desc_sec.items():
         _check_limits(path, f"descriptors.{k}", v)
     try:
-        descriptors = DescriptorConfig.from_dict(desc_sec)
+        return DescriptorConfig.from_dict(desc_sec)
     except (TypeError, ValueError) as exc:
         raise ConfigError(path, "descriptors", str(exc)) from None
+
+
+def _jobs(doc: dict, path) -> JobsConfig:
     jobs = _typed(JobsConfig, _section(doc, "jobs", path), "jobs", path)
     if jobs.workers < 1 or jobs.tasks_per_worker < 1:
         raise ConfigError(path, "jobs", "workers >= 1 and tasks_per_worker >= 1", asdict(jobs))
     _check_section_limits(path, "jobs", jobs)
-    return DatasetConfig(name=name, seed=seed, renderer=renderer, store_silhouettes=sil, body_model=body_model,
-                         subjects=subjects, motions=motions, camera=camera, carve=carve, noise=noise,
-                         descriptors=descriptors, jobs=jobs, source_path=str(path))
+    return jobs
+
+
+def world_summary(config: dict, extends=None, inherited=None) -> dict:
+    """Which training world a resolved config (``DatasetConfig.to_dict()``, as in a manifest) applies: its
+    world keys, a word for it ("wide": mirror, a full-circle yaw, a start spread and varied rigs all on;
+    "narrow": all off; else "partial"), and, when known, the bases and which world keys came from them."""
+    values = {k: config.get(k.split(".")[0], {}).get(k.split(".")[1]) for k in WORLD_KEYS}
+    cam = config.get("camera", {})
+    varied = any(cam.get(k) for k in ("ring_probability", "jitter_position_m", "jitter_height_m",
+                                      "jitter_aim_deg", "jitter_focal"))
+    on = [bool(values["motions.mirror"]), bool(values["motions.yaw_range_deg"]),
+          bool(values["motions.start_spread_m"]), varied]
+    full_circle = (values["motions.yaw_range_deg"] or 0) >= 360.0
+    kind = "wide" if all(on) and full_circle else ("narrow" if not any(on) else "partial")
+    out = {"kind": kind, "values": values}
+    if extends is not None:
+        out["extends"] = list(extends)
+    if inherited is not None:
+        out["from_base"] = [k for k in WORLD_KEYS if k in set(inherited)]
+    return out
+
+
+def world_text(world: dict) -> str:
+    """One line for ``dataset inspect``: the kind, the bases, what is on."""
+    v = world["values"]
+    if "extends" in world:
+        base = (f"extends {' > '.join(world['extends'])}" if world["extends"] else "extends none")
+        base += f"; {len(world.get('from_base', []))} of {len(WORLD_KEYS)} world keys from the base"
+    else:
+        base = "extends not recorded"
+    parts = [f"mirror {'on' if v['motions.mirror'] else 'off'}",
+             f"yaw 0-{v['motions.yaw_range_deg']:g} deg, drift +-{v['motions.yaw_drift_deg_per_s']:g} deg/s",
+             f"start spread {v['motions.start_spread_m']:g} m",
+             f"rig jitter {v['camera.jitter_position_m']:g} m / {v['camera.jitter_height_m']:g} m / "
+             f"{v['camera.jitter_aim_deg']:g} deg / focal {v['camera.jitter_focal']:g}",
+             f"rings p {v['camera.ring_probability']:g} ({v['camera.ring_cameras'][0]}-{v['camera.ring_cameras'][1]}"
+             f" cameras, r {v['camera.ring_radius_m'][0]:g}-{v['camera.ring_radius_m'][1]:g} m)"]
+    return f"world: {world['kind']} ({base}): " + ", ".join(parts)
 
 
 def _range(path, name: str, v, kind: type) -> tuple:
@@ -516,8 +668,8 @@ def config_path(name_or_path: str | os.PathLike) -> Path:
     return p
 
 
-def load_config(name_or_path: str | os.PathLike) -> DatasetConfig:
-    path = config_path(name_or_path)
+def _read_toml(path: Path) -> dict:
+    """A TOML file's document; a file that cannot be read or parsed is a ConfigError naming it."""
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -525,11 +677,15 @@ def load_config(name_or_path: str | os.PathLike) -> DatasetConfig:
     if len(data) > MAX_CONFIG_BYTES:
         raise ConfigError(path, "<file>", f"at most {MAX_CONFIG_BYTES} bytes", len(data))
     try:
-        doc = tomllib.loads(data.decode("utf-8-sig"))
+        return tomllib.loads(data.decode("utf-8-sig"))
     except UnicodeDecodeError:
         raise ConfigError(path, "<toml>", "UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<toml>", "valid TOML", str(exc)) from None
     except RecursionError:
         raise ConfigError(path, "<toml>", "valid TOML", "nested too deeply") from None
-    return config_from_dict(doc, path)
+
+
+def load_config(name_or_path: str | os.PathLike) -> DatasetConfig:
+    path = config_path(name_or_path)
+    return config_from_dict(_read_toml(path), path)

@@ -96,9 +96,16 @@ def _split_stratified(names: list[str], want: dict, families: dict, rng) -> dict
 
 
 def new_manifest(config, body_card: dict, split: dict, tasks: list[dict], sequences: dict) -> dict:
+    """``config`` is the fully resolved config; ``config_origin`` the bases it extends and the keys they
+    gave; ``world`` the training world that applied (``datagen.dataset.config.world_summary``)."""
+    from datagen.dataset.config import world_summary
+
+    resolved = config.to_dict()
     return {
-        "format": FORMAT, "id": config.dataset_id, "name": config.name, "config": config.to_dict(),
+        "format": FORMAT, "id": config.dataset_id, "name": config.name, "config": resolved,
         "config_sha256": config.sha256(), "seed": config.seed, "versions": code_versions(body_card),
+        "config_origin": {"extends": list(config.extends), "inherited": list(config.inherited)},
+        "world": world_summary(resolved, config.extends, config.inherited),
         "split": split, "sequences": sequences, "rig": RIG, "complete": False, "tasks": tasks,
     }
 

@@ -17,6 +17,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from datagen.dataset import manifest as mf
+from datagen.dataset.config import world_summary, world_text
 from models.body.parts import N_PARTS, PARTS, palette
 from models.offline import dataset_format as fmt
 
@@ -31,6 +32,14 @@ def _manifest(folder: Path) -> dict:
     if man is None:
         raise fmt.DatasetError(f"{folder}: no {mf.MANIFEST}; not a dataset folder")
     return man
+
+
+def _world(man: dict) -> dict | None:
+    """The manifest's ``world``; for a manifest that lacks it, derived from its resolved
+    config (the bases are then unknown)."""
+    if isinstance(man.get("world"), dict) and isinstance(man["world"].get("values"), dict):
+        return man["world"]
+    return world_summary(man["config"]) if isinstance(man.get("config"), dict) else None
 
 
 def check_shards(folder, man: dict, verify: str = "full") -> list[str]:
@@ -85,11 +94,14 @@ def inspect_dataset(path, verify: str = "full") -> dict:
         "bytes_total": nbytes, "splits": splits,
         "label_fraction": {PARTS[i]: round(float(hist[i] / max(hist.sum(), 1)), 4) for i in range(N_PARTS)},
     }
+    info["world"] = _world(man)
     lines = [f"dataset {info['id']}  ({folder})", f"  shards {info['shards']}  complete={info['complete']}  "
              f"frames {F}  {nbytes / 1e6:.1f} MB ({(info['bytes_per_frame'] or 0) / 1e3:.0f} kB/frame)",
              f"  voxels/frame mean {info['voxels_per_frame']['mean']:.0f} "
              f"[{info['voxels_per_frame']['min']}, {info['voxels_per_frame']['max']}] at {vs} m; "
              f"{S} samples x {D} shape-context bins"]
+    if info["world"] is not None:
+        lines.append("  " + world_text(info["world"]))
     for k, v in splits.items():
         lines.append(f"  {k:5s} {v['frames']:6d} frames  subjects {v['subjects']}  sequences {v['sequences']}")
     lines.append("  labels (fraction of voxels):")

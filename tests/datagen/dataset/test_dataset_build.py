@@ -79,6 +79,8 @@ def test_build_contents(reference, tiny_config):
     man = mf.read_manifest(reference)
     cfg = load_config(tiny_config)
     assert man["complete"] and man["id"] == cfg.dataset_id and man["config_sha256"] == cfg.sha256()
+    assert man["config"] == cfg.to_dict() and man["config_origin"] == {"extends": [], "inherited": []}
+    assert man["world"]["kind"] == "narrow" and man["world"]["extends"] == []
     for t in man["tasks"]:
         fmt.verify_shard(reference, t)  # raises if any differs from the manifest
     assert len(load_rig(reference / "rig.json")) == 4
@@ -118,6 +120,8 @@ def test_inspect_and_show(reference, tmp_path):
 
     info = inspect_dataset(reference)
     assert info["frames"] > 0 and info["voxels_per_frame"]["min"] > 100
+    assert info["world"]["kind"] == "narrow"
+    assert "\n  world: narrow (extends none; 0 of 13 world keys from the base): mirror off" in info["text"]
     assert abs(sum(info["label_fraction"].values()) - 1) < 1e-2
     png = tmp_path / "f.png"
     assert main(["dataset", "show", str(reference), "--frame", "2", "--out", str(png)]) == 0

@@ -136,6 +136,13 @@ def test_toml_file_attacks(tmp_path):
         load_config(p)
 
 
+#: sha256 of each packaged config's resolved dict (the dataset id): loading (extends, validation) must not
+#: change what a packaged config means; a deliberate change to a .toml updates its line here.
+PACKAGED_SHA256 = {"default": "aa694ca297115cd6defe6784d07ff8de8178ea605528e427fbc94b2a3f5e9b42",
+                   "full": "cfe4232f6e8aedca2556bf2db63190ceafc2e1d94f6893af55599e8f03edaf2b",
+                   "tiny": "f5538d10b3a206d85d8560655f362f8738ae87009ebaf4eb0e7c03dd17b72f7a"}
+
+
 def test_packaged_config_ids_unchanged():
     """Validation must not change what a valid config resolves to (the dataset id is its hash)."""
     import json
@@ -144,6 +151,9 @@ def test_packaged_config_ids_unchanged():
     d = c.to_dict()
     assert isinstance(d["noise"]["holes"], float) and d["noise"]["dilation_radius"] == 0
     assert json.loads(json.dumps(d)) == d
+    assert {n: load_config(n).sha256() for n in PACKAGED_SHA256} == PACKAGED_SHA256
+    assert (load_config("default").extends, load_config("tiny").extends, load_config("full").extends) == \
+        ((), (), ("default",))
 
 
 def test_huge_plan_refused_quickly(monkeypatch, tmp_path):
@@ -221,3 +231,81 @@ def test_a_worker_parses_each_bvh_once_and_sees_a_changed_file(tmp_path):
         assert len(B._BVH_CACHE) == 1
     finally:
         B.BVH_CACHE_BYTES = old
+
+
+# ------------------------------------------------------------------------------------- extends
+def _write(folder, name: str, text: str):
+    p = folder / name
+    p.write_text(text)
+    return p
+
+
+def test_a_small_config_gets_the_default_world(tmp_path):
+    """No ``extends``: every key the config omits is default.toml's, the wide world included."""
+    from datagen.dataset.config import WORLD_KEYS, world_summary
+
+    p = _write(tmp_path, "mine.toml", 'seed = 3\n[subjects]\ncount = 3\nsplit = { train = 1, val = 1, test = 1 }\n'
+                                      '[camera]\njitter_focal = 0.05\n')
+    c, d = load_config(p), load_config("default")
+    assert (c.name, c.seed, c.subjects.count, c.extends) == ("mine", 3, 3, ("default",))
+    assert c.motions == d.motions and c.noise == d.noise and c.store_silhouettes is True
+    assert c.camera.jitter_focal == 0.05 and c.camera.ring_probability == d.camera.ring_probability == 0.5
+    assert "camera.jitter_focal" not in c.inherited and "seed" not in c.inherited
+    assert {"motions.mirror", "motions.yaw_range_deg", "camera.sizes", "renderer"} <= set(c.inherited)
+    w = world_summary(c.to_dict(), c.extends, c.inherited)
+    assert w["kind"] == "wide" and w["extends"] == ["default"]
+    assert w["from_base"] == [k for k in WORLD_KEYS if k != "camera.jitter_focal"]
+    assert w["values"]["motions.yaw_range_deg"] == 360.0 and w["values"]["camera.ring_cameras"] == [3, 8]
+
+
+def test_extends_none_keeps_the_field_defaults_and_chains_layer(tmp_path):
+    from datagen.dataset.config import world_summary, world_text
+
+    p = _write(tmp_path, "bare.toml", 'extends = "none"\n[motions]\nmirror = true\n')
+    c = load_config(p)
+    assert c.extends == () and c.inherited == () and c.motions.yaw_range_deg == 0.0 and not c.camera.varied
+    w = world_summary(c.to_dict(), c.extends, c.inherited)
+    assert w["kind"] == "partial" and w["from_base"] == []
+    assert world_text(w).startswith("world: partial (extends none; 0 of 13 world keys from the base): mirror on, "
+                                    "yaw 0-0 deg")
+    (tmp_path / "sub").mkdir()
+    q = _write(tmp_path / "sub", "child.toml", 'extends = "../bare.toml"\n[motions]\nstart_spread_m = 0.5\n')
+    c2 = load_config(q)
+    assert c2.name == "child" and c2.extends == ("../bare.toml",)       # the name is never inherited
+    assert c2.motions.mirror and c2.motions.start_spread_m == 0.5 and c2.motions.yaw_range_deg == 0.0
+    c3 = load_config(_write(tmp_path, "big.toml", 'extends = "full"\nname = "big"\n'))
+    assert c3.extends == ("full", "default") and c3.subjects.count == 40 and c3.camera.width == 640
+    assert c3.sha256() != load_config("full").sha256()                   # only the name differs
+    assert {**c3.to_dict(), "name": "full"} == load_config("full").to_dict()
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('extends = 3\n', r"x.toml: field 'extends': expected a packaged config name \['default', 'full', 'tiny'\]"),
+    ('extends = "nosuch"\n', r"x.toml: field 'extends': expected a packaged config name .*, got 'nosuch'"),
+    ('extends = "x.toml"\n', r"x.toml: field 'extends': expected a chain of at most 8 configs without a cycle"),
+    ('extends = "base.toml"\n', r"base.toml: field 'seed': expected a non-negative integer, got -1"),
+])
+def test_bad_extends_is_a_config_error_naming_the_file(tmp_path, text, expected):
+    _write(tmp_path, "base.toml", 'extends = "none"\nseed = -1\n')
+    with pytest.raises(ConfigError, match=expected) as err:
+        load_config(_write(tmp_path, "x.toml", text))
+    assert "\n" not in str(err.value)
+
+
+def test_manifest_and_inspect_show_the_world(tmp_path):
+    """new_manifest records the resolved config, its bases and the world; inspect shows it, and derives it
+    from the resolved config for a manifest that has no ``world``."""
+    from datagen.dataset import manifest as mf
+    from datagen.dataset.config import world_text
+    from datagen.preview.dataset_view import _world
+
+    c = load_config(_write(tmp_path, "m.toml", '[camera]\nring_probability = 0.0\n'))
+    man = mf.new_manifest(c, {}, {}, [], {})
+    assert man["config"] == c.to_dict() and man["config_sha256"] == c.sha256()
+    assert man["config_origin"]["extends"] == ["default"] and "motions.mirror" in man["config_origin"]["inherited"]
+    assert man["world"]["kind"] == "wide" and "camera.ring_probability" not in man["world"]["from_base"]
+    assert _world(man) == man["world"]
+    assert world_text(_world(man)).startswith("world: wide (extends default; 12 of 13 world keys from the base)")
+    old = {k: v for k, v in man.items() if k not in ("world", "config_origin")}
+    assert world_text(_world(old)).startswith("world: wide (extends not recorded): mirror on")
+    assert _world({"tasks": []}) is None

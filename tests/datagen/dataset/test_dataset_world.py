@@ -185,6 +185,20 @@ def test_packaged_configs_switch_the_world_on():
     assert not t.motions.mirror and not t.camera.varied
 
 
+def test_a_config_that_omits_the_world_gets_the_default_one(tmp_path):
+    """Omitting the world keys used to mean "off"; now they come from default.toml (unless extends = "none")."""
+    from datagen.dataset.config import WORLD_KEYS
+
+    p = tmp_path / "own.toml"
+    p.write_text('[motions]\nsource = "builtin"\n')
+    own, default = load_config(p), load_config("default")
+    for key in WORLD_KEYS:
+        sec, name = key.split(".")
+        assert getattr(getattr(own, sec), name) == getattr(getattr(default, sec), name), key
+    p.write_text('extends = "none"\n[motions]\nsource = "builtin"\n')
+    assert not load_config(p).motions.mirror and not load_config(p).camera.varied
+
+
 # ------------------------------------------------------------------------------------- builds
 def _mirror_joints(j: np.ndarray) -> np.ndarray:
     swap = [H36M_NAMES.index(n.replace("left", "#").replace("right", "left").replace("#", "right"))
