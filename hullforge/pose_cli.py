@@ -92,7 +92,9 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     if png:
         from training.figures import pose_figure
 
-        pose_figure(Path(out).with_suffix(".png"), res, masks)
+        pose_figure(Path(out).with_suffix(".png"), res, masks, cameras=cams,
+                    title=f"{Path(out).name}: {len(cams)} views, hull {len(res.hull)} voxels of "
+                          f"{100 * res.hull.size:g} cm")
     return Path(out)
 
 
@@ -143,7 +145,7 @@ def _pose(args) -> int:
 
         def on_frame(n, res, masks):
             if n in pick:
-                pose_figure(out / "figures" / f"frame_{n:06d}.png", res, masks, title=f"frame {n}")
+                pose_figure(out / "figures" / f"frame_{n:06d}.png", res, masks, title=f"frame {n}", cameras=cams)
 
     try:
         result = run_sequence(est, seq, out, chunk=args.chunk, seed=args.seed, fps=args.fps, smooth=smooth,
