@@ -40,9 +40,11 @@ upgrade:
 	mv constraints.txt.new constraints.txt; \
 	echo "constraints.txt: $$(grep -c '^[^#]' constraints.txt) pins; review with git diff constraints.txt"
 
+# mypy checks the public API (what `import models` exports; pyproject.toml [tool.mypy] says how strictly).
 lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	$(BIN)/mypy models/__init__.py models/pose/estimator.py models/hull/camera.py models/hull/silhouettes.py
 
 test: lint
 	$(BIN)/pytest -q -ra

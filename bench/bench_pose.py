@@ -169,7 +169,7 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             fit = FitConfig() if containment else FitConfig(alpha_hull=0.0)
             if trained:
                 e = PoseEstimator(base.orientation_model, sklearn_parts if reference else base.part_model, prior,
-                                  runtime=base.runtime, subject_coeffs=zeros, warm_start=warm, reference=reference,
+                                  runtime=base.settings, subject_coeffs=zeros, warm_start=warm, reference=reference,
                                   fit_config=fit)
                 return e, None
             oracle = _OracleParts()

@@ -1,3 +1,5 @@
 """hullforge: the command line. The only module that sees all three packages (datagen, training, models)."""
 
-__version__ = "0.1.0"
+from models import __version__
+
+__all__ = ["__version__"]

@@ -80,8 +80,8 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     est = est or PoseEstimator.load(orientation=orientation, parts=parts, artifacts_root=artifacts)
     t0 = perf_counter()
     hull = est.carve(masks, cams)
-    b = est.runtime.get("bounds")
-    check_hull(hull, DEFAULT_BOUNDS if b is None else b, est.runtime["voxel_size"], where=", ".join(names))
+    b = est.settings.bounds
+    check_hull(hull, DEFAULT_BOUNDS if b is None else b, est.settings.voxel_size, where=", ".join(names))
     if len(hull) < 2:
         raise MaskError(f"the visual hull has {len(hull)} voxels: do the silhouettes and the cameras match?")
     res = est.estimate_hull(hull, timings={"carve": perf_counter() - t0})

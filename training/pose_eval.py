@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,7 +40,7 @@ from models.errors import HullforgeError
 from models.fit.meanshift import fit_min_prob, mean_shift
 from models.hull.voxels import VoxelGrid
 from models.offline.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
-from models.pose.estimator import RUNTIME_ARTIFACT, PoseEstimator, default_runtime
+from models.pose.estimator import RUNTIME_ARTIFACT, PoseEstimator, PoseSettings
 from models.pose.smoothing import jitter
 from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 from models.progress import progress
@@ -128,8 +130,8 @@ def _rig_widths(ds) -> list[int] | None:
 CALIBRATION_FRAMES = 150
 
 
-def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATION_FRAMES) -> dict:
-    """Runtime settings learnt on ``split`` frames (see module docstring); a dict for ``PoseEstimator``.
+def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATION_FRAMES) -> PoseSettings:
+    """Runtime settings learnt on ``split`` frames (see module docstring), for ``PoseEstimator``.
 
     Only a train split may be used (anything else would tune the runtime to the answers it is scored on);
     raises CalibrationError when it has no frames instead of silently returning the defaults.
@@ -148,17 +150,15 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATIO
         offsets_root.append(Rz.T @ (fr["root"] - pts.mean(axis=0)))
         proba = part_model.predict_proba(fr["shape_context"])
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
-    rt = default_runtime()
     lo, bw = fit_min_prob([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw, min_prob=lo)[0]) @ Rz for p, q, t, Rz in frames]
     cfg = ds.manifest.get("config", {})
     with ds.open_shard(ds.tasks(split)[0], split) as h:
         voxel = float(h.attrs["voxel_size"])
-    rt.update(root_offset=np.mean(offsets_root, axis=0).tolist(), bandwidths=bw.tolist(), min_prob=lo.tolist(),
-              part_offsets=np.mean(offs, axis=0).tolist(), voxel_size=voxel,
-              bounds=(cfg.get("carve") or {}).get("bounds"), calibration_frames=len(frames),
-              calibration_split=split, calibration_dataset=ds.id)
-    return rt
+    rt = {"root_offset": np.mean(offsets_root, axis=0), "bandwidths": bw, "part_offsets": np.mean(offs, axis=0),
+          "voxel_size": voxel, "bounds": (cfg.get("carve") or {}).get("bounds"), "min_prob": lo,
+          "calibration_frames": len(frames), "calibration_split": split, "calibration_dataset": ds.id}
+    return PoseSettings.from_dict(rt, f"runtime settings calibrated on {ds.root}")
 
 
 def _angle_err_deg(pred, true) -> np.ndarray:
@@ -260,7 +260,39 @@ def calibration_dataset(pcard: dict, calibrate_on=None):
     return ds
 
 
-def _estimators(omodel, ocard, pmodel, pcard, runtime: dict, artifacts_root=None):
+@dataclass(frozen=True)
+class ModeEstimators:
+    """One PoseEstimator per orientation mode of the pose table (``MODES``); None: the mode is not scored.
+
+    gt: ground-truth orientation; pred: the regressor's; hyp (``pred+yaw``): the regressor's with the yaw
+    re-chosen among hypotheses by part confidence; seq (``pred+seq``): the regressor's with front/back flips
+    resolved along the sequence, ``seq_orientations`` (:func:`sequence_orientations`) being those angles.
+    """
+
+    gt: PoseEstimator
+    pred: PoseEstimator
+    hyp: PoseEstimator | None = None
+    seq: PoseEstimator | None = None
+    seq_orientations: list[np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """A new sequence: every estimator forgets its subject skeleton and previous frame."""
+        for e in (self.gt, self.pred, self.hyp, self.seq):
+            if e is not None:
+                e.reset()
+
+    def modes(self, fr: dict, n_seen: int) -> list[tuple[str, PoseEstimator, np.ndarray | None]]:
+        """(mode, estimator, orientation to give it) for frame ``fr``, the ``n_seen``-th of the split."""
+        out: list[tuple[str, PoseEstimator, np.ndarray | None]] = [("GT", self.gt, fr["orientation"]),
+                                                                    ("pred", self.pred, None)]
+        if self.seq is not None and self.seq_orientations is not None:
+            out.append(("pred+seq", self.seq, self.seq_orientations[n_seen]))
+        if self.hyp is not None:
+            out.append(("pred+yaw", self.hyp, hypothesis_orientation(self.hyp, fr)))
+        return out
+
+
+def _prior(artifacts_root=None):
     from models.body.model import find_body_model, load_body_model
     from models.fit.skeleton_fit import SkeletonPrior
     from models.store import artifacts
@@ -269,10 +301,7 @@ def _estimators(omodel, ocard, pmodel, pcard, runtime: dict, artifacts_root=None
         body = find_body_model(artifacts.resolve_root(artifacts_root))
     except FileNotFoundError:
         body = find_body_model()
-    prior = SkeletonPrior.from_body(load_body_model(body))
-    cards = {"orientation": ocard, "parts": pcard}
-    return (PoseEstimator(omodel, pmodel, prior, runtime=runtime, cards=cards),
-            PoseEstimator(omodel, pmodel, prior, runtime=runtime, cards=cards))
+    return SkeletonPrior.from_body(load_body_model(body))
 
 
 # ------------------------------------------------------------------ scores
@@ -311,10 +340,8 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
 
 def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
     """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.pose.yaw_hypotheses)."""
-    from models.pose.yaw_hypotheses import resolve_yaw
-
     pts = fr["hull"].centres()
-    return resolve_yaw(est, pts, fr["sample_index"], est.predicted_orientation(pts))[0]
+    return est.hypothesis_yaw(pts, fr["sample_index"], est.predicted_orientation(pts))[0]
 
 
 def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,
@@ -338,111 +365,56 @@ def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | 
     return out
 
 
-def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, picture_dir: Path | None = None,
-              n_pictures: int = 6, max_frames: int | None = None, collect: dict | None = None,
-              est_hyp: PoseEstimator | None = None, bvh_dir: Path | None = None,
-              est_seq: PoseEstimator | None = None, seq_orientations: list | None = None):
-    """Per-frame errors grouped by sequence; pictures of the first frame of up to n sequences.
+class _SequenceMotion:
+    """Each sequence's mode-``pred`` results, written as one BVH on the subject skeleton when it ends."""
 
-    ``bvh_dir``: write each sequence's estimated motion (mode ``pred``) there as
-    ``<subject>_<sequence>.bvh`` on the subject skeleton (``models.pose.sequence.write_results_bvh``), at the
-    dataset's frame rate divided by the sequence's frame stride; the file names go to ``collect["bvh"]``.
+    def __init__(self, ds, est: PoseEstimator, bvh_dir: Path | None, col: dict):
+        self.est, self.bvh_dir, self.col = est, bvh_dir, col
+        self.strides = {t["key"]: int(t.get("stride") or 1) for t in ds.manifest["tasks"]}
+        self.base_fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
+        self.results: list = []
+        self.on_subject: list[bool] = []
+        self.key: tuple | None = None
 
-    ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
-    ``pred_GT`` / ``pred_pred`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
-    ``orientation_pred``, ``subject``, ``sequence``, ``frame`` (index within the sequence).
-    ``est_hyp``: also run mode ``pred+yaw`` -- the regressor's orientation with the yaw re-chosen among
-    hypotheses by part confidence (``models.pose.yaw_hypotheses``); its angles go to ``orientation_pred+yaw``.
-    ``est_seq`` + ``seq_orientations`` (:func:`sequence_orientations`): also run mode ``pred+seq``, the
-    regressor's orientation with front/back flips resolved along the sequence.
-    """
-    from training.figures import pose_figure
-    from training.reader import iter_frames as reader_frames
+    def add(self, res, on_subject: bool) -> None:
+        if self.bvh_dir is not None:
+            self.results.append(res)
+            self.on_subject.append(on_subject)
 
-    labels = reader_frames(ds, split, fields=("label",))
-    rows = defaultdict(lambda: defaultdict(list))
-    last_task = None
-    pictures = []
-    col = defaultdict(list)
-    frame_in_seq = n_seen = 0
-    motion: dict = {"results": [], "on_subject": [], "key": None}
-    strides = {t["key"]: int(t.get("stride") or 1) for t in ds.manifest["tasks"]}
-    base_fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
-
-    def flush_motion():
-        if bvh_dir is not None and motion["results"]:
+    def flush(self) -> None:
+        if self.bvh_dir is not None and self.results:
             from models.pose.sequence import write_results_bvh
 
-            subject, sequence, task = motion["key"]
-            path = Path(bvh_dir) / f"s{subject:03d}_{_safe(sequence)}.bvh"
-            write_results_bvh(est_pred, motion["results"], motion["on_subject"], path,
-                              base_fps / strides.get(task, 1))
-            col["bvh"].append(path.name)
-        motion.update(results=[], on_subject=[])
+            subject, sequence, task = self.key
+            path = Path(self.bvh_dir) / f"s{subject:03d}_{_safe(sequence)}.bvh"
+            write_results_bvh(self.est, self.results, self.on_subject, path,
+                              self.base_fps / self.strides.get(task, 1))
+            self.col["bvh"].append(path.name)
+        self.results, self.on_subject = [], []
 
-    n_frames = ds.n_frames(split) if max_frames is None else min(int(max_frames), ds.n_frames(split))
-    for fr in progress(iter_frames(ds, split, max_frames=max_frames), total=n_frames, desc=f"evaluate {split}",
-                       unit="frame"):
-        lab = next(labels)
-        if lab["_task"] != fr["task"]:
-            raise RuntimeError(f"{ds.root}: frame order differs between readers ({lab['_task']} vs {fr['task']})")
-        if fr["task"] != last_task:
-            seq_changed = last_task is None or fr["task"].split("_f")[0] != last_task.split("_f")[0]
-            if seq_changed:
-                flush_motion()
-                motion["key"] = (fr["subject"], fr["sequence"], fr["task"])
-                for e in (est_gt, est_pred, est_hyp, est_seq):
-                    if e is not None:
-                        e.reset()
-                        e._previous_yaw = None
-                frame_in_seq = 0
-            last_task = fr["task"]
-            first = seq_changed
-        else:
-            first = False
-        seq = f"S{fr['subject']} {fr['sequence']}"
-        gt = fr["joints"]
-        col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
-        modes = [("GT", est_gt, fr["orientation"]), ("pred", est_pred, None)]
-        if est_seq is not None:
-            modes.append(("pred+seq", est_seq, seq_orientations[n_seen]))
-        if est_hyp is not None:
-            modes.append(("pred+yaw", est_hyp, hypothesis_orientation(est_hyp, fr)))
-        for mode, est, ori in modes:
-            on_subject = est.subject_coeffs is not None
-            res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
-            if mode == "pred" and bvh_dir is not None:
-                motion["results"].append(res)
-                motion["on_subject"].append(on_subject)
-            eb = np.linalg.norm(res.joints_before - gt, axis=1)
-            ea = np.linalg.norm(res.joints - gt, axis=1)
-            r = rows[(mode, seq)]
-            r["before"].append(eb.mean())
-            r["after"].append(ea.mean())
-            r["pck_before"].append(np.mean(eb < 0.1))
-            r["pck_after"].append(np.mean(ea < 0.1))
-            r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
-            r["fit_s"].append(res.timings["fit"])
-            r["joints"].append(res.joints)
-            r["truth"].append(gt)
-            col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
-            if mode != "GT":
-                col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
-            if mode == "pred" and first and picture_dir is not None and len(pictures) < n_pictures:
-                name = f"pose_{fr['task']}.png"
-                pose_figure(picture_dir / name, res, fr["masks"], truth=gt,
-                            title=f"{seq} frame 0: after fit {1000 * ea.mean():.0f} mm (red), truth green")
-                pictures.append(name)
-        col["orientation_true"].append(fr["orientation"])
-        col["subject"].append(fr["subject"])
-        col["sequence"].append(fr["sequence"])
-        col["frame"].append(frame_in_seq)
-        frame_in_seq += 1
-        n_seen += 1
-    flush_motion()
-    labels.close()
-    if collect is not None:
-        collect.update(col)
+
+def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> np.ndarray:
+    """Append one mode's errors on frame ``fr`` to its (mode, sequence) row; (17,) joint errors after the fit."""
+    gt = fr["joints"]
+    eb = np.linalg.norm(res.joints_before - gt, axis=1)
+    ea = np.linalg.norm(res.joints - gt, axis=1)
+    r = rows[(mode, seq)]
+    r["before"].append(eb.mean())
+    r["after"].append(ea.mean())
+    r["pck_before"].append(np.mean(eb < 0.1))
+    r["pck_after"].append(np.mean(ea < 0.1))
+    r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
+    r["fit_s"].append(res.timings["fit"])
+    r["joints"].append(res.joints)
+    r["truth"].append(gt)
+    col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
+    if mode != "GT":
+        col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
+    return ea
+
+
+def _table(rows: dict) -> list[dict]:
+    """The pose table: one row per (mode, sequence), sorted by sequence then mode."""
     table = []
     for (mode, seq), r in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         table.append({"orientation": mode, "sequence": seq, "frames": len(r["before"]),
@@ -453,7 +425,77 @@ def run_split(est_gt: PoseEstimator, est_pred: PoseEstimator, ds, split: str, pi
                       # mean frame-to-frame acceleration of the fitted joints vs the truth's (mm / frame^2)
                       "jitter_mm": 1000 * jitter(np.asarray(r["joints"])),
                       "jitter_true_mm": 1000 * jitter(np.asarray(r["truth"]))})
-    return table, pictures
+    return table
+
+
+def _starts_sequence(task: str, last_task: str | None) -> bool:
+    """Does ``task`` begin another (subject, sequence) than ``last_task`` (tasks ``<sequence>_f<start>``)?"""
+    return last_task is None or task.split("_f")[0] != last_task.split("_f")[0]
+
+
+def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = None, n_pictures: int = 6,
+              max_frames: int | None = None, collect: dict | None = None, bvh_dir: Path | None = None):
+    """(pose table, picture names): per-frame errors grouped by sequence for every mode of ``ests``;
+    pictures of the first frame of up to ``n_pictures`` sequences (mode ``pred``). Every estimator is
+    reset at the start of each sequence, so the subject skeleton is re-estimated per sequence.
+
+    ``bvh_dir``: write each sequence's estimated motion (mode ``pred``) there as
+    ``<subject>_<sequence>.bvh`` on the subject skeleton (``models.pose.sequence.write_results_bvh``), at the
+    dataset's frame rate divided by the sequence's frame stride; the file names go to ``collect["bvh"]``.
+
+    ``collect`` (a dict) receives per-frame arrays for the part and orientation scores: ``labels`` and
+    ``pred_<mode>`` (sampled-voxel part labels and argmax predictions), ``orientation_true``,
+    ``orientation_<mode>`` (modes other than GT), ``subject``, ``sequence``, ``frame`` (index within the
+    sequence).
+    """
+    from training.figures import pose_figure
+    from training.reader import iter_frames as reader_frames
+
+    labels = reader_frames(ds, split, fields=("label",))
+    rows: dict = defaultdict(lambda: defaultdict(list))
+    col: dict = defaultdict(list)
+    pictures: list[str] = []
+    motion = _SequenceMotion(ds, ests.pred, bvh_dir, col)
+    last_task = None
+    frame_in_seq = 0
+    n_frames = ds.n_frames(split) if max_frames is None else min(int(max_frames), ds.n_frames(split))
+    frames = progress(iter_frames(ds, split, max_frames=max_frames), total=n_frames, desc=f"evaluate {split}",
+                      unit="frame")
+    for n_seen, fr in enumerate(frames):
+        lab = next(labels)
+        if lab["_task"] != fr["task"]:
+            raise RuntimeError(f"{ds.root}: frame order differs between readers ({lab['_task']} vs {fr['task']})")
+        first = _starts_sequence(fr["task"], last_task)
+        if first:
+            motion.flush()
+            motion.key = (fr["subject"], fr["sequence"], fr["task"])
+            ests.reset()
+            frame_in_seq = 0
+        last_task = fr["task"]
+        seq = f"S{fr['subject']} {fr['sequence']}"
+        col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
+        for mode, est, ori in ests.modes(fr, n_seen):
+            on_subject = est.subject_coeffs is not None
+            res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
+            ea = _score_frame(rows, col, mode, seq, res, fr)
+            if mode != "pred":
+                continue
+            motion.add(res, on_subject)
+            if first and picture_dir is not None and len(pictures) < n_pictures:
+                name = f"pose_{fr['task']}.png"
+                pose_figure(picture_dir / name, res, fr["masks"], truth=fr["joints"],
+                            title=f"{seq} frame 0: after fit {1000 * ea.mean():.0f} mm (red), truth green")
+                pictures.append(name)
+        col["orientation_true"].append(fr["orientation"])
+        col["subject"].append(fr["subject"])
+        col["sequence"].append(fr["sequence"])
+        col["frame"].append(frame_in_seq)
+        frame_in_seq += 1
+    motion.flush()
+    labels.close()
+    if collect is not None:
+        collect.update(col)
+    return _table(rows), pictures
 
 
 def _overall(table: list[dict], mode: str) -> dict | None:
@@ -482,7 +524,7 @@ def _orientation_table(scores: dict) -> list[str]:
             + [row(seq, m) for seq, m in scores["by_sequence"].items()] + [row("**all**", scores["all"], "**")])
 
 
-def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None = None) -> str:
+def markdown(ds, table, pictures, runtime: PoseSettings, split: str, extra: dict | None = None) -> str:
     """The report: models and calibration, parts, orientation (Table 1 layout), 3D pose (Table 2 layout)."""
     from training.report import PAPER_TABLE1
 
@@ -496,7 +538,7 @@ def markdown(ds, table, pictures, runtime: dict, split: str, extra: dict | None 
         lines.append("")
     cal = x.get("calibration") or {}
     lines += [f"Runtime settings calibrated on the train split of `{cal.get('dataset_id', '?')}` "
-              f"({runtime.get('calibration_frames', 0)} frames, {cal.get('source', '')}); "
+              f"({runtime.calibration_frames or 0} frames, {cal.get('source', '')}); "
               + ("saved as the newest `pose_runtime`." if cal.get("saved") else
                  "not saved (the stored `pose_runtime` is unchanged; `--save-runtime` replaces it)."), ""]
     parts = x.get("parts") or {}
@@ -570,83 +612,113 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
-def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: str = "test",
-             artifacts: Path | None = None, report: Path | None = None, calibrate_on: Path | None = None,
-             save_runtime: bool = False, allow_mixed: bool = False, max_frames: int | None = None,
-             n_pictures: int = 6, yaw_hypotheses: bool = False, yaw_continuity: float = 0.0,
-             bvh_dir: Path | bool | None = None, max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> dict:
-    """Score the chosen artifacts on ``split`` of ``dataset``; write ``pose.md`` + ``pose.json`` + PNGs under
-    ``report`` (default ``reports/<dataset name>``); return the results (what ``pose.json`` holds).
+@dataclass(frozen=True)
+class EvalOptions:
+    """What :func:`evaluate` scores and writes (the ``hullforge evaluate`` flags).
 
-    parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION]``.
-    yaw_hypotheses: also score a third mode, ``pred+yaw`` (see :func:`run_split`); yaw_continuity: its score
-    lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every sequence's
-    estimated motion (predicted orientation) there as BVH (see :func:`run_split`); True: ``<report>/bvh``.
-    max_turn_deg_s: also score mode ``pred+seq`` (front/back flips resolved along each sequence,
-    ``models.pose.yaw_sequence``) with this turn rate; 0: not.
-    Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
+    parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION][@SHA256]``.
+    split: ``val`` or ``test``. artifacts: the artifacts root (None: the default). report: the report folder
+    (None: ``reports/<dataset name>``). calibrate_on: a dataset whose train split calibrates the settings
+    (None: the part model's own training data). save_runtime: store them as the newest ``pose_runtime``.
+    allow_mixed: combine models trained on different datasets (a warning instead of MixedModelsError).
+    max_frames: score at most this many frames. n_pictures: pose pictures (the first frame of that many
+    sequences). yaw_hypotheses: also score mode ``pred+yaw`` (see :class:`ModeEstimators`), yaw_continuity
+    being its score lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every
+    sequence's estimated motion (mode ``pred``) there as BVH; True: ``<report>/bvh``. max_turn_deg_s: also
+    score mode ``pred+seq`` (front/back flips resolved along each sequence, ``models.pose.yaw_sequence``)
+    with this turn rate; 0: not.
     """
-    from models.store import artifacts as art
-    from models.store.files import write_bytes_atomic, write_json_atomic
-    from training import evaluate as ev
-    from training.figures import part_recall_figure
-    from training.reader import open_dataset
 
-    if split not in ("val", "test"):
-        raise EvaluateError(f"split {split!r}: expected 'val' or 'test' (the train split is what models learnt)")
-    ds = open_dataset(dataset)
-    if ds.n_frames(split) == 0:
-        raise EvaluateError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no {split} frames")
+    parts: str = "rf"
+    orientation: str = "rvm"
+    split: str = "test"
+    artifacts: Path | None = None
+    report: Path | None = None
+    calibrate_on: Path | None = None
+    save_runtime: bool = False
+    allow_mixed: bool = False
+    max_frames: int | None = None
+    n_pictures: int = 6
+    yaw_hypotheses: bool = False
+    yaw_continuity: float = 0.0
+    bvh_dir: Path | bool | None = None
+    max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S
+
+
+@dataclass(frozen=True)
+class _Models:
+    """The two loaded artifacts: (resolved artifact name, model, card) of each."""
+
+    pname: str
+    pmodel: Any
+    pcard: dict
+    oname: str
+    omodel: Any
+    ocard: dict
+
+    def used(self) -> dict:
+        return {"orientation": [self.ocard["name"], self.ocard["version"]],
+                "parts": [self.pcard["name"], self.pcard["version"]]}
+
+
+def _load_models(opts: EvalOptions) -> _Models:
     part_alias, ori_alias = model_aliases()
-    for flag, spec, other in (("parts", parts, ori_alias), ("orientation", orientation, part_alias)):
+    for flag, spec, other in (("parts", opts.parts, ori_alias), ("orientation", opts.orientation, part_alias)):
         if str(spec).partition(":")[0].strip() in other:
             raise EvaluateError(f"--{flag} {spec!r} names a model of the other kind; expected "
                                 f"{'rf|svm' if flag == 'parts' else 'rvm|linear'} or an artifact NAME[:VERSION]")
-    pname, pver = parse_model_spec(parts, part_alias, "parts")
-    oname, over = parse_model_spec(orientation, ori_alias, "orientation")
-    pmodel, pcard = load_model(pname, pver, "parts", artifacts)
-    omodel, ocard = load_model(oname, over, "orientation", artifacts)
-    same = check_same_training_data(ocard, pcard, allow_mixed)
-    cal_ds = calibration_dataset(pcard, calibrate_on)
+    pname, pver = parse_model_spec(opts.parts, part_alias, "parts")
+    oname, over = parse_model_spec(opts.orientation, ori_alias, "orientation")
+    pmodel, pcard = load_model(pname, pver, "parts", opts.artifacts)
+    omodel, ocard = load_model(oname, over, "orientation", opts.artifacts)
+    return _Models(pname, pmodel, pcard, oname, omodel, ocard)
+
+
+def _calibrate(opts: EvalOptions, m: _Models):
+    """(calibration dataset, settings, saved artifact path or None): see the module docstring, step 2."""
+    from models.store import artifacts as art
+
+    cal_ds = calibration_dataset(m.pcard, opts.calibrate_on)
     log.info("calibrating the runtime on the train split of %s (%s)", cal_ds.root, cal_ds.id)
-    runtime = calibrate(cal_ds, pmodel)
-    used = {"orientation": [ocard["name"], ocard["version"]], "parts": [pcard["name"], pcard["version"]]}
+    runtime = calibrate(cal_ds, m.pmodel)
     saved = None
-    if save_runtime:
+    if opts.save_runtime:
         # with --yaw-hypotheses the saved runtime makes `hullforge pose` score them too; the evaluation's
         # own "pred" estimator keeps the regressor's yaw, so its rows stay the regressor alone
-        saved_rt = dict(runtime, yaw_hypotheses=True, yaw_continuity=yaw_continuity) if yaw_hypotheses else runtime
-        saved = art.save(saved_rt, RUNTIME_ARTIFACT, root=artifacts,
+        saved_rt = (replace(runtime, yaw_hypotheses=True, yaw_continuity=opts.yaw_continuity)
+                    if opts.yaw_hypotheses else runtime)
+        saved = art.save(saved_rt.to_dict(), RUNTIME_ARTIFACT, root=opts.artifacts,
                          dataset={"id": cal_ds.id, "checksum": cal_ds.manifest_sha256},
-                         params={"orientation": oname, "parts": pname},
+                         params={"orientation": m.oname, "parts": m.pname},
                          extra={"calibration_split": "train", "calibration_dataset_root": str(cal_ds.root),
-                                "models": used})
+                                "models": m.used()})
         log.info("saved %s", saved)
-    est_gt, est_pred = _estimators(omodel, ocard, pmodel, pcard, runtime, artifacts)
-    est_hyp = None
-    if yaw_hypotheses:
-        est_hyp = PoseEstimator(omodel, pmodel, est_gt.prior, runtime=dict(runtime, yaw_continuity=yaw_continuity),
-                                cards=est_gt.cards)
+    return cal_ds, runtime, saved
 
-    est_seq = seq_ori = None
-    if max_turn_deg_s > 0:
-        est_seq = PoseEstimator(omodel, pmodel, est_gt.prior, runtime=runtime, cards=est_gt.cards)
-        seq_ori = sequence_orientations(est_seq, ds, split, max_frames, max_turn_deg_s)
 
-    from training.report import report_dir
+def _mode_estimators(m: _Models, runtime: PoseSettings, ds, opts: EvalOptions) -> ModeEstimators:
+    prior = _prior(opts.artifacts)
+    cards = {"orientation": m.ocard, "parts": m.pcard}
 
-    out = Path(report) if report is not None else report_dir(ds.name)
-    out.mkdir(parents=True, exist_ok=True)
-    if bvh_dir is True:
-        bvh_dir = out / "bvh"
-    log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
-    col: dict = {}
-    table, pictures = run_split(est_gt, est_pred, ds, split, picture_dir=out, n_pictures=n_pictures,
-                                max_frames=max_frames, collect=col, est_hyp=est_hyp, bvh_dir=bvh_dir,
-                                est_seq=est_seq, seq_orientations=seq_ori)
+    def make(settings: PoseSettings = runtime) -> PoseEstimator:
+        return PoseEstimator(m.omodel, m.pmodel, prior, runtime=settings, cards=cards)
+
+    hyp = make(replace(runtime, yaw_continuity=opts.yaw_continuity)) if opts.yaw_hypotheses else None
+    seq = seq_ori = None
+    if opts.max_turn_deg_s > 0:
+        seq = make()
+        seq_ori = sequence_orientations(seq, ds, opts.split, opts.max_frames, opts.max_turn_deg_s)
+    return ModeEstimators(make(), make(), hyp, seq, seq_ori)
+
+
+def _part_scores(ds, split: str, m: _Models, col: dict, out: Path) -> tuple[dict, list[str]]:
+    """Part scores (stored descriptors, when their layout is the model's, and each mode's pipeline) and
+    their pictures (confusion matrix of the headline scores, per-part recall)."""
+    from training import evaluate as ev
+    from training.figures import part_recall_figure
 
     part_scores = {}
-    stored = stored_part_metrics(ds, split, pmodel)
+    stored = stored_part_metrics(ds, split, m.pmodel)
     if stored is not None:
         part_scores["stored descriptors"] = stored
     y = np.concatenate(col["labels"])
@@ -654,62 +726,100 @@ def evaluate(dataset: Path, parts: str = "rf", orientation: str = "rvm", split: 
         if col.get(f"pred_{mode}"):
             part_scores[f"pipeline, {mode} orientation"] = ev.part_metrics(y, np.concatenate(col[f"pred_{mode}"]))
     headline = "stored descriptors" if stored is not None else "pipeline, pred orientation"
-    part_pics = [ev.plot_confusion(part_scores[headline]["confusion"], out / "confusion_parts.png",
-                                   f"{pname} {pcard['version']} on {ds.name} {split} ({headline}): accuracy "
-                                   f"{_pct(part_scores[headline]['accuracy'])}").name,
-                 part_recall_figure(out / "recall_parts.png", {k: v["per_part"] for k, v in part_scores.items()},
-                                    f"{pname} {pcard['version']}: per-part recall, {ds.name} {split}").name]
+    who = f"{m.pname} {m.pcard['version']}"
+    pics = [ev.plot_confusion(part_scores[headline]["confusion"], out / "confusion_parts.png",
+                              f"{who} on {ds.name} {split} ({headline}): accuracy "
+                              f"{_pct(part_scores[headline]['accuracy'])}").name,
+            part_recall_figure(out / "recall_parts.png", {k: v["per_part"] for k, v in part_scores.items()},
+                               f"{who}: per-part recall, {ds.name} {split}").name]
+    return part_scores, pics
+
+
+def _orientation_scores(opts: EvalOptions, m: _Models, col: dict, out: Path) -> dict:
+    """Orientation errors overall and per sequence (and with sequence flips / yaw hypotheses, when scored),
+    with one plot per sequence (at most ``MAX_ORIENTATION_PLOTS``) under ``pictures``."""
+    from training import evaluate as ev
 
     true = np.stack(col["orientation_true"])
     pred = np.stack(col["orientation_pred"])
     subj, seqs, frames = np.array(col["subject"]), np.array(col["sequence"]), np.array(col["frame"])
+    extra = {name: np.stack(col[f"orientation_{mode}"])
+             for mode, name in (("pred+seq", "sequence flips"), ("pred+yaw", "yaw hypotheses"))
+             if col.get(f"orientation_{mode}")}
     by_seq = ev.orientation_by_sequence(true, pred, subj, seqs)
     keys = np.array([f"s{int(s)} {q}" for s, q in zip(subj, seqs, strict=True)])
-    ori_pics = []
+    pics = []
     for k in list(by_seq)[:MAX_ORIENTATION_PLOTS]:
         sel = keys == k
-        preds = {oname: pred[sel]}
-        if col.get("orientation_pred+seq"):
-            preds[f"{oname} + sequence flips"] = np.stack(col["orientation_pred+seq"])[sel]
-        if col.get("orientation_pred+yaw"):
-            preds[f"{oname} + yaw hypotheses"] = np.stack(col["orientation_pred+yaw"])[sel]
-        ori_pics.append(ev.plot_orientation(frames[sel], true[sel], preds,
-                                            out / f"orientation_{_safe(k)}.png",
-                                            f"root orientation, {split} {k}: truth vs {oname}").name)
-    kind = str((ocard.get("params") or {}).get("kind", ""))
-    ori = {"kind": kind, "all": ev.orientation_metrics(true, pred), "by_sequence": by_seq, "pictures": ori_pics}
-    if col.get("orientation_pred+seq"):
-        sq = np.stack(col["orientation_pred+seq"])
-        ori["with_sequence_flips"] = {"all": ev.orientation_metrics(true, sq),
-                                      "by_sequence": ev.orientation_by_sequence(true, sq, subj, seqs),
-                                      "max_turn_deg_s": max_turn_deg_s}
-    if col.get("orientation_pred+yaw"):
-        hyp = np.stack(col["orientation_pred+yaw"])
-        ori["with_yaw_hypotheses"] = {"all": ev.orientation_metrics(true, hyp),
-                                      "by_sequence": ev.orientation_by_sequence(true, hyp, subj, seqs),
-                                      "continuity": yaw_continuity}
+        preds = {m.oname: pred[sel]} | {f"{m.oname} + {name}": a[sel] for name, a in extra.items()}
+        pics.append(ev.plot_orientation(frames[sel], true[sel], preds, out / f"orientation_{_safe(k)}.png",
+                                        f"root orientation, {opts.split} {k}: truth vs {m.oname}").name)
+    kind = str((m.ocard.get("params") or {}).get("kind", ""))
+    ori = {"kind": kind, "all": ev.orientation_metrics(true, pred), "by_sequence": by_seq, "pictures": pics}
+    for name, key, param, value in (("sequence flips", "with_sequence_flips", "max_turn_deg_s", opts.max_turn_deg_s),
+                                    ("yaw hypotheses", "with_yaw_hypotheses", "continuity", opts.yaw_continuity)):
+        if name in extra:
+            ori[key] = {"all": ev.orientation_metrics(true, extra[name]),
+                        "by_sequence": ev.orientation_by_sequence(true, extra[name], subj, seqs), param: value}
+    return ori
 
+
+def evaluate(dataset: Path, options: EvalOptions | None = None) -> dict:
+    """Score the chosen artifacts (:class:`EvalOptions`) on a split of ``dataset``; write ``pose.md`` +
+    ``pose.json`` + PNGs under the report folder; return the results (what ``pose.json`` holds).
+
+    Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
+    """
+    from training.reader import open_dataset
+    from training.report import report_dir
+
+    opts = options or EvalOptions()
+    split = opts.split
+    if split not in ("val", "test"):
+        raise EvaluateError(f"split {split!r}: expected 'val' or 'test' (the train split is what models learnt)")
+    ds = open_dataset(dataset)
+    if ds.n_frames(split) == 0:
+        raise EvaluateError(f"{ds.root / 'manifest.json'}: dataset {ds.id} has no {split} frames")
+    m = _load_models(opts)
+    same = check_same_training_data(m.ocard, m.pcard, opts.allow_mixed)
+    cal_ds, runtime, saved = _calibrate(opts, m)
+    ests = _mode_estimators(m, runtime, ds, opts)
+    out = Path(opts.report) if opts.report is not None else report_dir(ds.name)
+    out.mkdir(parents=True, exist_ok=True)
+    bvh_dir = out / "bvh" if opts.bvh_dir is True else opts.bvh_dir or None
+    log.info("evaluating %s split %s (%d frames)", ds.root, split, ds.n_frames(split))
+    col: dict = {}
+    table, pictures = run_split(ests, ds, split, picture_dir=out, n_pictures=opts.n_pictures,
+                                max_frames=opts.max_frames, collect=col, bvh_dir=bvh_dir)
+    part_scores, part_pics = _part_scores(ds, split, m, col, out)
+    ori = _orientation_scores(opts, m, col, out)
     models = {role: {"name": c["name"], "version": c["version"], "dataset_id": (c.get("dataset") or {}).get("id"),
                      "dataset_checksum": (c.get("dataset") or {}).get("checksum")}
-              for role, c in (("orientation", ocard), ("parts", pcard))}
+              for role, c in (("orientation", m.ocard), ("parts", m.pcard))}
     calibration = {"dataset_id": cal_ds.id, "dataset_root": str(cal_ds.root), "split": "train",
-                   "frames": runtime.get("calibration_frames", 0), "saved": str(saved) if saved else None,
-                   "source": "--calibrate-on" if calibrate_on is not None else "the part model's training data"}
+                   "frames": runtime.calibration_frames or 0, "saved": str(saved) if saved else None,
+                   "source": "--calibrate-on" if opts.calibrate_on is not None else "the part model's training data"}
     extra = {"models": models, "calibration": calibration, "parts": part_scores, "part_pictures": part_pics,
              "orientation": ori, "bvh": {"dir": str(bvh_dir), "files": col.get("bvh", [])} if bvh_dir else None}
-    write_bytes_atomic(out / "pose.md", markdown(ds, table, pictures, runtime, split, extra).encode())
     result = {"dataset": {"id": ds.id, "name": ds.name, "root": str(ds.root), "manifest_sha256": ds.manifest_sha256},
               "split": split, "models": models, "same_training_data": same, "calibration": calibration,
-              "runtime": runtime, "bvh": extra["bvh"],
+              "runtime": runtime.to_dict(), "bvh": extra["bvh"],
               "parts": {k: {kk: vv for kk, vv in v.items() if kk != "confusion"} for k, v in part_scores.items()},
               "orientation": {k: v for k, v in ori.items() if k != "pictures"},
-              "rows": table, "overall": {m: _overall(table, m) for m in MODES if _overall(table, m)},
-              "pictures": part_pics + ori_pics + pictures, "report": str(out / "pose.md")}
-    write_json_atomic(out / "pose.json", result)
-    log.info("wrote %s", out / "pose.md")
+              "rows": table, "overall": {mm: _overall(table, mm) for mm in MODES if _overall(table, mm)},
+              "pictures": part_pics + ori["pictures"] + pictures, "report": str(out / "pose.md")}
+    _write_report(out, markdown(ds, table, pictures, runtime, split, extra), result)
     return result
 
 
-__all__ = ["PAPER_TABLE2", "CalibrationError", "EvaluateError", "MixedModelsError", "calibrate",
-           "calibration_dataset", "check_same_training_data", "evaluate", "iter_frames", "parse_model_spec",
-           "run_split", "stored_part_metrics"]
+def _write_report(out: Path, md: str, result: dict) -> None:
+    from models.store.files import write_bytes_atomic, write_json_atomic
+
+    write_bytes_atomic(out / "pose.md", md.encode())
+    write_json_atomic(out / "pose.json", result)
+    log.info("wrote %s", out / "pose.md")
+
+
+__all__ = ["PAPER_TABLE2", "CalibrationError", "EvalOptions", "EvaluateError", "MixedModelsError", "ModeEstimators",
+           "calibrate", "calibration_dataset", "check_same_training_data", "evaluate", "iter_frames",
+           "parse_model_spec", "run_split", "stored_part_metrics"]

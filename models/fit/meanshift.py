@@ -54,7 +54,7 @@ def start_points(points: np.ndarray, probs: np.ndarray, top_k: int = 5) -> np.nd
 
 
 def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: int = 30, tol: float = 1e-4,
-               eps: float | None = None, min_prob: float = 0.0, top_k: int = 5, reference: bool = False):
+               eps: float | None = None, min_prob: float | np.ndarray = 0.0, top_k: int = 5, reference: bool = False):
     """Mode of each part's weighted kernel density.
 
     points: (N, 3) voxel centres, metres. probs: (N, P) part probabilities (P = 31). bandwidth: scalar or

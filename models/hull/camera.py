@@ -11,6 +11,7 @@ so a convention fixed here is fixed everywhere.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -262,7 +263,7 @@ def _unique_keys(pairs: list) -> dict:
     return out
 
 
-def load_rig(path) -> list[Camera]:
+def load_rig(path: str | os.PathLike) -> list[Camera]:
     """Read a hullforge-rig/1 JSON file; errors (:class:`RigError`) name the file, the camera and the field.
 
     Mixed image sizes in one rig are fine (Human3.6M mixes 1000 x 1000 and 1000 x 1002).

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import io
 import logging
+import os
 import re
 import struct
 import zlib
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from models.errors import HullforgeError
+from models.hull.camera import Camera, load_rig
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +150,7 @@ def _values(im) -> tuple[np.ndarray, float, str]:
     return a.max(axis=-1), 255.0, "colour"
 
 
-def read_mask(path) -> np.ndarray:
+def read_mask(path: str | os.PathLike) -> np.ndarray:
     """(H, W) bool silhouette from an image file; :class:`MaskError` naming the file when it is unusable."""
     from PIL import Image
 
@@ -367,7 +369,7 @@ def discover(folder, cameras, camera_map=None, frames=None) -> MaskSequence:
     else:
         layout = "flat"
         groups: dict[str, list[Path]] = {w: [] for w in want}
-        unclaimed = []
+        unclaimed: list[Path] = []
         for p in images:
             hits = [w for w in want if _flat_match(p.stem, [w])]
             if len(hits) > 1:
@@ -404,10 +406,9 @@ def _in_range(n, start, stop, step) -> bool:
     return n >= s and (stop is None or n < stop) and (n - s) % step == 0
 
 
-def read_silhouettes(folder: Path, rig: Path, camera_map=None):
+def read_silhouettes(folder: str | os.PathLike, rig: str | os.PathLike, camera_map: dict[str, str] | None = None
+                     ) -> tuple[list[np.ndarray], list[Camera], list[str]]:
     """One frame: (masks, cameras, file names) with masks in camera order; errors name the file."""
-    from models.hull.camera import load_rig
-
     cams = load_rig(rig)
     seq = discover(folder, cams, camera_map)
     if len(seq) != 1:

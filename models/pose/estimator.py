@@ -6,12 +6,12 @@ shape context in the human frame -> part probabilities -> weighted mean-shift ->
 Only numpy / scipy / scikit-learn / joblib are imported (no bpy, pyrender, ``datagen`` or ``training``),
 so downstream inference can ``import models.pose.estimator`` anywhere.
 
-What is learnt besides the two trained models travels in a third artifact, ``pose_runtime`` (a plain
-dict: root offset in the human frame, per-part mean-shift bandwidths and probability thresholds
-(``models.fit.meanshift.fit_min_prob``), per-part centre offsets, voxel size, carve bounds, subject-skeleton
-frame count), written by ``training.pose_eval.calibrate``; without it the defaults are zero offsets,
-Shotton's 0.065 m bandwidth, no threshold, and the dataset's 15 mm voxels. A stored runtime from before
-the thresholds existed has none (its bandwidths were chosen without them).
+What is learnt besides the two trained models is :class:`PoseSettings`, stored as a third artifact,
+``pose_runtime`` (a plain dict, so loading it runs no code: root offset in the human frame, per-part
+mean-shift bandwidths and probability thresholds (``models.fit.meanshift.fit_min_prob``), per-part centre
+offsets, voxel size, carve bounds, subject-skeleton frame count), written by ``hullforge evaluate
+--save-runtime``; without it the defaults are zero offsets, Shotton's 0.065 m bandwidth, no threshold, and
+the dataset's 15 mm voxels. A stored runtime without thresholds has its bandwidths chosen without them.
 
 Why per-part centre offsets: a part's voxel mode is not the point eq. 3 matches it to — the mode of a
 torso quadrant sits inside the chest, not at the midpoint of neck and shoulder. The mean difference,
@@ -20,14 +20,18 @@ expressed in the human (yaw) frame, is learnt on training frames and added back 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from time import perf_counter
+from typing import Any
 
 import numpy as np
 
 from models.body.parts import N_PARTS
 from models.body.rotations import yaw_matrix
 from models.descriptors.shape_context import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
+from models.errors import HullforgeError
 from models.fit.meanshift import DEFAULT_BANDWIDTH, mean_shift
 from models.fit.skeleton_fit import (
     FitConfig,
@@ -37,7 +41,9 @@ from models.fit.skeleton_fit import (
     fit_subject_skeleton,
     joint_estimates,
 )
+from models.hull.camera import Camera
 from models.hull.carve import carve
+from models.hull.silhouettes import MaskError
 from models.hull.voxels import VoxelGrid
 
 RUNTIME_ARTIFACT = "pose_runtime"
@@ -51,43 +57,148 @@ def euler_to_matrix(angles) -> np.ndarray:
     return Rotation.from_euler("xyz", np.asarray(angles, dtype=np.float64)).as_matrix()
 
 
-def default_runtime() -> dict:
-    return {"root_offset": [0.0, 0.0, 0.0], "bandwidths": [DEFAULT_BANDWIDTH] * N_PARTS,
-            "part_offsets": [[0.0, 0.0, 0.0]] * N_PARTS,
-            "voxel_size": 0.015, "bounds": None, "subject_frames": 10}
+class SettingsError(HullforgeError):
+    """Runtime settings (a ``pose_runtime`` artifact or a dict) that the pipeline cannot use: names the field."""
 
 
-def check_runtime(rt, where: str = "runtime settings") -> None:
-    """ValueError naming the field unless ``rt`` (a ``pose_runtime`` dict) holds what the pipeline reads:
-    a NaN bandwidth or a 1e-9 m voxel would otherwise surface deep inside carving or mean-shift."""
-    if not isinstance(rt, dict):
-        raise ValueError(f"{where}: expected a dict of runtime settings, got {type(rt).__name__}")
+#: Fields ``to_dict`` writes only when set (None; ``yaw_hypotheses`` when True), so a stored dict without them
+#: comes back without them.
+_OPTIONAL = ("min_prob", "calibration_frames", "calibration_split", "calibration_dataset", "yaw_hypotheses",
+             "yaw_continuity", "yaw_offsets_deg", "yaw_refine_deg")
 
-    def arr(key, shape, lo=-np.inf, hi=np.inf):
+
+@dataclass(frozen=True)
+class PoseSettings:
+    """What the pipeline learns besides the two trained models: the ``pose_runtime`` artifact, typed.
+
+    Metres and degrees. root_offset (3,): hull centroid -> root in the human (yaw) frame. bandwidths
+    (31,): per-part mean-shift bandwidths. part_offsets (31, 3): voxel mode -> part centre, human frame.
+    voxel_size: carve leaf size. bounds: ((x0, y0, z0), (x1, y1, z1)) carve volume, None for the carve's
+    default. subject_frames: frames fitted with the mean skeleton before the subject's is estimated.
+    min_prob (31,): per-part mean-shift probability thresholds (None: none). yaw_hypotheses: re-choose
+    the regressor's yaw among front/back hypotheses by part confidence (``models.pose.yaw_hypotheses``),
+    with yaw_continuity (score lost per radian of jump between frames; None: 0), yaw_offsets_deg and
+    yaw_refine_deg (None: that module's defaults). calibration_*: where the settings were learnt
+    (information only). extra: keys this version does not read, kept so ``to_dict`` gives them back.
+
+    Built directly, the values are checked like :meth:`from_dict` (lists become tuples); an invalid value
+    raises :class:`SettingsError` naming the field.
+    """
+
+    root_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    bandwidths: tuple[float, ...] = (DEFAULT_BANDWIDTH,) * N_PARTS
+    part_offsets: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),) * N_PARTS
+    voxel_size: float = 0.015
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    subject_frames: int = 10
+    min_prob: tuple[float, ...] | None = None
+    calibration_frames: int | None = None
+    calibration_split: str | None = None
+    calibration_dataset: str | None = None
+    yaw_hypotheses: bool = False
+    yaw_continuity: float | None = None
+    yaw_offsets_deg: tuple[float, ...] | None = None
+    yaw_refine_deg: float | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict, hash=False)
+
+    def __post_init__(self) -> None:
+        given = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "extra"}
+        given = {k: v for k, v in given.items() if v is not None or k == "bounds"}
+        for k, v in _coerce(given, "PoseSettings").items():
+            object.__setattr__(self, k, v)
+        object.__setattr__(self, "extra", dict(self.extra))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str = "runtime settings") -> PoseSettings:
+        """Settings from a ``pose_runtime`` dict; keys it lacks take the defaults. :class:`SettingsError`
+        (one line: ``where``, the field, what was expected) on a value the pipeline cannot use -- a NaN
+        bandwidth or a 1e-9 m voxel would otherwise surface deep inside carving or mean-shift."""
+        if not isinstance(d, Mapping):
+            raise SettingsError(f"{where}: expected a dict of runtime settings, got {type(d).__name__}")
+        names = {f.name for f in fields(cls)} - {"extra"}
+        values = _coerce({k: v for k, v in d.items() if k in names}, where)
+        return cls(**values, extra={k: v for k, v in d.items() if k not in names})
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``pose_runtime`` dict (JSON-ready lists); ``from_dict(s.to_dict()) == s``."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "extra" or (f.name in _OPTIONAL and (v is None or v is False)):
+                continue
+            out[f.name] = _as_lists(v)
+        out.update(self.extra)
+        return out
+
+
+def _as_lists(v: Any) -> Any:
+    return [_as_lists(x) for x in v] if isinstance(v, tuple) else v
+
+
+def _coerce(rt: dict[str, Any], where: str) -> dict[str, Any]:
+    """Checked, typed field values of the keys of ``rt`` (see :meth:`PoseSettings.from_dict`)."""
+
+    def arr(key: str, shape: tuple[int, ...] | None, lo: float = -np.inf, hi: float = np.inf) -> np.ndarray:
         try:
             a = np.asarray(rt[key], dtype=np.float64)
         except (TypeError, ValueError, OverflowError):
             a = None
-        if a is None or a.shape != shape or not (np.isfinite(a) & (a >= lo) & (a <= hi)).all():
-            raise ValueError(f"{where}: field {key!r}: expected {shape or 'a number'} finite in [{lo:g}, {hi:g}], "
-                             f"got {str(rt[key])[:80]}")
+        ok = a is not None and (a.shape == shape if shape is not None else a.ndim == 1 and a.size > 0)
+        if a is None or not ok or not (np.isfinite(a) & (a >= lo) & (a <= hi)).all():
+            what = "a non-empty list" if shape is None else shape or "a number"
+            raise SettingsError(f"{where}: field {key!r}: expected {what} finite in [{lo:g}, {hi:g}], "
+                                f"got {str(rt[key])[:80]}")
         return a
 
-    arr("root_offset", (3,), -2.0, 2.0)
-    arr("bandwidths", (N_PARTS,), 1e-4, 10.0)
-    arr("part_offsets", (N_PARTS, 3), -2.0, 2.0)
-    arr("voxel_size", (), 0.002, 0.2)
-    if rt.get("bounds") is not None:
-        b = arr("bounds", (2, 3), -1000.0, 1000.0)
-        if not (b[0] < b[1]).all():
-            raise ValueError(f"{where}: field 'bounds': expected [[x0, y0, z0], [x1, y1, z1]] with x0 < x1 etc.")
-    n = rt["subject_frames"]
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= 10**6:
-        raise ValueError(f"{where}: field 'subject_frames': expected an integer in [1, 1000000], got {n!r}")
-    if "yaw_continuity" in rt:
-        arr("yaw_continuity", (), 0.0)
+    def integer(key: str, lo: int, hi: int) -> int:
+        n = rt[key]
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or not lo <= n <= hi:
+            raise SettingsError(f"{where}: field {key!r}: expected an integer in [{lo}, {hi}], got {n!r}")
+        return int(n)
+
+    def flat(a: np.ndarray) -> tuple[float, ...]:
+        return tuple(float(x) for x in a)
+
+    out: dict[str, Any] = {}
+    if "root_offset" in rt:
+        out["root_offset"] = flat(arr("root_offset", (3,), -2.0, 2.0))
+    if "bandwidths" in rt:
+        out["bandwidths"] = flat(arr("bandwidths", (N_PARTS,), 1e-4, 10.0))
+    if "part_offsets" in rt:
+        out["part_offsets"] = tuple(flat(r) for r in arr("part_offsets", (N_PARTS, 3), -2.0, 2.0))
+    if "voxel_size" in rt:
+        out["voxel_size"] = float(arr("voxel_size", (), 0.002, 0.2))
+    if "bounds" in rt:
+        out["bounds"] = None
+        if rt["bounds"] is not None:
+            b = arr("bounds", (2, 3), -1000.0, 1000.0)
+            if not (b[0] < b[1]).all():
+                raise SettingsError(f"{where}: field 'bounds': expected [[x0, y0, z0], [x1, y1, z1]] with x0 < x1 "
+                                    "etc.")
+            out["bounds"] = (flat(b[0]), flat(b[1]))
+    if "subject_frames" in rt:
+        out["subject_frames"] = integer("subject_frames", 1, 10**6)
     if "min_prob" in rt:
-        arr("min_prob", (N_PARTS,), 0.0, 1.0)
+        out["min_prob"] = flat(arr("min_prob", (N_PARTS,), 0.0, 1.0))
+    if "calibration_frames" in rt:
+        out["calibration_frames"] = integer("calibration_frames", 0, 10**9)
+    for key in ("calibration_split", "calibration_dataset"):
+        if key in rt:
+            if not isinstance(rt[key], str):
+                raise SettingsError(f"{where}: field {key!r}: expected a string, got {str(rt[key])[:80]}")
+            out[key] = rt[key]
+    if "yaw_hypotheses" in rt:
+        if not isinstance(rt["yaw_hypotheses"], bool | np.bool_):
+            raise SettingsError(f"{where}: field 'yaw_hypotheses': expected true or false, "
+                                f"got {str(rt['yaw_hypotheses'])[:80]}")
+        out["yaw_hypotheses"] = bool(rt["yaw_hypotheses"])
+    if "yaw_continuity" in rt:
+        out["yaw_continuity"] = float(arr("yaw_continuity", (), 0.0))
+    if "yaw_offsets_deg" in rt:
+        out["yaw_offsets_deg"] = flat(arr("yaw_offsets_deg", None, -180.0, 180.0))
+    if "yaw_refine_deg" in rt:
+        out["yaw_refine_deg"] = float(arr("yaw_refine_deg", (), 0.0, 90.0))
+    return out
 
 
 @dataclass
@@ -112,9 +223,9 @@ class PoseResult:
     joints_before: np.ndarray
     joints: np.ndarray
     fit: FitResult | None = None
-    timings: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metres, radians, seconds)."""
         from models.body.skeleton import H36M_NAMES
 
@@ -135,29 +246,29 @@ class PoseResult:
 class PoseEstimator:
     """Silhouettes + cameras -> 3D pose, with the trained orientation regressor and part classifier.
 
-    Sequences: the first ``subject_frames`` calls fit the body model's mean skeleton and collect their
-    joint estimates; after that the subject's skeleton (``fit_subject_skeleton``) is used. Call
-    :meth:`reset` between subjects; pass ``subject_coeffs`` to fix the skeleton from the start.
+    Sequences: the first ``settings.subject_frames`` calls fit the body model's mean skeleton and collect
+    their joint estimates; after that the subject's skeleton (``fit_subject_skeleton``) is used. Call
+    :meth:`reset` between subjects or sequences; pass ``subject_coeffs`` to fix the skeleton from the start.
 
-    warm_start: in a sequence, start mean-shift from the previous frame's modes and the skeleton fit
-    from its parameters (skipping the root-only stage and the closed-form limb aim); off by default, so
+    runtime: :class:`PoseSettings` (a ``pose_runtime`` dict is converted; its missing keys take the
+    defaults). warm_start: in a sequence, start mean-shift from the previous frame's modes and the skeleton
+    fit from its parameters (skipping the root-only stage and the closed-form limb aim); off by default, so
     every frame is estimated on its own. reference: run the numpy reference paths of the carve, the
     shape context, mean-shift and the fit (numpy kinematics, scipy's solver) (same results; kept for the
     benchmark's comparison).
     """
 
-    def __init__(self, orientation_model, part_model, prior: SkeletonPrior, runtime: dict | None = None,
-                 fit_config: FitConfig | None = None, subject_coeffs=None, seed: int = 0, cards=None,
+    def __init__(self, orientation_model: Any, part_model: Any, prior: SkeletonPrior,
+                 runtime: PoseSettings | Mapping[str, Any] | None = None, fit_config: FitConfig | None = None,
+                 subject_coeffs: np.ndarray | None = None, seed: int = 0, cards: dict[str, dict] | None = None,
                  warm_start: bool = False, reference: bool = False):
         self.warm_start = warm_start
         self.reference = reference
         self.orientation_model = orientation_model
         self.part_model = part_model
         self.prior = prior
-        if runtime is not None and not isinstance(runtime, dict):
-            raise ValueError(f"runtime settings: expected a dict, got {type(runtime).__name__}")
-        self.runtime = dict(default_runtime(), **(runtime or {}))
-        check_runtime(self.runtime)
+        self.settings: PoseSettings = (runtime if isinstance(runtime, PoseSettings)
+                                       else PoseSettings.from_dict({} if runtime is None else runtime))
         self.fit_config = fit_config or FitConfig()
         cfg = getattr(part_model, "descriptor_config", None)
         self.descriptor_config = (cfg if isinstance(cfg, DescriptorConfig)
@@ -168,13 +279,15 @@ class PoseEstimator:
         self.reset()
 
     @classmethod
-    def load(cls, orientation: str = "orientation_rvm", parts: str = "parts_rf", body=None,
-             artifacts_root=None, runtime: str | dict | None = RUNTIME_ARTIFACT, **kwargs) -> PoseEstimator:
+    def load(cls, orientation: str = "orientation_rvm", parts: str = "parts_rf", body: Any = None,
+             artifacts_root: str | Path | None = None,
+             runtime: str | PoseSettings | Mapping[str, Any] | None = RUNTIME_ARTIFACT,
+             **kwargs: Any) -> PoseEstimator:
         """Load the models from the artifact store (sha256-verified) and the body model.
 
         body: a BodyModel, a path to one, or None (the latest ``body_pca`` under ``artifacts_root``).
-        runtime: artifact name of the calibrated runtime settings, a dict, or None for the defaults;
-        a missing ``pose_runtime`` artifact falls back to the defaults.
+        runtime: artifact name of the calibrated settings, a PoseSettings (or dict), or None for the
+        defaults; a missing ``pose_runtime`` artifact falls back to the defaults.
         """
         from models.body.model import BodyModel, find_body_model, load_body_model
         from models.store import artifacts
@@ -188,16 +301,16 @@ class PoseEstimator:
                 except FileNotFoundError:
                     body = find_body_model()       # the default artifacts root
             body = load_body_model(body)
-        rt = None
-        if isinstance(runtime, dict):
-            rt = runtime
+        settings: PoseSettings | Mapping[str, Any] | None = None
+        if isinstance(runtime, PoseSettings | Mapping):
+            settings = runtime
         elif runtime:
             try:
                 rt, rcard = artifacts.load(runtime, root=artifacts_root)
             except artifacts.ArtifactNotFoundError:
-                rt = None
+                settings = None
             else:
-                check_runtime(rt, f"artifact {runtime} {rcard.get('version')}")
+                settings = PoseSettings.from_dict(rt, f"artifact {runtime} {rcard.get('version')}")
                 used = (rcard.get("extra") or {}).get("models") or {}
                 now = {"orientation": [ocard.get("name"), ocard.get("version")],
                        "parts": [pcard.get("name"), pcard.get("version")]}
@@ -206,20 +319,21 @@ class PoseEstimator:
 
                     warnings.warn(f"{runtime} {rcard.get('version')} was calibrated with {used}, loading {now}; "
                                   "re-run 'hullforge evaluate' to recalibrate", stacklevel=2)
-        return cls(orient, part, SkeletonPrior.from_body(body), runtime=rt,
+        return cls(orient, part, SkeletonPrior.from_body(body), runtime=settings,
                    cards={"orientation": ocard, "parts": pcard}, **kwargs)
 
     def reset(self) -> None:
-        """Forget the subject: start a new sequence."""
+        """Forget the subject and the last frame: start a new sequence (skeleton, warm start, previous yaw)."""
         self._rng = np.random.default_rng(self.seed)
         self._collected: list[np.ndarray] = []
         self.subject_coeffs = self._fixed_coeffs
-        self._previous = None  # (mean-shift modes, fit params) of the last frame, for warm starts
-        self._fitter_of_previous = None
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (modes, fit params) of the last frame
+        self._fitter_of_previous: SkeletonFitter | None = None
+        self._previous_yaw: float | None = None   # the yaw hypotheses' continuity term compares with it
         self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
                                       reference=self.reference)
 
-    def set_subject(self, coeffs) -> None:
+    def set_subject(self, coeffs: np.ndarray | None) -> None:
         """Use this subject skeleton from now on (e.g. a resumed sequence); None: collect frames again."""
         self._collected = []
         self.subject_coeffs = None if coeffs is None else np.asarray(coeffs, dtype=np.float64)
@@ -230,29 +344,30 @@ class PoseEstimator:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:
             return
         self._collected.append(joints_before)
-        if len(self._collected) >= int(self.runtime["subject_frames"]):
+        if len(self._collected) >= self.settings.subject_frames:
             self.subject_coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
             self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
                                           reference=self.reference)
 
-    def carve(self, silhouettes, cameras) -> VoxelGrid:
-        bounds = self.runtime.get("bounds")
-        if bounds is not None:
-            bounds = tuple(np.asarray(b, dtype=np.float64) for b in bounds)
-        return carve([np.asarray(s, dtype=bool) for s in silhouettes], cameras, bounds=bounds,
-                     leaf_size=float(self.runtime["voxel_size"]), reference=self.reference)
+    def carve(self, silhouettes: Sequence[np.ndarray], cameras: Sequence[Camera]) -> VoxelGrid:
+        bounds = self.settings.bounds
+        return carve([np.asarray(s, dtype=bool) for s in silhouettes], list(cameras),
+                     bounds=None if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds),
+                     leaf_size=self.settings.voxel_size, reference=self.reference)
 
-    def estimate(self, silhouettes, cameras, orientation=None) -> PoseResult:
-        """silhouettes: list of (H, W) bool, one per camera, same order as ``cameras``."""
+    def estimate(self, silhouettes: Sequence[np.ndarray], cameras: Sequence[Camera],
+                 orientation: np.ndarray | None = None) -> PoseResult:
+        """silhouettes: (H, W) bool masks, one per camera, in the order of ``cameras``; orientation: (3,)
+        radians to use instead of the regressor."""
         t0 = perf_counter()
         hull = self.carve(silhouettes, cameras)
         if len(hull) < 2:
-            raise ValueError(f"the visual hull has {len(hull)} voxels: are the silhouettes empty or the cameras "
-                             "not matching them?")
+            raise MaskError(f"the visual hull has {len(hull)} voxels: are the silhouettes empty or the cameras "
+                            "not matching them?")
         return self.estimate_hull(hull, orientation=orientation, timings={"carve": perf_counter() - t0})
 
-    def estimate_hull(self, hull: VoxelGrid, orientation=None, timings: dict | None = None,
-                      sample_index=None) -> PoseResult:
+    def estimate_hull(self, hull: VoxelGrid, orientation: np.ndarray | None = None,
+                      timings: dict[str, float] | None = None, sample_index: np.ndarray | None = None) -> PoseResult:
         """From a hull onward. orientation: (3,) radians to use instead of the regressor (e.g. ground
         truth, the paper's "GT orientation" rows); sample_index: voxels to describe (default: drawn)."""
         t = dict(timings or {})
@@ -272,15 +387,13 @@ class PoseEstimator:
         t["orientation"] = perf_counter() - t0
         yaw = float(angles[2])
         Rz = yaw_matrix(yaw)
-        root = pts.mean(axis=0) + Rz @ np.asarray(self.runtime["root_offset"], dtype=np.float64)
+        root = pts.mean(axis=0) + Rz @ np.asarray(self.settings.root_offset, dtype=np.float64)
 
         t0 = perf_counter()
         idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
-        if orientation is None and self.runtime.get("yaw_hypotheses"):
-            from models.pose.yaw_hypotheses import resolve_yaw  # front/back flips of a near-symmetric hull
-
-            angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)
+        if orientation is None and self.settings.yaw_hypotheses:
+            angles, yaw, Rz, root = self.hypothesis_yaw(pts, idx, angles)   # front/back flips of a symmetric hull
         sc = shape_context(pts, idx, root, yaw, config=cfg, reference=self.reference)
         t["descriptors"] += perf_counter() - t0
 
@@ -290,7 +403,17 @@ class PoseEstimator:
 
         return self._from_probabilities(hull, pts, idx, proba, angles, root, t)
 
-    def predicted_orientation(self, points) -> np.ndarray:
+    def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray,
+                       angles: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        """(angles, yaw, Rz, root) with the yaw re-chosen among hypotheses (``models.pose.yaw_hypotheses``);
+        the chosen yaw is what the next frame's continuity term compares with, until :meth:`reset`."""
+        from models.pose.yaw_hypotheses import resolve_yaw
+
+        angles, yaw, Rz, root = resolve_yaw(self, points, sample_index, angles, previous=self._previous_yaw)
+        self._previous_yaw = yaw
+        return angles, yaw, Rz, root
+
+    def predicted_orientation(self, points: np.ndarray) -> np.ndarray:
         """(3,) radians: the regressor's root angles for a hull's (N, 3) points, as ``estimate_hull`` predicts
         them (for first passes over a sequence, hypotheses, ...)."""
         return self._regress(cylindrical_descriptor(points, self.descriptor_config))
@@ -300,14 +423,15 @@ class PoseEstimator:
 
     def _from_probabilities(self, hull, pts, idx, proba, angles, root, t) -> PoseResult:
         """Mean-shift and the skeleton fit (with the warm start, when on)."""
+        s = self.settings
         Rz = yaw_matrix(float(angles[2]))
         warm = self._previous if self.warm_start else None
         fitter = self._fitter
         t0 = perf_counter()
-        modes, conf = mean_shift(pts[idx], proba, np.asarray(self.runtime["bandwidths"], dtype=np.float64),
-                                 min_prob=np.asarray(self.runtime.get("min_prob", 0.0), dtype=np.float64),
+        modes, conf = mean_shift(pts[idx], proba, np.asarray(s.bandwidths, dtype=np.float64),
+                                 min_prob=np.asarray(0.0 if s.min_prob is None else s.min_prob, dtype=np.float64),
                                  start=None if warm is None else warm[0], reference=self.reference)
-        centres = modes + np.asarray(self.runtime["part_offsets"], dtype=np.float64) @ Rz.T
+        centres = modes + np.asarray(s.part_offsets, dtype=np.float64) @ Rz.T
         before = joint_estimates(centres)
         t["mean_shift"] = perf_counter() - t0
 

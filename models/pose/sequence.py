@@ -68,7 +68,7 @@ def _fingerprint(seq: MaskSequence, est: PoseEstimator, chunk: int, seed: int, g
     return {"frames": list(seq.frames), "cameras": [c.name for c in seq.cameras], "files": files,
             "models": {k: [v.get("name"), v.get("version")] for k, v in est.cards.items()},
             "chunk": int(chunk), "seed": int(seed), "given_orientation": given,
-            "subject_frames": int(est.runtime["subject_frames"]), "fixed_subject": est.subject_coeffs is not None,
+            "subject_frames": est.settings.subject_frames, "fixed_subject": est.subject_coeffs is not None,
             "max_turn_deg_s": float(max_turn_deg_s)}
 
 
@@ -179,6 +179,157 @@ def _stack(records: list[dict]) -> dict:
     return {k: np.stack([np.asarray(r[k]) for r in records]) for k in ARRAYS}
 
 
+def _read_progress(out: Path, seq: MaskSequence, est: PoseEstimator, chunk: int, fp: dict):
+    """(chunks done, their digests, subject coefficients or None) of an earlier run into ``out``.
+
+    A chunk whose masks changed since is not done; when that is a warm-up chunk (and the skeleton is not
+    fixed), nothing is: the subject skeleton comes from those frames.
+    """
+    prog_path = out / "progress.json"
+    fixed = est.subject_coeffs is not None
+    subject = est.subject_coeffs
+    if not prog_path.exists():
+        return set(), {}, subject
+    try:
+        prog = json.loads(prog_path.read_text())
+    except (OSError, ValueError, RecursionError) as e:
+        raise SequenceError(f"{prog_path}: cannot read the progress record: {e}") from None
+    if not isinstance(prog, dict):
+        raise SequenceError(f"{prog_path}: expected a JSON object (the progress record); delete it to start over")
+    if prog.get("version") != FORMAT_VERSION or prog.get("input") != fp:
+        raise SequenceError(f"{out}: holds results of another run (other inputs, models or settings); "
+                            "choose another output folder or delete it")
+    try:
+        digests = {int(k): str(v) for k, v in (prog.get("chunk_digests") or {}).items()}
+        done = {int(k) for k in prog.get("chunks_done", [])
+                if 0 <= int(k) and (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
+    except (TypeError, ValueError, AttributeError, OverflowError):
+        raise SequenceError(f"{prog_path}: fields 'chunks_done' / 'chunk_digests': expected chunk numbers "
+                            "(and their digests); delete the file to start over") from None
+    changed = {k for k in done if digests.get(k) != _chunk_digest(seq, _chunk_range(k, chunk, len(seq)))}
+    if changed:
+        log.warning("%s: the masks of chunk(s) %s changed since they were posed: posing them again", out,
+                    sorted(changed))
+        done -= changed
+    warm_chunks = set(range(-(-min(est.settings.subject_frames, len(seq)) // chunk)))
+    if changed & warm_chunks and not fixed:
+        log.warning("%s: warm-up frames changed, so the subject skeleton may: posing every frame again", out)
+        done = set()
+    elif prog.get("subject_coeffs") is not None and not fixed:
+        subject = np.asarray(prog["subject_coeffs"], dtype=np.float64)
+        est.set_subject(subject)
+    digests = {k: v for k, v in digests.items() if k in done}
+    if done:
+        log.info("%s: resuming, %d of %d chunks done", out, len(done), -(-len(seq) // chunk))
+    return done, digests, subject
+
+
+class _Run:
+    """The state of one :func:`run_sequence` call: finished frames, chunks still to write, the warm-up."""
+
+    def __init__(self, est: PoseEstimator, seq: MaskSequence, out: Path, chunk: int, fp: dict, on_frame):
+        self.est, self.seq, self.out, self.chunk, self.fp, self.on_frame = est, seq, out, chunk, fp, on_frame
+        self.fixed = est.subject_coeffs is not None
+        self.done, self.digests, self.subject = _read_progress(out, seq, est, chunk, fp)
+        n_chunks = -(-len(seq) // chunk)
+        self.todo = [k for k in range(n_chunks) if k not in self.done]
+        self.final: dict[int, dict] = {}
+        self.buffer: list[tuple[int, object, list | None]] = []     # warm-up results awaiting the subject skeleton
+
+    def needed(self) -> list[int]:
+        """Frames to compute: every frame of an unfinished chunk; while the subject is unknown, also the
+        warm-up frames (their joint estimates make the skeleton) even if their chunk is done."""
+        n = len(self.seq)
+        warm = self.est.settings.subject_frames
+        return sorted({i for k in self.todo for i in _chunk_range(k, self.chunk, n)}
+                      | (set(range(min(warm, n))) if self.subject is None and self.todo else set()))
+
+    def in_todo(self, i: int) -> bool:
+        return any(i in range(k * self.chunk, (k + 1) * self.chunk) for k in self.todo)
+
+    def finalize(self, i: int, res, masks, on_subject: bool) -> None:
+        seq, est = self.seq, self.est
+        self.final[i] = _frame_record(seq.frames[i], res, on_subject, res.timings.get("read", 0.0))
+        n = seq.frames[i]
+        d = res.to_dict()
+        d["frame"] = int(n)
+        d["subject_skeleton"] = bool(on_subject)
+        d["inputs"] = {"silhouettes": seq.names(i), "cameras": [c.name for c in seq.cameras]}
+        d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
+        write_json_atomic(self.out / "frames" / f"frame_{n:06d}.json", d)
+        if self.on_frame is not None:
+            self.on_frame(n, res, masks)
+
+    def flush_chunks(self) -> None:
+        """Write every unfinished chunk whose frames are all final, and the progress record after each."""
+        for k in list(self.todo):
+            idx = _chunk_range(k, self.chunk, len(self.seq))
+            if all(i in self.final for i in idx):
+                data = _npz_bytes(_stack([self.final.pop(i) for i in idx]))
+                write_bytes_atomic(self.out / "chunks" / f"chunk_{k:05d}.npz", data)
+                self.done.add(k)
+                self.todo.remove(k)
+                self.digests[k] = _chunk_digest(self.seq, idx)
+                write_json_atomic(self.out / "progress.json", {
+                    "version": FORMAT_VERSION, "input": self.fp, "chunks_done": sorted(self.done),
+                    "chunk_digests": {str(c): self.digests[c] for c in sorted(self.done)},
+                    "subject_coeffs": None if self.subject is None or self.fixed
+                    else np.asarray(self.subject).tolist()})
+
+    def release(self, coeffs) -> None:
+        """The warm-up frames fitted again on the subject skeleton ``coeffs``, and finalized."""
+        est = self.est
+        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
+        for i, res, masks in self.buffer:
+            if self.in_todo(i):
+                self.finalize(i, _refit(est, fitter, res), masks, True)
+        self.buffer.clear()
+
+    def accept(self, i: int, res, masks) -> None:
+        """Frame ``i``'s result: finalized, or kept until the warm-up ends (then all are released)."""
+        if self.subject is None:
+            self.buffer.append((i, res, masks if self.on_frame is not None else None))
+            if self.est.subject_coeffs is not None:                 # the warm-up just completed
+                self.subject = np.asarray(self.est.subject_coeffs, dtype=np.float64)
+                self.release(self.subject)
+        elif self.in_todo(i):
+            self.finalize(i, res, masks, True)
+
+    def end_warm_up(self) -> None:
+        """A sequence shorter than the warm-up: the subject skeleton from all the frames it has."""
+        if self.buffer:
+            est = self.est
+            self.subject = fit_subject_skeleton(est.prior, np.stack([r.joints_before for _, r, _ in self.buffer]))
+            est.set_subject(self.subject)
+            self.release(self.subject)
+            self.flush_chunks()
+
+
+def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved: dict, orientation):
+    """(PoseResult, masks) of frame ``i``: read, carve (or the pre-pass's hull), check, estimate."""
+    from models.descriptors.shape_context import sample_voxels
+    from models.hull.carve import DEFAULT_BOUNDS
+
+    b = est.settings.bounds
+    bounds = DEFAULT_BOUNDS if b is None else tuple(np.asarray(x, dtype=np.float64) for x in b)
+    n = seq.frames[i]
+    t0 = perf_counter()
+    masks = seq.read(i)
+    t_read = perf_counter() - t0
+    t0 = perf_counter()
+    hull, t_carve = carved.pop(i, None) or (est.carve(masks, seq.cameras), None)
+    where = f"frame {n} ({seq.folder})"
+    check_hull(hull, bounds, est.settings.voxel_size, where=where)
+    if len(hull) < 2:
+        raise MaskError(f"{where}: the visual hull has {len(hull)} voxels: do the silhouettes and the "
+                        "cameras match (names, calibration)?")
+    t_carve = perf_counter() - t0 if t_carve is None else t_carve
+    idx = sample_voxels(len(hull), est.descriptor_config.n_samples, np.random.default_rng([int(seed), int(n)]))
+    res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
+                            orientation=orientation)
+    return res, masks
+
+
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
                  smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
                  orientations=None, max_turn_deg_s: float = 0.0) -> SequenceOutput:
@@ -191,152 +342,42 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     max_turn_deg_s > 0 (without ``orientations``): the regressor's front/back flips are resolved along
     the whole sequence first (:func:`resolved_orientations`; turns up to this many deg/s at ``fps``).
     """
+    from tqdm.auto import tqdm
+
     out = Path(out)
     chunk = int(chunk)
     if chunk < 1:
         raise SequenceError(f"chunk size must be >= 1, got {chunk}")
-    cams = seq.cameras
     est.reset()
-    fixed = est.subject_coeffs is not None
     max_turn = 0.0 if orientations is not None else float(max_turn_deg_s)
-    fp = _fingerprint(seq, est, chunk, seed, orientations is not None, max_turn)
-    prog_path = out / "progress.json"
-    done: set[int] = set()
-    digests: dict[int, str] = {}
-    subject = est.subject_coeffs
-    if prog_path.exists():
-        try:
-            prog = json.loads(prog_path.read_text())
-        except (OSError, ValueError, RecursionError) as e:
-            raise SequenceError(f"{prog_path}: cannot read the progress record: {e}") from None
-        if not isinstance(prog, dict):
-            raise SequenceError(f"{prog_path}: expected a JSON object (the progress record); delete it to start over")
-        if prog.get("version") != FORMAT_VERSION or prog.get("input") != fp:
-            raise SequenceError(f"{out}: holds results of another run (other inputs, models or settings); "
-                                "choose another output folder or delete it")
-        try:
-            digests = {int(k): str(v) for k, v in (prog.get("chunk_digests") or {}).items()}
-            done = {int(k) for k in prog.get("chunks_done", [])
-                    if 0 <= int(k) and (out / "chunks" / f"chunk_{int(k):05d}.npz").exists()}
-        except (TypeError, ValueError, AttributeError, OverflowError):
-            raise SequenceError(f"{prog_path}: fields 'chunks_done' / 'chunk_digests': expected chunk numbers "
-                                "(and their digests); delete the file to start over") from None
-        changed = {k for k in done if digests.get(k) != _chunk_digest(seq, _chunk_range(k, chunk, len(seq)))}
-        if changed:
-            log.warning("%s: the masks of chunk(s) %s changed since they were posed: posing them again", out,
-                        sorted(changed))
-            done -= changed
-        warm_chunks = set(range(-(-min(int(est.runtime["subject_frames"]), len(seq)) // chunk)))
-        if changed & warm_chunks and not fixed:
-            log.warning("%s: warm-up frames changed, so the subject skeleton may: posing every frame again", out)
-            done = set()
-        elif prog.get("subject_coeffs") is not None and not fixed:
-            subject = np.asarray(prog["subject_coeffs"], dtype=np.float64)
-            est.set_subject(subject)
-        digests = {k: v for k, v in digests.items() if k in done}
-        if done:
-            log.info("%s: resuming, %d of %d chunks done", out, len(done), -(-len(seq) // chunk))
-    n_chunks = -(-len(seq) // chunk)
-    bounds = est.runtime.get("bounds")
-    from models.hull.carve import DEFAULT_BOUNDS
-
-    bounds = DEFAULT_BOUNDS if bounds is None else tuple(np.asarray(b, dtype=np.float64) for b in bounds)
-    leaf = float(est.runtime["voxel_size"])
-    n_cfg = est.descriptor_config.n_samples
-    from models.descriptors.shape_context import sample_voxels
-
-    todo = [k for k in range(n_chunks) if k not in done]
-    # frames to compute: every frame of an unfinished chunk; while the subject is unknown, also the
-    # warm-up frames (their joint estimates make the skeleton) even if their chunk is done
-    warm = int(est.runtime["subject_frames"])
-    need = sorted({i for k in todo for i in range(k * chunk, min(len(seq), (k + 1) * chunk))}
-                  | (set(range(min(warm, len(seq)))) if subject is None and todo else set()))
-    final: dict[int, dict] = {}
-    buffer: list[tuple[int, object, list]] = []           # warm-up results awaiting the subject skeleton
-
-    def finalize(i, res, masks, on_subject):
-        final[i] = _frame_record(seq.frames[i], res, on_subject, res.timings.get("read", 0.0))
-        n = seq.frames[i]
-        d = res.to_dict()
-        d["frame"] = int(n)
-        d["subject_skeleton"] = bool(on_subject)
-        d["inputs"] = {"silhouettes": seq.names(i), "cameras": [c.name for c in cams]}
-        d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
-        write_json_atomic(out / "frames" / f"frame_{n:06d}.json", d)
-        if on_frame is not None:
-            on_frame(n, res, masks)
-
-    def flush_chunks():
-        for k in list(todo):
-            idx = range(k * chunk, min(len(seq), (k + 1) * chunk))
-            if all(i in final for i in idx):
-                data = _npz_bytes(_stack([final.pop(i) for i in idx]))
-                write_bytes_atomic(out / "chunks" / f"chunk_{k:05d}.npz", data)
-                done.add(k)
-                todo.remove(k)
-                digests[k] = _chunk_digest(seq, idx)
-                write_json_atomic(prog_path, {"version": FORMAT_VERSION, "input": fp, "chunks_done": sorted(done),
-                                              "chunk_digests": {str(c): digests[c] for c in sorted(done)},
-                                              "subject_coeffs": None if subject is None or fixed
-                                              else np.asarray(subject).tolist()})
-
-    def release(coeffs):
-        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
-        for i, res, masks in buffer:
-            if any(i in range(k * chunk, (k + 1) * chunk) for k in todo):
-                finalize(i, _refit(est, fitter, res), masks, True)
-        buffer.clear()
-
-    from tqdm.auto import tqdm
-
+    run = _Run(est, seq, out, chunk, _fingerprint(seq, est, chunk, seed, orientations is not None, max_turn),
+               on_frame)
+    need = run.needed()
     t_wall = perf_counter()
     carved: dict = {}                       # the pre-pass's hulls, carved once
     turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved, keep_only=set(need)) \
-        if max_turn > 0 and todo and len(seq) > 1 else {}
+        if max_turn > 0 and run.todo and len(seq) > 1 else {}
     n_run = 0
-    n_done = sum(len(range(k * chunk, min(len(seq), (k + 1) * chunk))) for k in done)
+    n_done = sum(len(_chunk_range(k, chunk, len(seq))) for k in run.done)
     bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
     try:
         for i in need:
             n = seq.frames[i]
-            t0 = perf_counter()
-            masks = seq.read(i)
-            t_read = perf_counter() - t0
-            t0 = perf_counter()
-            hull, t_carve = carved.pop(i, None) or (est.carve(masks, cams), None)
-            where = f"frame {n} ({seq.folder})"
-            check_hull(hull, bounds, leaf, where=where)
-            if len(hull) < 2:
-                raise MaskError(f"{where}: the visual hull has {len(hull)} voxels: do the silhouettes and the "
-                                "cameras match (names, calibration)?")
-            t_carve = perf_counter() - t0 if t_carve is None else t_carve
-            rng = np.random.default_rng([int(seed), int(n)])
-            idx = sample_voxels(len(hull), n_cfg, rng)
-            res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
-                                    orientation=orientations[n] if orientations is not None else turned.get(n))
+            res, masks = _pose_frame(est, seq, i, seed, carved,
+                                     orientations[n] if orientations is not None else turned.get(n))
             n_run += 1
-            in_todo = any(i in range(k * chunk, (k + 1) * chunk) for k in todo)
-            if subject is None:
-                buffer.append((i, res, masks if on_frame is not None else None))
-                if est.subject_coeffs is not None:                 # the warm-up just completed
-                    subject = np.asarray(est.subject_coeffs, dtype=np.float64)
-                    release(subject)
-            elif in_todo:
-                finalize(i, res, masks, True)
+            in_todo = run.in_todo(i)
+            run.accept(i, res, masks)
             if in_todo:
                 bar.update(1)
-            flush_chunks()
-        if buffer:                                                  # shorter than the warm-up
-            subject = fit_subject_skeleton(est.prior, np.stack([r.joints_before for _, r, _ in buffer]))
-            est.set_subject(subject)
-            release(subject)
-            flush_chunks()
+            run.flush_chunks()
+        run.end_warm_up()
     finally:
         bar.close()
     wall = perf_counter() - t_wall
-    if todo:
-        raise SequenceError(f"{out}: chunks {todo} were not finished")
-    return _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall,
+    if run.todo:
+        raise SequenceError(f"{out}: chunks {run.todo} were not finished")
+    return _finish(est, seq, out, -(-len(seq) // chunk), run.subject, fps, smooth, n_run, wall,
                    {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)})
 
 

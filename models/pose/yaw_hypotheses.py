@@ -7,10 +7,9 @@ sure. Each hypothesis (the regressor's yaw, its 180-degree flip, and a few offse
 mean log of the classifier's top probability over the sampled voxels; an optional continuity term
 penalises yaw jumps from the previous frame of a sequence. The best-scoring yaw replaces the predicted one.
 
-Hook in ``PoseEstimator.estimate_hull``, after ``idx`` is drawn and before the shape contexts (one line)::
-
-    if orientation is None and self.runtime.get("yaw_hypotheses"):
-        angles, yaw, Rz, root = resolve_yaw(self, pts, idx, angles)
+``PoseEstimator.estimate_hull`` calls it (through ``PoseEstimator.hypothesis_yaw``, which keeps the previous
+frame's yaw and forgets it on ``reset()``) when ``PoseSettings.yaw_hypotheses`` is on, after the voxel
+sample is drawn and before the shape contexts. This module keeps no state.
 """
 
 from __future__ import annotations
@@ -59,26 +58,30 @@ def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_o
     return out
 
 
+def _or(value, default):
+    return default if value is None else value
+
+
 def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, continuity: float | None = None,
-                refine_deg: float | None = None):
+                refine_deg: float | None = None, previous: float | None = None):
     """(angles, yaw, Rz, root) with the yaw of the best hypothesis (see module docstring).
 
-    estimator: anything with ``part_model``, ``descriptor_config`` and ``runtime`` (``root_offset``; optional
-    ``yaw_offsets_deg``, ``yaw_refine_deg``, ``yaw_continuity`` = score lost per radian of jump from the
-    previous call's yaw, which is kept on the estimator as ``_previous_yaw`` (then that yaw and its
-    +-``yaw_refine_deg`` neighbours are candidates too); ``reset()`` should clear it).
+    estimator: anything with ``part_model``, ``descriptor_config`` and ``settings`` (a ``PoseSettings``:
+    ``root_offset``, ``yaw_offsets_deg``, ``yaw_refine_deg``, ``yaw_continuity``; the arguments override
+    them). previous: the previous frame's yaw; with a continuity > 0 (score lost per radian of jump from
+    it) that yaw and its +-``yaw_refine_deg`` neighbours are candidates too.
     Cost: one classifier pass per hypothesis (14 by default) instead of one.
     """
-    rt = estimator.runtime
-    offsets = rt.get("yaw_offsets_deg", DEFAULT_OFFSETS_DEG) if offsets_deg is None else offsets_deg
-    lam = float(rt.get("yaw_continuity", 0.0) if continuity is None else continuity)
+    rt = estimator.settings
+    offsets = _or(offsets_deg, _or(rt.yaw_offsets_deg, DEFAULT_OFFSETS_DEG))
+    lam = float(_or(continuity, _or(rt.yaw_continuity, 0.0)))
     angles = np.array(angles, dtype=np.float64)
-    refine = float(rt.get("yaw_refine_deg", DEFAULT_REFINE_DEG) if refine_deg is None else refine_deg)
-    prev = getattr(estimator, "_previous_yaw", None)
+    refine = float(_or(refine_deg, _or(rt.yaw_refine_deg, DEFAULT_REFINE_DEG)))
+    prev = previous
 
     def best_of(yaws):
         scores = score_yaws(points, sample_index, yaws, estimator.part_model, estimator.descriptor_config,
-                            rt["root_offset"])
+                            rt.root_offset)
         if prev is not None and lam > 0:
             scores = scores - lam * np.abs(_wrap(yaws - prev))
         k = int(np.argmax(scores))
@@ -92,8 +95,7 @@ def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, conti
         near, near_score = best_of(_wrap(best + np.radians([-refine, refine])))
         if near_score > score:
             best = near
-    estimator._previous_yaw = best
     angles[2] = best
     Rz = yaw_matrix(best)
-    root = np.asarray(points, dtype=np.float64).mean(axis=0) + Rz @ np.asarray(rt["root_offset"], dtype=np.float64)
+    root = np.asarray(points, dtype=np.float64).mean(axis=0) + Rz @ np.asarray(rt.root_offset, dtype=np.float64)
     return angles, best, Rz, root

@@ -29,7 +29,7 @@ def store(tmp_path_factory, body_model_dir):
     """An artifacts root with a body model, small trained models and a pose_runtime, like after training."""
     from models.estimators.orientation import OrientationRegressor
     from models.estimators.part_classifier import PartClassifier
-    from models.pose.estimator import default_runtime
+    from models.pose.estimator import PoseSettings
 
     root = Path(body_model_dir).parent.parent
     rng = np.random.default_rng(0)
@@ -40,7 +40,7 @@ def store(tmp_path_factory, body_model_dir):
     ang = np.stack([rng.normal(0, 0.1, 200), rng.normal(0, 0.1, 200), rng.uniform(-3, 3, 200)], 1)
     C = np.abs(np.concatenate([np.sin(ang), np.cos(ang)], 1) @ rng.normal(size=(6, 400)))
     artifacts.save(OrientationRegressor(kind="rvm").fit(C, ang), "orientation_rvm", root)
-    artifacts.save(default_runtime(), "pose_runtime", root)
+    artifacts.save(PoseSettings().to_dict(), "pose_runtime", root)
     return root, X[:50], C[:20]
 
 

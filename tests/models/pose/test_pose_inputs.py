@@ -243,16 +243,17 @@ def test_a_png_whose_image_data_ends_early_is_refused_not_read_as_black_rows(tmp
 
 def test_runtime_settings_are_checked_naming_the_field():
     """A pose_runtime dict with NaN / absurd values is refused up front, not inside carving or mean-shift."""
-    from models.pose.estimator import PoseEstimator, check_runtime, default_runtime
+    from models.pose.estimator import PoseEstimator, PoseSettings
 
-    check_runtime(default_runtime())
-    check_runtime(dict(default_runtime(), bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5, min_prob=[0.1] * 31))
+    defaults = PoseSettings().to_dict()
+    PoseSettings.from_dict(defaults)
+    PoseSettings.from_dict(dict(defaults, bounds=[[-2, -2, 0], [2, 2, 2.3]], yaw_continuity=0.5, min_prob=[0.1] * 31))
     bad = {"voxel_size": 1e-9, "bandwidths": [0.065] * 30, "root_offset": [0, float("nan"), 0],
            "part_offsets": "x", "bounds": [[2, 2, 2], [-2, -2, 0]], "subject_frames": 2.5, "yaw_continuity": -1,
            "min_prob": [1.5] * 31}
     for key, value in bad.items():
         with pytest.raises(ValueError, match=f"artifact pose_runtime v0009: field '{key}'"):
-            check_runtime(dict(default_runtime(), **{key: value}), "artifact pose_runtime v0009")
+            PoseSettings.from_dict(dict(defaults, **{key: value}), "artifact pose_runtime v0009")
         with pytest.raises(ValueError, match=f"runtime settings: field '{key}'"):
             PoseEstimator(None, None, None, runtime={key: value})     # refused before the prior is used
     with pytest.raises(ValueError, match="expected a dict"):

@@ -8,6 +8,7 @@ from sklearn.ensemble import RandomForestClassifier
 
 from models.body.rotations import yaw_matrix
 from models.descriptors.shape_context import DescriptorConfig, sample_voxels, shape_context
+from models.pose.estimator import PoseSettings
 from models.pose.yaw_hypotheses import resolve_yaw, score_yaws, yaw_candidates
 
 CFG = DescriptorConfig(n_samples=150)
@@ -48,7 +49,7 @@ def test_true_yaw_beats_its_flip_and_resolve_turns_a_flip_around():
         wins += s[0] > s[1]
 
         class Est:
-            part_model, descriptor_config, runtime = clf, CFG, {"root_offset": [0.0, 0.0, 0.0]}
+            part_model, descriptor_config, settings = clf, CFG, PoseSettings()
 
         angles, best, Rz, root = resolve_yaw(Est(), p, idx, [0.0, 0.0, yaw + np.pi])   # the regressor flipped
         err = np.degrees(abs((best - yaw + np.pi) % (2 * np.pi) - np.pi))
@@ -71,9 +72,47 @@ def test_candidates_and_continuity():
 
     class Est:
         part_model, descriptor_config = Flat(), CFG
-        runtime = {"root_offset": [0.0, 0.0, 0.0], "yaw_continuity": 1.0}
-        _previous_yaw = 3.0 + np.pi
+        settings = PoseSettings(yaw_continuity=1.0)
 
     pts = np.random.default_rng(1).uniform(-0.2, 0.2, (400, 3))
-    _, best, _, _ = resolve_yaw(Est(), pts, np.arange(100), [0, 0, 3.0], refine_deg=0)
+    _, best, _, _ = resolve_yaw(Est(), pts, np.arange(100), [0, 0, 3.0], refine_deg=0, previous=3.0 + np.pi)
     assert np.isclose(np.cos(best - (3.0 + np.pi)), 1.0)
+    _, best, _, _ = resolve_yaw(Est(), pts, np.arange(100), [0, 0, 3.0], refine_deg=0)   # no previous frame
+    assert best == 3.0                            # all equal: the regressor's yaw, the first candidate, stays
+
+
+def test_a_reused_estimator_does_not_carry_a_sequences_yaw_into_the_next(body_model):
+    """With a continuity term, the yaw chosen on a frame pulls the next frame's; ``reset()`` (a new sequence)
+    forgets it, so the next sequence's first frame starts from the regressor's own yaw."""
+    from models.fit.skeleton_fit import SkeletonPrior
+    from models.hull.voxels import VoxelGrid
+    from models.pose.estimator import PoseEstimator
+
+    class Flat:                                   # equally sure of every part at every yaw: continuity decides
+        descriptor_config = CFG
+
+        def predict_proba(self, X):
+            return np.full((len(X), 31), 1 / 31)
+
+    class Regressor:                              # the regressor's yaw for the next frame
+        yaw = 0.0
+
+        def predict(self, X):
+            return np.array([[0.0, 0.0, self.yaw]])
+
+    ijk = np.random.default_rng(2).integers(0, 12, (600, 3)) * [1, 1, 5]
+    hull = VoxelGrid(np.array([-0.18, -0.18, 0.0]), 0.03, ijk.astype(np.int32))
+    reg = Regressor()
+    est = PoseEstimator(reg, Flat(), SkeletonPrior.from_body(body_model),
+                        subject_coeffs=np.zeros(body_model.n_components),
+                        runtime=PoseSettings(yaw_hypotheses=True, yaw_continuity=1.0, yaw_refine_deg=0.0))
+
+    def yaw_of_next_frame(yaw):
+        reg.yaw = yaw
+        return est.estimate_hull(hull, sample_index=np.arange(100)).orientation[2]
+
+    assert np.isclose(yaw_of_next_frame(2.5), 2.5)                 # sequence A ends facing 2.5 rad
+    assert np.isclose(yaw_of_next_frame(-0.5), 2.5)                # same sequence: the jump is refused
+    est.reset()
+    assert np.isclose(yaw_of_next_frame(-0.5), -0.5)               # sequence B: nothing carried over
+    assert est._previous_yaw is not None and np.isclose(est._previous_yaw, -0.5)
