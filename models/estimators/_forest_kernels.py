@@ -30,7 +30,8 @@ def _prefetch(typingctx, arr, idx):
 
 @njit(cache=True, nogil=True)
 def forest_accumulate(X, words, thr, e16, e32, roots, out, block, rows_per_pass, shift, cbits, wide):
-    """out[i] += leaf value of row i in every tree of a ``models.estimators.forest.FlatForest`` table.
+    """out[i] += leaf value of row i in every tree of a ``models.estimators.forest.FlatForest`` table;
+    returns the number of walks that left the table (0 for a table ``FlatForest`` built).
 
     words / thr / e16 / e32: the table's flat uint32 / float32 / uint16 / int32 views (slot s is words
     2s, 2s + 1). ``rows_per_pass`` rows (64: 400 kB of shape contexts, in L2) walk every tree before the
@@ -39,19 +40,31 @@ def forest_accumulate(X, words, thr, e16, e32, roots, out, block, rows_per_pass,
     frame's rows, whose neighbours are neighbouring voxels with similar paths.) ``block`` lanes walk a
     tree at once, one step each in turn, each prefetching its next node: a walk is a chain of dependent
     loads from a table of MBs, so the lanes' loads overlap; a lane whose row reached its leaf adds it and
-    takes the next row (no lane idles while a deeper row finishes). Indices are unsigned (no negative
-    index wraparound in the loop)."""
+    takes the next row (no lane idles while a deeper row finishes).
+
+    Every index is checked before it is used, whatever the table holds: a root, a next node or a leaf's
+    entries past the table, a split feature past the row, a class past ``out``'s columns, a weight <= 0
+    or a negative count ends that walk and is counted instead (a walk only moves forward, so every walk
+    ends). Indices are unsigned (no negative index wraparound)."""
     n, D = X.shape
+    n_classes = out.shape[1]
     Xf = X.reshape(-1)
+    n_slots = np.uint64(words.shape[0] // 2)
+    n16, n32 = np.uint64(e16.shape[0]), np.uint64(e32.shape[0])
+    uD = np.uint64(D)
     lane_node = np.empty(block, np.uint64)
     lane_row = np.empty(block, np.int64)
     one, two, four = np.uint64(1), np.uint64(2), np.uint64(4)
     fmask = np.uint64((1 << (shift - 1)) - 1)
     ushift, nbit = np.uint64(shift), np.uint64(shift - 1)
     cmask = (1 << cbits) - 1
+    bad = 0
     for r0 in range(0, n, rows_per_pass):
         r1 = min(n, r0 + rows_per_pass)
         for t in range(roots.shape[0]):
+            if roots[t] < 0 or np.uint64(roots[t]) >= n_slots:
+                bad += r1 - r0
+                continue
             root = np.uint64(roots[t])
             nxt_row = r0
             active = 0
@@ -71,32 +84,59 @@ def forest_accumulate(X, words, thr, e16, e32, roots, out, block, rows_per_pass,
                     nd = lane_node[k]
                     meta = np.uint64(words[two * nd + one])
                     delta = meta >> ushift
-                    if delta == 0:                          # at its leaf: add it, take the next row
+                    f = meta & fmask
+                    done = delta == 0
+                    if not done and f >= uD:                # a split past the row: not a walk of this input
+                        bad += 1
+                        done = True
+                    elif done:                              # at its leaf: add it, take the next row
                         den = np.float64(np.int32(words[two * nd]))
-                        if wide:
+                        if den <= 0:
+                            bad += 1
+                        elif wide:
                             b = two * nd + two
-                            for j in range(b, b + meta):
+                            stop = b + meta
+                            if stop > n32:
+                                bad += 1
+                                stop = n32
+                            for j in range(b, stop):
                                 e = np.int64(e32[j])
-                                out[r, e & cmask] += np.float64(e >> cbits) / den
+                                c = e & cmask
+                                if e < 0 or c >= n_classes:
+                                    bad += 1
+                                else:
+                                    out[r, c] += np.float64(e >> cbits) / den
                         else:
                             b = four * nd + four
-                            for j in range(b, b + meta):
+                            stop = b + meta
+                            if stop > n16:
+                                bad += 1
+                                stop = n16
+                            for j in range(b, stop):
                                 e = np.int64(e16[j])
-                                out[r, e & cmask] += np.float64(e >> cbits) / den
-                        if nxt_row < r1:
-                            lane_row[k] = nxt_row
-                            lane_node[k] = root
-                            nxt_row += 1
-                        else:
-                            lane_row[k] = -1
-                            active -= 1
-                        continue
-                    x = Xf[np.uint64(r * D) + (meta & fmask)]
-                    # branch-free: right if x > t, or x is NaN and missing values go right
-                    go = (x > thr[two * nd]) | ((x != x) & (((meta >> nbit) & one) == 0))
-                    nd = nd + one + np.uint64(go) * (delta - one)
-                    lane_node[k] = nd
-                    _prefetch(words, two * nd)
+                                c = e & cmask
+                                if c >= n_classes:
+                                    bad += 1
+                                else:
+                                    out[r, c] += np.float64(e >> cbits) / den
+                    else:
+                        x = Xf[np.uint64(r * D) + f]
+                        # branch-free: right if x > t, or x is NaN and missing values go right
+                        go = (x > thr[two * nd]) | ((x != x) & (((meta >> nbit) & one) == 0))
+                        nd = nd + one + np.uint64(go) * (delta - one)
+                        if nd < n_slots:
+                            lane_node[k] = nd
+                            _prefetch(words, two * nd)
+                            continue
+                        bad += 1                            # the next node is past the table
+                    if nxt_row < r1:
+                        lane_row[k] = nxt_row
+                        lane_node[k] = root
+                        nxt_row += 1
+                    else:
+                        lane_row[k] = -1
+                        active -= 1
+    return bad
 
 
 @njit(cache=True, nogil=True)
@@ -105,9 +145,11 @@ def forest_layout(left, right, size, roots, n_nodes):
     depth, for ``models.estimators.forest.FlatForest``: a node's left child is then its next slot.
 
     Returns (pos (N,) slot or -1 if unreachable, depth (T,), total slots), or total = -1 when a node is
-    reached twice (the trees are not trees)."""
+    reached twice or a root or child is outside 0 .. N - 1 (the trees are not trees)."""
     pos = np.full(n_nodes, -1, np.int64)
     depth = np.zeros(roots.shape[0], np.int64)
+    if left.shape[0] < n_nodes or right.shape[0] < n_nodes or size.shape[0] < n_nodes:
+        return pos, depth, -1
     stack = np.empty(n_nodes + 1, np.int64)
     lvl = np.empty(n_nodes + 1, np.int64)
     cur = 0
@@ -117,11 +159,11 @@ def forest_layout(left, right, size, roots, n_nodes):
         while sp > 0:
             sp -= 1
             nd, d = stack[sp], lvl[sp]
-            if pos[nd] >= 0 or sp + 2 > n_nodes + 1:
+            if nd < 0 or nd >= n_nodes or pos[nd] >= 0 or sp + 2 > n_nodes + 1:
                 return pos, depth, -1
             pos[nd] = cur
             cur += size[nd]
-            if left[nd] < 0:
+            if left[nd] < 0 or right[nd] < 0:
                 depth[t] = max(depth[t], d)
                 continue
             stack[sp], lvl[sp] = right[nd], d + 1

@@ -254,6 +254,26 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
             self.calibration_[cols[j]] = fit_logistic_irls(F[ok, j], y[ok] == label, smooth=self.smooth_targets)
         return self
 
+    def _check_loaded(self) -> None:
+        """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
+        and values ``predict_log_proba`` computes with (run by ``models.store.serialize`` on load)."""
+        from models.store.serialize import expect_array, expect_int
+
+        classes = expect_array(self.classes_, "classes_", (None,), "iuf")
+        k = len(classes)
+        if k == 0 or (np.diff(classes) <= 0).any():
+            raise ValueError("classes_: expected strictly increasing labels")
+        d = expect_int(self.n_features_in_, "n_features_in_", 1)
+        present = expect_array(self.present_, "present_", (k,), "b")
+        if not present.any():
+            raise ValueError("present_: no class was seen in training")
+        expect_array(self.coef_, "coef_", (k, d))
+        expect_array(self.intercept_, "intercept_", (k,))
+        cal = expect_array(self.calibration_, "calibration_", (k, 2), finite=False)
+        ab = cal[present]
+        if present.sum() > 1 and not np.isfinite(ab).all():
+            raise ValueError("calibration_: non-finite (A, B) of a class seen in training")
+
     def svm_decision(self, X):
         """(n, n_classes) raw SVM decisions ``w_c . x + b_c``; -inf for absent classes."""
         check_is_fitted(self, "coef_")

@@ -16,6 +16,12 @@ divides by the number of trees, exactly as ``RandomForestClassifier.predict_prob
 ``n_jobs=1``; with more jobs scikit-learn adds trees in completion order, so it differs from itself (and
 from this) in the last bit. numba is imported on first use; a forest whose leaves are not counts uses
 scikit-learn's own walk.
+
+Safety: ``from_sklearn`` refuses a forest whose walk would differ from scikit-learn's or leave the
+table (children, features, ``missing_go_to_left``, thresholds, leaf weights and values are checked),
+and the compiled walk checks every index it computes anyway, so even a table that is not one
+``from_sklearn`` built (a forged ``FlatForest``) cannot make it read or write outside its arrays: such
+walks are counted and ``predict_proba`` raises.
 """
 
 from __future__ import annotations
@@ -51,8 +57,6 @@ def _kernel():
 class LeafValuesNotCounts(ValueError):
     """A leaf's class fractions are not integer counts over the leaf weight (e.g. a forest grown with
     ``class_weight``): its values cannot be stored exactly as integers; use scikit-learn's own walk."""
-
-
 
 
 def _bits(n: int) -> int:
@@ -122,13 +126,22 @@ class FlatForest:
             raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
         values = np.asarray(cat["values"], dtype=np.float64)
         den = np.asarray(cat["weight"], dtype=np.float64)
+        # Values on which scikit-learn's walk and this one part: NaN thresholds, missing flags other than 0 / 1,
+        # leaf weights <= 0 and negative or non-finite fractions.
+        thr_in = np.asarray(cat["threshold"], dtype=np.float64)[inner]
+        if ((cat["nan_left"][inner] > 1).any() or not np.isfinite(thr_in).all() or not np.isfinite(den).all()
+                or (den <= 0).any() or not np.isfinite(values).all() or (values < 0).any()):
+            raise ValueError("FlatForest: a tree's node table is inconsistent (missing_go_to_left not 0 or 1, a "
+                             "threshold not finite, a leaf weight <= 0, or leaf fractions < 0)")
         nz = values != 0
         num = np.round(values * den[:, None])
         cbits = _bits(n_classes)
         # A leaf's fractions are its (bootstrap-)weighted class counts over its weight: stored as integers,
         # they give back scikit-learn's float64 values exactly by one division (checked here, value by value).
+        # (Counts sum to the weight: fractions that do not sum to 1, which scikit-learn renormalises, are not counts.)
         if not (np.all(den == np.round(den)) and den.max(initial=0) < 2**31 and num.max(initial=0) < 2**(31 - cbits)
-                and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])):
+                and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])
+                and np.array_equal(num.sum(axis=1), den)):
             raise LeafValuesNotCounts("FlatForest: leaf values are not integer counts over the leaf weight")
         wide = bool(num.max(initial=0) >= 2**(16 - cbits))
         per_leaf = nz.sum(axis=1)
@@ -181,9 +194,17 @@ class FlatForest:
         X = np.ascontiguousarray(X, dtype=np.float32)
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X: expected (n, {self.n_features}), got {X.shape}")
+        t = np.ascontiguousarray(self.table)
+        roots = np.ascontiguousarray(self.roots)
+        if (t.dtype != np.int32 or t.ndim != 2 or t.shape[1] != 2 or roots.dtype != np.int64 or roots.ndim != 1
+                or not 2 <= self.shift <= 32 or not 1 <= self.cbits <= 31 or self.n_classes < 1 or not len(roots)):
+            raise ValueError("FlatForest: table, roots or bit widths are not ones from_sklearn builds")
         out = np.zeros((X.shape[0], self.n_classes), dtype=np.float64)
-        t = self.table
-        _kernel()[0](X, t.view(np.uint32).reshape(-1), t.view(np.float32).reshape(-1), t.view(np.uint16).reshape(-1),
-                     t.reshape(-1), self.roots, out, BLOCK, ROWS_PER_PASS, self.shift, self.cbits, self.wide)
+        bad = _kernel()[0](X, t.view(np.uint32).reshape(-1), t.view(np.float32).reshape(-1),
+                           t.view(np.uint16).reshape(-1), t.reshape(-1), roots, out, BLOCK, ROWS_PER_PASS,
+                           int(self.shift), int(self.cbits), bool(self.wide))
+        if bad:
+            raise ValueError(f"FlatForest: {bad} walks left the table (a split, node, leaf entry or class outside "
+                             "it): not a table from_sklearn builds")
         out /= self.n_trees
         return out

@@ -131,6 +131,36 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         self.n_relevance_vectors_ = getattr(self.regressor_, "n_relevance_vectors_", None)
         return self
 
+    def _check_loaded(self) -> None:
+        """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
+        regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
+        from models.estimators.rvm import RVR
+        from models.store.serialize import expect_int, expect_type
+
+        kinds = {"rvm": RVR, "linear": Ridge}
+        if not isinstance(self.kind, str) or self.kind not in kinds:
+            raise ValueError(f"kind: {str(self.kind)[:40]!r}, expected 'rvm' or 'linear'")
+        d = expect_int(self.n_features_in_, "n_features_in_", 1)
+        n_angles = expect_int(self.n_angles_, "n_angles_", 1)
+        bins = expect_int(self.angular_bins, "angular_bins", 0, d)
+        if bins and d % bins:
+            raise ValueError(f"angular_bins: {bins} does not divide the descriptor length {d}")
+        if expect_type(self.scaler_, "scaler_", StandardScaler).n_features_in_ != d:
+            raise ValueError(f"scaler_.n_features_in_: {self.scaler_.n_features_in_}, expected {d}")
+        pca = expect_type(self.pca_, "pca_", PCA)
+        if pca.n_features_in_ != 2 * n_angles:
+            raise ValueError(f"pca_.n_features_in_: {pca.n_features_in_}, expected {2 * n_angles} (sin, cos per angle)")
+        reg = self.regressor_
+        if not isinstance(reg, kinds[self.kind]):
+            raise ValueError(f"regressor_: kind {self.kind!r} holds a {kinds[self.kind].__name__}, got a "
+                             f"{type(reg).__name__}")
+        if reg.n_features_in_ != d:
+            raise ValueError(f"regressor_.n_features_in_: {reg.n_features_in_}, expected {d}")
+        outputs = (len(reg.y_mean_) if isinstance(reg, RVR) else
+                   reg.coef_.shape[0] if reg.coef_.ndim == 2 else 1)
+        if outputs != pca.n_components_:
+            raise ValueError(f"regressor_: {outputs} outputs, the PCA has {pca.n_components_} components")
+
     def predict(self, X) -> np.ndarray:
         """(N, 400) -> (N, k) angles in radians, each in (-pi, pi]."""
         check_is_fitted(self, "regressor_")

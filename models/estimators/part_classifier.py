@@ -9,6 +9,11 @@ downstream code can index parts by number without looking at ``classes_``.
 The forest's probabilities come from ``models.estimators.forest.FlatForest`` (all trees as flat arrays, one compiled
 walk), which equals scikit-learn's ``predict_proba`` and is several times faster on one frame; it is
 built from the fitted trees on first use and is not part of the saved state.
+
+A loaded classifier is checked against what ``predict_proba`` does with it (``_check_loaded``, run by
+``models.store.serialize``): the runtime describes voxels with ``descriptor_config``, so that config's
+width is the input width every tree, the scaler and the SVMs must have, and no split may read past it;
+``kind`` decides which walk runs, so it must name the estimator actually held.
 """
 
 from __future__ import annotations
@@ -136,6 +141,55 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         state = super().__getstate__()
         state.pop("_flat_forest", None)  # rebuilt from estimator_ on first use
         return state
+
+    def _check_loaded(self) -> None:
+        """Raise ValueError (message starting with the attribute) unless this rebuilt classifier is one
+        ``predict_proba`` and the pose runtime use as trained: see the module docstring."""
+        from sklearn.ensemble import RandomForestClassifier
+
+        from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
+        from models.store.serialize import expect_array, expect_int, expect_type
+
+        kinds = {"rf": "RandomForestClassifier", "svm": "OneVsRestCalibratedSVM"}
+        if not isinstance(self.kind, str) or self.kind not in kinds:
+            raise ValueError(f"kind: {str(self.kind)[:40]!r}, expected 'rf' or 'svm'")
+        cfg = expect_type(self.descriptor_config_, "descriptor_config_", DescriptorConfig)
+        param = self.descriptor_config
+        expect_type(param, "descriptor_config", (type(None), dict, DescriptorConfig))
+        given = DescriptorConfig() if param is None else param
+        if isinstance(given, dict):
+            given = DescriptorConfig.from_dict(given)
+        if given != cfg:
+            raise ValueError(f"descriptor_config: {given} differs from the one the classifier was fitted with, {cfg}")
+        width = cfg.sc_dim
+        if expect_int(self.n_features_in_, "n_features_in_", 1) != width:
+            raise ValueError(f"n_features_in_: {self.n_features_in_}, the descriptor config gives {width}")
+        if np.asarray(expect_array(self.classes_, "classes_", (N_PARTS,), "iu")).tolist() != list(range(N_PARTS)):
+            raise ValueError(f"classes_: expected 0..{N_PARTS - 1}")
+        if self.part_names_ != tuple(PARTS):
+            raise ValueError(f"part_names_: expected the {N_PARTS} names of models.body.parts.PARTS")
+        est = self.estimator_
+        want = RandomForestClassifier if self.kind == "rf" else OneVsRestCalibratedSVM
+        if not isinstance(est, want):
+            raise ValueError(f"estimator_: kind {self.kind!r} holds a {kinds[self.kind]}, got a {type(est).__name__}")
+        if expect_int(est.n_features_in_, "estimator_.n_features_in_", 1) != width:
+            raise ValueError(f"estimator_.n_features_in_: {est.n_features_in_}, the input width is {width}")
+        cls = expect_array(est.classes_, "estimator_.classes_", (None,), "iu")
+        if len(cls) == 0 or cls.min() < 0 or cls.max() >= N_PARTS or (np.diff(cls) <= 0).any():
+            raise ValueError(f"estimator_.classes_: expected increasing part indices in 0..{N_PARTS - 1}")
+        if self.kind == "rf":
+            if self.scaler_ is not None:
+                raise ValueError("scaler_: a forest is scale-invariant and takes no scaler")
+            for i, t in enumerate(est.estimators_):
+                tree = t.tree_
+                feature = tree.feature[tree.children_left != -1]
+                if tree.n_features != width or (feature.size and (feature.min() < 0 or feature.max() >= width)):
+                    raise ValueError(f"estimator_.estimators_[{i}].tree_: splits on features up to "
+                                     f"{feature.max(initial=0)} of {tree.n_features}, the input width is {width}")
+        else:
+            scaler = expect_type(self.scaler_, "scaler_", StandardScaler)
+            if scaler.n_features_in_ != width:
+                raise ValueError(f"scaler_.n_features_in_: {scaler.n_features_in_}, the input width is {width}")
 
     def _forest(self):
         """The FlatForest of a fitted forest, or None (SVM, or leaves that are not counts: scikit-learn's walk)."""

@@ -217,6 +217,29 @@ class RVR(RegressorMixin, BaseEstimator):
         self._single_output = single
         return self
 
+    def _check_loaded(self) -> None:
+        """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
+        and values ``predict`` computes with (run by ``models.store.serialize`` on load)."""
+        from models.store.serialize import expect_array, expect_float, expect_int, expect_type
+
+        if self.kernel not in ("rbf", "linear"):
+            raise ValueError(f"kernel: {str(self.kernel)[:40]!r}, expected 'rbf' or 'linear'")
+        if self.kernel == "rbf":
+            expect_float(self.gamma_, "gamma_", positive=True)
+        d = expect_int(self.n_features_in_, "n_features_in_", 1)
+        rv = expect_array(self.relevance_vectors_, "relevance_vectors_", (None, d))
+        bias = expect_type(self._bias_active, "_bias_active", bool)
+        single = expect_type(self._single_output, "_single_output", bool)
+        w = expect_array(self._w, "_w", (len(rv) + bias, None))
+        k = w.shape[1]
+        if single and k != 1:
+            raise ValueError(f"_w: {k} outputs for a single-output model")
+        expect_array(self.y_mean_, "y_mean_", (k,))
+        if (expect_array(self.y_std_, "y_std_", (k,)) <= 0).any():
+            raise ValueError("y_std_: expected values > 0")
+        expect_array(self.sigma_, "sigma_", (len(w), len(w)))
+        expect_float(self.beta_, "beta_", positive=True)
+
     # ------------------------------------------------------------------ predict
     def _design(self, X):
         Phi = self._kernel(X, self.relevance_vectors_)

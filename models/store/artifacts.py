@@ -70,6 +70,15 @@ _VERSION_RE = re.compile(r"^v(\d{4,})$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 # A mismatch in these can change how rebuilt estimators behave; others (joblib, python) rarely do.
 _CHECKED_LIBS = ("numpy", "scipy", "sklearn")
+#: The class an artifact's name says it holds (a name, or a prefix ending in "_"): the pose runtime and the
+#: CLI use a loaded ``parts_*`` as a part classifier without asking, so another class is refused here.
+EXPECTED_CLASS = {
+    "parts_": "models.estimators.part_classifier.PartClassifier",
+    "orientation_": "models.estimators.orientation.OrientationRegressor",
+    "pose_runtime": "builtins.dict",
+}
+#: The ``kind`` an artifact name implies (the names ``training.fit`` saves under).
+EXPECTED_KIND = {"parts_rf": "rf", "parts_svm": "svm", "orientation_rvm": "rvm", "orientation_linear": "linear"}
 
 
 class ArtifactError(HullforgeError):
@@ -451,11 +460,38 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
         model = serialize.load(model_path)
     except serialize.SerializationError as exc:
         raise ArtifactFormatError(str(exc)) from None
-    got = f"{type(model).__module__}.{type(model).__qualname__}"
-    if card.get("model_class") and got != serialize.current_name(card["model_class"]):
-        raise ArtifactFormatError(f"{model_path}: holds a {got}, its card says {card['model_class']!r} (another "
-                                  "artifact's model file?); refusing it")
+    _check_model(model, card, model_path)
     return model, card
+
+
+def _check_model(model: Any, card: dict, model_path: Path) -> None:
+    """ArtifactFormatError unless the model's class is the card's ``model_class`` and the class and
+    ``kind`` the artifact's name implies (``EXPECTED_CLASS``, ``EXPECTED_KIND``), and the card's
+    ``params.kind`` agrees: a model file moved under another name or card is refused, not used as one."""
+    name = card["name"]
+    card_path = model_path.parent / CARD_FILE
+    got = f"{type(model).__module__}.{type(model).__qualname__}"
+    claimed = card.get("model_class")
+    if not isinstance(claimed, str) or not claimed:
+        raise ArtifactFormatError(f"{card_path}: field 'model_class' is {claimed!r}, expected the dotted class of "
+                                  f"the model ({got} in {model_path.name})")
+    if got != serialize.current_name(claimed):
+        raise ArtifactFormatError(f"{model_path}: holds a {got}, its card says {claimed!r} (another "
+                                  "artifact's model file?); refusing it")
+    for key, want in EXPECTED_CLASS.items():
+        if name == key or (key.endswith("_") and name.startswith(key)):
+            if got != want:
+                raise ArtifactFormatError(f"{model_path}: holds a {got}; an artifact named {name!r} must hold a "
+                                          f"{want}")
+            break
+    kind = getattr(model, "kind", None) if not isinstance(model, dict) else None
+    if name in EXPECTED_KIND and kind != EXPECTED_KIND[name]:
+        raise ArtifactFormatError(f"{model_path}: field 'kind' is {str(kind)[:40]!r}; an artifact named {name!r} "
+                                  f"holds kind {EXPECTED_KIND[name]!r}")
+    params = card.get("params") or {}
+    if "kind" in params and kind is not None and params["kind"] != kind:
+        raise ArtifactFormatError(f"{card_path}: field 'params.kind' is {params['kind']!r}, the model in "
+                                  f"{model_path.name} has kind {kind!r}")
 
 
 def list_artifacts(root: str | os.PathLike | None = None) -> list[dict]:

@@ -15,9 +15,18 @@ estimators made of arrays. Our format is a plain ``.npz`` (a zip of ``.npy`` fil
 - a scikit-learn tree is its node table: ``left_child``, ``right_child``, ``feature``, ``threshold``, ...
   and the per-node class distributions. The trees of a forest share one array per field (rows
   ``[start, stop)`` per tree, ``{"$slice": [member, start, stop]}``), so a 300-tree forest is a dozen
-  flat arrays, the same ones ``models.estimators.forest`` evaluates. The node table is validated before scikit-learn
-  sees it (children in range and after their parent, leaves consistent, features in range), because
-  scikit-learn's own traversal trusts it and an out-of-range child would read outside its memory.
+  flat arrays, the same ones ``models.estimators.forest`` evaluates.
+
+Loading validates every array against what the runtime does with it, before anything predicts: the
+walks over a node table (scikit-learn's Cython one and ``models.estimators.forest``'s compiled one) trust
+it, so an out-of-range child or split feature reads outside memory and a NaN threshold, a negative weight
+or an empty leaf silently changes a prediction. So: arrays are native-endian and never structured; each
+tree is a tree (every node but the root has exactly one parent, children after it), with finite
+thresholds, ``missing_go_to_left`` 0 or 1, non-negative weights and leaf class fractions that sum to 1;
+each rebuilt object passes its class's check (``_CHECKS`` for scikit-learn's, a ``_check_loaded`` method
+for ours: shapes, widths, classes, which estimator a ``kind`` holds); and a file cannot set private
+attributes a class builds at run time (``_PRIVATE`` lists the ones fitted instances really have) nor
+shadow a method. A failure is a SerializationError naming the file and the attribute path.
 
 Bytes are reproducible: zip entries carry a fixed timestamp and arrays are numbered in visiting order.
 """
@@ -38,7 +47,8 @@ import numpy as np
 
 from models.errors import HullforgeError
 
-__all__ = ["MOVED", "TRUSTED", "SerializationError", "current_name", "dump", "load", "encode", "decode"]
+__all__ = ["MOVED", "TRUSTED", "SerializationError", "current_name", "dump", "load", "encode", "decode",
+           "check_tree", "expect_array", "expect_int", "expect_float", "expect_type"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
 #: and on load.
@@ -68,9 +78,17 @@ STATE_MEMBER = "__state__"
 FORMAT = "hullforge-npz/1"
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _TREE = "$sklearn_tree"
-#: Array dtypes a model file may hold: booleans, integers, floats, complex, fixed-width strings, and
-#: structured arrays of those; never object.
+#: Array dtypes a model file may hold: booleans, integers, floats, complex and fixed-width strings, native
+#: byte order; never object or structured (no estimator holds one, and numpy casts a structured array
+#: into a numeric field without complaint).
 _KINDS = set("biufcUS")
+#: Private attributes that fitted instances of a trusted class really have. Any other ``_`` name in a
+#: file is refused: it would be state the class builds itself (a compiled forest, a cache) taken as is.
+_PRIVATE = {
+    "sklearn.ensemble.RandomForestClassifier": {"_n_samples", "_n_samples_bootstrap", "_sample_weight"},
+    "sklearn.decomposition.PCA": {"_fit_svd_solver"},
+    "models.estimators.rvm.RVR": {"_bias_active", "_single_output", "_w"},
+}
 #: Numeric arrays up to this many finite elements are written into the JSON (exact: Python's float repr
 #: round-trips), which keeps a forest's 300 per-tree ``classes_`` out of the zip directory.
 _INLINE = 64
@@ -108,10 +126,11 @@ class _Writer:
         self.groups: dict[tuple, tuple[str, list[np.ndarray], int]] = {}
 
     def array(self, a: np.ndarray) -> str:
-        if a.dtype.kind not in _KINDS and not (a.dtype.kind == "V" and a.dtype.names):
-            raise SerializationError(f"array of dtype {a.dtype} cannot be stored without pickle")
-        if a.dtype.names and any(a.dtype[n].kind not in _KINDS for n in a.dtype.names):
-            raise SerializationError(f"structured array {a.dtype} has a field that needs pickle")
+        if a.dtype.kind not in _KINDS or a.dtype.names:
+            raise SerializationError(f"array of dtype {a.dtype} cannot be stored without pickle "
+                                     "(numbers, booleans and strings only)")
+        if not a.dtype.isnative:
+            a = a.astype(a.dtype.newbyteorder("="))
         key = f"a{len(self.arrays)}"
         self.arrays[key] = np.ascontiguousarray(a)
         return key
@@ -203,8 +222,9 @@ class _Reader:
             raise SerializationError(f"{self.path}: array {key!r} missing")
         if key not in self.cache:
             a = _read_member(self.npz, key, self.path)
-            if a.dtype.kind not in _KINDS and not a.dtype.names:
-                raise SerializationError(f"{self.path}: array {key!r} has dtype {a.dtype}")
+            if a.dtype.kind not in _KINDS or a.dtype.names or not a.dtype.isnative:
+                raise SerializationError(f"{self.path}: array {key!r} has dtype {a.dtype}, expected a native-endian "
+                                         "number, boolean or string dtype")
             self.cache[key] = a
         return self.cache[key]
 
@@ -231,69 +251,307 @@ def _fail(r: _Reader, msg: str):
     raise SerializationError(f"{r.path}: {msg}")
 
 
-def _decode_tree(spec: dict, r: _Reader):
+def _decode_tree(spec: dict, r: _Reader, at: str):
     from sklearn.tree._tree import NODE_DTYPE, Tree
 
+    if not isinstance(spec, dict):
+        _fail(r, f"{at}: tree description is not a JSON object")
     try:
-        n_features, n_outputs = int(spec["n_features"]), int(spec["n_outputs"])
-        n_classes = np.asarray(spec["n_classes"], dtype=np.intp)
-        node_count, max_depth = int(spec["node_count"]), int(spec["max_depth"])
+        n_features = expect_int(spec["n_features"], "n_features", 1, 2**31 - 1)
+        n_outputs = expect_int(spec["n_outputs"], "n_outputs", 1, 2**16)
+        n_classes = spec["n_classes"]
+        node_count = expect_int(spec["node_count"], "node_count", 1, 2**40)
+        max_depth = expect_int(spec["max_depth"], "max_depth", 0, node_count - 1)
         fields = spec["nodes"]
-    except (KeyError, TypeError, ValueError) as exc:
-        _fail(r, f"tree description incomplete ({exc!r})")
+        if not (isinstance(n_classes, list) and len(n_classes) == n_outputs):
+            raise ValueError(f"n_classes: expected a list of {n_outputs} class counts")
+        n_classes = np.array([expect_int(c, "n_classes", 1, 2**20) for c in n_classes], dtype=np.intp)
+        if not isinstance(fields, dict):
+            raise ValueError("nodes: expected a JSON object")
+    except KeyError as exc:
+        _fail(r, f"{at}: tree description incomplete (no {exc})")
+    except ValueError as exc:
+        _fail(r, f"{at}: tree sizes out of range: {exc}")
     if set(fields) != set(NODE_DTYPE.names):
-        _fail(r, f"tree node fields {sorted(fields)} differ from this scikit-learn's {sorted(NODE_DTYPE.names)}")
-    if (n_classes.shape != (n_outputs,) or n_outputs < 1 or (n_classes < 1).any() or n_features < 1
-            or node_count < 1 or max_depth < 0):
-        _fail(r, "tree sizes out of range")
+        _fail(r, f"{at}: tree node fields {sorted(fields)} differ from this scikit-learn's {sorted(NODE_DTYPE.names)}")
     nodes = np.empty(node_count, dtype=NODE_DTYPE)
     for f in NODE_DTYPE.names:
         col = r.rows(fields[f])
-        if col.shape != (node_count,):
-            _fail(r, f"tree field {f!r}: expected {node_count} rows, got {col.shape}")
+        if col.dtype != NODE_DTYPE.fields[f][0] or col.shape != (node_count,):
+            _fail(r, f"{at}: tree field {f!r}: expected {node_count} rows of {NODE_DTYPE.fields[f][0]}, got "
+                     f"{col.shape} of {col.dtype}")
         nodes[f] = col
-    values = np.ascontiguousarray(r.rows(spec["values"]), dtype=np.float64)
-    if values.shape != (node_count, n_outputs, int(n_classes.max())):
-        _fail(r, f"tree values: shape {values.shape} does not match {node_count} nodes")
-    check_tree(nodes["left_child"], nodes["right_child"], nodes["feature"], n_features, where=str(r.path))
+    values = r.rows(spec["values"])
+    want = (node_count, n_outputs, int(n_classes.max()))
+    if values.dtype != np.float64 or values.shape != want:
+        _fail(r, f"{at}: tree values: expected {want} float64 for {node_count} nodes, got {values.shape} "
+                 f"{values.dtype}")
+    depth = check_tree(nodes["left_child"], nodes["right_child"], nodes["feature"], n_features,
+                       threshold=nodes["threshold"], missing_go_to_left=nodes["missing_go_to_left"],
+                       weighted_n_node_samples=nodes["weighted_n_node_samples"],
+                       n_node_samples=nodes["n_node_samples"], impurity=nodes["impurity"], values=values,
+                       n_classes=n_classes, where=f"{r.path}: {at}")
+    if depth > max_depth:
+        _fail(r, f"{at}: tree max_depth {max_depth}, but its deepest leaf is {depth} steps from the root")
     tree = Tree(n_features, n_classes, n_outputs)
-    tree.__setstate__({"max_depth": max_depth, "node_count": node_count, "nodes": nodes, "values": values})
+    tree.__setstate__({"max_depth": max_depth, "node_count": node_count, "nodes": nodes,
+                       "values": np.ascontiguousarray(values)})
     return tree
 
 
-def check_tree(left, right, feature, n_features: int, where: str = "tree") -> None:
-    """Raise SerializationError unless the node table is a tree a traversal can walk safely from node 0:
-    each child index is after its parent and inside the table, a node has both children or none, and
-    split features are in range. (Children after parents means no cycles and every walk ends.)"""
+def check_tree(left, right, feature, n_features: int, where: str = "tree", *, threshold=None,
+               missing_go_to_left=None, weighted_n_node_samples=None, n_node_samples=None, impurity=None,
+               values=None, n_classes=None) -> int:
+    """Raise SerializationError unless the node table is a tree a traversal walks safely and as
+    scikit-learn means it; return its depth.
+
+    Structure: every node but the root has exactly one parent, children come after their parent and
+    inside the table, a node has both children or none (so every walk from node 0 ends, and reaches
+    every node); split features are in 0 .. n_features - 1. With the other fields given: thresholds of
+    inner nodes finite, ``missing_go_to_left`` 0 or 1, weights and sample counts >= 0 (leaves > 0),
+    impurities finite, and ``values`` (node, output, class) finite, >= 0, zero past each output's
+    ``n_classes``, each leaf's fractions summing to 1 (scikit-learn normalises a leaf's row, the compiled
+    walk does not: any other sum makes them disagree)."""
     left, right, feature = (np.asarray(a, dtype=np.int64) for a in (left, right, feature))
     n = len(left)
-    idx = np.arange(n)
-    leaf = left == -1
     if n == 0:
         raise SerializationError(f"{where}: tree with no nodes")
-    if (leaf != (right == -1)).any():
-        raise SerializationError(f"{where}: a node has exactly one child")
+    idx = np.arange(n)
+    leaf = left == -1
+
+    def first(bad, what):
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise SerializationError(f"{where}: node {k}: {what(k)}")
+
+    first(leaf != (right == -1), lambda k: f"exactly one child (left {left[k]}, right {right[k]})")
     inner = ~leaf
-    if ((left[inner] <= idx[inner]) | (right[inner] <= idx[inner]) | (left[inner] >= n) | (right[inner] >= n)).any():
-        raise SerializationError(f"{where}: child index out of range or not after its parent")
-    if ((feature[inner] < 0) | (feature[inner] >= n_features)).any():
-        raise SerializationError(f"{where}: split feature out of range 0..{n_features - 1}")
+    first(inner & ((left <= idx) | (right <= idx)),
+          lambda k: f"child index not after its parent (left {left[k]}, right {right[k]})")
+    first(inner & ((left >= n) | (right >= n)),
+          lambda k: f"child index out of range 0..{n - 1} (left {left[k]}, right {right[k]})")
+    kids = np.concatenate([left[inner], right[inner]])
+    parents = np.bincount(kids, minlength=n)
+    first(parents[1:] != 1, lambda k: f"{parents[k + 1]} parents for node {k + 1} (a tree has exactly one)")
+    first(inner & ((feature < 0) | (feature >= n_features)),
+          lambda k: f"split feature {feature[k]} out of range 0..{n_features - 1}")
+    if threshold is not None:
+        thr = np.asarray(threshold, dtype=np.float64)
+        first(inner & ~np.isfinite(thr), lambda k: f"threshold {thr[k]!r}, expected a finite number")
+    if missing_go_to_left is not None:
+        mgl = np.asarray(missing_go_to_left)
+        first((mgl != 0) & (mgl != 1), lambda k: f"missing_go_to_left {int(mgl[k])}, expected 0 or 1")
+    for name, col in (("weighted_n_node_samples", weighted_n_node_samples), ("n_node_samples", n_node_samples)):
+        if col is not None:
+            c = np.asarray(col, dtype=np.float64)
+            first(~np.isfinite(c) | (c < 0) | (leaf & (c <= 0)),
+                  lambda k, c=c, name=name: f"{name} {c[k]!r}, expected >= 0 (> 0 at a leaf)")
+    if impurity is not None:
+        imp = np.asarray(impurity, dtype=np.float64)
+        first(~np.isfinite(imp), lambda k: f"impurity {imp[k]!r}, expected a finite number")
+    if values is not None:
+        v = np.asarray(values, dtype=np.float64)
+        first(~np.isfinite(v).all(axis=(1, 2)) | (v < 0).any(axis=(1, 2)),
+              lambda k: "values not finite and >= 0")
+        if n_classes is not None:
+            for o, c in enumerate(np.asarray(n_classes)):
+                first((v[:, o, int(c):] != 0).any(axis=1), lambda k, c=c: f"values past the {c} classes")
+        off = np.zeros(n, bool)
+        off[leaf] = (np.abs(v[leaf].sum(axis=2) - 1.0) > 1e-9).any(axis=1)
+        first(off, lambda k: f"leaf class fractions sum to {v[k].sum(axis=1).tolist()}, expected 1")
+    # depth by levels: each pass moves the frontier one level down (children of the frontier's inner nodes)
+    depth, level = 0, np.array([0])
+    while True:
+        level = level[inner[level]]
+        if level.size == 0:
+            return depth
+        level = np.concatenate([left[level], right[level]])
+        depth += 1
 
 
-def decode(node: Any, r: _Reader) -> Any:
+def expect_type(value, field: str, cls: type | tuple[type, ...]):
+    """``value`` if it is an instance of ``cls``; else ValueError naming ``field``."""
+    if not isinstance(value, cls):
+        names = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+        raise ValueError(f"{field}: expected a {names}, got a {type(value).__name__}")
+    return value
+
+
+def expect_int(value, field: str, lo: int | None = None, hi: int | None = None) -> int:
+    """``value`` as an int if it is an integer (not a bool) in ``lo .. hi``; else ValueError naming ``field``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{field}: expected an integer, got {str(value)[:40]!r}")
+    v = int(value)
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ValueError(f"{field}: {v} out of range {lo}..{hi}")
+    return v
+
+
+def expect_float(value, field: str, lo: float | None = None, *, positive: bool = False) -> float:
+    """``value`` as a finite float (a real number or a 0-d numeric array); else ValueError naming ``field``."""
+    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
+        value = value[()]
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{field}: expected a number, got {str(value)[:40]!r}")
+    v = float(value)
+    if not math.isfinite(v) or (lo is not None and v < lo) or (positive and v <= 0):
+        raise ValueError(f"{field}: {v!r}, expected a finite number" + (" > 0" if positive else
+                                                                          "" if lo is None else f" >= {lo}"))
+    return v
+
+
+def expect_array(value, field: str, shape: tuple, kinds: str = "f", *, finite: bool = True) -> np.ndarray:
+    """``value`` if it is an array of a dtype kind in ``kinds`` (``"f"`` float, ``"iu"`` integer, ``"b"``)
+    whose shape matches ``shape`` (an int per axis, None for any), with only finite numbers when
+    ``finite``; else ValueError naming ``field``. Integer-valued float arrays count as integers for
+    ``"iu"`` (classes are stored as floats by some estimators)."""
+    if not isinstance(value, np.ndarray):
+        raise ValueError(f"{field}: expected an array, got a {type(value).__name__}")
+    kind = value.dtype.kind
+    ok = kind in kinds and not value.dtype.names
+    if not ok and kind == "f" and "i" in kinds:
+        ok = bool(np.isfinite(value).all() and (value == np.round(value)).all())
+    if not ok:
+        raise ValueError(f"{field}: dtype {value.dtype}, expected {'/'.join(_KIND_NAMES[k] for k in kinds)}")
+    if value.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, value.shape, strict=True)):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+        raise ValueError(f"{field}: shape {value.shape}, expected {want}")
+    if finite and kind in "fc" and not np.isfinite(value).all():
+        raise ValueError(f"{field}: non-finite values")
+    return value
+
+
+_KIND_NAMES = {"f": "float", "i": "integer", "u": "unsigned integer", "b": "bool"}
+
+
+def _check_scaler(obj) -> None:
+    d = expect_int(obj.n_features_in_, "n_features_in_", 1)
+    for name in ("with_mean", "with_std"):
+        expect_type(getattr(obj, name), name, bool)
+    for name in ("mean_", "var_"):
+        if getattr(obj, name) is not None:
+            expect_array(getattr(obj, name), name, (d,))
+    if obj.with_mean and obj.mean_ is None:
+        raise ValueError("mean_: missing, with_mean is set")
+    if obj.scale_ is not None:
+        if (expect_array(obj.scale_, "scale_", (d,)) <= 0).any():
+            raise ValueError("scale_: expected values > 0")
+    elif obj.with_std:
+        raise ValueError("scale_: missing, with_std is set")
+
+
+def _check_pca(obj) -> None:
+    k = expect_int(obj.n_components_, "n_components_", 1)
+    d = expect_int(obj.n_features_in_, "n_features_in_", 1)
+    expect_array(obj.components_, "components_", (k, d))
+    expect_array(obj.mean_, "mean_", (d,))
+    if expect_type(obj.whiten, "whiten", bool) and (expect_array(obj.explained_variance_, "explained_variance_",
+                                                                  (k,)) <= 0).any():
+        raise ValueError("explained_variance_: expected values > 0 (whiten divides by them)")
+
+
+def _check_ridge(obj) -> None:
+    d = expect_int(obj.n_features_in_, "n_features_in_", 1)
+    coef = obj.coef_
+    if isinstance(coef, np.ndarray) and coef.ndim == 2:
+        expect_array(coef, "coef_", (None, d))
+        expect_array(np.asarray(obj.intercept_, dtype=np.float64) if isinstance(obj.intercept_, float)
+                     else obj.intercept_, "intercept_", (len(coef),))
+    else:
+        expect_array(coef, "coef_", (d,))
+        expect_float(obj.intercept_, "intercept_")
+
+
+def _check_decision_tree(obj) -> None:
+    from sklearn.tree._tree import Tree
+
+    t = expect_type(obj.tree_, "tree_", Tree)
+    if expect_int(obj.n_features_in_, "n_features_in_", 1) != t.n_features:
+        raise ValueError(f"n_features_in_: {obj.n_features_in_}, its tree_ has {t.n_features}")
+    if expect_int(obj.n_outputs_, "n_outputs_", 1, 1) != t.n_outputs:
+        raise ValueError(f"n_outputs_: {obj.n_outputs_}, its tree_ has {t.n_outputs} (single output only)")
+    n_classes = expect_int(obj.n_classes_, "n_classes_", 1)
+    if list(t.n_classes) != [n_classes] or t.value.shape[2] != n_classes:
+        raise ValueError(f"n_classes_: {n_classes}, its tree_ has {list(t.n_classes)}")
+    expect_array(obj.classes_, "classes_", (n_classes,), "iuf")
+    expect_int(obj.max_features_, "max_features_", 1, t.n_features)
+
+
+def _check_forest(obj) -> None:
+    from sklearn.tree import DecisionTreeClassifier
+
+    trees = expect_type(obj.estimators_, "estimators_", list)
+    if not trees:
+        raise ValueError("estimators_: no trees")
+    d = expect_int(obj.n_features_in_, "n_features_in_", 1)
+    expect_int(obj.n_outputs_, "n_outputs_", 1, 1)
+    n_classes = expect_int(obj.n_classes_, "n_classes_", 1)
+    classes = expect_array(obj.classes_, "classes_", (n_classes,), "iuf")
+    if (np.diff(classes) <= 0).any():
+        raise ValueError("classes_: expected strictly increasing labels")
+    if obj.n_jobs is not None:
+        expect_int(obj.n_jobs, "n_jobs", -1, 1024)
+    for i, t in enumerate(trees):
+        expect_type(t, f"estimators_[{i}]", DecisionTreeClassifier)
+        if t.n_features_in_ != d or t.n_classes_ != n_classes:
+            raise ValueError(f"estimators_[{i}]: {t.n_features_in_} features and {t.n_classes_} classes, the forest "
+                             f"has {d} and {n_classes}")
+
+
+#: Checks of rebuilt fitted scikit-learn objects (ours define ``_check_loaded``): each raises ValueError
+#: whose message starts with the attribute. Unfitted ones (an ensemble's template) predict nothing.
+_CHECKS = {
+    "sklearn.preprocessing.StandardScaler": _check_scaler,
+    "sklearn.decomposition.PCA": _check_pca,
+    "sklearn.linear_model.Ridge": _check_ridge,
+    "sklearn.tree.DecisionTreeClassifier": _check_decision_tree,
+    "sklearn.ensemble.RandomForestClassifier": _check_forest,
+}
+
+
+def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
+    """``cls`` from its decoded attribute dict, then checked (``_CHECKS`` / ``_check_loaded``)."""
+    if dataclasses.is_dataclass(cls):
+        try:
+            return cls(**state)
+        except (TypeError, ValueError) as exc:
+            _fail(r, f"{at}: {exc}")
+    private = _PRIVATE.get(name, set())
+    for key in state:
+        if key.startswith("_") and key not in private:
+            _fail(r, f"{at}.{key}: private attribute of {cls.__name__} that is built at run time, never read from "
+                     "a file")
+        if hasattr(cls, key):
+            _fail(r, f"{at}.{key}: would shadow {cls.__name__}.{key}")
+    obj = cls.__new__(cls)
+    obj.__dict__.update(state)
+    check = _CHECKS.get(name) or getattr(cls, "_check_loaded", None)
+    fitted = any(k.endswith("_") and not k.startswith("__") for k in state)   # scikit-learn's own test
+    if check is not None and fitted:
+        try:
+            check(obj)
+        except AttributeError as exc:
+            _fail(r, f"{at}.{getattr(exc, 'name', None) or exc}: missing")
+        except (TypeError, ValueError) as exc:
+            _fail(r, f"{at}.{exc}")
+    return obj
+
+
+def decode(node: Any, r: _Reader, at: str = "") -> Any:
+    """The object of a JSON tree; ``at`` is its attribute path from the file's root (for errors)."""
     if node is None or isinstance(node, bool | int | float | str):
         return node
     if isinstance(node, list):
-        return [decode(v, r) for v in node]
+        return [decode(v, r, f"{at}[{i}]") for i, v in enumerate(node)]
     if not isinstance(node, dict) or len(node) not in (1, 2):
-        _fail(r, f"unexpected JSON node {str(node)[:80]!r}")
+        _fail(r, f"{at or 'root'}: unexpected JSON node {str(node)[:80]!r}")
     if "$array" in node:
         return r.member(node["$array"])
     if "$inline" in node:
         try:
             dtype, shape, values, scalar = node["$inline"]
             dt = np.dtype(dtype)
-            if dt.kind not in "biuf":
+            if dt.kind not in "biuf" or not dt.isnative:
                 raise TypeError(dtype)
             with warnings.catch_warnings():     # numpy 1.x wraps 300 into int8 (44) with only a warning
                 warnings.simplefilter("ignore", DeprecationWarning)
@@ -301,44 +559,41 @@ def decode(node: Any, r: _Reader) -> Any:
             if a.ravel().tolist() != values:
                 raise ValueError(f"values do not fit dtype {dt}")
         except (TypeError, ValueError, OverflowError) as exc:
-            _fail(r, f"bad inline array ({exc})")
+            _fail(r, f"{at or 'root'}: bad inline array ({exc})")
         return a[()] if scalar else a
     if "$scalar" in node:
         a = r.member(node["$scalar"])
         if a.shape != ():
-            _fail(r, "scalar with a shape")
+            _fail(r, f"{at or 'root'}: scalar with a shape")
         return a[()]
     if "$float" in node:
         text = node["$float"]
         if text not in ("nan", "inf", "-inf"):
-            _fail(r, f"bad float {text!r}")
+            _fail(r, f"{at or 'root'}: bad float {text!r}")
         return float(text)
     if "$tuple" in node:
-        return tuple(decode(v, r) for v in node["$tuple"])
+        if not isinstance(node["$tuple"], list):
+            _fail(r, f"{at or 'root'}: bad tuple")
+        return tuple(decode(v, r, f"{at}[{i}]") for i, v in enumerate(node["$tuple"]))
     if "$dict" in node:
         d = node["$dict"]
         if not isinstance(d, dict):
-            _fail(r, "bad dict")
-        return {k: decode(v, r) for k, v in d.items()}
+            _fail(r, f"{at or 'root'}: bad dict")
+        return {k: decode(v, r, f"{at}.{k}" if at else k) for k, v in d.items()}
     if _TREE in node:
-        return _decode_tree(node[_TREE], r)
+        return _decode_tree(node[_TREE], r, at or "root")
     if "$object" in node:
         try:
-            cls = _resolve(node["$object"])
-        except SerializationError as exc:
-            _fail(r, str(exc))
-        state = decode(node.get("state"), r)
+            name = current_name(node["$object"])
+            cls = _resolve(name)
+        except (SerializationError, TypeError) as exc:
+            _fail(r, f"{at or 'root'}: {exc}")
+        here = at or cls.__name__
+        state = decode(node.get("state"), r, here)
         if not isinstance(state, dict):
-            _fail(r, f"{node['$object']}: state is not a dict")
-        if dataclasses.is_dataclass(cls):
-            try:
-                return cls(**state)
-            except (TypeError, ValueError) as exc:
-                _fail(r, f"{node['$object']}: {exc}")
-        obj = cls.__new__(cls)
-        obj.__dict__.update(state)
-        return obj
-    _fail(r, f"unknown JSON node {sorted(node)!r}")
+            _fail(r, f"{here}: {node['$object']}: state is not a dict")
+        return _rebuild(name, cls, state, r, here)
+    _fail(r, f"{at or 'root'}: unknown JSON node {sorted(node)!r}")
 
 
 def dump(obj: Any, path: str | os.PathLike) -> Path:

@@ -103,20 +103,20 @@ def test_planted_pickle_with_updated_hash_runs_nothing(tmp_path, as_file):
 
 def test_planted_new_version_runs_nothing_and_is_refused(tmp_path):
     marker = tmp_path / "pwned"
-    save({"w": np.arange(3)}, "parts_rf", tmp_path)
-    _plant_pickle(tmp_path / "parts_rf" / "v0002", marker, "model.joblib")   # becomes "latest"
+    save({"w": np.arange(3)}, "demo", tmp_path)
+    _plant_pickle(tmp_path / "demo" / "v0002", marker, "model.joblib")   # becomes "latest"
     with pytest.raises(ArtifactFormatError, match="never loaded"):
-        load("parts_rf", root=tmp_path)
+        load("demo", root=tmp_path)
     # the planted card even claims the safe format and names an .npz: still only bytes, never unpickled
-    card = json.loads((tmp_path / "parts_rf" / "v0002" / "card.json").read_text())
-    (tmp_path / "parts_rf" / "v0002" / "model.npz").write_bytes(pickle.dumps(Trap(marker)))
+    card = json.loads((tmp_path / "demo" / "v0002" / "card.json").read_text())
+    (tmp_path / "demo" / "v0002" / "model.npz").write_bytes(pickle.dumps(Trap(marker)))
     card.update(model_file="model.npz", model_format="hullforge-npz/1",
-                sha256=sha256_file(tmp_path / "parts_rf" / "v0002" / "model.npz"))
-    write_json_atomic(tmp_path / "parts_rf" / "v0002" / "card.json", card)
+                sha256=sha256_file(tmp_path / "demo" / "v0002" / "model.npz"))
+    write_json_atomic(tmp_path / "demo" / "v0002" / "card.json", card)
     with pytest.raises(ArtifactFormatError, match="looks like a pickle"):
-        load("parts_rf", root=tmp_path)
+        load("demo", root=tmp_path)
     assert not marker.exists()
-    assert load("parts_rf:v0001", root=tmp_path)[1]["version"] == "v0001"   # the genuine one still loads
+    assert load("demo:v0001", root=tmp_path)[1]["version"] == "v0001"   # the genuine one still loads
 
 
 def test_planted_pickle_in_a_fresh_process_runs_nothing(tmp_path):

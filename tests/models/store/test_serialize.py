@@ -159,14 +159,14 @@ def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refuse
     for values in ([0, 1, 300], [0, 1, 2**70], [0, 1, 1.5]):
         def edit(state, values=values):
             state["root"]["$dict"]["a"]["$inline"][2] = values
-        with pytest.raises(SerializationError, match=r"bad.npz: bad inline array"):
+        with pytest.raises(SerializationError, match=r"bad.npz: a: bad inline array"):
             serialize.load(_rewrite(path, tmp_path / "bad.npz", edit))
     X, y = _parts_data(100, 1)
     tree = serialize.dump(DecisionTreeClassifier(max_depth=3, random_state=0).fit(X, y), tmp_path / "t.npz")
     for field, value in (("node_count", -5), ("node_count", 0), ("max_depth", -1)):
         def edit(state, field=field, value=value):
             state["root"]["state"]["$dict"]["tree_"]["$sklearn_tree"][field] = value
-        with pytest.raises(SerializationError, match="bad.npz: tree sizes out of range"):
+        with pytest.raises(SerializationError, match=r"bad.npz: DecisionTreeClassifier.tree_: tree sizes out of range"):
             serialize.load(_rewrite(tree, tmp_path / "bad.npz", edit))
 
 
