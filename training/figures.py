@@ -247,7 +247,7 @@ def _grid_views(fig, layout: PoseLayout, masks, cameras, skeletons, hull=None, l
             continue
         for J, limb_cols, joint_cols, lw in skeletons:
             uv = cameras[i].project(np.asarray(J, dtype=np.float64))
-            ok = _draw_skeleton_2d(ax, uv, limb_cols, lw)
+            ok = _draw_skeleton_2d(ax, uv, limb_cols, lw, outline=lw >= 2)   # thin: secondary, unframed
             if joint_cols is not None:
                 ax.scatter(uv[ok, 0], uv[ok, 1], s=lw * 7, c=[joint_cols[j] for j in np.flatnonzero(ok)],
                            edgecolors="black", linewidths=0.6, zorder=5)
@@ -455,7 +455,7 @@ def skeleton_over_masks_figure(path: Path, masks, cameras, joint_sets: dict, col
     W, H = layout.size
     fig = plt.figure(figsize=(W / dpi, H / dpi), dpi=dpi)
     colour = [(colours or {}).get(label, f"C{k}") for k, (label, _) in enumerate(sets)]
-    skeletons = [(J, _limb_colours(c), [c] * len(J), 2.4 if k == 0 else 1.5)
+    skeletons = [(J, _limb_colours(c), [c] * len(J), 2.4 if k == 0 else 1.3)
                  for k, ((_, J), c) in enumerate(zip(sets, colour, strict=True))]
     under = _grid_views(fig, layout, masks, cameras, skeletons[::-1])       # the first set on top
     handles = [Line2D([], [], color=c, lw=3, label=label) for (label, _), c in zip(sets, colour, strict=True)]
