@@ -143,6 +143,19 @@ def _manifest_plus(members, extra_file: str, data: bytes):
     return out
 
 
+def _sizeless(members):
+    """Members with the manifest's per-file sizes dropped (as a bundle packed without them)."""
+    out = []
+    for info, d in members:
+        if info.name == MANIFEST:
+            man = json.loads(d)
+            for a in man["artifacts"]:
+                a.pop("bytes", None)
+            d = json.dumps(man).encode()
+        out.append((info, d))
+    return out
+
+
 def _special(name, type_, linkname=""):
     info = tarfile.TarInfo(name)
     info.type, info.linkname = type_, linkname
@@ -202,7 +215,7 @@ def test_damaged_member_card_mismatch_and_pin(good):
             card["sha256"] = "0" * 64
             return json.dumps(card).encode()
         return d
-    edited = [(i, edit(i, d)) for i, d in members]
+    edited = _sizeless([(i, edit(i, d)) for i, d in members])     # sizes agree too: only the card check is left
     card_sha = __import__("hashlib").sha256(next(d for i, d in edited if i.name.endswith("card.json"))).hexdigest()
     edited = [(i, d if i.name != MANIFEST else d.replace(
         json.loads(d)["artifacts"][0]["files"]["card.json"].encode(), card_sha.encode())) for i, d in edited]
@@ -239,6 +252,7 @@ def test_pickle_artifact_is_neither_packed_nor_unpacked(good):
             d = json.dumps(card).encode()
         out.append((i, d))
     man = json.loads(out[0][1])
+    man["artifacts"][0].pop("bytes")
     f = man["artifacts"][0]["files"]
     f.pop("model.npz")
     f["model.joblib"] = sha
@@ -291,3 +305,85 @@ def test_packing_onto_one_of_the_packed_files_is_refused(store, tmp_path):
     with pytest.raises(BundleError, match="bundle .*model.npz: that is an input"):
         pack(model_path, ["pose_runtime"], root)
     assert model_path.read_bytes() == before
+
+
+# ------------------------------------------------------------------ size tricks and small rules
+def _sparse_member(name: str, realsize: int) -> tuple[tarfile.TarInfo, bytes]:
+    """A PAX "GNU sparse 1.0" member: tar type '0', a 1 KB body that tarfile expands to ``realsize``."""
+    info = tarfile.TarInfo("GNUSparseFile.0/model.npz")
+    info.pax_headers = {"GNU.sparse.major": "1", "GNU.sparse.minor": "0", "GNU.sparse.name": name,
+                        "GNU.sparse.realsize": str(realsize)}
+    data = f"1\n{realsize - 1}\n1\n".encode().ljust(512, b"\0") + b"x"
+    info.size = len(data)
+    return info, data
+
+
+def _write_pax(path: Path, members) -> Path:
+    with tarfile.open(path, "w", format=tarfile.PAX_FORMAT) as tf:
+        for info, data in members:
+            tf.addfile(info, io.BytesIO(data))
+    return path
+
+
+def test_sparse_and_pax_size_members_are_refused_before_anything_is_written(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    model = next(i.name for i, _ in members if i.name.endswith(".npz"))
+    sparse = _write_pax(tmp / "sparse.tar", [_sparse_member(model, 10**9) if i.name == model else (i, d)
+                                             for i, d in members])
+    with tarfile.open(sparse) as tf:           # what the member filter sees: a regular file of 1 GB
+        m = tf.getmember(model)
+        assert (m.type, m.size) == (tarfile.REGTYPE, 10**9) and sparse.stat().st_size < 30_000
+    with pytest.raises(BundleError, match=rf"member '{model}' is not a plain file \(PAX record\(s\) "
+                                          r"\['GNU.sparse.major'"):
+        unpack(sparse, tmp / "t1")
+    assert not (tmp / "t1").exists()
+
+    def pax_size(i, d):
+        if i.name == model:
+            i = tarfile.TarInfo(model)
+            i.pax_headers = {"size": str(len(d))}
+        i.size = len(d)
+        return i, d
+
+    with pytest.raises(BundleError, match=r"not a plain file \(PAX record\(s\) \['size'\]\)"):
+        unpack(_write_pax(tmp / "paxsize.tar", [pax_size(i, d) for i, d in members]), tmp / "t2")
+    assert not (tmp / "t2").exists()
+
+
+def test_member_sizes_are_checked_against_the_manifest(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    man = json.loads(members[0][1])
+    a = man["artifacts"][0]
+    assert a["bytes"] == {f: len(d) for i, d in members for f in a["files"] if i.name.endswith("/" + f)}
+    a["bytes"]["model.npz"] -= 1
+    edited = [(members[0][0], json.dumps(man).encode())] + members[1:]
+    with pytest.raises(BundleError, match=r"member 'pose_runtime/v0001/model.npz' is \d+ bytes, "
+                                          rf"{MANIFEST} says \d+"):
+        unpack(_write(tmp / "size.tar", edited), tmp / "t")
+    assert not (tmp / "t").exists() or list((tmp / "t").iterdir()) == []
+
+
+def test_a_second_manifest_or_a_repeated_field_is_refused(good):
+    res, tmp = good
+    members = _bundle_members(Path(res["path"]))
+    man = json.loads(members[0][1])
+    other = dict(man, artifacts=[])
+    with pytest.raises(BundleError, match=rf"member '{MANIFEST}' appears 2 times; expected once"):
+        unpack(_write(tmp / "two.tar", members + [(tarfile.TarInfo(MANIFEST), json.dumps(other).encode())]),
+               tmp / "t1")
+    text = members[0][1].decode().replace('"format":', '"format": "x", "format":', 1)
+    with pytest.raises(BundleError, match=r"field 'format' appears twice in one object"):
+        unpack(_write(tmp / "dupkey.tar", [(members[0][0], text.encode())] + members[1:]), tmp / "t2")
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_pack_file_mode_follows_the_umask(store, tmp_path, mask):
+    root, _, _ = store
+    old = os.umask(mask)
+    try:
+        out = pack(tmp_path / "b.tar", ["pose_runtime"], root)["path"]
+    finally:
+        os.umask(old)
+    assert os.stat(out).st_mode & 0o777 == 0o666 & ~mask
