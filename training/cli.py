@@ -187,9 +187,13 @@ def _bvh_dir(args):
 
 
 def register(subparsers) -> None:
-    """Add ``train``, ``evaluate`` and ``models list`` to the ``hullforge`` parser."""
-    from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
+    """Add ``train``, ``evaluate`` and ``models list|pack|unpack`` to the ``hullforge`` parser."""
+    _register_train(subparsers)
+    _register_evaluate(subparsers)
+    _register_models(subparsers)
 
+
+def _register_train(subparsers) -> None:
     t = subparsers.add_parser("train", help="fit orientation regressors and part classifiers on a dataset",
                               description="Fit on the train split, score on val and test, save versioned "
                                           "artifacts and write a Markdown report.")
@@ -216,6 +220,10 @@ def register(subparsers) -> None:
                    help="compute every shape-context row, not just the kept voxels' (the old path; same values)")
     t.add_argument("--no-overlap", action="store_true", help="fit the RVM after the classifiers, not alongside")
     t.set_defaults(func=_train)
+
+
+def _register_evaluate(subparsers) -> None:
+    from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
 
     e = subparsers.add_parser("evaluate", help="score chosen models on a dataset split: parts, orientation, 3D pose",
                               description="Score a part classifier and an orientation regressor on the test (or val) "
@@ -250,6 +258,8 @@ def register(subparsers) -> None:
                         "in DIR (default <report>/bvh)")
     e.set_defaults(func=_evaluate)
 
+
+def _register_models(subparsers) -> None:
     existing = subparsers.choices.get("models")
     if existing is None:
         m = subparsers.add_parser("models", help="trained model artifacts")

@@ -215,7 +215,6 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
     from models.store import artifacts as art
 
     budget = parse_bytes(max_memory)
-    rng = np.random.default_rng(seed)
     dcfg = _descriptor_config(ds.manifest)
     ds_card = {"id": ds.id, "checksum": ds.manifest_sha256}
     results = {"dataset": {"id": ds.id, "name": ds.name, "root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
@@ -223,91 +222,24 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
                "models": {}, "eval": {}}
     want_parts = [m for m in models if m in ("rf", "svm")]
     want_ori = [m for m in models if m in ("rvm", "linear")]
-    frame_fields = ("cylindrical", "orientation", "subject", "sequence", "frame")
+    fields = ("cylindrical", "orientation", "subject", "sequence", "frame") + \
+        (("shape_context", "label") if want_parts else ())
     # Held-out data first (small: voxels capped per frame), so the train arrays are the last big allocation.
-    held = {}
-    for split in ("val", "test"):
-        if ds.n_frames(split) == 0:
-            continue
-        fields = frame_fields + (("shape_context", "label") if want_parts else ())
-        held[split] = _load(ds, split, fields, None if budget is None else budget * 0.15,
-                            np.random.default_rng([seed, 1]), eval_voxels_per_frame, workers, sc_rows)
-        log(f"{split}: {len(held[split]['orientation'])} frames"
-            + (f", {len(held[split]['label'])} voxels" if want_parts else ""))
-
-    t0 = time.perf_counter()
-    fields = frame_fields + (("shape_context", "label") if want_parts else ())
-    tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame,
-               workers, sc_rows)
-    results["dataset"]["train_voxels_per_frame"] = tr.get("voxels_per_frame")
-    results["dataset"]["train_voxels"] = int(len(tr["label"])) if want_parts else 0
-    log(f"train: {len(tr['orientation'])} frames" + (f", {len(tr['label'])} voxels "
-        f"({tr['voxels_per_frame']} per frame)" if want_parts else "") + f", read in {time.perf_counter() - t0:.1f} s")
-    held_keys = {str(k) for s in held.values() for k in s["task"]}
-    leaked = held_keys & {str(k) for k in tr["task"]}
-    if leaked:  # the reader guarantees this; checked again because a leak would void every number
-        raise RuntimeError(f"held-out tasks appear in the training data: {sorted(leaked)[:5]}")
-    results["dataset"]["train_tasks"] = sorted({str(k) for k in tr["task"]})
-
+    held = _load_held(ds, fields, budget, seed, eval_voxels_per_frame, workers, sc_rows, bool(want_parts), log)
+    tr = _load_train(ds, fields, budget, np.random.default_rng(seed), voxels_per_frame, workers, sc_rows,
+                     bool(want_parts), held, results["dataset"], log)
     for name in models:
         t1 = time.perf_counter()
         if name == "rvm" and rvm_job is not None:
             model, fit_s = rvm_job.get()  # its own process's time; waited for only if still running
         else:
-            if name in want_ori:
-                model = fit_orientation(tr["cylindrical"], tr["orientation"], name,
-                                        {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
-                                        descriptor_config=dcfg)
-            else:
-                model = fit_parts(tr["shape_context"], tr["label"], name,
-                                  params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg,
-                                  random_state=seed, backend=backend if name == "rf" else "local",
-                                  scheduler=scheduler, n_jobs=workers)
+            model = _fit_one(name, tr, name in want_ori, dcfg=dcfg, seed=seed, backend=backend, scheduler=scheduler,
+                             workers=workers, rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params)
             fit_s = time.perf_counter() - t1
         metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
-        ev_out = {}
-        for split, h in held.items():
-            if name in want_ori:
-                pred = model.predict(h["cylindrical"])
-                m = ev.orientation_metrics(h["orientation"], pred)
-                metrics[split] = m
-                ev_out[split] = {"pred": pred,
-                                 "by_sequence": ev.orientation_by_sequence(h["orientation"], pred, h["subject"],
-                                                                           h["sequence"])}
-            else:
-                t2 = time.perf_counter()
-                pred = model.predict(h["shape_context"])
-                pm = ev.part_metrics(h["label"], pred)
-                metrics[split] = {"accuracy": pm["accuracy"], "mean_part_accuracy": pm["mean_part_accuracy"],
-                                  "n_voxels": pm["n_voxels"],
-                                  "predict_ms_per_1000_voxels": 1000 * (time.perf_counter() - t2) / len(pred) * 1000}
-                ev_out[split] = pm
-        if name in want_ori:
-            metrics["n_relevance_vectors"] = model.n_relevance_vectors_
-            reg = model.regressor_
-            if hasattr(reg, "converged_"):   # the RVM: say whether it converged or stopped at max_iter
-                metrics["solver"] = {"steps": int(reg.n_iter_), "max_iter": int(reg.max_iter),
-                                     "converged": bool(reg.converged_),
-                                     "noise_variance": [float(v) for v in np.atleast_1d(reg.noise_variance_)],
-                                     "noise_at_floor": bool(reg.noise == "learn" and np.isclose(
-                                         float(np.max(reg.beta_)), 1.0 / reg.min_noise))}
-        else:
-            n_fit = len(tr["label"])
-            if name == "svm":
-                cap = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}["max_samples"]
-                n_fit = n_fit if cap is None else min(n_fit, int(cap))
-            metrics["train_voxels"] = int(n_fit)
-            if name == "svm":                  # liblinear iterations (Newton steps) of the slowest class vs the cap
-                svm = model.estimator_
-                metrics["solver"] = {"iterations": int(svm.n_iter_), "max_iter": int(svm.max_iter),
-                                     "converged": bool(int(svm.n_iter_) < int(svm.max_iter))}
-                if getattr(svm, "n_iter_per_class_", None) is not None:
-                    metrics["solver"]["iterations_per_class"] = [int(v) for v in svm.n_iter_per_class_]
-        params = model.get_params(deep=False)
-        if name == "rf":
-            params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
-        if name == "svm":
-            params["svm_params_resolved"] = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}
+        ev_out = _score_held(name in want_ori, model, held, metrics)
+        metrics.update(_solver_metrics(name, model, tr, name in want_ori, svm_params))
+        params = _model_params(name, model, tr, rf_params, svm_params)
         path = art.save(model, ARTIFACT_NAMES[name], artifacts, dataset=ds_card, params=params, metrics=metrics,
                         extra={"dataset_root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
                                "train_tasks": results["dataset"]["train_tasks"], "backend": backend,
@@ -319,6 +251,106 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
         results["eval"][name] = ev_out
     results["held"] = {s: {k: h[k] for k in ("orientation", "subject", "sequence", "frame")} for s, h in held.items()}
     return results
+
+
+def _load_held(ds, fields, budget, seed, voxels_per_frame, workers, sc_rows, parts: bool, log) -> dict:
+    """val and test (those with frames), voxels capped per frame, within 15 % of the memory budget."""
+    held = {}
+    for split in ("val", "test"):
+        if ds.n_frames(split) == 0:
+            continue
+        held[split] = _load(ds, split, fields, None if budget is None else budget * 0.15,
+                            np.random.default_rng([seed, 1]), voxels_per_frame, workers, sc_rows)
+        log(f"{split}: {len(held[split]['orientation'])} frames"
+            + (f", {len(held[split]['label'])} voxels" if parts else ""))
+    return held
+
+
+def _load_train(ds, fields, budget, rng, voxels_per_frame, workers, sc_rows, parts: bool, held: dict,
+                about: dict, log) -> dict:
+    """The train split within its share of the budget; records its size in ``about`` (the results'
+    dataset entry) and refuses a task that is also held out."""
+    t0 = time.perf_counter()
+    tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame,
+               workers, sc_rows)
+    about["train_voxels_per_frame"] = tr.get("voxels_per_frame")
+    about["train_voxels"] = int(len(tr["label"])) if parts else 0
+    log(f"train: {len(tr['orientation'])} frames" + (f", {len(tr['label'])} voxels "
+        f"({tr['voxels_per_frame']} per frame)" if parts else "") + f", read in {time.perf_counter() - t0:.1f} s")
+    held_keys = {str(k) for s in held.values() for k in s["task"]}
+    leaked = held_keys & {str(k) for k in tr["task"]}
+    if leaked:  # the reader guarantees this; checked again because a leak would void every number
+        raise RuntimeError(f"held-out tasks appear in the training data: {sorted(leaked)[:5]}")
+    about["train_tasks"] = sorted({str(k) for k in tr["task"]})
+    return tr
+
+
+def _fit_one(name: str, tr: dict, orientation: bool, *, dcfg, seed, backend, scheduler, workers, rf_params,
+             svm_params, rvm_params):
+    if orientation:
+        return fit_orientation(tr["cylindrical"], tr["orientation"], name,
+                               {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
+                               descriptor_config=dcfg)
+    return fit_parts(tr["shape_context"], tr["label"], name, params=rf_params if name == "rf" else svm_params,
+                     descriptor_config=dcfg, random_state=seed, backend=backend if name == "rf" else "local",
+                     scheduler=scheduler, n_jobs=workers)
+
+
+def _score_held(orientation: bool, model, held: dict, metrics: dict) -> dict:
+    """Score ``model`` on each held-out split into ``metrics[split]``; the per-split details for the report."""
+    ev_out = {}
+    for split, h in held.items():
+        if orientation:
+            pred = model.predict(h["cylindrical"])
+            metrics[split] = ev.orientation_metrics(h["orientation"], pred)
+            ev_out[split] = {"pred": pred,
+                             "by_sequence": ev.orientation_by_sequence(h["orientation"], pred, h["subject"],
+                                                                       h["sequence"])}
+        else:
+            t2 = time.perf_counter()
+            pred = model.predict(h["shape_context"])
+            pm = ev.part_metrics(h["label"], pred)
+            metrics[split] = {"accuracy": pm["accuracy"], "mean_part_accuracy": pm["mean_part_accuracy"],
+                              "n_voxels": pm["n_voxels"],
+                              "predict_ms_per_1000_voxels": 1000 * (time.perf_counter() - t2) / len(pred) * 1000}
+            ev_out[split] = pm
+    return ev_out
+
+
+def _solver_metrics(name: str, model, tr: dict, orientation: bool, svm_params) -> dict:
+    """Relevance vectors and RVM convergence; or the voxels fitted and liblinear's iterations vs its cap."""
+    out: dict = {}
+    if orientation:
+        out["n_relevance_vectors"] = model.n_relevance_vectors_
+        reg = model.regressor_
+        if hasattr(reg, "converged_"):   # the RVM: say whether it converged or stopped at max_iter
+            out["solver"] = {"steps": int(reg.n_iter_), "max_iter": int(reg.max_iter),
+                             "converged": bool(reg.converged_),
+                             "noise_variance": [float(v) for v in np.atleast_1d(reg.noise_variance_)],
+                             "noise_at_floor": bool(reg.noise == "learn" and np.isclose(
+                                 float(np.max(reg.beta_)), 1.0 / reg.min_noise))}
+        return out
+    n_fit = len(tr["label"])
+    if name == "svm":
+        cap = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}["max_samples"]
+        n_fit = n_fit if cap is None else min(n_fit, int(cap))
+    out["train_voxels"] = int(n_fit)
+    if name == "svm":                  # liblinear iterations (Newton steps) of the slowest class vs the cap
+        svm = model.estimator_
+        out["solver"] = {"iterations": int(svm.n_iter_), "max_iter": int(svm.max_iter),
+                         "converged": bool(int(svm.n_iter_) < int(svm.max_iter))}
+        if getattr(svm, "n_iter_per_class_", None) is not None:
+            out["solver"]["iterations_per_class"] = [int(v) for v in svm.n_iter_per_class_]
+    return out
+
+
+def _model_params(name: str, model, tr: dict, rf_params, svm_params) -> dict:
+    params = model.get_params(deep=False)
+    if name == "rf":
+        params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
+    if name == "svm":
+        params["svm_params_resolved"] = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}
+    return params
 
 
 def _summary(name: str, metrics: dict) -> str:

@@ -546,74 +546,29 @@ def build(config: DatasetConfig, out: str | Path | None = None, backend: str = "
 
 def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: str | None,
                   workers: int | None, progress: bool, max_tasks: int | None = None) -> dict:
-    from tqdm import tqdm
-
     from models.body.model import load_body_model
     from models.hull.camera import save_rig
 
     t_start = time.perf_counter()
-    if not (folder / fmt.MANIFEST).exists():
-        _refuse_foreign_files(folder)
-    (folder / fmt.SHARD_DIR).mkdir(parents=True, exist_ok=True)
-    for stray in (folder / fmt.SHARD_DIR).glob(".*.tmp"):
-        stray.unlink()  # temp files of a killed run (no other build can be writing: we hold the lock)
+    _prepare_folder(folder)
     body_path = ensure_body_model(config)
     body = load_body_model(body_path)
     tasks, split, seqs, errors = plan(config, workers or config.jobs.workers)
     for e in errors:
         log.warning("motion skipped: %s", e)
     old = mf.read_manifest(folder)
-    if old is not None and old.get("config_sha256") != config.sha256():
-        raise fmt.DatasetError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
-                               "choose another --out or delete the folder")
-    old_body = (old or {}).get("versions", {}).get("body_model_sha256")
-    if old_body and old_body != body.card.get("sha256"):
-        raise fmt.DatasetError(f"{folder}: its shards were made with body model {old_body[:12]}, the current one is "
-                               f"{str(body.card.get('sha256'))[:12]}; resuming would mix bodies. Choose another "
-                               "--out, delete the folder, or set body_model in the config to the old artifact")
-    known = {t["key"]: t for t in (old or {}).get("tasks", [])}
+    _check_resumable(folder, config, old, body.card)
     manifest = mf.new_manifest(config, body.card, split, tasks, seqs)
     save_rig(folder / mf.RIG, _cameras(config))
-    pending = []
-    for t in tasks:
-        prev = known.get(t["key"])
-        try:
-            if not (prev and prev.get("sha256")):
-                raise fmt.ShardError(folder / t["file"], "not built")
-            fmt.verify_shard(folder, {**t, "sha256": prev["sha256"], "bytes": prev.get("bytes")})
-            t.update({k: prev[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
-        except fmt.ShardError as exc:
-            if prev and prev.get("sha256"):
-                log.info("regenerating %s", exc)
-            pending.append(t)
+    pending = _pending(folder, tasks, old)
     mf.write_manifest(folder, manifest)
     if max_tasks is not None:
         pending = pending[:max_tasks]
-    by_key = {t["key"]: t for t in tasks}
     ctx = {"config": config, "body_model": str(body_path), "sequences": seqs, "out": str(folder),
            "parent_pid": os.getpid()}
-    n_frames = sum(t["n_frames"] for t in pending)
-    stage: dict = {}
-    workers = workers or config.jobs.workers
-    # quiet off a terminal or with the CLI's -q, like every other bar (models.progress)
-    quiet = not progress or not sys.stderr.isatty() or logging.getLogger().getEffectiveLevel() > logging.WARNING
-    bar = tqdm(total=n_frames, unit="frame", desc=f"{config.name} ({len(pending)}/{len(tasks)} shards)",
-               disable=quiet, smoothing=0.05)
     t_run = time.perf_counter()
-    if pending:
-        groups = task_groups(pending, seqs, config.jobs.tasks_per_worker)
-        results = _run_dask(groups, ctx, scheduler, workers) if backend == "dask" else \
-            _run_local(groups, ctx, workers, config.jobs.tasks_per_worker)
-        for r in results:
-            t = by_key[r["key"]]
-            if "data" in r:
-                fmt.write_shard(folder, t["file"], r["data"], sha256=r["sha256"])
-            t.update({k: r[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
-            for k, v in r["timings"].items():
-                stage[k] = stage.get(k, 0.0) + v
-            mf.write_manifest(folder, manifest)
-            bar.update(r["n_frames"])
-    bar.close()
+    stage = _run_pending(config, folder, manifest, pending, ctx, backend, scheduler,
+                         workers or config.jobs.workers, progress)
     run_s = time.perf_counter() - t_run
     manifest["complete"] = all(t["sha256"] for t in tasks)
     mf.write_manifest(folder, manifest)
@@ -629,3 +584,72 @@ def _build_locked(config: DatasetConfig, folder: Path, backend: str, scheduler: 
             "merge_seconds": round(merge_s, 2),
             "stage_seconds_per_frame": {k: round(v / done, 4) for k, v in stage.items()} if done else {},
             "split_frames": {k: sum(t["n_frames"] for t in tasks if t["split"] == k) for k in split}}
+
+
+def _prepare_folder(folder: Path) -> None:
+    """A folder no build has used must be empty; temp files of a killed run go (no other build can be
+    writing: the caller holds the lock)."""
+    if not (folder / fmt.MANIFEST).exists():
+        _refuse_foreign_files(folder)
+    (folder / fmt.SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    for stray in (folder / fmt.SHARD_DIR).glob(".*.tmp"):
+        stray.unlink()
+
+
+def _check_resumable(folder: Path, config: DatasetConfig, old: dict | None, body_card: dict) -> None:
+    """Resuming must neither mix two configs' shards nor two body models'."""
+    if old is not None and old.get("config_sha256") != config.sha256():
+        raise fmt.DatasetError(f"{folder}: holds dataset {old.get('id')}, not {config.dataset_id} (config changed); "
+                               "choose another --out or delete the folder")
+    old_body = (old or {}).get("versions", {}).get("body_model_sha256")
+    if old_body and old_body != body_card.get("sha256"):
+        raise fmt.DatasetError(f"{folder}: its shards were made with body model {old_body[:12]}, the current one is "
+                               f"{str(body_card.get('sha256'))[:12]}; resuming would mix bodies. Choose another "
+                               "--out, delete the folder, or set body_model in the config to the old artifact")
+
+
+def _pending(folder: Path, tasks: list[dict], old: dict | None) -> list[dict]:
+    """The tasks to (re)build: every one whose shard the old manifest does not vouch for byte for byte.
+    A verified shard's task takes the old entry's checksum and counts."""
+    known = {t["key"]: t for t in (old or {}).get("tasks", [])}
+    pending = []
+    for t in tasks:
+        prev = known.get(t["key"])
+        try:
+            if not (prev and prev.get("sha256")):
+                raise fmt.ShardError(folder / t["file"], "not built")
+            fmt.verify_shard(folder, {**t, "sha256": prev["sha256"], "bytes": prev.get("bytes")})
+            t.update({k: prev[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
+        except fmt.ShardError as exc:
+            if prev and prev.get("sha256"):
+                log.info("regenerating %s", exc)
+            pending.append(t)
+    return pending
+
+
+def _run_pending(config: DatasetConfig, folder: Path, manifest: dict, pending: list[dict], ctx: dict,
+                 backend: str, scheduler: str | None, workers: int, progress: bool) -> dict:
+    """Run the pending tasks, writing each shard and the manifest as results arrive; the stage seconds."""
+    from tqdm import tqdm
+
+    by_key = {t["key"]: t for t in manifest["tasks"]}
+    stage: dict = {}
+    # quiet off a terminal or with the CLI's -q, like every other bar (models.progress)
+    quiet = not progress or not sys.stderr.isatty() or logging.getLogger().getEffectiveLevel() > logging.WARNING
+    bar = tqdm(total=sum(t["n_frames"] for t in pending), unit="frame", disable=quiet, smoothing=0.05,
+               desc=f"{config.name} ({len(pending)}/{len(manifest['tasks'])} shards)")
+    if pending:
+        groups = task_groups(pending, ctx["sequences"], config.jobs.tasks_per_worker)
+        results = _run_dask(groups, ctx, scheduler, workers) if backend == "dask" else \
+            _run_local(groups, ctx, workers, config.jobs.tasks_per_worker)
+        for r in results:
+            t = by_key[r["key"]]
+            if "data" in r:
+                fmt.write_shard(folder, t["file"], r["data"], sha256=r["sha256"])
+            t.update({k: r[k] for k in ("sha256", "n_frames", "n_voxels", "bytes")})
+            for k, v in r["timings"].items():
+                stage[k] = stage.get(k, 0.0) + v
+            mf.write_manifest(folder, manifest)
+            bar.update(r["n_frames"])
+    bar.close()
+    return stage

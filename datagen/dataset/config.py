@@ -591,15 +591,20 @@ def _jobs(doc: dict, path) -> JobsConfig:
 def world_summary(config: dict, extends=None, inherited=None) -> dict:
     """Which training world a resolved config (``DatasetConfig.to_dict()``, as in a manifest) applies: its
     world keys, a word for it ("wide": mirror, a full-circle yaw, a start spread and varied rigs all on;
-    "narrow": all off; else "partial"), and, when known, the bases and which world keys came from them."""
-    values = {k: config.get(k.split(".")[0], {}).get(k.split(".")[1]) for k in WORLD_KEYS}
-    cam = config.get("camera", {})
+    "narrow": all off; "unknown": none recorded; else "partial"), and, when known, the bases and which
+    world keys came from them."""
+    sections = {sec: config.get(sec) if isinstance(config.get(sec), dict) else {} for sec in ("motions", "camera")}
+    values = {k: sections[k.split(".")[0]].get(k.split(".")[1]) for k in WORLD_KEYS}
+    cam = sections["camera"]
     varied = any(cam.get(k) for k in ("ring_probability", "jitter_position_m", "jitter_height_m",
                                       "jitter_aim_deg", "jitter_focal"))
     on = [bool(values["motions.mirror"]), bool(values["motions.yaw_range_deg"]),
           bool(values["motions.start_spread_m"]), varied]
-    full_circle = (values["motions.yaw_range_deg"] or 0) >= 360.0
+    yaw = values["motions.yaw_range_deg"]
+    full_circle = isinstance(yaw, (int, float)) and yaw >= 360.0
     kind = "wide" if all(on) and full_circle else ("narrow" if not any(on) else "partial")
+    if all(x is None for x in values.values()):
+        kind = "unknown"
     out = {"kind": kind, "values": values}
     if extends is not None:
         out["extends"] = list(extends)
@@ -609,20 +614,28 @@ def world_summary(config: dict, extends=None, inherited=None) -> dict:
 
 
 def world_text(world: dict) -> str:
-    """One line for ``dataset inspect``: the kind, the bases, what is on."""
+    """One line for ``dataset inspect``: the kind, the bases, what is on ("?" for a value not recorded)."""
     v = world["values"]
+
+    def num(key, i=None):
+        x = v.get(key)
+        x = x[i] if i is not None and isinstance(x, (list, tuple)) and len(x) > i else (None if i is not None else x)
+        return f"{x:g}" if isinstance(x, (int, float)) and not isinstance(x, bool) else "?"
+
     if "extends" in world:
         base = (f"extends {' > '.join(world['extends'])}" if world["extends"] else "extends none")
         base += f"; {len(world.get('from_base', []))} of {len(WORLD_KEYS)} world keys from the base"
     else:
         base = "extends not recorded"
-    parts = [f"mirror {'on' if v['motions.mirror'] else 'off'}",
-             f"yaw 0-{v['motions.yaw_range_deg']:g} deg, drift +-{v['motions.yaw_drift_deg_per_s']:g} deg/s",
-             f"start spread {v['motions.start_spread_m']:g} m",
-             f"rig jitter {v['camera.jitter_position_m']:g} m / {v['camera.jitter_height_m']:g} m / "
-             f"{v['camera.jitter_aim_deg']:g} deg / focal {v['camera.jitter_focal']:g}",
-             f"rings p {v['camera.ring_probability']:g} ({v['camera.ring_cameras'][0]}-{v['camera.ring_cameras'][1]}"
-             f" cameras, r {v['camera.ring_radius_m'][0]:g}-{v['camera.ring_radius_m'][1]:g} m)"]
+    mirror = {True: "on", False: "off"}.get(v.get("motions.mirror"), "?")
+    parts = [f"mirror {mirror}",
+             f"yaw 0-{num('motions.yaw_range_deg')} deg, drift +-{num('motions.yaw_drift_deg_per_s')} deg/s",
+             f"start spread {num('motions.start_spread_m')} m",
+             f"rig jitter {num('camera.jitter_position_m')} m / {num('camera.jitter_height_m')} m / "
+             f"{num('camera.jitter_aim_deg')} deg / focal {num('camera.jitter_focal')}",
+             f"rings p {num('camera.ring_probability')} ({num('camera.ring_cameras', 0)}-"
+             f"{num('camera.ring_cameras', 1)} cameras, r {num('camera.ring_radius_m', 0)}-"
+             f"{num('camera.ring_radius_m', 1)} m)"]
     return f"world: {world['kind']} ({base}): " + ", ".join(parts)
 
 

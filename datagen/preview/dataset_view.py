@@ -37,8 +37,10 @@ def _manifest(folder: Path) -> dict:
 def _world(man: dict) -> dict | None:
     """The manifest's ``world``; for a manifest that lacks it, derived from its resolved
     config (the bases are then unknown)."""
-    if isinstance(man.get("world"), dict) and isinstance(man["world"].get("values"), dict):
-        return man["world"]
+    w = man.get("world")
+    if (isinstance(w, dict) and isinstance(w.get("values"), dict) and isinstance(w.get("kind"), str)
+            and all(isinstance(w.get(k, []), list) for k in ("extends", "from_base"))):
+        return w
     return world_summary(man["config"]) if isinstance(man.get("config"), dict) else None
 
 

@@ -309,3 +309,6 @@ def test_manifest_and_inspect_show_the_world(tmp_path):
     old = {k: v for k, v in man.items() if k not in ("world", "config_origin")}
     assert world_text(_world(old)).startswith("world: wide (extends not recorded): mirror on")
     assert _world({"tasks": []}) is None
+    assert _world({"world": {"kind": 1}, "config": {}})["kind"] == "unknown"      # hand-edited: not trusted
+    assert world_text(_world({"config": {"motions": {"mirror": False}}})).startswith(
+        "world: narrow (extends not recorded): mirror off, yaw 0-? deg")
