@@ -150,8 +150,23 @@ def _values(im) -> tuple[np.ndarray, float, str]:
     return a.max(axis=-1), 255.0, "colour"
 
 
-def read_mask(path: str | os.PathLike) -> np.ndarray:
-    """(H, W) bool silhouette from an image file; :class:`MaskError` naming the file when it is unusable."""
+#: Pixels an image may declare when no camera size is given (a 8192 x 8192 mask, 256 MB as RGBA).
+MAX_PIXELS = 1 << 26
+
+
+def _check_size(path, size: tuple[int, int], expect: tuple[int, int] | None, who: str) -> None:
+    """Refuse from the header, before decoding: a 13000 x 13000 RGBA PNG would decode to 676 MB."""
+    w, h = size
+    if expect is not None and (w, h) != tuple(expect):
+        raise MaskError(f"{path}: image is {w} x {h}, {who} expects {expect[0]} x {expect[1]}")
+    if w * h > MAX_PIXELS:
+        raise MaskError(f"{path}: image is {w} x {h}, more than {MAX_PIXELS} pixels")
+
+
+def read_mask(path: str | os.PathLike, expect: tuple[int, int] | None = None,
+              who: str = "the camera") -> np.ndarray:
+    """(H, W) bool silhouette from an image file; :class:`MaskError` naming the file when it is unusable.
+    ``expect``: the (width, height) it must have (the camera's), checked from the header before decoding."""
     from PIL import Image
 
     path = Path(path)
@@ -160,8 +175,11 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
     except OSError as e:
         raise MaskError(f"{path}: cannot read: {e.strerror or e}") from None
     png = _check_png(data, path) if path.suffix.lower() == ".png" or data[:4] == PNG_SIGNATURE[:4] else None
+    if png is not None and len(png[0]) == 13:
+        _check_size(path, struct.unpack(">II", png[0][:8]), expect, who)
     try:
         with Image.open(io.BytesIO(data)) as im:
+            _check_size(path, im.size, expect, who)       # any format: the size is in its header
             if png is not None and im.format == "PNG":
                 _check_png_rows(*png)
             im.load()
@@ -282,7 +300,8 @@ class MaskSequence:
 
     def read(self, k: int) -> list[np.ndarray]:
         """Masks of the k-th frame in camera order, checked (:func:`check_masks`) and sized to the cameras."""
-        masks = [read_mask(f) for f in self.files[k]]
+        masks = [read_mask(f, cam.size, f"camera {cam.name!r}")
+                 for f, cam in zip(self.files[k], self.cameras, strict=True)]
         for f, m, cam in zip(self.files[k], masks, self.cameras, strict=True):
             if tuple(m.shape[::-1]) != tuple(cam.size):
                 raise MaskError(f"{f}: image is {m.shape[1]} x {m.shape[0]}, camera {cam.name!r} expects "
