@@ -45,7 +45,7 @@ def _train(args) -> int:
     import time
 
     from training.fit import train
-    from training.reader import open_dataset
+    from training.reader import open_dataset, parse_bytes
     from training.report import write_report
 
     if args.voxels_per_frame < 0:
@@ -55,6 +55,10 @@ def _train(args) -> int:
         raise HullforgeError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     if not 1 <= args.workers <= 256:
         raise HullforgeError(f"--workers: expected a number of processes in [1, 256], found {args.workers}")
+    try:
+        parse_bytes(args.max_memory)
+    except ValueError as exc:
+        raise HullforgeError(f"--max-memory: {exc}") from None
     if args.backend == "dask" and not args.scheduler:
         print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
               file=sys.stderr)
