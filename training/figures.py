@@ -36,6 +36,7 @@ PANEL_3D_MAX_PX = 660
 #: Grey levels of the view images: outside the frame, background, mask, mask covered by the hull's projection.
 _OUTSIDE, _BACKGROUND, _MASK = (0, 0, 0), (34, 34, 34), (178, 178, 178)
 _MASK_IN_HULL, _HULL_ONLY = (128, 138, 160), (52, 60, 92)
+_FRAME = (128, 128, 128)
 #: Colour by code (1: inside the frame) + 2 (mask) + 4 (hull's projection).
 _CELL_LUT = np.array([_OUTSIDE, _BACKGROUND, _MASK, _MASK, _HULL_ONLY, _HULL_ONLY, _MASK_IN_HULL, _MASK_IN_HULL],
                      dtype=np.uint8)
@@ -188,69 +189,82 @@ def _cell_image(mask, cell: ViewCell, hull_mask=None) -> tuple[np.ndarray, np.nd
     return rgb, m
 
 
-def _cell_axes(fig, layout: PoseLayout, rect):
-    W, H = layout.size
-    x, y, w, h = rect
-    return fig.add_axes((x / W, 1 - (y + h) / H, w / W, h / H))
-
-
-def _draw_skeleton_2d(ax, uv, colours, lw: float, outline: bool = True, marker: float = 18.0):
-    """Bones as lines (``colours``: one per limb) with a dark outline, joints as dots."""
-    from matplotlib import patheffects
-    from matplotlib.collections import LineCollection
-
-    ok = np.all(np.isfinite(uv), axis=1)
-    segs = [uv[[a, b]] for a, b in LIMBS if ok[a] and ok[b]]
-    cols = [colours[k] for k, (a, b) in enumerate(LIMBS) if ok[a] and ok[b]]
-    effects = [patheffects.Stroke(linewidth=lw + 1.8, foreground="black"), patheffects.Normal()] if outline else []
-    ax.add_collection(LineCollection(segs, colors=cols, linewidths=lw, capstyle="round", zorder=4,
-                                     path_effects=effects))
-    return ok
+def _clip_segments(seg: np.ndarray, rect, inset: float = 0.0) -> np.ndarray:
+    """(N, 2, 2) segments clipped to ``rect`` (x, y, w, h) shrunk by ``inset`` on every side (Liang-Barsky);
+    the ones outside it dropped."""
+    x, y, w, h = rect[0] + inset, rect[1] + inset, rect[2] - 2 * inset, rect[3] - 2 * inset
+    p0, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+    t0, t1 = np.zeros(len(seg)), np.ones(len(seg))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, lo, hi in ((0, x, x + w), (1, y, y + h)):
+            for q, p in ((p0[:, k] - lo, -d[:, k]), (hi - p0[:, k], d[:, k])):
+                r = q / p
+                t0 = np.where(p < 0, np.maximum(t0, r), t0)
+                t1 = np.where(p > 0, np.minimum(t1, r), t1)
+                t1 = np.where((p == 0) & (q < 0), -1.0, t1)
+    keep = t0 <= t1
+    return np.stack([p0 + t0[:, None] * d, p0 + t1[:, None] * d], axis=1)[keep]
 
 
 def _limb_colours(colour=None) -> list:
     return [colour or SIDE_COLOURS[JOINT_SIDE[b]] for _, b in LIMBS]
 
 
-def _grid_views(fig, layout: PoseLayout, masks, cameras, skeletons, hull=None, label_extra=None):
-    """Draw each view: the mask (and the hull's projection), every skeleton of ``skeletons``
-    (list of (joints, limb colours, joint colours, line width)) projected by the view's camera."""
+def _grid_views(fig, layout: PoseLayout, masks, cameras, skeletons, hull=None):
+    """Draw each view: the mask (and the hull's projection) into the returned (H, W, 4) canvas, and every
+    skeleton of ``skeletons`` ((joints, limb colours, joint colours or None, line width), drawn in that order)
+    projected by the view's camera, on one overlay axes in picture pixels (one artist per skeleton, not one
+    axes per view: 20 axes cost more than the rest of the picture)."""
+    from matplotlib import patheffects
+    from matplotlib.collections import LineCollection
+
     W, H = layout.size
     canvas = np.zeros((H, W, 4), dtype=np.uint8)                # transparent outside the cells
-    axes = []
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.patch.set_visible(False)
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    layers = [([], [], [], []) for _ in skeletons]                # segments, their colours, dots, dot colours
     for i, cell in enumerate(layout.views):
         m = np.asarray(masks[i], dtype=bool)
         hm = _hull_in_cell(hull, cameras[i], cell) if hull is not None and cameras is not None else None
         x, y, w, h = cell.rect
-        canvas[y:y + h, x:x + w, :3], m_cell = _cell_image(m, cell, hm)
-        canvas[y:y + h, x:x + w, 3] = 255
-        ax = _cell_axes(fig, layout, cell.rect)
-        ax.patch.set_visible(False)
-        axes.append(ax)
-        u0, v0, u1, v1 = cell.window
-        ax.set_xlim(u0, u1)
-        ax.set_ylim(v1, v0)
-        ax.set_aspect("auto")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for s in ax.spines.values():
-            s.set_color("0.5")
+        img, m_cell = _cell_image(m, cell, hm)
+        img[[0, -1], :] = img[:, [0, -1]] = _FRAME                 # a one-pixel frame
+        canvas[y:y + h, x:x + w, :3], canvas[y:y + h, x:x + w, 3] = img, 255
         label = cameras[i].name if cameras is not None else f"view {i + 1}"
         if hm is not None:                       # at the picture's resolution: what the reader sees
             inter, union = np.count_nonzero(m_cell & hm), np.count_nonzero(m_cell | hm)
             label += f"  hull IoU {inter / union:.2f}" if union else ""
-        if label_extra:
-            label += label_extra[i]
-        ax.text(0.02, 0.985, label, transform=ax.transAxes, ha="left", va="top", fontsize=7.5, color="white",
+        ax.text(x + 5, y + 4, label, ha="left", va="top", fontsize=7.5, color="white", clip_on=True,
                 bbox=dict(boxstyle="square,pad=0.2", fc="black", ec="none", alpha=0.6), zorder=6)
         if cameras is None:
             continue
-        for J, limb_cols, joint_cols, lw in skeletons:
-            uv = cameras[i].project(np.asarray(J, dtype=np.float64))
-            ok = _draw_skeleton_2d(ax, uv, limb_cols, lw, outline=lw >= 2)   # thin: secondary, unframed
+        for (J, limb_cols, joint_cols, lw), (segs, cols, dots, dcols) in zip(skeletons, layers, strict=True):
+            cap = (lw + 1.8) / 2 * layout.dpi / 72                  # a line's round end reaches this far
+            xy = cell.to_png(cameras[i].project(np.asarray(J, dtype=np.float64)))
+            ok = np.all(np.isfinite(xy), axis=1)
+            limbs = [k for k, (a, b) in enumerate(LIMBS) if ok[a] and ok[b]]
+            seg = np.array([xy[list(LIMBS[k])] for k in limbs]).reshape(-1, 2, 2)
+            for k, s in zip(limbs, seg, strict=True):
+                c = _clip_segments(s[None], cell.rect, cap)
+                if len(c):
+                    segs.append(c[0])
+                    cols.append(limb_cols[k])
+            inside = ok & (xy[:, 0] >= x) & (xy[:, 0] <= x + w) & (xy[:, 1] >= y) & (xy[:, 1] <= y + h)
             if joint_cols is not None:
-                ax.scatter(uv[ok, 0], uv[ok, 1], s=lw * 7, c=[joint_cols[j] for j in np.flatnonzero(ok)],
-                           edgecolors="black", linewidths=0.6, zorder=5)
+                dots.extend(xy[inside])
+                dcols.extend(joint_cols[j] for j in np.flatnonzero(inside))
+    for (_, _, _, lw), (segs, cols, dots, dcols) in zip(skeletons, layers, strict=True):
+        effects = [patheffects.Stroke(linewidth=lw + 1.8, foreground="black"), patheffects.Normal()] \
+            if lw >= 2 else []                                     # thin: secondary, unframed
+        if segs:
+            ax.add_collection(LineCollection(segs, colors=cols, linewidths=lw, capstyle="round", zorder=4,
+                                             path_effects=effects))
+        if dots:
+            d = np.asarray(dots)
+            ax.scatter(d[:, 0], d[:, 1], s=lw * 7, c=dcols, edgecolors="black", linewidths=0.6, zorder=5)
     return canvas
 
 
@@ -363,12 +377,11 @@ def _save(fig, path: Path, under=None) -> Path:
     canvas.draw()
     top = np.asarray(canvas.buffer_rgba())
     plt.close(fig)
-    a = top[..., 3:4].astype(np.float32) / 255.0
-    base = np.full(top.shape[:2] + (3,), 255, np.float32)
-    if under is not None:
-        ua = under[..., 3:4].astype(np.float32) / 255.0
-        base = base * (1 - ua) + under[..., :3] * ua
-    rgb = np.rint(base * (1 - a) + top[..., :3] * a).astype(np.uint8)
+    a = top[..., 3:4].astype(np.uint16)
+    base = np.full(top.shape[:2] + (3,), 255, np.uint16)
+    if under is not None:                                      # the views are opaque, the rest transparent
+        base = np.where(under[..., 3:4] > 0, under[..., :3], base).astype(np.uint16)
+    rgb = ((top[..., :3] * a + base * (255 - a) + 127) // 255).astype(np.uint8)
     buf = io.BytesIO()
     Image.fromarray(rgb, "RGB").save(buf, format="PNG", compress_level=3)
     return write_bytes_atomic(path, buf.getvalue())

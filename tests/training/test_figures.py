@@ -175,6 +175,23 @@ def test_skeleton_is_drawn_where_each_camera_projects_the_joints(tmp_path, scene
     assert checked >= 0.4 * len(cams) * len(JOINT_SIDE) and matched == checked, (checked, matched)
 
 
+def test_a_bone_leaving_the_view_is_cut_at_its_frame(tmp_path, scene):
+    cams, masks, res = scene
+    far = res.joints.copy()
+    far[13] = [8.0, -0.05, 1.0]                  # the left wrist 8 m to the side: beyond the crop's reach
+    wild = PoseResult(**{**res.__dict__, "joints": far})
+    img = _rgb(pose_figure(tmp_path / "far.png", wild, masks, cameras=cams, hull_projection=False))
+    lay = pose_layout(masks, cams, [far])
+    cell, cam = lay.views[0], cams[0]            # the front camera: the wrist off to the image's right
+    x, y, w, h = cell.rect
+    a, b = cell.to_png(cam.project(far[[12, 13]]))
+    assert b[0] > x + w + 20                                                 # projected past the frame
+    row = a[1] + (b[1] - a[1]) * (x + w - 6 - a[0]) / (b[0] - a[0])          # the forearm at the frame's edge
+    assert _side_of(img[int(row), x + w - 6]) == "L"
+    gap = img[int(row) - 3:int(row) + 4, x + w + 1:x + w + figures.GAP_PX - 1]
+    assert (gap == 255).all()                                                # nothing between the views
+
+
 def test_without_cameras_the_views_show_the_masks_only(tmp_path, scene):
     cams, masks, res = scene
     img = _rgb(pose_figure(tmp_path / "masks.png", res, masks))
