@@ -150,6 +150,14 @@ def test_twenty_view_png_is_five_rows_of_four_and_its_size_is_the_layouts(tmp_pa
         assert im.size[1] >= 5 * CELL_PX[1] and im.size[0] >= 4 * CELL_PX[0] + 400
 
 
+def test_without_masks_the_picture_is_the_two_3d_panels(tmp_path, scene):
+    _, _, res = scene
+    lay = pose_layout(None)
+    assert lay.views == () and len(lay.panels) == 2 and lay.size[0] < 2 * 660
+    with Image.open(pose_figure(tmp_path / "only3d.png", res)) as im:
+        assert im.size == lay.size
+
+
 # ------------------------------------------------------------------------------------------- pixels
 def test_skeleton_is_drawn_where_each_camera_projects_the_joints(tmp_path, scene):
     cams, masks, res = scene
