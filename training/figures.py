@@ -55,7 +55,7 @@ class ViewCell:
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         x, y, w, h = self.rect
         u0, v0, u1, v1 = self.window
-        # camera pixel centres are integers, so the window's edge u0 is at -0.5 of pixel u0 + 0.5
+        # the window is continuous: camera pixel k is centred on u = k, PNG pixel i on x = i + 0.5
         return np.stack([x + (uv[:, 0] - u0) / (u1 - u0) * w, y + (uv[:, 1] - v0) / (v1 - v0) * h], axis=1)
 
 
@@ -150,7 +150,7 @@ def _cell_pixels(cell: ViewCell) -> tuple[np.ndarray, np.ndarray]:
 
 def _hull_in_cell(hull, cam, cell: ViewCell) -> np.ndarray:
     """(h, w) bool: the hull's voxels splatted into the cell at the picture's resolution (each voxel a square
-    of its projected size), which is all the picture can show and 20x cheaper than the camera's full size."""
+    of its projected size): all the picture can show, and 8x cheaper than splatting at the camera's size."""
     from scipy import ndimage
 
     x, y, w, h = cell.rect
