@@ -489,8 +489,9 @@ def _check_forest(obj) -> None:
     classes = expect_array(obj.classes_, "classes_", (n_classes,), "iuf")
     if (np.diff(classes) <= 0).any():
         raise ValueError("classes_: expected strictly increasing labels")
-    if obj.n_jobs is not None:
+    if obj.n_jobs is not None:                               # both used by scikit-learn's predict_proba
         expect_int(obj.n_jobs, "n_jobs", -1, 1024)
+    expect_int(obj.verbose, "verbose", 0, 1000)
     for i, t in enumerate(trees):
         expect_type(t, f"estimators_[{i}]", DecisionTreeClassifier)
         if t.n_features_in_ != d or t.n_classes_ != n_classes:

@@ -166,3 +166,117 @@ def test_node_with_two_parents_is_refused(rf):
     t.__setstate__(state)
     with pytest.raises(ValueError, match="two parents"):
         FlatForest.from_sklearn(bad)
+
+
+@pytest.mark.parametrize("field,value", [("missing_go_to_left", 255), ("threshold", np.nan),
+                                         ("weighted_n_node_samples", -216.0), ("weighted_n_node_samples", 0.0)])
+def test_a_table_scikit_learn_and_the_kernel_would_walk_differently_is_refused(rf, field, value):
+    """Values scikit-learn accepts in a node table but on which the two walks part (or leave the table)."""
+    import copy
+
+    bad = copy.deepcopy(rf)
+    t = bad.estimators_[3].tree_
+    state = t.__getstate__()
+    nodes = state["nodes"]
+    k = 0 if field != "weighted_n_node_samples" else int(np.flatnonzero(nodes["left_child"] == -1)[0])
+    nodes[field][k] = value
+    t.__setstate__(state)
+    with pytest.raises(ValueError, match="inconsistent"):
+        FlatForest.from_sklearn(bad)
+
+
+def test_negative_or_unnormalised_leaf_values_are_refused_or_left_to_sklearn(rf):
+    import copy
+
+    for values, error in (([-1.0, 2.0], ValueError), ([0.25, 0.25], forest_mod.LeafValuesNotCounts)):
+        bad = copy.deepcopy(rf)
+        t = bad.estimators_[0].tree_
+        state = t.__getstate__()
+        leaf = int(np.flatnonzero(state["nodes"]["left_child"] == -1)[0])
+        state["values"][leaf, 0, :] = 0
+        state["values"][leaf, 0, :2] = values
+        t.__setstate__(state)
+        with pytest.raises(error):
+            FlatForest.from_sklearn(bad)
+
+
+_BOUNDSCHECK = r'''
+import dataclasses, json
+import numpy as np
+from sklearn.ensemble import RandomForestClassifier
+from models._jit import njit
+from models.estimators.forest import FlatForest
+
+@njit
+def probe(a, i):
+    return a[i]
+
+try:
+    probe(np.zeros(3), 5)
+    checked = False
+except IndexError:
+    checked = True
+rng = np.random.default_rng(0)
+X = rng.random((400, 12), dtype=np.float32)
+y = rng.integers(0, 31, 400)                     # 31 classes: 5 class bits, so a class entry can say 31
+rf = RandomForestClassifier(n_estimators=5, max_depth=6, random_state=0, n_jobs=1).fit(X, y)
+flat = FlatForest.from_sklearn(rf)
+shift, cb = flat.shift, flat.cbits
+S = len(flat.table)
+meta = flat.table[:, 1].astype(np.int64)
+leaves = np.flatnonzero((meta >> shift) == 0)
+inner = np.flatnonzero((meta >> shift) > 0)
+r0 = int(flat.roots[0])
+
+def forged(edit, **fields):
+    t = flat.table.copy()
+    edit(t)
+    return dataclasses.replace(flat, table=t, **fields)
+
+def entry(t, value):                             # the first class entry of the first leaf
+    t.view(np.uint16).reshape(-1)[4 * leaves[0] + 4] = value
+
+cases = {
+    "next node past the table": forged(lambda t: t.__setitem__((r0, 1), ((S + 7) << shift) | 0)),
+    "split feature past the row": forged(lambda t: t.__setitem__((r0, 1), (meta[r0] >> shift << shift)
+                                                                          | ((1 << (shift - 1)) - 1))),
+    "class 31 of 31 columns": forged(lambda t: entry(t, (1 << cb) | 31)),
+    "leaf entries past the table": forged(lambda t: t.__setitem__((leaves[-1], 1), 10**6)),
+    "leaf weight 0": forged(lambda t: t.__setitem__((leaves[0], 0), 0)),
+    "root past the table": dataclasses.replace(flat, roots=flat.roots + S),
+    "negative root": dataclasses.replace(flat, roots=flat.roots - S),
+    "every inner node jumps past the table": forged(lambda t: t.__setitem__((inner, 1), ((S - inner) << shift))),
+    "every inner node jumps to the last slot": forged(lambda t: t.__setitem__((inner, 1), ((S - 1 - inner) << shift))),
+    "shift out of range": dataclasses.replace(flat, shift=40),
+}
+out = {"boundscheck": checked, "valid": bool(np.array_equal(flat.predict_proba(X), rf.predict_proba(X)))}
+for name, ff in cases.items():
+    try:
+        ff.predict_proba(X)
+        out[name] = "predicted"
+    except Exception as exc:                     # an IndexError is an access outside an array
+        ok = isinstance(exc, ValueError) and "FlatForest" in str(exc)
+        out[name] = "refused" if ok else f"{type(exc).__name__} {exc}"
+print(json.dumps(out))
+'''
+
+
+def test_the_compiled_walk_stays_in_its_tables_under_numba_boundscheck(tmp_path):
+    """Tables no from_sklearn builds (every index of the walk forged) run with numba's bounds checks on, in
+    a fresh process and cache: no access leaves an array (that would be an IndexError), each is refused."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"),
+               PYTHONPATH=str(Path(__file__).resolve().parents[3]))
+    r = subprocess.run([sys.executable, "-c", _BOUNDSCHECK], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out.pop("boundscheck") is True                  # the checks really are on in that process
+    assert out.pop("valid") is True
+    # a jump to a slot of leaf entries reads them as a node: inside the table, so it may predict (garbage in)
+    assert out.pop("every inner node jumps to the last slot") in ("refused", "predicted")
+    assert out == {name: "refused" for name in out} and len(out) == 9, out

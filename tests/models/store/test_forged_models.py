@@ -1,0 +1,388 @@
+"""Forged model files, their card's sha256 updated to match (anyone who can write the artifacts folder can
+do that): each is refused at load with one line naming the file and the field, before anything predicts.
+Hypothesis mutates node tables and the state JSON: every mutant is refused, or loads into a model whose
+compiled forest walk equals scikit-learn's own and whose probabilities are proper."""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from models.body.parts import N_PARTS
+from models.store import artifacts, serialize
+from models.store.files import sha256_file, write_json_atomic
+
+PC = "models.estimators.part_classifier.PartClassifier"
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """A 4-tree parts_rf and an orientation_linear artifact, the inputs and the valid predictions."""
+    from models.estimators.orientation import OrientationRegressor
+    from models.estimators.part_classifier import PartClassifier
+
+    root = tmp_path_factory.mktemp("genuine")
+    rng = np.random.default_rng(0)
+    X = rng.random((500, 1600)).astype(np.float32)
+    X[X < 0.6] = 0
+    y = rng.integers(0, N_PARTS, 500)
+    clf = PartClassifier(rf_params={"n_estimators": 4, "max_depth": 6}, n_jobs=1).fit(X, y)
+    artifacts.save(clf, "parts_rf", root)
+    artifacts.save(OrientationRegressor(kind="linear").fit(rng.random((80, 400)), rng.random((80, 3))),
+                   "orientation_linear", root)
+    return root, X[:40], clf.predict_proba(X[:40])
+
+
+def _read(path):
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return json.loads(arrays.pop(serialize.STATE_MEMBER).tobytes()), arrays
+
+
+def _write(path, state, arrays):
+    arrays = {**arrays, serialize.STATE_MEMBER: np.frombuffer(json.dumps(state).encode(), np.uint8)}
+    with zipfile.ZipFile(path, "w") as zf:
+        for key, a in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, a, allow_pickle=False)
+
+
+def _forge(base_root, out, edit=None, card_edit=None, name="parts_rf", source=None):
+    """Copy artifact ``source`` (default ``name``) v0001 to ``out/name/v0001``, apply ``edit(state, arrays)``
+    to its model file and ``card_edit(card)`` to its card, with the card's sha256 updated."""
+    vdir = out / name / "v0001"
+    shutil.copytree(base_root / (source or name) / "v0001", vdir)
+    model = vdir / "model.npz"
+    if edit is not None:
+        state, arrays = _read(model)
+        edit(state, arrays)
+        _write(model, state, arrays)
+    card = json.loads((vdir / "card.json").read_text())
+    card.update(name=name, sha256=sha256_file(model))
+    if card_edit is not None:
+        card_edit(card)
+    write_json_atomic(vdir / "card.json", card)
+    return vdir
+
+
+def _root(state):
+    return state["root"]["state"]["$dict"]
+
+
+def _forest(state):
+    return _root(state)["estimator_"]["state"]["$dict"]
+
+
+def _trees(state):
+    return [t["state"]["$dict"]["tree_"]["$sklearn_tree"] for t in _forest(state)["estimators_"]]
+
+
+def _col(arrays, ref):
+    """The rows ``ref`` (a slice reference) of their member, as a writable view."""
+    return arrays[ref[0]][ref[1]:ref[2]]
+
+
+def _set(field, node, value, tree=0):
+    def edit(state, arrays):
+        _col(arrays, _trees(state)[tree]["nodes"][field])[node] = value
+    return edit
+
+
+def _every_tree(**spec):
+    def edit(state, arrays):
+        for t in _trees(state):
+            t.update(spec)
+    return edit
+
+
+def _chain(*edits):
+    def edit(state, arrays):
+        for e in edits:
+            e(state, arrays)
+    return edit
+
+
+def _root_set(**values):
+    def edit(state, arrays):
+        _root(state).update(values)
+    return edit
+
+
+def _inner(state, arrays, field, value):
+    t = _trees(state)[0]
+    left = _col(arrays, t["nodes"]["left_child"])
+    _col(arrays, t["nodes"][field])[left != -1] = value
+
+
+def _leaf_values(value):
+    def edit(state, arrays):
+        t = _trees(state)[0]
+        leaf = int(np.flatnonzero(_col(arrays, t["nodes"]["left_child"]) == -1)[0])
+        _col(arrays, t["values"])[leaf] = value
+    return edit
+
+
+def _member(field, convert):
+    def edit(state, arrays):
+        key = _trees(state)[0]["nodes"][field][0]
+        arrays[key] = convert(arrays[key])
+    return edit
+
+
+def _structured(a):
+    b = np.zeros(len(a), dtype=[("x", "<f8")])
+    b["x"] = a
+    return b
+
+
+def _tree_classes_31(state, arrays):
+    _forest(state)["classes_"] = {"$inline": ["<i8", [N_PARTS], list(range(1, N_PARTS + 1)), False]}
+
+
+def _non_tree(state, arrays):
+    _forest(state)["estimators_"][0] = {"$object": "sklearn.preprocessing.StandardScaler",
+                                        "state": {"$dict": {"with_mean": True}}}
+
+
+def _two_parents(state, arrays):
+    t = _trees(state)[0]
+    left, right = _col(arrays, t["nodes"]["left_child"]), _col(arrays, t["nodes"]["right_child"])
+    a = int(np.flatnonzero(left != -1)[1])                  # an inner node under the root's left child
+    right[0] = right[a]
+
+
+SEGV = _chain(_root_set(kind="svm"), _every_tree(n_features=10**9), _set("feature", 0, 10**8))
+
+#: (id, edit of the model file, what the one-line error must name)
+MODEL_CASES = [
+    ("kind svm, n_features 1e9, root split on feature 1e8 (a segfault)", SEGV,
+     r"estimators_\[0\]\.n_features_in_: 1600, its tree_ has 1000000000"),
+    ("kind svm, n_features 1e9, root split on feature 1999 (read past the row)",
+     _chain(_root_set(kind="svm"), _every_tree(n_features=10**9), _set("feature", 0, 1999)),
+     r"estimators_\[0\]\.n_features_in_"),
+    ("root split on feature 1999", _set("feature", 0, 1999),
+     r"tree_: node 0: split feature 1999 out of range 0\.\.1599"),
+    ("every tree 2000 features, root split on 1999", _chain(_every_tree(n_features=2000), _set("feature", 0, 1999)),
+     r"n_features_in_: 1600, its tree_ has 2000"),
+    ("missing_go_to_left 255", _set("missing_go_to_left", 0, 255),
+     r"tree_: node 0: missing_go_to_left 255, expected 0 or 1"),
+    ("negative weighted_n_node_samples", _set("weighted_n_node_samples", 0, -216.0),
+     r"node 0: weighted_n_node_samples"),
+    ("NaN thresholds", lambda s, a: _inner(s, a, "threshold", np.nan), r"node 0: threshold nan"),
+    ("infinite threshold", _set("threshold", 0, np.inf), r"node 0: threshold inf"),
+    ("all-zero leaf values", _leaf_values(0.0), r"leaf class fractions sum to \[0\.0\], expected 1"),
+    ("leaf values not summing to 1", _leaf_values(0.5), r"leaf class fractions sum to"),
+    ("negative leaf value", _leaf_values(-1.0), r"values not finite and >= 0"),
+    ("infinite leaf value", _leaf_values(np.inf), r"values not finite and >= 0"),
+    ("structured dtype", _member("threshold", _structured),
+     r"array 'tree\.threshold\.\d+' has dtype \[\('x', '<f8'\)\]"),
+    ("big-endian dtype", _member("threshold", lambda a: a.astype(">f8")), r"has dtype >f8, expected a native-endian"),
+    ("float feature column", _member("feature", lambda a: a.astype(np.float64)), r"tree field 'feature'"),
+    ("a non-tree estimator", _non_tree, r"estimators_\[0\]: expected a DecisionTreeClassifier, got a StandardScaler"),
+    ("injected _flat_forest", _root_set(_flat_forest={"$dict": {"table": [1, 2, 3]}}),
+     r"PartClassifier\._flat_forest: private attribute"),
+    ("a method shadowed", _root_set(predict_proba=1), r"PartClassifier\.predict_proba: would shadow"),
+    ("classes_ containing 31", _tree_classes_31, r"PartClassifier\.estimator_\.classes_: expected increasing part "
+                                                 r"indices in 0\.\.30"),
+    ("descriptor_config an int", _root_set(descriptor_config=7), r"PartClassifier\.descriptor_config: expected"),
+    ("descriptor_config a list", _root_set(descriptor_config=[1, 2]), r"PartClassifier\.descriptor_config: expected"),
+    ("descriptor_config of another width", _root_set(descriptor_config={"$dict": {"sc_radial": 5}}),
+     r"PartClassifier\.descriptor_config: .* differs"),
+    ("kind svm holding trees", _root_set(kind="svm"), r"PartClassifier\.estimator_: kind 'svm' holds a "
+                                                      r"OneVsRestCalibratedSVM, got a RandomForestClassifier"),
+    ("unknown kind", _root_set(kind="knn"), r"PartClassifier\.kind: 'knn'"),
+    ("n_features_in_ 2000", _root_set(n_features_in_=2000), r"PartClassifier\.n_features_in_: 2000"),
+    ("part names changed", _root_set(part_names_={"$tuple": ["head"]}), r"PartClassifier\.part_names_"),
+    ("child index out of range", _set("right_child", 0, 10**6), r"node 0: child index out of range"),
+    ("child before its parent", _set("left_child", 0, 0), r"node 0: child index not after its parent"),
+    ("a node with two parents", _two_parents, r"2 parents for node"),
+    ("max_depth below the tree's depth", _every_tree(max_depth=1), r"tree max_depth 1, but its deepest leaf"),
+    ("n_classes 30 against 31-class values", _every_tree(n_classes=[30]), r"tree values: expected \(\d+, 1, 30\)"),
+    ("forest n_jobs a string", lambda s, a: _forest(s).update(n_jobs="many"), r"estimator_\.n_jobs: expected an "
+                                                                              r"integer"),
+]
+
+
+def _refused(root, name, field):
+    vdir = root / name / "v0001"
+    with pytest.raises(artifacts.ArtifactFormatError) as err:
+        artifacts.load(name, root=root)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(str(vdir)), msg
+    assert re.search(field, msg), msg
+    return msg
+
+
+@pytest.mark.parametrize("edit,field", [c[1:] for c in MODEL_CASES], ids=[c[0] for c in MODEL_CASES])
+def test_a_forged_part_model_is_refused_at_load_naming_file_and_field(base, tmp_path, edit, field):
+    root, _, _ = base
+    _forge(root, tmp_path, edit)
+    assert _refused(tmp_path, "parts_rf", field).startswith(str(tmp_path / "parts_rf" / "v0001" / "model.npz"))
+
+
+def test_the_genuine_models_load_and_predict_as_saved(base, tmp_path):
+    root, X, p = base
+    _forge(root, tmp_path, lambda s, a: None)          # rewritten by the forger's own writer: still the same model
+    for r in (root, tmp_path):
+        model, _ = artifacts.load("parts_rf", root=r)
+        np.testing.assert_array_equal(model.predict_proba(X), p)
+    orient, _ = artifacts.load("orientation_linear", root=root)
+    assert orient.predict(np.zeros((2, 400))).shape == (2, 3)
+
+
+CARD_CASES = [
+    ("empty model_class", "parts_rf", None, lambda c: c.update(model_class=""),
+     r"card\.json: field 'model_class' is '', expected the dotted class"),
+    ("no model_class", "parts_rf", None, lambda c: c.pop("model_class"), r"card\.json: field 'model_class' is None"),
+    ("an orientation model as parts_rf, model_class empty", "parts_rf", "orientation_linear",
+     lambda c: c.update(model_class=""), r"field 'model_class' is ''"),
+    ("an orientation model as parts_rf", "parts_rf", "orientation_linear", None,
+     r"model\.npz: holds a models\.estimators\.orientation\.OrientationRegressor; an artifact named 'parts_rf' must "
+     r"hold a models\.estimators\.part_classifier\.PartClassifier"),
+    ("a part model as orientation_rvm", "orientation_rvm", "parts_rf", None, r"an artifact named 'orientation_rvm'"),
+    ("a forest as parts_svm", "parts_svm", "parts_rf", None,
+     r"model\.npz: field 'kind' is 'rf'; an artifact named 'parts_svm' holds kind 'svm'"),
+    ("a linear orientation model as orientation_rvm", "orientation_rvm", "orientation_linear", None,
+     r"field 'kind' is 'linear'"),
+    ("card params.kind differs", "parts_rf", None, lambda c: c["params"].update(kind="svm"),
+     r"card\.json: field 'params\.kind' is 'svm'"),
+    ("card names another class", "parts_rf", None, lambda c: c.update(model_class="sklearn.linear_model.Ridge"),
+     r"holds a models\.estimators\.part_classifier\.PartClassifier, its card says"),
+    ("a part model as pose_runtime", "pose_runtime", "parts_rf", None, r"must hold a builtins\.dict"),
+]
+
+
+@pytest.mark.parametrize("name,source,card_edit,field", [c[1:] for c in CARD_CASES], ids=[c[0] for c in CARD_CASES])
+def test_a_model_under_another_name_or_card_is_refused(base, tmp_path, name, source, card_edit, field):
+    _forge(base[0], tmp_path, None, card_edit, name=name, source=source)
+    _refused(tmp_path, name, field)
+
+
+def _orient(edit):
+    def wrapped(state, arrays):
+        edit(state["root"]["state"]["$dict"], arrays)
+    return wrapped
+
+
+ORIENT_CASES = [
+    ("kind rvm holding a ridge", _orient(lambda s, a: s.update(kind="rvm")), r"regressor_: kind 'rvm' holds a RVR"),
+    ("a scaler of another width", _orient(lambda s, a: s["scaler_"]["state"]["$dict"].update(n_features_in_=399)),
+     r"OrientationRegressor\.scaler_\.mean_: shape \(400,\), expected \(399,\)"),
+    ("angular bins not dividing the descriptor", _orient(lambda s, a: s.update(angular_bins=7)),
+     r"angular_bins: 7 does not divide"),
+    ("a PCA instead of the scaler", _orient(lambda s, a: s.update(scaler_=s["pca_"])),
+     r"OrientationRegressor\.scaler_: expected a StandardScaler, got a PCA"),
+]
+
+
+@pytest.mark.parametrize("edit,field", [c[1:] for c in ORIENT_CASES], ids=[c[0] for c in ORIENT_CASES])
+def test_a_forged_orientation_model_is_refused(base, tmp_path, edit, field):
+    _forge(base[0], tmp_path, edit, name="orientation_linear")
+    _refused(tmp_path, "orientation_linear", field)
+
+
+# --------------------------------------------------------------------------------------- hypothesis
+
+_EDGE_INTS = [-2**63, -2**31, -1, 0, 1, 2, 5, 30, 31, 32, 255, 1599, 1600, 1999, 2**31 - 1, 2**40]
+_VALUES = st.one_of(st.sampled_from(_EDGE_INTS), st.integers(-2**62, 2**62),
+                    st.floats(allow_nan=True, allow_infinity=True, width=64))
+
+
+@pytest.fixture(scope="module")
+def genuine_file(base, tmp_path_factory):
+    """The genuine model file's state and arrays, and a root holding a copy of its version to forge."""
+    root = tmp_path_factory.mktemp("mutants")
+    vdir = _forge(base[0], root)
+    state, arrays = _read(vdir / "model.npz")
+    return state, arrays, vdir
+
+
+def _check_mutant(vdir, state, arrays, X):
+    """Refused at load with one line naming the file, or a model whose two walks agree on proper
+    probabilities."""
+    path = vdir / "model.npz"
+    _write(path, state, arrays)
+    card = json.loads((vdir / "card.json").read_text())
+    write_json_atomic(vdir / "card.json", {**card, "sha256": sha256_file(path)})
+    try:
+        model, _ = artifacts.load("parts_rf", root=vdir.parent.parent)
+    except artifacts.ArtifactFormatError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith(str(vdir)), str(exc)
+        event("refused")
+        return False
+    event("loaded")
+    p = model.predict_proba(X)
+    assert p.shape == (len(X), N_PARTS) and np.isfinite(p).all()
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+    sk = model.estimator_.predict_proba(X)                  # scikit-learn's own walk over the same trees
+    cls = np.asarray(model.estimator_.classes_).astype(np.int64)
+    np.testing.assert_array_equal(p[:, cls], sk / sk.sum(axis=1, keepdims=True))
+    return True
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_node_table_mutations_are_refused_or_predict_like_sklearn(base, genuine_file, data):
+    from sklearn.tree._tree import NODE_DTYPE
+
+    state, arrays, out = genuine_file
+    X = base[1]
+    state, arrays = copy.deepcopy(state), {k: v.copy() for k, v in arrays.items()}
+    trees = _trees(state)
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        t = trees[data.draw(st.integers(0, len(trees) - 1), label="tree")]
+        field = data.draw(st.sampled_from([*NODE_DTYPE.names, "values"]), label="field")
+        col = _col(arrays, t["values"] if field == "values" else t["nodes"][field])
+        node = data.draw(st.integers(0, len(col) - 1), label="node")
+        value = data.draw(_VALUES, label="value")
+        with np.errstate(all="ignore"):
+            try:
+                col[node] = np.asarray(value).astype(col.dtype)
+            except (OverflowError, ValueError):                # a NaN into an integer column: use the edge ints
+                col[node] = data.draw(st.sampled_from(_EDGE_INTS[2:11]), label="int value")
+    _check_mutant(out, state, arrays, X)
+
+
+def _paths(node, at=()):
+    """Every path into the JSON state (dict keys and list indices)."""
+    yield at
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, (*at, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, (*at, i))
+
+
+_JSON = st.recursive(st.none() | st.booleans() | st.sampled_from(_EDGE_INTS) | st.floats(width=64)
+                     | st.text(max_size=6) | st.sampled_from(["$array", "$inline", "$object", "rf", "svm", "a0"]),
+                     lambda c: st.lists(c, max_size=3) | st.dictionaries(
+                         st.sampled_from(["$array", "$dict", "$tuple", "$object", "state", "$inline", "x"]), c,
+                         max_size=2),
+                     max_leaves=6)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_state_json_mutations_are_refused_or_predict_like_sklearn(base, genuine_file, data):
+    state, arrays, out = genuine_file
+    paths = [p for p in _paths(state) if p]
+    state = copy.deepcopy(state)
+    for _ in range(data.draw(st.integers(1, 2), label="mutations")):
+        path = data.draw(st.sampled_from(paths), label="path")
+        node = state
+        try:
+            for k in path[:-1]:
+                node = node[k]
+            node[path[-1]] = data.draw(_JSON, label="value")
+        except (KeyError, IndexError, TypeError):              # an earlier mutation removed the path
+            continue
+    _check_mutant(out, state, arrays, base[1])
