@@ -19,7 +19,8 @@ a duplicated joint name), numbers that are not finite or exceed ``MAX_ABS_VALUE`
 [1, ``MAX_FRAMES``], ``Frame Time:`` outside [``MIN_FRAME_TIME``, ``MAX_FRAME_TIME``] seconds, more
 frame lines than declared, and a rest skeleton without height: this project reads human motion, so
 the root must stand above the lowest rest joint on the BVH up axis, Y (all OFFSETs zero is the common
-case). A UTF-8 byte-order mark is accepted.
+case). A UTF-8 byte-order mark is accepted. Lines end at LF, CRLF or CR only (as editors number them);
+other Unicode line separators are whitespace. Memory: the frames array and one block of frame lines.
 """
 
 from __future__ import annotations
@@ -150,18 +151,29 @@ def _elementary(axis: int, angle: np.ndarray) -> np.ndarray:
 
 
 class _Lines:
-    """Token stream over the hierarchy part, tracking 1-based line numbers."""
+    """Lines of an open text file, read as they are needed, with 1-based line numbers as editors count
+    them (ends: LF, CRLF, CR; a form feed, U+2028, U+0085 or \\x1c inside a line is whitespace)."""
 
-    def __init__(self, path: str, lines: list[str]):
-        self.path, self.lines, self.i = path, lines, 0
+    def __init__(self, path: str, fh):
+        self.path, self.fh, self.i = path, fh, 0
+
+    def line(self) -> str | None:
+        """The next line (None at the end of the file); ``self.i`` is then its number."""
+        try:
+            s = self.fh.readline()
+        except OSError as e:
+            raise BvhError(self.path, self.i + 1, f"cannot read: {e}") from None
+        if not s:
+            return None
+        self.i += 1
+        return s
 
     def next(self, expected: str) -> tuple[list[str], int]:
-        while self.i < len(self.lines):
-            toks = self.lines[self.i].split()
-            self.i += 1
+        while (s := self.line()) is not None:
+            toks = s.split()
             if toks:
                 return toks, self.i
-        raise BvhError(self.path, len(self.lines), f"file ends early (truncated?): expected {expected}")
+        raise BvhError(self.path, self.i, f"file ends early (truncated?): expected {expected}")
 
 
 def _floats(path, line, toks, n, what) -> np.ndarray:
@@ -302,17 +314,26 @@ def _header_value(path, src: _Lines, label: str) -> tuple[str, int]:
     return toks[-1], ln
 
 
+#: Frame lines parsed per block: the text of one block is in memory at a time, beside the frames array.
+_BLOCK_ROWS = 4096
+
+
 def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
-    """Parse a BVH file; ``max_frames`` reads only the first frames (fast tests, previews)."""
+    """Parse a BVH file; ``max_frames`` reads only the first frames (fast tests, previews).
+
+    Memory: the (F, C) float64 frames and one block of frame lines; the text is read as it is parsed, so
+    a file needs about its own size again (at most ~4x, for one-character values)."""
     path = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8", errors="replace")
+        size = Path(path).stat().st_size
+        fh = open(path, encoding="utf-8-sig", errors="replace", newline=None)   # noqa: SIM115 (closed below)
     except OSError as e:
         raise BvhError(path, None, f"cannot read: {e}") from None
-    if text.startswith("\ufeff"):
-        text = text[1:]                       # UTF-8 byte-order mark (some Windows exporters)
-    lines = text.splitlines()
-    src = _Lines(path, lines)
+    with fh:
+        return _load(path, _Lines(path, fh), size, max_frames)
+
+
+def _load(path: str, src: _Lines, size: int, max_frames: int | None) -> BvhMotion:
     joints, parents, offsets, channels, end_sites, n_ch = _parse_hierarchy(path, src)
     v, ln = _header_value(path, src, "Frames:")
     try:
@@ -330,43 +351,37 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
         raise BvhError(path, ln, f"field 'Frame Time': expected seconds in [{MIN_FRAME_TIME:g}, "
                        f"{MAX_FRAME_TIME:g}], found {v!r}")
     want = n_decl if max_frames is None else min(n_decl, int(max_frames))
+    # a frame line holds at least 2 * n_ch - 1 characters: never allocate for more rows than the file holds
+    frames = np.empty((min(want, size // (2 * n_ch) + 1), n_ch), dtype=np.float64)
+    n, first_error = 0, None
     rows: list[str] = []
     row_lines: list[int] = []
-    i = src.i
-    while len(rows) < want and i < len(lines):
-        s = lines[i]
-        i += 1
+    while n + len(rows) < want:
+        s = src.line()
+        if s is None:
+            break
         if s.strip():
             rows.append(s)
-            row_lines.append(i)
-    if len(rows) < want:
-        raise BvhError(path, len(lines), f"truncated: header declares {n_decl} frames, "
-                       f"file holds {len(rows)} frame lines")
+            row_lines.append(src.i)
+            if len(rows) == _BLOCK_ROWS:
+                if first_error is None:
+                    first_error = _parse_block(path, rows, row_lines, n, n_ch, frames)
+                n += len(rows)
+                rows, row_lines = [], []
+    if rows and first_error is None:
+        first_error = _parse_block(path, rows, row_lines, n, n_ch, frames)
+    n += len(rows)
+    if n < want:
+        while src.line() is not None:        # the line count of the whole file, for the message
+            pass
+        raise BvhError(path, src.i, f"truncated: header declares {n_decl} frames, file holds {n} frame lines")
     if max_frames is None:
-        extra = next((k for k in range(i, len(lines)) if lines[k].strip()), None)
-        if extra is not None:
-            raise BvhError(path, extra + 1, f"header declares {n_decl} frames but the file holds more "
-                           "frame lines (a wrong 'Frames:' or two files joined?)")
-    counts = np.fromiter((len(r.split()) for r in rows), dtype=np.int64, count=len(rows))
-    bad = np.flatnonzero(counts != n_ch)
-    if bad.size:
-        k = int(bad[0])
-        raise BvhError(path, row_lines[k], f"frame {k}: expected {n_ch} channel values, found {counts[k]}")
-    try:
-        frames = np.array(" ".join(rows).split(), dtype=np.float64).reshape(len(rows), n_ch)
-    except ValueError:
-        for k, r in enumerate(rows):
-            _floats(path, row_lines[k], r.split(), n_ch, f"frame {k}")
-        raise
-    finite = np.isfinite(frames)
-    if not finite.all():
-        k = int(np.flatnonzero(~finite.all(axis=1))[0])
-        raise BvhError(path, row_lines[k], f"frame {k}: non-finite value (NaN/inf); expected finite numbers")
-    big = np.abs(frames) > MAX_ABS_VALUE
-    if big.any():
-        k = int(np.flatnonzero(big.any(axis=1))[0])
-        raise BvhError(path, row_lines[k], f"frame {k}: value out of range ({frames[k][big[k]][0]:g}); "
-                       f"expected |x| <= {MAX_ABS_VALUE:g}")
+        while (s := src.line()) is not None:
+            if s.strip():
+                raise BvhError(path, src.i, f"header declares {n_decl} frames but the file holds more "
+                               "frame lines (a wrong 'Frames:' or two files joined?)")
+    if first_error is not None:
+        raise first_error
     _check_rest_height(path, parents, offsets, end_sites)
     idx, start = [], 0
     for ch in channels:
@@ -374,8 +389,38 @@ def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
         start += len(ch)
     return BvhMotion(path=path, joints=joints, parents=np.array(parents, dtype=np.int64),
                      offsets=np.array(offsets, dtype=np.float64).reshape(-1, 3), channels=channels,
-                     channel_index=idx, frame_time=frame_time, frames=frames, n_frames_declared=n_decl,
-                     end_sites=end_sites)
+                     channel_index=idx, frame_time=frame_time, frames=frames[:n] if n < len(frames) else frames,
+                     n_frames_declared=n_decl, end_sites=end_sites)
+
+
+def _parse_block(path, rows: list[str], row_lines: list[int], k0: int, n_ch: int, out: np.ndarray):
+    """Parse frame lines ``k0 ...`` into ``out``; return the BvhError of the first bad one (or None): the
+    error is raised once the file is known not to be truncated, as a whole-file parse would."""
+    counts = np.fromiter((len(r.split()) for r in rows), dtype=np.int64, count=len(rows))
+    bad = np.flatnonzero(counts != n_ch)
+    if bad.size:
+        k = int(bad[0])
+        return BvhError(path, row_lines[k], f"frame {k0 + k}: expected {n_ch} channel values, found {counts[k]}")
+    block = out[k0:k0 + len(rows)]
+    try:
+        block[:] = np.array(" ".join(rows).split(), dtype=np.float64).reshape(len(rows), n_ch)
+    except ValueError:
+        for k, r in enumerate(rows):
+            try:
+                _floats(path, row_lines[k], r.split(), n_ch, f"frame {k0 + k}")
+            except BvhError as e:
+                return e
+        raise
+    finite = np.isfinite(block)
+    if not finite.all():
+        k = int(np.flatnonzero(~finite.all(axis=1))[0])
+        return BvhError(path, row_lines[k], f"frame {k0 + k}: non-finite value (NaN/inf); expected finite numbers")
+    big = np.abs(block) > MAX_ABS_VALUE
+    if big.any():
+        k = int(np.flatnonzero(big.any(axis=1))[0])
+        return BvhError(path, row_lines[k], f"frame {k0 + k}: value out of range ({block[k][big[k]][0]:g}); "
+                        f"expected |x| <= {MAX_ABS_VALUE:g}")
+    return None
 
 
 def load_bvh_dir(directory, max_frames: int | None = None, pattern: str = "*.bvh"):

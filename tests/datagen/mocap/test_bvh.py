@@ -249,3 +249,49 @@ def test_bad_file_in_folder_is_reported_and_skipped(tmp_path):
     assert [m.path.rsplit("/", 1)[-1] for m in motions] == ["a_good.bvh"]
     assert sorted(str(e).split(":")[0].rsplit("/", 1)[-1] for e in errors) == \
         ["b_endsite.bvh", "c_zero.bvh", "d_neg.bvh", "e_dir.bvh"]
+
+
+@pytest.mark.parametrize("sep", ["\f", "\v", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029"])
+def test_line_numbers_count_line_ends_only(tmp_path, sep):
+    """A form feed, U+2028, U+0085 or \\x1c inside (or alone on) a line is whitespace, not a line end, so
+    errors name the line an editor shows."""
+    rows = [[0] * 12 for _ in range(4)]
+    text = tiny_bvh(rows).replace("OFFSET 2.0 -1.0 0.0", f"OFFSET 2.0{sep}-1.0 0.0", 1)
+    text = text.replace("MOTION\n", f"MOTION\n{sep}\n", 1)            # a line holding only the character
+    ok = load_bvh(write(tmp_path, text, "ok.bvh"))
+    np.testing.assert_array_equal(ok.offsets[2], [2.0, -1.0, 0.0])
+    lines = text.split("\n")
+    bad = lines.index(" ".join(["0"] * 12), lines.index("Frame Time: 0.0333333")) + 2   # the second frame line
+    lines[bad - 1] = " ".join(["0"] * 11)
+    for end in ("\n", "\r\n", "\r"):
+        with pytest.raises(BvhError, match=rf"bad\.bvh:{bad}: frame 1: expected 12 channel values, found 11$"):
+            load_bvh(write(tmp_path, end.join(lines), "bad.bvh"))
+
+
+def test_memory_is_about_the_frames_not_the_text(tmp_path):
+    """Peak RSS growth while parsing a 200k-frame file stays under 4x the file size (the frames array is
+    ~1x: the text is parsed a block at a time)."""
+    import subprocess
+    import sys
+
+    from tests.shared_paths import REPO
+
+    rng = np.random.default_rng(0)
+    p = tmp_path / "long.bvh"
+    with open(p, "w") as f:
+        f.write(tiny_bvh([], n_frames=200_000))
+        for _ in range(20):
+            f.write("".join(" ".join(f"{v:.4f}" for v in row) + "\n" for row in rng.uniform(-90, 90, (10_000, 12))))
+    code = f"""
+import resource
+from datagen.mocap.bvh import load_bvh
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+m = load_bvh({str(p)!r})
+assert m.frames.shape == (200_000, 12)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=str(REPO), env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    growth, size = int(out.stdout.strip()), p.stat().st_size
+    assert growth < 4 * size, (growth, size)
