@@ -262,12 +262,9 @@ def calibration_dataset(pcard: dict, calibrate_on=None):
 
 @dataclass(frozen=True)
 class ModeEstimators:
-    """One PoseEstimator per orientation mode of the pose table (``MODES``); None: the mode is not scored.
-
-    gt: ground-truth orientation; pred: the regressor's; hyp (``pred+yaw``): the regressor's with the yaw
-    re-chosen among hypotheses by part confidence; seq (``pred+seq``): the regressor's with front/back flips
-    resolved along the sequence, ``seq_orientations`` (:func:`sequence_orientations`) being those angles.
-    """
+    """One PoseEstimator per mode of the pose table (``MODES``; None: not scored): gt, pred, hyp
+    (``pred+yaw``: the yaw re-chosen among hypotheses by part confidence), seq (``pred+seq``: front/back flips
+    resolved along the sequence, ``seq_orientations`` from :func:`sequence_orientations`)."""
 
     gt: PoseEstimator
     pred: PoseEstimator
@@ -277,9 +274,8 @@ class ModeEstimators:
 
     def reset(self) -> None:
         """A new sequence: every estimator forgets its subject skeleton and previous frame."""
-        for e in (self.gt, self.pred, self.hyp, self.seq):
-            if e is not None:
-                e.reset()
+        for e in filter(None, (self.gt, self.pred, self.hyp, self.seq)):
+            e.reset()
 
     def modes(self, fr: dict, n_seen: int) -> list[tuple[str, PoseEstimator, np.ndarray | None]]:
         """(mode, estimator, orientation to give it) for frame ``fr``, the ``n_seen``-th of the split."""
@@ -366,31 +362,26 @@ def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | 
 
 
 class _SequenceMotion:
-    """Each sequence's mode-``pred`` results, written as one BVH on the subject skeleton when it ends."""
+    """With a ``bvh_dir``: each sequence's mode-``pred`` results, written as one BVH on the subject skeleton
+    (at the dataset's frame rate over the task's stride) when the sequence ends; the names go to ``col``."""
 
     def __init__(self, ds, est: PoseEstimator, bvh_dir: Path | None, col: dict):
-        self.est, self.bvh_dir, self.col = est, bvh_dir, col
-        self.strides = {t["key"]: int(t.get("stride") or 1) for t in ds.manifest["tasks"]}
-        self.base_fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
-        self.results: list = []
-        self.on_subject: list[bool] = []
+        self.ds, self.est, self.bvh_dir, self.col = ds, est, bvh_dir, col
+        self.results: list[tuple] = []          # (PoseResult, fitted on the subject skeleton)
         self.key: tuple | None = None
-
-    def add(self, res, on_subject: bool) -> None:
-        if self.bvh_dir is not None:
-            self.results.append(res)
-            self.on_subject.append(on_subject)
 
     def flush(self) -> None:
         if self.bvh_dir is not None and self.results:
             from models.pose.sequence import write_results_bvh
 
             subject, sequence, task = self.key
+            stride = {t["key"]: int(t.get("stride") or 1) for t in self.ds.manifest["tasks"]}.get(task, 1)
+            fps = float(((self.ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
             path = Path(self.bvh_dir) / f"s{subject:03d}_{_safe(sequence)}.bvh"
-            write_results_bvh(self.est, self.results, self.on_subject, path,
-                              self.base_fps / self.strides.get(task, 1))
+            write_results_bvh(self.est, [r for r, _ in self.results], [ok for _, ok in self.results], path,
+                              fps / stride)
             self.col["bvh"].append(path.name)
-        self.results, self.on_subject = [], []
+        self.results = []
 
 
 def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> np.ndarray:
@@ -399,14 +390,10 @@ def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> n
     eb = np.linalg.norm(res.joints_before - gt, axis=1)
     ea = np.linalg.norm(res.joints - gt, axis=1)
     r = rows[(mode, seq)]
-    r["before"].append(eb.mean())
-    r["after"].append(ea.mean())
-    r["pck_before"].append(np.mean(eb < 0.1))
-    r["pck_after"].append(np.mean(ea < 0.1))
-    r["orient_err"].append(_angle_err_deg(res.orientation, fr["orientation"]))
-    r["fit_s"].append(res.timings["fit"])
-    r["joints"].append(res.joints)
-    r["truth"].append(gt)
+    for key, value in (("before", eb.mean()), ("after", ea.mean()), ("pck_before", np.mean(eb < 0.1)),
+                       ("pck_after", np.mean(ea < 0.1)), ("fit_s", res.timings["fit"]), ("joints", res.joints),
+                       ("orient_err", _angle_err_deg(res.orientation, fr["orientation"])), ("truth", gt)):
+        r[key].append(value)
     col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
     if mode != "GT":
         col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
@@ -480,7 +467,8 @@ def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = N
             ea = _score_frame(rows, col, mode, seq, res, fr)
             if mode != "pred":
                 continue
-            motion.add(res, on_subject)
+            if bvh_dir is not None:
+                motion.results.append((res, on_subject))
             if first and picture_dir is not None and len(pictures) < n_pictures:
                 name = f"pose_{fr['task']}.png"
                 pose_figure(picture_dir / name, res, fr["masks"], truth=fr["joints"],
@@ -614,19 +602,12 @@ def _safe(name: str) -> str:
 
 @dataclass(frozen=True)
 class EvalOptions:
-    """What :func:`evaluate` scores and writes (the ``hullforge evaluate`` flags).
+    """What :func:`evaluate` scores and writes: the ``hullforge evaluate`` flags (its --help says more).
 
     parts / orientation: ``rf``, ``svm`` / ``rvm``, ``linear``, or an artifact ``NAME[:VERSION][@SHA256]``.
-    split: ``val`` or ``test``. artifacts: the artifacts root (None: the default). report: the report folder
-    (None: ``reports/<dataset name>``). calibrate_on: a dataset whose train split calibrates the settings
-    (None: the part model's own training data). save_runtime: store them as the newest ``pose_runtime``.
-    allow_mixed: combine models trained on different datasets (a warning instead of MixedModelsError).
-    max_frames: score at most this many frames. n_pictures: pose pictures (the first frame of that many
-    sequences). yaw_hypotheses: also score mode ``pred+yaw`` (see :class:`ModeEstimators`), yaw_continuity
-    being its score lost per radian of yaw jump between frames of a sequence. bvh_dir: also write every
-    sequence's estimated motion (mode ``pred``) there as BVH; True: ``<report>/bvh``. max_turn_deg_s: also
-    score mode ``pred+seq`` (front/back flips resolved along each sequence, ``models.pose.yaw_sequence``)
-    with this turn rate; 0: not.
+    report None: ``reports/<dataset name>``; calibrate_on None: the part model's own training data.
+    yaw_hypotheses / max_turn_deg_s > 0: also score modes ``pred+yaw`` / ``pred+seq`` (:class:`ModeEstimators`),
+    yaw_continuity being the former's score lost per radian of yaw jump. bvh_dir True: ``<report>/bvh``.
     """
 
     parts: str = "rf"
@@ -655,10 +636,6 @@ class _Models:
     oname: str
     omodel: Any
     ocard: dict
-
-    def used(self) -> dict:
-        return {"orientation": [self.ocard["name"], self.ocard["version"]],
-                "parts": [self.pcard["name"], self.pcard["version"]]}
 
 
 def _load_models(opts: EvalOptions) -> _Models:
@@ -691,7 +668,8 @@ def _calibrate(opts: EvalOptions, m: _Models):
                          dataset={"id": cal_ds.id, "checksum": cal_ds.manifest_sha256},
                          params={"orientation": m.oname, "parts": m.pname},
                          extra={"calibration_split": "train", "calibration_dataset_root": str(cal_ds.root),
-                                "models": m.used()})
+                                "models": {"orientation": [m.ocard["name"], m.ocard["version"]],
+                                           "parts": [m.pcard["name"], m.pcard["version"]]}})
         log.info("saved %s", saved)
     return cal_ds, runtime, saved
 
@@ -770,6 +748,7 @@ def evaluate(dataset: Path, options: EvalOptions | None = None) -> dict:
 
     Raises MixedModelsError, CalibrationError or EvaluateError (all ValueError) with what to pass instead.
     """
+    from models.store.files import write_bytes_atomic, write_json_atomic
     from training.reader import open_dataset
     from training.report import report_dir
 
@@ -808,16 +787,10 @@ def evaluate(dataset: Path, options: EvalOptions | None = None) -> dict:
               "orientation": {k: v for k, v in ori.items() if k != "pictures"},
               "rows": table, "overall": {mm: _overall(table, mm) for mm in MODES if _overall(table, mm)},
               "pictures": part_pics + ori["pictures"] + pictures, "report": str(out / "pose.md")}
-    _write_report(out, markdown(ds, table, pictures, runtime, split, extra), result)
-    return result
-
-
-def _write_report(out: Path, md: str, result: dict) -> None:
-    from models.store.files import write_bytes_atomic, write_json_atomic
-
-    write_bytes_atomic(out / "pose.md", md.encode())
+    write_bytes_atomic(out / "pose.md", markdown(ds, table, pictures, runtime, split, extra).encode())
     write_json_atomic(out / "pose.json", result)
     log.info("wrote %s", out / "pose.md")
+    return result
 
 
 __all__ = ["PAPER_TABLE2", "CalibrationError", "EvalOptions", "EvaluateError", "MixedModelsError", "ModeEstimators",
