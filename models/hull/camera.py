@@ -25,7 +25,9 @@ RIG_FORMAT = "hullforge-rig/1"
 #: Limits a camera must satisfy (documented in the README; far beyond any real camera, they stop garbage
 #: that would otherwise give a plausible-looking but meaningless hull).
 FOCAL_RANGE_PX = (1e-3, 1e6)        # fx, fy
-MAX_ABS_PRINCIPAL_PX = 1e6          # |cx|, |cy|, |skew|
+MAX_ABS_PRINCIPAL_PX = 1e6          # |cx|, |cy|, |skew| (before the image size is known)
+PRINCIPAL_MARGIN = 1.0              # cx in [-m W, (1 + m) W], cy likewise: within the image +- its size
+MAX_SKEW_RATIO = 0.5                # |skew| <= 0.5 fx: image axes within ~27 degrees of perpendicular
 MAX_IMAGE_SIDE_PX = 16384           # width, height
 MAX_ABS_TRANSLATION_M = 1e6         # |t|
 MAX_ABS_RADIAL = 100.0              # |k1|, |k2|, |k3| (OpenCV 5-parameter model)
@@ -119,6 +121,16 @@ class Camera:
                 raise RigError(f"Camera {n!r}: field {fname!r} must be an integer in [1, {MAX_IMAGE_SIDE_PX}] "
                                f"pixels, got {v!r}")
             object.__setattr__(self, fname, int(v))
+        m = PRINCIPAL_MARGIN
+        if not (-m * self.width <= K[0, 2] <= (1 + m) * self.width
+                and -m * self.height <= K[1, 2] <= (1 + m) * self.height):
+            raise RigError(f"Camera {n!r}: field 'K' principal point ({K[0, 2]:g}, {K[1, 2]:g}) must lie within "
+                           f"the {self.width} x {self.height} image extended by its size on each side "
+                           f"([{-m * self.width:g}, {(1 + m) * self.width:g}] x [{-m * self.height:g}, "
+                           f"{(1 + m) * self.height:g}] px)")
+        if abs(K[0, 1]) > MAX_SKEW_RATIO * K[0, 0]:
+            raise RigError(f"Camera {n!r}: field 'K' skew K[0,1] = {K[0, 1]:g} must be within "
+                           f"+-{MAX_SKEW_RATIO:g} fx (+-{MAX_SKEW_RATIO * K[0, 0]:g} px)")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)

@@ -195,6 +195,11 @@ RIG_ATTACKS = {
     "focal_huge": (_set_k(0, 0, 1e9), r"field 'K' needs focal lengths"),
     "principal_huge": (_set_k(0, 2, 1e300), r"field 'K' principal point"),
     "principal_nan": (_set_k(0, 2, float("nan")), r"field 'K' contains NaN"),
+    "principal_1e6": (_set_k(1, 2, 1e6), r"Camera 'C2': field 'K' principal point \(\S+, 1e\+06\) must lie within "
+                      r"the \d+ x \d+ image extended by its size"),
+    "principal_negative": (_set_k(0, 2, -5000.0), r"field 'K' principal point \(-5000, "),
+    "skew_2e6": (_set_k(0, 1, 2e6), r"field 'K' principal point and skew must be within \+-1e\+06"),
+    "skew_large": (_set_k(0, 1, 5000.0), r"field 'K' skew K\[0,1\] = 5000 must be within \+-0.5 fx"),
     "distortion_1e6": (_set("dist", [1e6, 0, 0, 0, 0]), r"Camera 'C2': field 'dist'"),
     "tangential_big": (_set("dist", [0, 0, 5.0, 0, 0]), r"field 'dist'"),
     "dist_inf": (_set("dist", [0, float("inf"), 0, 0, 0]), r"field 'dist' contains NaN or inf"),
