@@ -78,8 +78,8 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                 with_masks: bool = True):
     """One dict per frame of ``split``: hull (VoxelGrid), sample_index (S,), orientation (3,), root (3,),
     heads/tails (31, 3), joints (17, 3), subject, sequence, task key, time (s, in the sequence), masks
-    (C, H, W) bool or None (always None without ``with_masks``), and shape_context (S, 1600) float32 if
-    asked. Reads one shard at a time."""
+    (C, H, W) bool or None (always None without ``with_masks``), with masks their cameras (None in a shard
+    without its own rig), and shape_context (S, 1600) float32 if asked. Reads one shard at a time."""
     n = 0
     widths = _rig_widths(ds)
     fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
@@ -103,6 +103,7 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                      "time": (int(task.get("start", 0)) + f * int(task.get("stride") or 1)) / fps}
                 if has_masks:
                     bits = unpack_masks(h, read(h, "silhouettes/masks", f))
+                    d["cameras"] = cams
                     if cams is not None:
                         d["masks"] = [bits[c, : cam.height, : cam.width] for c, cam in enumerate(cams)]
                     else:
@@ -471,8 +472,8 @@ def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = N
                 motion.results.append((res, on_subject))
             if first and picture_dir is not None and len(pictures) < n_pictures:
                 name = f"pose_{fr['task']}.png"
-                pose_figure(picture_dir / name, res, fr["masks"], truth=fr["joints"],
-                            title=f"{seq} frame 0: after fit {1000 * ea.mean():.0f} mm (red), truth green")
+                pose_figure(picture_dir / name, res, fr["masks"], truth=fr["joints"], cameras=fr.get("cameras"),
+                            title=f"{seq} frame 0: after fit {1000 * ea.mean():.0f} mm, truth green")
                 pictures.append(name)
         col["orientation_true"].append(fr["orientation"])
         col["subject"].append(fr["subject"])
