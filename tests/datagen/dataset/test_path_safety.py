@@ -106,7 +106,7 @@ def test_build_into_a_folder_of_ones_own_files_is_refused_before_replacing_any(t
                                          r"empty \(rig.json\)"):
         build(load_config("tiny"), out=mine, progress=False)
     assert (mine / "rig.json").read_text() == '{"my": "calibrated rig"}'
-    assert sorted(p.name for p in mine.iterdir()) == [".lock", "rig.json"]
+    assert sorted(p.name for p in mine.iterdir()) == ["rig.json"]        # no .lock left either
     killed = tmp_path / "killed"              # a build killed before its manifest, or one whose manifest was deleted
     (killed / "shards").mkdir(parents=True)
     for name in (".lock", "rig.json", "dataset.h5", ".manifest.json.x.tmp"):

@@ -74,3 +74,60 @@ def test_a_lock_file_that_links_elsewhere_is_refused_and_its_target_kept(tmp_pat
         assert outside.read_text() == "keep me\n"
     with folder_lock(tmp_path / "symlink" / "..", "test"):     # a plain lock file is still fine
         pass
+
+
+def test_a_lock_file_this_holder_created_is_removed_and_an_old_one_kept(tmp_path):
+    new, old = tmp_path / "new", tmp_path / "old"
+    new.mkdir()
+    old.mkdir()
+    (old / LOCK_NAME).write_text('{"pid": 1}')
+    with folder_lock(new, "a"):
+        assert (new / LOCK_NAME).is_file()
+    assert list(new.iterdir()) == []
+    with pytest.raises(ValueError, match="refused inside"):
+        with folder_lock(new, "b"):
+            raise ValueError("refused inside")      # a refused build leaves no .lock either
+    assert list(new.iterdir()) == []
+    with folder_lock(old, "c"):
+        pass
+    assert (old / LOCK_NAME).read_text() == ""
+
+
+def test_a_holder_that_locked_a_removed_file_takes_the_new_one(tmp_path, monkeypatch):
+    """The releasing holder removes the file while it holds the lock; a taker that opened the old file
+    just before then locks a file no longer at the path, and must retry on the new one."""
+    import models.offline.folder_lock as fl
+
+    real_open = fl._open_lock
+    calls = []
+
+    def open_then_replace(folder, path):
+        fd, created = real_open(folder, path)
+        calls.append(fd)
+        if len(calls) == 1:                      # the old file goes away after we opened it
+            path.unlink()
+            path.write_text("")
+        return fd, created
+
+    monkeypatch.setattr(fl, "_open_lock", open_then_replace)
+    with folder_lock(tmp_path, "retry") as p:
+        assert len(calls) == 2
+        assert json.loads(p.read_text())["purpose"] == "retry"
+
+
+def test_a_lock_taken_on_a_file_replaced_meanwhile_is_retried(tmp_path, monkeypatch):
+    import models.offline.folder_lock as fl
+
+    real_flock = fl.fcntl.flock
+    calls = []
+
+    def flock_then_replace(fd, op):
+        real_flock(fd, op)
+        calls.append(fd)
+        if len(calls) == 1:                      # the path now names another file than the one locked
+            (tmp_path / LOCK_NAME).unlink()
+            (tmp_path / LOCK_NAME).write_text("")
+
+    monkeypatch.setattr(fl.fcntl, "flock", flock_then_replace)
+    with folder_lock(tmp_path, "retry") as p:
+        assert len(calls) == 2 and json.loads(p.read_text())["purpose"] == "retry"
