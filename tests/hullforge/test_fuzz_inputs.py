@@ -379,3 +379,42 @@ def test_a_rig_field_given_twice_is_refused_not_last_one_wins(tmp_path):
     (tmp_path / "dup.json").write_text(text.replace('"width": 64', '"width": 64, "width": 640', 1))
     with pytest.raises(RigError, match=r"dup.json: field 'width' appears twice in one object"):
         load_rig(tmp_path / "dup.json")
+
+
+# ------------------------------------------------------------------------------------------ bundles
+@pytest.fixture(scope="module")
+def small_bundle(tmp_path_factory):
+    from models.offline.bundle import pack
+    from models.store import artifacts
+
+    tmp = tmp_path_factory.mktemp("bundle")
+    artifacts.save({"a": list(range(300))}, "pose_runtime", tmp / "store")
+    artifacts.save({"b": 1}, "other_settings", tmp / "store")
+    return Path(pack(tmp / "b.tar", None, tmp / "store")["path"]).read_bytes()
+
+
+def _disk_bytes(root: Path) -> int:
+    return sum(p.lstat().st_size for p in root.rglob("*") if p.is_file()) if root.exists() else 0
+
+
+@settings(FUZZ, max_examples=80)
+@given(edits=st.lists(st.tuples(st.integers(0, 6 * 512 - 1), st.integers(0, 255)), min_size=1, max_size=8))
+def test_bundle_header_mutations_unpack_or_bundle_error_within_the_file_size(small_bundle, edits):
+    """Bytes of the first members' headers and PAX records (PAX records carry no checksum) changed: the
+    unpack either succeeds or raises one line; never writes more than the bundle holds, never leaves its
+    staging folder."""
+    from models.offline.bundle import unpack
+
+    data = bytearray(small_bundle)
+    for pos, value in edits:
+        data[pos] = value
+    with no_hang(), tempfile.TemporaryDirectory() as d:
+        b, root = Path(d) / "b.tar", Path(d) / "root"
+        b.write_bytes(bytes(data))
+        try:
+            rows = unpack(b, root)
+            assert rows
+        except HullforgeError as exc:
+            _one_line(exc)
+        assert _disk_bytes(root) <= len(data)
+        assert not list(root.glob(".unpack-*")) if root.exists() else True
