@@ -135,11 +135,11 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
         regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
         from models.estimators.rvm import RVR
-        from models.store.serialize import expect_int, expect_type
+        from models.store.serialize import brief, expect_int, expect_type
 
         kinds = {"rvm": RVR, "linear": Ridge}
         if not isinstance(self.kind, str) or self.kind not in kinds:
-            raise ValueError(f"kind: {str(self.kind)[:40]!r}, expected 'rvm' or 'linear'")
+            raise ValueError(f"kind: {brief(self.kind)}, expected 'rvm' or 'linear'")
         d = expect_int(self.n_features_in_, "n_features_in_", 1)
         n_angles = expect_int(self.n_angles_, "n_angles_", 1)
         bins = expect_int(self.angular_bins, "angular_bins", 0, d)

@@ -148,11 +148,11 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         from sklearn.ensemble import RandomForestClassifier
 
         from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
-        from models.store.serialize import expect_array, expect_int, expect_type
+        from models.store.serialize import brief, expect_array, expect_int, expect_type
 
         kinds = {"rf": "RandomForestClassifier", "svm": "OneVsRestCalibratedSVM"}
         if not isinstance(self.kind, str) or self.kind not in kinds:
-            raise ValueError(f"kind: {str(self.kind)[:40]!r}, expected 'rf' or 'svm'")
+            raise ValueError(f"kind: {brief(self.kind)}, expected 'rf' or 'svm'")
         cfg = expect_type(self.descriptor_config_, "descriptor_config_", DescriptorConfig)
         param = self.descriptor_config
         expect_type(param, "descriptor_config", (type(None), dict, DescriptorConfig))
@@ -160,7 +160,10 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         if isinstance(given, dict):
             given = DescriptorConfig.from_dict(given)
         if given != cfg:
-            raise ValueError(f"descriptor_config: {given} differs from the one the classifier was fitted with, {cfg}")
+            a, b = given.to_dict(), cfg.to_dict()
+            diff = ", ".join(f"{k} {a[k]!r} (fitted: {b[k]!r})" for k in a if a[k] != b[k])
+            raise ValueError(f"descriptor_config: {diff} differs from descriptor_config_, the one the classifier was "
+                             "fitted with")
         width = cfg.sc_dim
         if expect_int(self.n_features_in_, "n_features_in_", 1) != width:
             raise ValueError(f"n_features_in_: {self.n_features_in_}, the descriptor config gives {width}")

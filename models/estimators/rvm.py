@@ -220,10 +220,10 @@ class RVR(RegressorMixin, BaseEstimator):
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
         and values ``predict`` computes with (run by ``models.store.serialize`` on load)."""
-        from models.store.serialize import expect_array, expect_float, expect_int, expect_type
+        from models.store.serialize import brief, expect_array, expect_float, expect_int, expect_type
 
         if self.kernel not in ("rbf", "linear"):
-            raise ValueError(f"kernel: {str(self.kernel)[:40]!r}, expected 'rbf' or 'linear'")
+            raise ValueError(f"kernel: {brief(self.kernel)}, expected 'rbf' or 'linear'")
         if self.kernel == "rbf":
             expect_float(self.gamma_, "gamma_", positive=True)
         d = expect_int(self.n_features_in_, "n_features_in_", 1)

@@ -48,7 +48,7 @@ import numpy as np
 from models.errors import HullforgeError
 
 __all__ = ["MOVED", "TRUSTED", "SerializationError", "current_name", "dump", "load", "encode", "decode",
-           "check_tree", "expect_array", "expect_int", "expect_float", "expect_type"]
+           "check_tree", "brief", "expect_array", "expect_int", "expect_float", "expect_type"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
 #: and on load.
@@ -316,49 +316,58 @@ def check_tree(left, right, feature, n_features: int, where: str = "tree", *, th
     n = len(left)
     if n == 0:
         raise SerializationError(f"{where}: tree with no nodes")
-    idx = np.arange(n)
     leaf = left == -1
-
-    def first(bad, what):
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise SerializationError(f"{where}: node {k}: {what(k)}")
-
-    first(leaf != (right == -1), lambda k: f"exactly one child (left {left[k]}, right {right[k]})")
     inner = ~leaf
-    first(inner & ((left <= idx) | (right <= idx)),
-          lambda k: f"child index not after its parent (left {left[k]}, right {right[k]})")
-    first(inner & ((left >= n) | (right >= n)),
-          lambda k: f"child index out of range 0..{n - 1} (left {left[k]}, right {right[k]})")
-    kids = np.concatenate([left[inner], right[inner]])
-    parents = np.bincount(kids, minlength=n)
-    first(parents[1:] != 1, lambda k: f"{parents[k + 1]} parents for node {k + 1} (a tree has exactly one)")
-    first(inner & ((feature < 0) | (feature >= n_features)),
-          lambda k: f"split feature {feature[k]} out of range 0..{n_features - 1}")
+
+    def fail(bad, what):
+        """Name the first node of ``bad`` (computed only once a whole-table test failed: loads stay fast)."""
+        k = int(np.flatnonzero(bad)[0])
+        raise SerializationError(f"{where}: node {k}: {what(k)}")
+
+    if (leaf != (right == -1)).any():
+        fail(leaf != (right == -1), lambda k: f"exactly one child (left {left[k]}, right {right[k]})")
+    li, ri, ii = left[inner], right[inner], np.flatnonzero(inner)
+    if li.size and (np.minimum(li, ri) <= ii).any():
+        fail(inner & ((left <= np.arange(n)) | (right <= np.arange(n))),
+             lambda k: f"child index not after its parent (left {left[k]}, right {right[k]})")
+    if li.size and np.maximum(li, ri).max() >= n:
+        fail(inner & ((left >= n) | (right >= n)),
+             lambda k: f"child index out of range 0..{n - 1} (left {left[k]}, right {right[k]})")
+    parents = np.bincount(np.concatenate([li, ri]), minlength=n)
+    if (parents[1:] != 1).any():
+        fail(parents[1:] != 1, lambda k: f"{parents[k + 1]} parents for node {k + 1} (a tree has exactly one)")
+    fi = feature[inner]
+    if fi.size and (fi.min() < 0 or fi.max() >= n_features):
+        fail(inner & ((feature < 0) | (feature >= n_features)),
+             lambda k: f"split feature {feature[k]} out of range 0..{n_features - 1}")
     if threshold is not None:
         thr = np.asarray(threshold, dtype=np.float64)
-        first(inner & ~np.isfinite(thr), lambda k: f"threshold {thr[k]!r}, expected a finite number")
+        if not np.isfinite(thr[inner]).all():
+            fail(inner & ~np.isfinite(thr), lambda k: f"threshold {thr[k]!r}, expected a finite number")
     if missing_go_to_left is not None:
         mgl = np.asarray(missing_go_to_left)
-        first((mgl != 0) & (mgl != 1), lambda k: f"missing_go_to_left {int(mgl[k])}, expected 0 or 1")
+        if mgl.min() < 0 or mgl.max() > 1:
+            fail((mgl != 0) & (mgl != 1), lambda k: f"missing_go_to_left {int(mgl[k])}, expected 0 or 1")
     for name, col in (("weighted_n_node_samples", weighted_n_node_samples), ("n_node_samples", n_node_samples)):
         if col is not None:
             c = np.asarray(col, dtype=np.float64)
-            first(~np.isfinite(c) | (c < 0) | (leaf & (c <= 0)),
-                  lambda k, c=c, name=name: f"{name} {c[k]!r}, expected >= 0 (> 0 at a leaf)")
+            if not (np.isfinite(c).all() and c.min() >= 0 and c[leaf].min() > 0):
+                fail(~np.isfinite(c) | (c < 0) | (leaf & (c <= 0)),
+                     lambda k, c=c, name=name: f"{name} {c[k]!r}, expected >= 0 (> 0 at a leaf)")
     if impurity is not None:
         imp = np.asarray(impurity, dtype=np.float64)
-        first(~np.isfinite(imp), lambda k: f"impurity {imp[k]!r}, expected a finite number")
+        if not np.isfinite(imp).all():
+            fail(~np.isfinite(imp), lambda k: f"impurity {imp[k]!r}, expected a finite number")
     if values is not None:
         v = np.asarray(values, dtype=np.float64)
-        first(~np.isfinite(v).all(axis=(1, 2)) | (v < 0).any(axis=(1, 2)),
-              lambda k: "values not finite and >= 0")
-        if n_classes is not None:
-            for o, c in enumerate(np.asarray(n_classes)):
-                first((v[:, o, int(c):] != 0).any(axis=1), lambda k, c=c: f"values past the {c} classes")
-        off = np.zeros(n, bool)
-        off[leaf] = (np.abs(v[leaf].sum(axis=2) - 1.0) > 1e-9).any(axis=1)
-        first(off, lambda k: f"leaf class fractions sum to {v[k].sum(axis=1).tolist()}, expected 1")
+        if not (np.isfinite(v).all() and v.min() >= 0):
+            fail(~np.isfinite(v).all(axis=(1, 2)) | (v < 0).any(axis=(1, 2)), lambda k: "values not finite and >= 0")
+        for o, c in enumerate(np.asarray(n_classes) if n_classes is not None else ()):
+            if int(c) < v.shape[2] and v[:, o, int(c):].any():
+                fail(v[:, o, int(c):].any(axis=1), lambda k, c=c: f"values past the {c} classes")
+        off = np.abs(v.sum(axis=2) - 1.0).max(axis=1) > 1e-9
+        if (off & leaf).any():
+            fail(off & leaf, lambda k: f"leaf class fractions sum to {v[k].sum(axis=1).tolist()}, expected 1")
     # depth by levels: each pass moves the frontier one level down (children of the frontier's inner nodes)
     depth, level = 0, np.array([0])
     while True:
@@ -369,18 +378,28 @@ def check_tree(left, right, feature, n_features: int, where: str = "tree", *, th
         depth += 1
 
 
+def brief(value) -> str:
+    """A short repr of a plain value for an error line; only the type of anything else (a rebuilt object's
+    repr would run its methods on possibly incomplete state)."""
+    if value is None or isinstance(value, bool | int | float | str | list | tuple | dict | np.generic):
+        return repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+    return f"a {type(value).__name__}"
+
+
 def expect_type(value, field: str, cls: type | tuple[type, ...]):
     """``value`` if it is an instance of ``cls``; else ValueError naming ``field``."""
     if not isinstance(value, cls):
-        names = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
-        raise ValueError(f"{field}: expected a {names}, got a {type(value).__name__}")
+        names = " or ".join("None" if c is type(None) else f"a {c.__name__}"
+                            for c in (cls if isinstance(cls, tuple) else (cls,)))
+        raise ValueError(f"{field}: expected {names}, got {type(value).__name__}"
+                         + (f" {brief(value)}" if isinstance(value, int | float | str | list | tuple | dict) else ""))
     return value
 
 
 def expect_int(value, field: str, lo: int | None = None, hi: int | None = None) -> int:
     """``value`` as an int if it is an integer (not a bool) in ``lo .. hi``; else ValueError naming ``field``."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{field}: expected an integer, got {str(value)[:40]!r}")
+        raise ValueError(f"{field}: expected an integer, got {brief(value)}")
     v = int(value)
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise ValueError(f"{field}: {v} out of range {lo}..{hi}")
@@ -392,7 +411,7 @@ def expect_float(value, field: str, lo: float | None = None, *, positive: bool =
     if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
         value = value[()]
     if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{field}: expected a number, got {str(value)[:40]!r}")
+        raise ValueError(f"{field}: expected a number, got {brief(value)}")
     v = float(value)
     if not math.isfinite(v) or (lo is not None and v < lo) or (positive and v <= 0):
         raise ValueError(f"{field}: {v!r}, expected a finite number" + (" > 0" if positive else

@@ -186,16 +186,17 @@ MODEL_CASES = [
      r"array 'tree\.threshold\.\d+' has dtype \[\('x', '<f8'\)\]"),
     ("big-endian dtype", _member("threshold", lambda a: a.astype(">f8")), r"has dtype >f8, expected a native-endian"),
     ("float feature column", _member("feature", lambda a: a.astype(np.float64)), r"tree field 'feature'"),
-    ("a non-tree estimator", _non_tree, r"estimators_\[0\]: expected a DecisionTreeClassifier, got a StandardScaler"),
+    ("a non-tree estimator", _non_tree, r"estimators_\[0\]: expected a DecisionTreeClassifier, got StandardScaler"),
     ("injected _flat_forest", _root_set(_flat_forest={"$dict": {"table": [1, 2, 3]}}),
      r"PartClassifier\._flat_forest: private attribute"),
     ("a method shadowed", _root_set(predict_proba=1), r"PartClassifier\.predict_proba: would shadow"),
     ("classes_ containing 31", _tree_classes_31, r"PartClassifier\.estimator_\.classes_: expected increasing part "
                                                  r"indices in 0\.\.30"),
-    ("descriptor_config an int", _root_set(descriptor_config=7), r"PartClassifier\.descriptor_config: expected"),
+    ("descriptor_config an int", _root_set(descriptor_config=7),
+     r"PartClassifier\.descriptor_config: expected None or a dict or a DescriptorConfig, got int 7"),
     ("descriptor_config a list", _root_set(descriptor_config=[1, 2]), r"PartClassifier\.descriptor_config: expected"),
     ("descriptor_config of another width", _root_set(descriptor_config={"$dict": {"sc_radial": 5}}),
-     r"PartClassifier\.descriptor_config: .* differs"),
+     r"PartClassifier\.descriptor_config: sc_radial 5 \(fitted: 10\) differs"),
     ("kind svm holding trees", _root_set(kind="svm"), r"PartClassifier\.estimator_: kind 'svm' holds a "
                                                       r"OneVsRestCalibratedSVM, got a RandomForestClassifier"),
     ("unknown kind", _root_set(kind="knn"), r"PartClassifier\.kind: 'knn'"),
@@ -279,7 +280,7 @@ ORIENT_CASES = [
     ("angular bins not dividing the descriptor", _orient(lambda s, a: s.update(angular_bins=7)),
      r"angular_bins: 7 does not divide"),
     ("a PCA instead of the scaler", _orient(lambda s, a: s.update(scaler_=s["pca_"])),
-     r"OrientationRegressor\.scaler_: expected a StandardScaler, got a PCA"),
+     r"OrientationRegressor\.scaler_: expected a StandardScaler, got PCA"),
 ]
 
 
