@@ -7,6 +7,7 @@ models on it; edited copies of its manifest make the test-only and the "other da
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -18,8 +19,11 @@ from hullforge.cli import main
 from tests.conftest import copy_artifacts
 from training.pose_eval import (
     CalibrationError,
+    EvalOptions,
+    EvaluateError,
     MixedModelsError,
     check_same_training_data,
+    evaluate,
     model_aliases,
     parse_model_spec,
 )
@@ -58,6 +62,16 @@ def test_mixed_training_data_is_named_and_refused():
     # the same id with another manifest (a rebuilt dataset) is other data too
     with pytest.raises(MixedModelsError):
         check_same_training_data(o, _card("parts_rf", "a-1", "cc" * 32))
+
+
+def test_options_are_frozen_and_the_train_split_is_refused_before_any_file_is_read(tmp_path):
+    opts = EvalOptions(split="train", report=tmp_path / "r")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opts.split = "test"  # type: ignore[misc]
+    with pytest.raises(EvaluateError, match="split 'train': expected 'val' or 'test'"):
+        evaluate(tmp_path / "no_such_dataset", opts)
+    assert not (tmp_path / "r").exists()
+    assert EvalOptions().split == "test" and EvalOptions().parts == "rf" and EvalOptions().max_turn_deg_s > 0
 
 
 # ------------------------------------------------------------------ slow: the tiny dataset, real models
