@@ -44,7 +44,8 @@ upgrade:
 lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/mypy models/__init__.py models/pose/estimator.py models/hull/camera.py models/hull/silhouettes.py
+	$(BIN)/mypy models/__init__.py models/errors.py models/pose/estimator.py models/hull/camera.py models/hull/silhouettes.py \
+	  models/store/artifacts.py
 
 test: lint
 	$(BIN)/pytest -q -ra
