@@ -43,6 +43,7 @@ MAX_FRAMES = 10_000_000    # ~23 h at 120 fps
 MAX_JOINTS = 1000
 MIN_FRAME_TIME = 1e-4      # seconds (10 kHz)
 MAX_FRAME_TIME = 10.0      # seconds
+MAX_LINE_CHARS = 1 << 20   # a frame line of MAX_JOINTS x 6 channels is ~100 KB
 
 
 class BvhError(HullforgeError):
@@ -160,12 +161,15 @@ class _Lines:
     def line(self) -> str | None:
         """The next line (None at the end of the file); ``self.i`` is then its number."""
         try:
-            s = self.fh.readline()
+            s = self.fh.readline(MAX_LINE_CHARS + 1)
         except OSError as e:
             raise BvhError(self.path, self.i + 1, f"cannot read: {e}") from None
         if not s:
             return None
         self.i += 1
+        if len(s) > MAX_LINE_CHARS:
+            raise BvhError(self.path, self.i, f"line longer than {MAX_LINE_CHARS} characters; expected a BVH "
+                           "text line")
         return s
 
     def next(self, expected: str) -> tuple[list[str], int]:
@@ -314,8 +318,10 @@ def _header_value(path, src: _Lines, label: str) -> tuple[str, int]:
     return toks[-1], ln
 
 
-#: Frame lines parsed per block: the text of one block is in memory at a time, beside the frames array.
+#: Frame lines parsed per block (at most this many, or this much text): one block's text and tokens are
+#: in memory at a time, beside the frames array.
 _BLOCK_ROWS = 4096
+_BLOCK_CHARS = 1 << 22
 
 
 def load_bvh(path, max_frames: int | None = None) -> BvhMotion:
@@ -353,7 +359,7 @@ def _load(path: str, src: _Lines, size: int, max_frames: int | None) -> BvhMotio
     want = n_decl if max_frames is None else min(n_decl, int(max_frames))
     # a frame line holds at least 2 * n_ch - 1 characters: never allocate for more rows than the file holds
     frames = np.empty((min(want, size // (2 * n_ch) + 1), n_ch), dtype=np.float64)
-    n, first_error = 0, None
+    n, first_error, chars = 0, None, 0
     rows: list[str] = []
     row_lines: list[int] = []
     while n + len(rows) < want:
@@ -363,11 +369,12 @@ def _load(path: str, src: _Lines, size: int, max_frames: int | None) -> BvhMotio
         if s.strip():
             rows.append(s)
             row_lines.append(src.i)
-            if len(rows) == _BLOCK_ROWS:
+            chars += len(s)
+            if len(rows) == _BLOCK_ROWS or chars >= _BLOCK_CHARS:
                 if first_error is None:
                     first_error = _parse_block(path, rows, row_lines, n, n_ch, frames)
                 n += len(rows)
-                rows, row_lines = [], []
+                rows, row_lines, chars = [], [], 0
     if rows and first_error is None:
         first_error = _parse_block(path, rows, row_lines, n, n_ch, frames)
     n += len(rows)

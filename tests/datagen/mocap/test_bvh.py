@@ -295,3 +295,14 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024)
     assert out.returncode == 0, out.stderr[-2000:]
     growth, size = int(out.stdout.strip()), p.stat().st_size
     assert growth < 4 * size, (growth, size)
+
+
+def test_a_line_longer_than_the_limit_is_refused_before_splitting(tmp_path):
+    from datagen.mocap.bvh import MAX_LINE_CHARS
+
+    text = tiny_bvh([[0] * 12, [0] * 12])
+    lines = text.split("\n")
+    k = lines.index("Frame Time: 0.0333333") + 2
+    lines[k - 1] = "0 " * (MAX_LINE_CHARS // 2 + 1)
+    with pytest.raises(BvhError, match=rf"long\.bvh:{k}: line longer than {MAX_LINE_CHARS} characters"):
+        load_bvh(write(tmp_path, "\n".join(lines), "long.bvh"))
