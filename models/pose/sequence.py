@@ -1,7 +1,7 @@
 """Pose a whole multi-view sequence: frames in order, the subject's skeleton, chunked resumable output.
 
-Frames go through ``PoseEstimator`` in order. The first ``subject_frames`` frames (the runtime
-setting) are fitted with the mean skeleton while their joint estimates are collected; once the
+Frames go through ``PoseEstimator`` in order. The first ``subject_frames`` frames (``PoseSettings``)
+are fitted with the mean skeleton while their joint estimates are collected; once the
 subject's skeleton is known those frames are fitted again with it, so every frame of the output (and
 the BVH, which has one skeleton) uses the same skeleton. A sequence shorter than that fits the subject
 from all its frames at the end.
