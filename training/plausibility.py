@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from models.body.skeleton import H36M_NAMES
+from models.errors import HullforgeError
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +103,7 @@ def disjoint_subsets(n_cameras: int, size: int = 4) -> list[list[int]]:
     """``n // size`` disjoint subsets of ``size`` cameras, interleaved (0, k, 2k, ...) so each spans the rig."""
     k = n_cameras // size
     if k < 1:
-        raise ValueError(f"need at least {size} cameras for a {size}-camera subset, got {n_cameras}")
+        raise HullforgeError(f"need at least {size} cameras for a {size}-camera subset, got {n_cameras}")
     return [[i + j * k for j in range(size)] for i in range(k)]
 
 
@@ -123,7 +124,7 @@ def _estimate(est, masks, cams, yaw_hypotheses: bool):
 
     hull = est.carve(masks, cams)
     if len(hull) < 2:
-        raise ValueError(f"the visual hull has {len(hull)} voxels: do the masks match the cameras?")
+        raise HullforgeError(f"the visual hull has {len(hull)} voxels: do the masks match the cameras?")
     idx = sample_voxels(len(hull), est.descriptor_config.n_samples, np.random.default_rng(est.seed))
     angles = hypothesis_orientation(est, {"hull": hull, "sample_index": idx})
     return est.estimate_hull(hull, orientation=angles, sample_index=idx)

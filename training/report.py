@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from models.body.parts import PARTS
+from models.errors import HullforgeError
 from models.store.files import write_bytes_atomic, write_json_atomic
 from models.store.names import UnsafeNameError, check_name, path_under
 from training import evaluate as ev
@@ -39,7 +40,7 @@ def report_dir(dataset_name: str, base="reports") -> Path:
     try:
         return path_under(base, check_name("dataset name (report folder)", dataset_name))
     except UnsafeNameError as exc:
-        raise ValueError(f"report folder: {exc}; pass --report to choose one") from None
+        raise HullforgeError(f"report folder: {exc}; pass --report to choose one") from None
 
 
 def _safe(name: str) -> str:

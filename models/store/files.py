@@ -16,6 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from models.errors import HullforgeError
+
 __all__ = ["default_mode", "set_default_mode", "sha256_file", "write_json_atomic", "write_bytes_atomic",
            "check_outputs"]
 
@@ -106,8 +108,8 @@ def check_outputs(outputs: dict, inputs) -> None:
         out = Path(out)
         for src in inputs:
             if same(out, Path(src)):
-                raise ValueError(f"{flag} {out}: that is an input ({src}); choose another output path")
+                raise HullforgeError(f"{flag} {out}: that is an input ({src}); choose another output path")
         for other, prev in seen:
             if same(out, prev):
-                raise ValueError(f"{flag} {out}: the same file as {other}; choose two output paths")
+                raise HullforgeError(f"{flag} {out}: the same file as {other}; choose two output paths")
         seen.append((flag, out))
