@@ -12,7 +12,8 @@ EXTRAS := .[blender,render,cluster,rvm,plots,dev]
 setup: $(STAMP)
 
 # Every version comes from constraints.txt (`make upgrade` rewrites it), so each install gets the same environment.
-$(STAMP): pyproject.toml constraints.txt scripts/system_deps.sh
+# models/__init__.py holds the version (pyproject reads it): a new one reinstalls the metadata.
+$(STAMP): pyproject.toml constraints.txt scripts/system_deps.sh models/__init__.py
 	./scripts/system_deps.sh
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --disable-pip-version-check -c constraints.txt -e '$(EXTRAS)'
