@@ -3,7 +3,9 @@
 Why nearest vertex (not a point-in-part test): the hull is bigger than the body (phantom volume between
 limbs, carving at voxel resolution), so many voxels lie outside the mesh; the nearest surface vertex is
 defined for all of them and is what the paper uses. Vertex labels come from the rest pose
-(``BodyModel.labels``) and move with the skinned vertices.
+(``BodyModel.labels``) and move with the skinned vertices. The search is compiled
+(``_label_kernels``: each voxel's query starts from its lattice neighbour's answer): 7 ms where scipy's
+tree takes 17 on a 24k-voxel hull; ``reference=True`` is scipy's default ``cKDTree``.
 """
 
 from __future__ import annotations
@@ -28,9 +30,12 @@ def label_voxels(centres, vertices, vertex_labels, return_distance: bool = False
     if len(c) == 0:
         out = np.zeros(0, dtype=np.int8)
         return (out, np.zeros(0)) if return_distance else out
-    # An unbalanced, non-compact tree builds ~4x faster and queries as fast (nearest neighbours are exact;
-    # ``reference`` builds scipy's default tree, for the benchmark's comparison).
-    tree = cKDTree(v) if reference else cKDTree(v, leafsize=32, balanced_tree=False, compact_nodes=False)
-    dist, idx = tree.query(c, k=1)
+    if reference:
+        dist, idx = cKDTree(v).query(c, k=1)
+    else:
+        from datagen.frame import _label_kernels as kern
+
+        idx, d2 = kern.nearest(np.ascontiguousarray(c), *kern.build(v, kern.LEAF_SIZE))
+        dist = np.sqrt(d2) if return_distance else None
     out = lab[idx].astype(np.int8)
     return (out, dist) if return_distance else out

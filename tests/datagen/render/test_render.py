@@ -150,6 +150,57 @@ def test_blender_cropped_render_equals_full_frame(renderers, posed_body):
         assert np.array_equal(ma, mb), f"{cam.name}: {np.sum(ma != mb)} pixels differ"
 
 
+def _fresh_scene_masks(verts, faces, cams):
+    """pyrender's masks from a scene, mesh and camera node built anew for every view, in a context of
+    its own: what the backend's kept scene (vertex buffer rewritten, camera node re-aimed) must equal."""
+    import pyrender as pr
+
+    from datagen.render.base import gl_camera_pose
+    from datagen.render.pyrender_backend import _fix_cache
+
+    off = pr.OffscreenRenderer(W, H)
+    _fix_cache(off)
+    out = []
+    for cam in cams:
+        scene = pr.Scene(bg_color=np.zeros(4), ambient_light=np.full(3, 0.25))
+        scene.add(pr.Mesh([pr.Primitive(positions=verts.astype(np.float32), indices=faces.astype(np.uint32))]))
+        K = cam.K
+        scene.add(pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=0.01,
+                                      zfar=100.0), pose=gl_camera_pose(cam))
+        out.append(off.render(scene, flags=pr.RenderFlags.DEPTH_ONLY) > 0)
+    off.delete()
+    return out
+
+
+@pytest.mark.skipif(not _have("pyrender"), reason="no pyrender")
+def test_pyrender_kept_scene_equals_fresh_scenes(posed_body):
+    """Frames through one kept scene (new positions, new faces for a new subject, another renderer and a
+    shaded preview drawn in the shared context in between) give the masks of scenes built afresh, and
+    two renderers of one image size share one GL context."""
+    from datagen.render.pyrender_backend import PyrenderRenderer
+    from models.offline.camera_rigs import default_rig
+
+    verts, faces = posed_body
+    cams = default_rig(W, H, f=200.0) + probe_cameras()
+    a, b = PyrenderRenderer(), PyrenderRenderer()
+    cube_v, cube_f = cubes(POINTS, side=0.3)
+    frames = [(verts, faces, a), (verts + [0.05, -0.03, 0.02], faces, a), (cube_v, cube_f, b),
+              (verts[:, [1, 0, 2]], faces, a), ("shaded", None, a), (cube_v + 0.05, cube_f, a),
+              (verts - [0.1, 0.0, 0.0], faces, a)]
+    for v, f, r in frames:
+        if isinstance(v, str):
+            assert r.render_shaded(verts, faces, cams[0]).std() > 0
+            continue
+        got = r.render(v, f, cams)
+        want = _fresh_scene_masks(v, f, cams)
+        assert sum(m.sum() for m in got) > 1000
+        for cam, mg, mw in zip(cams, got, want, strict=True):
+            assert np.array_equal(mg, mw), f"{cam.name}: {np.sum(mg != mw)} pixels differ"
+    assert a._renderer(W, H) is b._renderer(W, H)
+    a.close()
+    b.close()
+
+
 def _square():
     m = np.zeros((H, W), dtype=bool)
     m[30:90, 50:110] = True
