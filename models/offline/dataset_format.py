@@ -24,7 +24,14 @@ the bytes hashed are the bytes parsed, opened from memory), or after its size, m
 matched a record written by an earlier full verification (``verify="fast"``, records in
 ``.verified.json`` in the dataset folder; a record younger than :data:`RACY_SECONDS` than the file is
 not trusted, because file times are coarse). A missing, truncated or changed shard is a
-:class:`ShardError` naming the file, never zeros and never a raw ``OSError``.
+:class:`ShardError` naming the file, never zeros and never a raw ``OSError``. Before anything is read,
+every dataset's declared shape must match the manifest's ``n_frames`` / ``n_voxels`` and the frame and
+voxel limits, and its bytes must be stored (:func:`check_declared`), so what a shard decodes to is
+bounded by its size; voxels are read a frame at a time.
+
+Caches are derived data and never trusted: an entry's digest covers the shard's sha256, its descriptor
+settings and the row selection (:func:`cache_binding`), and random rows of every frame are recomputed
+on each read (:func:`check_cached_rows`); one that differs is recomputed and rewritten.
 """
 
 from __future__ import annotations
