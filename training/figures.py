@@ -327,7 +327,7 @@ def _draw_3d(fig, layout: PoseLayout, result, truth, max_hull_points: int = 6000
         ax.set_xlim(c[0] - rxy, c[0] + rxy)
         ax.set_ylim(c[1] - rxy, c[1] + rxy)
         ax.set_zlim(zlo, zhi)
-        ax.set_box_aspect((2 * rxy, 2 * rxy, zhi - zlo), zoom=1.2)    # equal metres per pixel on every axis
+        ax.set_box_aspect((2 * rxy, 2 * rxy, zhi - zlo), zoom=1.05)   # equal metres per pixel on every axis
         ax.view_init(elev=8, azim=az)
         ax.set_axis_off()
         ax.text2D(0.02, 0.98, f"{name} (azimuth {((az + 180) % 360) - 180:.0f}\u00b0), floor grid {grid_m:g} m",
