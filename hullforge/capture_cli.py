@@ -57,11 +57,19 @@ def _plausibility(args) -> int:
                       "joints_inside_hull": a["joints_inside_hull"],
                       "joints_inside_every_mask": a["joints_inside_every_mask"],
                       "subset_pairwise_mm": s["pairwise_mean_joint_distance_mm"],
+                      "joints_outside_hull_mm": a["joints_outside_hull_mm"],
+                      "joints_outside_a_mask_mm": a["joints_outside_a_mask_mm"],
                       "subset_joints_inside_hull": s["joints_inside_all_view_hull"],
                       "yaw_deg": [round(a["yaw_deg"], 1)] + [round(y, 1) for y in s["yaw_deg"]],
+                      "subset_yaw_range_deg": _round(s["yaw_spread"]["range_deg"]),
+                      "subset_yaw_circular_std_deg": _round(s["yaw_spread"]["circular_std_deg"]),
                       "mean_asymmetry": round(a["skeleton"]["mean_asymmetry"], 3)}))
     print(f"wrote {Path(args.out) / 'plausibility.md'}")
     return 0
+
+
+def _round(v):
+    return None if v is None else round(v, 1)
 
 
 def register(subparsers) -> None:
@@ -88,9 +96,11 @@ def register(subparsers) -> None:
     i.set_defaults(func=_import_calib)
 
     p = subparsers.add_parser("plausibility", help="checks of a pose estimate on a real capture (no ground truth)",
-                              description="Hull height, per-view reprojection IoU, joints inside the hull and every "
-                                          "mask, agreement of disjoint camera subsets, bone lengths and symmetry, "
-                                          "and a picture of the skeletons over the masks.")
+                              description="Hull height, per-view reprojection IoU, joints strictly inside the hull "
+                                          "(own voxel occupied) and every mask (nearest pixel a silhouette pixel "
+                                          "in every view) with the distance outside, agreement and yaw spread of "
+                                          "disjoint camera subsets, bone lengths and symmetry, and a picture of "
+                                          "the skeletons over the masks.")
     p.add_argument("--rig", required=True, help="rig JSON (e.g. from 'hullforge rig import-calib')")
     p.add_argument("--masks", required=True, help="folder of mask PNGs named like the rig's cameras")
     p.add_argument("--out", required=True, help="report folder")

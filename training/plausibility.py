@@ -3,10 +3,12 @@
 What can be checked without 3D truth, on one frame of N calibrated masks (``hullforge plausibility``):
 - the hull: its height, and per view the IoU of the hull's reprojection with the mask (a hull that does
   not reproject onto its masks means the rig or the masks are wrong, before any model is involved);
-- the pose from all N views: fraction of fitted joints inside the hull, and projecting inside every mask;
+- the pose from all N views: fitted joints strictly inside the hull (the joint's own lattice cell is
+  occupied) and strictly inside every mask (:data:`MASK_RULE`), with how far outside (mm) the others are;
 - agreement: the same frame estimated from disjoint camera subsets (interleaved around the rig, 4 views
   each by default); mean per-joint distance between every pair of subset estimates, and to the all-view
-  estimate, the subsets' predicted yaw, and the fraction of their joints inside the all-view hull;
+  estimate, the subsets' predicted yaw and its spread, and the fraction of their joints inside the
+  all-view hull;
 - the skeleton: bone lengths (17-joint H3.6M limbs) and left/right symmetry (|L - R| / mean per pair);
 - a picture: the skeletons projected over the real masks from several views.
 
@@ -27,8 +29,16 @@ from models.errors import HullforgeError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["plausibility", "hull_reprojection", "joints_inside_hull", "joints_inside_masks", "bone_lengths",
-           "disjoint_subsets", "BONES", "SYMMETRIC_BONES"]
+__all__ = ["plausibility", "hull_reprojection", "joints_inside_hull", "hull_outside_mm", "joints_inside_masks",
+           "mask_outside_mm", "mask_containment", "annotate_sequence", "yaw_spread", "bone_lengths",
+           "disjoint_subsets", "BONES", "SYMMETRIC_BONES", "HULL_RULE", "MASK_RULE"]
+
+#: The containment rules, as the reports state them.
+HULL_RULE = ("strict: the joint's own cell of the hull's lattice is occupied (no neighbour slack); outside: "
+             "distance (mm) to the nearest occupied cell")
+MASK_RULE = ("strict: the joint projects in front of every camera, inside its image, onto a silhouette pixel "
+             "(the pixel nearest the projection, no slack); outside: the largest over views of the distance "
+             "from the projection to the nearest silhouette pixel, in mm at the joint's depth")
 
 #: Bones of the 17-joint skeleton (H3.6M indices) by name.
 BONES = {
@@ -69,25 +79,138 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def joints_inside_hull(joints: np.ndarray, hull) -> np.ndarray:
-    """(J,) bool: the joint's cell of the hull's lattice is occupied (or one face-neighbour of it is, so a
-    joint on the surface of a thin limb counts)."""
-    cells = np.floor((np.asarray(joints) - hull.origin) / hull.size).astype(np.int64)
-    occupied = {tuple(c) for c in hull.ijk.tolist()}
-    steps = [(0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
-    return np.array([any((c[0] + a, c[1] + b, c[2] + d) in occupied for a, b, d in steps) for c in cells])
+    """(J,) bool: the joint's own cell of the hull's lattice is occupied (:data:`HULL_RULE`). No neighbour
+    slack: a cell of slack at 1-2 cm voxels would count a wrist beside a thin forearm as inside."""
+    return hull_outside_mm(joints, hull) == 0
+
+
+def hull_outside_mm(joints: np.ndarray, hull) -> np.ndarray:
+    """(J,) distance (mm) from each joint to the nearest occupied cell (0 inside one; inf for an empty hull)."""
+    J = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
+    if len(hull) == 0:
+        return np.full(len(J), np.inf)
+    lo = hull.origin + hull.ijk.astype(np.float64) * hull.size          # cell low corners
+    out = np.empty(len(J))
+    for k, p in enumerate(J):
+        gap = np.maximum(np.maximum(lo - p, p - (lo + hull.size)), 0.0)  # per-axis distance to each cell's box
+        out[k] = 1000.0 * np.sqrt(np.min(np.einsum("ij,ij->i", gap, gap)))
+    return out
 
 
 def joints_inside_masks(joints: np.ndarray, masks, cams) -> np.ndarray:
-    """(J, C) bool: joint projects in front of camera c onto a silhouette pixel."""
-    J = np.asarray(joints)
-    out = np.zeros((len(J), len(cams)), dtype=bool)
+    """(J, C) bool: the joint projects in front of camera c, inside its image, onto a silhouette pixel (the
+    pixel nearest the projection)."""
+    return mask_outside_mm(joints, masks, cams) == 0
+
+
+def mask_outside_mm(joints: np.ndarray, masks, cams) -> np.ndarray:
+    """(J, C) distance (mm) from joint j's projection in camera c to the nearest silhouette pixel, scaled by
+    the joint's depth over the focal length (so a figure in mm, comparable across views); 0 when it lands
+    on one, inf behind the camera or for an empty mask. A projection off the image counts its distance to
+    the image edge as well."""
+    from scipy import ndimage
+
+    J = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((len(J), len(cams)))
     for c, (cam, m) in enumerate(zip(cams, masks, strict=True)):
+        m = np.asarray(m, dtype=bool)
         uv, z = cam.project(J, return_depth=True)
-        u = np.rint(np.nan_to_num(uv[:, 0], nan=-1)).astype(np.int64)
-        v = np.rint(np.nan_to_num(uv[:, 1], nan=-1)).astype(np.int64)
-        ok = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-        out[ok, c] = np.asarray(m)[v[ok], u[ok]]
+        front = (z > 0) & np.all(np.isfinite(uv), axis=1)
+        u = np.rint(np.where(front, uv[:, 0], 0)).astype(np.int64)
+        v = np.rint(np.where(front, uv[:, 1], 0)).astype(np.int64)
+        uc, vc = np.clip(u, 0, cam.width - 1), np.clip(v, 0, cam.height - 1)
+        on = front & (u == uc) & (v == vc) & m[vc, uc]
+        out[~front, c] = np.inf
+        miss = front & ~on
+        if not miss.any():
+            continue
+        if not m.any():
+            out[miss, c] = np.inf
+            continue
+        px = ndimage.distance_transform_edt(~m)[vc[miss], uc[miss]] + np.hypot(u[miss] - uc[miss], v[miss] - vc[miss])
+        out[miss, c] = 1000.0 * px * z[miss] / (0.5 * (cam.K[0, 0] + cam.K[1, 1]))
     return out
+
+
+def mask_containment(joints: np.ndarray, masks, cams, names=None) -> dict:
+    """JSON-ready: the fraction of joints strictly inside every mask (:data:`MASK_RULE`), and for each joint
+    that is not, how far outside (mm, its worst view) and the views it is outside of."""
+    names = list(H36M_NAMES) if names is None else list(names)
+    d = mask_outside_mm(joints, masks, cams)
+    out = {}
+    for j in np.flatnonzero((d > 0).any(axis=1)):
+        worst = float(d[j].max())
+        out[names[j]] = {"distance_mm": _mm(worst),
+                         "views": [cams[c].name for c in np.flatnonzero(d[j] > 0)]}
+    return {"rule": MASK_RULE, "joints_inside_every_mask": round(float((d == 0).all(axis=1).mean()), 4),
+            "outside": out}
+
+
+def _mm(v) -> float | None:
+    """JSON-ready millimetres: one decimal, None for an infinite distance (behind a camera)."""
+    return round(float(v), 1) if np.isfinite(v) else None
+
+
+def annotate_sequence(out, seq, rerender: dict | None = None) -> dict:
+    """Add the measures without ground truth to a sequence folder written by ``models.pose.sequence``:
+    ``containment`` (:func:`mask_containment` of the fitted joints) in every ``frames/frame_<n>.json``, and
+    with a ``rerender`` report (``datagen.preview.rerender``) each frame's silhouette IoU per view; their
+    summaries in ``sequence.json``. Recomputed from ``pose.npz`` for every frame, so a resumed run's frames
+    get them too. Returns the fields added to ``sequence.json``."""
+    import json
+
+    from models.store.files import write_json_atomic
+
+    out = Path(out)
+    with np.load(out / "pose.npz", allow_pickle=False) as z:
+        joints, frames = z["joints"], z["frames"].tolist()
+    if frames != list(seq.frames):
+        raise HullforgeError(f"{out / 'pose.npz'}: frames {frames[:3]}... do not match the input sequence")
+    cams = seq.cameras
+    iou_rows = None
+    if rerender is not None:
+        if rerender["frames"] != frames or rerender["cameras"] != [c.name for c in cams]:
+            raise HullforgeError(f"{out / 'rerender.json'}: frames or cameras do not match the input sequence")
+        iou_rows = np.asarray(rerender["iou"], dtype=np.float64)
+    inside = np.zeros((len(frames), joints.shape[1]), dtype=bool)
+    for k, n in enumerate(frames):
+        c = mask_containment(joints[k], seq.read(k), cams)
+        inside[k] = [name not in c["outside"] for name in H36M_NAMES]
+        path = out / "frames" / f"frame_{n:06d}.json"
+        d = json.loads(path.read_text())
+        d["containment"] = c
+        d.pop("rerender_iou", None)
+        d.pop("rerender_iou_mean", None)
+        if iou_rows is not None:
+            d["rerender_iou"] = {cam.name: round(float(v), 4) for cam, v in zip(cams, iou_rows[k], strict=True)}
+            d["rerender_iou_mean"] = round(float(iou_rows[k].mean()), 4)
+        write_json_atomic(path, d)
+    added = {"containment": {
+        "rule": MASK_RULE, "joints_inside_every_mask": round(float(inside.mean()), 4),
+        "frames_with_every_joint_inside": round(float(inside.all(axis=1).mean()), 4),
+        "frames_outside_per_joint": {H36M_NAMES[j]: int((~inside[:, j]).sum())
+                                     for j in range(inside.shape[1]) if not inside[:, j].all()}}}
+    if iou_rows is not None:
+        added["rerender_iou_per_view"] = {c.name: round(float(v), 4) for c, v in zip(cams, iou_rows.mean(0),
+                                                                                     strict=True)}
+        added["rerender_iou_mean"] = round(float(iou_rows.mean()), 4)
+    summary = json.loads((out / "sequence.json").read_text())
+    summary.update(added)
+    write_json_atomic(out / "sequence.json", summary)
+    return added
+
+
+def yaw_spread(yaws_deg) -> dict:
+    """Spread of angles (degrees) on the circle: ``range_deg`` the shortest arc holding them all (so 350 and
+    10 are 20 apart, not 340), ``circular_std_deg`` sqrt(-2 ln R) of the mean resultant length R."""
+    a = np.mod(np.asarray(yaws_deg, dtype=np.float64), 360.0)
+    if a.size < 2:
+        return {"range_deg": 0.0 if a.size else None, "circular_std_deg": 0.0 if a.size else None}
+    s = np.sort(a)
+    gaps = np.diff(np.r_[s, s[0] + 360.0])
+    r = float(np.abs(np.mean(np.exp(1j * np.radians(a)))))
+    return {"range_deg": float(360.0 - gaps.max()),
+            "circular_std_deg": float(np.degrees(np.sqrt(-2.0 * np.log(max(r, 1e-300)))))}
 
 
 def bone_lengths(joints: np.ndarray) -> dict:
@@ -163,8 +286,11 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
     hull = full.hull
     z = hull.centres()[:, 2]
     reproj = [iou(hull_reprojection(hull, c), np.asarray(m, bool)) for c, m in zip(cams, mask_list, strict=True)]
-    in_hull = joints_inside_hull(full.joints, hull)
-    in_masks = joints_inside_masks(full.joints, mask_list, cams)
+    hull_mm = hull_outside_mm(full.joints, hull)
+    in_hull = hull_mm == 0
+    mask_mm = mask_outside_mm(full.joints, mask_list, cams)
+    in_masks = mask_mm == 0
+    worst_mask_mm = mask_mm.max(axis=1)
 
     subsets = disjoint_subsets(len(cams), subset_size)
     sub_res = []
@@ -185,13 +311,19 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
                  "reprojection_iou": {c.name: v for c, v in zip(cams, reproj, strict=True)},
                  "reprojection_iou_mean": float(np.nanmean(reproj)), "reprojection_iou_min": float(np.nanmin(reproj))},
         "all_views": {"joints": np.round(full.joints, 4).tolist(), "yaw_deg": _yaw_deg(full),
+                      "hull_rule": HULL_RULE, "mask_rule": MASK_RULE,
                       "joints_inside_hull": float(in_hull.mean()),
                       "joints_outside_hull": [H36M_NAMES[j] for j in np.flatnonzero(~in_hull)],
+                      "joints_outside_hull_mm": {H36M_NAMES[j]: round(float(hull_mm[j]), 1)
+                                                 for j in np.flatnonzero(~in_hull)},
                       "joints_inside_every_mask": float(in_masks.all(axis=1).mean()),
+                      "joints_outside_a_mask_mm": {H36M_NAMES[j]: _mm(worst_mask_mm[j])
+                                                   for j in np.flatnonzero(~in_masks.all(axis=1))},
                       "joints_inside_mask_per_view": {c.name: float(in_masks[:, i].mean()) for i, c in enumerate(cams)},
                       "skeleton": bone_lengths(full.joints)},
         "subsets": {"size": subset_size, "cameras": [[cams[i].name for i in s] for s in subsets],
                     "yaw_deg": [_yaw_deg(r) for r in sub_res],
+                    "yaw_spread": yaw_spread([_yaw_deg(r) for r in sub_res]),
                     "pairwise_mean_joint_distance_mm": 1000 * float(np.mean(pair)) if pair else None,
                     "pairwise_max_mm": 1000 * float(np.max(pair)) if pair else None,
                     "to_all_views_mm": [1000 * _mean_joint_distance(r.joints, full.joints) for r in sub_res],
@@ -228,8 +360,10 @@ def _markdown(r: dict) -> str:
              f"| hull height | {h['height_m']:.3f} m ({h['voxels']} voxels of {1000 * h['voxel_size_m']:.0f} mm) |",
              f"| hull reprojection IoU, mean / min over views | {h['reprojection_iou_mean']:.3f} / "
              f"{h['reprojection_iou_min']:.3f} |",
-             f"| fitted joints inside the {r['n_cameras']}-view hull | {100 * a['joints_inside_hull']:.0f} % |",
-             f"| fitted joints projecting inside every mask | {100 * a['joints_inside_every_mask']:.0f} % |",
+             f"| fitted joints strictly inside the {r['n_cameras']}-view hull (own voxel occupied) | "
+             f"{100 * a['joints_inside_hull']:.0f} %{_outside(a['joints_outside_hull_mm'])} |",
+             f"| fitted joints strictly inside every mask (nearest pixel, no slack) | "
+             f"{100 * a['joints_inside_every_mask']:.0f} %{_outside(a['joints_outside_a_mask_mm'])} |",
              f"| {s['size']}-view subsets: mean per-joint distance between pairs | "
              + ("-" if s["pairwise_mean_joint_distance_mm"] is None
                 else f"{s['pairwise_mean_joint_distance_mm']:.0f} mm")
@@ -238,8 +372,19 @@ def _markdown(r: dict) -> str:
              f"{100 * s['joints_inside_all_view_hull']:.0f} % |",
              f"| predicted yaw, all views / subsets | {a['yaw_deg']:.0f} / "
              + ", ".join(f"{y:.0f}" for y in s["yaw_deg"]) + " deg |",
+             f"| subsets' yaw spread: shortest arc / circular std | {_fmt(s['yaw_spread']['range_deg'], 'deg')} / "
+             f"{_fmt(s['yaw_spread']['circular_std_deg'], 'deg')} |",
              f"| left/right bone asymmetry (mean) | {100 * a['skeleton']['mean_asymmetry']:.1f} % |", "",
              "Bone lengths (all views):", "", "| bone | length (m) |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in a["skeleton"]["lengths_m"].items()]
+    lines += ["", f"Hull containment, {a['hull_rule']}.", "", f"Mask containment, {a['mask_rule']}.", ""]
     lines += ["", *[f"![{p}]({p})" for p in r.get("pictures", [])], ""]
     return "\n".join(lines)
+
+
+def _outside(mm: dict) -> str:
+    return "" if not mm else " (outside: " + ", ".join(f"{k} {_fmt(v, 'mm')}" for k, v in mm.items()) + ")"
+
+
+def _fmt(v, unit: str) -> str:
+    return "-" if v is None else f"{v:.0f} {unit}"
