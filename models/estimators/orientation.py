@@ -160,6 +160,30 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
                    reg.coef_.shape[0] if reg.coef_.ndim == 2 else 1)
         if outputs != pca.n_components_:
             raise ValueError(f"regressor_: {outputs} outputs, the PCA has {pca.n_components_} components")
+        if not np.isfinite(self._output_bound()).all():
+            raise ValueError("regressor_: with scaler_ and pca_, predictions on descriptors (rows >= 0 summing to 1) "
+                             "would overflow")
+
+    def _output_bound(self) -> np.ndarray:
+        """Upper bounds of |sin/cos| before ``atan2`` over every descriptor the runtime can feed (rows >= 0
+        summing to 1): finite means no prediction overflows into inf or NaN."""
+        from models.estimators.rvm import RVR
+
+        sc, reg, pca = self.scaler_, self.regressor_, self.pca_
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            z = 1.0 + (np.abs(sc.mean_) if sc.mean_ is not None else 0.0)
+            z = z / sc.scale_ if sc.scale_ is not None else z * np.ones(self.n_features_in_)
+            if isinstance(reg, RVR):
+                phi = (np.abs(reg.relevance_vectors_) @ z if reg.kernel == "linear"
+                       else np.ones(len(reg.relevance_vectors_)))
+                phi = np.append(phi, 1.0) if reg._bias_active else phi
+                out = (phi @ np.abs(reg._w)) * reg.y_std_ + np.abs(reg.y_mean_)
+            else:
+                out = np.abs(np.atleast_2d(reg.coef_)) @ z + np.abs(np.asarray(reg.intercept_, dtype=np.float64))
+            comp = np.abs(pca.components_)
+            if pca.whiten:
+                comp = comp * np.sqrt(pca.explained_variance_)[:, None]
+            return np.atleast_1d(out) @ comp + np.abs(pca.mean_)
 
     def predict(self, X) -> np.ndarray:
         """(N, 400) -> (N, k) angles in radians, each in (-pi, pi]."""

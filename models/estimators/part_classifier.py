@@ -193,6 +193,20 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
             scaler = expect_type(self.scaler_, "scaler_", StandardScaler)
             if scaler.n_features_in_ != width:
                 raise ValueError(f"scaler_.n_features_in_: {scaler.n_features_in_}, the input width is {width}")
+            if scaler.with_mean or scaler.scale_ is None:
+                raise ValueError("scaler_: expected scaling without centring (with_mean=False, with_std=True)")
+            # A shape context row is >= 0 and sums to 1, so |w . x / scale| <= max |w / scale|: finite
+            # decisions and calibrated logits for every input the runtime can feed, or the model is refused.
+            with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+                scaled_max = 1.0 / scaler.scale_
+                bound = np.abs(est.coef_ * scaled_max).max(axis=1) + np.abs(est.intercept_)
+                cal = est.calibration_[est.present_]
+                logit = np.abs(cal[:, 0]) * bound[est.present_] + np.abs(cal[:, 1])
+                ok = (np.isfinite(scaled_max.astype(np.float32)).all() and np.isfinite(bound).all()
+                      and (est.present_.sum() == 1 or np.isfinite(logit).all()))
+            if not ok:
+                raise ValueError("estimator_.coef_: with scaler_.scale_ and calibration_, decisions on shape contexts "
+                                 "(rows >= 0 summing to 1) would overflow")
 
     def _forest(self):
         """The FlatForest of a fitted forest, or None (SVM, or leaves that are not counts: scikit-learn's walk)."""

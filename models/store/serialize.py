@@ -274,12 +274,14 @@ def _decode_tree(spec: dict, r: _Reader, at: str):
         _fail(r, f"{at}: tree sizes out of range: {exc}")
     if set(fields) != set(NODE_DTYPE.names):
         _fail(r, f"{at}: tree node fields {sorted(fields)} differ from this scikit-learn's {sorted(NODE_DTYPE.names)}")
-    nodes = np.empty(node_count, dtype=NODE_DTYPE)
-    for f in NODE_DTYPE.names:
-        col = r.rows(fields[f])
+    cols = {}
+    for f in NODE_DTYPE.names:                                # sizes checked against the file before allocating
+        cols[f] = col = r.rows(fields[f])
         if col.dtype != NODE_DTYPE.fields[f][0] or col.shape != (node_count,):
             _fail(r, f"{at}: tree field {f!r}: expected {node_count} rows of {NODE_DTYPE.fields[f][0]}, got "
                      f"{col.shape} of {col.dtype}")
+    nodes = np.empty(node_count, dtype=NODE_DTYPE)
+    for f, col in cols.items():
         nodes[f] = col
     values = r.rows(spec["values"])
     want = (node_count, n_outputs, int(n_classes.max()))

@@ -9,12 +9,14 @@ import copy
 import json
 import re
 import shutil
+import warnings
 import zipfile
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from sklearn.exceptions import ConvergenceWarning
 
 from models.body.parts import N_PARTS
 from models.store import artifacts, serialize
@@ -25,7 +27,8 @@ PC = "models.estimators.part_classifier.PartClassifier"
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    """A 4-tree parts_rf and an orientation_linear artifact, the inputs and the valid predictions."""
+    """A 4-tree parts_rf, a parts_svm, an orientation_linear and an orientation_rvm artifact, the part
+    inputs and the forest's valid predictions."""
     from models.estimators.orientation import OrientationRegressor
     from models.estimators.part_classifier import PartClassifier
 
@@ -36,8 +39,13 @@ def base(tmp_path_factory):
     y = rng.integers(0, N_PARTS, 500)
     clf = PartClassifier(rf_params={"n_estimators": 4, "max_depth": 6}, n_jobs=1).fit(X, y)
     artifacts.save(clf, "parts_rf", root)
-    artifacts.save(OrientationRegressor(kind="linear").fit(rng.random((80, 400)), rng.random((80, 3))),
-                   "orientation_linear", root)
+    artifacts.save(PartClassifier(kind="svm", svm_params={"max_iter": 200}).fit(X[:300], y[:300]), "parts_svm", root)
+    C, ang = rng.random((80, 400)), rng.uniform(-np.pi, np.pi, (80, 3))
+    artifacts.save(OrientationRegressor(kind="linear").fit(C, ang), "orientation_linear", root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)          # a few steps are enough for a fixture
+        rvm = OrientationRegressor(kind="rvm", rvm_params={"max_iter": 50}).fit(C, ang)
+    artifacts.save(rvm, "orientation_rvm", root)
     return root, X[:40], clf.predict_proba(X[:40])
 
 
@@ -206,6 +214,8 @@ MODEL_CASES = [
     ("child before its parent", _set("left_child", 0, 0), r"node 0: child index not after its parent"),
     ("a node with two parents", _two_parents, r"2 parents for node"),
     ("max_depth below the tree's depth", _every_tree(max_depth=1), r"tree max_depth 1, but its deepest leaf"),
+    ("node_count 1e10 (allocated before the rows were checked)", _every_tree(node_count=10**10),
+     r"tree field 'left_child': expected 10000000000 rows"),
     ("n_classes 30 against 31-class values", _every_tree(n_classes=[30]), r"tree values: expected \(\d+, 1, 30\)"),
     ("forest n_jobs a string", lambda s, a: _forest(s).update(n_jobs="many"), r"estimator_\.n_jobs: expected an "
                                                                               r"integer"),
@@ -281,7 +291,20 @@ ORIENT_CASES = [
      r"angular_bins: 7 does not divide"),
     ("a PCA instead of the scaler", _orient(lambda s, a: s.update(scaler_=s["pca_"])),
      r"OrientationRegressor\.scaler_: expected a StandardScaler, got PCA"),
+    ("a tiny scale (inf predictions)", _orient(lambda s, a: _scale(s["scaler_"], a, 1e-320)),
+     r"OrientationRegressor\.regressor_: with scaler_ and pca_, predictions .* would overflow"),
 ]
+
+
+def _scale(scaler, arrays, value):
+    """Set the first entry of a scaler's ``scale_`` (stored as a member)."""
+    arrays[scaler["state"]["$dict"]["scale_"]["$array"]][0] = value
+
+
+def test_a_forged_svm_whose_decisions_overflow_is_refused(base, tmp_path):
+    _forge(base[0], tmp_path, lambda s, a: _scale(_root(s)["scaler_"], a, 1e-300), name="parts_svm")
+    _refused(tmp_path, "parts_svm", r"PartClassifier\.estimator_\.coef_: with scaler_\.scale_ and calibration_, "
+                                    r"decisions on shape contexts .* would overflow")
 
 
 @pytest.mark.parametrize("edit,field", [c[1:] for c in ORIENT_CASES], ids=[c[0] for c in ORIENT_CASES])
@@ -387,3 +410,59 @@ def test_state_json_mutations_are_refused_or_predict_like_sklearn(base, genuine_
         except (KeyError, IndexError, TypeError):              # an earlier mutation removed the path
             continue
     _check_mutant(out, state, arrays, base[1])
+
+
+@pytest.fixture(scope="module")
+def other_files(base, tmp_path_factory):
+    """Per artifact: the genuine state and arrays and a root holding a copy of the version to forge."""
+    root = tmp_path_factory.mktemp("other_mutants")
+    out = {}
+    for name in ("parts_svm", "orientation_linear", "orientation_rvm"):
+        vdir = _forge(base[0], root, name=name)
+        out[name] = (*_read(vdir / "model.npz"), vdir)
+    return out
+
+
+@pytest.mark.parametrize("name", ["parts_svm", "orientation_linear", "orientation_rvm"])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_svm_and_orientation_mutations_are_refused_or_predict_finite_numbers(base, other_files, name, data):
+    """Array elements and state JSON values of the other estimators mutated: refused at load, or a model
+    that predicts finite numbers of the right shape (probabilities summing to 1)."""
+    state, arrays, vdir = other_files[name]
+    state, arrays = copy.deepcopy(state), {k: v.copy() for k, v in arrays.items()}
+    if data.draw(st.booleans(), label="arrays"):
+        numeric = sorted(k for k, a in arrays.items() if a.size and a.dtype.kind in "biuf")
+        key = data.draw(st.sampled_from(numeric), label="member")
+        flat = arrays[key].reshape(-1)
+        k = data.draw(st.integers(0, flat.size - 1), label="element")
+        with np.errstate(all="ignore"):
+            try:
+                flat[k] = np.asarray(data.draw(_VALUES, label="value")).astype(flat.dtype)
+            except (OverflowError, ValueError):
+                flat[k] = 0
+    else:
+        paths = [p for p in _paths(state) if p]
+        path = data.draw(st.sampled_from(paths), label="path")
+        node = state
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = data.draw(_JSON, label="value")
+    path = vdir / "model.npz"
+    _write(path, state, arrays)
+    card = json.loads((vdir / "card.json").read_text())
+    write_json_atomic(vdir / "card.json", {**card, "sha256": sha256_file(path)})
+    try:
+        model, _ = artifacts.load(name, root=vdir.parent.parent)
+    except artifacts.ArtifactFormatError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith(str(vdir)), str(exc)
+        event("refused")
+        return
+    event("loaded")
+    if name == "parts_svm":
+        p = model.predict_proba(base[1])
+        assert p.shape == (len(base[1]), N_PARTS) and np.isfinite(p).all()
+        np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=0, atol=1e-9)
+    else:
+        a = model.predict(np.random.default_rng(1).random((5, 400)))
+        assert a.shape == (5, 3) and np.isfinite(a).all()
