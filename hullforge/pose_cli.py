@@ -24,6 +24,8 @@ def register(subparsers) -> None:
     p.add_argument("--silhouettes", required=True, help="folder of silhouette PNGs (layouts above; a pixel >= 50 %% "
                    "of full scale is silhouette, alpha if the image has transparency)")
     p.add_argument("--cameras", required=True, help="camera rig JSON (models.hull.camera.save_rig format)")
+    p.add_argument("--views", default=None, metavar="CAM[,CAM...]", help="use only these cameras of the rig "
+                   "(names as in the rig JSON; default all)")
     p.add_argument("--out", required=True, help="result JSON path (one frame) or output folder (any input)")
     p.add_argument("--camera-map", default=None, help="CAM=NAME[,CAM=NAME...] or a JSON file {camera: file stem "
                    "or folder name} for masks not named like the cameras")
@@ -67,6 +69,23 @@ def _smooth_arg(spec):
     return window, order
 
 
+def _views_arg(rig, spec, where, camera_map):
+    """(the rig's cameras named by ``--views``, in that order; the camera map without the other cameras)."""
+    if spec is None:
+        return rig, camera_map
+    from models.hull.silhouettes import parse_camera_map
+
+    have = [c.name for c in rig]
+    want = [v.strip() for v in str(spec).split(",")]
+    if not all(want) or len(set(want)) != len(want):
+        raise HullforgeError(f"--views: expected distinct camera names CAM[,CAM...], found {spec!r}")
+    unknown = [v for v in want if v not in have]
+    if unknown:
+        raise HullforgeError(f"--views: {where} has no camera {unknown[0]!r}; its cameras: {', '.join(have)}")
+    cmap = {k: v for k, v in parse_camera_map(camera_map).items() if k in want or k not in have}
+    return [rig[have.index(v)] for v in want], cmap
+
+
 def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientation="orientation_rvm",
              parts="parts_rf", est=None) -> Path:
     """One frame -> today's result JSON (and picture)."""
@@ -88,6 +107,9 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     d = res.to_dict()
     d["inputs"] = {"silhouettes": names, "cameras": [c.name for c in cams]}
     d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
+    from training.plausibility import mask_containment
+
+    d["containment"] = mask_containment(res.joints, masks, cams)
     write_json_atomic(out, d)
     if png:
         from training.figures import pose_figure
@@ -114,8 +136,8 @@ def _pose(args) -> int:
         raise HullforgeError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
     if not 0 <= args.seed < 2**63:
         raise HullforgeError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
-    cams = load_rig(Path(args.cameras))
-    seq = discover(Path(args.silhouettes), cams, args.camera_map, parse_frames(args.frames))
+    cams, camera_map = _views_arg(load_rig(Path(args.cameras)), args.views, args.cameras, args.camera_map)
+    seq = discover(Path(args.silhouettes), cams, camera_map, parse_frames(args.frames))
     out = Path(args.out)
     if out.suffix.lower() == ".json":      # one frame: the result (and picture) must not replace an input
         map_file = [Path(args.camera_map)] if str(args.camera_map or "").lower().endswith(".json") else []
@@ -170,4 +192,9 @@ def _pose(args) -> int:
         rep = rerender_report(out, seq, body, renderer=args.renderer, progress=not args.quiet)
         print(f"wrote {out / 'rerender.json'}: silhouette IoU mean {rep['iou_mean']:.3f} "
               f"(min view {min(rep['iou_per_view'].values()):.3f}), {out / 'rerender.png'}")
+    from training.plausibility import annotate_sequence
+
+    added = annotate_sequence(out, seq, rep if args.rerender else None)
+    print(f"joints strictly inside every mask: {100 * added['containment']['joints_inside_every_mask']:.1f} % "
+          f"(sequence.json, frames/)")
     return 0

@@ -186,6 +186,28 @@ def test_pose_on_real_masks_with_4_and_20_cameras(tiny_models, tmp_path, n_views
 
 @pytest.mark.slow
 @requires_shared("realcapture/tsinghua_lkB/CalibParamsB.txt")
+def test_pose_views_picks_cameras_of_the_rig_and_reports_containment(tiny_models, tmp_path):
+    root, rig = tiny_models
+    views = ["lkB_0000_segmented", "lkB_0005_segmented", "lkB_00010_segmented", "lkB_00015_segmented"]
+    out = tmp_path / "pose.json"
+    assert main(["pose", "--silhouettes", str(LKB / "masks"), "--cameras", str(rig), "--views", ",".join(views),
+                 "--out", str(out), "--artifacts", str(root)]) == 0
+    res = json.loads(out.read_text())
+    assert res["inputs"]["cameras"] == views and res["inputs"]["silhouettes"][1] == "lkB_0005_segmented.png"
+    c = res["containment"]
+    assert c["joints_inside_every_mask"] == pytest.approx(1 - len(c["outside"]) / 17, abs=1e-4)
+    assert all(set(o["views"]) <= set(views) and o["distance_mm"] > 0 for o in c["outside"].values())
+    folder = tmp_path / "seq"                                   # the same frame as a sequence folder
+    assert main(["pose", "--silhouettes", str(LKB / "masks"), "--cameras", str(rig), "--views", ",".join(views),
+                 "--out", str(folder), "--artifacts", str(root), "-q"]) == 0
+    s = json.loads((folder / "sequence.json").read_text())
+    assert s["cameras"] == views and 0 <= s["containment"]["joints_inside_every_mask"] <= 1
+    f = json.loads((folder / "frames" / "frame_000000.json").read_text())
+    assert f["containment"]["joints_inside_every_mask"] == s["containment"]["joints_inside_every_mask"]
+
+
+@pytest.mark.slow
+@requires_shared("realcapture/tsinghua_lkB/CalibParamsB.txt")
 def test_plausibility_report_on_the_real_capture(tiny_models, tmp_path):
     root, rig = tiny_models
     out = tmp_path / "plaus"
@@ -198,8 +220,17 @@ def test_plausibility_report_on_the_real_capture(tiny_models, tmp_path):
     assert len(s["cameras"]) == 5 and all(len(c) == 4 for c in s["cameras"])
     assert len({n for c in s["cameras"] for n in c}) == 20                     # disjoint
     assert 0 < s["pairwise_mean_joint_distance_mm"] < 1000
+    a = r["all_views"]
     for k in ("joints_inside_hull", "joints_inside_every_mask"):
-        assert 0 <= r["all_views"][k] <= 1
+        assert 0 <= a[k] <= 1
+    # strict containment: a joint outside is named, with a positive distance, and the fraction counts it
+    assert sorted(a["joints_outside_hull_mm"]) == sorted(a["joints_outside_hull"])
+    assert a["joints_inside_hull"] == pytest.approx(1 - len(a["joints_outside_hull"]) / 17)
+    assert all(v > 0 for v in a["joints_outside_hull_mm"].values())
+    assert a["joints_inside_every_mask"] == pytest.approx(1 - len(a["joints_outside_a_mask_mm"]) / 17)
+    assert "own cell" in a["hull_rule"] and "no slack" in a["mask_rule"]
+    ys = np.mod(s["yaw_deg"], 360)
+    assert 0 <= s["yaw_spread"]["range_deg"] <= np.ptp(ys) + 1e-9 and s["yaw_spread"]["circular_std_deg"] >= 0
     assert len(r["all_views"]["skeleton"]["lengths_m"]) == 16
     assert (out / "skeleton_views.png").stat().st_size > 10_000
     assert "reprojection IoU" in (out / "plausibility.md").read_text()
@@ -263,3 +294,18 @@ def test_plausibility_checks_its_numbers_and_loads_the_versions_asked_for(tmp_pa
     with pytest.raises(ValueError, match="stop here"):
         plausibility(*args, parts="parts_svm:v0001", orientation="linear")
     assert (seen["parts"], seen["orientation"]) == ("parts_svm:v0001", "orientation_linear:latest")
+
+
+def test_pose_views_naming_an_unknown_camera_is_one_line_exit_2(tmp_path, capsys):
+    cams = [look_at([2.5 * np.cos(a), 2.5 * np.sin(a), 1.5], [0, 0, 1], size=(64, 48), name=f"c{k}")
+            for k, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False))]
+    save_rig(tmp_path / "rig.json", cams)
+    base = ["pose", "--silhouettes", str(tmp_path), "--cameras", str(tmp_path / "rig.json"), "--out",
+            str(tmp_path / "r.json"), "--artifacts", str(tmp_path / "none")]
+    unknown = f"--views: {tmp_path / 'rig.json'} has no camera 'c7'; its cameras: c0, c1, c2, c3"
+    for views, msg in (("c0,c7,c2", unknown),
+                       ("c0,c0", "--views: expected distinct camera names CAM[,CAM...], found 'c0,c0'"),
+                       ("c0,,c1", "--views: expected distinct camera names")):
+        assert main([*base, "--views", views]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and msg in err, err
