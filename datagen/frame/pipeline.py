@@ -21,6 +21,11 @@ from models.body.skeleton import skin
 from models.descriptors.shape_context import cylindrical_descriptor, sample_voxels, shape_context
 from models.hull.carve import carve
 
+try:  # a scikit-learn dependency; without it only speed is lost
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover
+    threadpool_limits = None
+
 
 @dataclass
 class FrameResult:
@@ -52,6 +57,11 @@ class SubjectScene:
     the numpy linear-blend skinning (``models.body.skeleton.skin``, equal to Blender's to 0.0005 mm) for any
     other renderer, so pyrender generation never imports bpy. Build one per (process, subject);
     :meth:`close` resets Blender (when used) so the next subject starts clean.
+
+    threads: Blender's render threads, and the BLAS threads of the process while the scene is open. A
+    dataset worker runs per core, where a second BLAS thread only has to be woken on a busy core: with
+    two, the 4x4 inverse pyrender takes per view cost ~1.7 ms instead of microseconds on a loaded
+    2-core machine. Thread counts change no result (BLAS splits work by output block).
     """
 
     def __init__(self, body_model, coeffs, cameras, renderer: str = "blender", threads: int = 1):
@@ -72,6 +82,7 @@ class SubjectScene:
                                                     body_model.weights_val)
         kw = {"threads": threads} if renderer == "blender" else {}
         self.renderer = make_renderer(renderer, **kw)
+        self._blas = threadpool_limits(limits=threads, user_api="blas") if threadpool_limits else None
 
     def pose(self, rotations, root_position) -> np.ndarray:
         """(V, 3) posed vertices, metres, world: rotations (31, 3, 3) project convention, root (3,)."""
@@ -81,6 +92,9 @@ class SubjectScene:
                     np.asarray(rotations, dtype=np.float64), np.asarray(root_position, dtype=np.float64))
 
     def close(self) -> None:
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+            self._blas = None
         if self.blender is not None:
             from datagen.blender import scene as blender_scene
 
