@@ -790,6 +790,11 @@ def check_caches(root, manifest: Mapping, verify: str = "full", n_rows: int = 4 
 # ------------------------------------------------------------------------------------- manifest
 def validate_manifest(m, mpath: Path, root: Path, require_files: bool = True) -> None:
     """Raise ``DatasetError`` (naming file and field) unless ``m`` has the structure readers rely on."""
+    try:        # a manifest linked in from elsewhere would vouch for shards nobody built here
+        path_under(root, Path(mpath).name)
+    except UnsafeNameError:
+        raise DatasetError(f"{mpath}: a symbolic link out of the dataset folder; expected the dataset's own "
+                           "manifest file") from None
     if not isinstance(m, dict):
         raise DatasetError(f"{mpath}: expected a JSON object")
     if m.get("format") != MANIFEST_FORMAT:

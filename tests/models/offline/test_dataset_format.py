@@ -207,3 +207,11 @@ def test_a_manifest_linked_out_of_the_dataset_is_refused(tmp_path):
     (root / fmt.MANIFEST).symlink_to(tmp_path / "elsewhere.json")
     with pytest.raises(DatasetError, match=r"manifest.json: a symbolic link out of the dataset folder"):
         open_dataset(root)
+    from datagen.dataset.manifest import read_manifest
+
+    with pytest.raises(DatasetError, match=r"manifest.json: a symbolic link out of the dataset folder"):
+        read_manifest(root)                       # what dataset inspect and a resumed build read
+    (root / fmt.MANIFEST).unlink()
+    (root / "kept.json").write_text((tmp_path / "elsewhere.json").read_text())
+    (root / fmt.MANIFEST).symlink_to("kept.json")                 # a link inside the folder is fine
+    assert open_dataset(root).manifest == man
