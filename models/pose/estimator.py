@@ -47,7 +47,7 @@ from models.hull.silhouettes import MaskError
 from models.hull.voxels import VoxelGrid
 
 RUNTIME_ARTIFACT = "pose_runtime"
-STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit")
+STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit", "refine")
 
 
 def euler_to_matrix(angles) -> np.ndarray:
@@ -63,6 +63,9 @@ class SettingsError(HullforgeError):
 
 #: Fields ``to_dict`` writes only when set (None; ``yaw_hypotheses`` when True), so a stored dict without them
 #: comes back without them.
+#: Whether the silhouette refinement (``models.fit.refine``) runs by default; see :class:`PoseSettings`.
+REFINE_DEFAULT = False
+
 _OPTIONAL = ("min_prob", "calibration_frames", "calibration_split", "calibration_dataset", "yaw_hypotheses",
              "yaw_continuity", "yaw_offsets_deg", "yaw_refine_deg")
 
@@ -78,8 +81,11 @@ class PoseSettings:
     min_prob (31,): per-part mean-shift probability thresholds (None: none). yaw_hypotheses: re-choose
     the regressor's yaw among front/back hypotheses by part confidence (``models.pose.yaw_hypotheses``),
     with yaw_continuity (score lost per radian of jump between frames; None: 0), yaw_offsets_deg and
-    yaw_refine_deg (None: that module's defaults). calibration_*: where the settings were learnt
-    (information only). extra: keys this version does not read, kept so ``to_dict`` gives them back.
+    yaw_refine_deg (None: that module's defaults). refine: after the skeleton fit, re-pose the body so it
+    explains the masks (``models.fit.refine``; only where the masks and cameras are given: ``estimate``, or
+    ``estimate_hull`` with ``silhouettes``), with at most refine_iterations solver steps. calibration_*: where the
+    settings were learnt (information only). extra: keys this version does not read, kept so ``to_dict``
+    gives them back.
 
     Built directly, the values are checked like :meth:`from_dict` (lists become tuples); an invalid value
     raises :class:`SettingsError` naming the field.
@@ -99,6 +105,8 @@ class PoseSettings:
     yaw_continuity: float | None = None
     yaw_offsets_deg: tuple[float, ...] | None = None
     yaw_refine_deg: float | None = None
+    refine: bool = REFINE_DEFAULT
+    refine_iterations: int = 6
     extra: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
@@ -198,6 +206,12 @@ def _coerce(rt: dict[str, Any], where: str) -> dict[str, Any]:
         out["yaw_offsets_deg"] = flat(arr("yaw_offsets_deg", None, -180.0, 180.0))
     if "yaw_refine_deg" in rt:
         out["yaw_refine_deg"] = float(arr("yaw_refine_deg", (), 0.0, 90.0))
+    if "refine" in rt:
+        if not isinstance(rt["refine"], bool | np.bool_):
+            raise SettingsError(f"{where}: field 'refine': expected true or false, got {str(rt['refine'])[:80]}")
+        out["refine"] = bool(rt["refine"])
+    if "refine_iterations" in rt:
+        out["refine_iterations"] = integer("refine_iterations", 1, 1000)
     return out
 
 
@@ -210,7 +224,9 @@ class PoseResult:
     contexts of the S samples, not of all hull voxels). orientation: (3,) radians, extrinsic xyz Euler
     (predicted, or the one given). root: (3,) metres. part_centres (31, 3) metres and
     part_confidence (31,) from mean-shift. joints_before: (17, 3) metres, H3.6M order, from the part
-    centres alone; joints: (17, 3) after the skeleton fit. timings: seconds per stage (``STAGES``).
+    centres alone; joints: (17, 3) the final estimate (after the refinement when it ran, else the skeleton
+    fit); fit: its FitResult; joints_fit: (17, 3) the skeleton fit's joints (== joints without the
+    refinement); refined: whether the refinement ran. timings: seconds per stage (``STAGES``).
     """
 
     hull: VoxelGrid
@@ -224,6 +240,8 @@ class PoseResult:
     joints: np.ndarray
     fit: FitResult | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    joints_fit: np.ndarray | None = None
+    refined: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metres, radians, seconds)."""
@@ -233,6 +251,8 @@ class PoseResult:
             "joint_names": list(H36M_NAMES),
             "joints_before_fit": np.round(self.joints_before, 5).tolist(),
             "joints_after_fit": np.round(self.joints, 5).tolist(),
+            **({"joints_skeleton_fit": np.round(self.joints_fit, 5).tolist()} if self.refined else {}),
+            "refined": bool(self.refined),
             "orientation_xyz_euler_rad": np.round(self.orientation, 5).tolist(),
             "root": np.round(self.root, 5).tolist(),
             "part_centres": np.round(self.part_centres, 5).tolist(),
@@ -330,6 +350,7 @@ class PoseEstimator:
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (modes, fit params) of the last frame
         self._fitter_of_previous: SkeletonFitter | None = None
         self._previous_yaw: float | None = None   # the yaw hypotheses' continuity term compares with it
+        self._refiner = None
         self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
                                       reference=self.reference)
 
@@ -364,12 +385,17 @@ class PoseEstimator:
         if len(hull) < 2:
             raise MaskError(f"the visual hull has {len(hull)} voxels: are the silhouettes empty or the cameras "
                             "not matching them?")
-        return self.estimate_hull(hull, orientation=orientation, timings={"carve": perf_counter() - t0})
+        return self.estimate_hull(hull, orientation=orientation, timings={"carve": perf_counter() - t0},
+                                  silhouettes=silhouettes, cameras=cameras)
 
     def estimate_hull(self, hull: VoxelGrid, orientation: np.ndarray | None = None,
-                      timings: dict[str, float] | None = None, sample_index: np.ndarray | None = None) -> PoseResult:
+                      timings: dict[str, float] | None = None, sample_index: np.ndarray | None = None,
+                      silhouettes: Sequence[np.ndarray] | None = None,
+                      cameras: Sequence[Camera] | None = None) -> PoseResult:
         """From a hull onward. orientation: (3,) radians to use instead of the regressor (e.g. ground
-        truth, the paper's "GT orientation" rows); sample_index: voxels to describe (default: drawn)."""
+        truth, the paper's "GT orientation" rows); sample_index: voxels to describe (default: drawn);
+        silhouettes / cameras: the masks the hull was carved from, for the refinement
+        (``PoseSettings.refine``; without them it does not run)."""
         t = dict(timings or {})
         t.setdefault("carve", 0.0)
         pts = hull.centres()
@@ -401,7 +427,8 @@ class PoseEstimator:
         proba = np.asarray(self.part_model.predict_proba(sc), dtype=np.float64)
         t["classification"] = perf_counter() - t0
 
-        return self._from_probabilities(hull, pts, idx, proba, angles, root, t)
+        views = (silhouettes, cameras) if silhouettes is not None and cameras is not None else None
+        return self._from_probabilities(hull, pts, idx, proba, angles, root, t, views)
 
     def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray,
                        angles: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
@@ -421,8 +448,9 @@ class PoseEstimator:
     def _regress(self, cyl) -> np.ndarray:
         return np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
 
-    def _from_probabilities(self, hull, pts, idx, proba, angles, root, t) -> PoseResult:
-        """Mean-shift and the skeleton fit (with the warm start, when on)."""
+    def _from_probabilities(self, hull, pts, idx, proba, angles, root, t, views=None) -> PoseResult:
+        """Mean-shift, the skeleton fit (with the warm start, when on) and the refinement (when on and
+        ``views`` = (masks, cameras) are given)."""
         s = self.settings
         Rz = yaw_matrix(float(angles[2]))
         warm = self._previous if self.warm_start else None
@@ -442,5 +470,23 @@ class PoseEstimator:
         self._update_subject(before)
         self._previous, self._fitter_of_previous = (modes, fit.params), fitter
         t["fit"] = perf_counter() - t0
+        t0 = perf_counter()
+        final = fit
+        if s.refine and views is not None:
+            final = self.refine(fit, centres, weights, *views, fitter=fitter)
+        t["refine"] = perf_counter() - t0
         t["total"] = sum(t[k] for k in STAGES)
-        return PoseResult(hull, idx, proba, angles, root, centres, conf, before, fit.joints, fit, t)
+        return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
+                          joints_fit=fit.joints, refined=final is not fit)
+
+    def refine(self, fit: FitResult, centres: np.ndarray, weights: np.ndarray, silhouettes: Sequence[np.ndarray],
+               cameras: Sequence[Camera], fitter: SkeletonFitter | None = None) -> FitResult:
+        """The skeleton fit ``fit`` re-posed to explain the masks (``models.fit.refine``), on the skeleton of
+        ``fitter`` (default: the current subject's), which must be the one ``fit`` was fitted on."""
+        from models.fit.refine import RefineConfig, Refiner, prepare_views
+
+        fitter = fitter or self._fitter
+        cfg = RefineConfig(iterations=self.settings.refine_iterations)
+        if self._refiner is None or self._refiner.fitter is not fitter or self._refiner.config != cfg:
+            self._refiner = Refiner(fitter, cfg)
+        return self._refiner.refine(fit, centres, weights, prepare_views(silhouettes, cameras, cfg))

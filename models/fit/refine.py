@@ -1,0 +1,320 @@
+"""Generative refinement after the skeleton fit: pose the body so that it explains the silhouettes.
+
+The skeleton fit matches part centres only; nothing checks its answer against the masks it came from,
+and where views are few an arm folds into the torso. This stage re-fits the same parameters
+(``models.fit.skeleton_fit``: root and the free bones' axis-angles, warm-started from the fit) with two
+silhouette terms added to the fit's own cost:
+
+1. inside: points along each body capsule's axis, projected into every view, must lie at least
+   ``kappa`` x the projected radius inside the mask (a bilinear sample of the mask's signed Euclidean
+   distance transform, ``scipy.ndimage.distance_transform_edt`` of the mask and of its complement);
+2. coverage: a few hundred mask pixels per view (every k-th boundary pixel and a random sample of the
+   interior) must be covered by the projected body: each residual is its distance outside the nearest
+   projected capsule.
+
+Why capsules and 2D: the body is a union of tapered capsules on the bones (``CAPSULES``; the fit's limb and
+torso radii plus measured ones for the head, neck, hands, feet and the torso's sides), projected as 2D
+capsules, so a residual costs a few flops and the whole forward-difference Jacobian is one compiled call
+(``_refine_kernels.silhouette_residuals``) — rasterising the skinned mesh would cost ~100x more. In 2D
+rather than on the carved hull because the hull of four views carries phantom volume (its coverage term
+would pull limbs into it); the masks are the evidence itself. Pixel residuals are converted to metres at
+the capsule's depth, so they weigh against the part term like its own residuals.
+
+The part evidence (mean-shift centres) stays as a weak term (``RefineConfig.part_weight``) so the body
+cannot slide along a silhouette it explains equally well, and the fit's priors (joint limits,
+self-intersection, damping to the fit's pose) stay. Solver: ``scipy.optimize.least_squares`` (trf, a
+few steps, ``max_nfev``). Every residual is metres, and a residual that is zero at the skeleton fit stays
+there unless the masks disagree, so the stage can only trade part error for silhouette error.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from time import perf_counter
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from models.body.rotations import matrix_to_rotvec, rotvec_to_matrix
+from models.body.skeleton import BONES, mirror_name
+from models.fit.skeleton_fit import (
+    _FD_STEP,
+    _JOINT_REFS,
+    _PART_REFS,
+    _PART_W,
+    CYLINDERS,
+    FREE_BONES,
+    FitResult,
+    SkeletonFitter,
+    _kernels,
+    _ref_index,
+)
+
+_H, _T = "head", "tail"
+#: name -> (end a: (joint, joint, s), end b, radius at a, radius at b). An end is joint_1 + s (joint_2 -
+#: joint_1); a radius is metres, or the name of a skeleton-fit cylinder whose radii (``SkeletonPrior.radii``)
+#: it takes. Measured on the shipped mean body (the part-labelled vertices' distance to the axis, about
+#: the median): head 0.094, neck 0.06, torso 0.127 (wide and shallow: an axis capsule and two side ones).
+CAPSULES: dict[str, tuple] = {
+    "L_UArm": ((("LeftArm", _H), ("LeftArm", _H), 0.0), (("LeftForeArm", _H), ("LeftForeArm", _H), 0.0), "L_UArm"),
+    "L_WArm": ((("LeftForeArm", _H), ("LeftForeArm", _H), 0.0), (("LeftHand", _H), ("LeftHand", _H), 0.0), "L_WArm"),
+    "L_ULeg": ((("LeftUpLeg", _H), ("LeftUpLeg", _H), 0.0), (("LeftLeg", _H), ("LeftLeg", _H), 0.0), "L_ULeg"),
+    "L_WLeg": ((("LeftLeg", _H), ("LeftLeg", _H), 0.0), (("LeftFoot", _H), ("LeftFoot", _H), 0.0), "L_WLeg"),
+    "L_Hand": ((("LeftHand", _H), ("LeftHand", _T), 1.0), (("LeftHand", _H), ("LeftHand", _T), 4.0), 0.035, 0.03),
+    "L_Foot": ((("LeftFoot", _H), ("LeftLeg", _H), -0.1), (("LeftToeBase", _H), ("LeftToeBase", _H), 0.0), 0.035, 0.03),
+    "L_Side": ((("LeftUpLeg", _H), ("LeftUpLeg", _H), 0.0), (("Neck", _H), ("LeftArm", _H), 0.6), 0.07, 0.07),
+    "Torso": ((("Hips", _H), ("Hips", _H), 0.0), (("Neck", _H), ("Neck", _H), 0.0), 0.1, 0.1),
+    "Neck": ((("Neck1", _H), ("Neck1", _H), 0.0), (("Head", _H), ("Head", _H), 0.0), 0.055, 0.055),
+    "Head": ((("Head", _H), ("Head", _T), 0.3), (("Head", _H), ("Head", _T), 0.6), 0.09, 0.09),
+}
+
+
+def _mirror_end(end):
+    (b1, e1), (b2, e2), s = end
+    return (mirror_name(b1), e1), (mirror_name(b2), e2), s
+
+
+CAPSULES.update({"R" + n[1:]: (_mirror_end(a), _mirror_end(b),
+                               *(mirror_name(x) if isinstance(x, str) else x for x in r))
+                 for n, (a, b, *r) in list(CAPSULES.items()) if n.startswith("L_")})
+
+
+#: The skeleton fit's limb radii are a low percentile (35th) of the limb's vertices' distance to the axis
+#: (an inscribed cylinder, for self-intersection); the silhouette's outline is nearer the 65th.
+LIMB_RADIUS_SCALE = 1.15
+#: Bones whose alternatives (``Refiner._alternatives``) are tried before the descent, and the angles.
+ALTERNATIVE_BONES: tuple[str, ...] = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm")
+ALTERNATIVE_DEG: tuple[float, ...] = (-70.0, -35.0, 35.0, 70.0)
+#: Margin of the distance transforms' crop around a mask's bounding box, a fraction of its size.
+CROP_MARGIN = 0.25
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Weights (all residuals are metres) and budget of the refinement.
+
+    part_weight: the part-evidence term's weight relative to the skeleton fit's; inside / coverage: the
+    silhouette terms'; kappa: how much of a capsule's projected radius must lie inside the mask;
+    tolerance: metres a mask pixel may lie outside the capsules for free (the capsules are a proxy: a
+    buttock or a heel the proxy lacks must not pull a correct pose, a limb 10 cm away must);
+    n_boundary / n_interior: coverage pixels per view; iterations: Levenberg-Marquardt steps (Jacobians);
+    alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``).
+    """
+
+    part_weight: float = 0.1
+    inside: float = 1.0
+    coverage: float = 1.0
+    kappa: float = 0.5
+    tolerance: float = 0.03
+    axis_samples: int = 3
+    n_boundary: int = 120
+    n_interior: int = 120
+    iterations: int = 6
+    alternatives: bool = True
+    damping: float = 1e-3
+    seed: int = 0
+
+
+def levenberg_marquardt(fun, jac, x0, iterations: int, lam: float = 1e-3, rtol: float = 1e-3):
+    """(x, cost) after at most ``iterations`` Jacobians of Levenberg-Marquardt (Marquardt's diagonal scaling)
+    on residuals ``fun(x)``; ``jac(x)`` returns (residuals, Jacobian). Stops when a step gains < rtol.
+
+    Own loop rather than scipy's ``least_squares``: its trf step takes an SVD of the (~1400 x 66)
+    Jacobian, 7 ms a step on one core, where the 66 x 66 normal equations cost microseconds."""
+    x = np.asarray(x0, dtype=np.float64).copy()
+    r = fun(x)
+    cost = 0.5 * float(r @ r)
+    for _ in range(iterations):
+        r, J = jac(x)
+        A = J.T @ J
+        g = J.T @ r
+        d = np.diag(A).copy() + 1e-9
+        for _ in range(6):
+            try:
+                step = np.linalg.solve(A + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            r_new = fun(x + step)
+            c_new = 0.5 * float(r_new @ r_new)
+            if c_new < cost:
+                break
+            lam *= 4.0
+        else:
+            return x, cost
+        gain = (cost - c_new) / max(cost, 1e-300)
+        x, cost, lam = x + step, c_new, max(lam / 3.0, 1e-7)
+        if gain < rtol:
+            break
+    return x, cost
+
+
+@functools.cache
+def _rk():
+    from models.fit import _refine_kernels
+
+    return _refine_kernels
+
+
+def capsule_table(prior) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(refs (C, 4) int, s (C, 2), radii (C, 2) metres) of ``CAPSULES`` for a ``SkeletonPrior``."""
+    cyl = list(CYLINDERS)
+    refs, s, radii = [], [], []
+    for a, b, *r in CAPSULES.values():
+        refs.append([_ref_index(a[0]), _ref_index(a[1]), _ref_index(b[0]), _ref_index(b[1])])
+        s.append([a[2], b[2]])
+        radii.append(list(LIMB_RADIUS_SCALE * prior.radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
+    return np.array(refs, dtype=np.int64), np.array(s, dtype=np.float64), np.array(radii, dtype=np.float64)
+
+
+@dataclass
+class Views:
+    """Per-frame silhouette evidence: signed distance images and coverage pixels, padded to one shape."""
+
+    Ks: np.ndarray
+    Rs: np.ndarray
+    ts: np.ndarray
+    dists: np.ndarray
+    sd: np.ndarray          # (V, H, W) float64 pixels, > 0 inside the mask, over each view's crop
+    offsets: np.ndarray     # (V, 2) the crop's first column, row
+    sizes: np.ndarray       # (V, 2) the crop's width, height
+    pix: np.ndarray         # (V, M, 2) (u, v) coverage pixels
+    n_pix: np.ndarray       # (V,)
+
+
+def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
+    """Signed distance transforms and coverage pixels of (H, W) bool masks seen by ``cameras``.
+
+    Each transform covers the mask's bounding box plus ``CROP_MARGIN`` of its size (beyond it the kernel
+    extrapolates by the distance to the crop), so its cost follows the person's size, not the image's."""
+    cfg = config or RefineConfig()
+    rng = np.random.default_rng(cfg.seed)
+    crops, offsets = [], []
+    for m in masks:
+        m = np.asarray(m, dtype=bool)
+        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        if len(rows) == 0:
+            crops.append(m[:2, :2])
+            offsets.append((0, 0))
+            continue
+        mr = int(CROP_MARGIN * (rows[-1] - rows[0] + 1)) + 2
+        mc = int(CROP_MARGIN * (cols[-1] - cols[0] + 1)) + 2
+        r0, c0 = max(rows[0] - mr, 0), max(cols[0] - mc, 0)
+        crop = np.zeros((rows[-1] - rows[0] + 1 + 2 * mr, cols[-1] - cols[0] + 1 + 2 * mc), dtype=bool)
+        part = m[r0: rows[-1] + 1 + mr, c0: cols[-1] + 1 + mc]     # padded with background beyond the image
+        crop[: part.shape[0], : part.shape[1]] = part
+        crops.append(crop)
+        offsets.append((c0, r0))
+    V = len(crops)
+    H = max(c.shape[0] for c in crops)
+    W = max(c.shape[1] for c in crops)
+    sd = np.full((V, H, W), -1.0)
+    M = cfg.n_boundary + cfg.n_interior
+    pix = np.zeros((V, M, 2))
+    n_pix = np.zeros(V, dtype=np.int64)
+    for v, m in enumerate(crops):
+        h, w = m.shape
+        inside = distance_transform_edt(m)
+        sd[v, :h, :w] = inside - distance_transform_edt(~m)
+        bd = np.argwhere(m & (inside < 1.5))
+        it = np.argwhere(inside >= 1.5)
+        pick = [bd[np.linspace(0, len(bd) - 1, min(cfg.n_boundary, len(bd))).astype(np.int64)] if len(bd) else bd,
+                it[rng.choice(len(it), min(cfg.n_interior, len(it)), replace=False)] if len(it) else it]
+        rc = np.concatenate(pick).astype(np.float64)
+        n_pix[v] = len(rc)
+        pix[v, : len(rc)] = rc[:, ::-1] + np.asarray(offsets[v], dtype=np.float64)
+    return Views(np.array([c.K for c in cameras], dtype=np.float64), np.array([c.R for c in cameras], dtype=np.float64),
+                 np.array([c.t for c in cameras], dtype=np.float64),
+                 np.array([c.dist for c in cameras], dtype=np.float64), sd, np.array(offsets, dtype=np.float64),
+                 np.array([[c.shape[1], c.shape[0]] for c in crops], dtype=np.int64), pix, n_pix)
+
+
+class Refiner:
+    """Refines a :class:`FitResult` of a :class:`SkeletonFitter` against a frame's masks."""
+
+    def __init__(self, fitter: SkeletonFitter, config: RefineConfig | None = None):
+        self.fitter = fitter
+        self.config = config or RefineConfig()
+        self.caps = capsule_table(fitter.prior)
+        self._t = np.linspace(0.0, 1.0, self.config.axis_samples)
+
+    def _silhouette(self, stack, views: Views) -> np.ndarray:
+        cfg = self.config
+        refs, s, r = self.caps
+        return _rk().silhouette_residuals(stack, refs, s, r, self._t, views.Ks, views.Rs, views.ts, views.dists,
+                                          views.sd, views.offsets, views.sizes, views.pix, views.n_pix,
+                                          float(cfg.kappa), float(cfg.inside), float(cfg.coverage),
+                                          float(cfg.tolerance), len(stack) > 1)
+
+    def residuals(self, params, centres, sw, views: Views, ref) -> tuple[np.ndarray, np.ndarray]:
+        """(prior and part residuals (B, n), silhouette residuals (B, m)) for params (B, N_PARAMS)."""
+        f, cfg = self.fitter, self.fitter.config
+        P = np.ascontiguousarray(np.atleast_2d(params), dtype=np.float64)
+        _, stack, _ = f.pose(P)
+        prior = _kernels().fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx,
+                                         f.prior.radii, f._lim_frames, f._lim_limits, ref, np.sqrt(cfg.alpha3),
+                                         np.sqrt(cfg.alpha4), np.sqrt(self.config.damping), True, True)
+        return prior, self._silhouette(stack, views)
+
+    def _alternatives(self, x, centres, sw, views: Views, ref) -> np.ndarray:
+        """For each bone of ``ALTERNATIVE_BONES`` in turn, the best by total cost of its current rotation and
+        the rotations ``ALTERNATIVE_DEG`` about its parent's lateral and forward axes (an arm folded against
+        the torso vs stretched, an elbow bent forward vs back): the descent alone cannot leave a fold whose
+        missing pixels lie nearer another capsule. One batched residual call per bone."""
+        x = x.copy()
+        angles = np.radians(np.asarray(ALTERNATIVE_DEG, dtype=np.float64))
+        deltas = np.concatenate([angles[:, None] * np.eye(3)[a] for a in (0, 1)])        # (2 A, 3) parent frame
+        Rd = rotvec_to_matrix(deltas)
+        for bone in ALTERNATIVE_BONES:
+            k = FREE_BONES.index(bone)
+            R0 = rotvec_to_matrix(x[6 + 3 * k: 9 + 3 * k])
+            X = np.repeat(x[None], len(deltas) + 1, axis=0)
+            X[1:, 6 + 3 * k: 9 + 3 * k] = matrix_to_rotvec(Rd @ R0)
+            a, b = self.residuals(X, centres, sw, views, ref)
+            cost = (a * a).sum(axis=1) + (b * b).sum(axis=1)
+            x = X[int(np.argmin(cost))]
+        return x
+
+    def silhouette_cost(self, params, views: Views) -> float:
+        """Half the sum of squared silhouette residuals of one pose (N_PARAMS,)."""
+        _, stack, _ = self.fitter.pose(np.atleast_2d(params))
+        r = self._silhouette(stack, views)[0]
+        return 0.5 * float(r @ r)
+
+    def refine(self, fit: FitResult, centres, weights, views: Views) -> FitResult:
+        """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start)."""
+        t0 = perf_counter()
+        f = self.fitter
+        c = np.ascontiguousarray(centres, dtype=np.float64)
+        w = np.clip(np.asarray(weights, dtype=np.float64), f.config.min_weight, 1.0)
+        sw = np.ascontiguousarray(np.sqrt(self.config.part_weight * f._alpha * w))
+        ref = np.ascontiguousarray(fit.params[6:].reshape(-1, 3))
+        x0 = np.asarray(fit.params, dtype=np.float64)
+
+        def jac(x):
+            X = np.vstack([x, x + _FD_STEP * np.eye(len(x))])
+            a, b = self.residuals(X, c, sw, views, ref)
+            r = np.concatenate([a, b], axis=1)
+            return r[0], ((r[1:] - r[0]) / _FD_STEP).T
+
+        def fun(x):
+            a, b = self.residuals(x[None], c, sw, views, ref)
+            return np.concatenate([a[0], b[0]])
+
+        if self.config.alternatives:
+            x0 = self._alternatives(x0, c, sw, views, ref)
+        p, cost = levenberg_marquardt(fun, jac, x0, self.config.iterations)
+        G, stack, rot = f.pose(p)
+        heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
+        return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, _JOINT_REFS], p,
+                         [*fit.stage_costs, cost], fit.seconds + perf_counter() - t0)
+
+    def render(self, params, camera) -> np.ndarray:
+        """(height, width) bool: the capsule body at params (N_PARAMS,) projected into ``camera``."""
+        _, stack, _ = self.fitter.pose(np.atleast_2d(params))
+        refs, s, r = self.caps
+        return _rk().render_capsules(stack[0], refs, s, r, np.asarray(camera.K, dtype=np.float64),
+                                     np.asarray(camera.R, dtype=np.float64), np.asarray(camera.t, dtype=np.float64),
+                                     np.asarray(camera.dist, dtype=np.float64), int(camera.width), int(camera.height))
+

@@ -1,0 +1,139 @@
+"""The silhouette refinement moves a wrong limb back to where the masks say it is, and is off when off."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_closing
+
+from models.body.skeleton import BONE_INDEX, H36M_NAMES, skin
+from models.fit.refine import Refiner, capsule_table, prepare_views
+from models.fit.skeleton_fit import FREE_BONES, N_PARAMS, PART_MATRIX, FitResult, SkeletonFitter, SkeletonPrior
+from models.hull.camera import intrinsics, look_at
+
+
+@pytest.fixture(scope="module")
+def prior(body_model):
+    return SkeletonPrior.from_body(body_model)
+
+
+def _params(prior, arm_deg: float = 0.0) -> np.ndarray:
+    """Rest pose standing at the origin, the left arm rotated arm_deg about the forward axis (into the torso)."""
+    p = np.zeros(N_PARAMS)
+    p[:3] = prior.mean_heads[0]
+    k = FREE_BONES.index("LeftArm")
+    p[6 + 3 * k: 9 + 3 * k] = np.radians(arm_deg) * np.array([0.0, 1.0, 0.0])
+    return p
+
+
+def _cameras(n: int = 4):
+    K = intrinsics(260.0, 240, 200)
+    return [look_at((3.5 * np.cos(a), 3.5 * np.sin(a), 1.2), (0.0, 0.0, 0.9), K=K, size=(240, 200), name=f"C{i}")
+            for i, a in enumerate(np.radians(30.0) + np.arange(n) * 2 * np.pi / n)]
+
+
+def _masks(body, fitter, params, cameras):
+    """Masks of the skinned mesh: vertices and face centroids projected, small holes closed."""
+    _, _, rot = fitter.pose(params)
+    v = skin(body.vertices(), fitter.rest_heads, body.weights_idx, body.weights_val, rot[0], params[:3])
+    pts = np.concatenate([v, v[body.faces].mean(axis=1)])
+    out = []
+    for cam in cameras:
+        uv = np.floor(cam.project(pts) + 0.5).astype(int)
+        m = np.zeros((cam.height, cam.width), dtype=bool)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        m[uv[ok, 1], uv[ok, 0]] = True
+        out.append(binary_closing(m, iterations=1))
+    return out
+
+
+def _fit_result(fitter, params) -> FitResult:
+    _, stack, rot = fitter.pose(params)
+    from models.fit.skeleton_fit import H36M_REFS
+
+    n = len(BONE_INDEX)
+    return FitResult(rot[0], params[:3].copy(), stack[0, :n], stack[0, n:], stack[0, H36M_REFS], params.copy())
+
+
+def test_capsules_cover_the_rest_body(prior, body_model):
+    """The capsule proxy and the mesh it stands for agree in every view (IoU of their projections)."""
+    fitter = SkeletonFitter(prior)
+    p = _params(prior)
+    cams = _cameras()
+    ref = Refiner(fitter)
+    assert capsule_table(prior)[0].shape == (17, 4)
+    for m, cam in zip(_masks(body_model, fitter, p, cams), cams, strict=True):
+        caps = ref.render(p, cam)
+        iou = (caps & m).sum() / (caps | m).sum()
+        assert iou > 0.7, (cam.name, iou)
+
+
+def test_an_arm_folded_into_the_torso_moves_back(prior, body_model):
+    """Start 40 degrees off (the left arm pressed into the torso), with part evidence that agrees with the
+    wrong pose: the masks alone pull the arm back, elbow and wrist within 5 / 8 cm of the truth (from
+    17 / 28 cm), and the silhouette residual falls below 2 % of its start."""
+    fitter = SkeletonFitter(prior)
+    truth, wrong = _params(prior), _params(prior, 40.0)
+    cams = _cameras()
+    views = prepare_views(_masks(body_model, fitter, truth, cams), cams)
+    ref = Refiner(fitter)
+    start = _fit_result(fitter, wrong)
+    centres = PART_MATRIX @ fitter.pose(wrong)[1][0]
+    out = ref.refine(start, centres, np.ones(len(centres)), views)
+    true_joints = _fit_result(fitter, truth).joints
+    err0 = np.linalg.norm(start.joints - true_joints, axis=1)
+    err1 = np.linalg.norm(out.joints - true_joints, axis=1)
+    elbow, wrist = H36M_NAMES.index("left_elbow"), H36M_NAMES.index("left_wrist")
+    assert err0[elbow] > 0.15 and err0[wrist] > 0.25
+    assert err1[elbow] < 0.05 and err1[wrist] < 0.08, err1[[elbow, wrist]]
+    assert err1.mean() < 0.02
+    assert ref.silhouette_cost(out.params, views) < 0.02 * ref.silhouette_cost(wrong, views)
+
+
+def test_a_right_pose_stays(prior, body_model):
+    """Started at the truth, the refinement stays there (joints within 1.5 cm)."""
+    fitter = SkeletonFitter(prior)
+    truth = _params(prior)
+    cams = _cameras()
+    views = prepare_views(_masks(body_model, fitter, truth, cams), cams)
+    start = _fit_result(fitter, truth)
+    out = Refiner(fitter).refine(start, PART_MATRIX @ fitter.pose(truth)[1][0], np.ones(31), views)
+    assert np.linalg.norm(out.joints - start.joints, axis=1).max() < 0.015
+
+
+class _UniformParts:
+    def predict_proba(self, sc):
+        return np.full((len(sc), 31), 1.0 / 31)
+
+
+def test_the_setting_turns_the_stage_on_and_off(prior, body_model):
+    """Off (the default, or no masks given): exactly the skeleton fit; on: the fit's joints are kept as
+    joints_fit and the result is the refined pose."""
+    from dataclasses import replace
+
+    from models.hull.carve import carve
+    from models.pose.estimator import PoseEstimator, PoseSettings, SettingsError
+
+    fitter = SkeletonFitter(prior)
+    cams = _cameras()
+    masks = _masks(body_model, fitter, _params(prior), cams)
+    hull = carve(masks, cams, leaf_size=0.03)
+    off = PoseSettings(voxel_size=0.03)
+    assert off.refine is False and PoseSettings.from_dict({}).refine is False
+    results = {}
+    for name, settings, with_masks in (("off", off, True), ("no_masks", replace(off, refine=True), False),
+                                       ("on", replace(off, refine=True), True)):
+        est = PoseEstimator(None, _UniformParts(), prior, runtime=settings)
+        kw = {"silhouettes": masks, "cameras": cams} if with_masks else {}
+        results[name] = est.estimate_hull(hull, orientation=np.zeros(3), **kw)
+    base = results["off"]
+    assert not base.refined and base.timings["refine"] < 1e-3
+    np.testing.assert_array_equal(base.joints, base.joints_fit)
+    np.testing.assert_array_equal(results["no_masks"].joints, base.joints)
+    on = results["on"]
+    assert on.refined and "joints_skeleton_fit" in on.to_dict()
+    np.testing.assert_array_equal(on.joints_fit, base.joints)
+    assert np.abs(on.joints - base.joints).max() > 1e-4
+    assert PoseSettings.from_dict(replace(off, refine=True, refine_iterations=3).to_dict()).refine_iterations == 3
+    with pytest.raises(SettingsError, match="field 'refine'"):
+        PoseSettings.from_dict({"refine": "yes"})
