@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from models.errors import RigError
-from models.store.files import write_json_atomic
+from models.store.files import DuplicateKeyError, unique_keys, write_json_atomic
 
 RIG_FORMAT = "hullforge-rig/1"
 
@@ -261,19 +261,6 @@ def save_rig(path, cameras: list[Camera]) -> Path:
     return path
 
 
-class _DuplicateKey(Exception):
-    pass
-
-
-def _unique_keys(pairs: list) -> dict:
-    """``json.loads`` hook: a key given twice (a hand edit pasted in) is an error, not "the last one wins"."""
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _DuplicateKey(k)
-        out[k] = v
-    return out
-
 
 def load_rig(path: str | os.PathLike) -> list[Camera]:
     """Read a hullforge-rig/1 JSON file; errors (:class:`RigError`) name the file, the camera and the field.
@@ -290,8 +277,8 @@ def load_rig(path: str | os.PathLike) -> list[Camera]:
     if len(data) > MAX_RIG_BYTES:
         raise RigError(f"rig file {path}: {len(data)} bytes; expected at most {MAX_RIG_BYTES}")
     try:
-        doc = json.loads(data.decode("utf-8-sig"), object_pairs_hook=_unique_keys)
-    except _DuplicateKey as exc:
+        doc = json.loads(data.decode("utf-8-sig"), object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
         raise RigError(f"rig file {path}: field {exc.args[0]!r} appears twice in one object; expected it once "
                        "(JSON keeps only the last silently)") from None
     except UnicodeDecodeError:

@@ -40,7 +40,7 @@ from pathlib import Path
 from models.errors import HullforgeError
 from models.offline.folder_lock import FolderLockedError, folder_lock
 from models.store import artifacts
-from models.store.files import check_outputs, sha256_file, write_json_atomic
+from models.store.files import DuplicateKeyError, check_outputs, sha256_file, unique_keys, write_json_atomic
 
 __all__ = ["BundleError", "MANIFEST", "FORMAT", "MAX_TOTAL_BYTES", "pack", "unpack", "read_manifest", "recover"]
 
@@ -188,8 +188,8 @@ def read_manifest(tf: tarfile.TarFile, where: Path) -> dict:
     if m.size > _MAX_MANIFEST:
         raise BundleError(f"{where}: {MANIFEST} is {m.size} bytes")
     try:
-        manifest = json.loads(tf.extractfile(m).read().decode("utf-8"), object_pairs_hook=_unique_keys)
-    except _DuplicateKey as exc:
+        manifest = json.loads(tf.extractfile(m).read().decode("utf-8"), object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
         raise BundleError(f"{where}: {MANIFEST}: field {exc.args[0]!r} appears twice in one object") from None
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise BundleError(f"{where}: {MANIFEST} is not JSON ({exc})") from None
@@ -213,18 +213,6 @@ def read_manifest(tf: tarfile.TarFile, where: Path) -> dict:
                               f"files to sizes in [0, {MAX_TOTAL_BYTES}]")
     return manifest
 
-
-class _DuplicateKey(Exception):
-    pass
-
-
-def _unique_keys(pairs: list) -> dict:
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _DuplicateKey(k)
-        out[k] = v
-    return out
 
 
 def _copy_member(tf, m, dest: Path) -> str:

@@ -19,7 +19,7 @@ from typing import Any
 from models.errors import HullforgeError
 
 __all__ = ["default_mode", "set_default_mode", "sha256_file", "write_json_atomic", "write_bytes_atomic",
-           "check_outputs"]
+           "check_outputs", "DuplicateKeyError", "unique_keys"]
 
 _CHUNK = 1 << 20
 
@@ -113,3 +113,18 @@ def check_outputs(outputs: dict, inputs) -> None:
             if same(out, prev):
                 raise HullforgeError(f"{flag} {out}: the same file as {other}; choose two output paths")
         seen.append((flag, out))
+
+
+class DuplicateKeyError(HullforgeError):
+    """A JSON object names one key twice; ``args[0]`` is the key. Callers turn it into their file's error."""
+
+
+def unique_keys(pairs: list) -> dict:
+    """``json.loads`` object hook: a key given twice (a hand edit pasted in) is an error, not "the last one
+    wins" as JSON parsers do silently."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise DuplicateKeyError(k)
+        out[k] = v
+    return out
