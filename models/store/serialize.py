@@ -502,9 +502,14 @@ def _check_forest(obj) -> None:
     from sklearn.tree import DecisionTreeClassifier
 
     trees = expect_type(obj.estimators_, "estimators_", list)
+    for name in ("estimator", "estimator_"):                 # templates scikit-learn asks for its tags
+        if hasattr(obj, name):
+            expect_type(getattr(obj, name), name, DecisionTreeClassifier)
     if not trees:
         raise ValueError("estimators_: no trees")
     d = expect_int(obj.n_features_in_, "n_features_in_", 1)
+    if expect_int(obj.n_estimators, "n_estimators", 1) != len(trees):
+        raise ValueError(f"n_estimators: {obj.n_estimators}, estimators_ holds {len(trees)} trees")
     expect_int(obj.n_outputs_, "n_outputs_", 1, 1)
     n_classes = expect_int(obj.n_classes_, "n_classes_", 1)
     classes = expect_array(obj.classes_, "classes_", (n_classes,), "iuf")
@@ -545,6 +550,10 @@ def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
                      "a file")
         if hasattr(cls, key):
             _fail(r, f"{at}.{key}: would shadow {cls.__name__}.{key}")
+    params = cls._get_param_names() if hasattr(cls, "_get_param_names") else ()
+    missing = [k for k in params if k not in state]      # scikit-learn reads every one (tags, repr, get_params)
+    if missing:
+        _fail(r, f"{at}.{missing[0]}: missing (a parameter of {cls.__name__})")
     obj = cls.__new__(cls)
     obj.__dict__.update(state)
     check = _CHECKS.get(name) or getattr(cls, "_check_loaded", None)

@@ -157,7 +157,7 @@ def _tree_classes_31(state, arrays):
 
 def _non_tree(state, arrays):
     _forest(state)["estimators_"][0] = {"$object": "sklearn.preprocessing.StandardScaler",
-                                        "state": {"$dict": {"with_mean": True}}}
+                                        "state": {"$dict": {"with_mean": True, "with_std": True, "copy": True}}}
 
 
 def _two_parents(state, arrays):
