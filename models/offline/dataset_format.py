@@ -586,15 +586,17 @@ def _frame_centres(h: h5py.File, f: int, off, origin, vs: float) -> np.ndarray:
     return origin[f] + (ijk.astype(np.float64) + 0.5) * vs
 
 
+def _frame_inputs(h) -> tuple:
+    """What recomputing a version-2 shard's shape contexts needs: (descriptor config, voxel offsets, grid
+    origins, roots, orientations, sample indices, voxel size)."""
+    return (descriptor_config(h), read(h, "frames/voxel_offset"), read(h, "frames/grid_origin").astype(np.float64),
+            read(h, "frames/root"), read(h, "frames/orientation"), read(h, "samples/index"),
+            float(h.attrs["voxel_size"]))
+
+
 def compute_shape_contexts(h: h5py.File) -> np.ndarray:
     """(F, S, D) float16 shape contexts of a version-2 shard, from its voxels, samples, root and yaw."""
-    cfg = descriptor_config(h)
-    off = read(h, "frames/voxel_offset")
-    origin = read(h, "frames/grid_origin").astype(np.float64)
-    root = read(h, "frames/root")
-    ori = read(h, "frames/orientation")
-    index = read(h, "samples/index")
-    vs = float(h.attrs["voxel_size"])
+    cfg, off, origin, root, ori, index, vs = _frame_inputs(h)
     out = np.empty(index.shape + (cfg.sc_dim,), dtype=np.float16)
     for f in range(len(index)):
         out[f] = _frame_shape_context(cfg, _frame_centres(h, f, off, origin, vs), index[f], root[f], ori[f])
@@ -691,13 +693,7 @@ def check_cached_rows(h: h5py.File, a: np.ndarray, sel: np.ndarray | None = None
     from models.descriptors.shape_context import shape_context
 
     rng = np.random.default_rng(int.from_bytes(os.urandom(16), "little")) if rng is None else rng
-    cfg = descriptor_config(h)
-    off = read(h, "frames/voxel_offset")
-    origin = read(h, "frames/grid_origin").astype(np.float64)
-    root = read(h, "frames/root")
-    ori = read(h, "frames/orientation")
-    index = read(h, "samples/index")
-    vs = float(h.attrs["voxel_size"])
+    cfg, off, origin, root, ori, index, vs = _frame_inputs(h)
     if a.shape[0] != len(index) or (sel is not None and sel.shape != a.shape[:2]):
         return f"holds {a.shape[0]} frames, the shard {len(index)}"
     k = a.shape[1]
