@@ -74,6 +74,31 @@ def _paint_disks(shape, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     return out
 
 
+def _gaussian_weights(sigma: float) -> np.ndarray:
+    """scipy's own kernel for ``gaussian_filter(..., sigma)`` (truncate 4): a unit impulse smoothed by it,
+    which is exact (every other term of each sum is a zero)."""
+    r = int(4.0 * float(sigma) + 0.5)
+    impulse = np.zeros(4 * r + 3)
+    impulse[2 * r + 1] = 1.0
+    return ndimage.gaussian_filter1d(impulse, sigma, mode="constant")[r + 1:3 * r + 2][::-1].copy()
+
+
+def _smooth(x: np.ndarray, sigma: float, reference: bool = False) -> np.ndarray:
+    """``ndimage.gaussian_filter(x, sigma, mode="reflect")`` of a (H, W) float64 image, bit for bit; compiled
+    (``_noise_kernels``) unless ``reference`` or the kernel does not fit the image."""
+    w = _gaussian_weights(sigma)
+    if reference or len(w) // 2 >= min(x.shape) or not np.array_equal(w, w[::-1]):
+        return ndimage.gaussian_filter(x, sigma, mode="reflect")
+    from datagen.frame._noise_kernels import correlate_axis0
+
+    rows = np.empty_like(x)
+    correlate_axis0(x, w, rows)
+    cols = np.ascontiguousarray(rows.T)
+    out = np.empty_like(cols)
+    correlate_axis0(cols, w, out)
+    return np.ascontiguousarray(out.T)  # C order: field.std() sums in memory order, as on scipy's output
+
+
 def _jitter(m: np.ndarray, field: np.ndarray) -> np.ndarray:
     """sdf + field > 0 (sdf: signed distance to the boundary, > 0 inside), the distance transforms taken
     on the mask's bounding box grown by max|field| + 2 px only, which is exact: inside pixels' nearest
@@ -124,9 +149,9 @@ def _edge_pixels(m: np.ndarray) -> np.ndarray:
 
 
 def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, reference: bool = False) -> np.ndarray:
-    """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified. ``reference``: the
-    jitter's distance transforms and the hole / blob pixel scans on the whole image (same result; the
-    benchmark's and the tests' comparison path)."""
+    """Noisy copy of ``mask`` ((H, W) bool) under ``cfg``; the input is not modified. ``reference``: scipy's
+    Gaussian filter, the jitter's distance transforms and the hole / blob pixel scans on the whole image
+    (same result; the benchmark's and the tests' comparison path)."""
     m = np.array(mask, dtype=bool)  # a copy: the in-place steps below must not touch the input
     if m.ndim != 2:
         raise ValueError(f"apply_noise: mask must be (H, W), got {m.shape}")
@@ -140,7 +165,7 @@ def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, re
     if cfg.jitter_px > 0:
         # Signed distance to the boundary (px, > 0 inside) plus a smooth random field, thresholded at 0:
         # the boundary moves by the field's value, locally coherent over ~jitter_scale_px.
-        field = ndimage.gaussian_filter(rng.standard_normal(m.shape), cfg.jitter_scale_px, mode="reflect")
+        field = _smooth(rng.standard_normal(m.shape), cfg.jitter_scale_px, reference)
         std = field.std()
         if std > 0:
             field *= cfg.jitter_px / std

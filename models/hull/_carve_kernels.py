@@ -40,15 +40,21 @@ def _to_pixels(x, y, K, dist, has_dist):
 def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
     """Octree cube tests of ``carve._cube_states`` over every view: (undecided, full in all views) (M,).
 
-    A cube leaves the views' loop as soon as one view finds its footprint empty (carved). Per view: the 8
+    A cube leaves the views' loop as soon as one view finds its footprint empty (carved). Cubes come in
+    runs of neighbours (a parent's 8 children are consecutive), so the loop starts at the view that carved
+    the last carved cube; the answer does not depend on the order the views are tried in. Per view: the 8
     corners in camera space, footprint = pixel bounding box of their projections widened to every pixel
     touched, silhouette pixel count from the view's summed-area table (``tables[c]``, (H+1, W+1))."""
     M = lo_w.shape[0]
     C = Rs.shape[0]
     undecided = np.ones(M, dtype=np.bool_)
     full_all = np.ones(M, dtype=np.bool_)
+    first = 0
     for m in range(M):
-        for c in range(C):
+        for cc in range(C):
+            c = first + cc
+            if c >= C:
+                c -= C
             R = Rs[c]
             W, H = sizes[c, 0], sizes[c, 1]
             bx = lo_w[m, 0] * R[0, 0] + lo_w[m, 1] * R[0, 1] + lo_w[m, 2] * R[0, 2] + ts[c, 0]
@@ -86,6 +92,7 @@ def cube_states(lo_w, ext, Rs, ts, Ks, dists, has_dist, sizes, tables):
             if empty:
                 undecided[m] = False
                 full_all[m] = False
+                first = c
                 break
             if not full:
                 full_all[m] = False

@@ -46,6 +46,22 @@ def test_boxed_pixel_scans_equal_whole_image(centre):
     assert _argwhere_boxed(empty).shape == _edge_pixels(empty).shape == (0, 2)
 
 
+@pytest.mark.parametrize("shape", [(240, 320), (768, 1024), (13, 9), (40, 25), (5, 60)])
+def test_compiled_smoothing_equals_scipy_bit_for_bit(shape):
+    """The jitter field's compiled Gaussian gives scipy's numbers exactly (so its std and every threshold
+    after it are unchanged), C-ordered; kernels as wide as the image fall back to scipy."""
+    from scipy import ndimage
+
+    from datagen.frame.noise import _smooth
+
+    x = np.random.default_rng(shape[0]).standard_normal(shape)
+    for sigma in (0.7, 3.0, 4.0, 9.0):
+        got, want = _smooth(x, sigma), ndimage.gaussian_filter(x, sigma, mode="reflect")
+        assert got.flags.c_contiguous and got.dtype == np.float64
+        assert np.array_equal(got, want), (shape, sigma, np.abs(got - want).max())
+        assert got.std() == want.std()
+
+
 def test_noise_fast_path_equals_reference():
     """Every effect at once, many seeds and places: the cropped paths draw the same numbers from the rng
     and give the same masks as the whole-image reference."""

@@ -1,0 +1,38 @@
+"""Compiled Gaussian smoothing of the silhouette jitter field (``datagen.frame.noise``): the numbers of
+``scipy.ndimage.gaussian_filter(x, sigma, mode="reflect")`` to the last bit, ~2.5x faster on 320 x 240.
+
+scipy correlates each line with the symmetric kernel w (radius r) as ``x[i] * w[r] + sum over j = r..1 of
+(x[i - j] + x[i + j]) * w[r - j]``, the line extended by mirroring (``d c b a | a b c d | d c b a``),
+axis 0 first, then axis 1. The kernels do the same sums in the same order, rows at a time so the
+compiler vectorises across the pixels of a row (never within one pixel's sum); axis 1 runs as axis 0 on
+the transposed image. ``noise._smooth`` falls back to scipy when the kernel is not symmetric or the
+radius reaches the image size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from models._jit import njit
+
+
+@njit(cache=True)
+def correlate_axis0(x, w, out):
+    """out = x correlated along axis 0 with the symmetric kernel w (2r + 1,), mirror-extended; r < H."""
+    H, W = x.shape
+    r = (w.shape[0] - 1) // 2
+    ext = np.empty((H + 2 * r, W))
+    for i in range(H + 2 * r):
+        s = i - r
+        if s < 0:
+            s = -s - 1
+        elif s >= H:
+            s = 2 * H - s - 1
+        ext[i] = x[s]
+    for i in range(H):
+        for c in range(W):
+            out[i, c] = ext[i + r, c] * w[r]
+        for j in range(-r, 0):
+            wj = w[r + j]
+            for c in range(W):
+                out[i, c] += (ext[i + r + j, c] + ext[i + r - j, c]) * wj
