@@ -39,7 +39,8 @@ from models.body.rotations import yaw_matrix
 from models.errors import HullforgeError
 from models.fit.meanshift import fit_min_prob, mean_shift
 from models.hull.voxels import VoxelGrid
-from models.offline.dataset_format import FRAME_FIELDS, read, shape_contexts, shard_cameras, unpack_masks
+from models.offline.dataset_format import FRAME_FIELDS, read, shard_cameras, unpack_masks
+from models.offline.shape_context_cache import shape_contexts
 from models.pose.estimator import RUNTIME_ARTIFACT, PoseEstimator, PoseSettings
 from models.pose.smoothing import jitter
 from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S

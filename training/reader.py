@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from models.offline import dataset_format as fmt
+from models.offline import shape_context_cache as sc_cache
 from models.offline.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
 from models.progress import progress
 from models.store.files import sha256_file
@@ -223,7 +224,7 @@ def _prepare(ds: Dataset, split: str, ti: int, task: dict, fields, sample_select
                                                       and _full_cache(ds, task, h).is_file()):
                     sels = None
             if sels is None:
-                shard.sc_all = fmt.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
+                shard.sc_all = sc_cache.shape_contexts(h, ds.root, task, cache=ds.sc_cache)
             else:
                 shard.sc_sel = _selected_contexts(ds, h, task, sels, pool)
         return shard
@@ -270,7 +271,7 @@ def _emit(shard: _Shard, fields, sample_select) -> Iterator[dict]:
 
 
 def _full_cache(ds: Dataset, task: dict, h) -> Path:
-    return fmt.cache_path(ds.root, task, h)
+    return sc_cache.cache_path(ds.root, task, h)
 
 
 #: workers -> the pool of an enclosing `shared_workers`
@@ -315,11 +316,11 @@ def _selected_contexts(ds: Dataset, h, task: dict, sels: list, pool):
     if ds.sc_cache and task.get("sha256"):
         full = _full_cache(ds, task, h)
         digest = hashlib.sha256(sel.tobytes()).hexdigest()[:16]
-        path = full.with_name(full.name.replace(fmt.CACHE_SUFFIX, f"-rows-{digest}{fmt.CACHE_SUFFIX}"))
-        bind = fmt.cache_binding(task, h, sel)
-        a = fmt.read_cached_array(path, shape, bind, sel)
+        path = full.with_name(full.name.replace(sc_cache.CACHE_SUFFIX, f"-rows-{digest}{sc_cache.CACHE_SUFFIX}"))
+        bind = sc_cache.cache_binding(task, h, sel)
+        a = sc_cache.read_cached_array(path, shape, bind, sel)
         if a is not None:
-            bad = fmt.check_cached_rows(h, a, sel)
+            bad = sc_cache.check_cached_rows(h, a, sel)
             if bad is None:
                 return a
             log.warning("%s: cache %s; recomputing it", path, bad)
@@ -344,7 +345,7 @@ def _shard_rows(job) -> np.ndarray:
     frames, cfg, shape, path, bind, sel = job
     a = np.stack([_frame_rows((*f[:4], cfg)) for f in frames]) if frames else np.empty(shape, np.float16)
     if path is not None:
-        fmt.write_cached_array(path, a, bind, sel)
+        sc_cache.write_cached_array(path, a, bind, sel)
     return a
 
 

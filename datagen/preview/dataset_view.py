@@ -20,6 +20,7 @@ from datagen.dataset import manifest as mf
 from datagen.dataset.config import world_summary, world_text
 from models.body.parts import N_PARTS, PARTS, palette
 from models.offline import dataset_format as fmt
+from models.offline import shape_context_cache as sc_cache
 
 
 def _folder(path) -> Path:
@@ -53,7 +54,7 @@ def check_shards(folder, man: dict, verify: str = "full") -> list[str]:
             fmt.verify_shard(folder, t, verify)
         except fmt.ShardError as exc:
             problems.append(str(exc))
-    return problems or fmt.check_caches(folder, man, verify)
+    return problems or sc_cache.check_caches(folder, man, verify)
 
 
 def inspect_dataset(path, verify: str = "full") -> dict:

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from models.offline import shape_context_cache as sc_cache
 from tests.dataset_fixture import write_dataset
 from training.reader import DatasetError, iter_frames, load_split, open_dataset, parse_bytes
 
@@ -167,7 +168,6 @@ def test_fast_mode_skips_hashing_only_for_a_matching_old_record(dataset, tmp_pat
     import os
 
     from models.offline import dataset_format as fmt
-
     good, m = _copy(dataset, tmp_path, "good")
     ds = open_dataset(good, verify="fast")
     ds.verify_all()
@@ -287,12 +287,12 @@ def test_v2_contexts_are_computed_from_the_voxels_and_cached(dataset_v2, monkeyp
     np.testing.assert_array_equal(recs[1]["shape_context"], expect)
     assert recs[1]["shape_context"].shape == (80, 1600)
     np.testing.assert_allclose(recs[1]["shape_context"].astype(np.float64).sum(axis=1), 1.0, atol=1e-2)
-    cached = sorted((dataset_v2 / fmt.CACHE_DIR / "shape_context").glob("*" + fmt.CACHE_SUFFIX))
+    cached = sorted((dataset_v2 / fmt.CACHE_DIR / "shape_context").glob("*" + sc_cache.CACHE_SUFFIX))
     assert len(cached) == len(ds.tasks("train")) and cached[0].name.split("-")[0] in {
         t["sha256"] for t in ds.tasks("train")}
     calls = []
-    real = fmt.compute_shape_contexts
-    monkeypatch.setattr(fmt, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
+    real = sc_cache.compute_shape_contexts
+    monkeypatch.setattr(sc_cache, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
     a = load_split(ds, "train", ("shape_context", "label"))
     assert calls == []  # all from the cache
     # a damaged cache entry is recomputed, never used
@@ -326,8 +326,8 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
     ds_dir = tmp_path / "ds"
     shutil.copytree(dataset_v2, ds_dir, ignore=shutil.ignore_patterns(fmt.CACHE_DIR))
     calls = []
-    real = fmt.compute_shape_contexts
-    monkeypatch.setattr(fmt, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
+    real = sc_cache.compute_shape_contexts
+    monkeypatch.setattr(sc_cache, "compute_shape_contexts", lambda h: calls.append(h.filename) or real(h))
     fields = ("shape_context", "label")
 
     def kw(seed=5):
@@ -340,7 +340,7 @@ def test_v2_selected_rows_equal_the_full_contexts_and_are_cached(dataset_v2, tmp
     assert calls == [] and a["voxels_per_frame"] == 17
     np.testing.assert_array_equal(a["shape_context"], full["shape_context"])
     np.testing.assert_array_equal(a["label"], full["label"])
-    cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*" + fmt.CACHE_SUFFIX))
+    cached = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*-rows-*" + sc_cache.CACHE_SUFFIX))
     assert len(cached) == len(open_dataset(ds_dir).tasks("train"))
     monkeypatch.setattr("training.reader._frame_rows", lambda job: pytest.fail("recomputed"))
     b = load_split(ds_dir, "train", fields, **kw())   # from the rows cache

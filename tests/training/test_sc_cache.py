@@ -12,6 +12,7 @@ import pytest
 from datagen.preview.dataset_view import inspect_dataset
 from hullforge.cli import main
 from models.offline import dataset_format as fmt
+from models.offline import shape_context_cache as sc_cache
 from tests.dataset_fixture import write_dataset
 from training.reader import load_split, open_dataset
 
@@ -33,21 +34,21 @@ def _fresh(dataset_v2, tmp_path, name="ds"):
 
 def _forge(path, shift=1):
     """What a forger with write access does: roll every frame's rows by one sample, rewrite the digest."""
-    digest, payload, a, sel = fmt._read_cache(path, 1 << 30)
+    digest, payload, a, sel = sc_cache._read_cache(path, 1 << 30)
     sha = path.name.split("-")[0]
     task = {"sha256": sha}
     # the binding is public: the shard's sha256 and settings (read from the shard), the selection
     ds = open_dataset(path.parents[2])
     t = next(t for t in ds.manifest["tasks"] if t["sha256"] == sha)
     with ds.open_shard(t, t["split"]) as h:
-        bind = fmt.cache_binding(task, h, sel)
+        bind = sc_cache.cache_binding(task, h, sel)
     assert hashlib.sha256(bind + payload).digest() == digest   # the forger reproduces the binding
-    fmt.write_cached_array(path, np.roll(a, shift, axis=1), bind, sel)
+    sc_cache.write_cached_array(path, np.roll(a, shift, axis=1), bind, sel)
     return path
 
 
 def _entries(ds_dir, rows: bool):
-    got = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*" + fmt.CACHE_SUFFIX))
+    got = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*" + sc_cache.CACHE_SUFFIX))
     return [p for p in got if ("-rows-" in p.name) == rows]
 
 
@@ -107,14 +108,14 @@ def test_one_forged_frame_is_caught_by_the_sampled_rows(dataset_v2, tmp_path):
     ds_dir = _fresh(dataset_v2, tmp_path)
     load_split(ds_dir, "train", FIELDS)
     p = _entries(ds_dir, rows=False)[0]
-    digest, payload, a, sel = fmt._read_cache(p, 1 << 30)
+    digest, payload, a, sel = sc_cache._read_cache(p, 1 << 30)
     ds = open_dataset(ds_dir)
     t = next(t for t in ds.manifest["tasks"] if t["sha256"] == p.name.split("-")[0])
     with ds.open_shard(t, t["split"]) as h:
-        assert fmt.check_cached_rows(h, a) is None
+        assert sc_cache.check_cached_rows(h, a) is None
         forged = a.copy()
         forged[2] = np.roll(forged[2], 1, axis=0)
-        assert fmt.check_cached_rows(h, forged).startswith("frame 2 row ")
+        assert sc_cache.check_cached_rows(h, forged).startswith("frame 2 row ")
 
 
 def _train(ds_dir, art):
@@ -131,7 +132,7 @@ def _train(ds_dir, art):
 def test_training_gives_the_same_model_with_forged_valid_or_no_caches(tmp_path):
     ds_dir = write_dataset(tmp_path / "ds", frames_per_task=4, n_samples=60, noise=12.0, stored_contexts=False)
     cold = _train(ds_dir, tmp_path / "cold")             # no cache yet: computes and writes them
-    entries = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*" + fmt.CACHE_SUFFIX))
+    entries = sorted((ds_dir / fmt.CACHE_DIR / "shape_context").glob("*" + sc_cache.CACHE_SUFFIX))
     assert entries
     warm = _train(ds_dir, tmp_path / "warm")             # valid caches
     for p in entries:

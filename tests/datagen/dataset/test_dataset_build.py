@@ -75,7 +75,7 @@ def test_build_contents(reference, tiny_config):
     from models.body.parts import N_PARTS
     from models.hull.camera import load_rig
     from models.offline import dataset_format as fmt
-
+    from models.offline import shape_context_cache as sc_cache
     man = mf.read_manifest(reference)
     cfg = load_config(tiny_config)
     assert man["complete"] and man["id"] == cfg.dataset_id and man["config_sha256"] == cfg.sha256()
@@ -95,7 +95,7 @@ def test_build_contents(reference, tiny_config):
         assert f["voxels/label"][:].max() < N_PARTS
     with fmt.open_shard(reference, man["tasks"][0]) as h:
         assert h.attrs["format"] == fmt.SHARD_FORMAT
-        sc = fmt.shape_contexts(h).astype(np.float64)
+        sc = sc_cache.shape_contexts(h).astype(np.float64)
         assert sc.shape == (man["tasks"][0]["n_frames"], 200, 1600)
         assert np.allclose(sc.sum(axis=2), 1.0, atol=2e-2)
     with fmt.open_merged(reference, man) as f:

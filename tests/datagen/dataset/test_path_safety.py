@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from models.offline import shape_context_cache as sc_cache
 from training.report import report_dir
 
 
@@ -83,15 +84,15 @@ def test_a_shape_context_cache_folder_linked_out_of_the_dataset_is_refused(tmp_p
     root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, stored_contexts=False)
     task = json.loads((root / fmt.MANIFEST).read_text())["tasks"][0]
     with fmt.open_shard(root, task) as h:
-        a = fmt.shape_contexts(h, root, task)                   # written to <root>/.cache
+        a = sc_cache.shape_contexts(h, root, task)                   # written to <root>/.cache
         assert list((root / fmt.CACHE_DIR / "shape_context").iterdir())
         (tmp_path / "outside").mkdir()
         __import__("shutil").rmtree(root / fmt.CACHE_DIR)
         os.symlink(tmp_path / "outside", root / fmt.CACHE_DIR)
         with pytest.raises(fmt.DatasetError, match="shape-context cache: .* resolves outside"):
-            fmt.shape_contexts(h, root, task)
+            sc_cache.shape_contexts(h, root, task)
         assert not list((tmp_path / "outside").iterdir())
-        assert (fmt.shape_contexts(h, root, task, cache=False) == a).all()
+        assert (sc_cache.shape_contexts(h, root, task, cache=False) == a).all()
 
 
 def test_build_into_a_folder_of_ones_own_files_is_refused_before_replacing_any(tmp_path):

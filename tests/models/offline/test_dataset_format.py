@@ -11,6 +11,7 @@ import pytest
 from datagen.dataset.shards import shard_bytes
 from models.descriptors.shape_context import DescriptorConfig, sample_voxels, shape_context
 from models.offline import dataset_format as fmt
+from models.offline import shape_context_cache as sc_cache
 
 META = {"key": "s000_walk_f0000-0004", "subject": 0, "sequence": "walk", "split": "train", "seed": 7,
         "config_sha256": "a" * 64}
@@ -55,7 +56,7 @@ def test_v2_recomputes_what_v1_stored():
             h5py.File(h5py.h5f.open_file_image(shard_bytes(frames, META, 0.03, descriptors=cfg.to_dict())),
                       "r") as h2:
         assert h1.attrs["format"] == fmt.SHARD_FORMAT_V1 and h2.attrs["format"] == fmt.SHARD_FORMAT
-        a, b = fmt.shape_contexts(h1).astype(np.float64), fmt.shape_contexts(h2).astype(np.float64)
+        a, b = sc_cache.shape_contexts(h1).astype(np.float64), sc_cache.shape_contexts(h2).astype(np.float64)
         assert fmt.sample_dims(h1) == fmt.sample_dims(h2) == (120, 1600)
     assert a.shape == b.shape == (3, 120, 1600)
     moved = np.abs(a - b).sum() / 2 / a.sum()  # fraction of the vote mass in another bin
