@@ -466,3 +466,28 @@ def test_svm_and_orientation_mutations_are_refused_or_predict_finite_numbers(bas
     else:
         a = model.predict(np.random.default_rng(1).random((5, 400)))
         assert a.shape == (5, 3) and np.isfinite(a).all()
+
+
+@pytest.mark.slow
+def test_the_segfault_model_is_a_one_line_error_of_hullforge_evaluate(tiny_trained, tmp_path):
+    """The forged parts_rf that killed ``hullforge evaluate`` with SIGSEGV (kind "svm", every tree 10^9
+    features, the root split on feature 10^8), in a real process: exit 2 and one error line."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import copy_artifacts
+
+    root = copy_artifacts(tiny_trained, tmp_path / "artifacts")
+    latest = sorted((root / "parts_rf").glob("v*"))[-1]
+    shutil.move(latest, tmp_path / "genuine" / "parts_rf" / "v0001")
+    _forge(tmp_path / "genuine", root, SEGV, card_edit=lambda c: c.update(version=latest.name))
+    shutil.move(root / "parts_rf" / "v0001", latest)
+    env = dict(os.environ, HULLFORGE_ARTIFACTS=str(root))
+    r = subprocess.run([sys.executable, "-m", "hullforge", "evaluate", "--dataset", str(tiny_trained.dataset),
+                        "--artifacts", str(root), "--report", str(tmp_path / "report"), "--max-turn", "0"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [line for line in r.stderr.splitlines() if line.startswith("hullforge: error:")]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert f"{latest / 'model.npz'}: PartClassifier.estimator_.estimators_[0].n_features_in_" in lines[0]
