@@ -2,7 +2,9 @@
 paths in the same run, and frames/s over a 100-frame sequence (with and without warm starts).
 
 Paths: ``compiled`` (the default pipeline), ``compiled_no_containment`` (the same without the fit's
-containment stage, ``FitConfig(alpha_hull=0)``: what that stage costs) and the reference. Reference path:
+containment stage, ``FitConfig(alpha_hull=0)``: what that stage costs), ``compiled_refine`` /
+``compiled_no_refine`` (the silhouette refinement, ``PoseSettings.refine``, on / off: stage ``refine``) and
+the reference. Reference path:
 ``PoseEstimator(reference=True)`` (numpy octree carve, numpy float32 shape context, numpy mean-shift,
 scipy's ``least_squares`` over numpy kinematics in the fit) with scikit-learn's own ``predict_proba`` for
 the parts; compiled path: the numba kernels (the fit's solver too: MINPACK's lmder, the same steps) and
@@ -120,7 +122,7 @@ def _run_frames(ests, body, cams, frames, trained: bool, seed: int = 0):
                 oracle.next = probs[1]
                 t1 = time.perf_counter()
                 res = est.estimate_hull(hull, orientation=orientation_angles(R[0]), timings={"carve": tc},
-                                        sample_index=probs[0])
+                                        sample_index=probs[0], silhouettes=masks, cameras=cams)
                 wall = tc + time.perf_counter() - t1
             times.append(dict(res.timings, wall=wall, voxels=len(res.hull)))
             errs.append(float(np.linalg.norm(res.joints - _truth(body, R, root), axis=1).mean()))
@@ -163,25 +165,32 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
             sklearn_parts = copy.copy(base.part_model)
             sklearn_parts._forest = lambda: None  # PartClassifier without the FlatForest: scikit-learn's walk
 
-        def make(reference: bool, warm: bool = False, containment: bool = True):
+        def make(reference: bool, warm: bool = False, containment: bool = True, refine: bool | None = None):
+            from dataclasses import replace
+
             from models.fit.skeleton_fit import FitConfig
+            from models.pose.estimator import PoseSettings
 
             fit = FitConfig() if containment else FitConfig(alpha_hull=0.0)
+            settings = base.settings if trained else PoseSettings()
+            settings = settings if refine is None else replace(settings, refine=refine)
             if trained:
                 e = PoseEstimator(base.orientation_model, sklearn_parts if reference else base.part_model, prior,
-                                  runtime=base.settings, subject_coeffs=zeros, warm_start=warm, reference=reference,
+                                  runtime=settings, subject_coeffs=zeros, warm_start=warm, reference=reference,
                                   fit_config=fit)
                 return e, None
             oracle = _OracleParts()
-            e = PoseEstimator(_NoOrientation(), oracle, prior, subject_coeffs=zeros, warm_start=warm,
+            e = PoseEstimator(_NoOrientation(), oracle, prior, runtime=settings, subject_coeffs=zeros, warm_start=warm,
                               reference=reference, fit_config=fit)
             return e, oracle
 
         cams, frames = _scene(body, n_frames + 1)
         # "compiled_no_containment": the fit without its containment stage (FitConfig.alpha_hull = 0), which
-        # shows what that stage costs
-        names = ("reference", "compiled", "compiled_no_containment")
-        runs = _run_frames([make(True), make(False), make(False, containment=False)], body, cams, frames, trained)
+        # shows what that stage costs; "compiled_refine" / "compiled_no_refine": the silhouette refinement
+        # (PoseSettings.refine) on / off whatever the default, its cost and its joint error
+        names = ("reference", "compiled", "compiled_no_containment", "compiled_refine", "compiled_no_refine")
+        runs = _run_frames([make(True), make(False), make(False, containment=False), make(False, refine=True),
+                            make(False, refine=False)], body, cams, frames, trained)
         paths = {n: (t[1:], e[1:], h[1:], p[1:]) for n, (t, e, h, p) in zip(names, runs, strict=True)}  # 0: warm-up
         same_hulls = all(np.array_equal(a, b) for a, b in zip(paths["reference"][2], paths["compiled"][2],
                                                               strict=True))

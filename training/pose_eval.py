@@ -387,13 +387,17 @@ class _SequenceMotion:
 
 
 def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> np.ndarray:
-    """Append one mode's errors on frame ``fr`` to its (mode, sequence) row; (17,) joint errors after the fit."""
+    """Append one mode's errors on frame ``fr`` to its (mode, sequence) row; (17,) joint errors after the fit
+    (the skeleton fit's; ``refined`` is the final estimate's, the same where the refinement did not run)."""
     gt = fr["joints"]
     eb = np.linalg.norm(res.joints_before - gt, axis=1)
-    ea = np.linalg.norm(res.joints - gt, axis=1)
+    ea = np.linalg.norm((res.joints if res.joints_fit is None else res.joints_fit) - gt, axis=1)
+    er = np.linalg.norm(res.joints - gt, axis=1)
     r = rows[(mode, seq)]
     for key, value in (("before", eb.mean()), ("after", ea.mean()), ("pck_before", np.mean(eb < 0.1)),
-                       ("pck_after", np.mean(ea < 0.1)), ("fit_s", res.timings["fit"]), ("joints", res.joints),
+                       ("pck_after", np.mean(ea < 0.1)), ("refined", er.mean()), ("pck_refined", np.mean(er < 0.1)),
+                       ("was_refined", bool(res.refined)), ("refine_s", res.timings.get("refine", 0.0)),
+                       ("fit_s", res.timings["fit"]), ("joints", res.joints),
                        ("orient_err", _angle_err_deg(res.orientation, fr["orientation"])), ("truth", gt)):
         r[key].append(value)
     col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
@@ -411,6 +415,10 @@ def _table(rows: dict) -> list[dict]:
                       "pck_before": float(np.mean(r["pck_before"])), "pck_after": float(np.mean(r["pck_after"])),
                       "orientation_err_deg": np.mean(r["orient_err"], axis=0).round(2).tolist(),
                       "fit_ms": 1000 * float(np.mean(r["fit_s"])),
+                      # the refinement (PoseSettings.refine; equal to after where it did not run)
+                      "refined_mm": 1000 * float(np.mean(r["refined"])),
+                      "pck_refined": float(np.mean(r["pck_refined"])), "refined_frames": int(np.sum(r["was_refined"])),
+                      "refine_ms": 1000 * float(np.mean(r["refine_s"])),
                       # mean frame-to-frame acceleration of the fitted joints vs the truth's (mm / frame^2)
                       "jitter_mm": 1000 * jitter(np.asarray(r["joints"])),
                       "jitter_true_mm": 1000 * jitter(np.asarray(r["truth"]))})
@@ -441,6 +449,7 @@ def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = N
     from training.reader import iter_frames as reader_frames
 
     labels = reader_frames(ds, split, fields=("label",))
+    rig = None       # the dataset's rig, for shards without their own cameras (the refinement needs them)
     rows: dict = defaultdict(lambda: defaultdict(list))
     col: dict = defaultdict(list)
     pictures: list[str] = []
@@ -465,7 +474,14 @@ def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = N
         col["labels"].append(np.asarray(lab["label"], dtype=np.int64))
         for mode, est, ori in ests.modes(fr, n_seen):
             on_subject = est.subject_coeffs is not None
-            res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"])
+            cams = fr.get("cameras")
+            if fr["masks"] is not None and cams is None and est.settings.refine:
+                from models.hull.camera import load_rig
+
+                rig = load_rig(ds.root / "rig.json") if rig is None and (ds.root / "rig.json").exists() else rig
+                cams = rig
+            views = {"silhouettes": fr["masks"], "cameras": cams} if fr["masks"] is not None and cams else {}
+            res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"], **views)
             ea = _score_frame(rows, col, mode, seq, res, fr)
             if mode != "pred":
                 continue
@@ -495,6 +511,8 @@ def _overall(table: list[dict], mode: str) -> dict | None:
     w = np.array([r["frames"] for r in rs], dtype=float)
     return {"frames": int(w.sum()), "before_mm": float(np.average([r["before_mm"] for r in rs], weights=w)),
             "after_mm": float(np.average([r["after_mm"] for r in rs], weights=w)),
+            "refined_mm": float(np.average([r["refined_mm"] for r in rs], weights=w)),
+            "refined_frames": int(sum(r["refined_frames"] for r in rs)),
             "pck_after": float(np.average([r["pck_after"] for r in rs], weights=w)),
             "jitter_mm": float(np.average([r["jitter_mm"] for r in rs], weights=w)),
             "jitter_true_mm": float(np.average([r["jitter_true_mm"] for r in rs], weights=w))}
@@ -588,6 +606,14 @@ def markdown(ds, table, pictures, runtime: PoseSettings, split: str, extra: dict
         if o:
             lines.append(f"| {mode} | **all** | {o['frames']} | **{o['before_mm']:.1f}** | **{o['after_mm']:.1f}** "
                          f"| | {o['pck_after']:.2f} | | {o['jitter_mm']:.1f} ({o['jitter_true_mm']:.1f}) |")
+    if any(r.get("refined_frames") for r in table):
+        lines += ["", "Refined (silhouette refinement after the skeleton fit, ``PoseSettings.refine``):", "",
+                  "| orientation | sequence | frames refined | after (mm) | refined (mm) | within 0.1 m refined | "
+                  "refine (ms) |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['orientation']} | {r['sequence']} | {r['refined_frames']} | {r['after_mm']:.1f} | "
+                  f"{r['refined_mm']:.1f} | {r['pck_refined']:.2f} | {r['refine_ms']:.1f} |" for r in table]
+        lines += [f"| {mode} | **all** | {o['refined_frames']} | **{o['after_mm']:.1f}** | **{o['refined_mm']:.1f}** "
+                  "| | |" for mode in MODES if (o := _overall(table, mode))]
     lines += ["", "The paper (Table 2, HumanEva-I real silhouettes, trained on 100 synthetic frames):", "",
               "| orientation | sequence | before (mm) | after (mm) |", "|---|---|---|---|"]
     lines += [f"| {m} | {s} | {b:.2f} | {a:.2f} |" for m, s, b, a in PAPER_TABLE2]
@@ -610,6 +636,8 @@ class EvalOptions:
     report None: ``reports/<dataset name>``; calibrate_on None: the part model's own training data.
     yaw_hypotheses / max_turn_deg_s > 0: also score modes ``pred+yaw`` / ``pred+seq`` (:class:`ModeEstimators`),
     yaw_continuity being the former's score lost per radian of yaw jump. bvh_dir True: ``<report>/bvh``.
+    refine: run the silhouette refinement (rows ``refined_mm``; frames need stored masks), None: the
+    ``PoseSettings`` default.
     """
 
     parts: str = "rf"
@@ -626,6 +654,7 @@ class EvalOptions:
     yaw_continuity: float = 0.0
     bvh_dir: Path | bool | None = None
     max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S
+    refine: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -764,6 +793,8 @@ def evaluate(dataset: Path, options: EvalOptions | None = None) -> dict:
     m = _load_models(opts)
     same = check_same_training_data(m.ocard, m.pcard, opts.allow_mixed)
     cal_ds, runtime, saved = _calibrate(opts, m)
+    if opts.refine is not None:
+        runtime = replace(runtime, refine=bool(opts.refine))
     ests = _mode_estimators(m, runtime, ds, opts)
     out = Path(opts.report) if opts.report is not None else report_dir(ds.name)
     out.mkdir(parents=True, exist_ok=True)

@@ -3,28 +3,42 @@
 The skeleton fit matches part centres only; nothing checks its answer against the masks it came from,
 and where views are few an arm folds into the torso. This stage re-fits the same parameters
 (``models.fit.skeleton_fit``: root and the free bones' axis-angles, warm-started from the fit) with two
-silhouette terms added to the fit's own cost:
+silhouette terms added to the fit's own cost (part evidence, joint limits, self-intersection, damping to
+the fit's pose):
 
 1. inside: points along each body capsule's axis, projected into every view, must lie at least
    ``kappa`` x the projected radius inside the mask (a bilinear sample of the mask's signed Euclidean
-   distance transform, ``scipy.ndimage.distance_transform_edt`` of the mask and of its complement);
-2. coverage: a few hundred mask pixels per view (every k-th boundary pixel and a random sample of the
-   interior) must be covered by the projected body: each residual is its distance outside the nearest
-   projected capsule.
+   distance transform, ``scipy.ndimage.distance_transform_edt`` of the mask and of its complement over
+   the mask's bounding box plus a margin);
+2. coverage: mask pixels (per view an even sample of the boundary and a random one of the interior)
+   must be covered by the projected body: each residual is its distance outside the nearest projected
+   capsule.
 
-Why capsules and 2D: the body is a union of tapered capsules on the bones (``CAPSULES``; the fit's limb and
-torso radii plus measured ones for the head, neck, hands, feet and the torso's sides), projected as 2D
-capsules, so a residual costs a few flops and the whole forward-difference Jacobian is one compiled call
-(``_refine_kernels.silhouette_residuals``) — rasterising the skinned mesh would cost ~100x more. In 2D
-rather than on the carved hull because the hull of four views carries phantom volume (its coverage term
-would pull limbs into it); the masks are the evidence itself. Pixel residuals are converted to metres at
-the capsule's depth, so they weigh against the part term like its own residuals.
+Why capsules and 2D: the body is a union of tapered capsules on the bones (``CAPSULES``: the fit's limb
+and torso radii plus radii measured on the mean body for the head, neck, hands, feet and the torso's
+sides), projected as 2D capsules, so a residual costs a few flops and the whole forward-difference
+Jacobian is one compiled call (``_refine_kernels.silhouette_residuals``); rasterising the skinned mesh
+would cost ~100x more. In 2D rather than on the carved hull because the hull of four views carries
+phantom volume that a 3D coverage term would pull limbs into; the masks are the evidence itself. Pixel
+residuals are converted to metres at the capsule's depth, so they weigh against the part term like its
+own residuals. The proxy is not the mesh: started at the true pose it moves joints by ~1 cm (up to 3 cm).
 
-The part evidence (mean-shift centres) stays as a weak term (``RefineConfig.part_weight``) so the body
-cannot slide along a silhouette it explains equally well, and the fit's priors (joint limits,
-self-intersection, damping to the fit's pose) stay. Solver: ``scipy.optimize.least_squares`` (trf, a
-few steps, ``max_nfev``). Every residual is metres, and a residual that is zero at the skeleton fit stays
-there unless the masks disagree, so the stage can only trade part error for silhouette error.
+Part evidence keeps the skeleton fit's weight (``RefineConfig.part_weight`` = 1): at 0.3 the body
+explains the masks as well but drifts along them (predicted orientation: tiny test 75.3 vs 73.7 mm, val
+55.3 vs 54.7; the 640 x 480 bench scene 77.1 vs 75.0). Before the descent each arm bone tries +-35 / +-70
+degree rotations about its parent's lateral and forward axes and keeps the lowest total cost: a fold
+whose missing pixels lie nearer the torso's capsule gives the descent nothing to follow (the synthetic
+folded arm of the tests stays folded without it; tiny val, GT orientation, 57.0 -> 54.4 mm with it).
+
+Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``), ~6 Jacobians.
+
+Measured (``RefineConfig`` defaults; joints mm vs the truth, IoU / coverage of the mesh posed by the
+estimate and projected, against the masks, GT / predicted orientation): tiny dataset with stored masks
+(160 x 120, 4 views) test split 69.9 / 79.8 -> 64.6 / 73.7 mm, IoU 0.645 / 0.626 -> 0.680 / 0.673,
+coverage 0.92 / 0.91 -> 0.95 / 0.94; val 57.8 / 60.7 -> 53.3 / 54.7 mm, IoU 0.75 / 0.75 -> 0.78 / 0.78;
+bench scene (``bench.bench_pose``: 4 x 640 x 480, mean body, oracle parts, true orientation, 12 frames)
+88.7 -> 75.0 mm, 10 of 12 frames better. Cost: ~0.55 x the skeleton fit's time at 160 x 120, ~20 ms CPU
+per frame at 4 x 640 x 480 (measured on a loaded machine).
 """
 
 from __future__ import annotations
@@ -62,7 +76,7 @@ CAPSULES: dict[str, tuple] = {
     "L_ULeg": ((("LeftUpLeg", _H), ("LeftUpLeg", _H), 0.0), (("LeftLeg", _H), ("LeftLeg", _H), 0.0), "L_ULeg"),
     "L_WLeg": ((("LeftLeg", _H), ("LeftLeg", _H), 0.0), (("LeftFoot", _H), ("LeftFoot", _H), 0.0), "L_WLeg"),
     "L_Hand": ((("LeftHand", _H), ("LeftHand", _T), 1.0), (("LeftHand", _H), ("LeftHand", _T), 4.0), 0.035, 0.03),
-    "L_Foot": ((("LeftFoot", _H), ("LeftLeg", _H), -0.1), (("LeftToeBase", _H), ("LeftToeBase", _H), 0.0), 0.035, 0.03),
+    "L_Foot": ((("LeftFoot", _H), ("LeftFoot", _H), 0.0), (("LeftToeBase", _H), ("LeftToeBase", _H), 0.0), 0.04, 0.03),
     "L_Side": ((("LeftUpLeg", _H), ("LeftUpLeg", _H), 0.0), (("Neck", _H), ("LeftArm", _H), 0.6), 0.07, 0.07),
     "Torso": ((("Hips", _H), ("Hips", _H), 0.0), (("Neck", _H), ("Neck", _H), 0.0), 0.1, 0.1),
     "Neck": ((("Neck1", _H), ("Neck1", _H), 0.0), (("Head", _H), ("Head", _H), 0.0), 0.055, 0.055),
@@ -80,9 +94,6 @@ CAPSULES.update({"R" + n[1:]: (_mirror_end(a), _mirror_end(b),
                  for n, (a, b, *r) in list(CAPSULES.items()) if n.startswith("L_")})
 
 
-#: The skeleton fit's limb radii are a low percentile (35th) of the limb's vertices' distance to the axis
-#: (an inscribed cylinder, for self-intersection); the silhouette's outline is nearer the 65th.
-LIMB_RADIUS_SCALE = 1.15
 #: Bones whose alternatives (``Refiner._alternatives``) are tried before the descent, and the angles.
 ALTERNATIVE_BONES: tuple[str, ...] = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm")
 ALTERNATIVE_DEG: tuple[float, ...] = (-70.0, -35.0, 35.0, 70.0)
@@ -102,14 +113,14 @@ class RefineConfig:
     alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``).
     """
 
-    part_weight: float = 0.1
+    part_weight: float = 1.0
     inside: float = 1.0
-    coverage: float = 1.0
-    kappa: float = 0.5
-    tolerance: float = 0.03
+    coverage: float = 0.5
+    kappa: float = 0.8
+    tolerance: float = 0.0
     axis_samples: int = 3
-    n_boundary: int = 120
-    n_interior: int = 120
+    n_boundary: int = 80
+    n_interior: int = 80
     iterations: int = 6
     alternatives: bool = True
     damping: float = 1e-3
@@ -164,7 +175,7 @@ def capsule_table(prior) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a, b, *r in CAPSULES.values():
         refs.append([_ref_index(a[0]), _ref_index(a[1]), _ref_index(b[0]), _ref_index(b[1])])
         s.append([a[2], b[2]])
-        radii.append(list(LIMB_RADIUS_SCALE * prior.radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
+        radii.append(list(prior.radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
     return np.array(refs, dtype=np.int64), np.array(s, dtype=np.float64), np.array(radii, dtype=np.float64)
 
 

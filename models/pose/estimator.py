@@ -1,7 +1,10 @@
 """3D pose from multi-view silhouettes: the runtime pipeline of the paper, end to end.
 
 carve -> cylindrical descriptor -> orientation (RVM) -> root = hull centroid + learnt offset ->
-shape context in the human frame -> part probabilities -> weighted mean-shift -> skeleton fit.
+shape context in the human frame -> part probabilities -> weighted mean-shift -> skeleton fit ->
+silhouette refinement (``models.fit.refine``; where the masks are given, on unless ``PoseSettings.refine``
+is false: on the tiny dataset it lowers the joint error and raises the masks' coverage on val and test,
+with both orientations).
 
 Only numpy / scipy / scikit-learn / joblib are imported (no bpy, pyrender, ``datagen`` or ``training``),
 so downstream inference can ``import models.pose.estimator`` anywhere.
@@ -63,11 +66,15 @@ class SettingsError(HullforgeError):
 
 #: Fields ``to_dict`` writes only when set (None; ``yaw_hypotheses`` when True), so a stored dict without them
 #: comes back without them.
-#: Whether the silhouette refinement (``models.fit.refine``) runs by default; see :class:`PoseSettings`.
-REFINE_DEFAULT = False
+#: Whether the silhouette refinement (``models.fit.refine``) runs by default (its docstring has the
+#: measurements that chose this); see :class:`PoseSettings`.
+REFINE_DEFAULT = True
 
 _OPTIONAL = ("min_prob", "calibration_frames", "calibration_split", "calibration_dataset", "yaw_hypotheses",
              "yaw_continuity", "yaw_offsets_deg", "yaw_refine_deg")
+#: Fields ``to_dict`` writes only when they differ from the default (a stored dict without them keeps
+#: following the default).
+_UNLESS_DEFAULT = ("refine", "refine_iterations")
 
 
 @dataclass(frozen=True)
@@ -132,7 +139,8 @@ class PoseSettings:
         out: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "extra" or (f.name in _OPTIONAL and (v is None or v is False)):
+            if (f.name == "extra" or (f.name in _OPTIONAL and (v is None or v is False))
+                    or (f.name in _UNLESS_DEFAULT and v == f.default)):
                 continue
             out[f.name] = _as_lists(v)
         out.update(self.extra)
