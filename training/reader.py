@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import HullforgeError
 from models.offline import dataset_format as fmt
 from models.offline import shape_context_cache as sc_cache
 from models.offline.dataset_format import FRAME_FIELDS, SPLITS, DatasetError
@@ -54,7 +55,7 @@ def parse_bytes(text) -> int | None:
         return int(text)
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:e[0-9]+)?)\s*([kmgt]?)(i?)b?\s*", str(text).lower())
     if not m:
-        raise ValueError(f"memory size {text!r}: expected e.g. '4GB', '512MiB' or a number of bytes")
+        raise HullforgeError(f"memory size {text!r}: expected e.g. '4GB', '512MiB' or a number of bytes")
     base = 1024 if m.group(3) else 1000
     return int(float(m.group(1)) * base ** " kmgt".index(m.group(2) or " "))
 
@@ -100,7 +101,7 @@ class Dataset:
 
 def _check_split(split: str) -> None:
     if split not in SPLITS:
-        raise ValueError(f"split {split!r}: expected one of {SPLITS}")
+        raise HullforgeError(f"split {split!r}: expected one of {SPLITS}")
 
 
 def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
@@ -111,7 +112,7 @@ def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
     ``sc_cache``: keep shape contexts computed for version-2 shards under ``<dataset>/.cache/``.
     """
     if verify not in fmt.VERIFY_MODES:
-        raise ValueError(f"verify={verify!r}: expected one of {fmt.VERIFY_MODES}")
+        raise HullforgeError(f"verify={verify!r}: expected one of {fmt.VERIFY_MODES}")
     if isinstance(path, Dataset):
         return path
     root = Path(path)
@@ -162,7 +163,7 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     fields = tuple(fields)
     unknown = [f for f in fields if f not in FRAME_FIELDS and f not in SAMPLE_FIELDS]
     if unknown:
-        raise ValueError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
+        raise HullforgeError(f"unknown field(s) {unknown}; known: {sorted(FRAME_FIELDS) + list(SAMPLE_FIELDS)}")
     tasks = ds.tasks(split)
     pool = own = None
     window: deque = deque()  # shards read, their shape-context rows computing in the pool
@@ -417,7 +418,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
         frame_bytes = F_total * 4 * 64 * len(frame_fields)  # small, rough
         k_fit = (budget - frame_bytes) // (F_total * _sample_nbytes(sample_fields, sc_dim))
         if k_fit < 1:
-            raise ValueError(f"max_memory={max_memory!r} cannot hold even one voxel per frame "
+            raise HullforgeError(f"max_memory={max_memory!r} cannot hold even one voxel per frame "
                              f"for {F_total} frames of split {split!r}")
         k = min(k, int(k_fit))
     task_ids = {t["key"]: i for i, t in enumerate(tasks)}

@@ -18,6 +18,7 @@ import numpy as np
 
 from datagen.mocap.bvh import load_bvh
 from models.body.skeleton import BONES, skin
+from models.errors import HullforgeError
 from models.pose.bvh_export import M_BVH
 
 log = logging.getLogger(__name__)
@@ -32,7 +33,7 @@ def motion_from_bvh(path, scale: float = 1.0):
     bvh = load_bvh(path)
     missing = [b for b in BONES if b not in bvh.joints]
     if missing:
-        raise ValueError(f"{path}: not a 31-bone rig BVH: no joint(s) {', '.join(missing[:5])}")
+        raise HullforgeError(f"{path}: not a 31-bone rig BVH: no joint(s) {', '.join(missing[:5])}")
     order = [bvh.index(b) for b in BONES]
     _, rest = bvh.forward_kinematics(rest=True)
     heads = rest[0, order] @ M_BVH.T / scale
@@ -131,7 +132,7 @@ def rerender_report(out, seq, body, renderer="pyrender", coeffs=None, bvh_name: 
         frames = list(seq.frames)
     heads, R, root = motion_from_bvh(out / bvh_name)
     if len(R) != len(seq) or frames != list(seq.frames):
-        raise ValueError(f"{out / bvh_name}: {len(R)} frames, the input sequence has {len(seq)}")
+        raise HullforgeError(f"{out / bvh_name}: {len(R)} frames, the input sequence has {len(seq)}")
     body_heads, _ = body.bones(coeffs)
     dev = float(np.abs(body_heads - heads).max())
     if dev > 1e-3:

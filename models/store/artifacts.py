@@ -189,14 +189,14 @@ def _format_version(number: int) -> str:
 def _parse_version(version: str | int) -> str:
     if isinstance(version, int) and not isinstance(version, bool):
         if version < 1:
-            raise ValueError(f"artifact version {version}: expected >= 1")
+            raise ArtifactError(f"artifact version {version}: expected >= 1")
         return _format_version(version)
     text = str(version)
     if text.isdigit():
         return _parse_version(int(text))
     if _VERSION_RE.match(text):
         return text
-    raise ValueError(f"artifact version {version!r}: expected 'latest', an integer or 'vNNNN'")
+    raise ArtifactError(f"artifact version {version!r}: expected 'latest', an integer or 'vNNNN'")
 
 
 def _version_dirs(name_dir: Path) -> list[tuple[int, Path]]:
@@ -390,14 +390,14 @@ def parse_ref(ref: str, version: str | int = "latest") -> tuple[str, str | int, 
     ``parts_rf``, ``parts_rf:v0003``, ``parts_rf:3``, ``parts_rf@<64 hex>``, ``parts_rf:v0003@<64 hex>``.
     """
     if not isinstance(ref, str):
-        raise ValueError(f"artifact reference {ref!r}: expected 'name[:version][@sha256]'")
+        raise ArtifactError(f"artifact reference {ref!r}: expected 'name[:version][@sha256]'")
     text, _, sha = ref.partition("@")
     name, sep, ver = text.partition(":")
     check_name(name)
     if sep:
         version = _parse_version(ver) if ver != "latest" else "latest"
     if sha and not _SHA_RE.match(sha):
-        raise ValueError(f"artifact reference {ref!r}: the pin after '@' must be 64 lower-case hex digits (sha256)")
+        raise ArtifactError(f"artifact reference {ref!r}: the pin after '@' must be 64 lower-case hex digits (sha256)")
     return name, version, sha or None
 
 
@@ -412,7 +412,7 @@ def locate(name: str, version: str | int = "latest", root: str | os.PathLike | N
     name, version, pin = parse_ref(name, version)
     pin = sha256 or pin
     if pin is not None and not _SHA_RE.match(pin):
-        raise ValueError(f"sha256 pin {pin!r}: expected 64 lower-case hex digits")
+        raise ArtifactError(f"sha256 pin {pin!r}: expected 64 lower-case hex digits")
     root = resolve_root(root)
     vdir = _find_version_dir(name, version, root)
     card = _read_card(vdir)
