@@ -33,9 +33,10 @@ def _project(K, R, t, dist, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def _sample(sd, w, h, u, v):
-    """Bilinear sample of a signed distance image (pixels, > 0 inside the mask) at pixel (u, v); beyond
-    the image the border value minus the distance beyond it (outside stays outside, with a gradient)."""
+def _sample(sd, w, h, u, v, step):
+    """Bilinear sample of a signed distance image (image pixels, > 0 inside the mask) at grid point (u, v);
+    beyond the grid the border value minus the distance beyond it (``step`` image pixels per grid pixel):
+    outside stays outside, with a gradient."""
     uc = min(max(u, 0.0), w - 1.0)
     vc = min(max(v, 0.0), h - 1.0)
     beyond = math.sqrt((u - uc) ** 2 + (v - vc) ** 2)
@@ -46,19 +47,20 @@ def _sample(sd, w, h, u, v):
     i1 = min(i0 + 1, h - 1)
     j1 = min(j0 + 1, w - 1)
     val = ((1 - fy) * ((1 - fx) * sd[i0, j0] + fx * sd[i0, j1]) + fy * ((1 - fx) * sd[i1, j0] + fx * sd[i1, j1]))
-    return val - beyond
+    return val - step * beyond
 
 
 @njit(cache=True)
-def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, dists, sd, offsets, sizes, pix,
+def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, dists, sd, offsets, steps, sizes, pix,
                          n_pix, kappa, w_in, w_cov, tol, assign_rest):
     """Residuals (B, C T V + V M), metres, of the capsule body posed by ``stack`` (B, 62, 3) [heads; tails].
 
     Capsule c runs from a = stack[i_a] + s_a (stack[j_a] - stack[i_a]) to b likewise (cap_refs (C, 4) =
     i_a, j_a, i_b, j_b; cap_s (C, 2) = s_a, s_b), radius cap_r (C, 2) metres at a and b.
     Inside: at T points along each axis (t_samples) and in each of V views, w_in max(0, kappa r_px - sd),
-    sd the view's signed distance to the mask boundary (sd (V, H, W) over the view's crop: image pixel
-    (u, v) is sd[v, v - offsets[v, 1], u - offsets[v, 0]], sizes (V, 2) = crop width, height), r_px the
+    sd the view's signed distance to the mask boundary in image pixels (sd (V, H, W) over the view's crop,
+    every steps[v]-th pixel: image pixel (u, v) is sd[v, (v - offsets[v, 1]) / steps[v], (u - offsets[v, 0]) /
+    steps[v]], sizes (V, 2) = crop width, height), r_px the
     projected radius; times depth / fx, so a pixel counts as the metres it spans there.
     Coverage: per view the first n_pix[v] of pix (V, M, 2) (u, v) mask pixels, w_cov max(0, distance to the
     nearest projected capsule outline - tol), pixels -> metres at the capsule's depth (unused slots: 0).
@@ -102,7 +104,8 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
                     u = pu[c, 0] + tk * (pu[c, 1] - pu[c, 0])
                     vv = pv[c, 0] + tk * (pv[c, 1] - pv[c, 0])
                     r = pr[c, 0] + tk * (pr[c, 1] - pr[c, 0])
-                    s_in = _sample(sd[v], w, h, u - offsets[v, 0], vv - offsets[v, 1])
+                    s_in = _sample(sd[v], w, h, (u - offsets[v, 0]) / steps[v], (vv - offsets[v, 1]) / steps[v],
+                                   steps[v])
                     out[b, (c * T + k) * V + v] = w_in * max(0.0, kappa * r - s_in) * pz[c] / fx
             # coverage: each mask pixel to the nearest projected capsule
             o = C * T * V + v * M

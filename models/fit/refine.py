@@ -37,8 +37,9 @@ estimate and projected, against the masks, GT / predicted orientation): tiny dat
 (160 x 120, 4 views) test split 69.9 / 79.8 -> 64.6 / 73.7 mm, IoU 0.645 / 0.626 -> 0.680 / 0.673,
 coverage 0.92 / 0.91 -> 0.95 / 0.94; val 57.8 / 60.7 -> 53.3 / 54.7 mm, IoU 0.75 / 0.75 -> 0.78 / 0.78;
 bench scene (``bench.bench_pose``: 4 x 640 x 480, mean body, oracle parts, true orientation, 12 frames)
-88.7 -> 75.0 mm, 10 of 12 frames better. Cost: ~0.55 x the skeleton fit's time at 160 x 120, ~20 ms CPU
-per frame at 4 x 640 x 480 (measured on a loaded machine).
+88.7 -> 78.0 mm, 10 of 12 frames better (75.0 with full-resolution distance transforms, 20 ms). Cost:
+~0.55 x the skeleton fit's time at 160 x 120; at 4 x 640 x 480 ~3 ms for the distance transforms and
+~7 ms for the solve, CPU time per frame (measured on a loaded machine, so wall times were not usable).
 """
 
 from __future__ import annotations
@@ -99,6 +100,8 @@ ALTERNATIVE_BONES: tuple[str, ...] = ("LeftArm", "RightArm", "LeftForeArm", "Rig
 ALTERNATIVE_DEG: tuple[float, ...] = (-70.0, -35.0, 35.0, 70.0)
 #: Margin of the distance transforms' crop around a mask's bounding box, a fraction of its size.
 CROP_MARGIN = 0.25
+#: Longest side (pixels) of a distance transform's grid: a bigger crop is subsampled (precision: the step).
+MAX_CROP_SIDE = 300
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,8 @@ class Views:
     ts: np.ndarray
     dists: np.ndarray
     sd: np.ndarray          # (V, H, W) float64 pixels, > 0 inside the mask, over each view's crop
-    offsets: np.ndarray     # (V, 2) the crop's first column, row
+    offsets: np.ndarray     # (V, 2) image column, row of the crop's pixel (0, 0)
+    steps: np.ndarray       # (V,) image pixels per crop pixel
     sizes: np.ndarray       # (V, 2) the crop's width, height
     pix: np.ndarray         # (V, M, 2) (u, v) coverage pixels
     n_pix: np.ndarray       # (V,)
@@ -198,16 +202,20 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
     """Signed distance transforms and coverage pixels of (H, W) bool masks seen by ``cameras``.
 
     Each transform covers the mask's bounding box plus ``CROP_MARGIN`` of its size (beyond it the kernel
-    extrapolates by the distance to the crop), so its cost follows the person's size, not the image's."""
+    extrapolates by the distance to the crop), every k-th pixel so that the crop's longer side is at most
+    ``MAX_CROP_SIDE``: its cost is bounded whatever the image size (a standing person at 4 x 640 x 480:
+    every 2nd pixel, 12 -> 3 ms CPU; the bench scene's joints 75.0 -> 78.0 mm, within its frame-to-frame
+    spread)."""
     cfg = config or RefineConfig()
     rng = np.random.default_rng(cfg.seed)
-    crops, offsets = [], []
+    crops, offsets, steps = [], [], []
     for m in masks:
         m = np.asarray(m, dtype=bool)
         rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
         if len(rows) == 0:
             crops.append(m[:2, :2])
             offsets.append((0, 0))
+            steps.append(1)
             continue
         mr = int(CROP_MARGIN * (rows[-1] - rows[0] + 1)) + 2
         mc = int(CROP_MARGIN * (cols[-1] - cols[0] + 1)) + 2
@@ -215,8 +223,10 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
         crop = np.zeros((rows[-1] - rows[0] + 1 + 2 * mr, cols[-1] - cols[0] + 1 + 2 * mc), dtype=bool)
         part = m[r0: rows[-1] + 1 + mr, c0: cols[-1] + 1 + mc]     # padded with background beyond the image
         crop[: part.shape[0], : part.shape[1]] = part
-        crops.append(crop)
-        offsets.append((c0, r0))
+        k = max(1, -(-max(crop.shape) // MAX_CROP_SIDE))             # every k-th pixel, centred in its block
+        crops.append(crop[k // 2:: k, k // 2:: k])
+        offsets.append((c0 + k // 2, r0 + k // 2))
+        steps.append(k)
     V = len(crops)
     H = max(c.shape[0] for c in crops)
     W = max(c.shape[1] for c in crops)
@@ -227,18 +237,19 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
     for v, m in enumerate(crops):
         h, w = m.shape
         inside = distance_transform_edt(m)
-        sd[v, :h, :w] = inside - distance_transform_edt(~m)
+        sd[v, :h, :w] = steps[v] * (inside - distance_transform_edt(~m))        # full-resolution pixels
         bd = np.argwhere(m & (inside < 1.5))
         it = np.argwhere(inside >= 1.5)
         pick = [bd[np.linspace(0, len(bd) - 1, min(cfg.n_boundary, len(bd))).astype(np.int64)] if len(bd) else bd,
                 it[rng.choice(len(it), min(cfg.n_interior, len(it)), replace=False)] if len(it) else it]
         rc = np.concatenate(pick).astype(np.float64)
         n_pix[v] = len(rc)
-        pix[v, : len(rc)] = rc[:, ::-1] + np.asarray(offsets[v], dtype=np.float64)
+        pix[v, : len(rc)] = steps[v] * rc[:, ::-1] + np.asarray(offsets[v], dtype=np.float64)
     return Views(np.array([c.K for c in cameras], dtype=np.float64), np.array([c.R for c in cameras], dtype=np.float64),
                  np.array([c.t for c in cameras], dtype=np.float64),
                  np.array([c.dist for c in cameras], dtype=np.float64), sd, np.array(offsets, dtype=np.float64),
-                 np.array([[c.shape[1], c.shape[0]] for c in crops], dtype=np.int64), pix, n_pix)
+                 np.array(steps, dtype=np.float64), np.array([[c.shape[1], c.shape[0]] for c in crops], dtype=np.int64),
+                 pix, n_pix)
 
 
 class Refiner:
@@ -254,7 +265,7 @@ class Refiner:
         cfg = self.config
         refs, s, r = self.caps
         return _rk().silhouette_residuals(stack, refs, s, r, self._t, views.Ks, views.Rs, views.ts, views.dists,
-                                          views.sd, views.offsets, views.sizes, views.pix, views.n_pix,
+                                          views.sd, views.offsets, views.steps, views.sizes, views.pix, views.n_pix,
                                           float(cfg.kappa), float(cfg.inside), float(cfg.coverage),
                                           float(cfg.tolerance), len(stack) > 1)
 
