@@ -87,7 +87,9 @@ print("ok", sorted(m for m in sys.modules if m.split(".")[0] in BLOCK))
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == "ok []"
     np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), part.predict_proba(X))
-    np.testing.assert_array_equal(np.load(tmp_path / "o.npy"), ori.predict(C))
+    # The RBF kernel and PCA inverse run through BLAS, whose summation order depends on its thread count
+    # (another process may get other threads than this one): equal to a few ulp, not bit for bit.
+    np.testing.assert_allclose(np.load(tmp_path / "o.npy"), ori.predict(C), rtol=1e-12, atol=1e-15)
 
 
 def test_cli_pack_chosen_versions_and_unpack(store, tmp_path, capsys):
