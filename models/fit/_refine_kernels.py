@@ -51,8 +51,8 @@ def _sample(sd, w, h, u, v, step):
 
 
 @njit(cache=True)
-def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, dists, sd, offsets, steps, sizes, pix,
-                         n_pix, kappa, w_in, w_cov, tol, assign_rest):
+def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, dists, sd, offsets, steps, sizes,
+                         image, pix, n_pix, kappa, w_in, w_cov, tol, assign_rest):
     """Residuals (B, C T V + V M), metres, of the capsule body posed by ``stack`` (B, 62, 3) [heads; tails].
 
     Capsule c runs from a = stack[i_a] + s_a (stack[j_a] - stack[i_a]) to b likewise (cap_refs (C, 4) =
@@ -60,7 +60,7 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
     Inside: at T points along each axis (t_samples) and in each of V views, w_in max(0, kappa r_px - sd),
     sd the view's signed distance to the mask boundary in image pixels (sd (V, H, W) over the view's crop,
     every steps[v]-th pixel: image pixel (u, v) is sd[v, (v - offsets[v, 1]) / steps[v], (u - offsets[v, 0]) /
-    steps[v]], sizes (V, 2) = crop width, height), r_px the
+    steps[v]], sizes (V, 2) = crop width, height; points beyond image (V, 2) = width, height: 0), r_px the
     projected radius; times depth / fx, so a pixel counts as the metres it spans there.
     Coverage: per view the first n_pix[v] of pix (V, M, 2) (u, v) mask pixels, w_cov max(0, distance to the
     nearest projected capsule outline - tol), pixels -> metres at the capsule's depth (unused slots: 0).
@@ -104,6 +104,8 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
                     u = pu[c, 0] + tk * (pu[c, 1] - pu[c, 0])
                     vv = pv[c, 0] + tk * (pv[c, 1] - pv[c, 0])
                     r = pr[c, 0] + tk * (pr[c, 1] - pr[c, 0])
+                    if u < -0.5 or vv < -0.5 or u > image[v, 0] - 0.5 or vv > image[v, 1] - 0.5:
+                        continue          # beyond the image: the mask cannot say (residual 0)
                     s_in = _sample(sd[v], w, h, (u - offsets[v, 0]) / steps[v], (vv - offsets[v, 1]) / steps[v],
                                    steps[v])
                     out[b, (c * T + k) * V + v] = w_in * max(0.0, kappa * r - s_in) * pz[c] / fx

@@ -194,6 +194,7 @@ class Views:
     offsets: np.ndarray     # (V, 2) image column, row of the crop's pixel (0, 0)
     steps: np.ndarray       # (V,) image pixels per crop pixel
     sizes: np.ndarray       # (V, 2) the crop's width, height
+    image: np.ndarray       # (V, 2) the image's width, height
     pix: np.ndarray         # (V, M, 2) (u, v) coverage pixels
     n_pix: np.ndarray       # (V,)
 
@@ -205,12 +206,15 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
     extrapolates by the distance to the crop), every k-th pixel so that the crop's longer side is at most
     ``MAX_CROP_SIDE``: its cost is bounded whatever the image size (a standing person at 4 x 640 x 480:
     every 2nd pixel, 12 -> 3 ms CPU; the bench scene's joints 75.0 -> 78.0 mm, within its frame-to-frame
-    spread)."""
+    spread). A view with an empty mask is left out (it says nothing about where the body is, and would
+    pull it towards its corner); projected points beyond a view's image are not asked to be inside."""
     cfg = config or RefineConfig()
     rng = np.random.default_rng(cfg.seed)
+    masks = [np.asarray(m, dtype=bool) for m in masks]
+    keep = [v for v, m in enumerate(masks) if m.any()]
+    masks, cameras = [masks[v] for v in keep], [cameras[v] for v in keep]
     crops, offsets, steps = [], [], []
     for m in masks:
-        m = np.asarray(m, dtype=bool)
         rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
         if len(rows) == 0:
             crops.append(m[:2, :2])
@@ -249,7 +253,7 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
                  np.array([c.t for c in cameras], dtype=np.float64),
                  np.array([c.dist for c in cameras], dtype=np.float64), sd, np.array(offsets, dtype=np.float64),
                  np.array(steps, dtype=np.float64), np.array([[c.shape[1], c.shape[0]] for c in crops], dtype=np.int64),
-                 pix, n_pix)
+                 np.array([[m.shape[1], m.shape[0]] for m in masks], dtype=np.float64).reshape(-1, 2), pix, n_pix)
 
 
 class Refiner:
@@ -265,7 +269,8 @@ class Refiner:
         cfg = self.config
         refs, s, r = self.caps
         return _rk().silhouette_residuals(stack, refs, s, r, self._t, views.Ks, views.Rs, views.ts, views.dists,
-                                          views.sd, views.offsets, views.steps, views.sizes, views.pix, views.n_pix,
+                                          views.sd, views.offsets, views.steps, views.sizes, views.image, views.pix,
+                                          views.n_pix,
                                           float(cfg.kappa), float(cfg.inside), float(cfg.coverage),
                                           float(cfg.tolerance), len(stack) > 1)
 

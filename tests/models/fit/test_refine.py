@@ -145,3 +145,21 @@ def test_the_setting_turns_the_stage_on_and_off(prior, body_model):
     assert PoseSettings.from_dict(replace(off, refine=True, refine_iterations=3).to_dict()).refine_iterations == 3
     with pytest.raises(SettingsError, match="field 'refine'"):
         PoseSettings.from_dict({"refine": "yes"})
+
+
+def test_an_empty_view_is_left_out(prior, body_model):
+    """A view whose mask is empty (the person outside it, a failed segmentation) is dropped, so it cannot
+    drag the body towards its corner: the refinement gives what the other views give."""
+    fitter = SkeletonFitter(prior)
+    truth = _params(prior, -20.0)
+    cams = _cameras()
+    masks = _masks(body_model, fitter, truth, cams)
+    views = prepare_views(masks, cams)
+    with_empty = prepare_views([*masks[:3], np.zeros_like(masks[3])], cams)
+    assert len(with_empty.Ks) == 3 and len(views.Ks) == 4
+    three = prepare_views(masks[:3], cams[:3])
+    start = _fit_result(fitter, _params(prior))
+    centres = PART_MATRIX @ fitter.pose(truth)[1][0]
+    a = Refiner(fitter).refine(start, centres, np.ones(31), with_empty)
+    b = Refiner(fitter).refine(start, centres, np.ones(31), three)
+    np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
