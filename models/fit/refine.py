@@ -30,14 +30,16 @@ degree rotations about its parent's lateral and forward axes and keeps the lowes
 whose missing pixels lie nearer the torso's capsule gives the descent nothing to follow (the synthetic
 folded arm of the tests stays folded without it; tiny val, GT orientation, 57.0 -> 54.4 mm with it).
 
-Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``), ~6 Jacobians.
+Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``), at most 10
+Jacobians, most frames stopping earlier (3 / 6 / 10: bench scene 80.5 / 78.0 / 76.9 mm at about the same
+median cost).
 
 Measured (``RefineConfig`` defaults; joints mm vs the truth, IoU / coverage of the mesh posed by the
 estimate and projected, against the masks, GT / predicted orientation): tiny dataset with stored masks
-(160 x 120, 4 views) test split 69.9 / 79.8 -> 64.6 / 73.7 mm, IoU 0.645 / 0.626 -> 0.680 / 0.673,
-coverage 0.92 / 0.91 -> 0.95 / 0.94; val 57.8 / 60.7 -> 53.3 / 54.7 mm, IoU 0.75 / 0.75 -> 0.78 / 0.78;
+(160 x 120, 4 views) test split 69.9 / 79.8 -> 64.5 / 73.6 mm, IoU 0.645 / 0.626 -> 0.682 / 0.675,
+coverage 0.92 / 0.91 -> 0.95 / 0.94; val 57.8 / 60.7 -> 53.3 / 54.1 mm, IoU 0.75 / 0.75 -> 0.78 / 0.79;
 bench scene (``bench.bench_pose``: 4 x 640 x 480, mean body, oracle parts, true orientation, 12 frames)
-88.7 -> 78.0 mm, 10 of 12 frames better (75.0 with full-resolution distance transforms, 20 ms). Cost:
+88.7 -> 76.9 mm, 10 of 12 frames better (75.0 with full-resolution distance transforms at 6 steps). Cost:
 ~0.55 x the skeleton fit's time at 160 x 120; at 4 x 640 x 480 ~3 ms for the distance transforms and
 ~7 ms for the solve, CPU time per frame (measured on a loaded machine, so wall times were not usable).
 """
@@ -124,7 +126,7 @@ class RefineConfig:
     axis_samples: int = 3
     n_boundary: int = 80
     n_interior: int = 80
-    iterations: int = 6
+    iterations: int = 10
     alternatives: bool = True
     damping: float = 1e-3
     seed: int = 0

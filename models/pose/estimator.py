@@ -113,7 +113,7 @@ class PoseSettings:
     yaw_offsets_deg: tuple[float, ...] | None = None
     yaw_refine_deg: float | None = None
     refine: bool = REFINE_DEFAULT
-    refine_iterations: int = 6
+    refine_iterations: int = 10
     extra: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
