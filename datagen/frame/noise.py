@@ -83,20 +83,57 @@ def _gaussian_weights(sigma: float) -> np.ndarray:
     return ndimage.gaussian_filter1d(impulse, sigma, mode="constant")[r + 1:3 * r + 2][::-1].copy()
 
 
-def _smooth(x: np.ndarray, sigma: float, reference: bool = False) -> np.ndarray:
-    """``ndimage.gaussian_filter(x, sigma, mode="reflect")`` of a (H, W) float64 image, bit for bit; compiled
-    (``_noise_kernels``) unless ``reference`` or the kernel does not fit the image."""
+#: scratch images of the last (image size, kernel radius) filtered: the noise, the row pass, its transpose,
+#: the column pass (transposed), the field and the two mirror-extended copies. Fresh arrays of this size
+#: cost more in page faults than the filter itself (0.6 of 1.3 ms at 320 x 240).
+_SCRATCH: list = [None, None]
+
+
+def _scratch(shape, r: int) -> list:
+    if _SCRATCH[0] != (shape, r):
+        (h, w), t = shape, shape[::-1]
+        _SCRATCH[:] = [(shape, r), [np.empty(shape), np.empty(shape), np.empty(t), np.empty(t), np.empty(shape),
+                                    np.empty((h + 2 * r, w)), np.empty((w + 2 * r, h))]]
+    return _SCRATCH[1]
+
+
+def _compiled_kernel(shape, sigma: float):
+    """scipy's kernel for ``sigma`` when the compiled filter can take it on this image size, else None."""
     w = _gaussian_weights(sigma)
-    if reference or len(w) // 2 >= min(x.shape) or not np.array_equal(w, w[::-1]):
-        return ndimage.gaussian_filter(x, sigma, mode="reflect")
+    return w if len(w) // 2 < min(shape) and np.array_equal(w, w[::-1]) else None
+
+
+def _filter_into(x: np.ndarray, w: np.ndarray, scratch: list) -> np.ndarray:
+    """The compiled Gaussian of x (H, W) into ``scratch``'s field image (axis 0, then axis 1 as axis 0 of
+    the transposed rows), which it returns."""
     from datagen.frame._noise_kernels import correlate_axis0
 
-    rows = np.empty_like(x)
-    correlate_axis0(x, w, rows)
-    cols = np.ascontiguousarray(rows.T)
-    out = np.empty_like(cols)
-    correlate_axis0(cols, w, out)
-    return np.ascontiguousarray(out.T)  # C order: field.std() sums in memory order, as on scipy's output
+    _, rows, cols, out, field, ext0, ext1 = scratch
+    correlate_axis0(x, w, ext0, rows)
+    cols[...] = rows.T
+    correlate_axis0(cols, w, ext1, out)
+    field[...] = out.T  # C order: field.std() sums in memory order, as on scipy's output
+    return field
+
+
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """``ndimage.gaussian_filter(x, sigma, mode="reflect")`` of a (H, W) float64 image, bit for bit."""
+    w = _compiled_kernel(x.shape, sigma)
+    if w is None:
+        return ndimage.gaussian_filter(x, sigma, mode="reflect")
+    return _filter_into(np.ascontiguousarray(x, dtype=np.float64), w, _scratch(x.shape, len(w) // 2)).copy()
+
+
+def _jitter_field(rng: np.random.Generator, shape, sigma: float, reference: bool = False) -> np.ndarray:
+    """``ndimage.gaussian_filter(rng.standard_normal(shape), sigma, mode="reflect")``: the same draws and
+    the same numbers, compiled into this module's scratch images (valid until the next call) unless
+    ``reference`` or the kernel does not fit the image."""
+    w = None if reference else _compiled_kernel(shape, sigma)
+    if w is None:
+        return ndimage.gaussian_filter(rng.standard_normal(shape), sigma, mode="reflect")
+    scratch = _scratch(tuple(shape), len(w) // 2)
+    rng.standard_normal(out=scratch[0])
+    return _filter_into(scratch[0], w, scratch)
 
 
 def _jitter(m: np.ndarray, field: np.ndarray) -> np.ndarray:
@@ -165,7 +202,7 @@ def apply_noise(mask: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator, re
     if cfg.jitter_px > 0:
         # Signed distance to the boundary (px, > 0 inside) plus a smooth random field, thresholded at 0:
         # the boundary moves by the field's value, locally coherent over ~jitter_scale_px.
-        field = _smooth(rng.standard_normal(m.shape), cfg.jitter_scale_px, reference)
+        field = _jitter_field(rng, m.shape, cfg.jitter_scale_px, reference)
         std = field.std()
         if std > 0:
             field *= cfg.jitter_px / std

@@ -62,6 +62,22 @@ def test_compiled_smoothing_equals_scipy_bit_for_bit(shape):
         assert got.std() == want.std()
 
 
+def test_jitter_field_draws_and_numbers_equal_scipy():
+    """The compiled field (drawn into and filtered in kept scratch images) is scipy's filter of the same
+    draws, leaves the rng where the whole-image draw leaves it, and follows image size changes."""
+    from scipy import ndimage
+
+    from datagen.frame.noise import _jitter_field
+
+    for shape, sigma in [((240, 320), 3.0), ((120, 160), 3.0), ((240, 320), 4.0), ((9, 40), 3.0)]:
+        a, b = np.random.default_rng(11), np.random.default_rng(11)
+        got = _jitter_field(a, shape, sigma).copy()
+        want = ndimage.gaussian_filter(b.standard_normal(shape), sigma, mode="reflect")
+        assert np.array_equal(got, want) and got.std() == want.std()
+        assert a.integers(1 << 62) == b.integers(1 << 62)
+        assert np.array_equal(_jitter_field(np.random.default_rng(11), shape, sigma, reference=True), want)
+
+
 def test_noise_fast_path_equals_reference():
     """Every effect at once, many seeds and places: the cropped paths draw the same numbers from the rng
     and give the same masks as the whole-image reference."""
