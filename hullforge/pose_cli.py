@@ -103,7 +103,7 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     check_hull(hull, DEFAULT_BOUNDS if b is None else b, est.settings.voxel_size, where=", ".join(names))
     if len(hull) < 2:
         raise MaskError(f"the visual hull has {len(hull)} voxels: do the silhouettes and the cameras match?")
-    res = est.estimate_hull(hull, timings={"carve": perf_counter() - t0})
+    res = est.estimate_hull(hull, timings={"carve": perf_counter() - t0}, silhouettes=masks, cameras=cams)
     d = res.to_dict()
     d["inputs"] = {"silhouettes": names, "cameras": [c.name for c in cams]}
     d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}

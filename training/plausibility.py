@@ -250,7 +250,7 @@ def _estimate(est, masks, cams, yaw_hypotheses: bool):
         raise HullforgeError(f"the visual hull has {len(hull)} voxels: do the masks match the cameras?")
     idx = sample_voxels(len(hull), est.descriptor_config.n_samples, np.random.default_rng(est.seed))
     angles = hypothesis_orientation(est, {"hull": hull, "sample_index": idx})
-    return est.estimate_hull(hull, orientation=angles, sample_index=idx)
+    return est.estimate_hull(hull, orientation=angles, sample_index=idx, silhouettes=masks, cameras=cams)
 
 
 def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientation: str = "rvm",

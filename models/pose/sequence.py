@@ -133,16 +133,22 @@ def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
             "subject_skeleton": subject}
 
 
-def _refit(est: PoseEstimator, fitter: SkeletonFitter, res):
-    """The frame fitted again on the subject skeleton (same weights and start as ``estimate_hull``)."""
+def _refit(est: PoseEstimator, fitter: SkeletonFitter, res, views=None):
+    """The frame fitted again on the subject skeleton (same weights and start as ``estimate_hull``), and
+    refined again against ``views`` = (masks, cameras) when its first estimate was refined."""
     t0 = perf_counter()
     conf = res.part_confidence
-    fit = fitter.fit(res.part_centres, weights=conf / max(np.median(conf), 1e-12),
-                     orientation=euler_to_matrix(res.orientation), hull=res.hull)
+    weights = conf / max(np.median(conf), 1e-12)
+    fit = fitter.fit(res.part_centres, weights=weights, orientation=euler_to_matrix(res.orientation), hull=res.hull)
     t = dict(res.timings)
     t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
-    t["total"] = sum(t[k] for k in STAGES)
-    return replace(res, joints=fit.joints, fit=fit, timings=t)
+    final = fit
+    if res.refined and views is not None:
+        t0 = perf_counter()
+        final = est.refine(fit, res.part_centres, weights, *views, fitter=fitter)
+        t["refine"] = t.get("refine", 0.0) + perf_counter() - t0
+    t["total"] = sum(t.get(k, 0.0) for k in STAGES)
+    return replace(res, joints=final.joints, fit=final, joints_fit=fit.joints, refined=final is not fit, timings=t)
 
 
 def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool], path, fps: float) -> Path:
@@ -282,13 +288,14 @@ class _Run:
         fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
         for i, res, masks in self.buffer:
             if self.in_todo(i):
-                self.finalize(i, _refit(est, fitter, res), masks, True)
+                views = None if masks is None else (masks, self.seq.cameras)
+                self.finalize(i, _refit(est, fitter, res, views), masks if self.on_frame is not None else None, True)
         self.buffer.clear()
 
     def accept(self, i: int, res, masks) -> None:
         """Frame ``i``'s result: finalized, or kept until the warm-up ends (then all are released)."""
         if self.subject is None:
-            self.buffer.append((i, res, masks if self.on_frame is not None else None))
+            self.buffer.append((i, res, masks if self.on_frame is not None or res.refined else None))
             if self.est.subject_coeffs is not None:                 # the warm-up just completed
                 self.subject = np.asarray(self.est.subject_coeffs, dtype=np.float64)
                 self.release(self.subject)
@@ -326,7 +333,7 @@ def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved
     t_carve = perf_counter() - t0 if t_carve is None else t_carve
     idx = sample_voxels(len(hull), est.descriptor_config.n_samples, np.random.default_rng([int(seed), int(n)]))
     res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
-                            orientation=orientation)
+                            orientation=orientation, silhouettes=masks, cameras=seq.cameras)
     return res, masks
 
 

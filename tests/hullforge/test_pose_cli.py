@@ -159,7 +159,9 @@ def test_pose_cli_on_silhouettes_from_disk(trained, tmp_path, body_model):
     after = np.array(res["joints_after_fit"])
     assert after.shape == (17, 3) and np.array(res["joints_before_fit"]).shape == (17, 3)
     assert np.linalg.norm(after - truth, axis=1).mean() < 0.4       # tiny models: a sanity bound, not accuracy
-    assert set(res["timings_s"]) >= {"carve", "descriptors", "orientation", "classification", "mean_shift", "fit"}
+    assert set(res["timings_s"]) >= {"carve", "descriptors", "orientation", "classification", "mean_shift", "fit",
+                                     "refine"}
+    assert res["refined"] and np.array(res["joints_skeleton_fit"]).shape == (17, 3)   # the masks were used
     assert res["inputs"]["silhouettes"] == [f"{c.name}.png" for c in cams]
     assert out.with_suffix(".png").stat().st_size > 1000
 

@@ -97,6 +97,9 @@ def test_sequence_outputs_and_bvh_agree_with_the_joints(body_model, rendered, tm
     assert [f.name for f in frames] == [f"frame_{n:06d}.json" for n in range(100, 109)]
     d = json.loads(frames[0].read_text())
     assert np.allclose(d["joints_after_fit"], z["joints"][0], atol=1e-5) and d["subject_skeleton"]
+    # a warm-up frame (fitted again on the subject skeleton) is refined again too, like every later frame
+    records = [json.loads(f.read_text()) for f in frames]
+    assert all(r["refined"] and "joints_skeleton_fit" in r for r in records), [r["refined"] for r in records]
     assert d["inputs"]["silhouettes"][0] == "C1/000100.png"
     s = json.loads((tmp_path / "out" / "sequence.json").read_text())
     assert s["frames"] == 9 and s["frames_per_s"] > 0 and s["smoothing"]["jitter_m_per_s2"] < s["jitter_m_per_s2"]
