@@ -13,6 +13,7 @@ Only parses and calls: masks are ``models.hull.silhouettes``, the run ``models.p
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from models.errors import HullforgeError
@@ -43,6 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("--rerender", action="store_true", help="render motion.bvh with the subject's shape through "
                    "the cameras: IoU per view and frame (rerender.json) and a contact sheet (rerender.png)")
     p.add_argument("--renderer", default="pyrender", help="renderer for --rerender (default pyrender)")
+    p.add_argument("--no-refine", action="store_true", help="skip the silhouette refinement after the skeleton "
+                   "fit (joints_after_fit is then the skeleton fit's)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--artifacts", default=None, help="artifacts root (default $HULLFORGE_ARTIFACTS or ./artifacts)")
     p.add_argument("--orientation-model", default="orientation_rvm", help="artifact name (default orientation_rvm)")
@@ -149,6 +152,8 @@ def _pose(args) -> int:
     smooth = _smooth_arg(args.smooth)
     est = PoseEstimator.load(orientation=args.orientation_model, parts=args.parts_model,
                              artifacts_root=args.artifacts, seed=args.seed)     # one frame: its voxel sample
+    if args.no_refine:
+        est.settings = replace(est.settings, refine=False)
     if out.suffix.lower() == ".json":
         if len(seq) != 1:
             raise HullforgeError(f"{args.silhouettes}: a sequence of {len(seq)} frames needs --out to be a folder")

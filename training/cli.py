@@ -163,7 +163,7 @@ def _evaluate(args) -> int:
         calibrate_on=Path(args.calibrate_on) if args.calibrate_on else None,
         save_runtime=args.save_runtime, allow_mixed=args.allow_mixed, max_frames=args.max_frames,
         yaw_hypotheses=args.yaw_hypotheses, yaw_continuity=args.yaw_continuity,
-        bvh_dir=_bvh_dir(args), max_turn_deg_s=args.max_turn))
+        bvh_dir=_bvh_dir(args), max_turn_deg_s=args.max_turn, refine=False if args.no_refine else None))
     m, cal = res["models"], res["calibration"]
     print(f"models: parts {m['parts']['name']} {m['parts']['version']}, orientation {m['orientation']['name']} "
           f"{m['orientation']['version']}; calibrated on {cal['dataset_id']} train ({cal['frames']} frames)"
@@ -244,6 +244,8 @@ def _register_evaluate(subparsers) -> None:
     e.add_argument("--report", default=None, help="report folder (default reports/<dataset name>)")
     e.add_argument("--calibrate-on", default=None, metavar="DIR",
                    help="dataset whose train split calibrates the runtime (default: the part model's training data)")
+    e.add_argument("--no-refine", action="store_true",
+                   help="skip the silhouette refinement (no refined_mm rows); the saved runtime keeps refine on")
     e.add_argument("--save-runtime", action="store_true",
                    help="save the calibration as the newest pose_runtime artifact (what 'hullforge pose' uses)")
     e.add_argument("--allow-mixed", action="store_true",
