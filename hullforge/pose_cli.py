@@ -2,7 +2,7 @@
 
 Input (``--silhouettes``): one frame (``DIR/<camera>.png``), or a sequence: ``DIR/<camera>/<...><n>.png``
 or ``DIR/<camera>_<n>.png``; ``--camera-map`` pairs cameras with differently named files / folders.
-Output: ``--out result.json`` for one frame (today's JSON), or ``--out FOLDER`` for any input: per-frame
+Output: ``--out result.json`` for one frame (the JSON of one frame), or ``--out FOLDER`` for any input: per-frame
 JSON, ``pose.npz``, ``motion.bvh``, ``sequence.json`` (resumable: rerun the same command after an
 interruption). ``--rerender`` renders the BVH back through the cameras and reports silhouette IoU.
 
@@ -91,7 +91,7 @@ def _views_arg(rig, spec, where, camera_map):
 
 def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientation="orientation_rvm",
              parts="parts_rf", est=None) -> Path:
-    """One frame -> today's result JSON (and picture)."""
+    """One frame -> its result JSON (and picture)."""
     from time import perf_counter
 
     from models.hull.carve import DEFAULT_BOUNDS

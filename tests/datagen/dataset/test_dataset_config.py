@@ -85,7 +85,7 @@ def test_default_plans_enough_training_frames(monkeypatch, tmp_path):
     assert len({t["key"] for t in tasks}) == len(tasks)
 
 
-# ---------------------------------------------------------------- issue 10: TOML attacks
+# ---------------------------------------------------------------- TOML attacks
 @pytest.mark.parametrize("over, field, expected", [
     ({"motions__fps": float("inf")}, "motions.fps", "a finite number"),
     ({"motions__fps": float("nan")}, "motions.fps", "a finite number"),

@@ -1,4 +1,4 @@
-"""Names that become paths stay under their root (issue 10 item 2: a dataset named "..")."""
+"""Names that become paths stay under their root (a dataset named "..")."""
 
 from __future__ import annotations
 

@@ -155,7 +155,7 @@ def test_real_files_parse_and_crlf():
     assert d.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
 
 
-# ---------------------------------------------------------------- issue 10: attacks, each a one-line BvhError
+# ---------------------------------------------------------------- attacks, each a one-line BvhError
 ROWS = [[0] * 12, [1] * 12]
 
 
@@ -237,7 +237,7 @@ def test_utf8_bom_accepted(tmp_path):
 
 
 def test_bad_file_in_folder_is_reported_and_skipped(tmp_path):
-    """Issue 10: one bad BVH (any of the attacks) must not stop a folder load (the dataset build)."""
+    """One bad BVH (any of the attacks) must not stop a folder load (the dataset build)."""
     import re
 
     write(tmp_path, tiny_bvh(ROWS), "a_good.bvh")

@@ -167,7 +167,7 @@ def test_shelf_campus_loaders():
         np.testing.assert_allclose(c.to_camera(c.center[None]), 0.0, atol=1e-5)
 
 
-# ---------------------------------------------------------------- issue 10: rig JSON attacks
+# ---------------------------------------------------------------- rig JSON attacks
 def _rig_file(tmp_path, mutate, name="rig.json"):
     cams = [c.to_dict() for c in default_rig()]
     doc = {"format": "hullforge-rig/1", "cameras": cams}

@@ -1,4 +1,4 @@
-"""Names that become paths are checked; joined paths never leave their root (issue 10 item 2)."""
+"""Names that become paths are checked; joined paths never leave their root."""
 
 from __future__ import annotations
 
