@@ -439,7 +439,7 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
     """
     model_path, card = locate(name, version, root, sha256=sha256)
     vdir = model_path.parent
-    if card.get("model_format") != serialize.FORMAT or not card["model_file"].endswith(".npz"):
+    if card.get("model_format") not in serialize.FORMATS or not card["model_file"].endswith(".npz"):
         kind = "a pickle" if card["model_file"].endswith((".joblib", ".pkl", ".pickle")) else "not a model file"
         raise ArtifactFormatError(
             f"{model_path}: {kind} (card model_format {card.get('model_format')!r}, expected "

@@ -16,6 +16,17 @@ estimators made of arrays. Our format is a plain ``.npz`` (a zip of ``.npy`` fil
   and the per-node class distributions. The trees of a forest share one array per field (rows
   ``[start, stop)`` per tree, ``{"$slice": [member, start, stop]}``), so a 300-tree forest is a dozen
   flat arrays, the same ones ``models.estimators.forest`` evaluates.
+- ``hullforge-npz/2`` (what ``dump`` writes; ``/1`` files still load) deflates the zip and stores a tree
+  whose leaves are integer class counts (a bootstrap forest's: sample weights are multiplicities) in the
+  compact encoding ``{"$sklearn_tree_compact": ...}``: one bit per node for "leaf" and one for
+  ``missing_go_to_left``; per inner node its right child (int32; the left one is the next node in
+  scikit-learn's depth-first order), split feature (uint16) and threshold as the largest float32 below it
+  (``round_down_f32``: the same decision for every input); per leaf its ``n_node_samples`` and its non-zero
+  class counts (class, count: uint8 / uint16 or wider when needed). Weights, values and the Gini impurity
+  of every node and the counts of inner nodes are derived from these on load (``_expand_compact``). The
+  writer decodes each tree again and keeps the compact form only when every field comes back equal (the
+  thresholds as rounded), so anything else (non-integer weights, another criterion's impurity, which is
+  then stored) is stored in full: 248 bytes per node become about 12 before deflating.
 
 Loading validates every array against what the runtime does with it, before anything predicts: the
 walks over a node table (scikit-learn's Cython one and ``models.estimators.forest``'s compiled one) trust
@@ -47,7 +58,8 @@ import numpy as np
 
 from models.errors import HullforgeError
 
-__all__ = ["MOVED", "TRUSTED", "SerializationError", "current_name", "dump", "load", "encode", "decode",
+__all__ = ["FORMAT", "FORMATS", "MOVED", "TRUSTED", "SerializationError", "round_down_f32", "current_name", "dump",
+           "load", "encode", "decode",
            "check_tree", "brief", "expect_array", "expect_int", "expect_float", "expect_type"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
@@ -75,9 +87,14 @@ MOVED = {
     "models.body.BodyModel": "models.body.model.BodyModel",
 }
 STATE_MEMBER = "__state__"
-FORMAT = "hullforge-npz/1"
+#: The format ``dump`` writes; ``load`` reads every one of ``FORMATS``. ``/2`` is ``/1`` plus the compact tree
+#: encoding (``_COMPACT_TREE``) in a deflated zip; ``/1`` files hold every tree as its full node table.
+FORMAT = "hullforge-npz/2"
+FORMAT_FULL_TREES = "hullforge-npz/1"
+FORMATS = (FORMAT_FULL_TREES, FORMAT)
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _TREE = "$sklearn_tree"
+_COMPACT_TREE = "$sklearn_tree_compact"
 #: Array dtypes a model file may hold: booleans, integers, floats, complex and fixed-width strings, native
 #: byte order; never object or structured (no estimator holds one, and numpy casts a structured array
 #: into a numeric field without complaint).
@@ -121,7 +138,8 @@ def _public_name(cls: type) -> str | None:
 
 
 class _Writer:
-    def __init__(self):
+    def __init__(self, compact: bool = True):
+        self.compact = compact
         self.arrays: dict[str, np.ndarray] = {}
         self.groups: dict[tuple, tuple[str, list[np.ndarray], int]] = {}
 
@@ -163,12 +181,187 @@ def _encode_tree(tree, w: _Writer) -> dict:
     st = tree.__getstate__()
     nodes = st["nodes"]
     n_features, n_classes, n_outputs = tree.__reduce__()[1]
-    return {_TREE: {
-        "n_features": int(n_features), "n_classes": [int(c) for c in np.asarray(n_classes)],
-        "n_outputs": int(n_outputs), "max_depth": int(st["max_depth"]), "node_count": int(st["node_count"]),
-        "nodes": {f: w.rows(f"tree.{f}", nodes[f]) for f in nodes.dtype.names},
-        "values": w.rows("tree.values", st["values"]),
-    }}
+    head = {"n_features": int(n_features), "n_classes": [int(c) for c in np.asarray(n_classes)],
+            "n_outputs": int(n_outputs), "max_depth": int(st["max_depth"]), "node_count": int(st["node_count"])}
+    spec = _compact_tree(head, nodes, st["values"]) if w.compact else None
+    if spec is not None:
+        return {_COMPACT_TREE: {**head, **{k: v if isinstance(v, str) else w.rows(f"ctree.{k}", v)
+                                           for k, v in spec.items()}}}
+    return {_TREE: {**head, "nodes": {f: w.rows(f"tree.{f}", nodes[f]) for f in nodes.dtype.names},
+                    "values": w.rows("tree.values", st["values"])}}
+
+
+def _uint(a: np.ndarray, *dtypes) -> np.ndarray | None:
+    """``a`` as the first of ``dtypes`` that holds all of its values, or None."""
+    for dt in dtypes:
+        if a.size == 0 or (a.min() >= 0 and a.max() <= np.iinfo(dt).max):
+            return a.astype(dt)
+    return None
+
+
+def round_down_f32(thr: np.ndarray) -> np.ndarray:
+    """The largest float32 <= each float64 threshold.
+
+    Why it is lossless: scikit-learn casts every input to float32 and sends ``x`` left when ``x <= t``
+    (``x`` promoted to float64; a NaN never compares, it follows ``missing_go_to_left``). Let ``t'`` be the
+    largest float32 <= ``t``. If ``x <= t'`` then ``x <= t' <= t``. If ``x <= t``, ``x`` is a float32 <= ``t``,
+    so ``x <= t'`` because ``t'`` is the largest such. So ``x <= t  <=>  x <= t'`` for every float32 ``x``:
+    every walk, hence every prediction, is bit for bit the same. (Above the float32 range ``t'`` is the
+    largest finite float32; below it ``t'`` is -inf, which a model file does not store: such a tree is
+    written in full.)"""
+    thr = np.asarray(thr, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        t32 = thr.astype(np.float32)
+    up = t32.astype(np.float64) > thr
+    t32[up] = np.nextafter(t32[up], np.float32(-np.inf))
+    return t32
+
+
+def _compact_tree(head: dict, nodes: np.ndarray, values: np.ndarray) -> dict | None:
+    """The arrays of the compact encoding of one tree, or None when it would not give back the same
+    tree (leaves that are not integer counts, several outputs, > 65536 features, a threshold beyond
+    float32): checked by decoding it and comparing every field."""
+    left = nodes["left_child"]
+    leaf = left == -1
+    inner = ~leaf
+    if head["n_outputs"] != 1 or head["n_features"] > 2**16 or values.shape[1] != 1:
+        return None
+    w = nodes["weighted_n_node_samples"][leaf]
+    with np.errstate(invalid="ignore", over="ignore"):
+        num = np.round(values[leaf, 0, :] * w[:, None])
+    if not (np.isfinite(num).all() and (num >= 0).all() and num.max(initial=0) < 2**32):
+        return None
+    nz = num > 0
+    cls = np.nonzero(nz)[1]
+    thr = round_down_f32(nodes["threshold"][inner])
+    mgl = nodes["missing_go_to_left"]
+    if not np.isfinite(thr).all():
+        return None
+    spec = {
+        "leaf": np.packbits(leaf),
+        "right": _uint(nodes["right_child"][inner], np.int32),
+        "feature": _uint(nodes["feature"][inner], np.uint16),
+        "threshold": thr,
+        "missing_go_to_left": np.packbits(mgl) if mgl.max() <= 1 else None,
+        "leaf_n": _uint(nz.sum(axis=1), np.uint8, np.uint16),
+        "leaf_class": _uint(cls, np.uint8, np.uint16),
+        "leaf_count": _uint(num[nz].astype(np.int64), np.uint16, np.uint32),
+        "leaf_samples": _uint(nodes["n_node_samples"][leaf], np.uint16, np.uint32),
+    }
+    if not np.array_equal(left[inner], np.flatnonzero(inner) + 1):
+        spec["left"] = _uint(left[inner], np.int32)
+    if any(v is None for v in spec.values()):
+        return None
+    try:
+        got, got_values, imp = _expand_compact(head, spec, lambda k, dt, n: spec[k], "tree")
+    except SerializationError:
+        return None
+    if not np.array_equal(imp, nodes["impurity"]):
+        spec["impurity"] = nodes["impurity"].astype(np.float64)
+        got["impurity"] = spec["impurity"]
+    want = nodes.copy()
+    want["threshold"][inner] = thr
+    same = all(np.array_equal(got[f], want[f]) for f in nodes.dtype.names)
+    return spec if same and np.array_equal(got_values, values) else None
+
+
+#: The compact encoding's arrays: (dtypes it may have, rows: "inner" nodes, "leaf" nodes, leaf "entries",
+#: "bits" (``np.packbits`` of one bit per node, unused bits 0) or "node"). A member of any other dtype or
+#: length is refused. ``left`` is stored only when a left child is not the next node (depth-first order).
+_COMPACT_FIELDS = {
+    "leaf": (("u1",), "bits"),
+    "left": (("<i4",), "inner"),
+    "right": (("<i4",), "inner"),
+    "feature": (("<u2",), "inner"),
+    "threshold": (("<f4",), "inner"),
+    "missing_go_to_left": (("u1",), "bits"),
+    "leaf_n": (("u1", "<u2"), "leaf"),
+    "leaf_class": (("u1", "<u2"), "entries"),
+    "leaf_count": (("<u2", "<u4"), "entries"),
+    "leaf_samples": (("<u2", "<u4"), "leaf"),
+    "impurity": (("<f8",), "node"),
+}
+
+
+def _expand_compact(head: dict, spec: dict, read, where: str):
+    """(nodes, values, gini impurity) of a compact tree: every array ``read(field, dtypes, rows)`` gives is
+    checked for dtype and length before use, the node table by ``check_tree`` before the counts are
+    summed up over it, and the leaf entries (classes ascending in range, counts > 0) before they are scattered.
+
+    Derived on load: a leaf's ``weighted_n_node_samples`` is the sum of its class counts and its values
+    the counts over it; an inner node's counts, weight and ``n_node_samples`` are the sums of its
+    children's (what scikit-learn's builder stores for integer sample weights; the writer checks it, tree
+    by tree); the impurity is the Gini index of the counts unless the file stores it."""
+    from sklearn.tree._tree import NODE_DTYPE
+
+    n, n_classes = head["node_count"], head["n_classes"]
+
+    def unpack(field):
+        bits = read(field, _COMPACT_FIELDS[field][0], (n + 7) // 8)
+        if np.unpackbits(bits)[n:].any():
+            raise SerializationError(f"{where}: compact field {field!r}: bits set past the {n} nodes")
+        return np.unpackbits(bits, count=n)
+
+    leaf = unpack("leaf").astype(bool)
+    inner = ~leaf
+    ii = np.flatnonzero(inner)
+    n_inner, n_leaf = len(ii), n - len(ii)
+    sizes = {"inner": n_inner, "leaf": n_leaf, "bits": (n + 7) // 8, "node": n}
+
+    def col(field, rows=None):
+        dtypes, kind = _COMPACT_FIELDS[field]
+        return read(field, dtypes, sizes[kind] if rows is None else rows)
+
+    nodes = np.zeros(n, dtype=NODE_DTYPE)
+    nodes["left_child"] = nodes["right_child"] = -1
+    nodes["feature"] = -2
+    nodes["threshold"] = -2.0
+    nodes["left_child"][ii] = ii + 1 if "left" not in spec else col("left")
+    nodes["right_child"][ii] = col("right")
+    nodes["feature"][ii] = col("feature")
+    nodes["threshold"][ii] = col("threshold")
+    nodes["missing_go_to_left"] = unpack("missing_go_to_left")
+    levels = check_tree(nodes["left_child"], nodes["right_child"], nodes["feature"], head["n_features"], where,
+                        threshold=nodes["threshold"], missing_go_to_left=nodes["missing_go_to_left"], levels=True)
+    if len(levels) - 1 > head["max_depth"]:
+        raise SerializationError(f"{where}: tree max_depth {head['max_depth']}, but its deepest leaf is "
+                                 f"{len(levels) - 1} steps from the root")
+    per_leaf = col("leaf_n").astype(np.int64)
+    n_entries = int(per_leaf.sum())
+    cls = col("leaf_class", n_entries).astype(np.int64)
+    count = col("leaf_count", n_entries).astype(np.float64)
+    samples = col("leaf_samples").astype(np.float64)
+    li = np.repeat(np.flatnonzero(leaf), per_leaf)
+    first = np.cumsum(per_leaf) - per_leaf
+    new_leaf = np.zeros(n_entries, bool)
+    new_leaf[first[per_leaf > 0]] = True
+    if (per_leaf == 0).any() or (count <= 0).any() or (samples <= 0).any():
+        raise SerializationError(f"{where}: compact leaves: a leaf without classes, a class count 0 or no samples")
+    if n_entries and (cls.max() >= n_classes[0] or (~new_leaf[1:] & (np.diff(cls) <= 0)).any()):
+        raise SerializationError(f"{where}: compact field 'leaf_class': expected classes ascending in "
+                                 f"0..{n_classes[0] - 1} per leaf")
+    counts = np.zeros((n, n_classes[0]))
+    counts[li, cls] = count
+    weight = np.zeros(n)
+    weight[leaf] = counts[leaf].sum(axis=1)
+    nodes["n_node_samples"][leaf] = samples
+    for level in reversed(levels):                       # children before parents: sums bottom-up
+        v = level[inner[level]]
+        if v.size:
+            a, b = nodes["left_child"][v], nodes["right_child"][v]
+            counts[v] = counts[a] + counts[b]
+            weight[v] = weight[a] + weight[b]
+            nodes["n_node_samples"][v] = nodes["n_node_samples"][a] + nodes["n_node_samples"][b]
+    nodes["weighted_n_node_samples"] = weight
+    values = (counts / weight[:, None])[:, None, :]
+    gini = 1.0 - (counts * counts).sum(axis=1) / (weight * weight)
+    nodes["impurity"] = gini
+    if "impurity" in spec:
+        imp = col("impurity")
+        if not np.isfinite(imp).all():
+            raise SerializationError(f"{where}: compact field 'impurity': expected finite numbers")
+        nodes["impurity"] = imp
+    return nodes, values, gini
 
 
 def encode(obj: Any, w: _Writer) -> Any:
@@ -214,8 +407,8 @@ def encode(obj: Any, w: _Writer) -> Any:
 
 
 class _Reader:
-    def __init__(self, npz, path):
-        self.npz, self.path, self.cache = npz, path, {}
+    def __init__(self, npz, path, fmt=FORMAT):
+        self.npz, self.path, self.cache, self.format = npz, path, {}, fmt
 
     def member(self, key) -> np.ndarray:
         if not isinstance(key, str) or key == STATE_MEMBER or key not in self.npz.files:
@@ -251,21 +444,60 @@ def _fail(r: _Reader, msg: str):
     raise SerializationError(f"{r.path}: {msg}")
 
 
-def _decode_tree(spec: dict, r: _Reader, at: str):
-    from sklearn.tree._tree import NODE_DTYPE, Tree
-
+def _tree_head(spec, r: _Reader, at: str, max_outputs: int = 2**16):
+    """(n_features, n_outputs, n_classes array, node_count, max_depth) of a tree description, range-checked."""
     if not isinstance(spec, dict):
         _fail(r, f"{at}: tree description is not a JSON object")
     try:
         n_features = expect_int(spec["n_features"], "n_features", 1, 2**31 - 1)
-        n_outputs = expect_int(spec["n_outputs"], "n_outputs", 1, 2**16)
+        n_outputs = expect_int(spec["n_outputs"], "n_outputs", 1, max_outputs)
         n_classes = spec["n_classes"]
         node_count = expect_int(spec["node_count"], "node_count", 1, 2**40)
         max_depth = expect_int(spec["max_depth"], "max_depth", 0, node_count - 1)
-        fields = spec["nodes"]
         if not (isinstance(n_classes, list) and len(n_classes) == n_outputs):
             raise ValueError(f"n_classes: expected a list of {n_outputs} class counts")
         n_classes = np.array([expect_int(c, "n_classes", 1, 2**20) for c in n_classes], dtype=np.intp)
+    except KeyError as exc:
+        _fail(r, f"{at}: tree description incomplete (no {exc})")
+    except ValueError as exc:
+        _fail(r, f"{at}: tree sizes out of range: {exc}")
+    return n_features, n_outputs, n_classes, node_count, max_depth
+
+
+def _decode_compact_tree(spec: dict, r: _Reader, at: str):
+    """A tree of the compact encoding (``_compact_tree``), every member checked before use."""
+    from sklearn.tree._tree import Tree
+
+    n_features, _, n_classes, node_count, max_depth = _tree_head(spec, r, at, max_outputs=1)
+    head = {"n_features": n_features, "n_classes": [int(n_classes[0])], "node_count": node_count,
+            "max_depth": max_depth}
+    where = f"{r.path}: {at}"
+
+    def read(field, dtypes, rows):
+        if field not in spec:
+            _fail(r, f"{at}: compact tree description incomplete (no {field!r})")
+        a = r.rows(spec[field])
+        if a.dtype not in [np.dtype(d) for d in dtypes] or a.shape != (rows,):
+            _fail(r, f"{at}: compact tree field {field!r}: expected {rows} rows of {' or '.join(dtypes)}, got "
+                     f"{a.shape} of {a.dtype}")
+        return a
+
+    extra = set(spec) - set(_COMPACT_FIELDS) - {"n_features", "n_classes", "n_outputs", "max_depth", "node_count"}
+    if extra:
+        _fail(r, f"{at}: compact tree fields {sorted(extra)} unknown")
+    nodes, values, _ = _expand_compact(head, spec, read, where)
+    tree = Tree(n_features, n_classes, 1)
+    tree.__setstate__({"max_depth": max_depth, "node_count": node_count, "nodes": nodes,
+                       "values": np.ascontiguousarray(values)})
+    return tree
+
+
+def _decode_tree(spec: dict, r: _Reader, at: str):
+    from sklearn.tree._tree import NODE_DTYPE, Tree
+
+    n_features, n_outputs, n_classes, node_count, max_depth = _tree_head(spec, r, at)
+    try:
+        fields = spec["nodes"]
         if not isinstance(fields, dict):
             raise ValueError("nodes: expected a JSON object")
     except KeyError as exc:
@@ -303,7 +535,7 @@ def _decode_tree(spec: dict, r: _Reader, at: str):
 
 def check_tree(left, right, feature, n_features: int, where: str = "tree", *, threshold=None,
                missing_go_to_left=None, weighted_n_node_samples=None, n_node_samples=None, impurity=None,
-               values=None, n_classes=None) -> int:
+               values=None, n_classes=None, levels: bool = False):
     """Raise SerializationError unless the node table is a tree a traversal walks safely and as
     scikit-learn means it; return its depth.
 
@@ -313,7 +545,8 @@ def check_tree(left, right, feature, n_features: int, where: str = "tree", *, th
     inner nodes finite, ``missing_go_to_left`` 0 or 1, weights and sample counts >= 0 (leaves > 0),
     impurities finite, and ``values`` (node, output, class) finite, >= 0, zero past each output's
     ``n_classes``, each leaf's fractions summing to 1 (scikit-learn normalises a leaf's row, the compiled
-    walk does not: any other sum makes them disagree)."""
+    walk does not: any other sum makes them disagree). With ``levels``, return the node indices of
+    each depth (root first) instead of the depth."""
     left, right, feature = (np.asarray(a, dtype=np.int64) for a in (left, right, feature))
     n = len(left)
     if n == 0:
@@ -371,11 +604,12 @@ def check_tree(left, right, feature, n_features: int, where: str = "tree", *, th
         if (off & leaf).any():
             fail(off & leaf, lambda k: f"leaf class fractions sum to {v[k].sum(axis=1).tolist()}, expected 1")
     # depth by levels: each pass moves the frontier one level down (children of the frontier's inner nodes)
-    depth, level = 0, np.array([0])
+    depth, level, out = 0, np.array([0]), []
     while True:
+        out.append(level)
         level = level[inner[level]]
         if level.size == 0:
-            return depth
+            return out if levels else depth
         level = np.concatenate([left[level], right[level]])
         depth += 1
 
@@ -613,6 +847,8 @@ def decode(node: Any, r: _Reader, at: str = "") -> Any:
         return {k: decode(v, r, f"{at}.{k}" if at else k) for k, v in d.items()}
     if _TREE in node:
         return _decode_tree(node[_TREE], r, at or "root")
+    if _COMPACT_TREE in node and r.format != FORMAT_FULL_TREES:
+        return _decode_compact_tree(node[_COMPACT_TREE], r, at or "root")
     if "$object" in node:
         try:
             name = current_name(node["$object"])
@@ -627,14 +863,16 @@ def decode(node: Any, r: _Reader, at: str = "") -> Any:
     _fail(r, f"{at or 'root'}: unknown JSON node {sorted(node)!r}")
 
 
-def dump(obj: Any, path: str | os.PathLike) -> Path:
-    """Write ``obj`` as an ``.npz`` at ``path`` (exactly there: the name is not changed)."""
-    w = _Writer()
-    state = {"format": FORMAT, "root": encode(obj, w)}
+def dump(obj: Any, path: str | os.PathLike, *, compact: bool = True) -> Path:
+    """Write ``obj`` as an ``.npz`` at ``path`` (exactly there: the name is not changed): ``FORMAT`` with
+    compact trees, deflated; with ``compact=False``, ``FORMAT_FULL_TREES`` (full node tables, stored)."""
+    w = _Writer(compact)
+    state = {"format": FORMAT if compact else FORMAT_FULL_TREES, "root": encode(obj, w)}
     arrays = w.finish()
     arrays[STATE_MEMBER] = np.frombuffer(json.dumps(state, allow_nan=False).encode(), np.uint8)
     path = Path(path)
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+    method = zipfile.ZIP_DEFLATED if compact else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", method, allowZip64=True, compresslevel=6 if compact else None) as zf:
         for key in sorted(arrays):
             with zf.open(zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_TIME), "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, arrays[key], allow_pickle=False)
@@ -661,10 +899,10 @@ def load(path: str | os.PathLike) -> Any:
             state = json.loads(raw.decode("utf-8"))
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             raise SerializationError(f"{path}: {STATE_MEMBER} is not JSON ({exc})") from None
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
+        if not isinstance(state, dict) or state.get("format") not in FORMATS:
             raise SerializationError(f"{path}: format {state.get('format') if isinstance(state, dict) else None!r},"
-                                     f" expected {FORMAT!r}")
-        r = _Reader(npz, path)
+                                     f" expected one of {list(FORMATS)}")
+        r = _Reader(npz, path, state["format"])
         try:
             return decode(state.get("root"), r)
         except RecursionError:

@@ -51,7 +51,7 @@ def test_save_twice_gives_two_versions_latest_is_second(tmp_path):
     np.testing.assert_array_equal(model1["w"], np.arange(3))
     assert card1["dataset"] == {"id": "ds1", "checksum": "abc"}
     assert card1["sha256"] == sha256_file(p1 / "model.npz")
-    assert card1["model_format"] == "hullforge-npz/1"
+    assert card1["model_format"] == "hullforge-npz/2"
     for key in ("python", "numpy", "scipy", "sklearn", "joblib", "hullforge"):
         assert key in card1["libraries"]
     assert card1["created"].endswith("+00:00")

@@ -1,7 +1,9 @@
 """Forged model files, their card's sha256 updated to match (anyone who can write the artifacts folder can
 do that): each is refused at load with one line naming the file and the field, before anything predicts.
-Hypothesis mutates node tables and the state JSON: every mutant is refused, or loads into a model whose
-compiled forest walk equals scikit-learn's own and whose probabilities are proper."""
+Forests are forged in both tree encodings a model file may hold: the full node table (``hullforge-npz/1``) and
+the compact one ``dump`` writes. Hypothesis mutates the stored arrays of either and the state JSON: every
+mutant is refused, or loads into a model whose compiled forest walk equals scikit-learn's own and whose
+probabilities are proper."""
 
 from __future__ import annotations
 
@@ -27,8 +29,8 @@ PC = "models.estimators.part_classifier.PartClassifier"
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    """A 4-tree parts_rf, a parts_svm, an orientation_linear and an orientation_rvm artifact, the part
-    inputs and the forest's valid predictions."""
+    """A 4-tree parts_rf (compact trees; ``parts_rf_full``: the same forest as full node tables), a parts_svm,
+    an orientation_linear and an orientation_rvm artifact, the part inputs and the forest's valid predictions."""
     from models.estimators.orientation import OrientationRegressor
     from models.estimators.part_classifier import PartClassifier
 
@@ -38,7 +40,13 @@ def base(tmp_path_factory):
     X[X < 0.6] = 0
     y = rng.integers(0, N_PARTS, 500)
     clf = PartClassifier(rf_params={"n_estimators": 4, "max_depth": 6}, n_jobs=1).fit(X, y)
-    artifacts.save(clf, "parts_rf", root)
+    vdir = artifacts.save(clf, "parts_rf", root)
+    full = root / "parts_rf_full" / "v0001"
+    shutil.copytree(vdir, full)
+    serialize.dump(clf, full / "model.npz", compact=False)
+    card = json.loads((full / "card.json").read_text())
+    card.update(name="parts_rf", sha256=sha256_file(full / "model.npz"), model_format=serialize.FORMATS[0])
+    write_json_atomic(full / "card.json", card)
     artifacts.save(PartClassifier(kind="svm", svm_params={"max_iter": 200}).fit(X[:300], y[:300]), "parts_svm", root)
     C, ang = rng.random((80, 400)), rng.uniform(-np.pi, np.pi, (80, 3))
     artifacts.save(OrientationRegressor(kind="linear").fit(C, ang), "orientation_linear", root)
@@ -90,7 +98,9 @@ def _forest(state):
 
 
 def _trees(state):
-    return [t["state"]["$dict"]["tree_"]["$sklearn_tree"] for t in _forest(state)["estimators_"]]
+    """Each tree's description, in either encoding."""
+    return [next(v for k, v in t["state"]["$dict"]["tree_"].items() if k.startswith("$sklearn_tree"))
+            for t in _forest(state)["estimators_"]]
 
 
 def _col(arrays, ref):
@@ -232,8 +242,102 @@ def _refused(root, name, field):
     return msg
 
 
+def _cset(field, index, value, tree=0):
+    """Element ``index`` of a compact tree's stored ``field`` (inner-node fields: the index-th inner node)."""
+    def edit(state, arrays):
+        _col(arrays, _trees(state)[tree][field])[index] = value
+    return edit
+
+
+def _cmember(field, convert):
+    def edit(state, arrays):
+        ref = _trees(state)[0][field]
+        arrays[ref[0]] = convert(arrays[ref[0]])
+    return edit
+
+
+def _cpop(field):
+    def edit(state, arrays):
+        _trees(state)[0].pop(field)
+    return edit
+
+
+def _duplicate_class(state, arrays):
+    t = _trees(state)[0]
+    per_leaf = _col(arrays, t["leaf_n"]).astype(int)
+    k = int(np.flatnonzero(per_leaf >= 2)[0])              # a leaf of two classes or more: its first two equal
+    first = int(per_leaf[:k].sum())
+    cls = _col(arrays, t["leaf_class"])
+    cls[first + 1] = cls[first]
+
+
+def _stored_impurity(value):
+    def edit(state, arrays):
+        t = _trees(state)[0]
+        arrays["imp"] = np.full(t["node_count"], value)
+        t["impurity"] = ["imp", 0, t["node_count"]]
+    return edit
+
+
+def _compact_two_parents(state, arrays):
+    right = _col(arrays, _trees(state)[0]["right"])
+    right[0] = right[1]                                   # the root's right child is its left child's too
+
+
+#: (id, edit of a model file of compact trees, what the one-line error must name)
+COMPACT_CASES = [
+    ("kind svm, n_features 1e9, root split on feature 65535",
+     _chain(_root_set(kind="svm"), _every_tree(n_features=10**9), _cset("feature", 0, 65535)),
+     r"estimators_\[0\]\.n_features_in_: 1600, its tree_ has 1000000000"),
+    ("root split on feature 1999", _cset("feature", 0, 1999), r"tree_: node 0: split feature 1999 out of range"),
+    ("missing_go_to_left bits past the 75 nodes", _cset("missing_go_to_left", -1, 255),
+     r"tree_: compact field 'missing_go_to_left': bits set past the 75 nodes"),
+    ("NaN threshold", _cset("threshold", 0, np.nan), r"tree_: node 0: threshold nan"),
+    ("infinite threshold", _cset("threshold", 0, -np.inf), r"tree_: node 0: threshold -inf"),
+    ("right child out of range", _cset("right", 0, 10**6), r"node 0: child index out of range"),
+    ("right child the root itself", _cset("right", 0, 0), r"node 0: child index not after its parent"),
+    ("explicit left child before its parent", _chain(
+        lambda s, a: a.update(lft=np.zeros(_col(a, _trees(s)[0]["right"]).shape, np.int32)),
+        lambda s, a: _trees(s)[0].update(left=["lft", 0, len(a["lft"])])), r"node 0: child index not after"),
+    ("a node with two parents", _compact_two_parents, r"2 parents for node"),
+    ("every leaf bit set, past the 75 nodes too", _cmember("leaf", lambda a: np.full_like(a, 255)),
+     r"tree_: compact field 'leaf': bits set past the 75 nodes"),
+    ("every node a leaf", _cmember("leaf", lambda a: np.packbits(np.ones(75, bool))),
+     r"tree_: compact tree field 'right': expected 0 rows"),
+    ("no node a leaf", _cmember("leaf", np.zeros_like), r"compact tree field 'right': expected \d+ rows"),
+    ("a leaf without classes", _cset("leaf_n", 0, 0), r"compact tree field 'leaf_class': expected \d+ rows"),
+    ("a class count 0", _cset("leaf_count", 0, 0), r"compact leaves: a leaf without classes, a class count 0"),
+    ("a leaf without samples", _cset("leaf_samples", 0, 0), r"compact leaves: .* or no samples"),
+    ("class 31", _cset("leaf_class", 0, 31), r"compact field 'leaf_class': expected classes ascending in 0\.\.30"),
+    ("a class twice in one leaf", _duplicate_class, r"compact field 'leaf_class': expected classes ascending"),
+    ("NaN stored impurity", _stored_impurity(np.nan), r"compact field 'impurity': expected finite numbers"),
+    ("float64 thresholds", _cmember("threshold", lambda a: a.astype(np.float64)),
+     r"compact tree field 'threshold': expected \d+ rows of <f4, got \(\d+,\) of float64"),
+    ("int64 features", _cmember("feature", lambda a: a.astype(np.int64)), r"compact tree field 'feature'"),
+    ("big-endian features", _cmember("feature", lambda a: a.astype(">u2")), r"has dtype >u2, expected a native-endian"),
+    ("no right children", _cpop("right"), r"compact tree description incomplete \(no 'right'\)"),
+    ("an unknown field", lambda s, a: _trees(s)[0].update(extra=1), r"compact tree fields \['extra'\] unknown"),
+    ("two outputs", _every_tree(n_outputs=2), r"tree sizes out of range: n_outputs: 2 out of range 1\.\.1"),
+    ("max_depth below the tree's depth", _every_tree(max_depth=1), r"tree max_depth 1, but its deepest leaf"),
+    ("node_count 1e10 (allocated before the rows were checked)", _every_tree(node_count=10**10),
+     r"compact tree field 'leaf': expected 1250000000 rows"),
+    ("n_classes 30 against class 30", _every_tree(n_classes=[30]),
+     r"tree_: compact field 'leaf_class': expected classes ascending in 0\.\.29 per leaf"),
+    ("a compact tree in a hullforge-npz/1 file", lambda s, a: s.update(format=serialize.FORMATS[0]),
+     r"unknown JSON node \['\$sklearn_tree_compact'\]"),
+]
+
+
 @pytest.mark.parametrize("edit,field", [c[1:] for c in MODEL_CASES], ids=[c[0] for c in MODEL_CASES])
 def test_a_forged_part_model_is_refused_at_load_naming_file_and_field(base, tmp_path, edit, field):
+    """Full node tables (``hullforge-npz/1``, still loaded)."""
+    root, _, _ = base
+    _forge(root, tmp_path, edit, source="parts_rf_full")
+    assert _refused(tmp_path, "parts_rf", field).startswith(str(tmp_path / "parts_rf" / "v0001" / "model.npz"))
+
+
+@pytest.mark.parametrize("edit,field", [c[1:] for c in COMPACT_CASES], ids=[c[0] for c in COMPACT_CASES])
+def test_a_forged_compact_forest_is_refused_at_load_naming_file_and_field(base, tmp_path, edit, field):
     root, _, _ = base
     _forge(root, tmp_path, edit)
     assert _refused(tmp_path, "parts_rf", field).startswith(str(tmp_path / "parts_rf" / "v0001" / "model.npz"))
@@ -242,8 +346,10 @@ def test_a_forged_part_model_is_refused_at_load_naming_file_and_field(base, tmp_
 def test_the_genuine_models_load_and_predict_as_saved(base, tmp_path):
     root, X, p = base
     _forge(root, tmp_path, lambda s, a: None)          # rewritten by the forger's own writer: still the same model
-    for r in (root, tmp_path):
-        model, _ = artifacts.load("parts_rf", root=r)
+    _forge(root, tmp_path / "full", lambda s, a: None, source="parts_rf_full")
+    for r in (root, tmp_path, tmp_path / "full"):
+        model, card = artifacts.load("parts_rf", root=r)
+        assert card["model_format"] == (serialize.FORMATS[0] if r.name == "full" else serialize.FORMAT)
         np.testing.assert_array_equal(model.predict_proba(X), p)
     orient, _ = artifacts.load("orientation_linear", root=root)
     assert orient.predict(np.zeros((2, 400))).shape == (2, 3)
@@ -320,11 +426,12 @@ _VALUES = st.one_of(st.sampled_from(_EDGE_INTS), st.integers(-2**62, 2**62),
                     st.floats(allow_nan=True, allow_infinity=True, width=64))
 
 
-@pytest.fixture(scope="module")
-def genuine_file(base, tmp_path_factory):
-    """The genuine model file's state and arrays, and a root holding a copy of its version to forge."""
+@pytest.fixture(scope="module", params=["compact", "full"])
+def genuine_file(base, tmp_path_factory, request):
+    """The genuine model file's state and arrays (compact trees, or full node tables), and a root holding a
+    copy of its version to forge."""
     root = tmp_path_factory.mktemp("mutants")
-    vdir = _forge(base[0], root)
+    vdir = _forge(base[0], root, source="parts_rf" if request.param == "compact" else "parts_rf_full")
     state, arrays = _read(vdir / "model.npz")
     return state, arrays, vdir
 
@@ -363,8 +470,13 @@ def test_node_table_mutations_are_refused_or_predict_like_sklearn(base, genuine_
     trees = _trees(state)
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
         t = trees[data.draw(st.integers(0, len(trees) - 1), label="tree")]
-        field = data.draw(st.sampled_from([*NODE_DTYPE.names, "values"]), label="field")
-        col = _col(arrays, t["values"] if field == "values" else t["nodes"][field])
+        if "nodes" in t:
+            field = data.draw(st.sampled_from([*NODE_DTYPE.names, "values"]), label="field")
+            col = _col(arrays, t["values"] if field == "values" else t["nodes"][field])
+        else:                                                   # every array the compact encoding stores
+            field = data.draw(st.sampled_from(sorted(k for k, v in t.items() if isinstance(v, list)
+                                                     and k != "n_classes")), label="field")
+            col = _col(arrays, t[field])
         node = data.draw(st.integers(0, len(col) - 1), label="node")
         value = data.draw(_VALUES, label="value")
         with np.errstate(all="ignore"):
@@ -481,6 +593,8 @@ def test_the_segfault_model_is_a_one_line_error_of_hullforge_evaluate(tiny_train
     root = copy_artifacts(tiny_trained, tmp_path / "artifacts")
     latest = sorted((root / "parts_rf").glob("v*"))[-1]
     shutil.move(latest, tmp_path / "genuine" / "parts_rf" / "v0001")
+    genuine = tmp_path / "genuine" / "parts_rf" / "v0001" / "model.npz"     # as full node tables, SEGV's fields
+    serialize.dump(serialize.load(genuine), genuine, compact=False)
     _forge(tmp_path / "genuine", root, SEGV, card_edit=lambda c: c.update(version=latest.name))
     shutil.move(root / "parts_rf" / "v0001", latest)
     env = dict(os.environ, HULLFORGE_ARTIFACTS=str(root))

@@ -46,7 +46,12 @@ def test_part_classifier_roundtrip_identical(kind, tmp_path):
     if kind == "rf":
         for a, b in zip(again.estimator_.estimators_, clf.estimator_.estimators_, strict=True):
             np.testing.assert_array_equal(a.tree_.value, b.tree_.value)
-            np.testing.assert_array_equal(a.tree_.threshold, b.tree_.threshold)
+            for field in ("children_left", "children_right", "feature", "impurity", "n_node_samples",
+                          "weighted_n_node_samples", "missing_go_to_left"):
+                np.testing.assert_array_equal(getattr(a.tree_, field), getattr(b.tree_, field), err_msg=field)
+            # thresholds are stored as the largest float32 below: the same decision for every float32 input
+            inner = b.tree_.children_left != -1
+            np.testing.assert_array_equal(a.tree_.threshold[inner], serialize.round_down_f32(b.tree_.threshold[inner]))
         # scikit-learn's own walk over the rebuilt trees agrees too
         np.testing.assert_array_equal(again.estimator_.predict_proba(Xt), clf.estimator_.predict_proba(Xt))
         members = zipfile.ZipFile(tmp_path / "m.npz").namelist()
@@ -121,16 +126,18 @@ def test_object_array_member_is_refused(tmp_path):
         serialize.load(bad)
 
 
-def test_broken_tree_is_refused_before_sklearn_sees_it(tmp_path):
+@pytest.mark.parametrize("compact,member", [(False, "tree.left_child"), (True, "ctree.right")])
+def test_broken_tree_is_refused_before_sklearn_sees_it(tmp_path, compact, member):
     from sklearn.ensemble import RandomForestClassifier
 
     X, y = _parts_data(200, 3)
     rf = RandomForestClassifier(n_estimators=2, max_depth=4, random_state=0).fit(X, y)
-    path = serialize.dump(rf, tmp_path / "rf.npz")
+    path = serialize.dump(rf, tmp_path / "rf.npz", compact=compact)
     with np.load(path) as z:
-        left_key = next(k for k in z.files if k.startswith("tree.left_child"))
+        left_key = next(k for k in z.files if k.startswith(member))
         left = z[left_key].copy()
-    for value, msg in ((10**6, "out of range"), (0, "not after its parent"), (-1, "exactly one child")):
+    cases = ((10**6, "out of range"), (0, "not after its parent"), (-1, "exactly one child"))
+    for value, msg in cases if not compact else cases[:2]:
         bad_left = left.copy()
         bad_left[0] = value
         bad = _rewrite(path, tmp_path / "bad.npz", extra={left_key: bad_left})
@@ -149,7 +156,8 @@ def test_not_an_npz(tmp_path):
         serialize.load(tmp_path / "z.npz")
 
 
-def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refused(tmp_path):
+@pytest.mark.parametrize("compact,tag", [(False, "$sklearn_tree"), (True, "$sklearn_tree_compact")])
+def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refused(tmp_path, compact, tag):
     """numpy 1.x casts 300 into int8 as 44 with only a warning: a silently different model, so refuse it;
     a negative node count is a SerializationError naming the file, not numpy's bare ValueError."""
     from sklearn.tree import DecisionTreeClassifier
@@ -162,10 +170,11 @@ def test_inline_values_that_do_not_fit_their_dtype_and_bad_tree_sizes_are_refuse
         with pytest.raises(SerializationError, match=r"bad.npz: a: bad inline array"):
             serialize.load(_rewrite(path, tmp_path / "bad.npz", edit))
     X, y = _parts_data(100, 1)
-    tree = serialize.dump(DecisionTreeClassifier(max_depth=3, random_state=0).fit(X, y), tmp_path / "t.npz")
+    tree = serialize.dump(DecisionTreeClassifier(max_depth=3, random_state=0).fit(X, y), tmp_path / "t.npz",
+                          compact=compact)
     for field, value in (("node_count", -5), ("node_count", 0), ("max_depth", -1)):
         def edit(state, field=field, value=value):
-            state["root"]["state"]["$dict"]["tree_"]["$sklearn_tree"][field] = value
+            state["root"]["state"]["$dict"]["tree_"][tag][field] = value
         with pytest.raises(SerializationError, match=r"bad.npz: DecisionTreeClassifier.tree_: tree sizes out of range"):
             serialize.load(_rewrite(tree, tmp_path / "bad.npz", edit))
 
