@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.store.serialize import round_down_f32
+
 __all__ = ["FlatForest", "LeafValuesNotCounts"]
 
 logger = logging.getLogger(__name__)
@@ -156,11 +158,7 @@ class FlatForest:
         delta = np.where(ii, pos[np.maximum(right, 0)] - pos, 0)
         if n_slots >= 2**31 or delta.max(initial=0) >= 2**(31 - shift):
             raise ValueError("FlatForest: more than 2**31 slots, or a tree too large for its right offsets")
-        thr = cat["threshold"].astype(np.float64)
-        with np.errstate(over="ignore"):
-            t32 = thr.astype(np.float32)
-        up = t32.astype(np.float64) > thr
-        t32[up] = np.nextafter(t32[up], np.float32(-np.inf))     # round down: x <= t32 iff x <= thr
+        t32 = round_down_f32(cat["threshold"])                   # x <= t32 iff x <= threshold (proof there)
         table = np.zeros((n_slots, 2), dtype=np.int32)
         table[pos[ii], 0] = t32[ii].view(np.int32)
         table[pos[ii], 1] = ((delta[ii] << shift) | (cat["nan_left"][ii].astype(np.int64) << (shift - 1))

@@ -46,6 +46,21 @@ def test_equals_sklearn_bitwise_including_nan_and_ties(rf):
         flat.predict_proba(X[:, :5])
 
 
+def test_a_forest_from_a_compact_model_file_builds_the_same_table(rf, tmp_path):
+    """Its thresholds are already the float32 the table holds: the same table, slot for slot, so the
+    same probabilities as the forest as trained."""
+    from models.store import serialize
+
+    path = serialize.dump(rf, tmp_path / "rf.npz")
+    back = serialize.load(path)
+    assert not np.array_equal(back.estimators_[0].tree_.threshold, rf.estimators_[0].tree_.threshold)
+    a, b = FlatForest.from_sklearn(back), FlatForest.from_sklearn(rf)
+    for field in ("table", "roots", "depth"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    X, _ = _data(500, 4)
+    np.testing.assert_array_equal(a.predict_proba(X), rf.predict_proba(X))
+
+
 def test_threaded_sklearn_differs_only_in_float_order(rf):
     X, _ = _data(300, 2)
     rf.n_jobs = 2
