@@ -259,7 +259,8 @@ class PoseResult:
             "joint_names": list(H36M_NAMES),
             "joints_before_fit": np.round(self.joints_before, 5).tolist(),
             "joints_after_fit": np.round(self.joints, 5).tolist(),
-            **({"joints_skeleton_fit": np.round(self.joints_fit, 5).tolist()} if self.refined else {}),
+            **({"joints_skeleton_fit": np.round(self.joints_fit, 5).tolist()}
+               if self.refined and self.joints_fit is not None else {}),
             "refined": bool(self.refined),
             "orientation_xyz_euler_rad": np.round(self.orientation, 5).tolist(),
             "root": np.round(self.root, 5).tolist(),
@@ -358,7 +359,7 @@ class PoseEstimator:
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (modes, fit params) of the last frame
         self._fitter_of_previous: SkeletonFitter | None = None
         self._previous_yaw: float | None = None   # the yaw hypotheses' continuity term compares with it
-        self._refiner = None
+        self._refiner: Any = None     # models.fit.refine.Refiner, built on first use (it imports numba kernels)
         self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
                                       reference=self.reference)
 
@@ -481,7 +482,8 @@ class PoseEstimator:
         t0 = perf_counter()
         final = fit
         if s.refine and views is not None:
-            final = self.refine(fit, centres, weights, *views, fitter=fitter)
+            masks, cams = views
+            final = self.refine(fit, centres, weights, masks, cams, fitter=fitter)
         t["refine"] = perf_counter() - t0
         t["total"] = sum(t[k] for k in STAGES)
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
