@@ -874,7 +874,9 @@ def dump(obj: Any, path: str | os.PathLike, *, compact: bool = True) -> Path:
     method = zipfile.ZIP_DEFLATED if compact else zipfile.ZIP_STORED
     with zipfile.ZipFile(path, "w", method, allowZip64=True, compresslevel=6 if compact else None) as zf:
         for key in sorted(arrays):
-            with zf.open(zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_TIME), "w", force_zip64=True) as fh:
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_TIME)
+            info.compress_type = method
+            with zf.open(info, "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, arrays[key], allow_pickle=False)
     return path
 

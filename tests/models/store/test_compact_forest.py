@@ -5,6 +5,7 @@ the largest float32 below (the same decision for every float32 input), in a file
 from __future__ import annotations
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -76,6 +77,9 @@ def test_a_bootstrap_forest_round_trips_bit_for_bit_in_a_tenth_of_the_file(tmp_p
     full = serialize.dump(rf, tmp_path / "f.npz", compact=False)
     assert _tags(compact) == (serialize.FORMAT, 0, 6) and _tags(full) == (serialize.FORMATS[0], 6, 0)
     assert compact.stat().st_size * 15 < full.stat().st_size, (compact.stat().st_size, full.stat().st_size)
+    with zipfile.ZipFile(compact) as z, zipfile.ZipFile(full) as zf:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_STORED}
     back, old = serialize.load(compact), serialize.load(full)
     _same_trees(back, rf)
     _same_trees(old, rf, rounded=False)
