@@ -26,7 +26,7 @@ estimators made of arrays. Our format is a plain ``.npz`` (a zip of ``.npy`` fil
   of every node and the counts of inner nodes are derived from these on load (``_expand_compact``). The
   writer decodes each tree again and keeps the compact form only when every field comes back equal (the
   thresholds as rounded), so anything else (non-integer weights, another criterion's impurity, which is
-  then stored) is stored in full: 248 bytes per node become about 12 before deflating.
+  then stored) is stored in full: 305 bytes per node (31 classes) become about 17, 7.5 deflated.
 
 Loading validates every array against what the runtime does with it, before anything predicts: the
 walks over a node table (scikit-learn's Cython one and ``models.estimators.forest``'s compiled one) trust
