@@ -20,6 +20,7 @@ of a scene built afresh.
 
 from __future__ import annotations
 
+import atexit
 import os
 
 import numpy as np
@@ -68,6 +69,21 @@ def _fix_cache(offscreen) -> None:
 
 #: (width, height) -> the process's ``OffscreenRenderer`` of that size (see module docstring)
 _OFFSCREEN: dict[tuple[int, int], object] = {}
+
+
+def _release_contexts() -> None:
+    """Delete the shared contexts while the interpreter is whole (registered with ``atexit``): left to
+    garbage collection at shutdown, OSMesa's context and pyrender's GL objects are torn down in arbitrary
+    order, and glibc aborts the process on the heap corruption ("corrupted double-linked list")."""
+    while _OFFSCREEN:
+        _, r = _OFFSCREEN.popitem()
+        try:
+            r.delete()
+        except Exception:  # noqa: BLE001 -- exiting: a context that cannot be deleted is dropped
+            pass
+
+
+atexit.register(_release_contexts)
 
 
 class _Stage:
