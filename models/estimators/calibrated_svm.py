@@ -257,7 +257,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
         and values ``predict_log_proba`` computes with (run by ``models.store.serialize`` on load)."""
-        from models.store.serialize import expect_array, expect_int
+        from models.store.checks import expect_array, expect_int
 
         classes = expect_array(self.classes_, "classes_", (None,), "iuf")
         k = len(classes)

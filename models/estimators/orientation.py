@@ -135,7 +135,7 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
         regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
         from models.estimators.rvm import RVR
-        from models.store.serialize import brief, expect_int, expect_type
+        from models.store.checks import brief, expect_int, expect_type
 
         kinds = {"rvm": RVR, "linear": Ridge}
         if not isinstance(self.kind, str) or self.kind not in kinds:

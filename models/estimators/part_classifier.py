@@ -148,7 +148,7 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
         from sklearn.ensemble import RandomForestClassifier
 
         from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
-        from models.store.serialize import brief, expect_array, expect_int, expect_type
+        from models.store.checks import brief, expect_array, expect_int, expect_type
 
         kinds = {"rf": "RandomForestClassifier", "svm": "OneVsRestCalibratedSVM"}
         if not isinstance(self.kind, str) or self.kind not in kinds:

@@ -220,7 +220,7 @@ class RVR(RegressorMixin, BaseEstimator):
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
         and values ``predict`` computes with (run by ``models.store.serialize`` on load)."""
-        from models.store.serialize import brief, expect_array, expect_float, expect_int, expect_type
+        from models.store.checks import brief, expect_array, expect_float, expect_int, expect_type
 
         if self.kernel not in ("rbf", "linear"):
             raise ValueError(f"kernel: {brief(self.kernel)}, expected 'rbf' or 'linear'")

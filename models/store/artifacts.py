@@ -36,7 +36,7 @@ from typing import Any
 import joblib
 
 from models.errors import HullforgeError
-from models.store import names, serialize
+from models.store import checks, names, serialize
 from models.store.files import set_default_mode, sha256_file, write_json_atomic
 
 __all__ = [
@@ -486,7 +486,7 @@ def _check_model(model: Any, card: dict, model_path: Path) -> None:
             break
     kind = getattr(model, "kind", None) if not isinstance(model, dict) else None
     if name in EXPECTED_KIND and kind != EXPECTED_KIND[name]:
-        raise ArtifactFormatError(f"{model_path}: field 'kind' is {serialize.brief(kind)}; an artifact named {name!r} "
+        raise ArtifactFormatError(f"{model_path}: field 'kind' is {checks.brief(kind)}; an artifact named {name!r} "
                                   f"holds kind {EXPECTED_KIND[name]!r}")
     params = card.get("params") or {}
     if "kind" in params and kind is not None and params["kind"] != kind:
