@@ -85,6 +85,9 @@ MOVED = {
     "models.descriptors.DescriptorConfig": "models.descriptors.shape_context.DescriptorConfig",
     "models.body.BodyModel": "models.body.model.BodyModel",
 }
+#: Cap on a model file's members, uncompressed, from its zip directory before anything is inflated: the
+#: default forest in the full tree format is ~250 MB, so 8x that is no model but a memory bomb.
+MAX_MODEL_BYTES = 2 << 30
 STATE_MEMBER = "__state__"
 #: The format ``dump`` writes; ``load`` reads every one of ``FORMATS``. ``/2`` is ``/1`` plus the compact tree
 #: encoding (``_COMPACT_TREE``) in a deflated zip; ``/1`` files hold every tree as its full node table.
@@ -652,6 +655,11 @@ def load(path: str | os.PathLike) -> Any:
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise SerializationError(f"{path}: unreadable .npz ({exc})") from exc
     with npz:
+        sizes = {i.filename: i.file_size for i in npz.zip.infolist()}
+        if sum(sizes.values()) > MAX_MODEL_BYTES:
+            big = max(sizes, key=sizes.__getitem__)
+            raise SerializationError(f"{path}: members hold {sum(sizes.values())} bytes uncompressed (largest "
+                                     f"{big!r}, {sizes[big]}); expected at most {MAX_MODEL_BYTES}")
         if STATE_MEMBER not in npz.files:
             raise SerializationError(f"{path}: no {STATE_MEMBER} member: not a hullforge model file")
         raw = _read_member(npz, STATE_MEMBER, path).tobytes()

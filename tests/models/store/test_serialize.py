@@ -201,3 +201,19 @@ def test_a_member_zip_cannot_read_is_a_serialization_error_naming_it(tmp_path):
             zout.writestr(info, blob.replace(b"'descr'", b"'dexcr'") if info.filename == f"{key}.npy" else blob)
     with pytest.raises(SerializationError, match=rf"hdr.npz: member '{key}' unreadable"):
         serialize.load(tmp_path / "hdr.npz")
+
+
+def test_a_model_file_larger_than_the_cap_uncompressed_is_refused_before_inflating(tmp_path, monkeypatch):
+    """The zip directory's sizes are checked first: a small file that inflates past the cap (a deflated
+    member of zeros) is one error naming the file and the member, and nothing is decoded."""
+    import zipfile
+
+    from models.store import serialize
+
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("__state__.npy", b"\0" * 4_000_000)
+    assert path.stat().st_size < 50_000
+    monkeypatch.setattr(serialize, "MAX_MODEL_BYTES", 1_000_000)
+    with pytest.raises(serialize.SerializationError, match=r"bomb\.npz: members hold 4000000 bytes .*'__state__"):
+        serialize.load(path)
