@@ -283,7 +283,7 @@ def load_rig(path: str | os.PathLike) -> list[Camera]:
                        "(JSON keeps only the last silently)") from None
     except UnicodeDecodeError:
         raise RigError(f"rig file {path}: not UTF-8 text") from None
-    except json.JSONDecodeError as exc:
+    except ValueError as exc:     # JSONDecodeError, or a number too long to convert (Python's digit limit)
         raise RigError(f"rig file {path}: not valid JSON ({exc})") from None
     except RecursionError:
         raise RigError(f"rig file {path}: JSON nested too deeply") from None

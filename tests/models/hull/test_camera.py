@@ -277,3 +277,15 @@ def test_calibration_file_malformed_is_a_rig_error(tmp_path):
                                    "cy": 0}}))
     with pytest.raises(RigError, match=r"h36m\.json: top level: malformed"):
         load_shelf(p)
+
+
+def test_a_rig_number_of_5000_digits_is_one_rig_error_naming_the_file(tmp_path):
+    from models.hull.camera import RigError, load_rig, look_at, save_rig
+
+    path = tmp_path / "rig.json"
+    save_rig(path, [look_at([3.0, 0.0, 1.0], [0.0, 0.0, 1.0])])
+    text = path.read_text()
+    path.write_text(text.replace('"width": 640', '"width": 1' + "0" * 5000, 1))
+    assert path.read_text() != text
+    with pytest.raises(RigError, match=r"rig file .*rig\.json: not valid JSON"):
+        load_rig(path)
