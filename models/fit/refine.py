@@ -83,7 +83,7 @@ CAPSULES: dict[str, tuple] = {
     "L_Side": ((("LeftUpLeg", _H), ("LeftUpLeg", _H), 0.0), (("Neck", _H), ("LeftArm", _H), 0.6), 0.07, 0.07),
     "Torso": ((("Hips", _H), ("Hips", _H), 0.0), (("Neck", _H), ("Neck", _H), 0.0), 0.1, 0.1),
     "Neck": ((("Neck1", _H), ("Neck1", _H), 0.0), (("Head", _H), ("Head", _H), 0.0), 0.055, 0.055),
-    "Head": ((("Head", _H), ("Head", _T), 0.3), (("Head", _H), ("Head", _T), 0.6), 0.09, 0.09),
+    "Head": ((("Head", _H), ("Head", _T), 0.25), (("Head", _H), ("Head", _T), 0.39), 0.09, 0.09),
 }
 
 
@@ -173,14 +173,15 @@ def _rk():
     return _refine_kernels
 
 
-def capsule_table(prior) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(refs (C, 4) int, s (C, 2), radii (C, 2) metres) of ``CAPSULES`` for a ``SkeletonPrior``."""
+def capsule_table(cylinder_radii) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(refs (C, 4) int, s (C, 2), radii (C, 2) metres) of ``CAPSULES`` for the skeleton fit's cylinder radii
+    (``SkeletonFitter.radii``: a subject's or the mean's)."""
     cyl = list(CYLINDERS)
     refs, s, radii = [], [], []
     for a, b, *r in CAPSULES.values():
         refs.append([_ref_index(a[0]), _ref_index(a[1]), _ref_index(b[0]), _ref_index(b[1])])
         s.append([a[2], b[2]])
-        radii.append(list(prior.radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
+        radii.append(list(cylinder_radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
     return np.array(refs, dtype=np.int64), np.array(s, dtype=np.float64), np.array(radii, dtype=np.float64)
 
 
@@ -264,7 +265,7 @@ class Refiner:
     def __init__(self, fitter: SkeletonFitter, config: RefineConfig | None = None):
         self.fitter = fitter
         self.config = config or RefineConfig()
-        self.caps = capsule_table(fitter.prior)
+        self.caps = capsule_table(fitter.radii)
         self._t = np.linspace(0.0, 1.0, self.config.axis_samples)
 
     def _silhouette(self, stack, views: Views) -> np.ndarray:
@@ -282,7 +283,7 @@ class Refiner:
         P = np.ascontiguousarray(np.atleast_2d(params), dtype=np.float64)
         _, stack, _ = f.pose(P)
         prior = _kernels().fit_residuals(P, stack, _PART_REFS, _PART_W, centres, sw, f._cyl_refs, f._pair_idx,
-                                         f.prior.radii, f._lim_frames, f._lim_limits, ref, np.sqrt(cfg.alpha3),
+                                         f.radii, f._lim_frames, f._lim_limits, ref, np.sqrt(cfg.alpha3),
                                          np.sqrt(cfg.alpha4), np.sqrt(self.config.damping), True, True)
         return prior, self._silhouette(stack, views)
 

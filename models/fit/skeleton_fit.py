@@ -186,6 +186,23 @@ def _closest_params(p1, q1, p2, q2):
     return s, t_c
 
 
+def _cylinder_radii(verts, labels, heads, tails) -> np.ndarray:
+    """(n_cyl, 2) metres: the ``CYLINDERS`` radii (a percentile of the part-labelled vertices' distance to
+    the axis, per half) of one rest body."""
+    radii = np.zeros((len(CYLINDERS), 2))
+    stack = np.concatenate([heads, tails])
+    for i, (name, (a, b, parts)) in enumerate(CYLINDERS.items()):
+        p, q = stack[_ref_index(a)], stack[_ref_index(b)]
+        v = verts[np.isin(labels, [PART_INDEX[x] for x in parts])]
+        axis = q - p
+        s = np.clip((v - p) @ axis / (axis @ axis), 0, 1)
+        dist = np.linalg.norm(v - p - s[:, None] * axis, axis=1)
+        pct = RADIUS_PERCENTILE.get(name, LIMB_RADIUS_PERCENTILE)
+        for j, half in enumerate((s < 0.5, s >= 0.5)):
+            radii[i, j] = np.percentile(dist[half], pct) if half.sum() >= 5 else np.percentile(dist, pct)
+    return radii
+
+
 @dataclass
 class SkeletonPrior:
     """What the body model says about skeletons (the paper's L and C).
@@ -194,6 +211,9 @@ class SkeletonPrior:
     the PCA (rest [heads; tails] = mean + sum_k c_k basis_k); sigma: (K,). radii: (n_cyl, 2) metres,
     tapered-cylinder radii at the axis start and end (``CYLINDERS`` order). limit_frames: (31, 3, 3)
     rows = flexion, abduction, twist axes in the bone's rest frame; limits: (31, 3, 2) radians.
+    radii_basis (K, n_cyl, 2) and stature_basis (K,): the radii's and the standing height's change per
+    unit coefficient (central differences at +-1 sigma of the mesh, so a subject's girth and stature
+    follow its coefficients; linear in them like the skeleton), stature_mean: the mean body's height.
     """
 
     mean_heads: np.ndarray
@@ -203,6 +223,9 @@ class SkeletonPrior:
     radii: np.ndarray
     limit_frames: np.ndarray
     limits: np.ndarray
+    radii_basis: np.ndarray | None = None
+    stature_mean: float | None = None
+    stature_basis: np.ndarray | None = None
 
     @classmethod
     def from_body(cls, body) -> SkeletonPrior:
@@ -212,19 +235,21 @@ class SkeletonPrior:
         hk, tk = body.bones(np.eye(K))
         basis = np.concatenate([hk - h0, tk - t0], axis=1)            # (K, 62, 3)
         verts = body.vertices()
-        radii = np.zeros((len(CYLINDERS), 2))
-        stack = np.concatenate([h0, t0])
-        for i, (name, (a, b, parts)) in enumerate(CYLINDERS.items()):
-            p, q = stack[_ref_index(a)], stack[_ref_index(b)]
-            v = verts[np.isin(body.labels, [PART_INDEX[x] for x in parts])]
-            axis = q - p
-            s = np.clip((v - p) @ axis / (axis @ axis), 0, 1)
-            dist = np.linalg.norm(v - p - s[:, None] * axis, axis=1)
-            pct = RADIUS_PERCENTILE.get(name, LIMB_RADIUS_PERCENTILE)
-            for j, half in enumerate((s < 0.5, s >= 0.5)):
-                radii[i, j] = np.percentile(dist[half], pct) if half.sum() >= 5 else np.percentile(dist, pct)
+        radii = _cylinder_radii(verts, body.labels, h0, t0)
+        sigma = np.asarray(body.sigma, dtype=np.float64)
+        radii_basis = np.zeros((K, *radii.shape))
+        stature_basis = np.zeros(K)
+        for k in range(K):
+            c = np.zeros(K)
+            c[k] = sigma[k]
+            up, down = body.vertices(c), body.vertices(-c)
+            (hu, tu), (hd, td) = body.bones(c), body.bones(-c)
+            radii_basis[k] = (_cylinder_radii(up, body.labels, hu, tu)
+                              - _cylinder_radii(down, body.labels, hd, td)) / (2 * sigma[k])
+            stature_basis[k] = (np.ptp(up[:, 2]) - np.ptp(down[:, 2])) / (2 * sigma[k])
         frames, limits = _limit_frames(h0, t0)
-        return cls(h0, t0, basis, np.asarray(body.sigma, dtype=np.float64), radii, frames, limits)
+        return cls(h0, t0, basis, sigma, radii, frames, limits, radii_basis, float(np.ptp(verts[:, 2])),
+                   stature_basis)
 
     def skeleton(self, coeffs=None) -> tuple[np.ndarray, np.ndarray]:
         """Rest (heads, tails) (31, 3) metres for shape coefficients (default: the mean)."""
@@ -232,6 +257,22 @@ class SkeletonPrior:
         if coeffs is not None:
             flat = flat + np.tensordot(np.asarray(coeffs, dtype=np.float64), self.basis, axes=1)
         return flat[: len(BONES)], flat[len(BONES):]
+
+    def cylinder_radii(self, coeffs=None) -> np.ndarray:
+        """(n_cyl, 2) metres: the cylinders' radii for shape coefficients (default: the mean), at least
+        half the mean's (the linear model must not go thin or negative far from the mean)."""
+        if coeffs is None or self.radii_basis is None:
+            return self.radii
+        r = self.radii + np.tensordot(np.asarray(coeffs, dtype=np.float64), self.radii_basis, axes=1)
+        return np.maximum(r, 0.5 * self.radii)
+
+    def stature(self, coeffs=None) -> float | None:
+        """Standing height (metres, rest pose, top of the head to the soles) for shape coefficients."""
+        if self.stature_mean is None:
+            return None
+        if coeffs is None or self.stature_basis is None:
+            return float(self.stature_mean)
+        return float(self.stature_mean + np.asarray(coeffs, dtype=np.float64) @ self.stature_basis)
 
 
 def limit_frames(h0, t0, bones=None) -> np.ndarray:
@@ -335,8 +376,10 @@ class SkeletonFitter:
     """Fits one rest skeleton to part centres frame by frame (eq. 3)."""
 
     def __init__(self, prior: SkeletonPrior, rest_heads=None, rest_tails=None, config: FitConfig | None = None,
-                 reference: bool = False):
+                 reference: bool = False, radii=None):
         self.prior = prior
+        #: (n_cyl, 2) the cylinders' radii: the subject's (``SkeletonPrior.cylinder_radii``), default the mean's
+        self.radii = np.ascontiguousarray(prior.radii if radii is None else radii, dtype=np.float64)
         self.reference = reference  # numpy forward kinematics (the comparison path of the benchmarks)
         self.config = config or FitConfig()
         if rest_heads is None:
@@ -389,7 +432,7 @@ class SkeletonFitter:
             return _kernels().fit_residuals(
                 np.ascontiguousarray(params, dtype=np.float64), stack, _PART_REFS, _PART_W,
                 np.ascontiguousarray(centres, dtype=np.float64), np.ascontiguousarray(sw, dtype=np.float64),
-                self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames, self._lim_limits,
+                self._cyl_refs, self._pair_idx, self.radii, self._lim_frames, self._lim_limits,
                 np.ascontiguousarray(self._ref, dtype=np.float64), np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4),
                 np.sqrt(cfg.damping), "intersect" in terms, "limits" in terms)
         B = len(stack)
@@ -400,7 +443,7 @@ class SkeletonFitter:
             p1, q1, p2, q2 = ends[:, i, 0], ends[:, i, 1], ends[:, j, 0], ends[:, j, 1]
             s, t = _closest_params(p1, q1, p2, q2)
             dist = np.linalg.norm(p1 + s[..., None] * (q1 - p1) - p2 - t[..., None] * (q2 - p2), axis=-1)
-            r = self.prior.radii
+            r = self.radii
             R1 = r[i, 0] + s * (r[i, 1] - r[i, 0])
             R2 = r[j, 0] + t * (r[j, 1] - r[j, 0])
             out.append(np.sqrt(self.config.alpha3) * np.maximum(0.0, R1 + R2 - dist))
@@ -429,7 +472,7 @@ class SkeletonFitter:
             cap = cfg.hull_max_nfev if "hull" in terms else cfg.max_nfev
             max_nfev = 100 * len(free) if cap is None else int(cap)  # scipy's default for lm
             hull = self._hull.lookup() if "hull" in terms else EMPTY_LOOKUP
-            fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.prior.radii, self._lim_frames,
+            fit_args = (_PART_REFS, _PART_W, self._cyl_refs, self._pair_idx, self.radii, self._lim_frames,
                         self._lim_limits, np.ascontiguousarray(self._ref, dtype=np.float64), _JOINT_REFS, *hull)
             flags = np.array([np.sqrt(cfg.alpha3), np.sqrt(cfg.alpha4), np.sqrt(cfg.damping),
                               float("intersect" in terms), float("limits" in terms),

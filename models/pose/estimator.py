@@ -360,24 +360,62 @@ class PoseEstimator:
         self._fitter_of_previous: SkeletonFitter | None = None
         self._previous_yaw: float | None = None   # the yaw hypotheses' continuity term compares with it
         self._refiner: Any = None     # models.fit.refine.Refiner, built on first use (it imports numba kernels)
-        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
-                                      reference=self.reference)
+        self._shape_frames: list[tuple] = []   # (params, centres, weights, masks, cameras) of refined frames
+        self.subject_source = "fixed" if self.subject_coeffs is not None else "mean"
+        self._fitter = self.fitter_for(self.subject_coeffs)
+
+    def fitter_for(self, coeffs: np.ndarray | None) -> SkeletonFitter:
+        """A skeleton fitter on the body of shape ``coeffs`` (None: the mean): its skeleton and radii."""
+        return SkeletonFitter(self.prior, *self.prior.skeleton(coeffs), self.fit_config, reference=self.reference,
+                              radii=self.prior.cylinder_radii(coeffs))
 
     def set_subject(self, coeffs: np.ndarray | None) -> None:
         """Use this subject skeleton from now on (e.g. a resumed sequence); None: collect frames again."""
         self._collected = []
+        self._shape_frames = []
         self.subject_coeffs = None if coeffs is None else np.asarray(coeffs, dtype=np.float64)
-        self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
-                                      reference=self.reference)
+        self.subject_source = "mean" if coeffs is None else "given"
+        self._fitter = self.fitter_for(self.subject_coeffs)
 
-    def _update_subject(self, joints_before: np.ndarray) -> None:
+    def _update_subject(self, joints_before: np.ndarray, shape_frame: tuple | None = None) -> None:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:
             return
         self._collected.append(joints_before)
+        if shape_frame is not None:
+            self._shape_frames.append(shape_frame)
         if len(self._collected) >= self.settings.subject_frames:
-            self.subject_coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
-            self._fitter = SkeletonFitter(self.prior, *self.prior.skeleton(self.subject_coeffs), self.fit_config,
-                                          reference=self.reference)
+            self.finish_subject()
+
+    def finish_subject(self) -> np.ndarray | None:
+        """Estimate the subject's body now from the frames seen so far (the warm-up does it after
+        ``settings.subject_frames``; a short sequence or one frame calls this) and use it from the next
+        frame on: its shape coefficients, fitted to the refined frames' masks
+        (``models.fit.subject_shape``) from the joint-based estimate (``fit_subject_skeleton``), or that
+        estimate alone where no frame was refined. None when no frame was seen; a known subject stays."""
+        if self.subject_coeffs is not None or not self._collected:
+            return self.subject_coeffs
+        coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
+        source = "joints"
+        if self._shape_frames:
+            from models.fit.refine import RefineConfig, prepare_views
+            from models.fit.subject_shape import ShapeFrame, fit_subject_shape
+
+            rcfg = RefineConfig(iterations=self.settings.refine_iterations)
+            frames = [ShapeFrame(p, c, w, prepare_views(m, cams, rcfg)) for p, c, w, m, cams in self._shape_frames]
+            coeffs, _ = fit_subject_shape(self.prior, frames, coeffs, self.fit_config, rcfg)
+            source = "silhouettes"
+        self.subject_coeffs = np.asarray(coeffs, dtype=np.float64)
+        self.subject_source = source
+        self._fitter = self.fitter_for(self.subject_coeffs)
+        self._collected, self._shape_frames = [], []
+        return self.subject_coeffs
+
+    def subject_body(self) -> dict:
+        """The body the estimates use: stature, rest bone lengths (metres), shape coefficients and where
+        they come from ("mean" during the warm-up, "joints", "silhouettes", "given" or "fixed")."""
+        from models.fit.subject_shape import body_summary
+
+        return {**body_summary(self.prior, self.subject_coeffs), "source": self.subject_source}
 
     def carve(self, silhouettes: Sequence[np.ndarray], cameras: Sequence[Camera]) -> VoxelGrid:
         bounds = self.settings.bounds
@@ -476,7 +514,6 @@ class PoseEstimator:
         weights = conf / max(np.median(conf), 1e-12)
         fit = fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles),
                          init=None if warm is None or fitter is not self._fitter_of_previous else warm[1], hull=hull)
-        self._update_subject(before)
         self._previous, self._fitter_of_previous = (modes, fit.params), fitter
         t["fit"] = perf_counter() - t0
         t0 = perf_counter()
@@ -485,6 +522,9 @@ class PoseEstimator:
             masks, cams = views
             final = self.refine(fit, centres, weights, masks, cams, fitter=fitter)
         t["refine"] = perf_counter() - t0
+        self._update_subject(before, None if final is fit else
+                             (final.params, centres, weights, [np.asarray(m, dtype=bool) for m in views[0]],
+                              list(views[1])))
         t["total"] = sum(t[k] for k in STAGES)
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
                           joints_fit=fit.joints, refined=final is not fit)

@@ -163,7 +163,7 @@ def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool],
     coeffs = est.subject_coeffs
     if coeffs is None:
         coeffs = fit_subject_skeleton(est.prior, np.stack([r.joints_before for r in results]))
-    fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
+    fitter = est.fitter_for(coeffs)
     final = [r if ok and est.subject_coeffs is not None else _refit(est, fitter, r)
              for r, ok in zip(results, on_subject, strict=True)]
     heads, tails = est.prior.skeleton(coeffs)
@@ -260,6 +260,7 @@ class _Run:
         d = res.to_dict()
         d["frame"] = int(n)
         d["subject_skeleton"] = bool(on_subject)
+        d["subject"] = est.subject_body()
         d["inputs"] = {"silhouettes": seq.names(i), "cameras": [c.name for c in seq.cameras]}
         d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
         write_json_atomic(self.out / "frames" / f"frame_{n:06d}.json", d)
@@ -285,7 +286,7 @@ class _Run:
     def release(self, coeffs) -> None:
         """The warm-up frames fitted again on the subject skeleton ``coeffs``, and finalized."""
         est = self.est
-        fitter = SkeletonFitter(est.prior, *est.prior.skeleton(coeffs), est.fit_config, reference=est.reference)
+        fitter = est.fitter_for(coeffs)
         for i, res, masks in self.buffer:
             if self.in_todo(i):
                 views = None if masks is None else (masks, self.seq.cameras)
@@ -306,8 +307,10 @@ class _Run:
         """A sequence shorter than the warm-up: the subject skeleton from all the frames it has."""
         if self.buffer:
             est = self.est
-            self.subject = fit_subject_skeleton(est.prior, np.stack([r.joints_before for _, r, _ in self.buffer]))
-            est.set_subject(self.subject)
+            self.subject = est.finish_subject()
+            if self.subject is None:        # resumed with the warm-up's own frames done: their joints
+                self.subject = fit_subject_skeleton(est.prior, np.stack([r.joints_before for _, r, _ in self.buffer]))
+                est.set_subject(self.subject)
             self.release(self.subject)
             self.flush_chunks()
 
@@ -406,6 +409,7 @@ def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dic
         "layout": seq.layout, "cameras": [c.name for c in seq.cameras], "fps": float(fps),
         "models": {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()},
         "subject_coeffs": None if subject is None else np.round(np.asarray(subject), 6).tolist(),
+        "subject": est.subject_body(),
         "timings_mean_s": {n: round(float(v), 6) for n, v in zip(TIMING_NAMES, arrays["timings"].mean(0),
                                                                   strict=True)},
         "frames_per_s": round(len(seq) / float(arrays["timings"][:, -1].sum()), 3),

@@ -62,7 +62,7 @@ def test_capsules_cover_the_rest_body(prior, body_model):
     p = _params(prior)
     cams = _cameras()
     ref = Refiner(fitter)
-    assert capsule_table(prior)[0].shape == (17, 4)
+    assert capsule_table(prior.radii)[0].shape == (17, 4)
     for m, cam in zip(_masks(body_model, fitter, p, cams), cams, strict=True):
         caps = ref.render(p, cam)
         iou = (caps & m).sum() / (caps | m).sum()
