@@ -242,9 +242,10 @@ def _read_card(version_dir: Path) -> dict:
     return card
 
 
-def _valid_cards(name_dir: Path, strict: bool = True) -> list[dict]:
+def _valid_cards(name_dir: Path, strict: bool = True, refused: list[str] | None = None) -> list[dict]:
     """Cards of the valid versions, highest first. A version that points out of the root raises
-    (strict: an attack, not damage, so never fall back to an older version silently) or is logged."""
+    (strict: an attack, not damage, so never fall back to an older version silently) or is logged.
+    ``refused`` collects why each invalid version was skipped (its card's path and problem)."""
     cards = []
     for _, vdir in _version_dirs(name_dir):
         try:
@@ -253,7 +254,9 @@ def _valid_cards(name_dir: Path, strict: bool = True) -> list[dict]:
             if strict:
                 raise
             logger.warning("skipping %s", exc)
-        except ArtifactError:
+        except ArtifactError as exc:
+            if refused is not None:
+                refused.append(str(exc))
             continue
     return cards
 
@@ -374,9 +377,12 @@ def _remove_stale_temps(name_dir: Path) -> None:
 def _find_version_dir(name: str, version: str | int, root: Path) -> Path:
     name_dir = path_under(root, name)
     if version == "latest":
-        cards = _valid_cards(name_dir)
+        refused: list[str] = []
+        cards = _valid_cards(name_dir, refused=refused)
         if not cards:
-            raise ArtifactNotFoundError(f"{name_dir}: no valid version of artifact {name!r}")
+            # the newest version's refusal names the file and the field: "no valid version" alone does not
+            why = f" (newest: {refused[0]})" if refused else ""
+            raise ArtifactNotFoundError(f"{name_dir}: no valid version of artifact {name!r}{why}")
         return name_dir / cards[0]["version"]
     vdir = name_dir / _parse_version(version)
     if not vdir.is_dir():
@@ -439,12 +445,18 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
     """
     model_path, card = locate(name, version, root, sha256=sha256)
     vdir = model_path.parent
-    if card.get("model_format") not in serialize.FORMATS or not card["model_file"].endswith(".npz"):
-        kind = "a pickle" if card["model_file"].endswith((".joblib", ".pkl", ".pickle")) else "not a model file"
+    card_path = vdir / CARD_FILE
+    if card["model_file"].endswith((".joblib", ".pkl", ".pickle")):
         raise ArtifactFormatError(
-            f"{model_path}: {kind} (card model_format {card.get('model_format')!r}, expected "
-            f"{serialize.FORMAT!r}); pickles are never loaded because loading one runs code: retrain with "
-            "`hullforge train` (and `hullforge evaluate` for pose_runtime)")
+            f"{card_path}: field 'model_file' is {card['model_file']!r}, a pickle, expected a .npz model file; "
+            "pickles are never loaded because loading one runs code: retrain with `hullforge train` (and "
+            "`hullforge evaluate` for pose_runtime)")
+    if not card["model_file"].endswith(".npz"):
+        raise ArtifactFormatError(f"{card_path}: field 'model_file' is {card['model_file']!r}, expected a .npz "
+                                  "model file")
+    if card.get("model_format") not in serialize.FORMATS:
+        raise ArtifactFormatError(f"{card_path}: field 'model_format' is {checks.brief(card.get('model_format'))}, "
+                                  f"expected one of {list(serialize.FORMATS)}")
     recorded = card.get("libraries") or {}
     current = library_versions()
     diffs = [
@@ -460,8 +472,21 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
         model = serialize.load(model_path)
     except serialize.SerializationError as exc:
         raise ArtifactFormatError(str(exc)) from None
+    actual = _file_format(model_path)
+    if actual != card["model_format"]:
+        raise ArtifactFormatError(f"{card_path}: field 'model_format' is {card['model_format']!r}, but "
+                                  f"{model_path.name} is {actual!r} (a model file under another card?); refusing it")
     _check_model(model, card, model_path)
     return model, card
+
+
+def _file_format(model_path: Path) -> str:
+    """The format a model file says it is (its state's ``format``); read after ``serialize.load``
+    accepted the file, so its sizes and its JSON are already known good."""
+    import numpy as np
+
+    with np.load(model_path, allow_pickle=False) as npz:
+        return json.loads(npz[serialize.STATE_MEMBER].tobytes().decode("utf-8"))["format"]
 
 
 def _check_model(model: Any, card: dict, model_path: Path) -> None:

@@ -595,7 +595,8 @@ def test_the_segfault_model_is_a_one_line_error_of_hullforge_evaluate(tiny_train
     shutil.move(latest, tmp_path / "genuine" / "parts_rf" / "v0001")
     genuine = tmp_path / "genuine" / "parts_rf" / "v0001" / "model.npz"     # as full node tables, SEGV's fields
     serialize.dump(serialize.load(genuine), genuine, compact=False)
-    _forge(tmp_path / "genuine", root, SEGV, card_edit=lambda c: c.update(version=latest.name))
+    _forge(tmp_path / "genuine", root, SEGV,
+           card_edit=lambda c: c.update(version=latest.name, model_format=serialize.FORMATS[0]))
     shutil.move(root / "parts_rf" / "v0001", latest)
     env = dict(os.environ, HULLFORGE_ARTIFACTS=str(root))
     r = subprocess.run([sys.executable, "-m", "hullforge", "evaluate", "--dataset", str(tiny_trained.dataset),
