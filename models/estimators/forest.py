@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.store.serialize import round_down_f32
+from models.store.serialize import compact_tree, round_down_f32
 
 __all__ = ["FlatForest", "LeafValuesNotCounts"]
 
@@ -93,10 +93,21 @@ class FlatForest:
 
     @classmethod
     def from_sklearn(cls, forest) -> FlatForest:
-        """From a fitted ``RandomForestClassifier`` (one output)."""
+        """From a fitted ``RandomForestClassifier`` (one output). A forest loaded from a model file of
+        compact trees is laid out from those arrays (``serialize.compact_tree``), the same table slot for
+        slot without the per-leaf class fractions of every tree."""
         if getattr(forest, "n_outputs_", 1) != 1:
             raise ValueError("FlatForest: only single-output forests")
         n_classes = int(forest.n_classes_)
+        n_features = int(forest.n_features_in_)
+        specs = [compact_tree(est) for est in forest.estimators_]
+        if specs and all(sp is not None and sp["n_classes"] == n_classes and sp["n_features"] == n_features
+                         for sp in specs):
+            return cls._from_compact(specs, n_features, n_classes)
+        return cls._from_trees(forest, n_features, n_classes)
+
+    @classmethod
+    def _from_trees(cls, forest, n_features: int, n_classes: int) -> FlatForest:
         parts = {k: [] for k in ("feature", "threshold", "left", "right", "nan_left", "values", "weight")}
         roots, offset = [], 0
         for est in forest.estimators_:
@@ -113,19 +124,8 @@ class FlatForest:
             roots.append(offset)
             offset += t.node_count
         cat = {k: np.concatenate(v) for k, v in parts.items()}
-        n_features = int(forest.n_features_in_)
         left = np.ascontiguousarray(cat["left"], dtype=np.int64)
-        right = np.ascontiguousarray(cat["right"], dtype=np.int64)
-        own = np.arange(offset)
-        leaf = left < 0
-        inner = ~leaf
-        sizes = np.diff(np.append(roots, offset))
-        tree_end = np.repeat(np.asarray(roots) + sizes, sizes)   # children must stay inside their own tree
-        lo, hi = np.minimum(left, right), np.maximum(left, right)
-        # The kernel does not bounds-check: every walk must stay inside the table and end.
-        if (inner & ((lo <= own) | (hi >= tree_end))).any() or \
-                (inner & ((cat["feature"] < 0) | (cat["feature"] >= n_features))).any():
-            raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range)")
+        inner = left >= 0
         values = np.asarray(cat["values"], dtype=np.float64)
         den = np.asarray(cat["weight"], dtype=np.float64)
         # Values on which scikit-learn's walk and this one part: NaN thresholds, missing flags other than 0 / 1,
@@ -137,45 +137,106 @@ class FlatForest:
                              "threshold not finite, a leaf weight <= 0, or leaf fractions < 0)")
         nz = values != 0
         num = np.round(values * den[:, None])
-        cbits = _bits(n_classes)
         # A leaf's fractions are its (bootstrap-)weighted class counts over its weight: stored as integers,
         # they give back scikit-learn's float64 values exactly by one division (checked here, value by value).
         # (Counts sum to the weight: fractions that do not sum to 1, which scikit-learn renormalises, are not counts.)
-        if not (np.all(den == np.round(den)) and den.max(initial=0) < 2**31 and num.max(initial=0) < 2**(31 - cbits)
-                and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])
+        if not (np.all(den == np.round(den)) and np.array_equal(num[nz] / np.repeat(den, nz.sum(1)), values[nz])
                 and np.array_equal(num.sum(axis=1), den)):
             raise LeafValuesNotCounts("FlatForest: leaf values are not integer counts over the leaf weight")
-        wide = bool(num.max(initial=0) >= 2**(16 - cbits))
-        per_leaf = nz.sum(axis=1)
+        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
+        return cls._build(left, np.ascontiguousarray(cat["right"], dtype=np.int64), cat["feature"],
+                          round_down_f32(cat["threshold"]), cat["nan_left"], np.asarray(roots, dtype=np.int64),
+                          nz.sum(axis=1), leaf_cls.astype(np.int64),
+                          num[leaf_idx, leaf_cls].astype(np.int64), den, n_features, n_classes)
+
+    @classmethod
+    def _from_compact(cls, specs: list[dict], n_features: int, n_classes: int) -> FlatForest:
+        """From the compact encoding's arrays of every tree (``serialize.compact_tree``), filled into
+        forest-wide arrays tree by tree (a forest of 800k nodes peaks at about 10x its table, not 18x)."""
+        sizes = [int(sp["node_count"]) for sp in specs]
+        n_leaf = [int(len(sp["leaf_n"])) for sp in specs]
+        n_ent = [int(len(sp["leaf_class"])) for sp in specs]
+        N, L, E = sum(sizes), sum(n_leaf), sum(n_ent)
+        left, right, feature = np.full(N, -1, np.int64), np.full(N, -1, np.int64), np.zeros(N, np.int64)
+        t32, nan_left = np.zeros(N, np.float32), np.zeros(N, np.uint8)
+        per_leaf, ecls, enum = np.empty(L, np.int64), np.empty(E, np.int64), np.empty(E, np.int64)
+        roots = np.cumsum([0, *sizes[:-1]]).astype(np.int64)
+        o = lo = eo = 0
+        for sp, n, nl, ne in zip(specs, sizes, n_leaf, n_ent, strict=True):
+            ii = np.flatnonzero(np.unpackbits(sp["leaf"], count=n) == 0)
+            left[o + ii] = o + (ii + 1 if "left" not in sp else sp["left"])
+            right[o + ii] = o + sp["right"].astype(np.int64)
+            feature[o + ii] = sp["feature"]
+            t32[o + ii] = sp["threshold"]
+            nan_left[o:o + n] = np.unpackbits(sp["missing_go_to_left"], count=n)
+            per_leaf[lo:lo + nl] = sp["leaf_n"]
+            ecls[eo:eo + ne] = sp["leaf_class"]
+            enum[eo:eo + ne] = sp["leaf_count"]
+            o, lo, eo = o + n, lo + nl, eo + ne
+        if (per_leaf <= 0).any() or (enum <= 0).any() or per_leaf.sum() != E:
+            raise ValueError("FlatForest: a compact tree has a leaf without classes or a class count <= 0")
+        den = np.add.reduceat(enum, np.cumsum(per_leaf) - per_leaf) if L else enum[:0]
+        return cls._build(left, right, feature, t32, nan_left, roots, per_leaf, ecls, enum, den.astype(np.float64),
+                          n_features, n_classes)
+
+    @classmethod
+    def _build(cls, left, right, feature, t32, nan_left, roots, per_leaf, entry_cls, entry_num, den,
+               n_features: int, n_classes: int) -> FlatForest:
+        """The table from every node's children (global indices, -1 at leaves), split feature, float32
+        threshold and missing flag, the trees' first nodes, and per leaf (in node order) its weight and
+        entries (class ascending, integer count)."""
+        offset = len(left)
+        inner = left >= 0
+        sizes = np.diff(np.append(roots, offset))
+        tree_end = np.repeat(roots + sizes, sizes)               # children must stay inside their own tree
+        own = np.arange(offset)
+        # The kernel checks every index, but a walk must also be scikit-learn's: children after their node,
+        # inside its tree, and split features inside the row.
+        bad = (np.minimum(left, right) <= own) | (np.maximum(left, right) >= tree_end)
+        del tree_end, own
+        bad |= (feature < 0) | (feature >= n_features) | (nan_left > 1) | ~np.isfinite(t32)
+        if (bad & inner).any():
+            raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range, "
+                             "missing_go_to_left not 0 or 1, or a threshold not finite)")
+        del bad
+        cbits = _bits(n_classes)
+        if not (den.max(initial=0) < 2**31 and entry_num.max(initial=0) < 2**(31 - cbits)):
+            raise LeafValuesNotCounts("FlatForest: leaf counts too large for the table's entries")
+        wide = bool(entry_num.max(initial=0) >= 2**(16 - cbits))
+        leaf = ~inner
         size = np.ones(offset, np.int64)                          # slots per node: a leaf and its entries
         size[leaf] += (per_leaf + (1 if wide else 3)) // (2 if wide else 4)
-        roots = np.asarray(roots, dtype=np.int64)
         pos, depth, n_slots = _kernel()[1](left, right, size, roots, offset)
+        del size
         if n_slots < 0:
             raise ValueError("FlatForest: a tree's node table is inconsistent (a node with two parents)")
         shift = max(_bits(n_features), _bits(n_classes + 1)) + 1
-        ii = inner & (pos >= 0)                                   # (scikit-learn's trees reach every node)
-        delta = np.where(ii, pos[np.maximum(right, 0)] - pos, 0)
+        ii = np.flatnonzero(inner & (pos >= 0))                   # (scikit-learn's trees reach every node)
+        delta = pos[right[ii]] - pos[ii]
         if n_slots >= 2**31 or delta.max(initial=0) >= 2**(31 - shift):
             raise ValueError("FlatForest: more than 2**31 slots, or a tree too large for its right offsets")
-        t32 = round_down_f32(cat["threshold"])                   # x <= t32 iff x <= threshold (proof there)
         table = np.zeros((n_slots, 2), dtype=np.int32)
         table[pos[ii], 0] = t32[ii].view(np.int32)
-        table[pos[ii], 1] = ((delta[ii] << shift) | (cat["nan_left"][ii].astype(np.int64) << (shift - 1))
-                             | cat["feature"][ii]).astype(np.int32)
+        delta <<= shift
+        delta |= (nan_left[ii].astype(np.int64) << (shift - 1)) | feature[ii]
+        table[pos[ii], 1] = delta.astype(np.int32)
+        del delta, ii
         lp = pos[leaf]
         ok = lp >= 0
         table[lp[ok], 0] = den[ok]
         table[lp[ok], 1] = per_leaf[ok]
-        leaf_idx, leaf_cls = np.nonzero(nz)                       # row-major: per leaf, classes ascending
-        first = np.cumsum(per_leaf) - per_leaf                    # entry q of a leaf: q = k - first[leaf]
-        q = np.arange(len(leaf_idx)) - first[leaf_idx]
-        e = (num[leaf_idx, leaf_cls].astype(np.int64) << cbits) | leaf_cls
-        ok = lp[leaf_idx] >= 0
+        # Entry k of the forest is entry q = k - first(its leaf) of its leaf, at unit 4 * slot + 4 + q
+        # (uint16 entries) or 2 * slot + 2 + q (int32).
+        per = 2 if wide else 4
+        idx = np.repeat(per * lp + per - (np.cumsum(per_leaf) - per_leaf), per_leaf)
+        idx += np.arange(len(idx))
+        keep = np.repeat(ok, per_leaf)
+        e = entry_num << cbits
+        e |= entry_cls
         if wide:
-            table.reshape(-1)[(2 * lp[leaf_idx] + 2 + q)[ok]] = e[ok].astype(np.int32)
+            table.reshape(-1)[idx[keep]] = e[keep].astype(np.int32)
         else:
-            table.view(np.uint16).reshape(-1)[(4 * lp[leaf_idx] + 4 + q)[ok]] = e[ok].astype(np.uint16)
+            table.view(np.uint16).reshape(-1)[idx[keep]] = e[keep].astype(np.uint16)
         return cls(table=table, roots=pos[roots], depth=depth, n_features=n_features, n_classes=n_classes,
                    shift=shift, cbits=cbits, wide=wide, n_nodes=int(offset))
 

@@ -44,6 +44,7 @@ Bytes are reproducible: zip entries carry a fixed timestamp and arrays are numbe
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import json
@@ -59,7 +60,7 @@ import numpy as np
 from models.store.checks import SKLEARN_CHECKS, SerializationError, check_tree, expect_int
 
 __all__ = ["FORMAT", "FORMATS", "MOVED", "TRUSTED", "SerializationError", "round_down_f32", "current_name", "dump",
-           "load", "encode", "decode"]
+           "load", "encode", "decode", "compact_tree"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
 #: and on load.
@@ -281,10 +282,11 @@ _COMPACT_FIELDS = {
 }
 
 
-def _expand_compact(head: dict, spec: dict, read, where: str):
+def _expand_compact(head: dict, spec: dict, read, where: str, expand: bool = True):
     """(nodes, values, gini impurity) of a compact tree: every array ``read(field, dtypes, rows)`` gives is
     checked for dtype and length before use, the node table by ``check_tree`` before the counts are
     summed up over it, and the leaf entries (classes ascending in range, counts > 0) before they are scattered.
+    With ``expand=False`` only the checks run (and None is returned).
 
     Derived on load: a leaf's ``weighted_n_node_samples`` is the sum of its class counts and its values
     the counts over it; an inner node's counts, weight and ``n_node_samples`` are the sums of its
@@ -338,6 +340,10 @@ def _expand_compact(head: dict, spec: dict, read, where: str):
     if n_entries and (cls.max() >= n_classes[0] or (~new_leaf[1:] & (np.diff(cls) <= 0)).any()):
         raise SerializationError(f"{where}: compact field 'leaf_class': expected classes ascending in "
                                  f"0..{n_classes[0] - 1} per leaf")
+    if not expand:
+        if "impurity" in spec and not np.isfinite(col("impurity")).all():
+            raise SerializationError(f"{where}: compact field 'impurity': expected finite numbers")
+        return None
     counts = np.zeros((n, n_classes[0]))
     counts[li, cls] = count
     weight = np.zeros(n)
@@ -386,6 +392,8 @@ def encode(obj: Any, w: _Writer) -> Any:
         return {"$dict": {k: encode(v, w) for k, v in obj.items()}}
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
+    if isinstance(obj, LazyTree):
+        obj = obj.tree()
     cls = type(obj)
     if f"{cls.__module__}.{cls.__qualname__}" == "sklearn.tree._tree.Tree":
         return _encode_tree(obj, w)
@@ -402,6 +410,91 @@ def encode(obj: Any, w: _Writer) -> Any:
             raise SerializationError(f"{name}: state is not a dict")
         state = {k: v for k, v in state.items() if k != "_sklearn_version"}
     return {"$object": name, "state": encode(state, w)}
+
+
+class LazyTree:
+    """A scikit-learn ``Tree`` loaded from the compact encoding, held as its checked arrays and built on
+    first use of anything but its sizes and its node structure.
+
+    Why: a fitted forest's node tables carry per node 8 bytes per class of class fractions (31 classes:
+    ~310 bytes per node, ~250 MB for the default 800k-node forest) that inference never reads, since
+    ``models.estimators.forest`` lays its table out from these arrays (``compact_tree``). Any other
+    attribute (``value``, ``predict``, ``apply``, ...) builds the real ``Tree`` (``_expand_compact``: the
+    same tree ``load`` built eagerly) once and delegates to it."""
+
+    def __init__(self, arrays: dict, head: dict, where: str):
+        self.arrays, self.head, self.where = arrays, head, where
+        self.n_features = head["n_features"]
+        self.n_outputs = 1
+        self.n_classes = np.array(head["n_classes"], dtype=np.intp)
+        self.max_n_classes = int(head["n_classes"][0])
+        self.node_count = head["node_count"]
+        self.max_depth = head["max_depth"]
+        self._built = None
+
+    def _inner(self) -> tuple[np.ndarray, np.ndarray]:
+        leaf = np.unpackbits(self.arrays["leaf"], count=self.node_count).astype(bool)
+        return leaf, np.flatnonzero(~leaf)
+
+    @property
+    def n_leaves(self) -> int:
+        return int(self.node_count - len(self.arrays["right"]))
+
+    @property
+    def children_left(self) -> np.ndarray:
+        leaf, ii = self._inner()
+        out = np.full(self.node_count, -1, dtype=np.intp)
+        out[ii] = self.arrays["left"] if "left" in self.arrays else ii + 1
+        return out
+
+    @property
+    def children_right(self) -> np.ndarray:
+        leaf, ii = self._inner()
+        out = np.full(self.node_count, -1, dtype=np.intp)
+        out[ii] = self.arrays["right"]
+        return out
+
+    @property
+    def feature(self) -> np.ndarray:
+        leaf, ii = self._inner()
+        out = np.full(self.node_count, -2, dtype=np.intp)
+        out[ii] = self.arrays["feature"]
+        return out
+
+    def tree(self):
+        """The scikit-learn ``Tree`` (built on the first call)."""
+        if self._built is None:
+            from sklearn.tree._tree import Tree
+
+            spec = self.arrays
+            nodes, values, _ = _expand_compact(self.head, spec, lambda field, dtypes, rows: spec[field], self.where)
+            t = Tree(self.n_features, self.n_classes, 1)
+            t.__setstate__({"max_depth": self.max_depth, "node_count": self.node_count, "nodes": nodes,
+                            "values": np.ascontiguousarray(values)})
+            self._built = t
+        return self._built
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name in ("arrays", "head", "where", "_built"):
+            raise AttributeError(name)
+        return getattr(self.tree(), name)
+
+    def __reduce__(self):
+        return (_rebuilt_tree, (self.tree(),))
+
+
+def _rebuilt_tree(tree):
+    return tree
+
+
+def compact_tree(estimator) -> dict | None:
+    """The arrays of the compact encoding ``estimator.tree_`` was loaded from, as ``_COMPACT_FIELDS``
+    describes them and ``_expand_compact`` checked them, plus ``n_features``, ``n_classes`` and
+    ``node_count``; None when it was not loaded from one."""
+    t = getattr(estimator, "tree_", None)
+    if not isinstance(t, LazyTree):
+        return None
+    return {**t.arrays, "n_features": t.n_features, "n_classes": t.max_n_classes, "node_count": t.node_count}
 
 
 class _Reader:
@@ -463,9 +556,8 @@ def _tree_head(spec, r: _Reader, at: str, max_outputs: int = 2**16):
 
 
 def _decode_compact_tree(spec: dict, r: _Reader, at: str):
-    """A tree of the compact encoding (``_compact_tree``), every member checked before use."""
-    from sklearn.tree._tree import Tree
-
+    """A tree of the compact encoding (``_compact_tree``), every member checked before use, as a
+    ``LazyTree``."""
     n_features, _, n_classes, node_count, max_depth = _tree_head(spec, r, at, max_outputs=1)
     head = {"n_features": n_features, "n_classes": [int(n_classes[0])], "node_count": node_count,
             "max_depth": max_depth}
@@ -483,11 +575,8 @@ def _decode_compact_tree(spec: dict, r: _Reader, at: str):
     extra = set(spec) - set(_COMPACT_FIELDS) - {"n_features", "n_classes", "n_outputs", "max_depth", "node_count"}
     if extra:
         _fail(r, f"{at}: compact tree fields {sorted(extra)} unknown")
-    nodes, values, _ = _expand_compact(head, spec, read, where)
-    tree = Tree(n_features, n_classes, 1)
-    tree.__setstate__({"max_depth": max_depth, "node_count": node_count, "nodes": nodes,
-                       "values": np.ascontiguousarray(values)})
-    return tree
+    _expand_compact(head, spec, read, where, expand=False)
+    return LazyTree({k: r.rows(v) for k, v in spec.items() if k in _COMPACT_FIELDS}, head, where)
 
 
 def _decode_tree(spec: dict, r: _Reader, at: str):
@@ -555,12 +644,23 @@ def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
     fitted = any(k.endswith("_") and not k.startswith("__") for k in state)   # scikit-learn's own test
     if check is not None and fitted:
         try:
-            check(obj)
+            check(_with_tree_head(obj) if isinstance(state.get("tree_"), LazyTree) else obj)
         except AttributeError as exc:
             _fail(r, f"{at}.{getattr(exc, 'name', None) or exc}: missing")
         except (TypeError, ValueError) as exc:
             _fail(r, f"{at}.{exc}")
     return obj
+
+
+def _with_tree_head(obj):
+    """A shallow copy of an estimator whose ``tree_`` is a ``LazyTree``, holding instead an empty scikit-learn
+    ``Tree`` of the same sizes: what its class's check reads, without building the node tables."""
+    from sklearn.tree._tree import Tree
+
+    t = obj.tree_
+    shell = copy.copy(obj)
+    shell.tree_ = Tree(t.n_features, t.n_classes, 1)
+    return shell
 
 
 def decode(node: Any, r: _Reader, at: str = "") -> Any:

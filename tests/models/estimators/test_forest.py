@@ -295,3 +295,37 @@ def test_the_compiled_walk_stays_in_its_tables_under_numba_boundscheck(tmp_path)
     # a jump to a slot of leaf entries reads them as a node: inside the table, so it may predict (garbage in)
     assert out.pop("every inner node jumps to the last slot") in ("refused", "predicted")
     assert out == {name: "refused" for name in out} and len(out) == 9, out
+
+
+@pytest.mark.parametrize("params", [{"max_depth": 12, "min_samples_leaf": 3},       # depth first: left = next node
+                                    {"max_leaf_nodes": 60},                          # best first: left stored
+                                    {"max_depth": 2}])                               # big leaves: 32-bit entries
+def test_a_forest_loaded_from_compact_trees_is_laid_out_from_them_without_building_its_trees(params, tmp_path):
+    """The table laid out from the model file's compact arrays is the one the expanded trees give, slot for
+    slot, and laying it out builds none of scikit-learn's node tables."""
+    from models.store import serialize
+
+    X, y = _data(3000 if "max_depth" in params and params["max_depth"] == 2 else 1500, 2)
+    fitted = RandomForestClassifier(n_estimators=12, max_features=5, random_state=0, n_jobs=1, **params).fit(X, y)
+    back = serialize.load(serialize.dump(fitted, tmp_path / "rf.npz"))
+    assert all(serialize.compact_tree(e) is not None for e in back.estimators_)
+    flat = FlatForest.from_sklearn(back)
+    assert all(e.tree_._built is None for e in back.estimators_)
+    ref = FlatForest._from_trees(fitted, int(fitted.n_features_in_), int(fitted.n_classes_))
+    for field in ("table", "roots", "depth"):
+        np.testing.assert_array_equal(getattr(flat, field), getattr(ref, field))
+    assert (flat.shift, flat.cbits, flat.wide, flat.n_nodes) == (ref.shift, ref.cbits, ref.wide, ref.n_nodes)
+    Xt, _ = _data(400, 3)
+    np.testing.assert_array_equal(flat.predict_proba(Xt), fitted.predict_proba(Xt))
+    np.testing.assert_array_equal(back.predict_proba(Xt), fitted.predict_proba(Xt))      # scikit-learn's walk
+
+
+def test_a_part_classifier_loaded_from_a_model_file_predicts_without_building_its_trees(tmp_path):
+    from models.store import serialize
+
+    X, y = _data(1200, 5, d=1600)
+    clf = PartClassifier(kind="rf", rf_params={"n_estimators": 8, "max_depth": 10}, n_jobs=1).fit(X, y)
+    back = serialize.load(serialize.dump(clf, tmp_path / "parts.npz"))
+    Xt, _ = _data(300, 6, d=1600)
+    np.testing.assert_array_equal(back.predict_proba(Xt), clf.predict_proba(Xt))
+    assert all(e.tree_._built is None for e in back.estimator_.estimators_)

@@ -217,3 +217,35 @@ def test_a_model_file_larger_than_the_cap_uncompressed_is_refused_before_inflati
     monkeypatch.setattr(serialize, "MAX_MODEL_BYTES", 1_000_000)
     with pytest.raises(serialize.SerializationError, match=r"bomb\.npz: members hold 4000000 bytes .*'__state__"):
         serialize.load(path)
+
+
+def test_compact_trees_load_as_lazy_trees_equal_to_the_saved_ones(tmp_path):
+    """A compact tree is held as its checked arrays: its sizes and node structure without building it,
+    anything else through the scikit-learn Tree it builds once; pickling or saving it again writes that Tree."""
+    import pickle
+
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.tree._tree import Tree
+
+    X, y = _parts_data(600, 3)
+    rf = RandomForestClassifier(n_estimators=5, max_depth=8, random_state=0, n_jobs=1).fit(X, y)
+    path = serialize.dump(rf, tmp_path / "rf.npz")
+    back = serialize.load(path)
+    for a, b in zip(back.estimators_, rf.estimators_, strict=True):
+        lazy, want = a.tree_, b.tree_
+        assert isinstance(lazy, serialize.LazyTree) and lazy._built is None
+        for f in ("n_features", "n_outputs", "node_count", "max_depth", "max_n_classes", "n_leaves"):
+            assert getattr(lazy, f) == getattr(want, f), f
+        np.testing.assert_array_equal(lazy.n_classes, want.n_classes)
+        for f in ("children_left", "children_right", "feature"):
+            np.testing.assert_array_equal(getattr(lazy, f), getattr(want, f), err_msg=f)
+        assert lazy._built is None
+        np.testing.assert_array_equal(lazy.value, want.value)
+        assert isinstance(lazy._built, Tree) and lazy.tree() is lazy._built
+    Xt, _ = _parts_data(200, 4)
+    again = pickle.loads(pickle.dumps(back))
+    assert all(type(e.tree_) is Tree for e in again.estimators_)
+    np.testing.assert_array_equal(again.predict_proba(Xt), rf.predict_proba(Xt))
+    with pytest.raises(AttributeError):
+        getattr(serialize.LazyTree.__new__(serialize.LazyTree), "__setstate__")  # noqa: B009 (pickle probes it)
+    assert serialize.dump(serialize.load(path), tmp_path / "again.npz").read_bytes() == path.read_bytes()
