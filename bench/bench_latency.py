@@ -1,0 +1,165 @@
+"""What a user of ``hullforge pose`` waits for and holds: one-frame calls and a sequence, end to end, in fresh
+processes, with the trained models of the artifact store.
+
+- ``one_frame``: ``hullforge pose`` on one 4-view frame (PNG files, the default stages, ``--out x.json``),
+  ``RUNS`` times in a row; wall time, CPU time and peak RSS of each process (``os.wait4``). The first run
+  may still fill the OS page cache; the docs quote the later runs.
+- ``in_process``: a fresh interpreter timing its own imports, ``PoseEstimator.load``, the first
+  ``estimate`` and the median of later ones on the same frame (what the first call costs over a later one:
+  numba's cache loads, the forest's table), its peak RSS, and the parts forest's table laid out from the
+  model file's compact arrays against from the expanded scikit-learn trees (same run, same table).
+- ``sequence``: ``hullforge pose`` on ``FRAMES`` consecutive frames (``--out DIR``: per-frame JSON,
+  ``pose.npz``, ``motion.bvh``, ``sequence.json``), frames/s over the whole command and as
+  ``sequence.json`` reports it.
+
+Frames: a test sequence of the dataset rendered by ``scripts/sequence_demo.py`` (pyrender, the dataset's
+rig: 4 x 320 x 240 on the CMU default). The 1-minute load average is recorded beside the numbers; the
+machine is shared, so compare ratios within one run.
+
+    python -m bench.bench_latency [--dataset data/default] [--artifacts artifacts] [--frames 30]
+        -> bench/results/latency.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from models.store.files import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "bench" / "results" / "latency.json"
+RUNS = 3
+FRAMES = 30
+TARGETS = {"one_frame_wall_s": 1.0, "one_frame_peak_rss_mb": 400.0, "load_s": 0.3, "first_over_later": 2.0,
+           "parts_forest_file_mb": 40.0, "sequence_frames_per_s": 15.0}
+
+_IN_PROCESS = r"""
+import json, resource, statistics, sys, time
+t0 = time.perf_counter()
+from models.hull.silhouettes import read_silhouettes
+from models.pose.estimator import PoseEstimator
+t1 = time.perf_counter()
+est = PoseEstimator.load(artifacts_root=sys.argv[1])
+t2 = time.perf_counter()
+masks, cams, _ = read_silhouettes(sys.argv[2], sys.argv[3])
+t3 = time.perf_counter()
+est.estimate(masks, cams)
+t4 = time.perf_counter()
+later = []
+for _ in range(5):
+    s = time.perf_counter()
+    est.estimate(masks, cams)
+    later.append(time.perf_counter() - s)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from models.estimators.forest import FlatForest
+rf = est.part_model.estimator_
+s = time.perf_counter(); a = FlatForest.from_sklearn(rf); compact_s = time.perf_counter() - s
+s = time.perf_counter(); b = FlatForest._from_trees(rf, int(rf.n_features_in_), int(rf.n_classes_))
+trees_s = time.perf_counter() - s
+same = all(bool((getattr(a, k) == getattr(b, k)).all()) for k in ("table", "roots", "depth"))
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "read_s": t3 - t2, "first_estimate_s": t4 - t3,
+                  "later_estimate_s": statistics.median(later), "peak_rss_mb": peak,
+                  "forest_nodes": int(a.n_nodes), "forest_trees": int(a.n_trees),
+                  "table_from_compact_s": compact_s, "table_from_trees_s": trees_s, "tables_identical": same}))
+"""
+
+
+def _timed(cmd: list[str], env: dict) -> dict:
+    """Wall, CPU and peak RSS of one child process: ``os.wait4`` on it gives its own rusage (not the
+    maximum over every child so far, as ``RUSAGE_CHILDREN`` would)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out = proc.stdout.read()
+    err = proc.stderr.read()
+    _, status, ru = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.decode()[-2000:]}")
+    return {"wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
+            "peak_rss_mb": round(ru.ru_maxrss / 1024, 1), "stdout": out.decode()}
+
+
+def _frames(dataset: Path, out: Path, n: int, env: dict) -> tuple[Path, Path]:
+    """(one-frame folder <cam>.png, sequence folder <cam>/<n>.png) of a test sequence of ``dataset``."""
+    seq = out / "seq"
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "sequence_demo.py"), str(dataset), str(seq),
+                    "--frames", str(n)], env=env, check=True, capture_output=True)
+    one = out / "one"
+    one.mkdir()
+    for cam in sorted(p for p in seq.iterdir() if p.is_dir()):
+        shutil.copy(sorted(cam.glob("*.png"))[0], one / f"{cam.name}.png")
+    return one, seq
+
+
+def measure(dataset: Path, artifacts: Path, frames: int = FRAMES, runs: int = RUNS) -> dict:
+    env = {**os.environ, "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "osmesa")}
+    hullforge = [sys.executable, "-m", "hullforge"]
+    rig = dataset / "rig.json"
+    with tempfile.TemporaryDirectory(prefix="bench_latency_") as tmp:
+        tmp = Path(tmp)
+        one, seq = _frames(dataset, tmp, frames, env)
+        one_frame = []
+        for i in range(runs):
+            r = _timed([*hullforge, "pose", "--silhouettes", str(one), "--cameras", str(rig), "--out",
+                        str(tmp / f"one_{i}.json"), "--artifacts", str(artifacts), "-q"], env)
+            r.pop("stdout")
+            one_frame.append(r)
+        inproc = json.loads(_timed([sys.executable, "-c", _IN_PROCESS, str(artifacts), str(one), str(rig)],
+                                   env)["stdout"].strip().splitlines()[-1])
+        s = _timed([*hullforge, "pose", "--silhouettes", str(seq), "--cameras", str(rig), "--out",
+                    str(tmp / "seq_out"), "--artifacts", str(artifacts), "-q"], env)
+        summary = json.loads((tmp / "seq_out" / "sequence.json").read_text())
+        summary = summary.get("summary", summary)
+    model = sorted((artifacts / "parts_rf").glob("v*/model.npz"))[-1]
+    later = one_frame[1:] or one_frame
+    inproc = {k: round(v, 3) if isinstance(v, float) else v for k, v in inproc.items()}
+    res = {
+        "one_frame": one_frame,
+        "one_frame_wall_s": round(min(r["wall_s"] for r in later), 3),
+        "one_frame_peak_rss_mb": max(r["peak_rss_mb"] for r in later),
+        "in_process": inproc,
+        "load_s": inproc["load_s"],
+        "first_over_later": round(inproc["first_estimate_s"] / inproc["later_estimate_s"], 2),
+        "table_from_trees_over_compact": round(inproc["table_from_trees_s"] / inproc["table_from_compact_s"], 1),
+        "parts_forest_file_mb": round(model.stat().st_size / 1e6, 2),
+        "sequence": {"frames": frames, "wall_s": s["wall_s"], "cpu_s": s["cpu_s"], "peak_rss_mb": s["peak_rss_mb"],
+                     "reported_frames_per_s": summary.get("frames_per_s")},
+        "sequence_frames_per_s": round(frames / s["wall_s"], 2),
+    }
+    res["targets"] = targets(res)
+    return res
+
+
+def targets(res: dict) -> dict:
+    """Each of ``TARGETS`` with its measured value and whether it is met (frames/s: at least; the rest: at most)."""
+    return {k: {"target": v, "measured": res[k], "met": res[k] >= v if k.endswith("per_s") else res[k] <= v}
+            for k, v in TARGETS.items()}
+
+
+def run(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dataset", type=Path, default=ROOT / "data" / "default")
+    ap.add_argument("--artifacts", type=Path, default=Path(os.environ.get("HULLFORGE_ARTIFACTS", ROOT / "artifacts")))
+    ap.add_argument("--frames", type=int, default=FRAMES)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args([] if argv is None else argv)
+    res = measure(args.dataset.resolve(), args.artifacts.resolve(), args.frames)
+    res["machine"] = {"cpus": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2),
+                      "python": platform.python_version()}
+    res["command"] = "python -m bench.bench_latency " + " ".join(argv or [])
+    write_json_atomic(args.out, res)
+    return res
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(sys.argv[1:]), indent=1))
