@@ -8,17 +8,27 @@ Row layout of the PCA: [13380 body vertices x 3, 31 bone heads x 3,
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from models.body.parts import N_PARTS
+from models.errors import HullforgeError
 
 N_BODY = 13380
 N_BONES = 31
 NAME = "body_pca"
 FILE = "body_pca.npz"
+#: Cap on the body model file's members, uncompressed, checked from the zip directory before any is
+#: inflated: the model is ~4 MB (10 components), so this is no body model but a memory bomb.
+MAX_FILE_BYTES = 256 << 20
+
+
+class BodyModelError(HullforgeError, ValueError):
+    """A body model file that is unreadable or whose arrays are not a body model (names the file and field)."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +102,7 @@ _FIELDS = {"mean": ((_D,), "f"), "components": (("K", _D), "f"), "sigma": (("K",
 
 
 def _check_fields(z, npz) -> None:
-    """ValueError naming the field unless every array has its shape, dtype and range: the skinning and the
+    """BodyModelError naming the field unless every array has its shape, dtype and range: the skinning and the
     renderers index with faces / weights_idx / labels, where a negative index wraps round silently."""
     free: dict[str, int] = {}
     for name, (shape, kind) in _FIELDS.items():
@@ -105,10 +115,11 @@ def _check_fields(z, npz) -> None:
             ok = ok and a.dtype.kind in "iu" and (a.size == 0 or kind[0] <= a.min() and a.max() <= kind[1])
         if not ok or 0 in a.shape:
             want = "finite numbers" if kind == "f" else f"integers in [{kind[0]}, {kind[1]}]"
-            raise ValueError(f"{npz}: body model field {name!r}: expected shape {shape} of {want}, got "
+            shape = tuple(free.get(d, d) if isinstance(d, str) else d for d in shape)
+            raise BodyModelError(f"{npz}: body model field {name!r}: expected shape {shape} of {want}, got "
                              f"shape {a.shape} of {a.dtype}")
     if (z["weights_val"] < 0).any() or not (z["weights_val"].sum(axis=1) > 0).all():
-        raise ValueError(f"{npz}: body model field 'weights_val': expected weights >= 0 with a positive sum per "
+        raise BodyModelError(f"{npz}: body model field 'weights_val': expected weights >= 0 with a positive sum per "
                          "vertex")
 
 
@@ -128,16 +139,25 @@ def load_body_model(path: str | Path | None = None) -> BodyModel:
             vdir = find_body_model(vdir.parent)
     npz, card = artifacts.locate(NAME, vdir.name, vdir.parent.parent)
     card = dict(card.get("extra", {}), **{k: card[k] for k in ("name", "version", "sha256", "created")})
-    with np.load(npz, allow_pickle=False) as z:
-        missing = set(_FIELDS) - set(z)
-        if missing:
-            raise ValueError(f"{npz}: body model lacks fields {sorted(missing)}")
-        _check_fields(z, npz)
-        wv = z["weights_val"].astype(np.float64)
-        wv /= wv.sum(axis=1, keepdims=True)  # stored as float32: renormalise so rest is exact
-        return BodyModel(
-            mean=z["mean"], components=z["components"], sigma=z["sigma"],
-            explained_variance_ratio=z["explained_variance_ratio"], faces=z["faces"].astype(np.int64),
-            weights_idx=z["weights_idx"].astype(np.int64), weights_val=wv,
-            labels=z["labels"].astype(np.int64), roll=z["roll"], card=card,
-        )
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            sizes = {i.filename: i.file_size for i in z.zip.infolist()}
+            if sum(sizes.values()) > MAX_FILE_BYTES:
+                raise BodyModelError(f"{npz}: body model members hold {sum(sizes.values())} bytes uncompressed, "
+                                     f"expected at most {MAX_FILE_BYTES}")
+            missing = set(_FIELDS) - set(z)
+            if missing:
+                raise BodyModelError(f"{npz}: body model lacks fields {sorted(missing)}")
+            _check_fields(z, npz)
+            wv = z["weights_val"].astype(np.float64)
+            wv /= wv.sum(axis=1, keepdims=True)  # stored as float32: renormalise so rest is exact
+            return BodyModel(
+                mean=z["mean"], components=z["components"], sigma=z["sigma"],
+                explained_variance_ratio=z["explained_variance_ratio"], faces=z["faces"].astype(np.int64),
+                weights_idx=z["weights_idx"].astype(np.int64), weights_val=wv,
+                labels=z["labels"].astype(np.int64), roll=z["roll"], card=card,
+            )
+    except BodyModelError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
+        raise BodyModelError(f"{npz}: unreadable body model file ({exc})") from None

@@ -49,6 +49,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from models.body.parts import N_PARTS
 from models.body.skeleton import H36M_NAMES
 from models.errors import HullforgeError
 from models.store.files import write_bytes_atomic, write_json_atomic
@@ -356,9 +357,16 @@ def _open_h5(path: Path, data: bytes | None) -> h5py.File:
     try:
         if data is None:
             return h5py.File(path, "r")
-        return h5py.File(h5py.h5f.open_file_image(data), "r")
+        h = h5py.File(h5py.h5f.open_file_image(data), "r")
     except OSError as exc:
         raise ShardError(path, f"not a readable HDF5 file ({exc})") from None
+    h._source_path = str(path)    # an image of verified bytes is named "file_image_N": errors name the shard
+    return h
+
+
+def _filename(h) -> str:
+    """The file an open shard was read from (its path also when opened from verified bytes in memory)."""
+    return getattr(h, "_source_path", None) or h.filename
 
 
 def _outside_reads(h: h5py.File, allowed: Mapping[str, str] | None = None) -> list[str]:
@@ -410,19 +418,32 @@ def open_shard(root, task: Mapping, split: str | None = None, verify: str = "ful
     path = shard_path(root, task["file"])
     h = _open_h5(path, _read_verified(root, task, path, verify))
     try:
-        bad = _outside_reads(h)
-        if bad:
-            raise ShardError(path, f"reads outside the shard: {bad[0]}; refusing it")
-        fmt = _attr(h, "format")
-        if fmt not in SHARD_FORMATS:
-            raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
-        if split is not None:
-            check_split(h, task, split, path)
-        check_declared(h, task, path)
+        _check_open(h, task, path, split)
     except BaseException:
         h.close()
         raise
     return h
+
+
+def _check_open(h: h5py.File, task: Mapping, path: Path, split: str | None = None) -> None:
+    """The format checks of an open shard: no reads outside it, a known format, the split, declared shapes."""
+    bad = _outside_reads(h)
+    if bad:
+        raise ShardError(path, f"reads outside the shard: {bad[0]}; refusing it")
+    fmt = _attr(h, "format")
+    if fmt not in SHARD_FORMATS:
+        raise ShardError(path, f"attribute 'format' is {fmt!r}, expected one of {SHARD_FORMATS}")
+    if split is not None:
+        check_split(h, task, split, path)
+    check_declared(h, task, path)
+
+
+def _check_source(root: Path, task: Mapping) -> None:
+    """A verified shard that ``dataset.h5`` views must also be a readable shard of the layout: a virtual
+    dataset's read of garbage (a forged shard whose manifest sha256 was updated) fails deep inside h5py."""
+    path = shard_path(root, task["file"])
+    with _open_h5(path, None) as h:
+        _check_open(h, task, path)
 
 
 #: Bounds on what a shard may declare, checked before anything is read (a 49 KB file can declare a
@@ -503,13 +524,45 @@ def check_split(h: h5py.File, task: Mapping, split: str, path) -> None:
 
 
 def read(h: h5py.File, name: str, sl=slice(None)):
-    """``h[name][sl]``; a missing dataset or an unreadable chunk is a ``ShardError`` naming the file."""
+    """``h[name][sl]``; a missing dataset, an unreadable chunk or values outside the layout's range (see
+    ``check_values``) are a ``ShardError`` naming the file and the dataset."""
     try:
-        return h[name][sl]
+        a = h[name][sl]
     except KeyError:
-        raise ShardError(h.filename, f"dataset {name!r} missing") from None
+        raise ShardError(_filename(h), f"dataset {name!r} missing") from None
     except OSError as exc:
-        raise ShardError(h.filename, f"dataset {name!r} unreadable ({exc})") from None
+        raise ShardError(_filename(h), f"dataset {name!r} unreadable ({exc})") from None
+    check_values(h, name, a, sl)
+    return a
+
+
+_LABELS = ("voxels/label", "samples/label")
+
+
+def check_values(h: h5py.File, name: str, a, sl=slice(None)) -> None:
+    """``ShardError`` unless what was read is what the writer can write: finite floats, part indices in
+    0 .. N_PARTS - 1, sample indices within their frame's voxels. A shard rewritten with its manifest's
+    sha256 updated passes the hash; its values must still fail here, naming the file and the dataset, not
+    later inside scikit-learn, the carve or the shape-context kernel."""
+    a = np.asarray(a)
+    if a.size == 0:
+        return
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ShardError(_filename(h), f"dataset {name!r}: non-finite values (NaN or infinity), expected finite "
+                                     "numbers")
+    if name in _LABELS and (a.min() < 0 or a.max() >= N_PARTS):
+        raise ShardError(_filename(h), f"dataset {name!r}: labels {int(a.min())}..{int(a.max())}, expected part "
+                                     f"indices 0..{N_PARTS - 1}")
+    if name == "samples/index":
+        off_name = "frames/voxel_offset_global" if "frames/voxel_offset_global" in h else "frames/voxel_offset"
+        frames = np.atleast_1d(np.arange(h[off_name].shape[0] - 1)[sl])
+        rows = np.atleast_2d(a)
+        lo = int(frames.min()) if frames.size else 0
+        off = h[off_name][lo:int(frames.max()) + 2] if frames.size else np.zeros(1, np.int64)
+        counts = np.diff(off)[frames - lo]
+        if len(frames) != len(rows) or rows.min() < 0 or (rows.max(axis=1) >= counts).any():
+            raise ShardError(_filename(h), f"dataset {name!r}: sample indices outside their frame's voxels, "
+                                         "expected rows 0 .. n_voxels - 1 of each frame")
 
 
 def read_frame(h5: h5py.File, f: int) -> dict:
@@ -521,7 +574,7 @@ def read_frame(h5: h5py.File, f: int) -> dict:
     fr = h5["frames"]
     n = fr["subject"].shape[0]
     if not 0 <= f < n:
-        raise IndexError(f"{h5.filename}: frame {f} out of range [0, {n})")
+        raise IndexError(f"{_filename(h5)}: frame {f} out of range [0, {n})")
     out = {k: read(h5, f"frames/{k}", f) for k in fr if k not in ("voxel_offset", "voxel_offset_global")}
     off = "frames/voxel_offset_global" if "voxel_offset_global" in fr else "frames/voxel_offset"
     a, b = (int(x) for x in read(h5, off, slice(f, f + 2)))
@@ -558,7 +611,7 @@ def descriptor_config(h: h5py.File):
     try:
         return DescriptorConfig.from_dict(json.loads(text))
     except (TypeError, ValueError) as exc:
-        raise ShardError(h.filename, f"attribute 'descriptors' is not a descriptor config ({exc})") from None
+        raise ShardError(_filename(h), f"attribute 'descriptors' is not a descriptor config ({exc})") from None
 
 
 def _frame_shape_context(cfg, centres, sample_index, root, orientation) -> np.ndarray:
@@ -573,7 +626,7 @@ def sample_dims(h: h5py.File) -> tuple[int, int]:
     if "samples/shape_context" in h:
         shp = h["samples/shape_context"].shape
         if len(shp) != 3:
-            raise ShardError(h.filename, f"'samples/shape_context' has shape {shp}, expected (F, S, D)")
+            raise ShardError(_filename(h), f"'samples/shape_context' has shape {shp}, expected (F, S, D)")
         return int(shp[1]), int(shp[2])
     return int(read(h, "samples/index", 0).shape[0]), int(descriptor_config(h).sc_dim)
 
@@ -744,6 +797,7 @@ def open_merged(folder, manifest: dict, verify: str | None = "full") -> h5py.Fil
                     raise ShardError(folder / str(tasks[i]["file"]), "viewed by dataset.h5 but not built")
             else:
                 verify_shard(folder, tasks[i], verify)
+            _check_source(folder, tasks[i])
         files = {str(tasks[i]["file"]) for i in used}
         bad = _outside_reads(h, {p: files for p in _MERGED_PATHS})
         bad += [f"dataset {p!r} is stored, not a view of the shards" for p in _MERGED_PATHS
@@ -772,4 +826,4 @@ def shard_cameras(h: h5py.File) -> list | None:
     try:
         return [Camera.from_dict(d) for d in json.loads(text)["cameras"]]
     except (TypeError, KeyError, ValueError) as exc:
-        raise ShardError(h.filename, f"attribute 'cameras' is not a rig ({exc})") from None
+        raise ShardError(_filename(h), f"attribute 'cameras' is not a rig ({exc})") from None

@@ -69,9 +69,11 @@ def read_calib_params(path) -> list[RawCamera]:
     """Parse a CalibParams text file; errors name the file, the camera block and the field."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise CalibrationFormatError(f"{path}: cannot read ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise CalibrationFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     cams = []
     for b, block in enumerate(re.split(r"\n\s*\n", text.strip())):
         rows = [ln.split() for ln in block.splitlines() if ln.strip()]
