@@ -48,6 +48,12 @@ def _plausibility(args) -> int:
         raise HullforgeError(f"--subset-size {args.subset_size}: expected at least 2 cameras per subset")
     if args.views < 1:
         raise HullforgeError(f"--views {args.views}: expected at least 1 view in the picture")
+    from models.hull.camera import load_rig
+
+    n_cams = len(load_rig(args.rig))
+    if args.subset_size > n_cams:
+        raise HullforgeError(f"--subset-size {args.subset_size}: expected at most the {n_cams} cameras of "
+                             f"{args.rig}")
     r = plausibility(Path(args.rig), Path(args.masks), Path(args.out), parts=args.parts, orientation=args.orientation,
                      artifacts=args.artifacts, subset_size=args.subset_size, views=args.views,
                      yaw_hypotheses=args.yaw_hypotheses)

@@ -33,6 +33,29 @@ def _json_dict(text: str) -> dict:
     return d
 
 
+#: Sizes an estimator allocates from a parameter: refused beyond these before anything is fitted (a
+#: forest of 10**12 trees grew past 8 GB before failing).
+_PARAM_BOUNDS = {"n_estimators": (1, 10_000), "max_depth": (1, 10_000), "max_iter": (1, 10**7),
+                 "n_jobs": (-1, 1024)}
+
+
+def _check_params(flag: str, params: dict | None, estimator: type, extra: tuple[str, ...] = ()) -> None:
+    """A ``--*-params`` override may set only the estimator's constructor parameters (``extra``: those the
+    trainer itself reads), and the sizes in ``_PARAM_BOUNDS`` within their range; else one line naming the
+    flag and the key."""
+    if not params:
+        return
+    known = set(estimator().get_params(deep=False)) | set(extra)
+    for key, value in params.items():
+        if key not in known:
+            raise HullforgeError(f"{flag}: unknown parameter {key!r} for {estimator.__name__}; expected one of "
+                                 f"{sorted(known)}")
+        if key in _PARAM_BOUNDS and value is not None:
+            lo, hi = _PARAM_BOUNDS[key]
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise HullforgeError(f"{flag}: {key} {value!r}, expected an integer in [{lo}, {hi}]")
+
+
 def _check_dataset(flag: str, path) -> None:
     """A dataset flag that names no dataset is the user's typo: say so before any model loads."""
     p = Path(path)
@@ -59,6 +82,14 @@ def _train(args) -> int:
         parse_bytes(args.max_memory)
     except ValueError as exc:
         raise HullforgeError(f"--max-memory: {exc}") from None
+    from sklearn.ensemble import RandomForestClassifier
+
+    from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
+    from models.estimators.rvm import RVR
+
+    _check_params("--rf-params", args.rf_params, RandomForestClassifier)
+    _check_params("--svm-params", args.svm_params, OneVsRestCalibratedSVM, ("max_samples",))
+    _check_params("--rvm-params", args.rvm_params, RVR)
     if args.backend == "dask" and not args.scheduler:
         print("hullforge train: --backend dask without --scheduler starts a local 2-worker cluster",
               file=sys.stderr)
