@@ -107,20 +107,22 @@ def _check_fields(z, npz) -> None:
     free: dict[str, int] = {}
     for name, (shape, kind) in _FIELDS.items():
         a = z[name]
-        ok = a.ndim == len(shape) and all(
+        shape_ok = a.ndim == len(shape) and all(
             free.setdefault(d, n) == n if isinstance(d, str) else d == n for d, n in zip(shape, a.shape, strict=True))
         if kind == "f":
-            ok = ok and a.dtype.kind in "fiu" and bool(np.isfinite(a).all())
+            values_ok = a.dtype.kind in "fiu" and bool(np.isfinite(a).all())
         else:
-            ok = ok and a.dtype.kind in "iu" and (a.size == 0 or kind[0] <= a.min() and a.max() <= kind[1])
-        if not ok or 0 in a.shape:
+            values_ok = a.dtype.kind in "iu" and (a.size == 0 or kind[0] <= a.min() and a.max() <= kind[1])
+        if not (shape_ok and values_ok) or 0 in a.shape:
             want = "finite numbers" if kind == "f" else f"integers in [{kind[0]}, {kind[1]}]"
             shape = tuple(free.get(d, d) if isinstance(d, str) else d for d in shape)
+            values = ("" if values_ok or a.dtype.kind not in "fiu" else "non-finite values" if kind == "f"
+                      else "values out of range")
             raise BodyModelError(f"{npz}: body model field {name!r}: expected shape {shape} of {want}, got "
-                             f"shape {a.shape} of {a.dtype}")
+                                 f"shape {a.shape} of {a.dtype}" + (f" with {values}" if values else ""))
     if (z["weights_val"] < 0).any() or not (z["weights_val"].sum(axis=1) > 0).all():
         raise BodyModelError(f"{npz}: body model field 'weights_val': expected weights >= 0 with a positive sum per "
-                         "vertex")
+                             "vertex")
 
 
 def load_body_model(path: str | Path | None = None) -> BodyModel:
