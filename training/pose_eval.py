@@ -67,9 +67,10 @@ class CalibrationError(EvaluateError):
 def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: int | None = None,
                 with_masks: bool = True):
     """One dict per frame of ``split``: hull (VoxelGrid), sample_index (S,), orientation (3,), root (3,),
-    heads/tails (31, 3), joints (17, 3), subject, sequence, task key, time (s, in the sequence), masks
-    (C, H, W) bool or None (always None without ``with_masks``), with masks their cameras (None in a shard
-    without its own rig), and shape_context (S, 1600) float32 if asked. Reads one shard at a time."""
+    heads/tails (31, 3), joints (17, 3), shape (K,) the body's PCA coefficients, subject, sequence, task
+    key, time (s, in the sequence), masks (C, H, W) bool or None (always None without ``with_masks``),
+    with masks their cameras (None in a shard without its own rig), and shape_context (S, 1600) float32
+    if asked. Reads one shard at a time."""
     n = 0
     widths = _rig_widths(ds)
     fps = float(((ds.manifest.get("config") or {}).get("motions") or {}).get("fps", 30.0))
@@ -78,7 +79,8 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
             size = float(h.attrs["voxel_size"])
             off = read(h, "frames/voxel_offset")
             origin = read(h, "frames/grid_origin").astype(np.float64)
-            fr = {k: read(h, FRAME_FIELDS[k]) for k in ("orientation", "root", "bone_heads", "bone_tails", "joints")}
+            fr = {k: read(h, FRAME_FIELDS[k]) for k in ("orientation", "root", "bone_heads", "bone_tails", "joints",
+                                                        "shape")}
             sidx = read(h, "samples/index")
             has_masks = with_masks and "silhouettes/masks" in h
             sc = shape_contexts(h, ds.root, task, cache=ds.sc_cache) if with_shape_context else None
@@ -88,7 +90,8 @@ def iter_frames(ds, split: str, with_shape_context: bool = False, max_frames: in
                 d = {"hull": VoxelGrid(origin[f], size, ijk), "sample_index": sidx[f].astype(np.int64),
                      "orientation": fr["orientation"][f].astype(np.float64), "root": fr["root"][f].astype(np.float64),
                      "heads": fr["bone_heads"][f].astype(np.float64), "tails": fr["bone_tails"][f].astype(np.float64),
-                     "joints": fr["joints"][f].astype(np.float64), "subject": int(task["subject"]),
+                     "joints": fr["joints"][f].astype(np.float64), "shape": fr["shape"][f].astype(np.float64),
+                     "subject": int(task["subject"]),
                      "sequence": str(task["sequence"]), "task": task["key"], "masks": None,
                      "time": (int(task.get("start", 0)) + f * int(task.get("stride") or 1)) / fps}
                 if has_masks:
@@ -375,7 +378,7 @@ class _SequenceMotion:
         self.results = []
 
 
-def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> np.ndarray:
+def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict, prior=None) -> np.ndarray:
     """Append one mode's errors on frame ``fr`` to its (mode, sequence) row; (17,) joint errors after the fit
     (the skeleton fit's; ``refined`` is the final estimate's, the same where the refinement did not run)."""
     gt = fr["joints"]
@@ -387,12 +390,20 @@ def _score_frame(rows: dict, col: dict, mode: str, seq: str, res, fr: dict) -> n
                        ("pck_after", np.mean(ea < 0.1)), ("refined", er.mean()), ("pck_refined", np.mean(er < 0.1)),
                        ("was_refined", bool(res.refined)), ("refine_s", res.timings.get("refine", 0.0)),
                        ("fit_s", res.timings["fit"]), ("joints", res.joints),
+                       ("stature_err", _stature_error(res, fr, prior)),
                        ("orient_err", _angle_err_deg(res.orientation, fr["orientation"])), ("truth", gt)):
         r[key].append(value)
     col[f"pred_{mode}"].append(np.argmax(res.probabilities, axis=1))
     if mode != "GT":
         col[f"orientation_{mode}"].append(np.asarray(res.orientation, dtype=np.float64))
     return ea
+
+
+def _stature_error(res, fr: dict, prior) -> float:
+    """|stature of the body the frame's joints were estimated on - the true body's| metres (NaN: unknown)."""
+    est = (res.body or {}).get("stature_m")
+    true = prior.stature(fr["shape"]) if prior is not None and fr.get("shape") is not None else None
+    return float("nan") if est is None or true is None else abs(float(est) - true)
 
 
 def _table(rows: dict) -> list[dict]:
@@ -408,6 +419,8 @@ def _table(rows: dict) -> list[dict]:
                       "refined_mm": 1000 * float(np.mean(r["refined"])),
                       "pck_refined": float(np.mean(r["pck_refined"])), "refined_frames": int(np.sum(r["was_refined"])),
                       "refine_ms": 1000 * float(np.mean(r["refine_s"])),
+                      "stature_err_mm": (1000 * float(np.nanmean(r["stature_err"]))
+                                         if np.isfinite(r["stature_err"]).any() else None),
                       # mean frame-to-frame acceleration of the fitted joints vs the truth's (mm / frame^2)
                       "jitter_mm": 1000 * jitter(np.asarray(r["joints"])),
                       "jitter_true_mm": 1000 * jitter(np.asarray(r["truth"]))})
@@ -471,7 +484,7 @@ def run_split(ests: ModeEstimators, ds, split: str, picture_dir: Path | None = N
                 cams = rig
             views = {"silhouettes": fr["masks"], "cameras": cams} if fr["masks"] is not None and cams else {}
             res = est.estimate_hull(fr["hull"], orientation=ori, sample_index=fr["sample_index"], **views)
-            ea = _score_frame(rows, col, mode, seq, res, fr)
+            ea = _score_frame(rows, col, mode, seq, res, fr, est.prior)
             if mode != "pred":
                 continue
             if bvh_dir is not None:

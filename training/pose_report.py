@@ -36,9 +36,20 @@ def overall(table: list[dict], mode: str) -> dict | None:
             "after_mm": float(np.average([r["after_mm"] for r in rs], weights=w)),
             "refined_mm": float(np.average([r["refined_mm"] for r in rs], weights=w)),
             "refined_frames": int(sum(r["refined_frames"] for r in rs)),
+            "stature_err_mm": _nanaverage([r.get("stature_err_mm") for r in rs], w),
             "pck_after": float(np.average([r["pck_after"] for r in rs], weights=w)),
             "jitter_mm": float(np.average([r["jitter_mm"] for r in rs], weights=w)),
             "jitter_true_mm": float(np.average([r["jitter_true_mm"] for r in rs], weights=w))}
+
+
+def _nanaverage(values, weights) -> float | None:
+    """Weighted mean over the rows that have a value (None where none has)."""
+    ok = [i for i, v in enumerate(values) if v is not None and v == v]
+    return float(np.average([values[i] for i in ok], weights=weights[ok])) if ok else None
+
+
+def _mm(v) -> str:
+    return "-" if v is None or v != v else f"{v:.0f}"
 
 
 def pct(v) -> str:
@@ -132,11 +143,14 @@ def markdown(ds, table, pictures, runtime: PoseSettings, split: str, extra: dict
     if any(r.get("refined_frames") for r in table):
         lines += ["", "Refined (silhouette refinement after the skeleton fit, ``PoseSettings.refine``):", "",
                   "| orientation | sequence | frames refined | after (mm) | refined (mm) | within 0.1 m refined | "
-                  "refine (ms) |", "|---|---|---|---|---|---|---|"]
+                  "refine (ms) | stature error (mm) |", "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['orientation']} | {r['sequence']} | {r['refined_frames']} | {r['after_mm']:.1f} | "
-                  f"{r['refined_mm']:.1f} | {r['pck_refined']:.2f} | {r['refine_ms']:.1f} |" for r in table]
+                  f"{r['refined_mm']:.1f} | {r['pck_refined']:.2f} | {r['refine_ms']:.1f} | "
+                  f"{_mm(r.get('stature_err_mm'))} |" for r in table]
         lines += [f"| {mode} | **all** | {o['refined_frames']} | **{o['after_mm']:.1f}** | **{o['refined_mm']:.1f}** "
-                  "| | |" for mode in MODES if (o := overall(table, mode))]
+                  f"| | | {_mm(o['stature_err_mm'])} |" for mode in MODES if (o := overall(table, mode))]
+        lines += ["", "Stature error: |stature of the body the joints were estimated on (the frame's own shape "
+                  "fit, or the subject's) - the true body's| (rest pose, top of the head to the soles)."]
     lines += ["", "The paper (Table 2, HumanEva-I real silhouettes, trained on 100 synthetic frames):", "",
               "| orientation | sequence | before (mm) | after (mm) |", "|---|---|---|---|"]
     lines += [f"| {m} | {s} | {b:.2f} | {a:.2f} |" for m, s, b, a in PAPER_TABLE2]

@@ -115,7 +115,8 @@ class RefineConfig:
     tolerance: metres a mask pixel may lie outside the capsules for free (the capsules are a proxy: a
     buttock or a heel the proxy lacks must not pull a correct pose, a limb 10 cm away must);
     n_boundary / n_interior: coverage pixels per view; iterations: Levenberg-Marquardt steps (Jacobians);
-    alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``).
+    alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``); temporal: weight of the
+    tracking term, temporal x (joints - the previous frame's joints) metres, when a previous pose is given.
     """
 
     part_weight: float = 1.0
@@ -129,6 +130,7 @@ class RefineConfig:
     iterations: int = 10
     alternatives: bool = True
     damping: float = 1e-3
+    temporal: float = 0.3
     seed: int = 0
 
 
@@ -173,15 +175,16 @@ def _rk():
     return _refine_kernels
 
 
-def capsule_table(cylinder_radii) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def capsule_table(cylinder_radii, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(refs (C, 4) int, s (C, 2), radii (C, 2) metres) of ``CAPSULES`` for the skeleton fit's cylinder radii
-    (``SkeletonFitter.radii``: a subject's or the mean's)."""
+    (``SkeletonFitter.radii``: a subject's or the mean's), the radii given in metres times ``scale``
+    (``SkeletonFitter.scale``: a short subject's head and torso are smaller too)."""
     cyl = list(CYLINDERS)
     refs, s, radii = [], [], []
     for a, b, *r in CAPSULES.values():
         refs.append([_ref_index(a[0]), _ref_index(a[1]), _ref_index(b[0]), _ref_index(b[1])])
         s.append([a[2], b[2]])
-        radii.append(list(cylinder_radii[cyl.index(r[0])]) if isinstance(r[0], str) else r)
+        radii.append(list(cylinder_radii[cyl.index(r[0])]) if isinstance(r[0], str) else [scale * x for x in r])
     return np.array(refs, dtype=np.int64), np.array(s, dtype=np.float64), np.array(radii, dtype=np.float64)
 
 
@@ -265,7 +268,7 @@ class Refiner:
     def __init__(self, fitter: SkeletonFitter, config: RefineConfig | None = None):
         self.fitter = fitter
         self.config = config or RefineConfig()
-        self.caps = capsule_table(fitter.radii)
+        self.caps = capsule_table(fitter.radii, fitter.scale)
         self._t = np.linspace(0.0, 1.0, self.config.axis_samples)
 
     def _silhouette(self, stack, views: Views) -> np.ndarray:
@@ -312,8 +315,13 @@ class Refiner:
         r = self._silhouette(stack, views)[0]
         return 0.5 * float(r @ r)
 
-    def refine(self, fit: FitResult, centres, weights, views: Views) -> FitResult:
-        """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start)."""
+    def refine(self, fit: FitResult, centres, weights, views: Views, previous=None) -> FitResult:
+        """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start).
+
+        previous: the previous frame's refined params (tracking). Then both starts are solved with the
+        temporal term (the previous frame's joints as a weak target) and the lower total cost wins: a
+        track that lost the person explains the masks worse than the frame's own estimate, which then
+        re-initialises it."""
         t0 = perf_counter()
         f = self.fitter
         c = np.ascontiguousarray(centres, dtype=np.float64)
@@ -322,19 +330,34 @@ class Refiner:
         ref = np.ascontiguousarray(fit.params[6:].reshape(-1, 3))
         x0 = np.asarray(fit.params, dtype=np.float64)
 
-        def jac(x):
-            X = np.vstack([x, x + _FD_STEP * np.eye(len(x))])
+        target = None
+        if previous is not None:
+            _, prev_stack, _ = f.pose(np.atleast_2d(np.asarray(previous, dtype=np.float64)))
+            target = prev_stack[0, _JOINT_REFS]
+        wt = float(self.config.temporal)
+
+        def stacked(X):
             a, b = self.residuals(X, c, sw, views, ref)
             r = np.concatenate([a, b], axis=1)
+            if target is None:
+                return r
+            _, stack, _ = f.pose(X)
+            return np.concatenate([r, (wt * (stack[:, _JOINT_REFS] - target)).reshape(len(X), -1)], axis=1)
+
+        def jac(x):
+            r = stacked(np.vstack([x, x + _FD_STEP * np.eye(len(x))]))
             return r[0], ((r[1:] - r[0]) / _FD_STEP).T
 
         def fun(x):
-            a, b = self.residuals(x[None], c, sw, views, ref)
-            return np.concatenate([a[0], b[0]])
+            return stacked(x[None])[0]
 
         if self.config.alternatives:
             x0 = self._alternatives(x0, c, sw, views, ref)
         p, cost = levenberg_marquardt(fun, jac, x0, self.config.iterations)
+        if previous is not None:
+            p2, cost2 = levenberg_marquardt(fun, jac, np.asarray(previous, dtype=np.float64), self.config.iterations)
+            if cost2 < cost:
+                p, cost = p2, cost2
         G, stack, rot = f.pose(p)
         heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
         return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, _JOINT_REFS], p,

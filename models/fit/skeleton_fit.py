@@ -376,10 +376,13 @@ class SkeletonFitter:
     """Fits one rest skeleton to part centres frame by frame (eq. 3)."""
 
     def __init__(self, prior: SkeletonPrior, rest_heads=None, rest_tails=None, config: FitConfig | None = None,
-                 reference: bool = False, radii=None):
+                 reference: bool = False, radii=None, scale: float = 1.0):
         self.prior = prior
         #: (n_cyl, 2) the cylinders' radii: the subject's (``SkeletonPrior.cylinder_radii``), default the mean's
         self.radii = np.ascontiguousarray(prior.radii if radii is None else radii, dtype=np.float64)
+        #: the subject's stature over the mean body's: what scales the radii the body model does not vary
+        #: per part (the refinement's head, neck, hand, foot and torso capsules)
+        self.scale = float(scale)
         self.reference = reference  # numpy forward kinematics (the comparison path of the benchmarks)
         self.config = config or FitConfig()
         if rest_heads is None:

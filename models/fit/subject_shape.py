@@ -41,18 +41,18 @@ REPORTED_BONES: dict[str, str] = {
 class ShapeConfig:
     """ridge: residual (metres) per sigma of each coefficient and frame (the prior's pull to the mean);
     iterations: Levenberg-Marquardt steps (Jacobians) of the joint solve; part_weight / tolerance: the
-    refinement's part-evidence weight and free coverage margin (metres) during the solve -- the part
-    centres are noisy and the capsules a proxy, and at the refinement's own values (1, 0) both pull a
-    short body taller (synthetic 1.50 m subject, 3 frames, 4 views: 1.60 m; with these 1.58 m, a mean
-    body 1.671 -> 1.689 m, a 1.84 m body 1.843 m); max_frames: frames used (evenly spread over those
+    refinement's part-evidence weight and free coverage margin (metres) during the solve (the part
+    centres are noisy: at weight 1 they hold the shape nearer the training bodies; CMU default, val
+    split, GT orientation, 60 frames, one frame per solve: joints 60.0 mm at 0.3, 61.7 at 1; a 1 cm
+    margin 60.8 mm); max_frames: frames used (evenly spread over those
     given; the dense normal equations grow as (10 + 66 frames)^2);
     max_sigma: coefficients are clipped to +-this many sigma (the body model's range of plausible people)."""
 
     ridge: float = 0.02
     iterations: int = 10
-    max_sigma: float = 3.0
+    max_sigma: float = 2.0
     part_weight: float = 0.3
-    tolerance: float = 0.03
+    tolerance: float = 0.0
     max_frames: int = 4
 
 
@@ -70,8 +70,10 @@ class ShapeFrame:
 def subject_fitter(prior: SkeletonPrior, coeffs, config: FitConfig | None = None,
                    reference: bool = False) -> SkeletonFitter:
     """A skeleton fitter on the body of shape ``coeffs`` (None: the mean): its rest skeleton and radii."""
+    stature = prior.stature(coeffs)
+    scale = 1.0 if stature is None or coeffs is None else stature / prior.stature(None)
     return SkeletonFitter(prior, *prior.skeleton(coeffs), config, reference=reference,
-                          radii=prior.cylinder_radii(coeffs))
+                          radii=prior.cylinder_radii(coeffs), scale=scale)
 
 
 def body_summary(prior: SkeletonPrior, coeffs) -> dict:
@@ -84,7 +86,8 @@ def body_summary(prior: SkeletonPrior, coeffs) -> dict:
             "shape_coeffs": None if coeffs is None else np.round(np.asarray(coeffs, dtype=np.float64), 6).tolist()}
 
 
-def _fit_result(fitter: SkeletonFitter, params: np.ndarray) -> FitResult:
+def fit_result(fitter: SkeletonFitter, params: np.ndarray) -> FitResult:
+    """The FitResult of ``params`` (N_PARAMS,) on ``fitter``'s body."""
     _, stack, rot = fitter.pose(params)
     n = len(BONES)
     return FitResult(rot[0], params[:3].copy(), stack[0, :n], stack[0, n:], stack[0, H36M_REFS], params.copy())

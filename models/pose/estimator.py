@@ -24,7 +24,7 @@ expressed in the human (yaw) frame, is learnt on training frames and added back 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from time import perf_counter
 from typing import Any
@@ -50,7 +50,7 @@ from models.hull.silhouettes import MaskError
 from models.hull.voxels import VoxelGrid
 
 RUNTIME_ARTIFACT = "pose_runtime"
-STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit", "refine")
+STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit", "refine", "shape")
 
 
 def euler_to_matrix(angles) -> np.ndarray:
@@ -74,7 +74,7 @@ _OPTIONAL = ("min_prob", "calibration_frames", "calibration_split", "calibration
              "yaw_continuity", "yaw_offsets_deg", "yaw_refine_deg")
 #: Fields ``to_dict`` writes only when they differ from the default (a stored dict without them keeps
 #: following the default).
-_UNLESS_DEFAULT = ("refine", "refine_iterations")
+_UNLESS_DEFAULT = ("refine", "refine_iterations", "subject_shape", "track")
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,13 @@ class PoseSettings:
     with yaw_continuity (score lost per radian of jump between frames; None: 0), yaw_offsets_deg and
     yaw_refine_deg (None: that module's defaults). refine: after the skeleton fit, re-pose the body so it
     explains the masks (``models.fit.refine``; only where the masks and cameras are given: ``estimate``, or
-    ``estimate_hull`` with ``silhouettes``), with at most refine_iterations solver steps. calibration_*: where the
+    ``estimate_hull`` with ``silhouettes``), with at most refine_iterations solver steps. subject_shape: while
+    the subject's body is unknown (the warm-up, or a single frame), each refined frame also fits the body
+    model's shape coefficients to its masks, together with its pose (``models.fit.subject_shape``), and the
+    subject's body is the mean of those frames' coefficients. track: in a sequence (the calls between two
+    :meth:`PoseEstimator.reset`), the refinement also starts from the previous frame's refined pose, with a
+    temporal term, and keeps the start whose result explains the frame better (``models.fit.refine``:
+    the skeleton fit's estimate re-initialises a lost track). calibration_*: where the
     settings were learnt (information only). extra: keys this version does not read, kept so ``to_dict``
     gives them back.
 
@@ -114,6 +120,8 @@ class PoseSettings:
     yaw_refine_deg: float | None = None
     refine: bool = REFINE_DEFAULT
     refine_iterations: int = 10
+    subject_shape: bool = True
+    track: bool = True
     extra: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
@@ -214,10 +222,11 @@ def _coerce(rt: dict[str, Any], where: str) -> dict[str, Any]:
         out["yaw_offsets_deg"] = flat(arr("yaw_offsets_deg", None, -180.0, 180.0))
     if "yaw_refine_deg" in rt:
         out["yaw_refine_deg"] = float(arr("yaw_refine_deg", (), 0.0, 90.0))
-    if "refine" in rt:
-        if not isinstance(rt["refine"], bool | np.bool_):
-            raise SettingsError(f"{where}: field 'refine': expected true or false, got {str(rt['refine'])[:80]}")
-        out["refine"] = bool(rt["refine"])
+    for name in ("refine", "subject_shape", "track"):
+        if name in rt:
+            if not isinstance(rt[name], bool | np.bool_):
+                raise SettingsError(f"{where}: field '{name}': expected true or false, got {str(rt[name])[:80]}")
+            out[name] = bool(rt[name])
     if "refine_iterations" in rt:
         out["refine_iterations"] = integer("refine_iterations", 1, 1000)
     return out
@@ -234,7 +243,8 @@ class PoseResult:
     part_confidence (31,) from mean-shift. joints_before: (17, 3) metres, H3.6M order, from the part
     centres alone; joints: (17, 3) the final estimate (after the refinement when it ran, else the skeleton
     fit); fit: its FitResult; joints_fit: (17, 3) the skeleton fit's joints (== joints without the
-    refinement); refined: whether the refinement ran. timings: seconds per stage (``STAGES``).
+    refinement); refined: whether the refinement ran. timings: seconds per stage (``STAGES``). body: the
+    body the joints were estimated on (``PoseEstimator.subject_body``: stature, bone lengths, source).
     """
 
     hull: VoxelGrid
@@ -250,6 +260,7 @@ class PoseResult:
     timings: dict[str, float] = field(default_factory=dict)
     joints_fit: np.ndarray | None = None
     refined: bool = False
+    body: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metres, radians, seconds)."""
@@ -267,6 +278,7 @@ class PoseResult:
             "part_centres": np.round(self.part_centres, 5).tolist(),
             "part_confidence": np.round(self.part_confidence, 6).tolist(),
             "n_voxels": len(self.hull),
+            **({"body": self.body} if self.body is not None else {}),
             "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
             "units": "metres, radians, seconds; world frame Z up",
         }
@@ -360,54 +372,53 @@ class PoseEstimator:
         self._fitter_of_previous: SkeletonFitter | None = None
         self._previous_yaw: float | None = None   # the yaw hypotheses' continuity term compares with it
         self._refiner: Any = None     # models.fit.refine.Refiner, built on first use (it imports numba kernels)
-        self._shape_frames: list[tuple] = []   # (params, centres, weights, masks, cameras) of refined frames
+        self._track: np.ndarray | None = None    # the previous frame's refined params (settings.track)
+        self._shape_coeffs: list[np.ndarray] = []   # the warm-up frames' own shape coefficients
         self.subject_source = "fixed" if self.subject_coeffs is not None else "mean"
         self._fitter = self.fitter_for(self.subject_coeffs)
 
     def fitter_for(self, coeffs: np.ndarray | None) -> SkeletonFitter:
         """A skeleton fitter on the body of shape ``coeffs`` (None: the mean): its skeleton and radii."""
-        return SkeletonFitter(self.prior, *self.prior.skeleton(coeffs), self.fit_config, reference=self.reference,
-                              radii=self.prior.cylinder_radii(coeffs))
+        from models.fit.subject_shape import subject_fitter
+
+        return subject_fitter(self.prior, coeffs, self.fit_config, reference=self.reference)
 
     def set_subject(self, coeffs: np.ndarray | None) -> None:
         """Use this subject skeleton from now on (e.g. a resumed sequence); None: collect frames again."""
         self._collected = []
-        self._shape_frames = []
+        self._shape_coeffs = []
         self.subject_coeffs = None if coeffs is None else np.asarray(coeffs, dtype=np.float64)
         self.subject_source = "mean" if coeffs is None else "given"
         self._fitter = self.fitter_for(self.subject_coeffs)
 
-    def _update_subject(self, joints_before: np.ndarray, shape_frame: tuple | None = None) -> None:
+    def set_track(self, params: np.ndarray | None) -> None:
+        """Track from these refined params (N_PARAMS,) at the next frame (``settings.track``), e.g. the last
+        frame of a resumed run; None: the next frame starts a new track."""
+        self._track = None if params is None else np.asarray(params, dtype=np.float64).copy()
+
+    def _update_subject(self, joints_before: np.ndarray) -> None:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:
             return
         self._collected.append(joints_before)
-        if shape_frame is not None:
-            self._shape_frames.append(shape_frame)
         if len(self._collected) >= self.settings.subject_frames:
             self.finish_subject()
 
     def finish_subject(self) -> np.ndarray | None:
         """Estimate the subject's body now from the frames seen so far (the warm-up does it after
-        ``settings.subject_frames``; a short sequence or one frame calls this) and use it from the next
-        frame on: its shape coefficients, fitted to the refined frames' masks
-        (``models.fit.subject_shape``) from the joint-based estimate (``fit_subject_skeleton``), or that
-        estimate alone where no frame was refined. None when no frame was seen; a known subject stays."""
+        ``settings.subject_frames``; a short sequence calls this) and use it from the next frame on: the
+        mean of the frames' own shape coefficients (``settings.subject_shape``: fitted to each refined
+        frame's masks) -- the paper's "project and take the mean" -- or, where no frame was refined, the
+        joint-based estimate (``fit_subject_skeleton``). None when no frame was seen; a known subject stays."""
         if self.subject_coeffs is not None or not self._collected:
             return self.subject_coeffs
-        coeffs = fit_subject_skeleton(self.prior, np.stack(self._collected))
-        source = "joints"
-        if self._shape_frames:
-            from models.fit.refine import RefineConfig, prepare_views
-            from models.fit.subject_shape import ShapeFrame, fit_subject_shape
-
-            rcfg = RefineConfig(iterations=self.settings.refine_iterations)
-            frames = [ShapeFrame(p, c, w, prepare_views(m, cams, rcfg)) for p, c, w, m, cams in self._shape_frames]
-            coeffs, _ = fit_subject_shape(self.prior, frames, coeffs, self.fit_config, rcfg)
-            source = "silhouettes"
+        if self._shape_coeffs:
+            coeffs, source = np.mean(self._shape_coeffs, axis=0), "silhouettes"
+        else:
+            coeffs, source = fit_subject_skeleton(self.prior, np.stack(self._collected)), "joints"
         self.subject_coeffs = np.asarray(coeffs, dtype=np.float64)
         self.subject_source = source
         self._fitter = self.fitter_for(self.subject_coeffs)
-        self._collected, self._shape_frames = [], []
+        self._collected, self._shape_coeffs = [], []
         return self.subject_coeffs
 
     def subject_body(self) -> dict:
@@ -520,23 +531,52 @@ class PoseEstimator:
         final = fit
         if s.refine and views is not None:
             masks, cams = views
-            final = self.refine(fit, centres, weights, masks, cams, fitter=fitter)
+            final = self.refine(fit, centres, weights, masks, cams, fitter=fitter,
+                                previous=self._track if s.track else None)
         t["refine"] = perf_counter() - t0
-        self._update_subject(before, None if final is fit else
-                             (final.params, centres, weights, [np.asarray(m, dtype=bool) for m in views[0]],
-                              list(views[1])))
+        t0 = perf_counter()
+        body = None
+        if final is not fit and s.subject_shape and self.subject_coeffs is None and views is not None:
+            final, coeffs = self._frame_shape(final, centres, weights, *views, before)
+            body = {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
+        t["shape"] = perf_counter() - t0
+        self._track = final.params.copy() if final is not fit else None
+        self._update_subject(before)
         t["total"] = sum(t[k] for k in STAGES)
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
-                          joints_fit=fit.joints, refined=final is not fit)
+                          joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body())
+
+    def _frame_shape(self, fit: FitResult, centres, weights, silhouettes, cameras, joints_before):
+        """(the pose re-fitted together with this frame's own shape coefficients, the coefficients): one
+        ``fit_subject_shape`` solve on this frame's masks, from the frames' mean so far (or the joint-based
+        estimate); the coefficients are kept for the subject's body."""
+        from models.fit.refine import RefineConfig, prepare_views
+        from models.fit.subject_shape import ShapeFrame, fit_result, fit_subject_shape
+
+        rcfg = RefineConfig(iterations=self.settings.refine_iterations)
+        c0 = (np.mean(self._shape_coeffs, axis=0) if self._shape_coeffs
+              else fit_subject_skeleton(self.prior, joints_before[None]))
+        frame = ShapeFrame(fit.params, centres, weights, prepare_views(silhouettes, cameras, rcfg))
+        coeffs, poses = fit_subject_shape(self.prior, [frame], c0, self.fit_config, rcfg)
+        self._shape_coeffs.append(coeffs)
+        out = fit_result(self.fitter_for(coeffs), poses[0])
+        return replace(out, stage_costs=list(fit.stage_costs), seconds=fit.seconds), coeffs
+
+    def _body_summary(self, coeffs) -> dict:
+        from models.fit.subject_shape import body_summary
+
+        return body_summary(self.prior, coeffs)
 
     def refine(self, fit: FitResult, centres: np.ndarray, weights: np.ndarray, silhouettes: Sequence[np.ndarray],
-               cameras: Sequence[Camera], fitter: SkeletonFitter | None = None) -> FitResult:
+               cameras: Sequence[Camera], fitter: SkeletonFitter | None = None,
+               previous: np.ndarray | None = None) -> FitResult:
         """The skeleton fit ``fit`` re-posed to explain the masks (``models.fit.refine``), on the skeleton of
-        ``fitter`` (default: the current subject's), which must be the one ``fit`` was fitted on."""
+        ``fitter`` (default: the current subject's), which must be the one ``fit`` was fitted on; previous:
+        the previous frame's refined params, a second start with a temporal term (tracking)."""
         from models.fit.refine import RefineConfig, Refiner, prepare_views
 
         fitter = fitter or self._fitter
         cfg = RefineConfig(iterations=self.settings.refine_iterations)
         if self._refiner is None or self._refiner.fitter is not fitter or self._refiner.config != cfg:
             self._refiner = Refiner(fitter, cfg)
-        return self._refiner.refine(fit, centres, weights, prepare_views(silhouettes, cameras, cfg))
+        return self._refiner.refine(fit, centres, weights, prepare_views(silhouettes, cameras, cfg), previous=previous)

@@ -287,10 +287,14 @@ class _Run:
         """The warm-up frames fitted again on the subject skeleton ``coeffs``, and finalized."""
         est = self.est
         fitter = est.fitter_for(coeffs)
+        last = None
         for i, res, masks in self.buffer:
+            views = None if masks is None else (masks, self.seq.cameras)
+            last = _refit(est, fitter, res, views)
             if self.in_todo(i):
-                views = None if masks is None else (masks, self.seq.cameras)
-                self.finalize(i, _refit(est, fitter, res, views), masks if self.on_frame is not None else None, True)
+                self.finalize(i, last, masks if self.on_frame is not None else None, True)
+        if last is not None:        # the next frame tracks from what the output holds (a resumed run does too)
+            est.set_track(last.fit.params if last.refined else None)
         self.buffer.clear()
 
     def accept(self, i: int, res, masks) -> None:
@@ -340,6 +344,15 @@ def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved
     return res, masks
 
 
+def _stored_params(out: Path, run: _Run, i: int, chunk: int) -> np.ndarray | None:
+    """Frame ``i``'s final params from a finished chunk (the track a resumed run continues), else None."""
+    k = i // chunk
+    if i < 0 or k not in run.done:
+        return None
+    with np.load(out / "chunks" / f"chunk_{k:05d}.npz", allow_pickle=False) as z:
+        return np.asarray(z["params"][i - k * chunk], dtype=np.float64)
+
+
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
                  smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
                  orientations=None, max_turn_deg_s: float = 0.0) -> SequenceOutput:
@@ -370,8 +383,12 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     n_run = 0
     n_done = sum(len(_chunk_range(k, chunk, len(seq))) for k in run.done)
     bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
+    computed = -2
     try:
         for i in need:
+            if i != computed + 1:
+                est.set_track(_stored_params(out, run, i - 1, chunk))
+            computed = i
             n = seq.frames[i]
             res, masks = _pose_frame(est, seq, i, seed, carved,
                                      orientations[n] if orientations is not None else turned.get(n))
