@@ -74,9 +74,16 @@ COMMAND_MODULES = (
 )
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a bad flag is one ``<prog>: error: ...`` line (exit 2) like every other user error, with
+    a pointer to ``--help`` instead of the usage block (subcommands inherit the class)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hullforge", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog="hullforge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-v", "--verbose", dest="log_verbose", action="count", default=0,
                    help="more log output (-v INFO, -vv DEBUG)")
     p.add_argument("-q", "--quiet", dest="log_quiet", action="store_true", help="log errors only")

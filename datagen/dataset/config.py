@@ -696,19 +696,22 @@ def _read_toml(path: Path) -> dict:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<toml>", "valid TOML", str(exc)) from None
     except ValueError as exc:              # an integer past Python's digit limit (int_max_str_digits)
-        raise ConfigError(path, _long_number_key(data), "a number of at most 4300 digits",
-                          str(exc).split(";")[0]) from None
+        key = _long_number_key(data)
+        if key is None:
+            raise
+        raise ConfigError(path, key, "a number of at most 4300 digits", str(exc).split(";")[0]) from None
     except RecursionError:
         raise ConfigError(path, "<toml>", "valid TOML", "nested too deeply") from None
 
 
-def _long_number_key(data: bytes) -> str:
-    """``"<key> (line N)"`` of the first number too long for Python's int parser (tomllib does not say)."""
+def _long_number_key(data: bytes) -> str | None:
+    """``"<key> (line N)"`` of the first number too long for Python's int parser (tomllib does not say);
+    None when there is none (the ValueError was something else)."""
     import re
 
     m = re.search(rb"\d{4301,}", data)
     if m is None:
-        return "<toml>"
+        return None
     line = data[:m.start()].count(b"\n") + 1
     start = data.rfind(b"\n", 0, m.start()) + 1
     key = re.match(rb"\s*([A-Za-z0-9_.\"'-]+)\s*=", data[start:m.start()])

@@ -268,3 +268,18 @@ def test_a_shard_that_is_not_hdf5_is_named_before_dataset_h5_reads_it(tmp_path, 
     write_json_atomic(root / fmt.MANIFEST, man)
     line = _one_error_line(capsys, ["dataset", "inspect", str(root)])
     assert line.startswith(f"hullforge: error: {root / task['file']}: not a readable HDF5 file"), line
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["train", "--dataset", "d", "--rf-params", '{"n_estimators": '],
+     "hullforge train: error: argument --rf-params: expected a JSON object, got '{\"n_estimators\": '"),
+    (["pose", "--seed", "x"], "hullforge pose: error: argument --seed: invalid int value: 'x'"),
+    (["models", "unpack"], "hullforge models unpack: error: the following arguments are required: bundle"),
+    (["nosuchverb"], "hullforge: error: argument command: invalid choice: 'nosuchverb'"),
+])
+def test_a_flag_argparse_refuses_is_one_line_not_the_usage(capsys, argv, expected):
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith(expected), err
+    assert err.rstrip().endswith("--help)") and "usage:" not in err
