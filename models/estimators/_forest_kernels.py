@@ -170,3 +170,56 @@ def forest_layout(left, right, size, roots, n_nodes):
             stack[sp + 1], lvl[sp + 1] = left[nd], d + 1
             sp += 2
     return pos, depth, cur
+
+
+@njit(cache=True, nogil=True)
+def forest_fill(left, right, feature, tbits, nan_left, roots, per_leaf, entry_cls, entry_num, den, pos, table, e16,
+                shift, cbits, wide, n_features):
+    """Write every node of a ``models.estimators.forest.FlatForest`` into ``table`` ((S, 2) int32; ``e16`` its
+    uint16 view) at its ``forest_layout`` slot ``pos``: an inner node [threshold bits (``tbits``: the float32
+    thresholds' int32 bits), right offset << shift
+    | missing flag << (shift - 1) | feature], a leaf [weight, entries] and its entries count << cbits | class
+    in the next slots (uint16, or int32 when ``wide``). Leaves, their entries and weights are in node order.
+
+    Returns 0, or 1 when an inner node's children are not after it inside its own tree or its feature,
+    missing flag or threshold is not one scikit-learn's walk takes the same way (nothing is written past
+    the table either way), 2 when a right offset does not fit its bits."""
+    n = left.shape[0]
+    n_slots = table.shape[0]
+    e32 = table.reshape(-1)
+    n_trees = roots.shape[0]
+    limit = np.int64(1) << (31 - shift)
+    leaf = 0
+    entry = 0
+    for t in range(n_trees):
+        end = n if t + 1 == n_trees else roots[t + 1]
+        for i in range(roots[t], end):
+            s = pos[i]
+            if left[i] < 0:                                   # a leaf: weight, count, entries
+                k = per_leaf[leaf]
+                if s >= 0:
+                    if s + 1 + ((k + 1) // 2 if wide else (k + 3) // 4) > n_slots:
+                        return 1
+                    table[s, 0] = np.int32(den[leaf])
+                    table[s, 1] = np.int32(k)
+                    for q in range(k):
+                        e = (np.int64(entry_num[entry + q]) << cbits) | np.int64(entry_cls[entry + q])
+                        if wide:
+                            e32[2 * s + 2 + q] = np.int32(e)
+                        else:
+                            e16[4 * s + 4 + q] = np.uint16(e)
+                leaf += 1
+                entry += k
+                continue
+            a, b = left[i], right[i]
+            if min(a, b) <= i or max(a, b) >= end or feature[i] < 0 or feature[i] >= n_features \
+                    or nan_left[i] > 1 or (tbits[i] & 0x7F800000) == 0x7F800000:      # inf or NaN
+                return 1
+            if s < 0:
+                continue
+            delta = np.int64(pos[b] - s)
+            if delta <= 0 or delta >= limit:
+                return 2
+            table[s, 0] = tbits[i]
+            table[s, 1] = np.int32((delta << shift) | (np.int64(nan_left[i]) << (shift - 1)) | np.int64(feature[i]))
+    return 0

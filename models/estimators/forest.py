@@ -47,12 +47,13 @@ ROWS_PER_PASS = 64
 
 
 def _kernel():
-    """(walk, layout): ``_forest_kernels.forest_accumulate`` / ``forest_layout`` (numba, imported on first use)."""
+    """(walk, layout, fill): ``_forest_kernels.forest_accumulate`` / ``forest_layout`` / ``forest_fill`` (numba,
+    imported on first use)."""
     global _KERNEL
     if _KERNEL is None:
         from models.estimators import _forest_kernels as forest_kernels
 
-        _KERNEL = (forest_kernels.forest_accumulate, forest_kernels.forest_layout)
+        _KERNEL = (forest_kernels.forest_accumulate, forest_kernels.forest_layout, forest_kernels.forest_fill)
     return _KERNEL
 
 
@@ -186,57 +187,37 @@ class FlatForest:
         threshold and missing flag, the trees' first nodes, and per leaf (in node order) its weight and
         entries (class ascending, integer count)."""
         offset = len(left)
-        inner = left >= 0
-        sizes = np.diff(np.append(roots, offset))
-        tree_end = np.repeat(roots + sizes, sizes)               # children must stay inside their own tree
-        own = np.arange(offset)
-        # The kernel checks every index, but a walk must also be scikit-learn's: children after their node,
-        # inside its tree, and split features inside the row.
-        bad = (np.minimum(left, right) <= own) | (np.maximum(left, right) >= tree_end)
-        del tree_end, own
-        bad |= (feature < 0) | (feature >= n_features) | (nan_left > 1) | ~np.isfinite(t32)
-        if (bad & inner).any():
-            raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range, "
-                             "missing_go_to_left not 0 or 1, or a threshold not finite)")
-        del bad
+        leaf = left < 0
+        if (int(leaf.sum()) != len(per_leaf) or len(den) != len(per_leaf) or int(per_leaf.sum()) != len(entry_num)
+                or len(entry_cls) != len(entry_num)):
+            raise ValueError("FlatForest: leaves and their entries do not match the node table")
         cbits = _bits(n_classes)
         if not (den.max(initial=0) < 2**31 and entry_num.max(initial=0) < 2**(31 - cbits)):
             raise LeafValuesNotCounts("FlatForest: leaf counts too large for the table's entries")
         wide = bool(entry_num.max(initial=0) >= 2**(16 - cbits))
-        leaf = ~inner
         size = np.ones(offset, np.int64)                          # slots per node: a leaf and its entries
         size[leaf] += (per_leaf + (1 if wide else 3)) // (2 if wide else 4)
         pos, depth, n_slots = _kernel()[1](left, right, size, roots, offset)
         del size
         if n_slots < 0:
             raise ValueError("FlatForest: a tree's node table is inconsistent (a node with two parents)")
+        if n_slots >= 2**31:
+            raise ValueError("FlatForest: more than 2**31 slots")
         shift = max(_bits(n_features), _bits(n_classes + 1)) + 1
-        ii = np.flatnonzero(inner & (pos >= 0))                   # (scikit-learn's trees reach every node)
-        delta = pos[right[ii]] - pos[ii]
-        if n_slots >= 2**31 or delta.max(initial=0) >= 2**(31 - shift):
-            raise ValueError("FlatForest: more than 2**31 slots, or a tree too large for its right offsets")
         table = np.zeros((n_slots, 2), dtype=np.int32)
-        table[pos[ii], 0] = t32[ii].view(np.int32)
-        delta <<= shift
-        delta |= (nan_left[ii].astype(np.int64) << (shift - 1)) | feature[ii]
-        table[pos[ii], 1] = delta.astype(np.int32)
-        del delta, ii
-        lp = pos[leaf]
-        ok = lp >= 0
-        table[lp[ok], 0] = den[ok]
-        table[lp[ok], 1] = per_leaf[ok]
-        # Entry k of the forest is entry q = k - first(its leaf) of its leaf, at unit 4 * slot + 4 + q
-        # (uint16 entries) or 2 * slot + 2 + q (int32).
-        per = 2 if wide else 4
-        idx = np.repeat(per * lp + per - (np.cumsum(per_leaf) - per_leaf), per_leaf)
-        idx += np.arange(len(idx))
-        keep = np.repeat(ok, per_leaf)
-        e = entry_num << cbits
-        e |= entry_cls
-        if wide:
-            table.reshape(-1)[idx[keep]] = e[keep].astype(np.int32)
-        else:
-            table.view(np.uint16).reshape(-1)[idx[keep]] = e[keep].astype(np.uint16)
+        # The kernel writes inside the table whatever the arrays hold, but a walk must also be scikit-learn's:
+        # children after their node inside its tree, split features inside the row, flags 0 / 1, finite thresholds.
+        code = _kernel()[2](left, right, np.ascontiguousarray(feature, dtype=np.int64),
+                            np.ascontiguousarray(t32, dtype=np.float32).view(np.int32),
+                            np.ascontiguousarray(nan_left, dtype=np.uint8), roots, np.asarray(per_leaf, np.int64),
+                            np.asarray(entry_cls, np.int64), np.asarray(entry_num, np.int64),
+                            np.asarray(den, np.float64), pos, table, table.view(np.uint16).reshape(-1), shift, cbits,
+                            wide, n_features)
+        if code == 1:
+            raise ValueError("FlatForest: a tree's node table is inconsistent (child or feature out of range, "
+                             "missing_go_to_left not 0 or 1, or a threshold not finite)")
+        if code:
+            raise ValueError("FlatForest: a tree too large for its right offsets")
         return cls(table=table, roots=pos[roots], depth=depth, n_features=n_features, n_classes=n_classes,
                    shift=shift, cbits=cbits, wide=wide, n_nodes=int(offset))
 
