@@ -80,3 +80,35 @@ def test_no_valid_version_says_why_the_newest_was_refused(saved):
     assert msg.startswith(f"{saved.parent}: no valid version of artifact 'demo' (newest: {saved / 'card.json'}: "
                           "unreadable card ("), msg
     assert "\n" not in msg
+
+
+@pytest.fixture(scope="module")
+def custom_parts(tmp_path_factory):
+    """A part forest saved under a name outside the prefix table (nothing in the name says what it holds)."""
+    from models.body.parts import N_PARTS
+    from models.estimators.part_classifier import PartClassifier
+
+    root = tmp_path_factory.mktemp("custom")
+    X = np.random.default_rng(0).random((200, 1600)).astype(np.float32)
+    save(PartClassifier(rf_params={"n_estimators": 2, "max_depth": 3}, n_jobs=1).fit(X, np.arange(200) % N_PARTS),
+         "my_model", root)
+    return root / "my_model" / "v0001"
+
+
+@pytest.mark.parametrize("fields, expected", [
+    ({"model_class": "models.estimators.orientation.OrientationRegressor"},
+     r"model\.npz: holds a models\.estimators\.part_classifier\.PartClassifier, its card says "
+     r"'models\.estimators\.orientation\.OrientationRegressor'"),
+    ({"model_class": ""}, r"card\.json: field 'model_class' is '', expected the dotted class"),
+    ({"params": {"kind": "svm"}}, r"card\.json: field 'params\.kind' is 'svm', the model in model\.npz has kind 'rf'"),
+])
+def test_a_custom_named_model_must_agree_with_its_card(custom_parts, tmp_path, fields, expected):
+    import shutil
+
+    vdir = tmp_path / "my_model" / "v0001"
+    shutil.copytree(custom_parts, vdir)
+    card = json.loads((vdir / "card.json").read_text())
+    params = {**card["params"], **fields.pop("params", {})}
+    _edit_card(vdir, params=params, **fields)
+    with pytest.raises(ArtifactFormatError, match=expected):
+        load("my_model", root=tmp_path)
