@@ -420,7 +420,7 @@ class LazyTree:
     ~310 bytes per node, ~250 MB for the default 800k-node forest) that inference never reads, since
     ``models.estimators.forest`` lays its table out from these arrays (``compact_tree``). Any other
     attribute (``value``, ``predict``, ``apply``, ...) builds the real ``Tree`` (``_expand_compact``: the
-    same tree ``load`` built eagerly) once and delegates to it."""
+    same tree ``load`` built eagerly) once and delegates to it. Pickling keeps it lazy."""
 
     def __init__(self, arrays: dict, head: dict, where: str):
         self.arrays, self.head, self.where = arrays, head, where
@@ -479,12 +479,8 @@ class LazyTree:
             raise AttributeError(name)
         return getattr(self.tree(), name)
 
-    def __reduce__(self):
-        return (_rebuilt_tree, (self.tree(),))
-
-
-def _rebuilt_tree(tree):
-    return tree
+    def __reduce__(self):                # pickled (a process pool, a deep copy) as the arrays, not the node tables
+        return (LazyTree, (self.arrays, self.head, self.where))
 
 
 def compact_tree(estimator) -> dict | None:

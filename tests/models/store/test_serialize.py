@@ -221,7 +221,8 @@ def test_a_model_file_larger_than_the_cap_uncompressed_is_refused_before_inflati
 
 def test_compact_trees_load_as_lazy_trees_equal_to_the_saved_ones(tmp_path):
     """A compact tree is held as its checked arrays: its sizes and node structure without building it,
-    anything else through the scikit-learn Tree it builds once; pickling or saving it again writes that Tree."""
+    anything else through the scikit-learn Tree it builds once; pickled it stays lazy, saved again it gives
+    the same file."""
     import pickle
 
     from sklearn.ensemble import RandomForestClassifier
@@ -244,7 +245,7 @@ def test_compact_trees_load_as_lazy_trees_equal_to_the_saved_ones(tmp_path):
         assert isinstance(lazy._built, Tree) and lazy.tree() is lazy._built
     Xt, _ = _parts_data(200, 4)
     again = pickle.loads(pickle.dumps(back))
-    assert all(type(e.tree_) is Tree for e in again.estimators_)
+    assert all(isinstance(e.tree_, serialize.LazyTree) and e.tree_._built is None for e in again.estimators_)
     np.testing.assert_array_equal(again.predict_proba(Xt), rf.predict_proba(Xt))
     with pytest.raises(AttributeError):
         getattr(serialize.LazyTree.__new__(serialize.LazyTree), "__setstate__")  # noqa: B009 (pickle probes it)
