@@ -23,10 +23,12 @@ estimators made of arrays. Our format is a plain ``.npz`` (a zip of ``.npy`` fil
   scikit-learn's depth-first order), split feature (uint16) and threshold as the largest float32 below it
   (``round_down_f32``: the same decision for every input); per leaf its ``n_node_samples`` and its non-zero
   class counts (class, count: uint8 / uint16 or wider when needed). Weights, values and the Gini impurity
-  of every node and the counts of inner nodes are derived from these on load (``_expand_compact``). The
-  writer decodes each tree again and keeps the compact form only when every field comes back equal (the
-  thresholds as rounded), so anything else (non-integer weights, another criterion's impurity, which is
-  then stored) is stored in full: 305 bytes per node (31 classes) become about 17, 7.5 deflated.
+  of every node and the counts of inner nodes are derived from these (``_expand_compact``) when the tree is
+  first used: a loaded compact tree is a ``LazyTree`` holding the checked arrays, and
+  ``models.estimators.forest`` lays its table out from them without the node tables. The writer decodes
+  each tree again and keeps the compact form only when every field comes back equal (the thresholds as
+  rounded), so anything else (non-integer weights, another criterion's impurity, which is then stored) is
+  stored in full: 305 bytes per node (31 classes) become about 17, 4.4-7.5 deflated.
 
 Loading validates every array against what the runtime does with it, before anything predicts: the
 walks over a node table (scikit-learn's Cython one and ``models.estimators.forest``'s compiled one) trust
