@@ -395,6 +395,10 @@ def encode(obj: Any, w: _Writer) -> Any:
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
     if isinstance(obj, LazyTree):
+        if w.compact:                         # its arrays as read: the compact tree the file held
+            head = {"n_features": obj.n_features, "n_classes": [obj.max_n_classes], "n_outputs": 1,
+                    "max_depth": obj.max_depth, "node_count": obj.node_count}
+            return {_COMPACT_TREE: {**head, **{k: w.rows(f"ctree.{k}", v) for k, v in obj.arrays.items()}}}
         obj = obj.tree()
     cls = type(obj)
     if f"{cls.__module__}.{cls.__qualname__}" == "sklearn.tree._tree.Tree":
@@ -477,8 +481,10 @@ class LazyTree:
         return self._built
 
     def __getattr__(self, name: str):
-        if name.startswith("__") or name in ("arrays", "head", "where", "_built"):
-            raise AttributeError(name)
+        from sklearn.tree._tree import Tree
+
+        if name.startswith("__") or name in ("arrays", "head", "where", "_built") or not hasattr(Tree, name):
+            raise AttributeError(name)            # (a probe for what no Tree has builds nothing)
         return getattr(self.tree(), name)
 
     def __reduce__(self):                # pickled (a process pool, a deep copy) as the arrays, not the node tables

@@ -249,4 +249,9 @@ def test_compact_trees_load_as_lazy_trees_equal_to_the_saved_ones(tmp_path):
     np.testing.assert_array_equal(again.predict_proba(Xt), rf.predict_proba(Xt))
     with pytest.raises(AttributeError):
         getattr(serialize.LazyTree.__new__(serialize.LazyTree), "__setstate__")  # noqa: B009 (pickle probes it)
-    assert serialize.dump(serialize.load(path), tmp_path / "again.npz").read_bytes() == path.read_bytes()
+    fresh = serialize.load(path)
+    assert serialize.dump(fresh, tmp_path / "again.npz").read_bytes() == path.read_bytes()
+    assert all(e.tree_._built is None for e in fresh.estimators_)      # written from its arrays
+    assert not hasattr(fresh.estimators_[0].tree_, "no_such_field") and fresh.estimators_[0].tree_._built is None
+    full = serialize.load(serialize.dump(fresh, tmp_path / "full.npz", compact=False))
+    np.testing.assert_array_equal(full.predict_proba(Xt), rf.predict_proba(Xt))
