@@ -418,8 +418,10 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
         frame_bytes = F_total * 4 * 64 * len(frame_fields)  # small, rough
         k_fit = (budget - frame_bytes) // (F_total * _sample_nbytes(sample_fields, sc_dim))
         if k_fit < 1:
-            raise HullforgeError(f"max_memory={max_memory!r} cannot hold even one voxel per frame "
-                             f"for {F_total} frames of split {split!r}")
+            need = frame_bytes + F_total * _sample_nbytes(sample_fields, sc_dim)
+            raise HullforgeError(f"max_memory (--max-memory, the share for split {split!r}): {budget} bytes "
+                                 f"cannot hold even one voxel per frame for its {F_total} frames; expected at "
+                                 f"least {need}")
         k = min(k, int(k_fit))
     task_ids = {t["key"]: i for i, t in enumerate(tasks)}
 

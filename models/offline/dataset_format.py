@@ -650,6 +650,16 @@ def validate_manifest(m, mpath: Path, root: Path, require_files: bool = True) ->
             check_name("dataset name", m["name"])
         except UnsafeNameError as exc:
             raise DatasetError(f"{mpath}: field 'name': {exc}") from None
+    cfg = m.get("config")
+    if isinstance(cfg, dict) and cfg.get("descriptors") is not None:
+        # training fits with this config and a classifier carries it to the runtime: a broken one must not
+        # fall back to the defaults, which would describe voxels otherwise than the shards did
+        from models.descriptors.shape_context import DescriptorConfig
+
+        try:
+            DescriptorConfig.from_dict(cfg["descriptors"])
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise DatasetError(f"{mpath}: field 'config.descriptors': {' '.join(str(exc).split())}") from None
     split = m.get("split")
     if not isinstance(split, dict) or not set(SPLITS) <= set(split):
         raise DatasetError(f"{mpath}: field 'split' must have 'train', 'val' and 'test'")

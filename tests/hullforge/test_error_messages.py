@@ -283,3 +283,14 @@ def test_a_flag_argparse_refuses_is_one_line_not_the_usage(capsys, argv, expecte
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith(expected), err
     assert err.rstrip().endswith("--help)") and "usage:" not in err
+
+
+def test_a_broken_descriptor_config_in_the_manifest_is_named_not_replaced_by_the_defaults(tmp_path, capsys):
+    """Training fits with the manifest's descriptor config and the classifier carries it to the runtime."""
+    root, man = _synthetic(tmp_path)
+    man["config"]["descriptors"] = {"n_samples": -5}
+    write_json_atomic(root / fmt.MANIFEST, man)
+    line = _one_error_line(capsys, ["train", "--dataset", str(root), "--models", "linear", "--artifacts",
+                                    str(tmp_path / "a"), "--report", str(tmp_path / "r")])
+    assert line == (f"hullforge: error: {root / fmt.MANIFEST}: field 'config.descriptors': DescriptorConfig: field "
+                    "'n_samples' must be a positive integer, got -5"), line
