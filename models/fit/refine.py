@@ -115,8 +115,17 @@ class RefineConfig:
     tolerance: metres a mask pixel may lie outside the capsules for free (the capsules are a proxy: a
     buttock or a heel the proxy lacks must not pull a correct pose, a limb 10 cm away must);
     n_boundary / n_interior: coverage pixels per view; iterations: Levenberg-Marquardt steps (Jacobians);
-    alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``); temporal: weight of the
-    tracking term, temporal x (joints - the previous frame's joints) metres, when a previous pose is given.
+    alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``), ranked by the silhouette cost
+    plus alternative_prior x the rest (part evidence and priors: the part centres of a misread arm hold
+    it where the masks say it is not); temporal: weight of the tracking term, temporal x (joints - the
+    previous frame's joints) metres, when a previous pose is given.
+
+    Measured (CMU default, first 90 val frames, GT / predicted orientation, refined joints; and the dense
+    24-frame test sequence of ``scripts/sequence_demo.py``, a subject bending to the floor with the arms
+    reaching down): 80 + 80 coverage pixels and alternatives ranked by the total cost 50.7 / 57.3 mm,
+    dense 90.0 mm; 200 + 200 pixels 50.4 / 55.7, dense 81.2; with alternative_prior 0.3 49.8 / 55.9,
+    dense 73.7. A coverage weight of 3 (with 200 + 200) reaches 52.6 mm on the clean dense masks but
+    65.6 / 68.5 on val's noisy ones, 1.0 gives 55.7 / 57.5: the noise's holes and jitter pull limbs.
     """
 
     part_weight: float = 1.0
@@ -125,12 +134,13 @@ class RefineConfig:
     kappa: float = 0.8
     tolerance: float = 0.0
     axis_samples: int = 3
-    n_boundary: int = 80
-    n_interior: int = 80
+    n_boundary: int = 200
+    n_interior: int = 200
     iterations: int = 10
     alternatives: bool = True
     damping: float = 1e-3
     temporal: float = 0.3
+    alternative_prior: float = 0.3
     seed: int = 0
 
 
@@ -305,7 +315,7 @@ class Refiner:
             X = np.repeat(x[None], len(deltas) + 1, axis=0)
             X[1:, 6 + 3 * k: 9 + 3 * k] = matrix_to_rotvec(Rd @ R0)
             a, b = self.residuals(X, centres, sw, views, ref)
-            cost = (a * a).sum(axis=1) + (b * b).sum(axis=1)
+            cost = self.config.alternative_prior * (a * a).sum(axis=1) + (b * b).sum(axis=1)
             x = X[int(np.argmin(cost))]
         return x
 

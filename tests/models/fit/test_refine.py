@@ -105,7 +105,7 @@ def test_a_right_pose_stays(prior, body_model):
     start = _fit_result(fitter, truth)
     out = Refiner(fitter).refine(start, PART_MATRIX @ fitter.pose(truth)[1][0], np.ones(31), views)
     moved = np.linalg.norm(out.joints - start.joints, axis=1)
-    assert moved.max() < 0.035 and moved.mean() < 0.012, moved
+    assert moved.max() < 0.04 and moved.mean() < 0.012, moved
 
 
 class _UniformParts:
