@@ -138,7 +138,29 @@ def open_dataset(path, verify: str = "full", sc_cache: bool = True) -> Dataset:
 
 def _open_shard(ds: Dataset, task: dict, split: str):
     _check_split(split)
-    return fmt.open_shard(ds.root, task, split, verify=ds.verify)
+    h = fmt.open_shard(ds.root, task, split, verify=ds.verify)
+    try:
+        _check_descriptors(ds, h, fmt.shard_path(ds.root, task["file"]))
+    except BaseException:
+        h.close()
+        raise
+    return h
+
+
+def _check_descriptors(ds: Dataset, h, path: Path) -> None:
+    """The shard's own descriptor config (its contexts are computed with it) must be the manifest's, which
+    training records in the classifier for the runtime: else the runtime describes voxels otherwise."""
+    cfg = (ds.manifest.get("config") or {}).get("descriptors")
+    if cfg is None or h.attrs.get("descriptors") is None:
+        return
+    from models.descriptors.shape_context import DescriptorConfig
+
+    own = fmt.descriptor_config(h)
+    if own != DescriptorConfig.from_dict(cfg):           # validate_manifest accepted it
+        a, b = own.to_dict(), DescriptorConfig.from_dict(cfg).to_dict()
+        diff = ", ".join(f"{k} {a[k]!r}" for k in a if a[k] != b[k])
+        raise fmt.ShardError(path, f"attribute 'descriptors' has {diff}; the manifest's config.descriptors "
+                                   "differs")
 
 
 def _read(h, name: str, path: Path, sl=slice(None)):

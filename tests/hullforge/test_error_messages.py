@@ -208,10 +208,10 @@ def test_a_forged_input_is_one_line_naming_its_file_and_field(genuine, tmp_path,
 
 
 # -- shards rewritten with their manifest's sha256 and size updated --------------------------------------------
-def _synthetic(tmp_path):
+def _synthetic(tmp_path, **kw):
     from tests.dataset_fixture import write_dataset
 
-    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8)
+    root = write_dataset(tmp_path / "ds", frames_per_task=2, n_samples=20, sc_dim=16, cyl_dim=8, **kw)
     man = json.loads((root / fmt.MANIFEST).read_text())
     fmt.write_merged(root, man)
     return root, man
@@ -294,3 +294,13 @@ def test_a_broken_descriptor_config_in_the_manifest_is_named_not_replaced_by_the
                                     str(tmp_path / "a"), "--report", str(tmp_path / "r")])
     assert line == (f"hullforge: error: {root / fmt.MANIFEST}: field 'config.descriptors': DescriptorConfig: field "
                     "'n_samples' must be a positive integer, got -5"), line
+
+
+def test_a_manifest_descriptor_config_other_than_the_shards_is_refused_naming_the_shard(tmp_path, capsys):
+    root, man = _synthetic(tmp_path, stored_contexts=False)           # shards with a 'descriptors' attribute
+    man["config"]["descriptors"] = {"n_samples": 21}                   # the shards say 20
+    write_json_atomic(root / fmt.MANIFEST, man)
+    line = _one_error_line(capsys, ["train", "--dataset", str(root), "--models", "linear", "--artifacts",
+                                    str(tmp_path / "a"), "--report", str(tmp_path / "r")])
+    assert line.startswith(f"hullforge: error: {root / 'shards'}/") and line.endswith(
+        ".h5: attribute 'descriptors' has n_samples 20; the manifest's config.descriptors differs"), line
