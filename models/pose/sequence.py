@@ -135,7 +135,8 @@ def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
 
 def _refit(est: PoseEstimator, fitter: SkeletonFitter, res, views=None):
     """The frame fitted again on the subject skeleton (same weights and start as ``estimate_hull``), and
-    refined again against ``views`` = (masks, cameras) when its first estimate was refined."""
+    refined again against ``views`` = (masks, cameras) when its first estimate was refined, from the
+    skeleton fit and from that first refined pose (the lower cost wins)."""
     t0 = perf_counter()
     conf = res.part_confidence
     weights = conf / max(np.median(conf), 1e-12)
@@ -145,7 +146,8 @@ def _refit(est: PoseEstimator, fitter: SkeletonFitter, res, views=None):
     final = fit
     if res.refined and views is not None:
         t0 = perf_counter()
-        final = est.refine(fit, res.part_centres, weights, *views, fitter=fitter)
+        # the frame's first refined pose (on its own body, tracked) is the second start
+        final = est.refine(fit, res.part_centres, weights, *views, fitter=fitter, previous=res.fit.params)
         t["refine"] = t.get("refine", 0.0) + perf_counter() - t0
     t["total"] = sum(t.get(k, 0.0) for k in STAGES)
     return replace(res, joints=final.joints, fit=final, joints_fit=fit.joints, refined=final is not fit, timings=t)
