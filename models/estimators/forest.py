@@ -153,7 +153,7 @@ class FlatForest:
     @classmethod
     def _from_compact(cls, specs: list[dict], n_features: int, n_classes: int) -> FlatForest:
         """From the compact encoding's arrays of every tree (``serialize.compact_tree``), filled into
-        forest-wide arrays tree by tree (a forest of 800k nodes peaks at about 10x its table, not 18x)."""
+        forest-wide arrays tree by tree (the default forest, 798k nodes: ~77 MB at the peak for a 10 MB table)."""
         sizes = [int(sp["node_count"]) for sp in specs]
         n_leaf = [int(len(sp["leaf_n"])) for sp in specs]
         n_ent = [int(len(sp["leaf_class"])) for sp in specs]
