@@ -66,6 +66,14 @@ SVM_DEFAULTS = {"dual": False, "C": 0.01, "max_iter": 1000, "tol": 0.01, "per_cl
 #: matrix is N x N and each step costs O(N M); 3000 of the 8000 rolled rows of the default set keep the
 #: fit to seconds and were as accurate as 2000 (test yaw 16.7 vs 16.6 deg) in the measurement.
 RVM_MAX_SAMPLES = 3000
+#: The RVM's kernel, noise and outputs, measured on the default set's val split (1000 train frames; the RVM
+#: in its canonical frame, ``models.estimators.orientation``, on 3 rolls per frame = 3000 rows). The noise is
+#: fixed: learnt, it collapses and the RVM interpolates (rolled rows, gamma 0.0025: 922 of 1000 rows kept,
+#: noise variance 0.007; canonical rows: 839 of 1000). Fixed at 0.5 (standardised targets) with gamma 0.001
+#: (0.4 / descriptor length) it converges in 1837 steps keeping 607 of 3000 rows (20 %). All 6 sin/cos
+#: outputs are kept: 3 PCA components explain 85 % of them and lose pitch and roll (val Y 3.89 -> 3.33 deg).
+RVM_PARAMS = {"gamma": 0.001, "noise": 0.5, "max_iter": 5000}
+RVM_COMPONENTS = 6
 #: Share of ``max_memory`` given to the training voxels; the rest is headroom for the SVM's scaled
 #: copy, the forest itself and the evaluation arrays.
 TRAIN_MEMORY_SHARE = 0.4
@@ -92,20 +100,26 @@ def parallel_context(backend: str = "local", scheduler: str | None = None):
         yield client
 
 
-def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_config=None):
+def fit_orientation(X, y, kind: str, params: dict | None = None, descriptor_config=None, groups=None):
     """OrientationRegressor(kind) fitted on descriptors X (N, 400) and angles y (N, 3) radians.
 
     By default the regressor is made equivariant to turning (``angular_bins`` of the dataset's
-    descriptor; see ``models.estimators.orientation``); the RVM sees at most ``RVM_MAX_SAMPLES`` of the rolled rows.
-    ``params`` override (``{"angular_bins": 0}`` gives the paper's plain regressor).
+    descriptor; see ``models.estimators.orientation``); the RVM sees at most ``RVM_MAX_SAMPLES`` of the rolled rows,
+    with ``RVM_PARAMS`` and ``RVM_COMPONENTS``. ``params`` override (``{"angular_bins": 0}`` gives the paper's
+    plain regressor; its ``rvm_params`` update ``RVM_PARAMS``). ``groups``: (N,) sequence labels, kept within
+    one fold of the RVM's out-of-fold headings.
     """
     from models.descriptors.shape_context import DescriptorConfig
     from models.estimators.orientation import OrientationRegressor
 
     cfg = descriptor_config or DescriptorConfig()
     kw = {"angular_bins": cfg.cyl_angular, "max_samples": RVM_MAX_SAMPLES if kind == "rvm" else None}
-    kw.update(params or {})
-    return OrientationRegressor(kind=kind, **kw).fit(X, y)
+    params = dict(params or {})
+    if kind == "rvm":
+        kw["n_components"] = RVM_COMPONENTS
+        kw["rvm_params"] = {**RVM_PARAMS, **(params.pop("rvm_params", None) or {})}
+    kw.update(params)
+    return OrientationRegressor(kind=kind, **kw).fit(X, y, groups=groups)
 
 
 def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
@@ -152,12 +166,13 @@ def _descriptor_config(manifest: dict):
     return DescriptorConfig()
 
 
-def _fit_orientation_timed(X, y, kind: str, params: dict | None, descriptor_config, quiet: bool = False):
+def _fit_orientation_timed(X, y, kind: str, params: dict | None, descriptor_config, quiet: bool = False,
+                           groups=None):
     """(fitted OrientationRegressor, seconds): a job for the background process (its bar stays quiet)."""
     if quiet:
         logging.getLogger().setLevel(logging.ERROR)
     t = time.perf_counter()
-    model = fit_orientation(X, y, kind, params, descriptor_config=descriptor_config)
+    model = fit_orientation(X, y, kind, params, descriptor_config=descriptor_config, groups=groups)
     return model, time.perf_counter() - t
 
 
@@ -170,12 +185,14 @@ def _background_rvm(ds, models, rvm_params, enabled: bool):
         return
     import multiprocessing as mp
 
-    ori = _load(ds, "train", ("cylindrical", "orientation"), None, np.random.default_rng(0), None)
+    ori = _load(ds, "train", ("cylindrical", "orientation", "subject", "sequence"), None, np.random.default_rng(0),
+                None)
     pool = mp.get_context("spawn").Pool(1)
     try:
         yield pool.apply_async(_fit_orientation_timed, (ori["cylindrical"], ori["orientation"], "rvm",
                                                         {"rvm_params": rvm_params} if rvm_params else None,
-                                                        _descriptor_config(ds.manifest), True))
+                                                        _descriptor_config(ds.manifest), True,
+                                                        _sequence_groups(ori)))
     finally:
         pool.terminate()
         pool.join()
@@ -290,10 +307,16 @@ def _fit_one(name: str, tr: dict, orientation: bool, *, dcfg, seed, backend, sch
     if orientation:
         return fit_orientation(tr["cylindrical"], tr["orientation"], name,
                                {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
-                               descriptor_config=dcfg)
+                               descriptor_config=dcfg, groups=_sequence_groups(tr))
     return fit_parts(tr["shape_context"], tr["label"], name, params=rf_params if name == "rf" else svm_params,
                      descriptor_config=dcfg, random_state=seed, backend=backend if name == "rf" else "local",
                      scheduler=scheduler, n_jobs=workers)
+
+
+def _sequence_groups(frames: dict) -> np.ndarray:
+    """(F,) the motion of each frame, mirror or not: frames of one motion share a fold of the RVM's
+    out-of-fold headings, so the headings it is fitted on come from motions the ridge has not seen."""
+    return np.array([str(q).removesuffix("_mirror") for q in frames["sequence"]])
 
 
 def _score_held(orientation: bool, model, held: dict, metrics: dict) -> dict:
@@ -322,8 +345,10 @@ def _solver_metrics(name: str, model, tr: dict, orientation: bool, svm_params) -
     out: dict = {}
     if orientation:
         out["n_relevance_vectors"] = model.n_relevance_vectors_
+        out["train_rows"] = int(model.n_train_rows_)
         reg = model.regressor_
         if hasattr(reg, "converged_"):   # the RVM: say whether it converged or stopped at max_iter
+            out["relevance_fraction"] = round(model.n_relevance_vectors_ / model.n_train_rows_, 4)
             out["solver"] = {"steps": int(reg.n_iter_), "max_iter": int(reg.max_iter),
                              "converged": bool(reg.converged_),
                              "noise_variance": [float(v) for v in np.atleast_1d(reg.noise_variance_)],

@@ -107,10 +107,18 @@ def write_report(results: dict, out_dir) -> Path:
         for (m, seq), (x, y, z) in PAPER_TABLE1.items():
             lines.append(f"| {_LABEL[m]}, {seq} | {x} | {y} | {z} |")
         lines.append("")
-        nrv = models.get("rvm", {}).get("metrics", {}).get("n_relevance_vectors")
+        rvm = models.get("rvm", {}).get("metrics", {})
+        nrv = rvm.get("n_relevance_vectors")
         if nrv is not None:
-            lines += [f"RVM relevance vectors kept: {nrv} of {models['rvm']['metrics']['train_frames']} "
-                      "training frames.", ""]
+            rows = rvm.get("train_rows")
+            of = (f"{rows} training rows ({100 * nrv / rows:.1f} %; {rvm['train_frames']} frames)" if rows
+                  else f"{rvm['train_frames']} training frames")
+            solver = rvm.get("solver") or {}
+            how = ""
+            if "steps" in solver:
+                how = (f", converged in {solver['steps']} steps" if solver.get("converged")
+                       else f", stopped at max_iter ({solver['steps']} steps) without converging")
+            lines += [f"RVM relevance vectors kept: {nrv} of {of}{how}.", ""]
         test = held.get("test")
         if test is not None:
             keys = np.array([f"s{int(s)} {q}" for s, q in zip(test["subject"], test["sequence"], strict=True)])

@@ -14,6 +14,16 @@ moved by the same k bin widths) and ``predict`` averages the estimates from all 
 turned back, a circular mean): the model becomes equivariant to turning by construction instead of
 having to learn each heading from the few frames that face it. Measured on the default dataset's
 held-out splits (RVM, yaw): test 20.4 -> 16.6 deg, val 18.2 -> 13.2 deg (see the README).
+
+The RVM with ``angular_bins`` works in a canonical frame instead. Fitted on every roll of every frame, it
+has to learn the whole circle of headings from rows that are exact turns of each other, and it keeps
+most of them as relevance vectors. So a roll-equivariant ridge regressor (``stage1_``) first gives a
+heading; the descriptor is rolled by the whole bins that bring that heading to zero, and the RVM only
+learns the angles left in that frame, from each frame at the rolls ``CANONICAL_OFFSETS`` around it. The
+heading it is fitted on is the ridge's out-of-fold estimate (``STAGE1_FOLDS`` folds), so the rows carry
+the errors the ridge makes on frames it has not seen. A prediction averages the RVM over the same rolls
+around the ridge's heading (a circular mean, each turned back), so the model stays exactly equivariant
+to turns by whole bins. Models fitted without ``stage1_`` predict by the average over all rolls.
 """
 
 from __future__ import annotations
@@ -25,7 +35,13 @@ from sklearn.linear_model import Ridge
 from sklearn.preprocessing import StandardScaler
 from sklearn.utils.validation import check_is_fitted
 
-__all__ = ["OrientationRegressor", "angles_to_sincos", "sincos_to_angles", "wrap_angle"]
+__all__ = ["OrientationRegressor", "angles_to_sincos", "sincos_to_angles", "wrap_angle", "CANONICAL_OFFSETS",
+           "STAGE1_FOLDS"]
+
+#: Rolls (in angular bins) around the ridge's heading that the canonical RVM is fitted on and averages over.
+CANONICAL_OFFSETS = (-1, 0, 1)
+#: Folds of the ridge's out-of-fold headings the canonical RVM is fitted on.
+STAGE1_FOLDS = 5
 
 
 def angles_to_sincos(angles) -> np.ndarray:
@@ -59,7 +75,7 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
     alpha : float
         Ridge penalty (``kind="linear"``).
     rvm_params : dict or None
-        Extra ``RVR`` parameters (e.g. ``{"gamma": 0.002, "max_iter": 1000}``).
+        Extra ``RVR`` parameters (e.g. ``{"gamma": 0.001, "noise": 0.5}``; ``max_iter`` is 5000 unless given).
     angular_bins : int
         0: no roll equivariance. Else the number of angular bins, the descriptor's last (fastest) axis;
         the last angle in ``y`` is the turn about world Z (yaw). See the module docstring.
@@ -72,6 +88,9 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
     ----------
     scaler_ : StandardScaler on the descriptor. pca_ : PCA on the sin/cos targets.
     regressor_ : the fitted RVR or Ridge. n_relevance_vectors_ : int or None (RVM only).
+    n_train_rows_ : rows the regressor was fitted on (after rolls and ``max_samples``).
+    stage1_ : the ridge ``OrientationRegressor`` giving the canonical frame (RVM with ``angular_bins`` only).
+    canonical_offsets_ : (r,) int, the rolls around its heading (``CANONICAL_OFFSETS``).
     """
 
     def __init__(self, kind="rvm", n_components=3, alpha=1.0, rvm_params=None, angular_bins=0, max_samples=None,
@@ -99,13 +118,18 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         if self.kind == "rvm":
             from models.estimators.rvm import RVR
 
-            params = {"kernel": "rbf", "max_iter": 1000}
+            params = {"kernel": "rbf", "max_iter": 5000}
             params.update(self.rvm_params or {})
             return RVR(**params)
         raise ValueError(f"kind={self.kind!r}: expected 'rvm' or 'linear'")
 
-    def fit(self, X, y):
-        """X: (N, 400) descriptors; y: (N, k) root angles in radians. Returns self."""
+    def _canonical(self) -> bool:
+        return self.kind == "rvm" and bool(self.angular_bins)
+
+    def fit(self, X, y, groups=None):
+        """X: (N, 400) descriptors; y: (N, k) root angles in radians; groups: (N,) labels (e.g. sequences)
+        that the canonical RVM's out-of-fold headings keep within one fold (default: contiguous folds).
+        Returns self."""
         X = np.asarray(X, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         if y.ndim != 2 or len(y) != len(X):
@@ -113,7 +137,11 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         reg = self._make_regressor()
         self.n_angles_ = y.shape[1]
         self.n_features_in_ = X.shape[1]
-        if self.angular_bins:
+        for attr in ("stage1_", "canonical_offsets_"):
+            self.__dict__.pop(attr, None)
+        if self._canonical():
+            X, y = self._canonical_rows(X, y, groups)
+        elif self.angular_bins:
             step = 2 * np.pi / int(self.angular_bins)
             turns = np.arange(int(self.angular_bins)) * step
             X = self._rolls(X).reshape(-1, X.shape[1])
@@ -129,13 +157,54 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         self.pca_ = PCA(n_components=min(self.n_components, targets.shape[1])).fit(targets)
         self.regressor_ = clone(reg).fit(self.scaler_.transform(X), self.pca_.transform(targets))
         self.n_relevance_vectors_ = getattr(self.regressor_, "n_relevance_vectors_", None)
+        self.n_train_rows_ = int(len(X))
         return self
+
+    def _stage1(self):
+        return OrientationRegressor(kind="linear", n_components=self.n_components, alpha=self.alpha,
+                                    angular_bins=self.angular_bins)
+
+    def _canonical_rows(self, X, y, groups):
+        """The rows the canonical RVM is fitted on: each frame rolled to the whole bins around its
+        out-of-fold ridge heading, the yaw turned with it. Also fits ``stage1_`` on every frame."""
+        from sklearn.model_selection import GroupKFold, KFold
+
+        self.stage1_ = self._stage1().fit(X, y)
+        self.canonical_offsets_ = np.asarray(CANONICAL_OFFSETS, dtype=np.int64)
+        folds = min(STAGE1_FOLDS, len(X))
+        if groups is not None and len(np.unique(groups)) >= folds >= 2:
+            splits = GroupKFold(folds).split(X, groups=np.asarray(groups))
+        else:
+            splits = KFold(folds).split(X) if folds >= 2 else [(np.arange(len(X)), np.arange(len(X)))]
+        heading = np.empty(len(X))
+        for fit_rows, held_rows in splits:
+            heading[held_rows] = self._stage1().fit(X[fit_rows], y[fit_rows]).predict(X[held_rows])[:, -1]
+        base = self._heading_bins(heading)
+        rows, targets = [], []
+        for d in self.canonical_offsets_:
+            k = base + int(d)
+            rows.append(self._roll_rows(X, k))
+            t = y.copy()
+            t[:, -1] = wrap_angle(t[:, -1] + k * (2 * np.pi / int(self.angular_bins)))
+            targets.append(t)
+        return np.concatenate(rows), np.concatenate(targets)
+
+    def _heading_bins(self, heading) -> np.ndarray:
+        """(N,) int: the rolls (in bins) that turn a heading to within half a bin of zero."""
+        return -np.round(np.asarray(heading) / (2 * np.pi / int(self.angular_bins))).astype(np.int64)
+
+    def _roll_rows(self, X, k) -> np.ndarray:
+        """(N, D) descriptors, row i rolled by ``k[i]`` angular bins (``np.roll`` along the angular axis)."""
+        a = int(self.angular_bins)
+        grid = X.reshape(len(X), -1, a)
+        src = (np.arange(a)[None, :] - np.asarray(k)[:, None]) % a
+        return np.take_along_axis(grid, src[:, None, :], axis=2).reshape(len(X), -1)
 
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
         regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
         from models.estimators.rvm import RVR
-        from models.store.checks import brief, expect_int, expect_type
+        from models.store.checks import brief, expect_array, expect_int, expect_type
 
         kinds = {"rvm": RVR, "linear": Ridge}
         if not isinstance(self.kind, str) or self.kind not in kinds:
@@ -160,6 +229,21 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
                    reg.coef_.shape[0] if reg.coef_.ndim == 2 else 1)
         if outputs != pca.n_components_:
             raise ValueError(f"regressor_: {outputs} outputs, the PCA has {pca.n_components_} components")
+        stage1 = getattr(self, "stage1_", None)
+        if stage1 is not None:
+            if not bins:
+                raise ValueError("stage1_: a canonical frame needs angular_bins > 0")
+            expect_type(stage1, "stage1_", OrientationRegressor)
+            if stage1.kind != "linear" or getattr(stage1, "stage1_", None) is not None:
+                raise ValueError(f"stage1_: kind {brief(stage1.kind)}, expected a plain 'linear' regressor")
+            if stage1.n_features_in_ != d or stage1.angular_bins != bins or stage1.n_angles_ != n_angles:
+                raise ValueError(f"stage1_: takes {stage1.n_features_in_} features in {stage1.angular_bins} bins and "
+                                 f"gives {stage1.n_angles_} angles, expected {d}, {bins} and {n_angles}")
+            stage1._check_loaded()
+            offsets = expect_array(self.canonical_offsets_, "canonical_offsets_", (None,), "iu")
+            if not 1 <= len(offsets) <= bins or np.abs(offsets).max() > bins:
+                raise ValueError(f"canonical_offsets_: {len(offsets)} rolls up to {np.abs(offsets).max(initial=0)}, "
+                                 f"expected 1..{bins} rolls within +-{bins} bins")
         if not np.isfinite(self._output_bound()).all():
             raise ValueError("regressor_: with scaler_ and pca_, predictions on descriptors (rows >= 0 summing to 1) "
                              "would overflow")
@@ -193,6 +277,16 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
             X = X[None]
         if not self.angular_bins:
             return self._predict(X)
+        if getattr(self, "stage1_", None) is not None:
+            step = 2 * np.pi / int(self.angular_bins)
+            base = self._heading_bins(self.stage1_.predict(X)[:, -1])
+            est = []
+            for d in self.canonical_offsets_:
+                e = self._predict(self._roll_rows(X, base + int(d)))
+                e[:, -1] -= (base + int(d)) * step
+                est.append(e)
+            est = np.stack(est)
+            return np.arctan2(np.sin(est).mean(axis=0), np.cos(est).mean(axis=0))
         turns = np.arange(int(self.angular_bins)) * 2 * np.pi / int(self.angular_bins)
         rolls = self._rolls(X)
         est = self._predict(rolls.reshape(-1, X.shape[1])).reshape(len(turns), len(X), -1)

@@ -99,3 +99,47 @@ def test_turn_rolls_are_exactly_equivariant():
         np.testing.assert_allclose(q[:, :2], p[:, :2], atol=1e-9)
     with pytest.raises(ValueError, match="angular_bins"):
         OrientationRegressor(kind="linear", angular_bins=7).fit(X, y)
+
+
+def test_canonical_rvm_is_exactly_equivariant_and_round_trips(tmp_path):
+    """The RVM in the ridge's canonical frame: a whole-bin turn of the input turns the yaw by that much and
+    leaves pitch and roll; the model file rebuilds the same predictions."""
+    from models.store.artifacts import load, save
+
+    rng = np.random.default_rng(5)
+    X, y = _turning_data(rng.uniform(-np.pi, np.pi, 80), rng)
+    m = OrientationRegressor(kind="rvm", angular_bins=8, n_components=6,
+                             rvm_params={"gamma": 0.001, "noise": 0.5}).fit(X, y)
+    assert m.stage1_.kind == "linear" and m.canonical_offsets_.tolist() == [-1, 0, 1]
+    assert m.n_train_rows_ == 3 * 80 and m.pca_.n_components_ == 6
+    assert m.regressor_.converged_ and 0 < m.n_relevance_vectors_ < 0.25 * m.n_train_rows_
+    p = m.predict(X[:10])
+    for k in (1, 3, 4):
+        rolled = np.roll(X[:10].reshape(10, -1, 8), k, axis=2).reshape(10, -1)
+        q = m.predict(rolled)
+        np.testing.assert_allclose(wrap_angle(q[:, 2] - p[:, 2] - k * np.pi / 4), 0, atol=1e-9)
+        np.testing.assert_allclose(q[:, :2], p[:, :2], atol=1e-9)
+    save(m, "orientation_rvm", tmp_path)
+    back, _ = load("orientation_rvm", root=tmp_path)
+    np.testing.assert_array_equal(back.predict(X[:10]), p)
+
+
+def test_canonical_rows_roll_each_frame_to_its_heading():
+    """Each frame's rows are its descriptor rolled to the whole bins around its out-of-fold ridge heading,
+    the yaw turned with it, so the rows of a frame at its true heading carry a yaw within half a bin of
+    zero plus the ridge's error."""
+    rng = np.random.default_rng(6)
+    X, y = _turning_data(rng.uniform(-np.pi, np.pi, 60), rng)
+    m = OrientationRegressor(kind="rvm", angular_bins=8)
+    R, T = m._canonical_rows(X, y, groups=np.repeat(np.arange(12), 5))
+    assert R.shape == (180, X.shape[1]) and T.shape == (180, 3)
+    centre = T[60:120]                       # offset 0: turned to the ridge's heading
+    assert np.median(np.degrees(np.abs(wrap_angle(centre[:, 2])))) < 22.5
+    np.testing.assert_allclose(wrap_angle(T[:60, 2] - centre[:, 2]), -np.pi / 4, atol=1e-12)
+    turn = wrap_angle(centre[:, 2] - y[:, 2]) / (np.pi / 4)
+    k = np.round(turn).astype(int)
+    np.testing.assert_allclose(turn, k, atol=1e-9)                     # whole bins
+    np.testing.assert_array_equal(T[:, :2], np.tile(y[:, :2], (3, 1)))  # pitch and roll untouched
+    np.testing.assert_array_equal(R[60:120], m._roll_rows(X, k))
+    np.testing.assert_array_equal(m._roll_rows(X[:2], np.array([3, 3])),
+                                  np.roll(X[:2].reshape(2, -1, 8), 3, axis=2).reshape(2, -1))
