@@ -60,6 +60,11 @@ def euler_to_matrix(angles) -> np.ndarray:
     return Rotation.from_euler("xyz", np.asarray(angles, dtype=np.float64)).as_matrix()
 
 
+#: A frame's own shape fit is kept only if its stature is at most the hull's height over this: a person
+#: standing, walking or stepping is at least ~0.9 of their stature tall.
+UPRIGHT_RATIO = 0.85
+
+
 class SettingsError(HullforgeError):
     """Runtime settings (a ``pose_runtime`` artifact or a dict) that the pipeline cannot use: names the field."""
 
@@ -537,8 +542,9 @@ class PoseEstimator:
         t0 = perf_counter()
         body = None
         if final is not fit and s.subject_shape and self.subject_coeffs is None and views is not None:
-            final, coeffs = self._frame_shape(final, centres, weights, *views, before)
-            body = {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
+            shaped, coeffs = self._frame_shape(final, centres, weights, views[0], views[1], before, hull)
+            if coeffs is not None:
+                final, body = shaped, {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
         t["shape"] = perf_counter() - t0
         self._track = final.params.copy() if final is not fit else None
         self._update_subject(before)
@@ -546,10 +552,13 @@ class PoseEstimator:
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
                           joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body())
 
-    def _frame_shape(self, fit: FitResult, centres, weights, silhouettes, cameras, joints_before):
+    def _frame_shape(self, fit: FitResult, centres, weights, silhouettes, cameras, joints_before, hull):
         """(the pose re-fitted together with this frame's own shape coefficients, the coefficients): one
         ``fit_subject_shape`` solve on this frame's masks, from the frames' mean so far (or the joint-based
-        estimate); the coefficients are kept for the subject's body."""
+        estimate); the coefficients are kept for the subject's body. (fit, None) when the fitted stature
+        exceeds the hull's height over ``UPRIGHT_RATIO``: masks alone cannot tell a tall body folded
+        from a short one standing (a long dress drew a 1.98 m kneeling body round a 1.51 m woman), so a
+        body much taller than the hull is not believed; such frames keep the current body."""
         from models.fit.refine import RefineConfig, prepare_views
         from models.fit.subject_shape import ShapeFrame, fit_result, fit_subject_shape
 
@@ -558,6 +567,11 @@ class PoseEstimator:
               else fit_subject_skeleton(self.prior, joints_before[None]))
         frame = ShapeFrame(fit.params, centres, weights, prepare_views(silhouettes, cameras, rcfg))
         coeffs, poses = fit_subject_shape(self.prior, [frame], c0, self.fit_config, rcfg)
+        k = hull.ijk[:, 2]
+        height = (int(k.max()) - int(k.min()) + 1) * hull.size
+        stature = self.prior.stature(coeffs)
+        if stature is not None and stature > height / UPRIGHT_RATIO:
+            return fit, None
         self._shape_coeffs.append(coeffs)
         out = fit_result(self.fitter_for(coeffs), poses[0])
         return replace(out, stage_costs=list(fit.stage_costs), seconds=fit.seconds), coeffs
