@@ -334,6 +334,8 @@ def _score_held(orientation: bool, model, held: dict, metrics: dict) -> dict:
             pred = model.predict(h["shape_context"])
             pm = ev.part_metrics(h["label"], pred)
             metrics[split] = {"accuracy": pm["accuracy"], "mean_part_accuracy": pm["mean_part_accuracy"],
+                              "per_part_recall": {k: (None if v is None else round(v, 4))
+                                                  for k, v in pm["per_part"].items()},
                               "n_voxels": pm["n_voxels"],
                               "predict_ms_per_1000_voxels": 1000 * (time.perf_counter() - t2) / len(pred) * 1000}
             ev_out[split] = pm

@@ -82,10 +82,11 @@ def write_report(results: dict, out_dir) -> Path:
             png = ev.plot_confusion(pm["confusion"], out / f"confusion_{m}.png",
                                     f"{_LABEL[m]}: test confusion (accuracy {_pct(pm['accuracy'])})")
             lines += [f"![{m} confusion]({png.name})", ""]
-        lines += ["Per-part test accuracy (recall):", "", "| part | " + " | ".join(parts) + " |",
-                  "|---|" + "---|" * len(parts)]
+        cols = [(m, s) for m in parts for s in ("val", "test")]
+        lines += ["Per-part accuracy (recall), val and test:", "",
+                  "| part | " + " | ".join(f"{m} {s}" for m, s in cols) + " |", "|---|" + "---|" * len(cols)]
         for p in PARTS:
-            row = [_pct((ev_all.get(m, {}).get("test") or {}).get("per_part", {}).get(p)) for m in parts]
+            row = [_pct((ev_all.get(m, {}).get(s) or {}).get("per_part", {}).get(p)) for m, s in cols]
             lines.append(f"| {p} | " + " | ".join(row) + " |")
         lines.append("")
 
