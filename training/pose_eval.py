@@ -552,6 +552,8 @@ class _Models:
 
 
 def _load_models(opts: EvalOptions) -> _Models:
+    from models.estimators.compat import check_pose_models
+
     part_alias, ori_alias = model_aliases()
     for flag, spec, other in (("parts", opts.parts, ori_alias), ("orientation", opts.orientation, part_alias)):
         if str(spec).partition(":")[0].strip() in other:
@@ -561,6 +563,7 @@ def _load_models(opts: EvalOptions) -> _Models:
     oname, over = parse_model_spec(opts.orientation, ori_alias, "orientation")
     pmodel, pcard = load_model(pname, pver, "parts", opts.artifacts)
     omodel, ocard = load_model(oname, over, "orientation", opts.artifacts)
+    check_pose_models(omodel, ocard, pmodel, pcard, root=opts.artifacts)
     return _Models(pname, pmodel, pcard, oname, omodel, ocard)
 
 

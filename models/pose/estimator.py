@@ -336,10 +336,12 @@ class PoseEstimator:
         defaults; a missing ``pose_runtime`` artifact falls back to the defaults.
         """
         from models.body.model import BodyModel, find_body_model, load_body_model
+        from models.estimators.compat import check_pose_models
         from models.store import artifacts
 
         orient, ocard = artifacts.load(orientation, root=artifacts_root)
         part, pcard = artifacts.load(parts, root=artifacts_root)
+        check_pose_models(orient, ocard, part, pcard, root=artifacts_root)
         if not isinstance(body, BodyModel):
             if body is None:
                 try:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from time import perf_counter
@@ -351,8 +352,18 @@ def _stored_params(out: Path, run: _Run, i: int, chunk: int) -> np.ndarray | Non
     k = i // chunk
     if i < 0 or k not in run.done:
         return None
-    with np.load(out / "chunks" / f"chunk_{k:05d}.npz", allow_pickle=False) as z:
-        return np.asarray(z["params"][i - k * chunk], dtype=np.float64)
+    return np.asarray(_read_chunk(out, k)["params"][i - k * chunk], dtype=np.float64)
+
+
+def _read_chunk(out: Path, k: int) -> dict:
+    """A finished chunk's arrays (:data:`ARRAYS`); SequenceError naming the file when it is damaged."""
+    path = out / "chunks" / f"chunk_{k:05d}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {a: z[a] for a in ARRAYS}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise SequenceError(f"{path}: a damaged chunk of the resumable record ({type(e).__name__}: {e}); delete "
+                            f"it (or the folder) and rerun to pose its frames again") from None
 
 
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
@@ -416,8 +427,7 @@ def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dic
 
     parts = []
     for k in range(n_chunks):
-        with np.load(out / "chunks" / f"chunk_{k:05d}.npz", allow_pickle=False) as z:
-            parts.append({a: z[a] for a in ARRAYS})
+        parts.append(_read_chunk(out, k))
     arrays = {a: np.concatenate([p[a] for p in parts]) for a in ARRAYS}
     heads, tails = est.prior.skeleton(subject)
     arrays.update(rest_heads=heads, rest_tails=tails, timing_names=np.array(TIMING_NAMES),

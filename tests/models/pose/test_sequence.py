@@ -247,3 +247,14 @@ def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, 
         est = PoseEstimator(_FlipsSometimes([]), _LinearParts(), SkeletonPrior.from_body(body_model),
                             runtime={"voxel_size": 0.03, "subject_frames": 4})
         run_sequence(est, discover(folder, cams), tmp_path / "out0", progress=False, max_turn_deg_s=120.0)
+
+
+def test_a_damaged_chunk_is_named(body_model, rendered, tmp_path):
+    """A resumable record whose chunk file was cut short is refused naming the chunk, not an internal error."""
+    from models.pose.sequence import SequenceError
+
+    _run(body_model, rendered, tmp_path / "out", chunk=4, frames=(100, 103, 1))
+    chunk = tmp_path / "out" / "chunks" / "chunk_00000.npz"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    with pytest.raises(SequenceError, match="chunk_00000.npz: a damaged chunk"):
+        _run(body_model, rendered, tmp_path / "out", chunk=4, frames=(100, 103, 1))
