@@ -320,7 +320,7 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
                       "joints_outside_a_mask_mm": {H36M_NAMES[j]: _mm(worst_mask_mm[j])
                                                    for j in np.flatnonzero(~in_masks.all(axis=1))},
                       "joints_inside_mask_per_view": {c.name: float(in_masks[:, i].mean()) for i, c in enumerate(cams)},
-                      "skeleton": bone_lengths(full.joints)},
+                      "skeleton": bone_lengths(full.joints), "body": full.body},
         "subsets": {"size": subset_size, "cameras": [[cams[i].name for i in s] for s in subsets],
                     "yaw_deg": [_yaw_deg(r) for r in sub_res],
                     "yaw_spread": yaw_spread([_yaw_deg(r) for r in sub_res]),
@@ -349,6 +349,14 @@ def plausibility(rig: Path, masks: Path, out: Path, parts: str = "rf", orientati
     return result
 
 
+def _metres(v) -> str:
+    return "-" if v is None else f"{float(v):.3f} m"
+
+
+def _diff_mm(a, b):
+    return None if a is None or b is None else round(1000 * (float(a) - float(b)))
+
+
 def _markdown(r: dict) -> str:
     h, a, s = r["hull"], r["all_views"], r["subsets"]
     m = r["models"]
@@ -358,6 +366,9 @@ def _markdown(r: dict) -> str:
              "consistency checks.", "",
              "| check | value |", "|---|---|",
              f"| hull height | {h['height_m']:.3f} m ({h['voxels']} voxels of {1000 * h['voxel_size_m']:.0f} mm) |",
+             f"| estimated stature (the body the joints were fitted on: {(a.get('body') or {}).get('source', '-')}) "
+             f"| {_metres((a.get('body') or {}).get('stature_m'))} (hull height - stature: "
+             f"{_fmt(_diff_mm(h['height_m'], (a.get('body') or {}).get('stature_m')), 'mm')}) |",
              f"| hull reprojection IoU, mean / min over views | {h['reprojection_iou_mean']:.3f} / "
              f"{h['reprojection_iou_min']:.3f} |",
              f"| fitted joints strictly inside the {r['n_cameras']}-view hull (own voxel occupied) | "
