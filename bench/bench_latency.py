@@ -73,20 +73,36 @@ print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "read_s": t3 - t2, "fi
 """
 
 
+#: Runs argv[2:] as its child and writes that child's rusage (JSON) to the file argv[1]. Linux carries a
+#: process's peak RSS across exec from the process that spawned it, so a command spawned straight from a
+#: large parent (a test session that imported bpy: ~500 MB) would report the parent's peak; spawned from
+#: this small launcher it reports its own.
+_LAUNCHER = """
+import json, os, sys
+pid = os.fork()
+if pid == 0:
+    os.execvp(sys.argv[2], sys.argv[2:])
+_, status, ru = os.wait4(pid, 0)
+with open(sys.argv[1], "w") as f:
+    json.dump({"status": status, "cpu_s": ru.ru_utime + ru.ru_stime, "maxrss_kb": ru.ru_maxrss}, f)
+sys.exit(os.waitstatus_to_exitcode(status) & 255)
+"""
+
+
 def _timed(cmd: list[str], env: dict) -> dict:
-    """Wall, CPU and peak RSS of one child process: ``os.wait4`` on it gives its own rusage (not the
-    maximum over every child so far, as ``RUSAGE_CHILDREN`` would)."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out = proc.stdout.read()
-    err = proc.stderr.read()
-    _, status, ru = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.decode()[-2000:]}")
-    return {"wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
-            "peak_rss_mb": round(ru.ru_maxrss / 1024, 1), "stdout": out.decode()}
+    """Wall, CPU and peak RSS of one child process: its own rusage, taken by ``os.wait4`` in a small
+    launcher (``_LAUNCHER``), not the maximum over every child so far (``RUSAGE_CHILDREN``) nor the
+    spawning process's peak."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "rusage.json"
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", _LAUNCHER, str(rec), *cmd], env=env, capture_output=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode:
+            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr.decode()[-2000:]}")
+        ru = json.loads(rec.read_text())
+    return {"wall_s": round(wall, 3), "cpu_s": round(ru["cpu_s"], 3),
+            "peak_rss_mb": round(ru["maxrss_kb"] / 1024, 1), "stdout": proc.stdout.decode()}
 
 
 def _frames(dataset: Path, out: Path, n: int, env: dict) -> tuple[Path, Path]:

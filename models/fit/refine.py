@@ -118,7 +118,8 @@ class RefineConfig:
     alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``), ranked by the silhouette cost
     plus alternative_prior x the rest (part evidence and priors: the part centres of a misread arm hold
     it where the masks say it is not); temporal: weight of the tracking term, temporal x (joints - the
-    previous frame's joints) metres, when a previous pose is given.
+    previous frame's joints) metres, when a previous pose is given; track_shortcut: skip the frame's own
+    solve while the track is not lost (``Refiner.refine``).
 
     Measured (CMU default, first 90 val frames, GT / predicted orientation, refined joints; and the dense
     24-frame test sequence of ``scripts/sequence_demo.py``, a subject bending to the floor with the arms
@@ -141,6 +142,7 @@ class RefineConfig:
     damping: float = 1e-3
     temporal: float = 0.3
     alternative_prior: float = 0.3
+    track_shortcut: bool = False
     seed: int = 0
 
 
@@ -329,9 +331,12 @@ class Refiner:
         """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start).
 
         previous: the previous frame's refined params (tracking). Then both starts are solved with the
-        temporal term (the previous frame's joints as a weak target) and the lower total cost wins: a
-        track that lost the person explains the masks worse than the frame's own estimate, which then
-        re-initialises it."""
+        temporal term (the previous frame's joints as a weak target). The track is solved first, then the
+        frame's own estimate (its alternatives, its descent), and the lower total cost wins: a lost track
+        explains the masks worse and the frame's estimate re-initialises it. With
+        ``RefineConfig.track_shortcut`` the second solve runs only when the track's cost is above the
+        frame's unrefined estimate's (half the cost; first 90 CMU default val frames, GT / predicted
+        orientation: 51.0 / 50.6 -> 52.5 / 53.0 mm, so off by default)."""
         t0 = perf_counter()
         f = self.fitter
         c = np.ascontiguousarray(centres, dtype=np.float64)
@@ -361,13 +366,17 @@ class Refiner:
         def fun(x):
             return stacked(x[None])[0]
 
-        if self.config.alternatives:
-            x0 = self._alternatives(x0, c, sw, views, ref)
-        p, cost = levenberg_marquardt(fun, jac, x0, self.config.iterations)
+        p = None
         if previous is not None:
-            p2, cost2 = levenberg_marquardt(fun, jac, np.asarray(previous, dtype=np.float64), self.config.iterations)
-            if cost2 < cost:
-                p, cost = p2, cost2
+            p, cost = levenberg_marquardt(fun, jac, np.asarray(previous, dtype=np.float64), self.config.iterations)
+            r0 = fun(x0)
+            if cost > 0.5 * float(r0 @ r0):     # lost: the frame's own estimate explains it better unrefined
+                p = None
+        if p is None or not self.config.track_shortcut:
+            p_own, cost_own = levenberg_marquardt(fun, jac, self._alternatives(x0, c, sw, views, ref)
+                                                  if self.config.alternatives else x0, self.config.iterations)
+            if p is None or cost_own < cost:
+                p, cost = p_own, cost_own
         G, stack, rot = f.pose(p)
         heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
         return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, _JOINT_REFS], p,
