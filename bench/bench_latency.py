@@ -7,7 +7,10 @@ processes, with the trained models of the artifact store.
 - ``in_process``: a fresh interpreter timing its own imports, ``PoseEstimator.load``, the first
   ``estimate`` and the median of later ones on the same frame (what the first call costs over a later one:
   numba's cache loads, the forest's table), its peak RSS, and the parts forest's table laid out from the
-  model file's compact arrays against from the expanded scikit-learn trees (same run, same table).
+  model file's compact arrays against from the expanded scikit-learn trees (same run, same table), which
+  heavy libraries the call imported (``heavy_modules``) and which compiled kernels it loaded (``kernels``).
+- ``import_cpu_s``: CPU time of a fresh interpreter importing each of ``IMPORTS`` alone, over a bare one
+  (``python -c pass``, the ``baseline``): what each library costs a process that needs it.
 - ``sequence``: ``hullforge pose`` on ``FRAMES`` consecutive frames (``--out DIR``: per-frame JSON,
   ``pose.npz``, ``motion.bvh``, ``sequence.json``), frames/s over the whole command and as
   ``sequence.json`` reports it.
@@ -41,6 +44,22 @@ RUNS = 3
 FRAMES = 30
 TARGETS = {"one_frame_wall_s": 1.0, "one_frame_peak_rss_mb": 400.0, "load_s": 0.3, "first_over_later": 2.0,
            "parts_forest_file_mb": 40.0, "sequence_frames_per_s": 15.0}
+#: Libraries whose import a one-frame call pays if anything on its path imports them (``heavy_modules``).
+HEAVY = ("sklearn", "scipy.stats", "scipy.optimize", "scipy.linalg", "numba", "joblib", "h5py", "PIL", "tqdm")
+#: Imports timed alone in fresh interpreters (``import_cpu_s``).
+IMPORTS = ("numpy", "scipy.linalg", "scipy.optimize", "sklearn.base", "numba", "joblib", "PIL.Image")
+
+
+def loaded_kernels(modules=None) -> list[str]:
+    """``module.name`` of each numba dispatcher that holds a compiled (or cache-loaded) signature, in
+    ``modules`` (default: the project's kernel modules imported so far, ``models.*._*_kernels``)."""
+    from numba.core.registry import CPUDispatcher
+
+    if modules is None:
+        modules = [m for n, m in sorted(sys.modules.items())
+                   if n.startswith("models.") and n.rsplit(".", 1)[-1].startswith("_") and n.endswith("_kernels")]
+    return [f"{m.__name__}.{k}" for m in modules for k, v in sorted(vars(m).items())
+            if isinstance(v, CPUDispatcher) and v.signatures]
 
 _IN_PROCESS = r"""
 import json, resource, statistics, sys, time
@@ -54,6 +73,9 @@ masks, cams, _ = read_silhouettes(sys.argv[2], sys.argv[3])
 t3 = time.perf_counter()
 est.estimate(masks, cams)
 t4 = time.perf_counter()
+from bench.bench_latency import HEAVY, loaded_kernels
+heavy = {m: m in sys.modules for m in HEAVY}
+kernels = loaded_kernels()
 later = []
 for _ in range(5):
     s = time.perf_counter()
@@ -69,7 +91,8 @@ same = all(bool((getattr(a, k) == getattr(b, k)).all()) for k in ("table", "root
 print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "read_s": t3 - t2, "first_estimate_s": t4 - t3,
                   "later_estimate_s": statistics.median(later), "peak_rss_mb": peak,
                   "forest_nodes": int(a.n_nodes), "forest_trees": int(a.n_trees),
-                  "table_from_compact_s": compact_s, "table_from_trees_s": trees_s, "tables_identical": same}))
+                  "table_from_compact_s": compact_s, "table_from_trees_s": trees_s, "tables_identical": same,
+                  "heavy_modules": heavy, "n_kernels": len(kernels), "kernels": kernels}))
 """
 
 
@@ -117,6 +140,16 @@ def _frames(dataset: Path, out: Path, n: int, env: dict) -> tuple[Path, Path]:
     return one, seq
 
 
+def import_cpu(env: dict, modules=IMPORTS, runs: int = 2) -> dict:
+    """CPU seconds of a fresh interpreter importing each of ``modules`` alone, less a bare interpreter's
+    (``baseline``, itself absolute); the least of ``runs`` each."""
+    def cpu(code: str) -> float:
+        return min(_timed([sys.executable, "-c", code], env)["cpu_s"] for _ in range(runs))
+
+    base = cpu("pass")
+    return {"baseline": round(base, 3), **{m: round(cpu(f"import {m}") - base, 3) for m in modules}}
+
+
 def measure(dataset: Path, artifacts: Path, frames: int = FRAMES, runs: int = RUNS) -> dict:
     env = {**os.environ, "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "osmesa")}
     hullforge = [sys.executable, "-m", "hullforge"]
@@ -151,6 +184,7 @@ def measure(dataset: Path, artifacts: Path, frames: int = FRAMES, runs: int = RU
         "sequence": {"frames": frames, "wall_s": s["wall_s"], "cpu_s": s["cpu_s"], "peak_rss_mb": s["peak_rss_mb"],
                      "reported_frames_per_s": summary.get("frames_per_s")},
         "sequence_frames_per_s": round(frames / s["wall_s"], 2),
+        "import_cpu_s": import_cpu(env),
     }
     res["targets"] = targets(res)
     return res

@@ -2,7 +2,7 @@
 
 import sys
 
-from bench.bench_latency import TARGETS, _timed, targets
+from bench.bench_latency import TARGETS, _timed, import_cpu, loaded_kernels, targets
 
 
 def test_each_child_reports_its_own_peak_memory_not_the_largest_so_far():
@@ -22,3 +22,23 @@ def test_targets_frames_per_second_at_least_the_rest_at_most():
     assert t["sequence_frames_per_s"]["met"] and t["load_s"]["met"]
     res["sequence_frames_per_s"] = 14.9
     assert not targets(res)["sequence_frames_per_s"]["met"]
+
+
+def test_loaded_kernels_lists_a_dispatcher_once_it_holds_a_signature():
+    import types
+
+    from numba import njit
+
+    mod = types.ModuleType("models.fake._probe_kernels")
+    mod.add_one = njit(lambda x: x + 1)
+    mod.not_a_kernel = len
+    assert loaded_kernels([mod]) == []
+    assert mod.add_one(1) == 2
+    assert loaded_kernels([mod]) == ["models.fake._probe_kernels.add_one"]
+
+
+def test_import_cpu_is_per_module_over_a_bare_interpreter():
+    res = import_cpu({}, modules=("json", "numpy"), runs=1)
+    assert list(res) == ["baseline", "json", "numpy"]
+    assert res["baseline"] > 0
+    assert res["numpy"] > res["json"]
