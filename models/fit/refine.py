@@ -330,10 +330,11 @@ class Refiner:
     def refine(self, fit: FitResult, centres, weights, views: Views, previous=None) -> FitResult:
         """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start).
 
-        previous: the previous frame's refined params (tracking). Then both starts are solved with the
-        temporal term (the previous frame's joints as a weak target). The track is solved first, then the
-        frame's own estimate (its alternatives, its descent), and the lower total cost wins: a lost track
-        explains the masks worse and the frame's estimate re-initialises it. With
+        previous: the previous frame's refined params (tracking). The track is solved first, from them and
+        with the temporal term (the previous frame's joints as a weak target), then the frame's own
+        estimate (its alternatives, its descent) without it; the track wins only if its cost, temporal term
+        included, is the lower: a lost track explains the masks worse, the frame's estimate re-initialises
+        it, and a lost track never pulls the frame's own solve. With
         ``RefineConfig.track_shortcut`` the second solve runs only when the track's cost is above the
         frame's unrefined estimate's (half the cost; first 90 CMU default val frames, GT / predicted
         orientation: 51.0 / 50.6 -> 52.5 / 53.0 mm, so off by default)."""
@@ -345,36 +346,36 @@ class Refiner:
         ref = np.ascontiguousarray(fit.params[6:].reshape(-1, 3))
         x0 = np.asarray(fit.params, dtype=np.float64)
 
-        target = None
-        if previous is not None:
-            _, prev_stack, _ = f.pose(np.atleast_2d(np.asarray(previous, dtype=np.float64)))
-            target = prev_stack[0, _JOINT_REFS]
         wt = float(self.config.temporal)
 
-        def stacked(X):
-            a, b = self.residuals(X, c, sw, views, ref)
-            r = np.concatenate([a, b], axis=1)
-            if target is None:
-                return r
-            _, stack, _ = f.pose(X)
-            return np.concatenate([r, (wt * (stack[:, _JOINT_REFS] - target)).reshape(len(X), -1)], axis=1)
+        def solver(target):
+            """(fun, jac) of the residuals, with the temporal term toward ``target`` joints unless None."""
+            def stacked(X):
+                a, b = self.residuals(X, c, sw, views, ref)
+                r = np.concatenate([a, b], axis=1)
+                if target is None:
+                    return r
+                _, stack, _ = f.pose(X)
+                return np.concatenate([r, (wt * (stack[:, _JOINT_REFS] - target)).reshape(len(X), -1)], axis=1)
 
-        def jac(x):
-            r = stacked(np.vstack([x, x + _FD_STEP * np.eye(len(x))]))
-            return r[0], ((r[1:] - r[0]) / _FD_STEP).T
+            def jac(x):
+                r = stacked(np.vstack([x, x + _FD_STEP * np.eye(len(x))]))
+                return r[0], ((r[1:] - r[0]) / _FD_STEP).T
 
-        def fun(x):
-            return stacked(x[None])[0]
+            return (lambda x: stacked(x[None])[0]), jac
 
         p = None
+        own_fun, own_jac = solver(None)
         if previous is not None:
-            p, cost = levenberg_marquardt(fun, jac, np.asarray(previous, dtype=np.float64), self.config.iterations)
-            r0 = fun(x0)
+            prev = np.asarray(previous, dtype=np.float64)
+            track_fun, track_jac = solver(f.pose(np.atleast_2d(prev))[1][0, _JOINT_REFS])
+            p, cost = levenberg_marquardt(track_fun, track_jac, prev, self.config.iterations)
+            r0 = own_fun(x0)
             if cost > 0.5 * float(r0 @ r0):     # lost: the frame's own estimate explains it better unrefined
                 p = None
         if p is None or not self.config.track_shortcut:
-            p_own, cost_own = levenberg_marquardt(fun, jac, self._alternatives(x0, c, sw, views, ref)
-                                                  if self.config.alternatives else x0, self.config.iterations)
+            start = self._alternatives(x0, c, sw, views, ref) if self.config.alternatives else x0
+            p_own, cost_own = levenberg_marquardt(own_fun, own_jac, start, self.config.iterations)
             if p is None or cost_own < cost:
                 p, cost = p_own, cost_own
         G, stack, rot = f.pose(p)

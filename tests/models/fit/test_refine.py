@@ -163,3 +163,34 @@ def test_an_empty_view_is_left_out(prior, body_model):
     a = Refiner(fitter).refine(start, centres, np.ones(31), with_empty)
     b = Refiner(fitter).refine(start, centres, np.ones(31), three)
     np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
+
+
+def test_a_good_track_is_kept_and_a_lost_one_dropped(prior, body_model):
+    """Tracking: from a wrong start (the left arm pressed into the torso) whose arm evidence agrees with it
+    at low confidence (alternatives off, so the frame's own solve stays near it), the previous frame's
+    right pose is kept and the arm stays much nearer it; a lost track (the previous pose 1 m away)
+    changes nothing: the frame's own solve, free of the temporal term, wins."""
+    from models.fit.refine import RefineConfig
+
+    fitter = SkeletonFitter(prior)
+    truth, wrong = _params(prior), _params(prior, 40.0)
+    cams = _cameras()
+    views = prepare_views(_masks(body_model, fitter, truth, cams), cams)
+    centres = PART_MATRIX @ fitter.pose(wrong)[1][0]
+    weights = np.ones(len(centres))
+    weights[[PART_INDEX[p] for p in ("L_Elbow", "L_Wrist", "LU_Arm", "LW_Arm", "L_Hand")]] = 0.2
+    ref = Refiner(fitter, RefineConfig(alternatives=False))
+    start = _fit_result(fitter, wrong)
+    own = ref.refine(start, centres, weights, views)
+    tracked = ref.refine(start, centres, weights, views, previous=truth)
+    lost_prev = truth.copy()
+    lost_prev[0] += 1.0
+    lost = ref.refine(start, centres, weights, views, previous=lost_prev)
+    true_joints = _fit_result(fitter, truth).joints
+    wrist = H36M_NAMES.index("left_wrist")
+    e_own = np.linalg.norm(own.joints - true_joints, axis=1)
+    e_tracked = np.linalg.norm(tracked.joints - true_joints, axis=1)
+    # the misread parts still pull the tracked arm (measured 7.5 cm against the frame's own 19 cm)
+    assert e_own[wrist] > 0.15 and e_tracked[wrist] < 0.1 and e_tracked.mean() < 0.5 * e_own.mean(), (
+        e_own[wrist], e_tracked[wrist])
+    np.testing.assert_array_equal(lost.params, own.params)

@@ -76,3 +76,31 @@ def test_a_tall_or_short_body_is_measured_from_its_masks(prior, body_model, u0, 
                      for q, j in zip(poses, joints_true, strict=True)])
     e_mean = np.mean([np.linalg.norm(m - j, axis=1).mean() for m, j in zip(joints_mean, joints_true, strict=True)])
     assert e_fit < e_mean, (e_fit, e_mean)
+
+
+def test_a_shape_taller_than_the_hull_allows_is_not_believed(prior, body_model):
+    """A frame's own shape fit is kept only when its stature is at most the hull's height / 0.85: with the
+    frame's real hull it is kept; with a hull of the same voxels squashed to 1 m it is refused and the
+    frame keeps the body it was refined on (a folded tall body cannot be told from a short one standing)."""
+    from models.hull.carve import carve
+    from models.hull.voxels import VoxelGrid
+    from models.pose.estimator import UPRIGHT_RATIO, PoseEstimator
+
+    mean = subject_fitter(prior, None)
+    cams = _cameras(4)
+    p = np.zeros(N_PARAMS)
+    p[:3] = mean.rest_heads[0]
+    masks = _masks(_Body(body_model, None), mean, p, cams)
+    hull = carve(masks, cams, leaf_size=0.03)
+    fit = fit_result(mean, p)
+    centres = PART_MATRIX @ mean.pose(p[None])[1][0]
+    est = PoseEstimator(None, None, prior)
+    kept, coeffs = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, hull)
+    assert coeffs is not None and kept is not fit
+    k = hull.ijk.copy()
+    k[:, 2] = (k[:, 2] - k[:, 2].min()) * (1.0 / (np.ptp(k[:, 2]) + 1) / hull.size)
+    low = VoxelGrid(hull.origin, hull.size, np.unique(np.floor(k).astype(np.int32), axis=0))
+    height = (np.ptp(low.ijk[:, 2]) + 1) * low.size
+    assert height < 1.1 and prior.stature(coeffs) > height / UPRIGHT_RATIO
+    same, none = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)
+    assert none is None and same is fit
