@@ -248,8 +248,10 @@ class PoseResult:
     part_confidence (31,) from mean-shift. joints_before: (17, 3) metres, H3.6M order, from the part
     centres alone; joints: (17, 3) the final estimate (after the refinement when it ran, else the skeleton
     fit); fit: its FitResult; joints_fit: (17, 3) the skeleton fit's joints (== joints without the
-    refinement); refined: whether the refinement ran. timings: seconds per stage (``STAGES``). body: the
-    body the joints were estimated on (``PoseEstimator.subject_body``: stature, bone lengths, source).
+    refinement); refined: whether the refinement ran (``to_dict``'s ``refinement_cost``: its final
+    least-squares cost, half the sum of squared residuals in metres, the masks' and the priors').
+    timings: seconds per stage (``STAGES``). body: the body the joints were estimated on
+    (``PoseEstimator.subject_body``: stature, bone lengths, source).
     """
 
     hull: VoxelGrid
@@ -278,6 +280,8 @@ class PoseResult:
             **({"joints_skeleton_fit": np.round(self.joints_fit, 5).tolist()}
                if self.refined and self.joints_fit is not None else {}),
             "refined": bool(self.refined),
+            **({"refinement_cost": round(float(self.fit.stage_costs[-1]), 8)}
+               if self.refined and self.fit is not None and self.fit.stage_costs else {}),
             "orientation_xyz_euler_rad": np.round(self.orientation, 5).tolist(),
             "root": np.round(self.root, 5).tolist(),
             "part_centres": np.round(self.part_centres, 5).tolist(),

@@ -139,7 +139,8 @@ def test_the_setting_turns_the_stage_on_and_off(prior, body_model):
     np.testing.assert_array_equal(base.joints, base.joints_fit)
     np.testing.assert_array_equal(results["no_masks"].joints, base.joints)
     on = results["on"]
-    assert on.refined and "joints_skeleton_fit" in on.to_dict()
+    assert on.refined and "joints_skeleton_fit" in on.to_dict() and on.to_dict()["refinement_cost"] > 0
+    assert "refinement_cost" not in base.to_dict()
     np.testing.assert_array_equal(on.joints_fit, base.joints)
     assert np.abs(on.joints - base.joints).max() > 1e-4
     assert PoseSettings.from_dict(replace(off, refine=True, refine_iterations=3).to_dict()).refine_iterations == 3
