@@ -294,8 +294,6 @@ def _expand_compact(head: dict, spec: dict, read, where: str, expand: bool = Tru
     the counts over it; an inner node's counts, weight and ``n_node_samples`` are the sums of its
     children's (what scikit-learn's builder stores for integer sample weights; the writer checks it, tree
     by tree); the impurity is the Gini index of the counts unless the file stores it."""
-    from sklearn.tree._tree import NODE_DTYPE
-
     n, n_classes = head["node_count"], head["n_classes"]
 
     def unpack(field):
@@ -314,17 +312,16 @@ def _expand_compact(head: dict, spec: dict, read, where: str, expand: bool = Tru
         dtypes, kind = _COMPACT_FIELDS[field]
         return read(field, dtypes, sizes[kind] if rows is None else rows)
 
-    nodes = np.zeros(n, dtype=NODE_DTYPE)
-    nodes["left_child"] = nodes["right_child"] = -1
-    nodes["feature"] = -2
-    nodes["threshold"] = -2.0
-    nodes["left_child"][ii] = ii + 1 if "left" not in spec else col("left")
-    nodes["right_child"][ii] = col("right")
-    nodes["feature"][ii] = col("feature")
-    nodes["threshold"][ii] = col("threshold")
-    nodes["missing_go_to_left"] = unpack("missing_go_to_left")
-    levels = check_tree(nodes["left_child"], nodes["right_child"], nodes["feature"], head["n_features"], where,
-                        threshold=nodes["threshold"], missing_go_to_left=nodes["missing_go_to_left"], levels=True)
+    # Checked as plain columns; scikit-learn's structured node table (64 bytes a node) only when expanding.
+    left, right, feature = np.full(n, -1, np.int64), np.full(n, -1, np.int64), np.full(n, -2, np.int64)
+    threshold = np.full(n, -2.0)
+    left[ii] = ii + 1 if "left" not in spec else col("left")
+    right[ii] = col("right")
+    feature[ii] = col("feature")
+    threshold[ii] = col("threshold")
+    missing = unpack("missing_go_to_left")
+    levels = check_tree(left, right, feature, head["n_features"], where, threshold=threshold,
+                        missing_go_to_left=missing, levels=True)
     if len(levels) - 1 > head["max_depth"]:
         raise SerializationError(f"{where}: tree max_depth {head['max_depth']}, but its deepest leaf is "
                                  f"{len(levels) - 1} steps from the root")
@@ -346,6 +343,12 @@ def _expand_compact(head: dict, spec: dict, read, where: str, expand: bool = Tru
         if "impurity" in spec and not np.isfinite(col("impurity")).all():
             raise SerializationError(f"{where}: compact field 'impurity': expected finite numbers")
         return None
+    from sklearn.tree._tree import NODE_DTYPE
+
+    nodes = np.zeros(n, dtype=NODE_DTYPE)
+    for name, column in (("left_child", left), ("right_child", right), ("feature", feature),
+                         ("threshold", threshold), ("missing_go_to_left", missing)):
+        nodes[name] = column
     counts = np.zeros((n, n_classes[0]))
     counts[li, cls] = count
     weight = np.zeros(n)
