@@ -159,11 +159,12 @@ def write_results_bvh(est: PoseEstimator, results: list, on_subject: list[bool],
 
     Frames fitted before the subject skeleton was known (``on_subject`` False) are fitted again on it,
     so every frame's rotations belong to the skeleton the file declares. If the estimator never reached
-    the subject skeleton (a sequence shorter than the warm-up), it is fitted from these frames now.
+    the subject skeleton (a sequence shorter than the warm-up), it is settled from the frames it saw now
+    (``PoseEstimator.finish_subject``: their own shapes, or their joints).
     """
     from models.pose.bvh_export import write_bvh
 
-    coeffs = est.subject_coeffs
+    coeffs = est.finish_subject()           # the subject's body from the frames seen (their shapes or joints)
     if coeffs is None:
         coeffs = fit_subject_skeleton(est.prior, np.stack([r.joints_before for r in results]))
     fitter = est.fitter_for(coeffs)
