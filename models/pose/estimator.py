@@ -548,9 +548,11 @@ class PoseEstimator:
         t0 = perf_counter()
         body = None
         if final is not fit and s.subject_shape and self.subject_coeffs is None and views is not None:
-            shaped, coeffs = self._frame_shape(final, centres, weights, views[0], views[1], before, hull)
+            shaped, coeffs, refused = self._frame_shape(final, centres, weights, views[0], views[1], before, hull)
             if coeffs is not None:
                 final, body = shaped, {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
+            else:
+                body = {**self.subject_body(), "shape_fit_refused": refused}
         t["shape"] = perf_counter() - t0
         self._track = final.params.copy() if final is not fit else None
         self._update_subject(before)
@@ -559,9 +561,10 @@ class PoseEstimator:
                           joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body())
 
     def _frame_shape(self, fit: FitResult, centres, weights, silhouettes, cameras, joints_before, hull):
-        """(the pose re-fitted together with this frame's own shape coefficients, the coefficients): one
-        ``fit_subject_shape`` solve on this frame's masks, from the frames' mean so far (or the joint-based
-        estimate); the coefficients are kept for the subject's body. (fit, None) when the fitted stature
+        """(the pose re-fitted together with this frame's own shape coefficients, the coefficients, None):
+        one ``fit_subject_shape`` solve on this frame's masks, from the frames' mean so far (or the
+        joint-based estimate); the coefficients are kept for the subject's body. (fit, None, why: the
+        fitted stature and the hull's height, metres) when the fitted stature
         exceeds the hull's height over ``UPRIGHT_RATIO``: masks alone cannot tell a tall body folded
         from a short one standing (a long dress drew a 1.98 m kneeling body round a 1.51 m woman), so a
         body much taller than the hull is not believed; such frames keep the current body."""
@@ -577,10 +580,11 @@ class PoseEstimator:
         height = (int(k.max()) - int(k.min()) + 1) * hull.size
         stature = self.prior.stature(coeffs)
         if stature is not None and stature > height / UPRIGHT_RATIO:
-            return fit, None
+            return fit, None, {"stature_m": round(stature, 4), "hull_height_m": round(height, 4),
+                               "rule": f"stature <= hull height / {UPRIGHT_RATIO}"}
         self._shape_coeffs.append(coeffs)
         out = fit_result(self.fitter_for(coeffs), poses[0])
-        return replace(out, stage_costs=list(fit.stage_costs), seconds=fit.seconds), coeffs
+        return replace(out, stage_costs=list(fit.stage_costs), seconds=fit.seconds), coeffs, None
 
     def _body_summary(self, coeffs) -> dict:
         from models.fit.subject_shape import body_summary

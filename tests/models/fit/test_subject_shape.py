@@ -95,12 +95,13 @@ def test_a_shape_taller_than_the_hull_allows_is_not_believed(prior, body_model):
     fit = fit_result(mean, p)
     centres = PART_MATRIX @ mean.pose(p[None])[1][0]
     est = PoseEstimator(None, None, prior)
-    kept, coeffs = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, hull)
-    assert coeffs is not None and kept is not fit
+    kept, coeffs, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, hull)
+    assert coeffs is not None and kept is not fit and why is None
     k = hull.ijk.copy()
     k[:, 2] = (k[:, 2] - k[:, 2].min()) * (1.0 / (np.ptp(k[:, 2]) + 1) / hull.size)
     low = VoxelGrid(hull.origin, hull.size, np.unique(np.floor(k).astype(np.int32), axis=0))
     height = (np.ptp(low.ijk[:, 2]) + 1) * low.size
     assert height < 1.1 and prior.stature(coeffs) > height / UPRIGHT_RATIO
-    same, none = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)
+    same, none, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)
     assert none is None and same is fit
+    assert why["hull_height_m"] == pytest.approx(height) and why["stature_m"] > height / UPRIGHT_RATIO
