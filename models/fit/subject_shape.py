@@ -37,6 +37,10 @@ REPORTED_BONES: dict[str, str] = {
 }
 
 
+#: Residual weight (per metre of stature difference) of a stature the fit is held to.
+STATURE_WEIGHT = 20.0
+
+
 @dataclass(frozen=True)
 class ShapeConfig:
     """ridge: residual (metres) per sigma of each coefficient and frame (the prior's pull to the mean);
@@ -95,11 +99,13 @@ def fit_result(fitter: SkeletonFitter, params: np.ndarray) -> FitResult:
 
 def fit_subject_shape(prior: SkeletonPrior, frames: list[ShapeFrame], coeffs0=None,
                       fit_config: FitConfig | None = None, refine_config: RefineConfig | None = None,
-                      config: ShapeConfig | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+                      config: ShapeConfig | None = None,
+                      stature: float | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """(shape coefficients (K,), the poses of the frames it used on that body) explaining ``frames``' masks:
     one Levenberg-Marquardt solve over the coefficients and the poses together (the Jacobian's pose part
     is block-diagonal: a frame's residuals depend on the shape and its own pose only), started at
-    ``coeffs0`` (clipped to ``max_sigma``) and the frames' poses."""
+    ``coeffs0`` (clipped to ``max_sigma``) and the frames' poses. stature: metres the body's stature is
+    held to (``STATURE_WEIGHT`` x the difference), e.g. an upright person's hull height; None: free."""
     cfg = config or ShapeConfig()
     rcfg = replace(refine_config or RefineConfig(), part_weight=cfg.part_weight, tolerance=cfg.tolerance)
     if len(frames) > cfg.max_frames:
@@ -127,10 +133,16 @@ def fit_subject_shape(prior: SkeletonPrior, frames: list[ShapeFrame], coeffs0=No
     def split(x):
         return x[:nk], [x[nk + i * n_p: nk + (i + 1) * n_p] for i in range(len(frames))]
 
+    def prior_terms(uu) -> list[np.ndarray]:
+        terms = [ridge * uu]
+        if stature is not None:
+            terms.append(np.array([STATURE_WEIGHT * (prior.stature(np.clip(uu, -lim, lim) * sigma) - stature)]))
+        return terms
+
     def fun(x):
         uu, ps = split(x)
         refiner = refiner_for(uu)
-        return np.concatenate([frame_residuals(refiner, i, p[None])[0] for i, p in enumerate(ps)] + [ridge * uu])
+        return np.concatenate([frame_residuals(refiner, i, p[None])[0] for i, p in enumerate(ps)] + prior_terms(uu))
 
     def jac(x):
         # block structure: a frame's residuals depend on the shape and its own pose only
@@ -140,13 +152,13 @@ def fit_subject_shape(prior: SkeletonPrior, frames: list[ShapeFrame], coeffs0=No
         for i, p in enumerate(ps):
             R = frame_residuals(refiner, i, np.vstack([p, p + _FD_STEP * np.eye(n_p)]))
             blocks.append((R[0], ((R[1:] - R[0]) / _FD_STEP).T))
-        r0 = np.concatenate([b[0] for b in blocks] + [ridge * uu])
+        r0 = np.concatenate([b[0] for b in blocks] + prior_terms(uu))
         J = np.zeros((len(r0), len(x)))
         h = 1e-3
         for k in range(nk):
             refiner_k = refiner_for(uu + h * np.eye(nk)[k])
             J[:, k] = (np.concatenate([frame_residuals(refiner_k, i, p[None])[0] for i, p in enumerate(ps)]
-                                      + [ridge * (uu + h * np.eye(nk)[k])]) - r0) / h
+                                      + prior_terms(uu + h * np.eye(nk)[k])) - r0) / h
         row = 0
         for i, (r, Jp) in enumerate(blocks):
             J[row: row + len(r), nk + i * n_p: nk + (i + 1) * n_p] = Jp

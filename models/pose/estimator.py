@@ -65,6 +65,17 @@ def euler_to_matrix(angles) -> np.ndarray:
 UPRIGHT_RATIO = 0.85
 
 
+#: An estimate whose torso (pelvis -> neck) is within this many degrees of vertical stands upright.
+UPRIGHT_TORSO_DEG = 25.0
+
+
+def _upright(joints: np.ndarray) -> bool:
+    """Is the torso of (17, 3) H3.6M joints (pelvis 0, neck 9) within ``UPRIGHT_TORSO_DEG`` of vertical?"""
+    v = np.asarray(joints[9] - joints[0], dtype=np.float64)
+    n = float(np.linalg.norm(v))
+    return n > 0 and float(v[2]) / n >= np.cos(np.radians(UPRIGHT_TORSO_DEG))
+
+
 class SettingsError(HullforgeError):
     """Runtime settings (a ``pose_runtime`` artifact or a dict) that the pipeline cannot use: names the field."""
 
@@ -580,8 +591,15 @@ class PoseEstimator:
         height = (int(k.max()) - int(k.min()) + 1) * hull.size
         stature = self.prior.stature(coeffs)
         if stature is not None and stature > height / UPRIGHT_RATIO:
-            return fit, None, {"stature_m": round(stature, 4), "hull_height_m": round(height, 4),
-                               "rule": f"stature <= hull height / {UPRIGHT_RATIO}"}
+            refused = {"stature_m": round(stature, 4), "hull_height_m": round(height, 4),
+                       "rule": f"stature <= hull height / {UPRIGHT_RATIO}"}
+            if not _upright(fit.joints):
+                return fit, None, refused
+            # an upright torso: the person stands, so the hull's height is their stature
+            coeffs, poses = fit_subject_shape(self.prior, [frame], c0, self.fit_config, rcfg, stature=height)
+            stature = self.prior.stature(coeffs)
+            if stature is not None and stature > height / UPRIGHT_RATIO:
+                return fit, None, refused
         self._shape_coeffs.append(coeffs)
         out = fit_result(self.fitter_for(coeffs), poses[0])
         return replace(out, stage_costs=list(fit.stage_costs), seconds=fit.seconds), coeffs, None

@@ -79,29 +79,47 @@ def test_a_tall_or_short_body_is_measured_from_its_masks(prior, body_model, u0, 
 
 
 def test_a_shape_taller_than_the_hull_allows_is_not_believed(prior, body_model):
-    """A frame's own shape fit is kept only when its stature is at most the hull's height / 0.85: with the
-    frame's real hull it is kept; with a hull of the same voxels squashed to 1 m it is refused and the
-    frame keeps the body it was refined on (a folded tall body cannot be told from a short one standing)."""
+    """A frame's own shape fit is kept when its stature is at most the hull's height / 0.85 (the frame's
+    real hull). Above it, an upright estimate (the torso within 25 deg of vertical) is a person standing,
+    so the shape is fitted again held to the hull's height (``stature=``: held within 2 cm of a target 8
+    cm below what the masks say); a bent one (the hull's voxels squashed to 1 m round a torso pitched 60
+    deg) is refused and keeps the body it was refined on (a folded tall body cannot be told from a
+    short one standing)."""
     from models.hull.carve import carve
     from models.hull.voxels import VoxelGrid
     from models.pose.estimator import UPRIGHT_RATIO, PoseEstimator
 
     mean = subject_fitter(prior, None)
     cams = _cameras(4)
-    p = np.zeros(N_PARAMS)
-    p[:3] = mean.rest_heads[0]
-    masks = _masks(_Body(body_model, None), mean, p, cams)
-    hull = carve(masks, cams, leaf_size=0.03)
-    fit = fit_result(mean, p)
-    centres = PART_MATRIX @ mean.pose(p[None])[1][0]
     est = PoseEstimator(None, None, prior)
+
+    def frame(pitch_deg: float):
+        p = np.zeros(N_PARAMS)
+        p[:3] = mean.rest_heads[0]
+        p[3] = np.radians(pitch_deg)
+        masks = _masks(_Body(body_model, None), mean, p, cams)
+        fit = fit_result(mean, p)
+        return masks, carve(masks, cams, leaf_size=0.03), fit, PART_MATRIX @ mean.pose(p[None])[1][0]
+
+    def squashed(hull):
+        k = hull.ijk.copy()
+        k[:, 2] = (k[:, 2] - k[:, 2].min()) * (1.0 / (np.ptp(k[:, 2]) + 1) / hull.size)
+        low = VoxelGrid(hull.origin, hull.size, np.unique(np.floor(k).astype(np.int32), axis=0))
+        return low, (np.ptp(low.ijk[:, 2]) + 1) * low.size
+
+    masks, hull, fit, centres = frame(0.0)
     kept, coeffs, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, hull)
     assert coeffs is not None and kept is not fit and why is None
-    k = hull.ijk.copy()
-    k[:, 2] = (k[:, 2] - k[:, 2].min()) * (1.0 / (np.ptp(k[:, 2]) + 1) / hull.size)
-    low = VoxelGrid(hull.origin, hull.size, np.unique(np.floor(k).astype(np.int32), axis=0))
-    height = (np.ptp(low.ijk[:, 2]) + 1) * low.size
+    low, height = squashed(hull)
     assert height < 1.1 and prior.stature(coeffs) > height / UPRIGHT_RATIO
+    # upright: fitted again held to the hull's height (a 1 m hull round 1.66 m masks stays refused)
+    assert est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)[1] is None
+    frames = [ShapeFrame(fit.params, centres, np.ones(31), prepare_views(masks, cams))]
+    free, _ = fit_subject_shape(prior, frames, None)
+    held, _ = fit_subject_shape(prior, frames, None, stature=prior.stature(free) - 0.08)
+    assert abs(prior.stature(held) - (prior.stature(free) - 0.08)) < 0.02
+    masks, hull, fit, centres = frame(60.0)
+    low, height = squashed(hull)
     same, none, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)
     assert none is None and same is fit
     assert why["hull_height_m"] == pytest.approx(height) and why["stature_m"] > height / UPRIGHT_RATIO
