@@ -449,26 +449,25 @@ class LazyTree:
     def n_leaves(self) -> int:
         return int(self.node_count - len(self.arrays["right"]))
 
+    def _on_inner(self, fill: int, values) -> np.ndarray:
+        """(node_count,) intp in scikit-learn's layout: ``values(inner node indices)`` on the inner nodes,
+        ``fill`` on the leaves."""
+        _, ii = self._inner()
+        out = np.full(self.node_count, fill, dtype=np.intp)
+        out[ii] = values(ii)
+        return out
+
     @property
     def children_left(self) -> np.ndarray:
-        leaf, ii = self._inner()
-        out = np.full(self.node_count, -1, dtype=np.intp)
-        out[ii] = self.arrays["left"] if "left" in self.arrays else ii + 1
-        return out
+        return self._on_inner(-1, lambda ii: self.arrays["left"] if "left" in self.arrays else ii + 1)
 
     @property
     def children_right(self) -> np.ndarray:
-        leaf, ii = self._inner()
-        out = np.full(self.node_count, -1, dtype=np.intp)
-        out[ii] = self.arrays["right"]
-        return out
+        return self._on_inner(-1, lambda ii: self.arrays["right"])
 
     @property
     def feature(self) -> np.ndarray:
-        leaf, ii = self._inner()
-        out = np.full(self.node_count, -2, dtype=np.intp)
-        out[ii] = self.arrays["feature"]
-        return out
+        return self._on_inner(-2, lambda ii: self.arrays["feature"])
 
     def tree(self):
         """The scikit-learn ``Tree`` (built on the first call)."""
