@@ -187,19 +187,24 @@ def _closest_params(p1, q1, p2, q2):
 
 
 def _cylinder_radii(verts, labels, heads, tails) -> np.ndarray:
-    """(n_cyl, 2) metres: the ``CYLINDERS`` radii (a percentile of the part-labelled vertices' distance to
-    the axis, per half) of one rest body."""
-    radii = np.zeros((len(CYLINDERS), 2))
-    stack = np.concatenate([heads, tails])
+    """(S, n_cyl, 2) metres: the ``CYLINDERS`` radii (a percentile of the part-labelled vertices' distance
+    to the axis, per half) of S rest bodies, verts (S, N, 3), heads / tails (S, 31, 3): all shapes at once,
+    since the prior measures 21 of them at load."""
+    S = len(verts)
+    radii = np.zeros((S, len(CYLINDERS), 2))
+    stack = np.concatenate([heads, tails], axis=1)
     for i, (name, (a, b, parts)) in enumerate(CYLINDERS.items()):
-        p, q = stack[_ref_index(a)], stack[_ref_index(b)]
-        v = verts[np.isin(labels, [PART_INDEX[x] for x in parts])]
+        p, q = stack[:, _ref_index(a)], stack[:, _ref_index(b)]
+        v = verts[:, np.isin(labels, [PART_INDEX[x] for x in parts])]          # (S, n, 3)
         axis = q - p
-        s = np.clip((v - p) @ axis / (axis @ axis), 0, 1)
-        dist = np.linalg.norm(v - p - s[:, None] * axis, axis=1)
+        rel = v - p[:, None]
+        s = np.clip(np.einsum("snk,sk->sn", rel, axis) / np.einsum("sk,sk->s", axis, axis)[:, None], 0, 1)
+        dist = np.linalg.norm(rel - s[..., None] * axis[:, None], axis=2)
         pct = RADIUS_PERCENTILE.get(name, LIMB_RADIUS_PERCENTILE)
-        for j, half in enumerate((s < 0.5, s >= 0.5)):
-            radii[i, j] = np.percentile(dist[half], pct) if half.sum() >= 5 else np.percentile(dist, pct)
+        whole = np.percentile(dist, pct, axis=1)
+        for j, half in enumerate((s < 0.5, s >= 0.5)):     # a half of < 5 vertices takes the whole part
+            part = np.nanpercentile(np.where(half, dist, np.nan), pct, axis=1) if half.any() else whole
+            radii[:, i, j] = np.where(half.sum(axis=1) >= 5, part, whole)
     return radii
 
 
@@ -235,18 +240,15 @@ class SkeletonPrior:
         hk, tk = body.bones(np.eye(K))
         basis = np.concatenate([hk - h0, tk - t0], axis=1)            # (K, 62, 3)
         verts = body.vertices()
-        radii = _cylinder_radii(verts, body.labels, h0, t0)
         sigma = np.asarray(body.sigma, dtype=np.float64)
-        radii_basis = np.zeros((K, *radii.shape))
-        stature_basis = np.zeros(K)
-        for k in range(K):
-            c = np.zeros(K)
-            c[k] = sigma[k]
-            up, down = body.vertices(c), body.vertices(-c)
-            (hu, tu), (hd, td) = body.bones(c), body.bones(-c)
-            radii_basis[k] = (_cylinder_radii(up, body.labels, hu, tu)
-                              - _cylinder_radii(down, body.labels, hd, td)) / (2 * sigma[k])
-            stature_basis[k] = (np.ptp(up[:, 2]) - np.ptp(down[:, 2])) / (2 * sigma[k])
+        C = np.concatenate([np.zeros((1, K)), np.diag(sigma), -np.diag(sigma)])        # mean, +1, -1 sigma
+        V = body.vertices(C)
+        H, T = body.bones(C)
+        r = _cylinder_radii(V, body.labels, H, T)
+        radii = r[0]
+        radii_basis = (r[1: K + 1] - r[K + 1:]) / (2 * sigma[:, None, None])
+        height = np.ptp(V[:, :, 2], axis=1)
+        stature_basis = (height[1: K + 1] - height[K + 1:]) / (2 * sigma)
         frames, limits = _limit_frames(h0, t0)
         return cls(h0, t0, basis, sigma, radii, frames, limits, radii_basis, float(np.ptp(verts[:, 2])),
                    stature_basis)
