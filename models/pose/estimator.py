@@ -446,9 +446,7 @@ class PoseEstimator:
     def subject_body(self) -> dict:
         """The body the estimates use: stature, rest bone lengths (metres), shape coefficients and where
         they come from ("mean" during the warm-up, "joints", "silhouettes", "given" or "fixed")."""
-        from models.fit.subject_shape import body_summary
-
-        return {**body_summary(self.prior, self.subject_coeffs), "source": self.subject_source}
+        return {**self._body_summary(self.subject_coeffs), "source": self.subject_source}
 
     def carve(self, silhouettes: Sequence[np.ndarray], cameras: Sequence[Camera]) -> VoxelGrid:
         bounds = self.settings.bounds
@@ -551,15 +549,19 @@ class PoseEstimator:
         t["fit"] = perf_counter() - t0
         t0 = perf_counter()
         final = fit
+        prepared = None
         if s.refine and views is not None:
+            from models.fit.refine import prepare_views
+
             masks, cams = views
+            prepared = prepare_views(masks, cams, self._refine_config())     # for the refinement and the shape
             final = self.refine(fit, centres, weights, masks, cams, fitter=fitter,
-                                previous=self._track if s.track else None)
+                                previous=self._track if s.track else None, prepared=prepared)
         t["refine"] = perf_counter() - t0
         t0 = perf_counter()
         body = None
-        if final is not fit and s.subject_shape and self.subject_coeffs is None and views is not None:
-            shaped, coeffs, refused = self._frame_shape(final, centres, weights, views[0], views[1], before, hull)
+        if final is not fit and s.subject_shape and self.subject_coeffs is None and prepared is not None:
+            shaped, coeffs, refused = self._frame_shape(final, centres, weights, prepared, before, hull)
             if coeffs is not None:
                 final, body = shaped, {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
             else:
@@ -571,21 +573,21 @@ class PoseEstimator:
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
                           joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body())
 
-    def _frame_shape(self, fit: FitResult, centres, weights, silhouettes, cameras, joints_before, hull):
+    def _frame_shape(self, fit: FitResult, centres, weights, views, joints_before, hull):
         """(the pose re-fitted together with this frame's own shape coefficients, the coefficients, None):
-        one ``fit_subject_shape`` solve on this frame's masks, from the frames' mean so far (or the
+        one ``fit_subject_shape`` solve on this frame's masks (``views``: ``refine.prepare_views``'s), from
+        the frames' mean so far (or the
         joint-based estimate); the coefficients are kept for the subject's body. (fit, None, why: the
         fitted stature and the hull's height, metres) when the fitted stature
         exceeds the hull's height over ``UPRIGHT_RATIO``: masks alone cannot tell a tall body folded
         from a short one standing (a long dress drew a 1.98 m kneeling body round a 1.51 m woman), so a
         body much taller than the hull is not believed; such frames keep the current body."""
-        from models.fit.refine import RefineConfig, prepare_views
         from models.fit.subject_shape import ShapeFrame, fit_result, fit_subject_shape
 
-        rcfg = RefineConfig(iterations=self.settings.refine_iterations)
+        rcfg = self._refine_config()
         c0 = (np.mean(self._shape_coeffs, axis=0) if self._shape_coeffs
               else fit_subject_skeleton(self.prior, joints_before[None]))
-        frame = ShapeFrame(fit.params, centres, weights, prepare_views(silhouettes, cameras, rcfg))
+        frame = ShapeFrame(fit.params, centres, weights, views)
         coeffs, poses = fit_subject_shape(self.prior, [frame], c0, self.fit_config, rcfg)
         k = hull.ijk[:, 2]
         height = (int(k.max()) - int(k.min()) + 1) * hull.size
@@ -611,14 +613,22 @@ class PoseEstimator:
 
     def refine(self, fit: FitResult, centres: np.ndarray, weights: np.ndarray, silhouettes: Sequence[np.ndarray],
                cameras: Sequence[Camera], fitter: SkeletonFitter | None = None,
-               previous: np.ndarray | None = None) -> FitResult:
+               previous: np.ndarray | None = None, prepared: Any = None) -> FitResult:
         """The skeleton fit ``fit`` re-posed to explain the masks (``models.fit.refine``), on the skeleton of
         ``fitter`` (default: the current subject's), which must be the one ``fit`` was fitted on; previous:
-        the previous frame's refined params, a second start with a temporal term (tracking)."""
-        from models.fit.refine import RefineConfig, Refiner, prepare_views
+        the previous frame's refined params, a second start with a temporal term (tracking); prepared:
+        ``refine.prepare_views`` of these masks when already made (else they are prepared here)."""
+        from models.fit.refine import Refiner, prepare_views
 
         fitter = fitter or self._fitter
-        cfg = RefineConfig(iterations=self.settings.refine_iterations)
+        cfg = self._refine_config()
         if self._refiner is None or self._refiner.fitter is not fitter or self._refiner.config != cfg:
             self._refiner = Refiner(fitter, cfg)
-        return self._refiner.refine(fit, centres, weights, prepare_views(silhouettes, cameras, cfg), previous=previous)
+        views = prepared if prepared is not None else prepare_views(silhouettes, cameras, cfg)
+        return self._refiner.refine(fit, centres, weights, views, previous=previous)
+
+    def _refine_config(self):
+        """The refinement's ``RefineConfig`` under these settings."""
+        from models.fit.refine import RefineConfig
+
+        return RefineConfig(iterations=self.settings.refine_iterations)

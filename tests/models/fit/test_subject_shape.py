@@ -108,18 +108,18 @@ def test_a_shape_taller_than_the_hull_allows_is_not_believed(prior, body_model):
         return low, (np.ptp(low.ijk[:, 2]) + 1) * low.size
 
     masks, hull, fit, centres = frame(0.0)
-    kept, coeffs, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, hull)
+    kept, coeffs, why = est._frame_shape(fit, centres, np.ones(31), prepare_views(masks, cams), fit.joints, hull)
     assert coeffs is not None and kept is not fit and why is None
     low, height = squashed(hull)
     assert height < 1.1 and prior.stature(coeffs) > height / UPRIGHT_RATIO
     # upright: fitted again held to the hull's height (a 1 m hull round 1.66 m masks stays refused)
-    assert est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)[1] is None
+    assert est._frame_shape(fit, centres, np.ones(31), prepare_views(masks, cams), fit.joints, low)[1] is None
     frames = [ShapeFrame(fit.params, centres, np.ones(31), prepare_views(masks, cams))]
     free, _ = fit_subject_shape(prior, frames, None)
     held, _ = fit_subject_shape(prior, frames, None, stature=prior.stature(free) - 0.08)
     assert abs(prior.stature(held) - (prior.stature(free) - 0.08)) < 0.02
     masks, hull, fit, centres = frame(60.0)
     low, height = squashed(hull)
-    same, none, why = est._frame_shape(fit, centres, np.ones(31), masks, cams, fit.joints, low)
+    same, none, why = est._frame_shape(fit, centres, np.ones(31), prepare_views(masks, cams), fit.joints, low)
     assert none is None and same is fit
     assert why["hull_height_m"] == pytest.approx(height) and why["stature_m"] > height / UPRIGHT_RATIO
