@@ -13,10 +13,11 @@ One frame seen by many cameras moves the coefficients too (its masks fix bone le
 views and one frame move them less (the ridge holds them). The start is the joint-based estimate
 (``fit_subject_skeleton``).
 
-Measured on synthetic masks (the mesh of a body of known shape, 3 random poses, 4 views at 240 x 200,
-part centres with 2 cm noise; stature of the fitted coefficients vs the truth): 1.671 m (mean) ->
-1.689, 1.844 -> 1.843, 1.496 -> 1.578 (the joint-based start 1.444); mean bone-length error 2-7 mm
-(the mean skeleton's: 0-17 mm). ~0.1-0.3 s for 3-4 frames.
+Measured (one frame per solve, as ``PoseEstimator`` runs it): on the CMU default's val split (first 60
+frames, GT orientation) the refined joints 76.8 mm on the mean body -> 60.0 mm with each frame's own
+shape, the stature error 207 -> 48 mm. On synthetic masks of a body 1.2 sigma from the mean (3 poses, 4
+views, ``tests/models/fit/test_subject_shape.py``) a tall body's stature lands within 2 cm, a short one
+14 cm too tall (1.47 -> 1.61 m: the capsule proxy favours a larger body). ~0.1-0.3 s for 3-4 frames.
 """
 
 from __future__ import annotations
@@ -48,9 +49,9 @@ class ShapeConfig:
     refinement's part-evidence weight and free coverage margin (metres) during the solve (the part
     centres are noisy: at weight 1 they hold the shape nearer the training bodies; CMU default, val
     split, GT orientation, 60 frames, one frame per solve: joints 60.0 mm at 0.3, 61.7 at 1; a 1 cm
-    margin 60.8 mm); max_frames: frames used (evenly spread over those
-    given; the dense normal equations grow as (10 + 66 frames)^2);
-    max_sigma: coefficients are clipped to +-this many sigma (the body model's range of plausible people)."""
+    margin 60.8 mm); max_frames: frames used (evenly spread over those given; the dense normal equations
+    grow as (10 + 66 frames)^2); max_sigma: coefficients are clipped to +-this many sigma (the body
+    model's range of plausible people)."""
 
     ridge: float = 0.02
     iterations: int = 10
