@@ -26,22 +26,19 @@ own residuals. The proxy is not the mesh: started at the true pose it moves join
 Part evidence keeps the skeleton fit's weight (``RefineConfig.part_weight`` = 1): at 0.3 the body
 explains the masks as well but drifts along them (predicted orientation: tiny test 75.3 vs 73.7 mm, val
 55.3 vs 54.7; the 640 x 480 bench scene 77.1 vs 75.0). Before the descent each arm bone tries +-35 / +-70
-degree rotations about its parent's lateral and forward axes and keeps the lowest total cost: a fold
-whose missing pixels lie nearer the torso's capsule gives the descent nothing to follow (the synthetic
-folded arm of the tests stays folded without it; tiny val, GT orientation, 57.0 -> 54.4 mm with it).
+degree rotations about its parent's lateral and forward axes and keeps the one of lowest cost
+(``RefineConfig.alternative_prior``): a fold whose missing pixels lie nearer the torso's capsule gives
+the descent nothing to follow (the synthetic folded arm of the tests stays folded without it). With a
+previous frame's pose (tracking) the descent also starts from it (``Refiner.refine``).
 
 Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``), at most 10
 Jacobians, most frames stopping earlier (3 / 6 / 10: bench scene 80.5 / 78.0 / 76.9 mm at about the same
 median cost).
 
-Measured (``RefineConfig`` defaults; joints mm vs the truth, IoU / coverage of the mesh posed by the
-estimate and projected, against the masks, GT / predicted orientation): tiny dataset with stored masks
-(160 x 120, 4 views) test split 69.9 / 79.8 -> 64.5 / 73.6 mm, IoU 0.645 / 0.626 -> 0.682 / 0.675,
-coverage 0.92 / 0.91 -> 0.95 / 0.94; val 57.8 / 60.7 -> 53.3 / 54.1 mm, IoU 0.75 / 0.75 -> 0.78 / 0.79;
-bench scene (``bench.bench_pose``: 4 x 640 x 480, mean body, oracle parts, true orientation, 12 frames)
-88.7 -> 76.9 mm, 10 of 12 frames better (75.0 with full-resolution distance transforms at 6 steps). Cost:
-~0.55 x the skeleton fit's time at 160 x 120; at 4 x 640 x 480 ~3 ms for the distance transforms and
-~7 ms for the solve, CPU time per frame (measured on a loaded machine, so wall times were not usable).
+Measured with the defaults: the CMU default's test split (240 frames, GT / predicted orientation, the
+mean body, no tracking) 67.6 / 79.3 mm after the skeleton fit -> 63.9 / 75.0 refined; the pose bench
+scene (``bench.bench_pose``: 4 x 640 x 480, mean body, true orientation) 63.7 -> 50.7 mm at 32 ms per frame
+on one core (``RefineConfig``'s docstring and ``docs/results.md`` give each setting's figures).
 """
 
 from __future__ import annotations
