@@ -35,8 +35,8 @@ Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``
 Jacobians, most frames stopping earlier (3 / 6 / 10: bench scene 80.5 / 78.0 / 76.9 mm at about the same
 median cost).
 
-Measured with the defaults: the CMU default's test split (240 frames, GT / predicted orientation, the
-mean body, no tracking) 67.6 / 79.3 mm after the skeleton fit -> 63.9 / 75.0 refined; the pose bench
+Measured: the CMU default's test split (240 frames, GT / predicted orientation, the mean body, no
+tracking, 80 + 80 coverage pixels) 67.6 / 79.3 mm after the skeleton fit -> 63.9 / 75.0 refined; the pose bench
 scene (``bench.bench_pose``: 4 x 640 x 480, mean body, true orientation) 63.7 -> 50.7 mm at 32 ms per frame
 on one core (``RefineConfig``'s docstring and ``docs/results.md`` give each setting's figures).
 """
