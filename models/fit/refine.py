@@ -115,8 +115,7 @@ class RefineConfig:
     alternatives: try the arms' alternatives first (``ALTERNATIVE_BONES``), ranked by the silhouette cost
     plus alternative_prior x the rest (part evidence and priors: the part centres of a misread arm hold
     it where the masks say it is not); temporal: weight of the tracking term, temporal x (joints - the
-    previous frame's joints) metres, when a previous pose is given; track_shortcut: skip the frame's own
-    solve while the track is not lost (``Refiner.refine``).
+    previous frame's joints) metres, when a previous pose is given.
 
     Measured (CMU default, first 90 val frames, GT / predicted orientation, refined joints; and the dense
     24-frame test sequence of ``scripts/sequence_demo.py``, a subject bending to the floor with the arms
@@ -139,7 +138,6 @@ class RefineConfig:
     damping: float = 1e-3
     temporal: float = 0.3
     alternative_prior: float = 0.3
-    track_shortcut: bool = False
     seed: int = 0
 
 
@@ -327,14 +325,13 @@ class Refiner:
     def refine(self, fit: FitResult, centres, weights, views: Views, previous=None) -> FitResult:
         """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start).
 
-        previous: the previous frame's refined params (tracking). The track is solved first, from them and
-        with the temporal term (the previous frame's joints as a weak target), then the frame's own
-        estimate (its alternatives, its descent) without it; the track wins only if its cost, temporal term
+        previous: the previous frame's refined params (tracking). The frame's own estimate is solved (its
+        alternatives, its descent), then the track, from them and with the temporal term (the previous
+        frame's joints as a weak target); the track wins only if its cost, temporal term
         included, is the lower: a lost track explains the masks worse, the frame's estimate re-initialises
-        it, and a lost track never pulls the frame's own solve. With
-        ``RefineConfig.track_shortcut`` the second solve runs only when the track's cost is above the
-        frame's unrefined estimate's (half the cost; first 90 CMU default val frames, GT / predicted
-        orientation: 51.0 / 50.6 -> 52.5 / 53.0 mm, so off by default)."""
+        it, and a lost track never pulls the frame's own solve. Both always run: keeping a track whose
+        cost is below the frame's unrefined estimate's without the second solve halves the cost but gave
+        52.5 / 53.0 mm instead of 51.0 / 50.6 (first 90 CMU default val frames, GT / predicted)."""
         t0 = perf_counter()
         f = self.fitter
         c = np.ascontiguousarray(centres, dtype=np.float64)
@@ -361,20 +358,15 @@ class Refiner:
 
             return (lambda x: stacked(x[None])[0]), jac
 
-        p = None
         own_fun, own_jac = solver(None)
+        start = self._alternatives(x0, c, sw, views, ref) if self.config.alternatives else x0
+        p, cost = levenberg_marquardt(own_fun, own_jac, start, self.config.iterations)
         if previous is not None:
             prev = np.asarray(previous, dtype=np.float64)
             track_fun, track_jac = solver(f.pose(np.atleast_2d(prev))[1][0, _JOINT_REFS])
-            p, cost = levenberg_marquardt(track_fun, track_jac, prev, self.config.iterations)
-            r0 = own_fun(x0)
-            if cost > 0.5 * float(r0 @ r0):     # lost: the frame's own estimate explains it better unrefined
-                p = None
-        if p is None or not self.config.track_shortcut:
-            start = self._alternatives(x0, c, sw, views, ref) if self.config.alternatives else x0
-            p_own, cost_own = levenberg_marquardt(own_fun, own_jac, start, self.config.iterations)
-            if p is None or cost_own < cost:
-                p, cost = p_own, cost_own
+            p_track, cost_track = levenberg_marquardt(track_fun, track_jac, prev, self.config.iterations)
+            if cost_track < cost:
+                p, cost = p_track, cost_track
         G, stack, rot = f.pose(p)
         heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
         return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, _JOINT_REFS], p,
