@@ -36,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--smooth", default=None, metavar="WINDOW[,ORDER]", help="also write Savitzky-Golay smoothed "
                    "motion (e.g. 7,2; off by default)")
     p.add_argument("--seed", type=int, default=0, help="voxel sampling seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for a sequence (default: the "
+                   "usable cores; 1: one process); the results do not depend on it")
     p.add_argument("--max-turn", type=float, default=120.0, metavar="DEG_S",
                    help="a sequence's front/back flips of the predicted yaw are resolved assuming no faster turn "
                         "than this at --fps (default 120 deg/s; 0: each frame on its own)")
@@ -123,6 +125,14 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     return Path(out)
 
 
+def _workers_arg(n: int | None) -> int:
+    import os
+
+    if n is None:
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return n
+
+
 def _pose(args) -> int:
     import math
 
@@ -137,6 +147,8 @@ def _pose(args) -> int:
         raise HullforgeError(f"--chunk: expected a number of frames >= 1, found {args.chunk}")
     if not (math.isfinite(args.max_turn) and 0 <= args.max_turn <= 36000):
         raise HullforgeError(f"--max-turn: expected degrees per second in [0, 36000] (0: off), found {args.max_turn}")
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise HullforgeError(f"--workers: expected a number of processes in [1, 256], found {args.workers}")
     if not 0 <= args.seed < 2**63:
         raise HullforgeError(f"--seed: expected an integer in [0, 2**63), found {args.seed}")
     cams, camera_map = _views_arg(load_rig(Path(args.cameras)), args.views, args.cameras, args.camera_map)
@@ -176,13 +188,15 @@ def _pose(args) -> int:
 
     try:
         result = run_sequence(est, seq, out, chunk=args.chunk, seed=args.seed, fps=args.fps, smooth=smooth,
+                              workers=_workers_arg(args.workers),
                               progress=not args.quiet, on_frame=on_frame, max_turn_deg_s=args.max_turn)
     except KeyboardInterrupt:
         print(f"hullforge: interrupted; finished chunks are kept in {out}: rerun the same command to resume",
               file=sys.stderr)
         return 130
     s = result.summary
-    print(f"wrote {out}: {s['frames']} frames ({s['frames_per_s']} frames/s), {result.bvh.name}, "
+    rate = s["frames_per_s_wall_now"] or s["frames_per_s"]
+    print(f"wrote {out}: {s['frames']} frames ({rate} frames/s, {s['workers']} process(es)), {result.bvh.name}, "
           f"{result.npz.name}; jitter {s['jitter_m_per_s2']:.3f} m/s^2")
     if args.rerender:
         from datagen.preview.rerender import rerender_report

@@ -326,51 +326,71 @@ class Refiner:
         """The pose that explains the masks, from the skeleton fit ``fit`` (its params as the start).
 
         previous: the previous frame's refined params (tracking). The frame's own estimate is solved (its
-        alternatives, its descent), then the track, from them and with the temporal term (the previous
-        frame's joints as a weak target); the track wins only if its cost, temporal term
-        included, is the lower: a lost track explains the masks worse, the frame's estimate re-initialises
-        it, and a lost track never pulls the frame's own solve. Both always run: keeping a track whose
-        cost is below the frame's unrefined estimate's without the second solve halves the cost but gave
-        52.5 / 53.0 mm instead of 51.0 / 50.6 (first 90 CMU default val frames, GT / predicted)."""
+        alternatives, its descent: :meth:`solve`), then the track (:meth:`track`), from them and with the
+        temporal term (the previous frame's joints as a weak target); the track wins only if its cost,
+        temporal term included, is the lower: a lost track explains the masks worse, the frame's estimate
+        re-initialises it, and a lost track never pulls the frame's own solve. Both always run: keeping a
+        track whose cost is below the frame's unrefined estimate's without the second solve halves the
+        cost but gave 52.5 / 53.0 mm instead of 51.0 / 50.6 (first 90 CMU default val frames, GT /
+        predicted)."""
         t0 = perf_counter()
+        p, cost = self.solve(fit, centres, weights, views)
+        if previous is not None:
+            p, cost = self.track(fit, centres, weights, views, previous, p, cost)
+        return self.result(fit, p, cost, fit.seconds + perf_counter() - t0)
+
+    def _problem(self, fit: FitResult, centres, weights):
+        """(centres, part residual weights, the fit's rotations the damping pulls to) as the kernels take them."""
         f = self.fitter
         c = np.ascontiguousarray(centres, dtype=np.float64)
         w = np.clip(np.asarray(weights, dtype=np.float64), f.config.min_weight, 1.0)
         sw = np.ascontiguousarray(np.sqrt(self.config.part_weight * f._alpha * w))
         ref = np.ascontiguousarray(fit.params[6:].reshape(-1, 3))
-        x0 = np.asarray(fit.params, dtype=np.float64)
+        return c, sw, ref
 
+    def _solver(self, c, sw, ref, views: Views, target):
+        """(fun, jac) of the residuals, with the temporal term toward ``target`` joints unless None."""
+        f = self.fitter
         wt = float(self.config.temporal)
 
-        def solver(target):
-            """(fun, jac) of the residuals, with the temporal term toward ``target`` joints unless None."""
-            def stacked(X):
-                a, b = self.residuals(X, c, sw, views, ref)
-                r = np.concatenate([a, b], axis=1)
-                if target is None:
-                    return r
-                _, stack, _ = f.pose(X)
-                return np.concatenate([r, (wt * (stack[:, _JOINT_REFS] - target)).reshape(len(X), -1)], axis=1)
+        def stacked(X):
+            a, b = self.residuals(X, c, sw, views, ref)
+            r = np.concatenate([a, b], axis=1)
+            if target is None:
+                return r
+            _, stack, _ = f.pose(X)
+            return np.concatenate([r, (wt * (stack[:, _JOINT_REFS] - target)).reshape(len(X), -1)], axis=1)
 
-            def jac(x):
-                r = stacked(np.vstack([x, x + _FD_STEP * np.eye(len(x))]))
-                return r[0], ((r[1:] - r[0]) / _FD_STEP).T
+        def jac(x):
+            r = stacked(np.vstack([x, x + _FD_STEP * np.eye(len(x))]))
+            return r[0], ((r[1:] - r[0]) / _FD_STEP).T
 
-            return (lambda x: stacked(x[None])[0]), jac
+        return (lambda x: stacked(x[None])[0]), jac
 
-        own_fun, own_jac = solver(None)
+    def solve(self, fit: FitResult, centres, weights, views: Views) -> tuple[np.ndarray, float]:
+        """(params, cost): the frame's own solve, from ``fit``'s params (and the alternatives)."""
+        c, sw, ref = self._problem(fit, centres, weights)
+        x0 = np.asarray(fit.params, dtype=np.float64)
+        fun, jac = self._solver(c, sw, ref, views, None)
         start = self._alternatives(x0, c, sw, views, ref) if self.config.alternatives else x0
-        p, cost = levenberg_marquardt(own_fun, own_jac, start, self.config.iterations)
-        if previous is not None:
-            prev = np.asarray(previous, dtype=np.float64)
-            track_fun, track_jac = solver(f.pose(np.atleast_2d(prev))[1][0, _JOINT_REFS])
-            p_track, cost_track = levenberg_marquardt(track_fun, track_jac, prev, self.config.iterations)
-            if cost_track < cost:
-                p, cost = p_track, cost_track
-        G, stack, rot = f.pose(p)
+        return levenberg_marquardt(fun, jac, start, self.config.iterations)
+
+    def track(self, fit: FitResult, centres, weights, views: Views, previous, p, cost) -> tuple[np.ndarray, float]:
+        """(params, cost): the solve from the previous frame's refined params ``previous`` with the temporal
+        term, if its cost is below ``cost`` (the frame's own solve's, ``p``), else (p, cost). It depends on
+        the frame before, so a sequence posed in several processes runs it in one (``models.pose.sequence``)."""
+        c, sw, ref = self._problem(fit, centres, weights)
+        prev = np.asarray(previous, dtype=np.float64)
+        fun, jac = self._solver(c, sw, ref, views, self.fitter.pose(np.atleast_2d(prev))[1][0, _JOINT_REFS])
+        p_track, cost_track = levenberg_marquardt(fun, jac, prev, self.config.iterations)
+        return (p_track, cost_track) if cost_track < cost else (p, cost)
+
+    def result(self, fit: FitResult, p, cost: float, seconds: float) -> FitResult:
+        """The FitResult of refined params ``p`` (its cost appended to ``fit``'s stage costs)."""
+        G, stack, rot = self.fitter.pose(p)
         heads, tails = stack[0, : len(BONES)], stack[0, len(BONES):]
         return FitResult(rot[0], p[:3].copy(), heads, tails, stack[0, _JOINT_REFS], p,
-                         [*fit.stage_costs, cost], fit.seconds + perf_counter() - t0)
+                         [*fit.stage_costs, cost], seconds)
 
     def render(self, params, camera) -> np.ndarray:
         """(height, width) bool: the capsule body at params (N_PARAMS,) projected into ``camera``."""

@@ -262,7 +262,10 @@ class PoseResult:
     refinement); refined: whether the refinement ran (``to_dict``'s ``refinement_cost``: its final
     least-squares cost, half the sum of squared residuals in metres, the masks' and the priors').
     timings: seconds per stage (``STAGES``). body: the body the joints were estimated on
-    (``PoseEstimator.subject_body``: stature, bone lengths, source).
+    (``PoseEstimator.subject_body``: stature, bone lengths, source). track_input: (skeleton fit, part
+    centres, weights, prepared masks) of a refined frame when the estimator keeps them
+    (``PoseEstimator.keep_track_input``), so its tracked solve can run later in another process
+    (:meth:`PoseEstimator.track`); not part of ``to_dict``.
     """
 
     hull: VoxelGrid
@@ -279,6 +282,7 @@ class PoseResult:
     joints_fit: np.ndarray | None = None
     refined: bool = False
     body: dict[str, Any] | None = None
+    track_input: tuple | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metres, radians, seconds)."""
@@ -324,6 +328,7 @@ class PoseEstimator:
                  subject_coeffs: np.ndarray | None = None, seed: int = 0, cards: dict[str, dict] | None = None,
                  warm_start: bool = False, reference: bool = False):
         self.warm_start = warm_start
+        self.keep_track_input = False     # PoseResult.track_input (a sequence's worker processes set it)
         self.reference = reference
         self.orientation_model = orientation_model
         self.part_model = part_model
@@ -570,8 +575,32 @@ class PoseEstimator:
         self._track = final.params.copy() if final is not fit else None
         self._update_subject(before)
         t["total"] = sum(t[k] for k in STAGES)
+        kept = (fit, centres, weights, prepared) if self.keep_track_input and final is not fit else None
         return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
-                          joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body())
+                          joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body(),
+                          track_input=kept)
+
+    def track(self, res: PoseResult) -> PoseResult:
+        """``res`` (a frame estimated without its track, by an estimator with ``keep_track_input``: another
+        process) with the tracked solve from this estimator's previous frame run now, as ``estimate_hull``
+        runs it (``models.fit.refine.Refiner.track``): the same result as posing the frame here. Sets the
+        track for the next frame. The subject's body must be the one ``res`` was estimated on."""
+        if not res.refined or res.track_input is None or res.fit is None:
+            self._track = None
+            return replace(res, body=self.subject_body(), track_input=None)
+        fit, centres, weights, views = res.track_input
+        final = res.fit
+        t = dict(res.timings)
+        if self.settings.track and self._track is not None:
+            t0 = perf_counter()
+            refiner = self._refiner_for(self._fitter)
+            p, cost = refiner.track(fit, centres, weights, views, self._track, final.params, final.stage_costs[-1])
+            dt = perf_counter() - t0
+            final = refiner.result(fit, p, cost, final.seconds + dt)
+            t["refine"] = t.get("refine", 0.0) + dt
+            t["total"] = sum(t.get(k, 0.0) for k in STAGES)
+        self._track = final.params.copy()
+        return replace(res, joints=final.joints, fit=final, timings=t, body=self.subject_body(), track_input=None)
 
     def _frame_shape(self, fit: FitResult, centres, weights, views, joints_before, hull):
         """(the pose re-fitted together with this frame's own shape coefficients, the coefficients, None):
@@ -618,14 +647,20 @@ class PoseEstimator:
         ``fitter`` (default: the current subject's), which must be the one ``fit`` was fitted on; previous:
         the previous frame's refined params, a second start with a temporal term (tracking); prepared:
         ``refine.prepare_views`` of these masks when already made (else they are prepared here)."""
-        from models.fit.refine import Refiner, prepare_views
+        from models.fit.refine import prepare_views
 
-        fitter = fitter or self._fitter
+        refiner = self._refiner_for(fitter or self._fitter)
+        views = prepared if prepared is not None else prepare_views(silhouettes, cameras, refiner.config)
+        return refiner.refine(fit, centres, weights, views, previous=previous)
+
+    def _refiner_for(self, fitter: SkeletonFitter):
+        """The refinement's ``Refiner`` on ``fitter``'s skeleton (kept while the fitter and settings stay)."""
+        from models.fit.refine import Refiner
+
         cfg = self._refine_config()
         if self._refiner is None or self._refiner.fitter is not fitter or self._refiner.config != cfg:
             self._refiner = Refiner(fitter, cfg)
-        views = prepared if prepared is not None else prepare_views(silhouettes, cameras, cfg)
-        return self._refiner.refine(fit, centres, weights, views, previous=previous)
+        return self._refiner
 
     def _refine_config(self):
         """The refinement's ``RefineConfig`` under these settings."""

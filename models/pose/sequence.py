@@ -10,6 +10,13 @@ Each frame's voxel sample is drawn from its own generator ``(seed, frame number)
 does not depend on which frames ran before it in this process: a resumed run writes the same bytes as
 an uninterrupted one.
 
+Workers (``workers``): the orientation pre-pass and, once the subject's body is known, each frame up to
+and including its own refinement run in forked worker processes (they share the loaded models); the
+tracked solve, which needs the frame before, runs in this process in frame order
+(``PoseEstimator.track``). The warm-up runs here: each frame's shape fit starts from the frames before.
+The results are the same as with no workers (only the timings differ): every process holds BLAS to one
+thread, since on a frame's small matrices a second thread only spins.
+
 Output folder (every file written atomically):
 - ``frames/frame_<n>.json``: the per-frame JSON of ``hullforge pose`` (plus frame number and inputs);
 - ``chunks/chunk_<k>.npz`` and ``progress.json``: the resumable record; a rerun with the same inputs
@@ -80,31 +87,45 @@ HULL_CACHE_BYTES = 256 * 2**20
 
 def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max_turn_deg_s: float,
                           progress: bool = True, keep: dict | None = None,
-                          keep_bytes: int = HULL_CACHE_BYTES, keep_only=None) -> dict[int, np.ndarray]:
+                          keep_bytes: int = HULL_CACHE_BYTES, keep_only=None, pool=None) -> dict[int, np.ndarray]:
     """{frame number: angles} for the frames whose predicted yaw is turned round by the sequence's
     front/back resolution (``models.pose.yaw_sequence``): a first pass of carve + cylindrical descriptor +
     regressor over every frame (~35 ms a frame), so a rerun resolves them alike. ``keep``: a dict that
     receives {index: (hull, carve seconds)} for the first frames (of ``keep_only``, indices, when given),
-    up to ``keep_bytes`` of voxels."""
+    up to ``keep_bytes`` of voxels. pool: a ``_Pool`` whose workers carve the frames."""
     from tqdm.auto import tqdm
 
     from models.pose.yaw_sequence import resolve_flips
 
+    def wanted(i: int) -> bool:
+        return keep is not None and (keep_only is None or i in keep_only)
+
+    if pool is not None and pool.pool is not None:
+        frames = pool.ordered(_worker_orientation, [(i, wanted(i)) for i in range(len(seq))])
+    else:
+        frames = (_orientation(est, seq, i, wanted(i)) for i in range(len(seq)))
     angles = []
     kept = 0
-    for i in tqdm(range(len(seq)), unit="frame", desc="orientation", disable=None if progress else True):
-        t0 = perf_counter()
-        hull = est.carve(seq.read(i), seq.cameras)
-        if keep is not None and (keep_only is None or i in keep_only) and kept + hull.ijk.nbytes <= keep_bytes:
-            keep[i] = (hull, perf_counter() - t0)
-            kept += hull.ijk.nbytes
-        if len(hull) < 2:
-            raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
-                            "the silhouettes and the cameras match (names, calibration)?")
-        angles.append(est.predicted_orientation(hull.centres()))
+    for i, (a, carved) in enumerate(tqdm(frames, total=len(seq), unit="frame", desc="orientation",
+                                         disable=None if progress else True)):
+        if carved is not None and kept + carved[0].ijk.nbytes <= keep_bytes:
+            keep[i] = carved
+            kept += carved[0].ijk.nbytes
+        angles.append(a)
     yaw, flipped = resolve_flips([a[2] for a in angles], np.asarray(seq.frames, dtype=np.float64) / fps,
                                  max_turn_deg_s)
     return {int(seq.frames[i]): np.r_[angles[i][:2], yaw[i]] for i in np.flatnonzero(flipped)}
+
+
+def _orientation(est: PoseEstimator, seq: MaskSequence, i: int, keep: bool):
+    """(angles, (hull, carve seconds) or None) of frame ``i``: carve + the regressor (the pre-pass)."""
+    t0 = perf_counter()
+    hull = est.carve(seq.read(i), seq.cameras)
+    t = perf_counter() - t0
+    if len(hull) < 2:
+        raise MaskError(f"frame {seq.frames[i]} ({seq.folder}): the visual hull has {len(hull)} voxels: do "
+                        "the silhouettes and the cameras match (names, calibration)?")
+    return est.predicted_orientation(hull.centres()), ((hull, t) if keep else None)
 
 
 def _chunk_digest(seq: MaskSequence, idx) -> str:
@@ -323,8 +344,9 @@ class _Run:
             self.flush_chunks()
 
 
-def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved: dict, orientation):
-    """(PoseResult, masks) of frame ``i``: read, carve (or the pre-pass's hull), check, estimate."""
+def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved, orientation):
+    """(PoseResult, masks) of frame ``i``: read, carve (or ``carved``: the pre-pass's (hull, carve
+    seconds)), check, estimate."""
     from models.descriptors.shape_context import sample_voxels
     from models.hull.carve import DEFAULT_BOUNDS
 
@@ -335,7 +357,7 @@ def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved
     masks = seq.read(i)
     t_read = perf_counter() - t0
     t0 = perf_counter()
-    hull, t_carve = carved.pop(i, None) or (est.carve(masks, seq.cameras), None)
+    hull, t_carve = carved or (est.carve(masks, seq.cameras), None)
     where = f"frame {n} ({seq.folder})"
     check_hull(hull, bounds, est.settings.voxel_size, where=where)
     if len(hull) < 2:
@@ -346,6 +368,77 @@ def _pose_frame(est: PoseEstimator, seq: MaskSequence, i: int, seed: int, carved
     res = est.estimate_hull(hull, timings={"carve": t_carve, "read": t_read}, sample_index=idx,
                             orientation=orientation, silhouettes=masks, cameras=seq.cameras)
     return res, masks
+
+
+#: (estimator, sequence, seed) of the run whose workers are being forked: they inherit it.
+_WORKER: tuple | None = None
+
+
+def _worker_start() -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    est = _WORKER[0]
+    est.keep_track_input = True
+
+
+def _worker_orientation(i: int, keep: bool):
+    est, seq, _ = _WORKER
+    return _orientation(est, seq, i, keep)
+
+
+def _worker_frame(i: int, subject, carved, orientation, want_masks: bool):
+    """Frame ``i`` on the subject's body, up to its own refinement (the track is this process's caller's)."""
+    est, seq, seed = _WORKER
+    if est.subject_coeffs is None or not np.array_equal(est.subject_coeffs, subject):
+        est.set_subject(subject)
+    est.set_track(None)
+    res, masks = _pose_frame(est, seq, i, seed, carved, orientation)
+    return res, (masks if want_masks else None)
+
+
+class _Pool:
+    """Forked worker processes, or None where they cannot help (one worker, no fork, order-dependent settings)."""
+
+    def __init__(self, est: PoseEstimator, seq: MaskSequence, seed: int, workers: int):
+        import multiprocessing as mp
+
+        self.pool = None
+        ok = (workers >= 2 and "fork" in mp.get_all_start_methods() and not est.warm_start
+              and not est.settings.yaw_hypotheses)
+        if not ok:
+            return
+        from concurrent.futures import ProcessPoolExecutor
+
+        global _WORKER
+        _WORKER = (est, seq, int(seed))
+        try:
+            self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_worker_start)
+            self.pool.submit(int, 0).result()        # fork now, while _WORKER holds this run
+        finally:
+            _WORKER = None
+        self.window = 4 * workers
+        self.workers = workers
+
+    def ordered(self, fn, items):
+        """fn(*item) for each item, in order, at most ``window`` in flight."""
+        from collections import deque
+
+        items = iter(items)
+        pending: deque = deque()
+        for it in items:
+            pending.append(self.pool.submit(fn, *it))
+            if len(pending) >= self.window:
+                break
+        while pending:
+            yield pending.popleft().result()
+            for it in items:
+                pending.append(self.pool.submit(fn, *it))
+                break
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _stored_params(out: Path, run: _Run, i: int, chunk: int) -> np.ndarray | None:
@@ -369,7 +462,7 @@ def _read_chunk(out: Path, k: int) -> dict:
 
 def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, seed: int = 0, fps: float = 30.0,
                  smooth: tuple[int, int] | None = None, progress: bool = True, on_frame=None,
-                 orientations=None, max_turn_deg_s: float = 0.0) -> SequenceOutput:
+                 orientations=None, max_turn_deg_s: float = 0.0, workers: int = 0) -> SequenceOutput:
     """Pose every frame of ``seq`` into the folder ``out`` (see the module docstring); resumes a run.
 
     smooth: (window, order) of the Savitzky-Golay filter (``models.pose.smoothing``) for the smoothed
@@ -378,7 +471,18 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     {frame number: (3,) radians} to use instead of the regressor (ground truth, the paper's "GT" rows).
     max_turn_deg_s > 0 (without ``orientations``): the regressor's front/back flips are resolved along
     the whole sequence first (:func:`resolved_orientations`; turns up to this many deg/s at ``fps``).
+    workers: worker processes (see the module docstring; 0 or 1: this process alone); the output is the
+    same whatever the number.
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, orientations,
+                             max_turn_deg_s, int(workers))
+
+
+def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, orientations, max_turn_deg_s,
+                  workers) -> SequenceOutput:
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -392,20 +496,34 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     need = run.needed()
     t_wall = perf_counter()
     carved: dict = {}                       # the pre-pass's hulls, carved once
-    turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved, keep_only=set(need)) \
-        if max_turn > 0 and run.todo and len(seq) > 1 else {}
+    pool = _Pool(est, seq, seed, workers) if workers > 1 and run.todo else None
     n_run = 0
     n_done = sum(len(_chunk_range(k, chunk, len(seq))) for k in run.done)
-    bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
+    bar = None
     computed = -2
     try:
-        for i in need:
+        turned = resolved_orientations(est, seq, fps, max_turn, progress, keep=carved, keep_only=set(need),
+                                       pool=pool) if max_turn > 0 and run.todo and len(seq) > 1 else {}
+
+        def orientation(n):
+            return orientations[n] if orientations is not None else turned.get(n)
+
+        bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
+        stream = None
+        for k, i in enumerate(need):
+            if stream is None and pool is not None and pool.pool is not None and est.subject_coeffs is not None:
+                subject = np.asarray(est.subject_coeffs, dtype=np.float64)      # the rest go to the workers
+                stream = pool.ordered(_worker_frame, [(j, subject, carved.pop(j, None), orientation(seq.frames[j]),
+                                                       on_frame is not None) for j in need[k:]])
             if i != computed + 1:
                 est.set_track(_stored_params(out, run, i - 1, chunk))
             computed = i
             n = seq.frames[i]
-            res, masks = _pose_frame(est, seq, i, seed, carved,
-                                     orientations[n] if orientations is not None else turned.get(n))
+            if stream is not None:
+                res, masks = next(stream)
+                res = est.track(res)
+            else:
+                res, masks = _pose_frame(est, seq, i, seed, carved.pop(i, None), orientation(n))
             n_run += 1
             in_todo = run.in_todo(i)
             run.accept(i, res, masks)
@@ -414,15 +532,20 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
             run.flush_chunks()
         run.end_warm_up()
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
+        if pool is not None:
+            pool.close()
     wall = perf_counter() - t_wall
     if run.todo:
         raise SequenceError(f"{out}: chunks {run.todo} were not finished")
+    used = pool.workers if pool is not None and pool.pool is not None else 1
     return _finish(est, seq, out, -(-len(seq) // chunk), run.subject, fps, smooth, n_run, wall,
-                   {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)})
+                   {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)}, used)
 
 
-def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dict | None = None) -> SequenceOutput:
+def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dict | None = None,
+            workers: int = 1) -> SequenceOutput:
     from models.pose.bvh_export import write_bvh
     from models.pose.smoothing import jitter, smooth_motion
 
@@ -444,6 +567,7 @@ def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dic
                                                                   strict=True)},
         "frames_per_s": round(len(seq) / float(arrays["timings"][:, -1].sum()), 3),
         "frames_run_now": n_run, "wall_s_now": round(wall, 3),
+        "frames_per_s_wall_now": round(n_run / wall, 3) if n_run and wall > 0 else None, "workers": workers,
         "jitter_m_per_s2": round(jitter(arrays["joints"], fps), 6),
         "jitter_note": "mean |x[t+1] - 2 x[t] + x[t-1]| over joints and frames, times fps^2",
         "yaw_flips": yaw or {},

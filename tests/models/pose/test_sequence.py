@@ -258,3 +258,38 @@ def test_a_damaged_chunk_is_named(body_model, rendered, tmp_path):
     chunk.write_bytes(chunk.read_bytes()[:100])
     with pytest.raises(SequenceError, match="chunk_00000.npz: a damaged chunk"):
         _run(body_model, rendered, tmp_path / "out", chunk=4, frames=(100, 103, 1))
+
+
+def _same_outputs(a_out, b_out, frames=True):
+    a, b = np.load(a_out / "pose.npz"), np.load(b_out / "pose.npz")
+    assert a.files == b.files
+    for k in a.files:
+        if k != "timings":
+            assert np.array_equal(a[k], b[k]), k
+    for fa in sorted((a_out / "frames").glob("frame_*.json")) if frames else ():
+        ra, rb = json.loads(fa.read_text()), json.loads((b_out / "frames" / fa.name).read_text())
+        ra.pop("timings_s"), rb.pop("timings_s")
+        assert ra == rb, fa.name
+    assert (a_out / "motion.bvh").read_bytes() == (b_out / "motion.bvh").read_bytes()
+
+
+def test_worker_processes_give_the_same_outputs(body_model, rendered, tmp_path):
+    one = _run(body_model, rendered, tmp_path / "one", chunk=3, max_turn_deg_s=120.0)
+    two = _run(body_model, rendered, tmp_path / "two", chunk=3, max_turn_deg_s=120.0, workers=2)
+    assert one.summary["workers"] == 1 and two.summary["workers"] == 2
+    assert two.summary["frames_per_s_wall_now"] > 0
+    _same_outputs(tmp_path / "one", tmp_path / "two")
+
+
+def test_an_interrupted_run_with_workers_resumes_to_the_same_result(body_model, rendered, tmp_path):
+    _run(body_model, rendered, tmp_path / "full", chunk=3)
+
+    def stop_at_7(n, res, masks):
+        if n == 106:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(body_model, rendered, tmp_path / "cut", chunk=3, on_frame=stop_at_7, workers=2)
+    res = _run(body_model, rendered, tmp_path / "cut", chunk=3, workers=2)
+    assert res.summary["frames_run_now"] == 3 and res.summary["workers"] == 2
+    _same_outputs(tmp_path / "full", tmp_path / "cut", frames=False)    # a resumed run's body source is "given"
