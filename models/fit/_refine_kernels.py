@@ -67,6 +67,10 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
     assign_rest: rows 1.. of the batch measure each pixel against the capsule nearest it in row 0 only
     (the active piece of the min: a forward-difference Jacobian of the min, C times cheaper, the same
     away from ties).
+
+    A capsule whose four reference joints are bitwise those of row 0 (a Jacobian column moves one bone's
+    subtree) takes row 0's projection and residuals instead of computing them again: the same numbers,
+    about 3x cheaper for a Jacobian.
     """
     B = stack.shape[0]
     C = cap_refs.shape[0]
@@ -79,12 +83,33 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
     pr = np.empty((C, 2))
     pz = np.empty(C)
     assign = np.zeros((V, M), dtype=np.int64)
+    pu0 = np.empty((V, C, 2))
+    pv0 = np.empty((V, C, 2))
+    pr0 = np.empty((V, C, 2))
+    pz0 = np.empty((V, C))
+    same = np.zeros(C, dtype=np.bool_)
     for b in range(B):
+        for c in range(C):
+            same[c] = False
+            if b > 0:
+                same[c] = True
+                for q in range(4):
+                    i = cap_refs[c, q]
+                    if stack[b, i, 0] != stack[0, i, 0] or stack[b, i, 1] != stack[0, i, 1] \
+                            or stack[b, i, 2] != stack[0, i, 2]:
+                        same[c] = False
         for v in range(V):
             K, R, t, dist = Ks[v], Rs[v], ts[v], dists[v]
             w, h = sizes[v, 0], sizes[v, 1]
             fx = K[0, 0]
             for c in range(C):
+                if same[c]:
+                    for e in range(2):
+                        pu[c, e], pv[c, e], pr[c, e] = pu0[v, c, e], pv0[v, c, e], pr0[v, c, e]
+                    pz[c] = pz0[v, c]
+                    for k in range(T):
+                        out[b, (c * T + k) * V + v] = out[0, (c * T + k) * V + v]
+                    continue
                 ia, ja, ib, jb = cap_refs[c, 0], cap_refs[c, 1], cap_refs[c, 2], cap_refs[c, 3]
                 sa, sb = cap_s[c, 0], cap_s[c, 1]
                 for e in range(2):
@@ -109,6 +134,10 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
                     s_in = _sample(sd[v], w, h, (u - offsets[v, 0]) / steps[v], (vv - offsets[v, 1]) / steps[v],
                                    steps[v])
                     out[b, (c * T + k) * V + v] = w_in * max(0.0, kappa * r - s_in) * pz[c] / fx
+                if b == 0:
+                    for e in range(2):
+                        pu0[v, c, e], pv0[v, c, e], pr0[v, c, e] = pu[c, e], pv[c, e], pr[c, e]
+                    pz0[v, c] = pz[c]
             # coverage: each mask pixel to the nearest projected capsule
             o = C * T * V + v * M
             for m in range(n_pix[v]):
@@ -119,6 +148,9 @@ def silhouette_residuals(stack, cap_refs, cap_s, cap_r, t_samples, Ks, Rs, ts, d
                 if assign_rest and b > 0:
                     c0 = assign[v, m]
                     c1 = c0 + 1
+                    if same[c0]:
+                        out[b, o + m] = out[0, o + m]
+                        continue
                 for c in range(c0, c1):
                     du, dv = pu[c, 1] - pu[c, 0], pv[c, 1] - pv[c, 0]
                     L2 = du * du + dv * dv + 1e-12

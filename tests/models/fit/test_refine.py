@@ -195,3 +195,35 @@ def test_a_good_track_is_kept_and_a_lost_one_dropped(prior, body_model):
     assert e_own[wrist] > 0.15 and e_tracked[wrist] < 0.1 and e_tracked.mean() < 0.5 * e_own.mean(), (
         e_own[wrist], e_tracked[wrist])
     np.testing.assert_array_equal(lost.params, own.params)
+
+
+def test_jacobian_rows_that_move_some_capsules_reuse_the_rest_exactly(prior, body_model):
+    """A Jacobian row takes row 0's numbers for each capsule whose joints it did not move: the same as
+    computing them again (checked against a row whose unmoved joints are one ulp off, so nothing is reused)."""
+    from models.fit.refine import _rk
+    from models.fit.skeleton_fit import _FD_STEP
+
+    fitter = SkeletonFitter(prior)
+    cams = _cameras()
+    p = _params(prior, 20.0)
+    views = prepare_views(_masks(body_model, fitter, _params(prior), cams), cams)
+    ref = Refiner(fitter)
+    X = np.vstack([p, p + _FD_STEP * np.eye(N_PARAMS)[[0, 6 + 3 * FREE_BONES.index("LeftForeArm")]]])
+    _, stack, _ = fitter.pose(X)
+    moved = np.any(stack[1:] != stack[0], axis=2)                  # (2, joints): a root move moves them all
+    assert moved[0].all() and 0 < moved[1].sum() < 10
+    nudged = stack.copy()
+    nudged[2][~moved[1]] = np.nextafter(stack[2][~moved[1]], np.inf)
+
+    def call(s):
+        refs, cs, r = ref.caps
+        cfg = ref.config
+        return _rk().silhouette_residuals(np.ascontiguousarray(s), refs, cs, r, ref._t, views.Ks, views.Rs, views.ts,
+                                          views.dists, views.sd, views.offsets, views.steps, views.sizes,
+                                          views.image, views.pix, views.n_pix, float(cfg.kappa), float(cfg.inside),
+                                          float(cfg.coverage), float(cfg.tolerance), True)
+
+    fast, slow = call(stack), call(nudged)
+    assert np.array_equal(fast[:2], slow[:2])
+    assert np.abs(fast[2] - slow[2]).max() < 1e-9 and np.abs(fast[2]).max() > 1e-3
+    assert not np.array_equal(fast[2], fast[0])                   # the forearm's capsules did move
