@@ -32,6 +32,8 @@ from sklearn.svm import LinearSVC
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted
 
+from models.estimators.predictors import CalibratedSVMModel
+
 try:  # scikit-learn >= 1.6
     from sklearn.utils.validation import validate_data as _validate_data
 except ImportError:  # pragma: no cover - older scikit-learn
@@ -113,7 +115,7 @@ def _fit_binary(svm, X, positive):
     return svm.coef_, svm.intercept_, int(np.max(svm.n_iter_))
 
 
-class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
+class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator, CalibratedSVMModel):
     """One-vs-rest linear SVMs, each calibrated to a probability by a logistic fit (IRLS).
 
     Parameters
@@ -254,56 +256,7 @@ class OneVsRestCalibratedSVM(ClassifierMixin, BaseEstimator):
             self.calibration_[cols[j]] = fit_logistic_irls(F[ok, j], y[ok] == label, smooth=self.smooth_targets)
         return self
 
-    def _check_loaded(self) -> None:
-        """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
-        and values ``predict_log_proba`` computes with (run by ``models.store.serialize`` on load)."""
-        from models.store.checks import expect_array, expect_int
-
-        classes = expect_array(self.classes_, "classes_", (None,), "iuf")
-        k = len(classes)
-        if k == 0 or (np.diff(classes) <= 0).any():
-            raise ValueError("classes_: expected strictly increasing labels")
-        d = expect_int(self.n_features_in_, "n_features_in_", 1)
-        present = expect_array(self.present_, "present_", (k,), "b")
-        if not present.any():
-            raise ValueError("present_: no class was seen in training")
-        expect_array(self.coef_, "coef_", (k, d))
-        expect_array(self.intercept_, "intercept_", (k,))
-        cal = expect_array(self.calibration_, "calibration_", (k, 2), finite=False)
-        ab = cal[present]
-        if present.sum() > 1 and not np.isfinite(ab).all():
-            raise ValueError("calibration_: non-finite (A, B) of a class seen in training")
-
-    def svm_decision(self, X):
-        """(n, n_classes) raw SVM decisions ``w_c . x + b_c``; -inf for absent classes."""
+    def _rows(self, X):
+        """scikit-learn's input checks (sparse CSR accepted) before ``CalibratedSVMModel``'s maths."""
         check_is_fitted(self, "coef_")
-        X = _validate_data(self, X, reset=False, dtype=np.float64, accept_sparse="csr")
-        F = X @ self.coef_.T + self.intercept_
-        F[:, ~self.present_] = -np.inf
-        return F
-
-    def predict_log_proba(self, X):
-        """(n, n_classes) log of ``predict_proba`` (-inf for absent classes)."""
-        check_is_fitted(self, "coef_")
-        X = _validate_data(self, X, reset=False, dtype=np.float64, accept_sparse="csr")
-        out = np.full((X.shape[0], len(self.classes_)), -np.inf)
-        cols = np.flatnonzero(self.present_)
-        if len(cols) == 1:
-            out[:, cols[0]] = 0.0
-            return out
-        A, B = self.calibration_[cols, 0], self.calibration_[cols, 1]
-        z = (X @ self.coef_[cols].T + self.intercept_[cols]) * A + B
-        logp = -np.logaddexp(0.0, z)  # log of eq. 1, per class
-        logp -= logp.max(axis=1, keepdims=True)
-        logp -= np.log(np.exp(logp).sum(axis=1, keepdims=True))
-        out[:, cols] = logp
-        return out
-
-    def predict_proba(self, X):
-        """(n, n_classes) calibrated probabilities normalised over classes; absent classes are 0."""
-        return np.exp(self.predict_log_proba(X))
-
-    def predict(self, X):
-        """(n,) the label with the highest calibrated probability."""
-        check_is_fitted(self, "coef_")
-        return self.classes_[np.argmax(self.predict_log_proba(X), axis=1)]
+        return _validate_data(self, X, reset=False, dtype=np.float64, accept_sparse="csr")

@@ -42,7 +42,11 @@ def _card_path(card: dict, root: str | os.PathLike | None) -> str:
 
 
 def _class_name(model: Any) -> str:
-    return f"{type(model).__module__}.{type(model).__qualname__}"
+    """The class a model file names for ``model``: a predict-only object (``models.estimators.predictors``, as
+    the runtime loads it) counts as the class it was rebuilt from."""
+    from models.store.serialize import stored_name
+
+    return stored_name(model)
 
 
 def runtime_descriptor_config(parts: Any) -> DescriptorConfig:

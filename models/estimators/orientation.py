@@ -35,6 +35,8 @@ from sklearn.linear_model import Ridge
 from sklearn.preprocessing import StandardScaler
 from sklearn.utils.validation import check_is_fitted
 
+from models.estimators.predictors import OrientationModel, angles_to_sincos, sincos_to_angles, wrap_angle
+
 __all__ = ["OrientationRegressor", "angles_to_sincos", "sincos_to_angles", "wrap_angle", "CANONICAL_OFFSETS",
            "STAGE1_FOLDS"]
 
@@ -44,25 +46,7 @@ CANONICAL_OFFSETS = (-1, 0, 1)
 STAGE1_FOLDS = 5
 
 
-def angles_to_sincos(angles) -> np.ndarray:
-    """(N, k) radians -> (N, 2k): ``[sin a_0 .. sin a_k-1, cos a_0 .. cos a_k-1]``."""
-    a = np.asarray(angles, dtype=np.float64)
-    return np.concatenate([np.sin(a), np.cos(a)], axis=1)
-
-
-def sincos_to_angles(sc) -> np.ndarray:
-    """(N, 2k) -> (N, k) radians in (-pi, pi]; the pair need not be unit length."""
-    sc = np.asarray(sc, dtype=np.float64)
-    k = sc.shape[1] // 2
-    return np.arctan2(sc[:, :k], sc[:, k:])
-
-
-def wrap_angle(a) -> np.ndarray:
-    """Angles (radians) wrapped to [-pi, pi): the signed shortest difference when ``a = pred - true``."""
-    return np.mod(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
-
-
-class OrientationRegressor(RegressorMixin, BaseEstimator):
+class OrientationRegressor(RegressorMixin, BaseEstimator, OrientationModel):
     """Descriptor (N, 400) -> root angles (N, 3), radians (extrinsic xyz Euler, world frame).
 
     Parameters
@@ -102,15 +86,6 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
         self.angular_bins = angular_bins
         self.max_samples = max_samples
         self.random_state = random_state
-
-    def _rolls(self, X):
-        """(N, D) -> (A, N, D): the descriptors turned by 0 .. A-1 angular bins."""
-        a = int(self.angular_bins)
-        if a < 1 or X.shape[1] % a:
-            raise ValueError(f"angular_bins={self.angular_bins!r}: expected a positive divisor of the descriptor "
-                             f"length {X.shape[1]}")
-        grid = X.reshape(len(X), -1, a)
-        return np.stack([np.roll(grid, k, axis=2).reshape(len(X), -1) for k in range(a)])
 
     def _make_regressor(self):
         if self.kind == "linear":
@@ -189,114 +164,15 @@ class OrientationRegressor(RegressorMixin, BaseEstimator):
             targets.append(t)
         return np.concatenate(rows), np.concatenate(targets)
 
-    def _heading_bins(self, heading) -> np.ndarray:
-        """(N,) int: the rolls (in bins) that turn a heading to within half a bin of zero."""
-        return -np.round(np.asarray(heading) / (2 * np.pi / int(self.angular_bins))).astype(np.int64)
-
-    def _roll_rows(self, X, k) -> np.ndarray:
-        """(N, D) descriptors, row i rolled by ``k[i]`` angular bins (``np.roll`` along the angular axis)."""
-        a = int(self.angular_bins)
-        grid = X.reshape(len(X), -1, a)
-        src = (np.arange(a)[None, :] - np.asarray(k)[:, None]) % a
-        return np.take_along_axis(grid, src[:, None, :], axis=2).reshape(len(X), -1)
-
-    def _check_loaded(self) -> None:
-        """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
-        regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
-        from models.estimators.rvm import RVR
-        from models.store.checks import brief, expect_array, expect_int, expect_type
-
-        kinds = {"rvm": RVR, "linear": Ridge}
-        if not isinstance(self.kind, str) or self.kind not in kinds:
-            raise ValueError(f"kind: {brief(self.kind)}, expected 'rvm' or 'linear'")
-        d = expect_int(self.n_features_in_, "n_features_in_", 1)
-        n_angles = expect_int(self.n_angles_, "n_angles_", 1)
-        bins = expect_int(self.angular_bins, "angular_bins", 0, d)
-        if bins and d % bins:
-            raise ValueError(f"angular_bins: {bins} does not divide the descriptor length {d}")
-        if expect_type(self.scaler_, "scaler_", StandardScaler).n_features_in_ != d:
-            raise ValueError(f"scaler_.n_features_in_: {self.scaler_.n_features_in_}, expected {d}")
-        pca = expect_type(self.pca_, "pca_", PCA)
-        if pca.n_features_in_ != 2 * n_angles:
-            raise ValueError(f"pca_.n_features_in_: {pca.n_features_in_}, expected {2 * n_angles} (sin, cos per angle)")
-        reg = self.regressor_
-        if not isinstance(reg, kinds[self.kind]):
-            raise ValueError(f"regressor_: kind {self.kind!r} holds a {kinds[self.kind].__name__}, got a "
-                             f"{type(reg).__name__}")
-        if reg.n_features_in_ != d:
-            raise ValueError(f"regressor_.n_features_in_: {reg.n_features_in_}, expected {d}")
-        outputs = (len(reg.y_mean_) if isinstance(reg, RVR) else
-                   reg.coef_.shape[0] if reg.coef_.ndim == 2 else 1)
-        if outputs != pca.n_components_:
-            raise ValueError(f"regressor_: {outputs} outputs, the PCA has {pca.n_components_} components")
-        stage1 = getattr(self, "stage1_", None)
-        if stage1 is not None:
-            if not bins:
-                raise ValueError("stage1_: a canonical frame needs angular_bins > 0")
-            expect_type(stage1, "stage1_", OrientationRegressor)
-            if stage1.kind != "linear" or getattr(stage1, "stage1_", None) is not None:
-                raise ValueError(f"stage1_: kind {brief(stage1.kind)}, expected a plain 'linear' regressor")
-            if stage1.n_features_in_ != d or stage1.angular_bins != bins or stage1.n_angles_ != n_angles:
-                raise ValueError(f"stage1_: takes {stage1.n_features_in_} features in {stage1.angular_bins} bins and "
-                                 f"gives {stage1.n_angles_} angles, expected {d}, {bins} and {n_angles}")
-            stage1._check_loaded()
-            offsets = expect_array(self.canonical_offsets_, "canonical_offsets_", (None,), "iu")
-            if not 1 <= len(offsets) <= bins or np.abs(offsets).max() > bins:
-                raise ValueError(f"canonical_offsets_: {len(offsets)} rolls up to {np.abs(offsets).max(initial=0)}, "
-                                 f"expected 1..{bins} rolls within +-{bins} bins")
-        if not np.isfinite(self._output_bound()).all():
-            raise ValueError("regressor_: with scaler_ and pca_, predictions on descriptors (rows >= 0 summing to 1) "
-                             "would overflow")
-
-    def _output_bound(self) -> np.ndarray:
-        """Upper bounds of |sin/cos| before ``atan2`` over every descriptor the runtime can feed (rows >= 0
-        summing to 1): finite means no prediction overflows into inf or NaN."""
+    def _types(self) -> dict:
         from models.estimators.rvm import RVR
 
-        sc, reg, pca = self.scaler_, self.regressor_, self.pca_
-        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-            z = 1.0 + (np.abs(sc.mean_) if sc.mean_ is not None else 0.0)
-            z = z / sc.scale_ if sc.scale_ is not None else z * np.ones(self.n_features_in_)
-            if isinstance(reg, RVR):
-                phi = (np.abs(reg.relevance_vectors_) @ z if reg.kernel == "linear"
-                       else np.ones(len(reg.relevance_vectors_)))
-                phi = np.append(phi, 1.0) if reg._bias_active else phi
-                out = (phi @ np.abs(reg._w)) * reg.y_std_ + np.abs(reg.y_mean_)
-            else:
-                out = np.abs(np.atleast_2d(reg.coef_)) @ z + np.abs(np.asarray(reg.intercept_, dtype=np.float64))
-            comp = np.abs(pca.components_)
-            if pca.whiten:
-                comp = comp * np.sqrt(pca.explained_variance_)[:, None]
-            return np.atleast_1d(out) @ comp + np.abs(pca.mean_)
+        return {"scaler": StandardScaler, "pca": PCA, "rvm": RVR, "linear": Ridge, "orientation": OrientationRegressor}
 
     def predict(self, X) -> np.ndarray:
-        """(N, 400) -> (N, k) angles in radians, each in (-pi, pi]."""
+        """(N, 400) -> (N, k) angles in radians, each in (-pi, pi] (``OrientationModel.predict``)."""
         check_is_fitted(self, "regressor_")
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim == 1:
-            X = X[None]
-        if not self.angular_bins:
-            return self._predict(X)
-        if getattr(self, "stage1_", None) is not None:
-            step = 2 * np.pi / int(self.angular_bins)
-            base = self._heading_bins(self.stage1_.predict(X)[:, -1])
-            est = []
-            for d in self.canonical_offsets_:
-                e = self._predict(self._roll_rows(X, base + int(d)))
-                e[:, -1] -= (base + int(d)) * step
-                est.append(e)
-            est = np.stack(est)
-            return np.arctan2(np.sin(est).mean(axis=0), np.cos(est).mean(axis=0))
-        turns = np.arange(int(self.angular_bins)) * 2 * np.pi / int(self.angular_bins)
-        rolls = self._rolls(X)
-        est = self._predict(rolls.reshape(-1, X.shape[1])).reshape(len(turns), len(X), -1)
-        est[..., -1] -= turns[:, None]
-        return np.arctan2(np.sin(est).mean(axis=0), np.cos(est).mean(axis=0))
-
-    def _predict(self, X) -> np.ndarray:
-        coeffs = self.regressor_.predict(self.scaler_.transform(X))
-        coeffs = coeffs.reshape(len(X), -1)
-        return sincos_to_angles(self.pca_.inverse_transform(coeffs))
+        return super().predict(X)
 
     def score(self, X, y, sample_weight=None):
         """Negative mean absolute wrapped angle error in radians (higher is better, as sklearn expects)."""

@@ -27,6 +27,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from models.body.parts import N_PARTS, PARTS
 from models.descriptors.shape_context import DescriptorConfig
+from models.estimators.predictors import PartModel, part_centres
 
 __all__ = ["PartClassifier", "part_centres", "tempered_class_weight", "RF_DEFAULTS"]
 
@@ -34,7 +35,7 @@ __all__ = ["PartClassifier", "part_centres", "tempered_class_weight", "RF_DEFAUL
 RF_DEFAULTS = {"n_estimators": 300, "max_features": 10, "max_depth": 20}
 
 
-class PartClassifier(ClassifierMixin, BaseEstimator):
+class PartClassifier(ClassifierMixin, BaseEstimator, PartModel):
     """Shape contexts (n, 1600) -> part probabilities (n, 31).
 
     Parameters
@@ -137,116 +138,18 @@ class PartClassifier(ClassifierMixin, BaseEstimator):
                     break
         return est.set_params(warm_start=False)
 
-    def __getstate__(self):
-        state = super().__getstate__()
-        state.pop("_flat_forest", None)  # rebuilt from estimator_ on first use
-        return state
-
-    def _check_loaded(self) -> None:
-        """Raise ValueError (message starting with the attribute) unless this rebuilt classifier is one
-        ``predict_proba`` and the pose runtime use as trained: see the module docstring."""
+    def _types(self) -> dict:
         from sklearn.ensemble import RandomForestClassifier
 
         from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
-        from models.store.checks import brief, expect_array, expect_int, expect_type
 
-        kinds = {"rf": "RandomForestClassifier", "svm": "OneVsRestCalibratedSVM"}
-        if not isinstance(self.kind, str) or self.kind not in kinds:
-            raise ValueError(f"kind: {brief(self.kind)}, expected 'rf' or 'svm'")
-        cfg = expect_type(self.descriptor_config_, "descriptor_config_", DescriptorConfig)
-        param = self.descriptor_config
-        expect_type(param, "descriptor_config", (type(None), dict, DescriptorConfig))
-        given = DescriptorConfig() if param is None else param
-        if isinstance(given, dict):
-            given = DescriptorConfig.from_dict(given)
-        if given != cfg:
-            a, b = given.to_dict(), cfg.to_dict()
-            diff = ", ".join(f"{k} {a[k]!r} (fitted: {b[k]!r})" for k in a if a[k] != b[k])
-            raise ValueError(f"descriptor_config: {diff} differs from descriptor_config_, the one the classifier was "
-                             "fitted with")
-        width = cfg.sc_dim
-        if expect_int(self.n_features_in_, "n_features_in_", 1) != width:
-            raise ValueError(f"n_features_in_: {self.n_features_in_}, the descriptor config gives {width}")
-        if np.asarray(expect_array(self.classes_, "classes_", (N_PARTS,), "iu")).tolist() != list(range(N_PARTS)):
-            raise ValueError(f"classes_: expected 0..{N_PARTS - 1}")
-        if self.part_names_ != tuple(PARTS):
-            raise ValueError(f"part_names_: expected the {N_PARTS} names of models.body.parts.PARTS")
-        est = self.estimator_
-        want = RandomForestClassifier if self.kind == "rf" else OneVsRestCalibratedSVM
-        if not isinstance(est, want):
-            raise ValueError(f"estimator_: kind {self.kind!r} holds a {kinds[self.kind]}, got a {type(est).__name__}")
-        if expect_int(est.n_features_in_, "estimator_.n_features_in_", 1) != width:
-            raise ValueError(f"estimator_.n_features_in_: {est.n_features_in_}, the input width is {width}")
-        cls = expect_array(est.classes_, "estimator_.classes_", (None,), "iu")
-        if len(cls) == 0 or cls.min() < 0 or cls.max() >= N_PARTS or (np.diff(cls) <= 0).any():
-            raise ValueError(f"estimator_.classes_: expected increasing part indices in 0..{N_PARTS - 1}")
-        if self.kind == "rf":
-            if self.scaler_ is not None:
-                raise ValueError("scaler_: a forest is scale-invariant and takes no scaler")
-            for i, t in enumerate(est.estimators_):
-                tree = t.tree_
-                feature = tree.feature[tree.children_left != -1]
-                if tree.n_features != width or (feature.size and (feature.min() < 0 or feature.max() >= width)):
-                    raise ValueError(f"estimator_.estimators_[{i}].tree_: splits on features up to "
-                                     f"{feature.max(initial=0)} of {tree.n_features}, the input width is {width}")
-        else:
-            scaler = expect_type(self.scaler_, "scaler_", StandardScaler)
-            if scaler.n_features_in_ != width:
-                raise ValueError(f"scaler_.n_features_in_: {scaler.n_features_in_}, the input width is {width}")
-            if scaler.with_mean or scaler.scale_ is None:
-                raise ValueError("scaler_: expected scaling without centring (with_mean=False, with_std=True)")
-            # A shape context row is >= 0 and sums to 1, so |w . x / scale| <= max |w / scale|: finite
-            # decisions and calibrated logits for every input the runtime can feed, or the model is refused.
-            with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-                scaled_max = 1.0 / scaler.scale_
-                bound = np.abs(est.coef_ * scaled_max).max(axis=1) + np.abs(est.intercept_)
-                cal = est.calibration_[est.present_]
-                logit = np.abs(cal[:, 0]) * bound[est.present_] + np.abs(cal[:, 1])
-                ok = (np.isfinite(scaled_max.astype(np.float32)).all() and np.isfinite(bound).all()
-                      and (est.present_.sum() == 1 or np.isfinite(logit).all()))
-            if not ok:
-                raise ValueError("estimator_.coef_: with scaler_.scale_ and calibration_, decisions on shape contexts "
-                                 "(rows >= 0 summing to 1) would overflow")
-
-    def _forest(self):
-        """The FlatForest of a fitted forest, or None (SVM, or leaves that are not counts: scikit-learn's walk)."""
-        if self.kind != "rf":
-            return None
-        flat = self.__dict__.get("_flat_forest")
-        if flat is None:
-            from models.estimators.forest import FlatForest, LeafValuesNotCounts
-
-            try:
-                flat = self._flat_forest = FlatForest.from_sklearn(self.estimator_)
-            except LeafValuesNotCounts:
-                return None
-        return flat
-
-    def _transform(self, X):
-        X = np.asarray(X, dtype=np.float32)
-        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
-            raise ValueError(f"X: expected (n, {self.n_features_in_}) shape contexts, got {X.shape}")
-        return X if self.scaler_ is None else self.scaler_.transform(X).astype(np.float32)
+        return {"rf": RandomForestClassifier, "svm": OneVsRestCalibratedSVM, "scaler": StandardScaler}
 
     def predict_proba(self, X) -> np.ndarray:
-        """(n, 1600) -> (n, 31) float64 probabilities, columns in ``PARTS`` order, rows sum to 1."""
+        """(n, 1600) -> (n, 31) float64 probabilities, columns in ``PARTS`` order, rows sum to 1
+        (``PartModel.predict_proba``)."""
         check_is_fitted(self, "estimator_")
-        forest = self._forest()
-        X = self._transform(X)
-        p = self.estimator_.predict_proba(X) if forest is None else forest.predict_proba(X)
-        cls = np.asarray(self.estimator_.classes_).astype(np.int64)
-        out = np.zeros((len(p), N_PARTS))
-        out[:, cls] = p
-        s = out.sum(axis=1, keepdims=True)
-        return out / np.where(s > 0, s, 1.0)
-
-    def predict(self, X) -> np.ndarray:
-        """(n,) int64 part indices (argmax of ``predict_proba``)."""
-        return np.argmax(self.predict_proba(X), axis=1)
-
-    def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
-        """See ``part_centres``."""
-        return part_centres(points, proba, k=k)
+        return super().predict_proba(X)
 
 
 def tempered_class_weight(y, power: float) -> dict:
@@ -259,28 +162,3 @@ def tempered_class_weight(y, power: float) -> dict:
     cls, n = np.unique(np.asarray(y), return_counts=True)
     w = (n / n.mean()) ** -float(power)
     return {int(c): float(v) for c, v in zip(cls, w, strict=True)}
-
-
-def part_centres(points, proba, k: int = 5) -> np.ndarray:
-    """(31, 3) part centres from voxel centres ``points`` (n, 3) and ``proba`` (n, 31).
-
-    A part that is the argmax of some voxels: probability-weighted mean of those voxels. A part that
-    wins no voxel (small parts often lose everywhere): weighted mean of its top ``k`` voxels by
-    probability (DESIGN: K = 5), so every part still gets a centre for the skeleton fit.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    p = np.asarray(proba, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or p.shape != (len(pts), N_PARTS):
-        raise ValueError(f"points (n, 3) and proba (n, {N_PARTS}) expected, got {pts.shape} and {p.shape}")
-    if len(pts) == 0:
-        raise ValueError("no voxels")
-    lab = np.argmax(p, axis=1)
-    out = np.empty((N_PARTS, 3))
-    for j in range(N_PARTS):
-        idx = np.flatnonzero(lab == j)
-        if idx.size == 0:
-            kk = min(k, len(pts))
-            idx = np.argpartition(-p[:, j], kk - 1)[:kk]
-        w = p[idx, j]
-        out[j] = pts[idx].mean(axis=0) if w.sum() <= 0 else (w[:, None] * pts[idx]).sum(axis=0) / w.sum()
-    return out

@@ -36,9 +36,9 @@ import numpy as np
 from scipy import linalg
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.exceptions import ConvergenceWarning
-from sklearn.metrics.pairwise import linear_kernel, rbf_kernel
 from sklearn.utils.validation import check_is_fitted
 
+from models.estimators.predictors import RVRModel
 from models.progress import progress
 
 try:  # a scikit-learn dependency; optional so that a missing copy only costs speed
@@ -57,7 +57,7 @@ __all__ = ["RVR"]
 _TINY = 1e-12
 
 
-class RVR(RegressorMixin, BaseEstimator):
+class RVR(RegressorMixin, BaseEstimator, RVRModel):
     """Relevance Vector Machine regressor with ARD over kernel basis functions plus a bias.
 
     Parameters
@@ -145,12 +145,6 @@ class RVR(RegressorMixin, BaseEstimator):
         if not (isinstance(self.alpha_threshold, numbers.Real) and self.alpha_threshold > 0):
             raise ValueError(f"alpha_threshold={self.alpha_threshold!r}: expected a float > 0")
 
-    def _kernel(self, X, Y):
-        """(n_X, n_Y) float64 kernel matrix."""
-        if self.kernel == "linear":
-            return linear_kernel(X, Y)
-        return rbf_kernel(X, Y, gamma=self.gamma_)
-
     # ------------------------------------------------------------------ fit
     def fit(self, X, y):
         """Fit on ``X`` (n, n_features) and ``y`` (n,) or (n, k); return self."""
@@ -217,52 +211,11 @@ class RVR(RegressorMixin, BaseEstimator):
         self._single_output = single
         return self
 
-    def _check_loaded(self) -> None:
-        """Raise ValueError (message starting with the attribute) unless the rebuilt arrays have the shapes
-        and values ``predict`` computes with (run by ``models.store.serialize`` on load)."""
-        from models.store.checks import brief, expect_array, expect_float, expect_int, expect_type
-
-        if self.kernel not in ("rbf", "linear"):
-            raise ValueError(f"kernel: {brief(self.kernel)}, expected 'rbf' or 'linear'")
-        if self.kernel == "rbf":
-            expect_float(self.gamma_, "gamma_", positive=True)
-        d = expect_int(self.n_features_in_, "n_features_in_", 1)
-        rv = expect_array(self.relevance_vectors_, "relevance_vectors_", (None, d))
-        bias = expect_type(self._bias_active, "_bias_active", bool)
-        single = expect_type(self._single_output, "_single_output", bool)
-        w = expect_array(self._w, "_w", (len(rv) + bias, None))
-        k = w.shape[1]
-        if single and k != 1:
-            raise ValueError(f"_w: {k} outputs for a single-output model")
-        expect_array(self.y_mean_, "y_mean_", (k,))
-        if (expect_array(self.y_std_, "y_std_", (k,)) <= 0).any():
-            raise ValueError("y_std_: expected values > 0")
-        expect_array(self.sigma_, "sigma_", (len(w), len(w)))
-        expect_float(self.beta_, "beta_", positive=True)
-
-    # ------------------------------------------------------------------ predict
-    def _design(self, X):
-        Phi = self._kernel(X, self.relevance_vectors_)
-        if self._bias_active:
-            Phi = np.hstack([Phi, np.ones((X.shape[0], 1))])
-        return Phi  # (n, m_active)
-
     def predict(self, X, return_std=False):
-        """Posterior mean (n,) or (n, k); with ``return_std`` also the predictive std, same shape.
-
-        The std includes the noise: ``sqrt(1/beta + phi(x)^T Sigma phi(x))`` in target units.
-        """
+        """Posterior mean (n,) or (n, k); with ``return_std`` also the predictive std, same shape
+        (``RVRModel.predict``, after scikit-learn's input checks)."""
         check_is_fitted(self, "relevance_vectors_")
-        X = _validate_data(self, X, reset=False, dtype=np.float64)
-        Phi = self._design(X)
-        mean = self.y_mean_ + (Phi @ self._w) * self.y_std_
-        if self._single_output:
-            mean = mean[:, 0]
-        if not return_std:
-            return mean
-        var = 1.0 / self.beta_ + np.einsum("ij,jk,ik->i", Phi, self.sigma_, Phi)
-        std = np.sqrt(np.maximum(var, 0.0))[:, None] * self.y_std_
-        return mean, (std[:, 0] if self._single_output else std)
+        return super().predict(_validate_data(self, X, reset=False, dtype=np.float64), return_std=return_std)
 
 
 def _sparse_bayes(Phi, T, beta, learn_noise, max_beta, alpha_threshold, max_iter, tol):

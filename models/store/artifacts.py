@@ -33,8 +33,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import joblib
-
 from models.errors import HullforgeError
 from models.store import checks, names, serialize
 from models.store.files import set_default_mode, sha256_file, write_json_atomic
@@ -120,17 +118,14 @@ def _pkg_version(dist: str) -> str:
 
 
 def library_versions() -> dict[str, str]:
-    """Versions recorded in every card: python, numpy, scipy, sklearn, joblib, hullforge."""
-    import numpy
-    import scipy
-    import sklearn
-
+    """Versions recorded in every card: python, numpy, scipy, sklearn, joblib, hullforge. From the installed
+    distributions' metadata (the same strings as each package's ``__version__``), so a load imports none of them."""
     return {
         "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "scipy": scipy.__version__,
-        "sklearn": sklearn.__version__,
-        "joblib": joblib.__version__,
+        "numpy": _pkg_version("numpy"),
+        "scipy": _pkg_version("scipy"),
+        "sklearn": _pkg_version("scikit-learn"),
+        "joblib": _pkg_version("joblib"),
         "hullforge": _pkg_version("hullforge"),
     }
 
@@ -434,11 +429,13 @@ def locate(name: str, version: str | int = "latest", root: str | os.PathLike | N
 
 
 def load(name: str, version: str | int = "latest", root: str | os.PathLike | None = None, *,
-         sha256: str | None = None) -> tuple[Any, dict]:
+         sha256: str | None = None, runtime: bool = False) -> tuple[Any, dict]:
     """Return ``(model, card)``, rebuilt from arrays + JSON after the sha256 check; never unpickles.
 
     name: an artifact name or reference ``name[:version][@sha256]``. version: ``"latest"`` (highest
     version whose card is valid), an integer, or ``"vNNNN"``. sha256: pin the model file's hash.
+    runtime: the predict-only objects of ``models.estimators.predictors`` (inference: no scikit-learn import)
+    instead of the scikit-learn estimators (training, ``check_estimator``); ``serialize.load`` says how.
     Raises ArtifactIntegrityError on hash mismatch, ArtifactUnsafeError for a path out of the root or a
     pin mismatch, ArtifactFormatError for a file that is not a safe model file (e.g. an old pickle);
     warns with LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
@@ -469,7 +466,7 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
             LibraryVersionWarning(f"{vdir}: library versions differ: " + "; ".join(diffs)), stacklevel=2
         )
     try:
-        model = serialize.load(model_path)
+        model = serialize.load(model_path, runtime=runtime)
     except serialize.SerializationError as exc:
         raise ArtifactFormatError(str(exc)) from None
     actual = _file_format(model_path)
@@ -495,7 +492,7 @@ def _check_model(model: Any, card: dict, model_path: Path) -> None:
     ``params.kind`` agrees: a model file moved under another name or card is refused, not used as one."""
     name = card["name"]
     card_path = model_path.parent / CARD_FILE
-    got = f"{type(model).__module__}.{type(model).__qualname__}"
+    got = serialize.stored_name(model)
     claimed = card.get("model_class")
     if not isinstance(claimed, str) or not claimed:
         raise ArtifactFormatError(f"{card_path}: field 'model_class' is {claimed!r}, expected the dotted class of "

@@ -12,8 +12,8 @@ import numpy as np
 
 from models.errors import HullforgeError
 
-__all__ = ["SKLEARN_CHECKS", "SerializationError", "brief", "check_tree", "expect_array", "expect_float",
-           "expect_int", "expect_type"]
+__all__ = ["SKLEARN_CHECKS", "SerializationError", "brief", "check_decision_tree", "check_forest", "check_pca",
+           "check_ridge", "check_scaler", "check_tree", "expect_array", "expect_float", "expect_int", "expect_type"]
 
 
 class SerializationError(HullforgeError):
@@ -166,7 +166,8 @@ def expect_array(value, field: str, shape: tuple, kinds: str = "f", *, finite: b
 _KIND_NAMES = {"f": "float", "i": "integer", "u": "unsigned integer", "b": "bool"}
 
 
-def _check_scaler(obj) -> None:
+def check_scaler(obj) -> None:
+    """A fitted ``StandardScaler``'s attributes (or ``models.estimators.predictors.Scaler``'s)."""
     d = expect_int(obj.n_features_in_, "n_features_in_", 1)
     for name in ("with_mean", "with_std"):
         expect_type(getattr(obj, name), name, bool)
@@ -182,7 +183,8 @@ def _check_scaler(obj) -> None:
         raise ValueError("scale_: missing, with_std is set")
 
 
-def _check_pca(obj) -> None:
+def check_pca(obj) -> None:
+    """A fitted ``PCA``'s attributes (or ``PCAProjection``'s)."""
     k = expect_int(obj.n_components_, "n_components_", 1)
     d = expect_int(obj.n_features_in_, "n_features_in_", 1)
     expect_array(obj.components_, "components_", (k, d))
@@ -192,7 +194,8 @@ def _check_pca(obj) -> None:
         raise ValueError("explained_variance_: expected values > 0 (whiten divides by them)")
 
 
-def _check_ridge(obj) -> None:
+def check_ridge(obj) -> None:
+    """A fitted ``Ridge``'s attributes (or ``LinearModel``'s)."""
     d = expect_int(obj.n_features_in_, "n_features_in_", 1)
     coef = obj.coef_
     if isinstance(coef, np.ndarray) and coef.ndim == 2:
@@ -204,28 +207,27 @@ def _check_ridge(obj) -> None:
         expect_float(obj.intercept_, "intercept_")
 
 
-def _check_decision_tree(obj) -> None:
-    from sklearn.tree._tree import Tree
-
-    t = expect_type(obj.tree_, "tree_", Tree)
+def check_decision_tree(obj, tree_types: tuple[type, ...]) -> None:
+    """A fitted ``DecisionTreeClassifier``'s attributes (or ``TreeModel``'s) whose ``tree_`` is one of
+    ``tree_types`` (the trees ``models.store.serialize`` decodes)."""
+    t = expect_type(obj.tree_, "tree_", tree_types)
     if expect_int(obj.n_features_in_, "n_features_in_", 1) != t.n_features:
         raise ValueError(f"n_features_in_: {obj.n_features_in_}, its tree_ has {t.n_features}")
     if expect_int(obj.n_outputs_, "n_outputs_", 1, 1) != t.n_outputs:
         raise ValueError(f"n_outputs_: {obj.n_outputs_}, its tree_ has {t.n_outputs} (single output only)")
     n_classes = expect_int(obj.n_classes_, "n_classes_", 1)
-    if list(t.n_classes) != [n_classes] or t.value.shape[2] != n_classes:
+    if list(t.n_classes) != [n_classes] or t.max_n_classes != n_classes:
         raise ValueError(f"n_classes_: {n_classes}, its tree_ has {list(t.n_classes)}")
     expect_array(obj.classes_, "classes_", (n_classes,), "iuf")
     expect_int(obj.max_features_, "max_features_", 1, t.n_features)
 
 
-def _check_forest(obj) -> None:
-    from sklearn.tree import DecisionTreeClassifier
-
+def check_forest(obj, tree_class: type) -> None:
+    """A fitted ``RandomForestClassifier``'s attributes (or ``ForestModel``'s) whose trees are ``tree_class``."""
     trees = expect_type(obj.estimators_, "estimators_", list)
     for name in ("estimator", "estimator_"):                 # templates scikit-learn asks for its tags
         if hasattr(obj, name):
-            expect_type(getattr(obj, name), name, DecisionTreeClassifier)
+            expect_type(getattr(obj, name), name, tree_class)
     if not trees:
         raise ValueError("estimators_: no trees")
     d = expect_int(obj.n_features_in_, "n_features_in_", 1)
@@ -240,18 +242,33 @@ def _check_forest(obj) -> None:
         expect_int(obj.n_jobs, "n_jobs", -1, 1024)
     expect_int(obj.verbose, "verbose", 0, 1000)
     for i, t in enumerate(trees):
-        expect_type(t, f"estimators_[{i}]", DecisionTreeClassifier)
+        expect_type(t, f"estimators_[{i}]", tree_class)
         if t.n_features_in_ != d or t.n_classes_ != n_classes:
             raise ValueError(f"estimators_[{i}]: {t.n_features_in_} features and {t.n_classes_} classes, the forest "
                              f"has {d} and {n_classes}")
 
 
-#: Checks of rebuilt fitted scikit-learn objects (ours define ``_check_loaded``): each raises ValueError
-#: whose message starts with the attribute. Unfitted ones (an ensemble's template) predict nothing.
+def _sklearn_decision_tree(obj) -> None:
+    from sklearn.tree._tree import Tree
+
+    from models.store.serialize import LazyTree
+
+    check_decision_tree(obj, (Tree, LazyTree))
+
+
+def _sklearn_forest(obj) -> None:
+    from sklearn.tree import DecisionTreeClassifier
+
+    check_forest(obj, DecisionTreeClassifier)
+
+
+#: Checks of rebuilt fitted scikit-learn objects (ours, and the predict-only classes of
+#: ``models.estimators.predictors``, define ``_check_loaded``, which call the same checks): each raises
+#: ValueError whose message starts with the attribute. Unfitted ones (an ensemble's template) predict nothing.
 SKLEARN_CHECKS = {
-    "sklearn.preprocessing.StandardScaler": _check_scaler,
-    "sklearn.decomposition.PCA": _check_pca,
-    "sklearn.linear_model.Ridge": _check_ridge,
-    "sklearn.tree.DecisionTreeClassifier": _check_decision_tree,
-    "sklearn.ensemble.RandomForestClassifier": _check_forest,
+    "sklearn.preprocessing.StandardScaler": check_scaler,
+    "sklearn.decomposition.PCA": check_pca,
+    "sklearn.linear_model.Ridge": check_ridge,
+    "sklearn.tree.DecisionTreeClassifier": _sklearn_decision_tree,
+    "sklearn.ensemble.RandomForestClassifier": _sklearn_forest,
 }

@@ -46,7 +46,6 @@ Bytes are reproducible: zip entries carry a fixed timestamp and arrays are numbe
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import importlib
 import json
@@ -61,8 +60,8 @@ import numpy as np
 
 from models.store.checks import SKLEARN_CHECKS, SerializationError, check_tree, expect_int
 
-__all__ = ["FORMAT", "FORMATS", "MOVED", "TRUSTED", "SerializationError", "round_down_f32", "current_name", "dump",
-           "load", "encode", "decode", "compact_tree"]
+__all__ = ["FORMAT", "FORMATS", "MOVED", "RUNTIME", "TRUSTED", "SerializationError", "TreeTable", "round_down_f32",
+           "current_name", "stored_name", "dump", "load", "encode", "decode", "compact_tree"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
 #: and on load.
@@ -78,6 +77,21 @@ TRUSTED = (
     "models.estimators.calibrated_svm.OneVsRestCalibratedSVM",
     "models.descriptors.shape_context.DescriptorConfig",
 )
+#: The predict-only class (``models.estimators.predictors``, no scikit-learn) each trusted class is rebuilt as by
+#: ``load(path, runtime=True)``: the same attributes, the prediction without the fitting. Classes not named
+#: here (``DescriptorConfig``) are rebuilt as themselves.
+RUNTIME = {
+    "sklearn.preprocessing.StandardScaler": "models.estimators.predictors.Scaler",
+    "sklearn.decomposition.PCA": "models.estimators.predictors.PCAProjection",
+    "sklearn.linear_model.Ridge": "models.estimators.predictors.LinearModel",
+    "sklearn.ensemble.RandomForestClassifier": "models.estimators.predictors.ForestModel",
+    "sklearn.tree.DecisionTreeClassifier": "models.estimators.predictors.TreeModel",
+    "models.estimators.rvm.RVR": "models.estimators.predictors.RVRModel",
+    "models.estimators.orientation.OrientationRegressor": "models.estimators.predictors.OrientationModel",
+    "models.estimators.part_classifier.PartClassifier": "models.estimators.predictors.PartModel",
+    "models.estimators.calibrated_svm.OneVsRestCalibratedSVM": "models.estimators.predictors.CalibratedSVMModel",
+}
+_STORED_AS = {light: full for full, light in RUNTIME.items()}
 #: Dotted class paths that artifacts written by earlier layouts of ``models`` name (in their cards and
 #: model files), and the trusted path of each class now. Loading maps them; saving writes the new path.
 MOVED = {
@@ -121,11 +135,19 @@ def current_name(name: str) -> str:
     return MOVED.get(name, name)
 
 
-def _resolve(name: str) -> type:
+def stored_name(obj: Any) -> str:
+    """The trusted dotted class a model file names for ``obj``: its own class, or for a predict-only object
+    (``RUNTIME``) the class it was rebuilt from."""
+    cls = type(obj)
+    name = f"{cls.__module__}.{cls.__qualname__}"
+    return _STORED_AS.get(name, name)
+
+
+def _resolve(name: str, runtime: bool = False) -> type:
     name = current_name(name)
     if name not in TRUSTED:
         raise SerializationError(f"type {name!r} is not in the trusted types {list(TRUSTED)}")
-    module, _, attr = name.rpartition(".")
+    module, _, attr = (RUNTIME.get(name, name) if runtime else name).rpartition(".")
     return getattr(importlib.import_module(module), attr)
 
 
@@ -493,6 +515,24 @@ class LazyTree:
         return (LazyTree, (self.arrays, self.head, self.where))
 
 
+class TreeTable:
+    """A full node table (``$sklearn_tree``) as a predict-only load holds it: the checked columns under the names
+    of scikit-learn's ``Tree`` attributes that ``models.estimators.forest`` and ``ForestModel.predict_proba`` read."""
+
+    def __init__(self, nodes: np.ndarray, values: np.ndarray, n_features: int, n_classes: np.ndarray,
+                 max_depth: int):
+        self.children_left, self.children_right = nodes["left_child"], nodes["right_child"]
+        self.feature, self.threshold = nodes["feature"], nodes["threshold"]
+        self.missing_go_to_left = nodes["missing_go_to_left"]
+        self.weighted_n_node_samples, self.n_node_samples = nodes["weighted_n_node_samples"], nodes["n_node_samples"]
+        self.impurity = nodes["impurity"]
+        self.value = values
+        self.n_features, self.n_outputs = int(n_features), int(values.shape[1])
+        self.n_classes = np.asarray(n_classes, dtype=np.intp)
+        self.max_n_classes = int(values.shape[2])
+        self.node_count, self.max_depth = len(nodes), int(max_depth)
+
+
 def compact_tree(estimator) -> dict | None:
     """The arrays of the compact encoding ``estimator.tree_`` was loaded from, as ``_COMPACT_FIELDS``
     describes them and ``_expand_compact`` checked them, plus ``n_features``, ``n_classes`` and
@@ -504,8 +544,8 @@ def compact_tree(estimator) -> dict | None:
 
 
 class _Reader:
-    def __init__(self, npz, path, fmt=FORMAT):
-        self.npz, self.path, self.cache, self.format = npz, path, {}, fmt
+    def __init__(self, npz, path, fmt=FORMAT, runtime: bool = False):
+        self.npz, self.path, self.cache, self.format, self.runtime = npz, path, {}, fmt, runtime
 
     def member(self, key) -> np.ndarray:
         if not isinstance(key, str) or key == STATE_MEMBER or key not in self.npz.files:
@@ -585,8 +625,19 @@ def _decode_compact_tree(spec: dict, r: _Reader, at: str):
     return LazyTree({k: r.rows(v) for k, v in spec.items() if k in _COMPACT_FIELDS}, head, where)
 
 
+#: scikit-learn's node table (``sklearn.tree._tree.NODE_DTYPE``, which a test compares with this), for reading
+#: full trees without importing scikit-learn.
+_NODE_DTYPE = np.dtype({"names": ["left_child", "right_child", "feature", "threshold", "impurity", "n_node_samples",
+                                  "weighted_n_node_samples", "missing_go_to_left"],
+                        "formats": ["<i8", "<i8", "<i8", "<f8", "<f8", "<i8", "<f8", "u1"],
+                        "offsets": [0, 8, 16, 24, 32, 40, 48, 56], "itemsize": 64})
+
+
 def _decode_tree(spec: dict, r: _Reader, at: str):
-    from sklearn.tree._tree import NODE_DTYPE, Tree
+    if r.runtime:
+        NODE_DTYPE = _NODE_DTYPE
+    else:
+        from sklearn.tree._tree import NODE_DTYPE, Tree
 
     n_features, n_outputs, n_classes, node_count, max_depth = _tree_head(spec, r, at)
     try:
@@ -620,6 +671,8 @@ def _decode_tree(spec: dict, r: _Reader, at: str):
                        n_classes=n_classes, where=f"{r.path}: {at}")
     if depth > max_depth:
         _fail(r, f"{at}: tree max_depth {max_depth}, but its deepest leaf is {depth} steps from the root")
+    if r.runtime:
+        return TreeTable(nodes, np.ascontiguousarray(values), n_features, n_classes, max_depth)
     tree = Tree(n_features, n_classes, n_outputs)
     tree.__setstate__({"max_depth": max_depth, "node_count": node_count, "nodes": nodes,
                        "values": np.ascontiguousarray(values)})
@@ -633,7 +686,7 @@ def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
             return cls(**state)
         except (TypeError, ValueError) as exc:
             _fail(r, f"{at}: {exc}")
-    private = _PRIVATE.get(name, set())
+    private = _PRIVATE.get(name, set())       # ``name``: the stored class, ``cls`` what it is rebuilt as
     for key in state:
         if key.startswith("_") and key not in private:
             _fail(r, f"{at}.{key}: private attribute of {cls.__name__} that is built at run time, never read from "
@@ -646,27 +699,16 @@ def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
         _fail(r, f"{at}.{missing[0]}: missing (a parameter of {cls.__name__})")
     obj = cls.__new__(cls)
     obj.__dict__.update(state)
-    check = SKLEARN_CHECKS.get(name) or getattr(cls, "_check_loaded", None)
+    check = (None if r.runtime else SKLEARN_CHECKS.get(name)) or getattr(cls, "_check_loaded", None)
     fitted = any(k.endswith("_") and not k.startswith("__") for k in state)   # scikit-learn's own test
     if check is not None and fitted:
         try:
-            check(_with_tree_head(obj) if isinstance(state.get("tree_"), LazyTree) else obj)
+            check(obj)
         except AttributeError as exc:
             _fail(r, f"{at}.{getattr(exc, 'name', None) or exc}: missing")
         except (TypeError, ValueError) as exc:
             _fail(r, f"{at}.{exc}")
     return obj
-
-
-def _with_tree_head(obj):
-    """A shallow copy of an estimator whose ``tree_`` is a ``LazyTree``, holding instead an empty scikit-learn
-    ``Tree`` of the same sizes: what its class's check reads, without building the node tables."""
-    from sklearn.tree._tree import Tree
-
-    t = obj.tree_
-    shell = copy.copy(obj)
-    shell.tree_ = Tree(t.n_features, t.n_classes, 1)
-    return shell
 
 
 def decode(node: Any, r: _Reader, at: str = "") -> Any:
@@ -719,7 +761,7 @@ def decode(node: Any, r: _Reader, at: str = "") -> Any:
     if "$object" in node:
         try:
             name = current_name(node["$object"])
-            cls = _resolve(name)
+            cls = _resolve(name, r.runtime)
         except (SerializationError, TypeError) as exc:
             _fail(r, f"{at or 'root'}: {exc}")
         here = at or cls.__name__
@@ -748,8 +790,12 @@ def dump(obj: Any, path: str | os.PathLike, *, compact: bool = True) -> Path:
     return path
 
 
-def load(path: str | os.PathLike) -> Any:
-    """Rebuild the object ``dump`` wrote. Never unpickles; refuses anything but trusted types."""
+def load(path: str | os.PathLike, *, runtime: bool = False) -> Any:
+    """Rebuild the object ``dump`` wrote. Never unpickles; refuses anything but trusted types.
+
+    runtime: rebuild each trusted class as its predict-only class (``RUNTIME``) and full trees as
+    ``TreeTable``: the same checks and predictions without importing scikit-learn (inference); the default
+    rebuilds the scikit-learn objects (training, re-saving, ``check_estimator``)."""
     path = Path(path)
     with open(path, "rb") as fh:
         magic = fh.read(4)
@@ -776,7 +822,7 @@ def load(path: str | os.PathLike) -> Any:
         if not isinstance(state, dict) or state.get("format") not in FORMATS:
             raise SerializationError(f"{path}: format {state.get('format') if isinstance(state, dict) else None!r},"
                                      f" expected one of {list(FORMATS)}")
-        r = _Reader(npz, path, state["format"])
+        r = _Reader(npz, path, state["format"], runtime)
         try:
             return decode(state.get("root"), r)
         except RecursionError:
