@@ -42,8 +42,10 @@ from models.store.names import UnsafeNameError, path_under
 __all__ = ["Dataset", "DatasetError", "open_dataset", "iter_frames", "load_split", "parse_bytes",
            "FRAME_FIELDS", "SAMPLE_FIELDS", "SPLITS"]
 
-#: Per-sampled-voxel fields. ``points``: (S, 3) float32 voxel centres in metres, world frame (from ijk).
-SAMPLE_FIELDS = ("shape_context", "label", "points", "index")
+#: Per-sampled-voxel fields. ``points``: (S, 3) float32 voxel centres in metres, world frame (from ijk);
+#: ``voxel_features``: (S, n) float32 geodesic features of the frame's hull
+#: (``models.descriptors.voxel_features``).
+SAMPLE_FIELDS = ("shape_context", "label", "points", "index", "voxel_features")
 log = logging.getLogger(__name__)
 
 
@@ -168,7 +170,7 @@ def _read(h, name: str, path: Path, sl=slice(None)):
 
 
 def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), sample_select=None,
-                workers: int = 1, sc_rows: bool = True) -> Iterator[dict]:
+                workers: int = 1, sc_rows: bool = True, voxel_features=None) -> Iterator[dict]:
     """Yield one dict per frame of ``split``: each requested field as a numpy array.
 
     Frame fields have their per-frame shape (``orientation`` (3,) radians); sample fields are (S, ...)
@@ -179,6 +181,7 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
     ``workers``: processes that compute a version-2 shard's selected shape-context rows (frames in
     parallel; the rows do not depend on it). ``sc_rows=False``: compute (and cache) every row of a
     version-2 shard, as before row selection existed (the benchmark's old path; same values).
+    ``voxel_features``: the ``VoxelFeatureConfig`` of the ``voxel_features`` field (None: its defaults).
     """
     ds = open_dataset(dataset)
     _check_split(split)
@@ -198,9 +201,9 @@ def iter_frames(dataset, split: str, fields=("cylindrical", "orientation"), samp
             window.append(_prepare(ds, split, ti, task, fields, sample_select, sc_rows, pool))
             # workers + 1 shards in flight keep every worker busy while this process reads and yields
             if len(window) > (workers if pool is not None else 0):
-                yield from _emit(window.popleft(), fields, sample_select)
+                yield from _emit(window.popleft(), fields, sample_select, voxel_features)
         while window:
-            yield from _emit(window.popleft(), fields, sample_select)
+            yield from _emit(window.popleft(), fields, sample_select, voxel_features)
     finally:
         for shard in window:
             shard.h.close()
@@ -256,12 +259,16 @@ def _prepare(ds: Dataset, split: str, ti: int, task: dict, fields, sample_select
         raise
 
 
-def _emit(shard: _Shard, fields, sample_select) -> Iterator[dict]:
+def _emit(shard: _Shard, fields, sample_select, feature_config=None) -> Iterator[dict]:
     """Yield the frames of a `_prepare`d shard, then close it."""
     h, path, task = shard.h, shard.path, shard.task
     try:
         sc_sel = shard.sc_sel.result() if hasattr(shard.sc_sel, "result") else shard.sc_sel
-        need_vox = "points" in fields
+        need_vox = "points" in fields or "voxel_features" in fields
+        if "voxel_features" in fields:
+            from models.descriptors.voxel_features import VoxelFeatureConfig, voxel_features
+
+            feature_config = feature_config or VoxelFeatureConfig()
         if need_vox:
             offsets = _read(h, "frames/voxel_offset", path)
             origin = _read(h, "frames/grid_origin", path)
@@ -286,8 +293,12 @@ def _emit(shard: _Shard, fields, sample_select) -> Iterator[dict]:
                                             else shard.sc_all[fi])[sel]
                 if need_vox:
                     # The frame's voxel block is small (~40K x 3 int16); read it whole and index.
-                    ijk = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))[index[sel]]
-                    out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
+                    hull = _read(h, "voxels/ijk", path, slice(offsets[fi], offsets[fi + 1]))
+                    if "points" in fields:
+                        ijk = hull[index[sel]]
+                        out["points"] = (origin[fi] + (ijk.astype(np.float32) + 0.5) * vsize).astype(np.float32)
+                    if "voxel_features" in fields:     # the whole hull's geodesics, at the kept samples
+                        out["voxel_features"] = voxel_features(hull, vsize, index[sel], feature_config)
             yield out
     finally:
         h.close()
@@ -385,27 +396,37 @@ def _frame_rows(job) -> np.ndarray:
 _F16_TO_F32 = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float32)
 
 
-def _to_float32(parts: list) -> np.ndarray:
+def _to_float32(parts: list, tails: list | None = None, repeat: int = 1) -> np.ndarray:
     """float16 (k, D) blocks -> one (n, D) float32 array, converted straight into place (no float32 copy
-    per frame, then a second one for the concatenation)."""
+    per frame, then a second one for the concatenation). ``tails``: (k, m) blocks written ``repeat`` times
+    after each row's D columns, so the part inputs ``[shape context | features]`` are made in place too."""
     n = sum(len(p) for p in parts)
-    out = np.empty((n,) + parts[0].shape[1:], dtype=np.float32)
+    D = parts[0].shape[1]
+    m = 0 if tails is None else tails[0].shape[1]
+    out = np.empty((n, D + m * repeat), dtype=np.float32)
     row = 0
-    for p in parts:
-        np.take(_F16_TO_F32, np.asarray(p, dtype=np.float16).view(np.uint16), out=out[row:row + len(p)])
+    for i, p in enumerate(parts):
+        np.take(_F16_TO_F32, np.asarray(p, dtype=np.float16).view(np.uint16), out=out[row:row + len(p), :D])
+        for r in range(repeat if m else 0):
+            out[row:row + len(p), D + r * m:D + (r + 1) * m] = tails[i]
         row += len(p)
     return out
 
 
-def _sample_nbytes(fields, sc_dim: int) -> int:
-    """Bytes one sampled voxel costs in ``load_split``'s output."""
-    per = {"shape_context": 4 * sc_dim, "label": 1, "points": 12, "index": 4}
+def _sample_nbytes(fields, sc_dim: int, feature_dim: int = 0) -> int:
+    """Bytes one sampled voxel costs in ``load_split``'s output (``feature_dim``: columns appended to its
+    shape context, ``part_features``)."""
+    from models.descriptors.voxel_features import VoxelFeatureConfig
+
+    per = {"shape_context": 4 * (sc_dim + feature_dim), "label": 1, "points": 12, "index": 4,
+           "voxel_features": 4 * VoxelFeatureConfig().n_features}
     return sum(per[f] for f in fields if f in per) + 8  # + the frame-of-sample index
 
 
 def load_split(dataset, split: str, fields=("shape_context", "label"), max_memory=None,
                rng: np.random.Generator | None = None, voxels_per_frame: int | None = None,
-               max_frames: int | None = None, workers: int = 1, sc_rows: bool = True) -> dict:
+               max_frames: int | None = None, workers: int = 1, sc_rows: bool = True,
+               part_features=None) -> dict:
     """Stack a split into arrays, subsampling each frame's sampled voxels to fit ``max_memory``.
 
     Returns a dict: frame fields stacked to (F, ...); sample fields concatenated to (n, ...) with
@@ -415,12 +436,18 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     whatever the iteration order (each frame's choice derives from the seed, its task and frame index).
     ``max_memory``: bytes or "4GB"; ``voxels_per_frame`` caps k further; ``max_frames`` keeps an
     evenly spaced subset of frames (for benchmarks). ``workers``, ``sc_rows``: see ``iter_frames``.
+    ``part_features``: a ``VoxelFeatureConfig``: with ``shape_context`` asked for, the result holds
+    ``part_inputs`` (n, D + its dim) float32, each kept voxel's shape context with its geodesic features
+    appended as the part classifier takes them (``models.descriptors.voxel_features.part_inputs``), in
+    place of ``shape_context``; the same voxels are kept as without it when the memory budget allows.
     """
     ds = open_dataset(dataset)
     _check_split(split)
     rng = np.random.default_rng(0) if rng is None else rng
     base = int(rng.integers(0, 2**63 - 1))
     fields = tuple(fields)
+    if part_features is not None and "shape_context" in fields and "voxel_features" not in fields:
+        fields += ("voxel_features",)
     sample_fields = [f for f in fields if f in SAMPLE_FIELDS]
     frame_fields = [f for f in fields if f in FRAME_FIELDS]
     tasks = ds.tasks(split)
@@ -436,11 +463,13 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     if voxels_per_frame is not None:
         k = min(k, int(voxels_per_frame))
     budget = parse_bytes(max_memory)
+    fdim = part_features.dim if part_features is not None and "shape_context" in fields else 0
     if budget is not None and sample_fields:
         frame_bytes = F_total * 4 * 64 * len(frame_fields)  # small, rough
-        k_fit = (budget - frame_bytes) // (F_total * _sample_nbytes(sample_fields, sc_dim))
+        per_sample = _sample_nbytes(sample_fields, sc_dim, fdim)
+        k_fit = (budget - frame_bytes) // (F_total * per_sample)
         if k_fit < 1:
-            need = frame_bytes + F_total * _sample_nbytes(sample_fields, sc_dim)
+            need = frame_bytes + F_total * per_sample
             raise HullforgeError(f"max_memory (--max-memory, the share for split {split!r}): {budget} bytes "
                                  f"cannot hold even one voxel per frame for its {F_total} frames; expected at "
                                  f"least {need}")
@@ -459,7 +488,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     g_index = 0
     row = 0
     for rec in iter_frames(ds, split, fields, sample_select=select if sample_fields else None,
-                           workers=workers, sc_rows=sc_rows):
+                           workers=workers, sc_rows=sc_rows, voxel_features=part_features):
         g_index += 1
         if keep_frames is not None and (g_index - 1) not in keep_frames:
             continue
@@ -473,6 +502,9 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
         row += 1
     assert all(key in task_ids for key in keys)
     out = {f: np.stack(v) for f, v in frame_out.items()}
+    if fdim:
+        out["part_inputs"] = _to_float32(sample_out.pop("shape_context"), sample_out["voxel_features"],
+                                         part_features.repeat)
     for f, v in sample_out.items():
         out[f] = _to_float32(v) if f == "shape_context" else np.concatenate(v)
     if sample_fields:
