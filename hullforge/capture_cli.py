@@ -42,6 +42,9 @@ def _import_calib(args) -> int:
 
 
 def _plausibility(args) -> int:
+    from models.threads import one_blas_thread
+
+    one_blas_thread()
     from training.plausibility import plausibility
 
     if args.subset_size < 2:

@@ -134,6 +134,9 @@ def _workers_arg(n: int | None) -> int:
 
 
 def _pose(args) -> int:
+    from models.threads import one_blas_thread
+
+    one_blas_thread()
     import math
 
     from models.hull.camera import load_rig

@@ -175,6 +175,9 @@ def _models_unpack(args) -> int:
 
 
 def _evaluate(args) -> int:
+    from models.threads import one_blas_thread
+
+    one_blas_thread()
     import math
 
     from training.pose_eval import EvalOptions, evaluate

@@ -1,0 +1,19 @@
+"""How a pose process uses threads: one BLAS thread, parallel frames in processes.
+
+Importing this module imports no numeric library, so it can run before numpy is.
+"""
+
+from __future__ import annotations
+
+import os
+
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """Hold numpy's BLAS to one thread in this process, unless the user set it: a pose verb's matrices are
+    small (a frame's 66 x 66 normal equations), so a second BLAS thread only spins (a 90-frame sequence
+    spent 10 s of system time for the same wall time) and sequences run frames in worker processes
+    instead. Takes effect only before numpy is imported: the verbs call it first (the parser imports none)."""
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
