@@ -373,7 +373,9 @@ def _shape_context_fast(X, Y, Z, c: DescriptorConfig, want=None, chunk_pairs: in
     near a bin edge recomputed by the reference's own numpy operations (``_kernels.shape_context_counts``;
     all rows: ``_kernels.shape_context_counts_all``, each unordered pair's shared work once).
     None when a condition fails (the reference then runs)."""
-    from models.descriptors import _kernels as sc_kernels
+    from models._jit import kernels
+
+    sc_kernels = kernels("models.descriptors._kernels")
 
     n = len(X)
     if c.sc_radial > 16:
@@ -434,7 +436,9 @@ def _spill_rows(X, Y, rows, c: DescriptorConfig) -> np.ndarray:
     histogram counts in the previous row's last bin. Only an azimuth within float32 rounding of -pi can
     fall there (dx < 0, dy <= 0, |dy| < 1e-4 |dx|): ``_kernels.near_minus_pi_rows`` finds the candidates, and
     the reference's own atan2 on the candidate's whole row (as the full computation calls it) decides."""
-    from models.descriptors import _kernels as sc_kernels
+    from models._jit import kernels
+
+    sc_kernels = kernels("models.descriptors._kernels")
 
     rows = np.ascontiguousarray(rows[rows < len(X)], dtype=np.int64)
     hit = [i for i in rows[sc_kernels.near_minus_pi_rows(X, Y, rows)]

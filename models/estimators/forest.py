@@ -47,12 +47,13 @@ ROWS_PER_PASS = 64
 
 
 def _kernel():
-    """(walk, layout, fill): ``_forest_kernels.forest_accumulate`` / ``forest_layout`` / ``forest_fill`` (numba,
-    imported on first use)."""
+    """(walk, layout, fill): ``_forest_kernels.forest_accumulate`` / ``forest_layout`` / ``forest_fill`` (built
+    ahead of time, or numba's: ``models._jit.kernels``, on first use)."""
     global _KERNEL
     if _KERNEL is None:
-        from models.estimators import _forest_kernels as forest_kernels
+        from models._jit import kernels
 
+        forest_kernels = kernels("models.estimators._forest_kernels")
         _KERNEL = (forest_kernels.forest_accumulate, forest_kernels.forest_layout, forest_kernels.forest_fill)
     return _KERNEL
 

@@ -82,8 +82,9 @@ def mean_shift(points, probs, bandwidth=DEFAULT_BANDWIDTH, start=None, n_iter: i
     c = start_points(x, p) if start is None else np.array(start, dtype=np.float64, copy=True)
     floor = (h / 4.0 if eps is None else np.full(n_parts, float(eps)))[:, None]
     if not reference:
-        from models.fit import _meanshift_kernels
+        from models._jit import kernels
 
+        _meanshift_kernels = kernels("models.fit._meanshift_kernels")
         return _meanshift_kernels.mean_shift_modes(np.ascontiguousarray(x), np.ascontiguousarray(w), h,
                                                    np.ascontiguousarray(floor[:, 0]), np.ascontiguousarray(c),
                                                    int(n_iter), float(tol))

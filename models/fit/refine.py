@@ -177,9 +177,9 @@ def levenberg_marquardt(fun, jac, x0, iterations: int, lam: float = 1e-3, rtol: 
 
 @functools.cache
 def _rk():
-    from models.fit import _refine_kernels
+    from models._jit import kernels
 
-    return _refine_kernels
+    return kernels("models.fit._refine_kernels")
 
 
 def capsule_table(cylinder_radii, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -42,7 +42,6 @@ from time import perf_counter
 from types import SimpleNamespace
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from models.body.parts import JOINT_PARTS, N_PARTS, PART_INDEX, PART_TABLE, PARTS, SEGMENT_PARTS
 from models.body.rotations import align_rotation, matrix_to_rotvec, rotvec_to_matrix
@@ -347,8 +346,10 @@ class FitResult:
 
 @functools.cache
 def _kernels():
-    """The fit's compiled kernels in one namespace, imported on first use (numba's import is slow)."""
-    from models.fit import _kinematics_kernels, _lm_kernels
+    """The fit's compiled kernels in one namespace, on first use (``models._jit.kernels``)."""
+    from models._jit import kernels
+
+    _kinematics_kernels, _lm_kernels = kernels("models.fit._kinematics_kernels"), kernels("models.fit._lm_kernels")
 
     return SimpleNamespace(pose_batch=_kinematics_kernels.pose_batch, aim_bones=_kinematics_kernels.aim_bones,
                            fit_residuals=_lm_kernels.fit_residuals, lm_fit=_lm_kernels.lm_fit)
@@ -508,6 +509,8 @@ class SkeletonFitter:
 
         robust = {} if self.config.loss == "linear" else {"loss": self.config.loss, "f_scale": self.config.f_scale}
         cap = self.config.hull_max_nfev if "hull" in terms else self.config.max_nfev
+        from scipy.optimize import least_squares  # here: 0.4 s of imports a compiled fit never needs
+
         res = least_squares(fun, x0[free], jac=jac, method=self.config.method, **robust,
                             max_nfev=cap, ftol=self.config.tol, xtol=self.config.tol)
         out = base.copy()
@@ -684,6 +687,8 @@ def fit_subject_skeleton(prior: SkeletonPrior, joints, ridge: float = 0.05) -> n
         h, t = prior.skeleton(cvec)
         stack = np.concatenate([h, t])
         return skeleton_lengths(stack[H36M_REFS])
+
+    from scipy.optimize import least_squares
 
     coeffs = []
     for row in target:

@@ -219,9 +219,9 @@ def _kernels(masks):
     """The compiled carve kernels when they can take these masks (one image size), else None."""
     if len({m.shape for m in masks}) != 1:
         return None
-    from models.hull import _carve_kernels
+    from models._jit import kernels
 
-    return _carve_kernels
+    return kernels("models.hull._carve_kernels")
 
 
 def _level_states(lo_w, ext, cameras, tables):

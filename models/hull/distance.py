@@ -49,7 +49,9 @@ class HullDistance:
 
     def compiled(self, points) -> np.ndarray:
         """The same through ``_distance_kernels.hull_outside`` (what the compiled fit evaluates)."""
-        from models.hull._distance_kernels import hull_outside
+        from models._jit import kernels
+
+        hull_outside = kernels("models.hull._distance_kernels").hull_outside
 
         p = np.asarray(points, dtype=np.float64)
         occ, pts, starts, shape, geom = self.lookup()
@@ -67,7 +69,9 @@ class HullDistance:
         with an empty face neighbour), found by searching buckets of ``BUCKET_CELLS`` voxels ring by ring
         over the hull's box grown by ``MARGIN_M`` (points beyond it are searched from its rim)."""
         if self._lookup is None:
-            from models.hull._distance_kernels import hull_lookup
+            from models._jit import kernels
+
+            hull_lookup = kernels("models.hull._distance_kernels").hull_lookup
 
             h = self._hull
             self._lookup = hull_lookup(np.ascontiguousarray(h.ijk, dtype=np.int64),

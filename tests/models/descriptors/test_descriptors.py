@@ -191,6 +191,7 @@ def test_compiled_shape_context_runs_without_the_reference_and_bins_edge_pairs_e
         raise AssertionError("the reference ran")
 
     monkeypatch.setattr(sc_kernels, "shape_context_counts_all", spy)
+    monkeypatch.setenv("HULLFORGE_JIT", "1")  # the patch is on numba's module, not the build
     monkeypatch.setattr(descriptors, "_shape_context_reference", no_reference)
     fast = shape_context(pts, sample, origin, 0.61)
     assert seen and seen[0] > 0
@@ -296,6 +297,7 @@ def test_shape_context_rows_count_the_spill_of_the_next_row(monkeypatch):
     from models.descriptors import _kernels as sc_kernels
 
     monkeypatch.setattr(sc_kernels, "SC_TOL", 0.01)
+    monkeypatch.setenv("HULLFORGE_JIT", "1")  # the patch is on numba's module, not the build
     full = shape_context(pts, sample, origin, yaw)
     moved = np.intersect1d(np.flatnonzero((full != clean).any(axis=1)), rows_with - 1)
     assert len(moved) >= 10  # the forced spill moved counts into the previous rows

@@ -227,6 +227,7 @@ def test_compiled_octree_levels_equal_numpy_on_uneven_bounds(monkeypatch):
         return out
 
     monkeypatch.setattr(carve_kernels, "octree_levels", spy)
+    monkeypatch.setenv("HULLFORGE_JIT", "1")  # the patch is on numba's module, not the build
     for leaf in (0.02, 0.013):
         a, b = carve(masks, cams, bounds, leaf), carve(masks, cams, bounds, leaf, reference=True)
         assert len(a) > 1000
