@@ -3,13 +3,15 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
+AOT_RECORD := models/_aot_kernels.json
+AOT_SOURCES := $(wildcard models/*/_*kernels.py) models/_aot_build.py
 DATASET ?= default
 export PYOPENGL_PLATFORM ?= osmesa
 EXTRAS := .[blender,render,cluster,rvm,plots,dev]
 
 .PHONY: setup upgrade test test-fast lint body datasets train evaluate bench clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(AOT_RECORD)
 
 # Every version comes from constraints.txt (`make upgrade` rewrites it), so each install gets the same environment.
 # models/__init__.py holds the version (pyproject reads it): a new one reinstalls the metadata.
@@ -20,6 +22,11 @@ $(STAMP): pyproject.toml constraints.txt scripts/system_deps.sh models/__init__.
 	# pyrender pins PyOpenGL==3.1.0, whose OSMesa path is broken; 3.1.10 works, so pyrender goes in without its deps.
 	$(BIN)/pip install -q --disable-pip-version-check -c constraints.txt --no-deps 'pyrender==0.1.45'
 	touch $@
+
+# The runtime's kernels compiled ahead of time (~45 s CPU), so no process compiles or imports numba to run
+# them; rebuilt when a kernel source changes (until then `models._jit` ignores the stale build and runs numba).
+$(AOT_RECORD): $(STAMP) $(AOT_SOURCES)
+	$(BIN)/python -m models._aot_build
 
 # Re-resolve every dependency from scratch (a throwaway venv, no constraints) and rewrite constraints.txt
 # atomically; review the diff and commit it. The next `make setup` reinstalls from the new pins.
