@@ -359,8 +359,8 @@ class PoseEstimator:
         from models.estimators.compat import check_pose_models
         from models.store import artifacts
 
-        orient, ocard = artifacts.load(orientation, root=artifacts_root)
-        part, pcard = artifacts.load(parts, root=artifacts_root)
+        orient, ocard = artifacts.load(orientation, root=artifacts_root, runtime=True)
+        part, pcard = artifacts.load(parts, root=artifacts_root, runtime=True)
         check_pose_models(orient, ocard, part, pcard, root=artifacts_root)
         if not isinstance(body, BodyModel):
             if body is None:
