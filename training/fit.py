@@ -79,6 +79,14 @@ RVM_COMPONENTS = 6
 TRAIN_MEMORY_SHARE = 0.4
 DEFAULT_VOXELS_PER_FRAME = 300
 EVAL_VOXELS_PER_FRAME = 400
+#: The forest's per-voxel inputs (``models.descriptors.voxel_features.FEATURE_SETS``), chosen by the "features"
+#: key of its parameters (``hullforge train --rf-params '{"features": "shape_context+geodesic"}'``, with an
+#: optional "voxel_features" dict of ``VoxelFeatureConfig`` fields). Measured on the default set's val split
+#: with the forest below (paired rows; predicted-yaw shape contexts for the pipeline figure): shape contexts
+#: alone 77.02 % stored / 75.02 % pipeline, wrist recall 12.8 / 17.6 %; with the geodesic features appended 4
+#: times 76.99 / 75.12 %, wrists 25.6 / 25.0 %, lower arms 52.8 / 47.1 -> 59.6 / 54.7 %. The paper's inputs
+#: stay the default: the appended features need the classifier to carry their config to the runtime.
+PART_FEATURES = "shape_context"
 
 
 @contextlib.contextmanager
@@ -130,15 +138,64 @@ def rf_params_for(n_samples: int, overrides: dict | None = None) -> dict:
     return params
 
 
-def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
-              backend: str = "local", scheduler: str | None = None, n_jobs: int | None = None):
-    """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``;
-    ``n_jobs``: processes for the SVM's classes (the result does not depend on it)."""
+def part_features(params: dict | None, kind: str):
+    """(feature set name, ``VoxelFeatureConfig`` or None, the other parameters) from a parts model's
+    parameters (``PART_FEATURES``); a bad entry is a one-line error naming the field."""
+    from models.descriptors.voxel_features import BASELINE, FEATURE_SETS, VoxelFeatureConfig
+    from models.errors import HullforgeError
+
+    params = dict(params or {})
+    name = params.pop("features", PART_FEATURES)
+    given = params.pop("voxel_features", None)
+    where = f"{kind}_params (--{kind}-params)"
+    if name not in FEATURE_SETS:
+        raise HullforgeError(f"{where} field 'features': {name!r}, expected one of {list(FEATURE_SETS)}")
+    if name == BASELINE:
+        if given is not None:
+            raise HullforgeError(f"{where} field 'voxel_features': set, but 'features' is {BASELINE!r}; expected "
+                                 "it only with the geodesic features")
+        return name, None, params
+    if kind != "rf":
+        raise HullforgeError(f"{where} field 'features': {name!r}; expected {BASELINE!r} (the SVMs' calibration "
+                             "bound assumes shape-context rows)")
+    if given is not None and not isinstance(given, dict):
+        raise HullforgeError(f"{where} field 'voxel_features': expected an object of VoxelFeatureConfig fields")
+    try:
+        cfg = VoxelFeatureConfig.from_dict(given or {})
+    except (TypeError, ValueError) as exc:
+        raise HullforgeError(f"{where} field 'voxel_features': {exc}") from None
+    _check_classifier_takes_features()
+    return name, cfg, params
+
+
+def _check_classifier_takes_features() -> None:
+    """Refuse (before any data is read) a feature set the part classifier cannot carry to the runtime."""
+    import inspect
+
+    from models.errors import HullforgeError
     from models.estimators.part_classifier import PartClassifier
 
+    if "voxel_features" not in inspect.signature(PartClassifier).parameters:
+        raise HullforgeError("rf_params field 'features': the geodesic features need PartClassifier("
+                             "voxel_features=...) (models/estimators/part_classifier.py) to carry their config to "
+                             "the runtime; expected 'shape_context' until it does")
+
+
+def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
+              backend: str = "local", scheduler: str | None = None, n_jobs: int | None = None,
+              voxel_features=None):
+    """PartClassifier(kind) on shape contexts X (n, 1600) and labels y (n,); the forest on ``backend``;
+    ``n_jobs``: processes for the SVM's classes (the result does not depend on it). ``voxel_features``: the
+    ``VoxelFeatureConfig`` of the columns appended to X (``models.descriptors.voxel_features.part_inputs``)."""
+    from models.estimators.part_classifier import PartClassifier
+
+    extra = {}
+    if voxel_features is not None:
+        _check_classifier_takes_features()
+        extra["voxel_features"] = voxel_features.to_dict()
     if kind == "rf":
         clf = PartClassifier(kind="rf", rf_params=rf_params_for(len(X), params),
-                             descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1)
+                             descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1, **extra)
         with parallel_context(backend, scheduler):
             return clf.fit(X, y)
     svm_params = dict(SVM_DEFAULTS)
@@ -239,24 +296,37 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
                "models": {}, "eval": {}}
     want_parts = [m for m in models if m in ("rf", "svm")]
     want_ori = [m for m in models if m in ("rvm", "linear")]
+    feats = {}                       # parts model -> (feature set, VoxelFeatureConfig or None)
+    if "rf" in want_parts:
+        rf_set, rf_cfg, rf_params = part_features(rf_params, "rf")
+        feats["rf"] = (rf_set, rf_cfg)
+    if "svm" in want_parts:
+        svm_set, _, svm_params = part_features(svm_params, "svm")
+        feats["svm"] = (svm_set, None)
+    fcfg = feats.get("rf", (None, None))[1]
     fields = ("cylindrical", "orientation", "subject", "sequence", "frame") + \
         (("shape_context", "label") if want_parts else ())
     # Held-out data first (small: voxels capped per frame), so the train arrays are the last big allocation.
-    held = _load_held(ds, fields, budget, seed, eval_voxels_per_frame, workers, sc_rows, bool(want_parts), log)
+    held = _load_held(ds, fields, budget, seed, eval_voxels_per_frame, workers, sc_rows, bool(want_parts), log,
+                      fcfg)
     tr = _load_train(ds, fields, budget, np.random.default_rng(seed), voxels_per_frame, workers, sc_rows,
-                     bool(want_parts), held, results["dataset"], log)
+                     bool(want_parts), held, results["dataset"], log, fcfg)
     for name in models:
         t1 = time.perf_counter()
         if name == "rvm" and rvm_job is not None:
             model, fit_s = rvm_job.get()  # its own process's time; waited for only if still running
         else:
             model = _fit_one(name, tr, name in want_ori, dcfg=dcfg, seed=seed, backend=backend, scheduler=scheduler,
-                             workers=workers, rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params)
+                             workers=workers, rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params,
+                             voxel_features=feats.get(name, (None, None))[1])
             fit_s = time.perf_counter() - t1
         metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
-        ev_out = _score_held(name in want_ori, model, held, metrics)
+        own = feats.get(name, (None, None))[1]
+        ev_out = _score_held(name in want_ori, model, held, metrics, lambda d, own=own: _part_X(d, own, dcfg))
         metrics.update(_solver_metrics(name, model, tr, name in want_ori, svm_params))
         params = _model_params(name, model, tr, rf_params, svm_params)
+        if name in feats:
+            params["features"] = _feature_card(*feats[name], dcfg)
         path = art.save(model, ARTIFACT_NAMES[name], artifacts, dataset=ds_card, params=params, metrics=metrics,
                         extra={"dataset_root": str(ds.root), "manifest_sha256": ds.manifest_sha256,
                                "train_tasks": results["dataset"]["train_tasks"], "backend": backend,
@@ -270,26 +340,27 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
     return results
 
 
-def _load_held(ds, fields, budget, seed, voxels_per_frame, workers, sc_rows, parts: bool, log) -> dict:
+def _load_held(ds, fields, budget, seed, voxels_per_frame, workers, sc_rows, parts: bool, log,
+               part_features=None) -> dict:
     """val and test (those with frames), voxels capped per frame, within 15 % of the memory budget."""
     held = {}
     for split in ("val", "test"):
         if ds.n_frames(split) == 0:
             continue
         held[split] = _load(ds, split, fields, None if budget is None else budget * 0.15,
-                            np.random.default_rng([seed, 1]), voxels_per_frame, workers, sc_rows)
+                            np.random.default_rng([seed, 1]), voxels_per_frame, workers, sc_rows, part_features)
         log(f"{split}: {len(held[split]['orientation'])} frames"
             + (f", {len(held[split]['label'])} voxels" if parts else ""))
     return held
 
 
 def _load_train(ds, fields, budget, rng, voxels_per_frame, workers, sc_rows, parts: bool, held: dict,
-                about: dict, log) -> dict:
+                about: dict, log, part_features=None) -> dict:
     """The train split within its share of the budget; records its size in ``about`` (the results'
     dataset entry) and refuses a task that is also held out."""
     t0 = time.perf_counter()
     tr = _load(ds, "train", fields, None if budget is None else budget * TRAIN_MEMORY_SHARE, rng, voxels_per_frame,
-               workers, sc_rows)
+               workers, sc_rows, part_features)
     about["train_voxels_per_frame"] = tr.get("voxels_per_frame")
     about["train_voxels"] = int(len(tr["label"])) if parts else 0
     log(f"train: {len(tr['orientation'])} frames" + (f", {len(tr['label'])} voxels "
@@ -303,14 +374,35 @@ def _load_train(ds, fields, budget, rng, voxels_per_frame, workers, sc_rows, par
 
 
 def _fit_one(name: str, tr: dict, orientation: bool, *, dcfg, seed, backend, scheduler, workers, rf_params,
-             svm_params, rvm_params):
+             svm_params, rvm_params, voxel_features=None):
     if orientation:
         return fit_orientation(tr["cylindrical"], tr["orientation"], name,
                                {"rvm_params": rvm_params} if name == "rvm" and rvm_params else None,
                                descriptor_config=dcfg, groups=_sequence_groups(tr))
-    return fit_parts(tr["shape_context"], tr["label"], name, params=rf_params if name == "rf" else svm_params,
-                     descriptor_config=dcfg, random_state=seed, backend=backend if name == "rf" else "local",
-                     scheduler=scheduler, n_jobs=workers)
+    return fit_parts(_part_X(tr, voxel_features, dcfg), tr["label"], name,
+                     params=rf_params if name == "rf" else svm_params, descriptor_config=dcfg, random_state=seed,
+                     backend=backend if name == "rf" else "local", scheduler=scheduler, n_jobs=workers,
+                     voxel_features=voxel_features)
+
+
+def _part_X(d: dict, voxel_features, dcfg):
+    """A parts model's input rows from ``load_split``'s output: the part inputs when the model takes the
+    geodesic features, else the shape contexts (the first columns of the part inputs, when those were read)."""
+    if voxel_features is not None:
+        return d["part_inputs"]
+    return d["shape_context"] if "shape_context" in d else d["part_inputs"][:, :dcfg.sc_dim]
+
+
+def _feature_card(name: str, voxel_features, dcfg) -> dict:
+    """What the card says about a parts model's inputs: the set and the width of each block, in order."""
+    out = {"set": name, "widths": {"shape_context": int(dcfg.sc_dim)}}
+    if voxel_features is not None:
+        from models.descriptors.voxel_features import feature_names
+
+        out["widths"]["geodesic"] = int(voxel_features.dim)
+        out["voxel_features"] = voxel_features.to_dict()
+        out["names"] = list(feature_names(voxel_features))
+    return out
 
 
 def _sequence_groups(frames: dict) -> np.ndarray:
@@ -319,8 +411,9 @@ def _sequence_groups(frames: dict) -> np.ndarray:
     return np.array([str(q).removesuffix("_mirror") for q in frames["sequence"]])
 
 
-def _score_held(orientation: bool, model, held: dict, metrics: dict) -> dict:
-    """Score ``model`` on each held-out split into ``metrics[split]``; the per-split details for the report."""
+def _score_held(orientation: bool, model, held: dict, metrics: dict, part_X=None) -> dict:
+    """Score ``model`` on each held-out split into ``metrics[split]``; the per-split details for the report.
+    ``part_X(split data)``: a parts model's input rows (default: the shape contexts)."""
     ev_out = {}
     for split, h in held.items():
         if orientation:
@@ -331,7 +424,7 @@ def _score_held(orientation: bool, model, held: dict, metrics: dict) -> dict:
                                                                        h["sequence"])}
         else:
             t2 = time.perf_counter()
-            pred = model.predict(h["shape_context"])
+            pred = model.predict(h["shape_context"] if part_X is None else part_X(h))
             pm = ev.part_metrics(h["label"], pred)
             metrics[split] = {"accuracy": pm["accuracy"], "mean_part_accuracy": pm["mean_part_accuracy"],
                               "per_part_recall": {k: (None if v is None else round(v, 4))
@@ -389,11 +482,13 @@ def _summary(name: str, metrics: dict) -> str:
     return "no held-out split"
 
 
-def _load(ds, split, fields, budget, rng, voxels_per_frame, workers: int = 1, sc_rows: bool = True):
+def _load(ds, split, fields, budget, rng, voxels_per_frame, workers: int = 1, sc_rows: bool = True,
+          part_features=None):
     from training.reader import load_split
 
     return load_split(ds, split, fields, max_memory=None if budget is None else int(budget), rng=rng,
-                      voxels_per_frame=voxels_per_frame, workers=workers, sc_rows=sc_rows)
+                      voxels_per_frame=voxels_per_frame, workers=workers, sc_rows=sc_rows,
+                      part_features=part_features)
 
 
 def default_report_dir(dataset_name: str) -> Path:
