@@ -48,6 +48,8 @@ from models.store.files import write_bytes_atomic, write_json_atomic
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
+#: ``PoseEstimator.subject_source`` values a progress record may restore.
+SUBJECT_SOURCES = ("joints", "silhouettes", "given")
 TIMING_NAMES = ("read",) + STAGES + ("total",)
 #: Per-frame arrays of ``pose.npz`` (leading axis: frames), with ``frames`` the frame numbers.
 ARRAYS = ("frames", "joints", "joints_before", "part_centres", "part_confidence", "orientation", "root",
@@ -249,6 +251,9 @@ def _read_progress(out: Path, seq: MaskSequence, est: PoseEstimator, chunk: int,
     elif prog.get("subject_coeffs") is not None and not fixed:
         subject = np.asarray(prog["subject_coeffs"], dtype=np.float64)
         est.set_subject(subject)
+        source = prog.get("subject_source")
+        if source in SUBJECT_SOURCES:           # where the run's body came from, not "given" by the record
+            est.subject_source = source
     digests = {k: v for k, v in digests.items() if k in done}
     if done:
         log.info("%s: resuming, %d of %d chunks done", out, len(done), -(-len(seq) // chunk))
@@ -306,7 +311,7 @@ class _Run:
                     "version": FORMAT_VERSION, "input": self.fp, "chunks_done": sorted(self.done),
                     "chunk_digests": {str(c): self.digests[c] for c in sorted(self.done)},
                     "subject_coeffs": None if self.subject is None or self.fixed
-                    else np.asarray(self.subject).tolist()})
+                    else np.asarray(self.subject).tolist(), "subject_source": self.est.subject_source})
 
     def release(self, coeffs) -> None:
         """The warm-up frames fitted again on the subject skeleton ``coeffs``, and finalized."""

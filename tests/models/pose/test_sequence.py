@@ -260,13 +260,13 @@ def test_a_damaged_chunk_is_named(body_model, rendered, tmp_path):
         _run(body_model, rendered, tmp_path / "out", chunk=4, frames=(100, 103, 1))
 
 
-def _same_outputs(a_out, b_out, frames=True):
+def _same_outputs(a_out, b_out):
     a, b = np.load(a_out / "pose.npz"), np.load(b_out / "pose.npz")
     assert a.files == b.files
     for k in a.files:
         if k != "timings":
             assert np.array_equal(a[k], b[k]), k
-    for fa in sorted((a_out / "frames").glob("frame_*.json")) if frames else ():
+    for fa in sorted((a_out / "frames").glob("frame_*.json")):
         ra, rb = json.loads(fa.read_text()), json.loads((b_out / "frames" / fa.name).read_text())
         ra.pop("timings_s"), rb.pop("timings_s")
         assert ra == rb, fa.name
@@ -292,4 +292,4 @@ def test_an_interrupted_run_with_workers_resumes_to_the_same_result(body_model, 
         _run(body_model, rendered, tmp_path / "cut", chunk=3, on_frame=stop_at_7, workers=2)
     res = _run(body_model, rendered, tmp_path / "cut", chunk=3, workers=2)
     assert res.summary["frames_run_now"] == 3 and res.summary["workers"] == 2
-    _same_outputs(tmp_path / "full", tmp_path / "cut", frames=False)    # a resumed run's body source is "given"
+    _same_outputs(tmp_path / "full", tmp_path / "cut")
