@@ -290,7 +290,7 @@ class OrientationModel:
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless the rebuilt scaler, PCA and
         regressor chain fits together as ``predict`` uses it (run by ``models.store.serialize`` on load)."""
-        from models.store.checks import brief, expect_array, expect_int, expect_type
+        from models.store.checks import brief, class_label, expect_array, expect_int, expect_type
 
         types = self._types()
         kinds = {"rvm": types["rvm"], "linear": types["linear"]}
@@ -308,8 +308,8 @@ class OrientationModel:
             raise ValueError(f"pca_.n_features_in_: {pca.n_features_in_}, expected {2 * n_angles} (sin, cos per angle)")
         reg = self.regressor_
         if not isinstance(reg, kinds[self.kind]):
-            raise ValueError(f"regressor_: kind {self.kind!r} holds a {kinds[self.kind].__name__}, got a "
-                             f"{type(reg).__name__}")
+            raise ValueError(f"regressor_: kind {self.kind!r} holds a {class_label(kinds[self.kind])}, got a "
+                             f"{class_label(type(reg))}")
         if reg.n_features_in_ != d:
             raise ValueError(f"regressor_.n_features_in_: {reg.n_features_in_}, expected {d}")
         outputs = (len(reg.y_mean_) if isinstance(reg, RVRModel) else
@@ -433,7 +433,7 @@ class PartModel:
     def _check_loaded(self) -> None:
         """Raise ValueError (message starting with the attribute) unless this rebuilt classifier is one
         ``predict_proba`` and the pose runtime use as trained: see ``models.estimators.part_classifier``."""
-        from models.store.checks import brief, expect_array, expect_int, expect_type
+        from models.store.checks import brief, class_label, expect_array, expect_int, expect_type
 
         types = self._types()
         kinds = {"rf": "RandomForestClassifier", "svm": "OneVsRestCalibratedSVM"}
@@ -459,7 +459,8 @@ class PartModel:
             raise ValueError(f"part_names_: expected the {N_PARTS} names of models.body.parts.PARTS")
         est = self.estimator_
         if not isinstance(est, types[self.kind]):
-            raise ValueError(f"estimator_: kind {self.kind!r} holds a {kinds[self.kind]}, got a {type(est).__name__}")
+            raise ValueError(f"estimator_: kind {self.kind!r} holds a {kinds[self.kind]}, got a "
+                             f"{class_label(type(est))}")
         if expect_int(est.n_features_in_, "estimator_.n_features_in_", 1) != width:
             raise ValueError(f"estimator_.n_features_in_: {est.n_features_in_}, the input width is {width}")
         cls = expect_array(est.classes_, "estimator_.classes_", (None,), "iu")

@@ -13,7 +13,8 @@ import numpy as np
 from models.errors import HullforgeError
 
 __all__ = ["SKLEARN_CHECKS", "SerializationError", "brief", "check_decision_tree", "check_forest", "check_pca",
-           "check_ridge", "check_scaler", "check_tree", "expect_array", "expect_float", "expect_int", "expect_type"]
+           "check_ridge", "check_scaler", "check_tree", "class_label", "expect_array", "expect_float", "expect_int",
+           "expect_type"]
 
 
 class SerializationError(HullforgeError):
@@ -109,12 +110,20 @@ def brief(value) -> str:
     return f"a {type(value).__name__}"
 
 
+def class_label(cls: type) -> str:
+    """The short name of ``cls`` in an error line: a predict-only class (``serialize.RUNTIME``) goes by the class
+    a model file names, so a refusal reads the same however the file was loaded."""
+    from models.store.serialize import stored_class
+
+    return stored_class(cls).rpartition(".")[2]
+
+
 def expect_type(value, field: str, cls: type | tuple[type, ...]):
     """``value`` if it is an instance of ``cls``; else ValueError naming ``field``."""
     if not isinstance(value, cls):
-        names = " or ".join("None" if c is type(None) else f"a {c.__name__}"
+        names = " or ".join("None" if c is type(None) else f"a {class_label(c)}"
                             for c in (cls if isinstance(cls, tuple) else (cls,)))
-        raise ValueError(f"{field}: expected {names}, got {type(value).__name__}"
+        raise ValueError(f"{field}: expected {names}, got {class_label(type(value))}"
                          + (f" {brief(value)}" if isinstance(value, int | float | str | list | tuple | dict) else ""))
     return value
 

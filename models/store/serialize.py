@@ -61,7 +61,7 @@ import numpy as np
 from models.store.checks import SKLEARN_CHECKS, SerializationError, check_tree, expect_int
 
 __all__ = ["FORMAT", "FORMATS", "MOVED", "RUNTIME", "TRUSTED", "SerializationError", "TreeTable", "round_down_f32",
-           "current_name", "stored_name", "dump", "load", "encode", "decode", "compact_tree"]
+           "current_name", "stored_class", "stored_name", "dump", "load", "encode", "decode", "compact_tree"]
 
 #: The only classes a model file may name (public import paths). Everything else is refused on save
 #: and on load.
@@ -135,12 +135,16 @@ def current_name(name: str) -> str:
     return MOVED.get(name, name)
 
 
-def stored_name(obj: Any) -> str:
-    """The trusted dotted class a model file names for ``obj``: its own class, or for a predict-only object
-    (``RUNTIME``) the class it was rebuilt from."""
-    cls = type(obj)
+def stored_class(cls: type) -> str:
+    """The dotted class a model file names for instances of ``cls``: ``cls`` itself, or for a predict-only
+    class (``RUNTIME``) the class it rebuilds."""
     name = f"{cls.__module__}.{cls.__qualname__}"
     return _STORED_AS.get(name, name)
+
+
+def stored_name(obj: Any) -> str:
+    """``stored_class`` of ``obj``'s class: what its card's ``model_class`` says."""
+    return stored_class(type(obj))
 
 
 def _resolve(name: str, runtime: bool = False) -> type:
@@ -687,12 +691,12 @@ def _rebuild(name: str, cls: type, state: dict, r: _Reader, at: str):
         except (TypeError, ValueError) as exc:
             _fail(r, f"{at}: {exc}")
     private = _PRIVATE.get(name, set())       # ``name``: the stored class, ``cls`` what it is rebuilt as
+    label = name.rpartition(".")[2]
     for key in state:
         if key.startswith("_") and key not in private:
-            _fail(r, f"{at}.{key}: private attribute of {cls.__name__} that is built at run time, never read from "
-                     "a file")
+            _fail(r, f"{at}.{key}: private attribute of {label} that is built at run time, never read from a file")
         if hasattr(cls, key):
-            _fail(r, f"{at}.{key}: would shadow {cls.__name__}.{key}")
+            _fail(r, f"{at}.{key}: would shadow {label}.{key}")
     params = cls._get_param_names() if hasattr(cls, "_get_param_names") else ()
     missing = [k for k in params if k not in state]      # scikit-learn reads every one (tags, repr, get_params)
     if missing:
@@ -764,7 +768,7 @@ def decode(node: Any, r: _Reader, at: str = "") -> Any:
             cls = _resolve(name, r.runtime)
         except (SerializationError, TypeError) as exc:
             _fail(r, f"{at or 'root'}: {exc}")
-        here = at or cls.__name__
+        here = at or name.rpartition(".")[2]          # the stored class, however it is rebuilt
         state = decode(node.get("state"), r, here)
         if not isinstance(state, dict):
             _fail(r, f"{here}: {node['$object']}: state is not a dict")

@@ -1,5 +1,6 @@
 """models.estimators.compat: a model loaded for the wrong role, or for other descriptors than the runtime
-feeds, is one error line naming its card and the field."""
+feeds, is one error line naming its card and the field; the predict-only models the runtime loads
+(``runtime=True``) count as the classes their files name."""
 
 from __future__ import annotations
 
@@ -32,13 +33,16 @@ def saved(tmp_path_factory):
     artifacts.save(_orientation(), "my_orient", root)
     artifacts.save(_orientation(width=200, bins=4), "my_narrow_orient", root)
     load = {n: artifacts.load(n, root=root) for n in ("my_parts", "my_orient", "my_narrow_orient")}
-    return root, load
+    light = {n: artifacts.load(n, root=root, runtime=True) for n in load}
+    return root, load, light
 
 
 def test_a_genuine_pair_gives_the_runtime_descriptor_config(saved):
-    root, m = saved
+    root, m, light = saved
     cfg = check_pose_models(*m["my_orient"], *m["my_parts"], root=root)
     assert (cfg.cyl_dim, cfg.sc_dim) == (400, 1600)
+    assert type(light["my_parts"][0]).__name__ == "PartModel"
+    assert check_pose_models(*light["my_orient"], *light["my_parts"], root=root) == cfg
 
 
 @pytest.mark.parametrize("orient, parts, card, expected", [
@@ -51,8 +55,9 @@ def test_a_genuine_pair_gives_the_runtime_descriptor_config(saved):
     ("my_narrow_orient", "my_parts", "my_narrow_orient", "field 'n_features_in_' is 200, the runtime's cylindrical "
      "descriptors have 400 values (descriptor config of 'my_parts' 'v0001'); the orientation model was trained"),
 ])
-def test_a_model_in_the_wrong_role_or_width_is_refused_naming_its_card(saved, orient, parts, card, expected):
-    root, m = saved
+@pytest.mark.parametrize("runtime", [False, True])
+def test_a_model_in_the_wrong_role_or_width_is_refused_naming_its_card(saved, orient, parts, card, expected, runtime):
+    root, m = saved[0], saved[2 if runtime else 1]
     with pytest.raises(ModelCompatError) as err:
         check_pose_models(*m[orient], *m[parts], root=root)
     msg = str(err.value)
@@ -63,7 +68,7 @@ def test_a_model_in_the_wrong_role_or_width_is_refused_naming_its_card(saved, or
 def test_parts_width_other_than_its_descriptor_config_is_refused(saved):
     """The runtime feeds the classifier its config's shape-context width; a classifier that claims another
     (built in memory: a loaded one is refused earlier, by its own check) is named."""
-    root, m = saved
+    root, m, _ = saved
     parts, pcard = m["my_parts"]
     parts.descriptor_config = DescriptorConfig(sc_radial=5)                # 800 wide, the model takes 1600
     try:

@@ -195,6 +195,19 @@ def test_library_version_mismatch_warns(tmp_path):
     assert model == [1, 2]
 
 
+def test_recorded_library_versions_are_the_packages_own():
+    """Read from the distributions' metadata (a load imports no scikit-learn for them): the same strings as each
+    package's ``__version__``, so cards written before still compare equal."""
+    import joblib
+    import scipy
+    import sklearn
+
+    got = artifacts.library_versions()
+    assert {k: got[k] for k in ("numpy", "scipy", "sklearn", "joblib")} == {
+        "numpy": np.__version__, "scipy": scipy.__version__, "sklearn": sklearn.__version__,
+        "joblib": joblib.__version__}
+
+
 def test_list_and_env_root(tmp_path, monkeypatch):
     monkeypatch.setenv(artifacts.ENV_ROOT, str(tmp_path / "env_root"))
     save("a", "alpha")

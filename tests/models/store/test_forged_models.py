@@ -3,7 +3,9 @@ do that): each is refused at load with one line naming the file and the field, b
 Forests are forged in both tree encodings a model file may hold: the full node table (``hullforge-npz/1``) and
 the compact one ``dump`` writes. Hypothesis mutates the stored arrays of either and the state JSON: every
 mutant is refused, or loads into a model whose compiled forest walk equals scikit-learn's own and whose
-probabilities are proper."""
+probabilities are proper. Each file is loaded both ways (scikit-learn objects, and the predict-only ones the
+pose runtime loads): a refusal is the same line, and a mutant that loads as the one loads as the other and
+predicts the same."""
 
 from __future__ import annotations
 
@@ -233,12 +235,16 @@ MODEL_CASES = [
 
 
 def _refused(root, name, field):
+    """The one-line refusal of both loads (scikit-learn objects, predict-only ones): the same line."""
     vdir = root / name / "v0001"
     with pytest.raises(artifacts.ArtifactFormatError) as err:
         artifacts.load(name, root=root)
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith(str(vdir)), msg
     assert re.search(field, msg), msg
+    with pytest.raises(artifacts.ArtifactFormatError) as err:
+        artifacts.load(name, root=root, runtime=True)
+    assert str(err.value) == msg
     return msg
 
 
@@ -443,11 +449,17 @@ def _check_mutant(vdir, state, arrays, X):
     _write(path, state, arrays)
     card = json.loads((vdir / "card.json").read_text())
     write_json_atomic(vdir / "card.json", {**card, "sha256": sha256_file(path)})
+    light = _load_predict_only("parts_rf", vdir)
     try:
         model, _ = artifacts.load("parts_rf", root=vdir.parent.parent)
     except artifacts.ArtifactFormatError as exc:
         assert "\n" not in str(exc) and str(exc).startswith(str(vdir)), str(exc)
         event("refused")
+        if light is not None:            # what only scikit-learn reads (a parameter, a method's name) was forged
+            event("refused, predict-only loaded")
+            p = light.predict_proba(X)
+            assert p.shape == (len(X), N_PARTS) and np.isfinite(p).all()
+            np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=0, atol=1e-12)
         return False
     event("loaded")
     p = model.predict_proba(X)
@@ -456,7 +468,18 @@ def _check_mutant(vdir, state, arrays, X):
     sk = model.estimator_.predict_proba(X)                  # scikit-learn's own walk over the same trees
     cls = np.asarray(model.estimator_.classes_).astype(np.int64)
     np.testing.assert_array_equal(p[:, cls], sk / sk.sum(axis=1, keepdims=True))
+    assert light is not None, "loaded as scikit-learn objects, refused as predict-only ones"
+    np.testing.assert_array_equal(light.predict_proba(X), p)
     return True
+
+
+def _load_predict_only(name, vdir):
+    """The predict-only model of a mutant, or None when that load refuses it (one line naming the file)."""
+    try:
+        return artifacts.load(name, root=vdir.parent.parent, runtime=True)[0]
+    except artifacts.ArtifactFormatError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith(str(vdir)), str(exc)
+        return None
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -564,6 +587,7 @@ def test_svm_and_orientation_mutations_are_refused_or_predict_finite_numbers(bas
     _write(path, state, arrays)
     card = json.loads((vdir / "card.json").read_text())
     write_json_atomic(vdir / "card.json", {**card, "sha256": sha256_file(path)})
+    light = _load_predict_only(name, vdir)
     try:
         model, _ = artifacts.load(name, root=vdir.parent.parent)
     except artifacts.ArtifactFormatError as exc:
@@ -571,13 +595,17 @@ def test_svm_and_orientation_mutations_are_refused_or_predict_finite_numbers(bas
         event("refused")
         return
     event("loaded")
+    assert light is not None, "loaded as scikit-learn objects, refused as predict-only ones"
     if name == "parts_svm":
         p = model.predict_proba(base[1])
         assert p.shape == (len(base[1]), N_PARTS) and np.isfinite(p).all()
         np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(light.predict_proba(base[1]), p)
     else:
-        a = model.predict(np.random.default_rng(1).random((5, 400)))
+        C = np.random.default_rng(1).random((5, 400))
+        a = model.predict(C)
         assert a.shape == (5, 3) and np.isfinite(a).all()
+        np.testing.assert_array_equal(light.predict(C), a)
 
 
 @pytest.mark.slow
