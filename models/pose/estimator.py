@@ -263,9 +263,8 @@ class PoseResult:
     least-squares cost, half the sum of squared residuals in metres, the masks' and the priors').
     timings: seconds per stage (``STAGES``). body: the body the joints were estimated on
     (``PoseEstimator.subject_body``: stature, bone lengths, source). track_input: (skeleton fit, part
-    centres, weights, prepared masks) of a refined frame when the estimator keeps them
-    (``PoseEstimator.keep_track_input``), so its tracked solve can run later in another process
-    (:meth:`PoseEstimator.track`); not part of ``to_dict``.
+    centres, weights, prepared masks) of a frame not yet completed (``PoseEstimator.deferred``), what
+    :meth:`PoseEstimator.complete` needs; None once completed; not part of ``to_dict``.
     """
 
     hull: VoxelGrid
@@ -328,7 +327,7 @@ class PoseEstimator:
                  subject_coeffs: np.ndarray | None = None, seed: int = 0, cards: dict[str, dict] | None = None,
                  warm_start: bool = False, reference: bool = False):
         self.warm_start = warm_start
-        self.keep_track_input = False     # PoseResult.track_input (a sequence's worker processes set it)
+        self.deferred = False     # estimate_hull stops before :meth:`complete` (a sequence's worker processes)
         self.reference = reference
         self.orientation_model = orientation_model
         self.part_model = part_model
@@ -422,6 +421,12 @@ class PoseEstimator:
         """Track from these refined params (N_PARAMS,) at the next frame (``settings.track``), e.g. the last
         frame of a resumed run; None: the next frame starts a new track."""
         self._track = None if params is None else np.asarray(params, dtype=np.float64).copy()
+
+    def warm_up_left(self) -> int:
+        """Frames still to estimate before the subject's body is (0 when known or fixed)."""
+        if self._fixed_coeffs is not None or self.subject_coeffs is not None:
+            return 0
+        return max(1, self.settings.subject_frames - len(self._collected))
 
     def _update_subject(self, joints_before: np.ndarray) -> None:
         if self._fixed_coeffs is not None or self.subject_coeffs is not None:
@@ -560,47 +565,45 @@ class PoseEstimator:
 
             masks, cams = views
             prepared = prepare_views(masks, cams, self._refine_config())     # for the refinement and the shape
-            final = self.refine(fit, centres, weights, masks, cams, fitter=fitter,
-                                previous=self._track if s.track else None, prepared=prepared)
+            refiner = self._refiner_for(fitter)
+            p, cost = refiner.solve(fit, centres, weights, prepared)          # the frame's own solve
+            final = refiner.result(fit, p, cost, fit.seconds + perf_counter() - t0)
         t["refine"] = perf_counter() - t0
+        res = PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
+                         joints_fit=fit.joints, refined=final is not fit, track_input=(fit, centres, weights, prepared))
+        return res if self.deferred else self.complete(res)
+
+    def complete(self, res: PoseResult) -> PoseResult:
+        """The stages of a frame that depend on the frames before it, after its own estimate ``res``
+        (``estimate_hull`` runs them at once; with ``deferred`` set it stops before them, so a sequence's
+        worker processes estimate frames and one process completes them in order): the tracked solve from
+        the previous frame's refined pose (``Refiner.track``), the shape stage while the subject's body is
+        unknown, and the subject's update. Sets the track for the next frame."""
+        s = self.settings
+        t = dict(res.timings)
+        fit, centres, weights, prepared = res.track_input or (None, None, None, None)
+        final = res.fit
+        t0 = perf_counter()
+        if res.refined and s.track and self._track is not None:
+            refiner = self._refiner_for(self._fitter)
+            p, cost = refiner.track(fit, centres, weights, prepared, self._track, final.params, final.stage_costs[-1])
+            final = refiner.result(fit, p, cost, final.seconds + perf_counter() - t0)
+        t["refine"] = t.get("refine", 0.0) + perf_counter() - t0
         t0 = perf_counter()
         body = None
-        if final is not fit and s.subject_shape and self.subject_coeffs is None and prepared is not None:
-            shaped, coeffs, refused = self._frame_shape(final, centres, weights, prepared, before, hull)
+        if res.refined and s.subject_shape and self.subject_coeffs is None and prepared is not None:
+            shaped, coeffs, refused = self._frame_shape(final, centres, weights, prepared, res.joints_before,
+                                                        res.hull)
             if coeffs is not None:
                 final, body = shaped, {**self._body_summary(coeffs), "source": "this frame's silhouettes"}
             else:
                 body = {**self.subject_body(), "shape_fit_refused": refused}
         t["shape"] = perf_counter() - t0
-        self._track = final.params.copy() if final is not fit else None
-        self._update_subject(before)
-        t["total"] = sum(t[k] for k in STAGES)
-        kept = (fit, centres, weights, prepared) if self.keep_track_input and final is not fit else None
-        return PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
-                          joints_fit=fit.joints, refined=final is not fit, body=body or self.subject_body(),
-                          track_input=kept)
-
-    def track(self, res: PoseResult) -> PoseResult:
-        """``res`` (a frame estimated without its track, by an estimator with ``keep_track_input``: another
-        process) with the tracked solve from this estimator's previous frame run now, as ``estimate_hull``
-        runs it (``models.fit.refine.Refiner.track``): the same result as posing the frame here. Sets the
-        track for the next frame. The subject's body must be the one ``res`` was estimated on."""
-        if not res.refined or res.track_input is None or res.fit is None:
-            self._track = None
-            return replace(res, body=self.subject_body(), track_input=None)
-        fit, centres, weights, views = res.track_input
-        final = res.fit
-        t = dict(res.timings)
-        if self.settings.track and self._track is not None:
-            t0 = perf_counter()
-            refiner = self._refiner_for(self._fitter)
-            p, cost = refiner.track(fit, centres, weights, views, self._track, final.params, final.stage_costs[-1])
-            dt = perf_counter() - t0
-            final = refiner.result(fit, p, cost, final.seconds + dt)
-            t["refine"] = t.get("refine", 0.0) + dt
-            t["total"] = sum(t.get(k, 0.0) for k in STAGES)
-        self._track = final.params.copy()
-        return replace(res, joints=final.joints, fit=final, timings=t, body=self.subject_body(), track_input=None)
+        self._track = final.params.copy() if res.refined else None
+        self._update_subject(res.joints_before)
+        t["total"] = sum(t.get(k, 0.0) for k in STAGES)
+        return replace(res, joints=final.joints, fit=final, timings=t, body=body or self.subject_body(),
+                       track_input=None)
 
     def _frame_shape(self, fit: FitResult, centres, weights, views, joints_before, hull):
         """(the pose re-fitted together with this frame's own shape coefficients, the coefficients, None):

@@ -10,12 +10,13 @@ Each frame's voxel sample is drawn from its own generator ``(seed, frame number)
 does not depend on which frames ran before it in this process: a resumed run writes the same bytes as
 an uninterrupted one.
 
-Workers (``workers``): the orientation pre-pass and, once the subject's body is known, each frame up to
-and including its own refinement run in forked worker processes (they share the loaded models); the
-tracked solve, which needs the frame before, runs in this process in frame order
-(``PoseEstimator.track``). The warm-up runs here: each frame's shape fit starts from the frames before.
-The results are the same as with no workers (only the timings differ): every process holds BLAS to one
-thread, since on a frame's small matrices a second thread only spins.
+Workers (``workers``): the orientation pre-pass, each frame up to and including its own refinement, and
+the warm-up frames' refits on the subject's body run in forked worker processes (they share the loaded
+models). What depends on the frames before (the tracked solve, the warm-up's shape fits, the subject's
+estimate: ``PoseEstimator.complete``) runs in this process in frame order; frames after the warm-up are
+handed out once the subject's body is known. The results are the same as with no workers (only the
+timings differ): every process holds BLAS to one thread, since on a frame's small matrices a second
+thread only spins.
 
 Output folder (every file written atomically):
 - ``frames/frame_<n>.json``: the per-frame JSON of ``hullforge pose`` (plus frame number and inputs);
@@ -265,6 +266,7 @@ class _Run:
 
     def __init__(self, est: PoseEstimator, seq: MaskSequence, out: Path, chunk: int, fp: dict, on_frame):
         self.est, self.seq, self.out, self.chunk, self.fp, self.on_frame = est, seq, out, chunk, fp, on_frame
+        self.pool = None            # a _Pool whose workers refit the warm-up, when the run has one
         self.fixed = est.subject_coeffs is not None
         self.done, self.digests, self.subject = _read_progress(out, seq, est, chunk, fp)
         n_chunks = -(-len(seq) // chunk)
@@ -318,9 +320,12 @@ class _Run:
         est = self.est
         fitter = est.fitter_for(coeffs)
         last = None
-        for i, res, masks in self.buffer:
-            views = None if masks is None else (masks, self.seq.cameras)
-            last = _refit(est, fitter, res, views)
+        if self.pool is not None and self.pool.pool is not None:
+            refits = self.pool.ordered(_worker_refit, [(np.asarray(coeffs, dtype=np.float64), r, m)
+                                                       for _, r, m in self.buffer])
+        else:
+            refits = (_refit(est, fitter, r, None if m is None else (m, self.seq.cameras)) for _, r, m in self.buffer)
+        for (i, _, masks), last in zip(self.buffer, refits, strict=True):
             if self.in_todo(i):
                 self.finalize(i, last, masks if self.on_frame is not None else None, True)
         if last is not None:        # the next frame tracks from what the output holds (a resumed run does too)
@@ -384,7 +389,7 @@ def _worker_start() -> None:
 
     threadpool_limits(1)
     est = _WORKER[0]
-    est.keep_track_input = True
+    est.deferred = True
 
 
 def _worker_orientation(i: int, keep: bool):
@@ -392,14 +397,26 @@ def _worker_orientation(i: int, keep: bool):
     return _orientation(est, seq, i, keep)
 
 
-def _worker_frame(i: int, subject, carved, orientation, want_masks: bool):
-    """Frame ``i`` on the subject's body, up to its own refinement (the track is this process's caller's)."""
-    est, seq, seed = _WORKER
-    if est.subject_coeffs is None or not np.array_equal(est.subject_coeffs, subject):
+def _use_subject(est: PoseEstimator, subject) -> None:
+    if (est.subject_coeffs is None) != (subject is None) or (
+            subject is not None and not np.array_equal(est.subject_coeffs, subject)):
         est.set_subject(subject)
-    est.set_track(None)
+
+
+def _worker_frame(i: int, subject, carved, orientation, want_masks: bool):
+    """Frame ``i`` on the body ``subject`` (None: the mean, the warm-up), up to what depends on the frames
+    before it (``PoseEstimator.complete``, which the caller runs in frame order)."""
+    est, seq, seed = _WORKER
+    _use_subject(est, subject)
     res, masks = _pose_frame(est, seq, i, seed, carved, orientation)
     return res, (masks if want_masks else None)
+
+
+def _worker_refit(subject, res, masks):
+    """A warm-up frame fitted again on the subject's body (``_refit``)."""
+    est, seq, _ = _WORKER
+    _use_subject(est, subject)
+    return _refit(est, est.fitter_for(subject), res, None if masks is None else (masks, seq.cameras))
 
 
 class _Pool:
@@ -502,6 +519,8 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
     t_wall = perf_counter()
     carved: dict = {}                       # the pre-pass's hulls, carved once
     pool = _Pool(est, seq, seed, workers) if workers > 1 and run.todo else None
+    pooled = pool is not None and pool.pool is not None
+    run.pool = pool
     n_run = 0
     n_done = sum(len(_chunk_range(k, chunk, len(seq))) for k in run.done)
     bar = None
@@ -514,19 +533,22 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
             return orientations[n] if orientations is not None else turned.get(n)
 
         bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
-        stream = None
+        stream, streamed = None, 0              # need[:streamed] were handed to the workers
         for k, i in enumerate(need):
-            if stream is None and pool is not None and pool.pool is not None and est.subject_coeffs is not None:
-                subject = np.asarray(est.subject_coeffs, dtype=np.float64)      # the rest go to the workers
+            if pooled and k == streamed:
+                # the warm-up's frames on the mean body, then (once the subject's body is known) the rest on it
+                subject = None if est.subject_coeffs is None else np.asarray(est.subject_coeffs, dtype=np.float64)
+                streamed = len(need) if subject is not None else k + est.warm_up_left()
                 stream = pool.ordered(_worker_frame, [(j, subject, carved.pop(j, None), orientation(seq.frames[j]),
-                                                       on_frame is not None) for j in need[k:]])
+                                                       on_frame is not None or subject is None)
+                                                      for j in need[k:streamed]])
             if i != computed + 1:
                 est.set_track(_stored_params(out, run, i - 1, chunk))
             computed = i
             n = seq.frames[i]
-            if stream is not None:
+            if pooled:
                 res, masks = next(stream)
-                res = est.track(res)
+                res = est.complete(res)         # in frame order: the track, the shape stage, the subject
             else:
                 res, masks = _pose_frame(est, seq, i, seed, carved.pop(i, None), orientation(n))
             n_run += 1
