@@ -17,6 +17,9 @@ keeps the problem several times cheaper per pass (and, measured, it needs fewer 
 
 Absent classes: with ``classes=`` (e.g. all 31 part labels) a class with no training sample gets no
 SVM; its ``predict_proba`` column is exactly 0 and it is never predicted.
+
+The prediction is ``models.estimators.predictors.CalibratedSVMModel`` (no scikit-learn: what the pose runtime
+loads); ``OneVsRestCalibratedSVM`` subclasses it with the fitting and scikit-learn's input checks.
 """
 
 from __future__ import annotations

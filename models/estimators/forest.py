@@ -15,7 +15,7 @@ promoted to float64, NaN following ``missing_go_to_left``), adds the trees' leaf
 divides by the number of trees, exactly as ``RandomForestClassifier.predict_proba`` does with
 ``n_jobs=1``; with more jobs scikit-learn adds trees in completion order, so it differs from itself (and
 from this) in the last bit. numba is imported on first use; a forest whose leaves are not counts uses
-scikit-learn's own walk.
+its own walk (scikit-learn's, or ``models.estimators.predictors.ForestModel``'s numpy one).
 
 Safety: ``from_sklearn`` refuses a forest whose walk would differ from scikit-learn's or leave the
 table (children, features, ``missing_go_to_left``, thresholds, leaf weights and values are checked),
@@ -60,7 +60,7 @@ def _kernel():
 
 class LeafValuesNotCounts(ValueError):
     """A leaf's class fractions are not integer counts over the leaf weight (e.g. a forest grown with
-    ``class_weight``): its values cannot be stored exactly as integers; use scikit-learn's own walk."""
+    ``class_weight``): its values cannot be stored exactly as integers; use the forest's own walk."""
 
 
 def _bits(n: int) -> int:
@@ -95,9 +95,9 @@ class FlatForest:
 
     @classmethod
     def from_sklearn(cls, forest) -> FlatForest:
-        """From a fitted ``RandomForestClassifier`` (one output). A forest loaded from a model file of
-        compact trees is laid out from those arrays (``serialize.compact_tree``), the same table slot for
-        slot without the per-leaf class fractions of every tree."""
+        """From a fitted ``RandomForestClassifier`` or its predict-only ``ForestModel`` (one output). A forest
+        loaded from a model file of compact trees is laid out from those arrays (``serialize.compact_tree``),
+        the same table slot for slot without the per-leaf class fractions of every tree."""
         if getattr(forest, "n_outputs_", 1) != 1:
             raise ValueError("FlatForest: only single-output forests")
         n_classes = int(forest.n_classes_)

@@ -4,7 +4,9 @@ Angles wrap, so they are not regressed directly: each angle becomes (sin, cos), 
 reduced to 3 by PCA (fitted on the training targets, as in the paper), a regressor maps the
 standardised 400-d descriptor to those 3 coefficients, and a prediction goes back through the inverse
 PCA and ``atan2`` per sin/cos pair. Everything inference needs (scaler, PCA, regressor) is fitted inside
-this one estimator, so an artifact of it is self-contained.
+this one estimator, so an artifact of it is self-contained. The prediction is
+``models.estimators.predictors.OrientationModel`` (no scikit-learn: what the pose runtime loads), which
+``OrientationRegressor`` subclasses with the fitting.
 
 Turning is a roll: the cylindrical descriptor's angular bins are the last axis of its
 (axial, radial, angular) layout, so a person turned by k bin widths about the vertical axis gives the

@@ -8,7 +8,9 @@ downstream code can index parts by number without looking at ``classes_``.
 
 The forest's probabilities come from ``models.estimators.forest.FlatForest`` (all trees as flat arrays, one compiled
 walk), which equals scikit-learn's ``predict_proba`` and is several times faster on one frame; it is
-built from the fitted trees on first use and is not part of the saved state.
+built from the fitted trees on first use and is not part of the saved state. The prediction and the load
+checks are ``models.estimators.predictors.PartModel`` (no scikit-learn: what the pose runtime loads), which
+``PartClassifier`` subclasses with the fitting.
 
 A loaded classifier is checked against what ``predict_proba`` does with it (``_check_loaded``, run by
 ``models.store.serialize``): the runtime describes voxels with ``descriptor_config``, so that config's

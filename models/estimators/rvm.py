@@ -15,7 +15,9 @@ Why our own and not a dependency (each was tried on this machine): ``fastrvm``
 is single-output only and at defaults its noise estimate collapses (n=2000: > 25 min, ~all vectors
 kept); ``sklearn-rvm`` fails estimator checks, is barely sparse and pickles the whole kernel (211 MB
 at n=2000); scikit-learn's ``ARDRegression`` on a kernel matrix inverts the full basis every
-iteration. This one is ~300 lines of numpy/scipy, keeps ``models`` light, and is multi-output.
+iteration. This one is ~300 lines of numpy/scipy, keeps ``models`` light, and is multi-output. Its prediction (the
+kernel expansion over the relevance vectors) is ``models.estimators.predictors.RVRModel``, which ``RVR``
+subclasses and the pose runtime loads without scikit-learn.
 
 Multi-output: the k outputs share one set of relevance vectors, one alpha per basis function and one
 noise level (the multivariate RVM of Thayananthan et al. 2006), after each output is standardised to

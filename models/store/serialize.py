@@ -41,6 +41,13 @@ for ours: shapes, widths, classes, which estimator a ``kind`` holds); and a file
 attributes a class builds at run time (``_PRIVATE`` lists the ones fitted instances really have) nor
 shadow a method. A failure is a SerializationError naming the file and the attribute path.
 
+Two ways to rebuild: by default the scikit-learn objects the file names (training, re-saving,
+``check_estimator``); with ``load(path, runtime=True)``, what the pose runtime loads, each trusted class as its
+predict-only class of ``models.estimators.predictors`` (``RUNTIME``) and a full node table as a ``TreeTable``,
+so inference imports no scikit-learn (~0.5 s of CPU a process, with the ``scipy.stats`` it imports). The
+checks are the same either way and a refusal is the same line. What only scikit-learn reads is checked only
+when it is built: its parameters' presence (``get_params``, tags) and that no state shadows its methods.
+
 Bytes are reproducible: zip entries carry a fixed timestamp and arrays are numbered in visiting order.
 """
 
