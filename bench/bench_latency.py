@@ -3,12 +3,15 @@ processes, with the trained models of the artifact store.
 
 - ``one_frame``: ``hullforge pose`` on one 4-view frame (PNG files, the default stages, ``--out x.json``),
   ``RUNS`` times in a row; wall time, CPU time and peak RSS of each process (``os.wait4``). The first run
-  may still fill the OS page cache; the docs quote the later runs.
+  may still fill the OS page cache; the docs quote the later runs. ``kernel_build`` says which kernels
+  ran (``aot``: built ahead of time by ``python -m models._aot_build``; else numba's and why); ``jit``
+  holds the same calls with ``HULLFORGE_JIT=1`` (numba's kernels from its cache), interleaved with them.
 - ``in_process``: a fresh interpreter timing its own imports, ``PoseEstimator.load``, the first
-  ``estimate`` and the median of later ones on the same frame (what the first call costs over a later one:
-  numba's cache loads, the forest's table), its peak RSS, and the parts forest's table laid out from the
-  model file's compact arrays against from the expanded scikit-learn trees (same run, same table), which
-  heavy libraries the call imported (``heavy_modules``) and which compiled kernels it loaded (``kernels``).
+  ``estimate`` and the median of later ones on the same frame, wall and CPU time (what the first call
+  costs over a later one: numba's cache loads without the build, the forest's table), its peak RSS, and
+  the parts forest's table laid out from the model file's compact arrays against from the expanded
+  scikit-learn trees (same run, same table), which heavy libraries the call imported (``heavy_modules``)
+  and which of numba's kernels it loaded (``kernels``: none with the build).
 - ``import_cpu_s``: CPU time of a fresh interpreter importing each of ``IMPORTS`` alone, over a bare one
   (``python -c pass``, the ``baseline``): what each library costs a process that needs it.
 - ``sequence``: ``hullforge pose`` on ``FRAMES`` consecutive frames (``--out DIR``: per-frame JSON,
@@ -52,9 +55,12 @@ IMPORTS = ("numpy", "scipy.linalg", "scipy.optimize", "sklearn.base", "numba", "
 
 def loaded_kernels(modules=None) -> list[str]:
     """``module.name`` of each numba dispatcher that holds a compiled (or cache-loaded) signature, in
-    ``modules`` (default: the project's kernel modules imported so far, ``models.*._*_kernels``)."""
+    ``modules`` (default: the project's kernel modules imported so far, ``models.*._*_kernels``); none
+    while numba is not imported."""
     from numba.core.registry import CPUDispatcher
 
+    if "numba" not in sys.modules:
+        return []                                   # the build ahead of time ran every kernel: none is numba's
     if modules is None:
         modules = [m for n, m in sorted(sys.modules.items())
                    if n.startswith("models.") and n.rsplit(".", 1)[-1].startswith("_") and n.endswith("_kernels")]
@@ -70,17 +76,20 @@ t1 = time.perf_counter()
 est = PoseEstimator.load(artifacts_root=sys.argv[1])
 t2 = time.perf_counter()
 masks, cams, _ = read_silhouettes(sys.argv[2], sys.argv[3])
-t3 = time.perf_counter()
+t3, c3 = time.perf_counter(), time.process_time()
 est.estimate(masks, cams)
-t4 = time.perf_counter()
+t4, c4 = time.perf_counter(), time.process_time()
 from bench.bench_latency import HEAVY, loaded_kernels
+from models._jit import aot_status
 heavy = {m: m in sys.modules for m in HEAVY}
 kernels = loaded_kernels()
-later = []
+build = "aot" if not aot_status() else "jit: " + aot_status()
+later, later_cpu = [], []
 for _ in range(5):
-    s = time.perf_counter()
+    s, c = time.perf_counter(), time.process_time()
     est.estimate(masks, cams)
     later.append(time.perf_counter() - s)
+    later_cpu.append(time.process_time() - c)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 from models.estimators.forest import FlatForest
 rf = est.part_model.estimator_
@@ -89,10 +98,11 @@ s = time.perf_counter(); b = FlatForest._from_trees(rf, int(rf.n_features_in_), 
 trees_s = time.perf_counter() - s
 same = all(bool((getattr(a, k) == getattr(b, k)).all()) for k in ("table", "roots", "depth"))
 print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "read_s": t3 - t2, "first_estimate_s": t4 - t3,
-                  "later_estimate_s": statistics.median(later), "peak_rss_mb": peak,
+                  "later_estimate_s": statistics.median(later), "first_estimate_cpu_s": c4 - c3,
+                  "later_estimate_cpu_s": statistics.median(later_cpu), "peak_rss_mb": peak,
                   "forest_nodes": int(a.n_nodes), "forest_trees": int(a.n_trees),
                   "table_from_compact_s": compact_s, "table_from_trees_s": trees_s, "tables_identical": same,
-                  "heavy_modules": heavy, "n_kernels": len(kernels), "kernels": kernels}))
+                  "heavy_modules": heavy, "kernel_build": build, "n_kernels": len(kernels), "kernels": kernels}))
 """
 
 
@@ -157,28 +167,40 @@ def measure(dataset: Path, artifacts: Path, frames: int = FRAMES, runs: int = RU
     with tempfile.TemporaryDirectory(prefix="bench_latency_") as tmp:
         tmp = Path(tmp)
         one, seq = _frames(dataset, tmp, frames, env)
-        one_frame = []
+        # the kernels built ahead of time (when current) and numba's (HULLFORGE_JIT=1), runs interleaved
+        envs = {"default": {k: v for k, v in env.items() if k != "HULLFORGE_JIT"}, "jit": {**env, "HULLFORGE_JIT": "1"}}
+        one_frame = {k: [] for k in envs}
         for i in range(runs):
-            r = _timed([*hullforge, "pose", "--silhouettes", str(one), "--cameras", str(rig), "--out",
-                        str(tmp / f"one_{i}.json"), "--artifacts", str(artifacts), "-q"], env)
-            r.pop("stdout")
-            one_frame.append(r)
-        inproc = json.loads(_timed([sys.executable, "-c", _IN_PROCESS, str(artifacts), str(one), str(rig)],
-                                   env)["stdout"].strip().splitlines()[-1])
+            for k, e in envs.items():
+                r = _timed([*hullforge, "pose", "--silhouettes", str(one), "--cameras", str(rig), "--out",
+                            str(tmp / f"one_{k}_{i}.json"), "--artifacts", str(artifacts), "-q"], e)
+                r.pop("stdout")
+                one_frame[k].append(r)
+        inprocs = {k: json.loads(_timed([sys.executable, "-c", _IN_PROCESS, str(artifacts), str(one), str(rig)],
+                                        e)["stdout"].strip().splitlines()[-1]) for k, e in envs.items()}
+        env = envs["default"]
         s = _timed([*hullforge, "pose", "--silhouettes", str(seq), "--cameras", str(rig), "--out",
                     str(tmp / "seq_out"), "--artifacts", str(artifacts), "-q"], env)
         summary = json.loads((tmp / "seq_out" / "sequence.json").read_text())
         summary = summary.get("summary", summary)
     model = sorted((artifacts / "parts_rf").glob("v*/model.npz"))[-1]
-    later = one_frame[1:] or one_frame
-    inproc = {k: round(v, 3) if isinstance(v, float) else v for k, v in inproc.items()}
+    calls = {}
+    for k in envs:
+        later = one_frame[k][1:] or one_frame[k]
+        ip = {n: round(v, 3) if isinstance(v, float) else v for n, v in inprocs[k].items()}
+        calls[k] = {"one_frame": one_frame[k], "one_frame_wall_s": round(min(r["wall_s"] for r in later), 3),
+                    "one_frame_cpu_s": round(min(r["cpu_s"] for r in later), 3),
+                    "one_frame_peak_rss_mb": max(r["peak_rss_mb"] for r in later), "in_process": ip,
+                    "first_over_later": round(ip["first_estimate_s"] / ip["later_estimate_s"], 2),
+                    "first_over_later_cpu": round(ip["first_estimate_cpu_s"] / ip["later_estimate_cpu_s"], 2)}
+    inproc = calls["default"]["in_process"]
     res = {
-        "one_frame": one_frame,
-        "one_frame_wall_s": round(min(r["wall_s"] for r in later), 3),
-        "one_frame_peak_rss_mb": max(r["peak_rss_mb"] for r in later),
-        "in_process": inproc,
+        **{k: v for k, v in calls["default"].items() if not k.startswith("first_over_later")},
+        "kernel_build": inproc["kernel_build"],
+        "jit": calls["jit"],
         "load_s": inproc["load_s"],
-        "first_over_later": round(inproc["first_estimate_s"] / inproc["later_estimate_s"], 2),
+        "first_over_later": calls["default"]["first_over_later"],
+        "first_over_later_cpu": calls["default"]["first_over_later_cpu"],
         "table_from_trees_over_compact": round(inproc["table_from_trees_s"] / inproc["table_from_compact_s"], 1),
         "parts_forest_file_mb": round(model.stat().st_size / 1e6, 2),
         "sequence": {"frames": frames, "wall_s": s["wall_s"], "cpu_s": s["cpu_s"], "peak_rss_mb": s["peak_rss_mb"],
