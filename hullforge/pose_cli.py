@@ -20,6 +20,8 @@ from models.errors import HullforgeError
 
 
 def register(subparsers) -> None:
+    from models.pose import DEFAULT_MAX_TURN_DEG_S
+
     p = subparsers.add_parser("pose", help="3D pose from silhouette PNGs (one frame or a sequence) with the "
                               "trained models", description=__doc__)
     p.add_argument("--silhouettes", required=True, help="folder of silhouette PNGs (layouts above; a pixel >= 50 %% "
@@ -38,9 +40,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="voxel sampling seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="worker processes for a sequence (default: the "
                    "usable cores; 1: one process); the results do not depend on it")
-    p.add_argument("--max-turn", type=float, default=120.0, metavar="DEG_S",
+    p.add_argument("--max-turn", type=float, default=DEFAULT_MAX_TURN_DEG_S, metavar="DEG_S",
                    help="a sequence's front/back flips of the predicted yaw are resolved assuming no faster turn "
-                        "than this at --fps (default 120 deg/s; 0: each frame on its own)")
+                        f"than this at --fps (default {DEFAULT_MAX_TURN_DEG_S:g} deg/s; 0: each frame on its own)")
     p.add_argument("--png", action="store_true", help="pictures: <out>.png for one frame; for a folder, "
                    "figures/ of the first, middle and last frame")
     p.add_argument("--rerender", action="store_true", help="render motion.bvh with the subject's shape through "

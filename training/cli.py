@@ -87,7 +87,7 @@ def _train(args) -> int:
     from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
     from models.estimators.rvm import RVR
 
-    _check_params("--rf-params", args.rf_params, RandomForestClassifier)
+    _check_params("--rf-params", args.rf_params, RandomForestClassifier, ("features", "voxel_features"))
     _check_params("--svm-params", args.svm_params, OneVsRestCalibratedSVM, ("max_samples",))
     _check_params("--rvm-params", args.rvm_params, RVR)
     if args.backend == "dask" and not args.scheduler:
@@ -261,7 +261,7 @@ def _register_train(subparsers) -> None:
 
 
 def _register_evaluate(subparsers) -> None:
-    from models.pose.yaw_sequence import DEFAULT_MAX_TURN_DEG_S
+    from models.pose import DEFAULT_MAX_TURN_DEG_S
 
     e = subparsers.add_parser("evaluate", help="score chosen models on a dataset split: parts, orientation, 3D pose",
                               description="Score a part classifier and an orientation regressor on the test (or val) "

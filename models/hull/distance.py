@@ -17,7 +17,6 @@ inside the hull 71 -> 87 %.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = ["EMPTY_LOOKUP", "HullDistance"]
 
@@ -42,6 +41,8 @@ class HullDistance:
     def __call__(self, points) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64)
         if self._tree is None:  # unbalanced, non-compact: builds ~2x faster, exact all the same
+            from scipy.spatial import cKDTree  # scipy.spatial's import: ~0.3 s CPU, the compiled path needs none
+
             self._tree = cKDTree(np.asarray(self._hull.centres(), dtype=np.float64), leafsize=32,
                                  balanced_tree=False, compact_nodes=False)
         d, _ = self._tree.query(p.reshape(-1, 3), k=1)

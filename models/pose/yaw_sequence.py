@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from models.pose import DEFAULT_MAX_TURN_DEG_S
+
 __all__ = ["DEFAULT_MAX_TURN_DEG_S", "DEFAULT_TOLERANCE_DEG", "resolve_flips"]
 
-DEFAULT_MAX_TURN_DEG_S = 120.0
 DEFAULT_TOLERANCE_DEG = 20.0
 
 
