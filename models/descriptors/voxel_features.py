@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 __all__ = ["VoxelFeatureConfig", "FEATURE_SETS", "BASELINE", "feature_names", "voxel_features", "part_inputs",
-           "feature_config_of"]
+           "part_inputs_for", "feature_config_of", "input_width"]
 
 #: Selectable per-voxel inputs of the part classifiers: the paper's shape contexts alone (the baseline),
 #: or with the geodesic features appended.
@@ -192,3 +192,19 @@ def part_inputs(shape_contexts, ijk, voxel_size: float, rows, config: VoxelFeatu
     if len(f) != len(sc):
         raise ValueError(f"part_inputs: {len(sc)} shape-context rows for {len(f)} voxel rows")
     return np.hstack([sc, *([f] * config.repeat)])
+
+
+def input_width(part_model, sc_dim: int) -> int:
+    """The input width of ``part_model`` given the runtime's shape-context width ``sc_dim``."""
+    cfg = feature_config_of(part_model)
+    return sc_dim + (0 if cfg is None else cfg.dim)
+
+
+def part_inputs_for(part_model, shape_contexts, hull, rows) -> np.ndarray:
+    """``part_inputs`` with the settings ``part_model`` was trained with (``voxel_features_``; none: the
+    contexts unchanged), for the sampled voxels ``rows`` of ``hull`` (a ``VoxelGrid``): the one call the
+    runtime makes between the shape contexts and ``part_model.predict_proba``."""
+    cfg = feature_config_of(part_model)
+    if cfg is None:
+        return np.asarray(shape_contexts)
+    return part_inputs(shape_contexts, hull.ijk, hull.size, rows, cfg)

@@ -101,3 +101,22 @@ def test_config_round_trip_and_validation():
         VoxelFeatureConfig.from_dict({"cells": 2})
     with pytest.raises(ValueError, match="integer"):
         voxel_features(np.zeros((3, 3)), VS)
+
+
+def test_part_inputs_for_follows_the_models_recorded_settings():
+    from types import SimpleNamespace
+
+    from models.descriptors.voxel_features import input_width, part_inputs_for
+    from models.hull.voxels import VoxelGrid
+
+    hull = VoxelGrid(np.zeros(3), VS, _body())
+    rows = np.arange(0, len(hull), 11)
+    sc = np.random.default_rng(3).random((len(rows), 1600)).astype(np.float32)
+    paper = SimpleNamespace()                                        # no voxel_features_: the paper's inputs
+    assert part_inputs_for(paper, sc, hull, rows) is sc and input_width(paper, 1600) == 1600
+    cfg = VoxelFeatureConfig(cell=3, repeat=2)
+    for recorded in (cfg, cfg.to_dict()):                            # as fitted, or as loaded from a file
+        model = SimpleNamespace(voxel_features_=recorded)
+        np.testing.assert_array_equal(part_inputs_for(model, sc, hull, rows),
+                                      part_inputs(sc, hull.ijk, hull.size, rows, cfg))
+        assert input_width(model, 1600) == 1600 + 2 * 14
