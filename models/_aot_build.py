@@ -72,6 +72,7 @@ def signatures() -> dict:
                                       f8, f8, f8, f8, b1)],
             "render_capsules": [(a(f8, 2), a(i8, 2), a(f8, 2), a(f8, 2), a(f8, 2, True), a(f8, 2, True),
                                  a(f8, 1, True), a(f8, 1, True), i8, i8)],
+            "signed_distance": [(a(b1, 2),)],
         },
         "models.hull._carve_kernels": {
             "integral_image": [(a(b1, 2),)],

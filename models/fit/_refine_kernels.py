@@ -197,3 +197,80 @@ def render_capsules(stack, cap_refs, cap_s, cap_r, K, R, t, dist, width, height)
                 if eu * eu + ev * ev <= (ends[0, 2] + tt * (ends[1, 2] - ends[0, 2])) ** 2:
                     out[row, col] = True
     return out
+
+
+@njit(cache=True)
+def _edt_sq_rows(f, out):
+    """Per row of ``f`` (squared distances along columns; -1: none), the exact squared Euclidean distance to
+    the nearest background pixel: Felzenszwalb & Huttenlocher's lower envelope of parabolas, over the
+    row's pixels that have a finite value (all arithmetic on integers held exactly in float64)."""
+    H, W = f.shape
+    v = np.empty(W, dtype=np.int64)
+    z = np.empty(W + 1)
+    for i in range(H):
+        k = -1
+        for q in range(W):
+            fq = f[i, q]
+            if fq < 0:
+                continue
+            if k < 0:
+                k = 0
+                v[0] = q
+                z[0] = -1e300
+                z[1] = 1e300
+                continue
+            p = v[k]
+            s = ((fq + q * q) - (f[i, p] + p * p)) / (2.0 * (q - p))
+            while s <= z[k]:            # z[0] = -1e300: stops at the first site
+                k -= 1
+                p = v[k]
+                s = ((fq + q * q) - (f[i, p] + p * p)) / (2.0 * (q - p))
+            k += 1
+            v[k] = q
+            z[k] = s
+            z[k + 1] = 1e300
+        if k < 0:
+            for q in range(W):
+                out[i, q] = -1.0
+            continue
+        j = 0
+        for q in range(W):
+            while z[j + 1] < q:
+                j += 1
+            p = v[j]
+            out[i, q] = (q - p) * (q - p) + f[i, p]
+
+
+@njit(cache=True)
+def signed_distance(mask):
+    """(H, W) float64: distance from each mask pixel to the nearest background pixel minus the distance
+    from each background pixel to the nearest mask pixel, in pixels: ``scipy.ndimage.distance_transform_edt``
+    of the mask less that of its complement, to the bit (both are square roots of the same exact integer
+    squared distances). Here because scipy.ndimage's import costs a one-frame call ~0.17 s CPU."""
+    H, W = mask.shape
+    res = np.zeros((H, W))
+    col = np.empty((H, W))
+    sq = np.empty((H, W))
+    for inside in (True, False):
+        # along columns: squared distance to the nearest pixel of the other kind (-1: none in the column)
+        for c in range(W):
+            last = -1
+            for r in range(H):
+                if mask[r, c] != inside:
+                    last = r
+                col[r, c] = -1.0 if last < 0 else float((r - last) * (r - last))
+            last = -1
+            for r in range(H - 1, -1, -1):
+                if mask[r, c] != inside:
+                    last = r
+                if last >= 0:
+                    d = float((last - r) * (last - r))
+                    if col[r, c] < 0 or d < col[r, c]:
+                        col[r, c] = d
+        _edt_sq_rows(col, sq)
+        for r in range(H):
+            for c in range(W):
+                if mask[r, c] == inside and sq[r, c] > 0:
+                    d = np.sqrt(sq[r, c])
+                    res[r, c] += d if inside else -d
+    return res

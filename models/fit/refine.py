@@ -8,8 +8,8 @@ the fit's pose):
 
 1. inside: points along each body capsule's axis, projected into every view, must lie at least
    ``kappa`` x the projected radius inside the mask (a bilinear sample of the mask's signed Euclidean
-   distance transform, ``scipy.ndimage.distance_transform_edt`` of the mask and of its complement over
-   the mask's bounding box plus a margin);
+   distance transform over the mask's bounding box plus a margin: ``_refine_kernels.signed_distance``,
+   scipy's ``distance_transform_edt`` of the mask less that of its complement to the bit);
 2. coverage: mask pixels (per view an even sample of the boundary and a random one of the interior)
    must be covered by the projected body: each residual is its distance outside the nearest projected
    capsule.
@@ -48,7 +48,6 @@ from dataclasses import dataclass
 from time import perf_counter
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 
 from models.body.rotations import matrix_to_rotvec, rotvec_to_matrix
 from models.body.skeleton import BONES, mirror_name
@@ -253,8 +252,9 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
     n_pix = np.zeros(V, dtype=np.int64)
     for v, m in enumerate(crops):
         h, w = m.shape
-        inside = distance_transform_edt(m)
-        sd[v, :h, :w] = steps[v] * (inside - distance_transform_edt(~m))        # full-resolution pixels
+        signed = _rk().signed_distance(np.ascontiguousarray(m))      # scipy's EDT of m less that of ~m
+        inside = np.maximum(signed, 0.0)
+        sd[v, :h, :w] = steps[v] * signed                                    # full-resolution pixels
         bd = np.argwhere(m & (inside < 1.5))
         it = np.argwhere(inside >= 1.5)
         pick = [bd[np.linspace(0, len(bd) - 1, min(cfg.n_boundary, len(bd))).astype(np.int64)] if len(bd) else bd,

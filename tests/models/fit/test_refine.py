@@ -227,3 +227,19 @@ def test_jacobian_rows_that_move_some_capsules_reuse_the_rest_exactly(prior, bod
     assert np.array_equal(fast[:2], slow[:2])
     assert np.abs(fast[2] - slow[2]).max() < 1e-9 and np.abs(fast[2]).max() > 1e-3
     assert not np.array_equal(fast[2], fast[0])                   # the forearm's capsules did move
+
+
+def test_signed_distance_is_scipys_edt_of_the_mask_less_that_of_its_complement():
+    from scipy.ndimage import distance_transform_edt
+
+    from models.fit.refine import _rk
+
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        h, w = rng.integers(2, 50, 2)
+        m = rng.random((h, w)) < rng.uniform(0.05, 0.95)
+        m[rng.integers(h), rng.integers(w)] = True
+        m[rng.integers(h), rng.integers(w)] = False
+        m[rng.integers(h)] = rng.random(w) < 0.5          # a row of both kinds; others may be all one kind
+        got = _rk().signed_distance(m)
+        assert np.array_equal(got, distance_transform_edt(m) - distance_transform_edt(~m)), (h, w)
