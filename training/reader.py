@@ -413,13 +413,14 @@ def _to_float32(parts: list, tails: list | None = None, repeat: int = 1) -> np.n
     return out
 
 
-def _sample_nbytes(fields, sc_dim: int, feature_dim: int = 0) -> int:
-    """Bytes one sampled voxel costs in ``load_split``'s output (``feature_dim``: columns appended to its
-    shape context, ``part_features``)."""
+def _sample_nbytes(fields, sc_dim: int, feature_config=None, appended: bool = False) -> int:
+    """Bytes one sampled voxel costs in ``load_split``'s output (``feature_config``: the voxel features'
+    ``VoxelFeatureConfig``, None: its defaults; ``appended``: their block also follows the shape context)."""
     from models.descriptors.voxel_features import VoxelFeatureConfig
 
-    per = {"shape_context": 4 * (sc_dim + feature_dim), "label": 1, "points": 12, "index": 4,
-           "voxel_features": 4 * VoxelFeatureConfig().n_features}
+    cfg = feature_config or VoxelFeatureConfig()
+    per = {"shape_context": 4 * (sc_dim + (cfg.dim if appended else 0)), "label": 1, "points": 12, "index": 4,
+           "voxel_features": 4 * cfg.n_features}
     return sum(per[f] for f in fields if f in per) + 8  # + the frame-of-sample index
 
 
@@ -466,7 +467,7 @@ def load_split(dataset, split: str, fields=("shape_context", "label"), max_memor
     fdim = part_features.dim if part_features is not None and "shape_context" in fields else 0
     if budget is not None and sample_fields:
         frame_bytes = F_total * 4 * 64 * len(frame_fields)  # small, rough
-        per_sample = _sample_nbytes(sample_fields, sc_dim, fdim)
+        per_sample = _sample_nbytes(sample_fields, sc_dim, part_features, bool(fdim))
         k_fit = (budget - frame_bytes) // (F_total * per_sample)
         if k_fit < 1:
             need = frame_bytes + F_total * per_sample

@@ -39,7 +39,7 @@ class VoxelFeatureConfig:
 
     cell: geodesic graph cell edge, in voxels. n_extremities: extremities found by farthest-point
     sampling. repeat: copies of the feature block in the classifier's input; a forest testing 40 of
-    ~1600 columns per node would otherwise draw one of 14 appended columns at a third of its nodes
+    ~1600 columns per node would otherwise draw one of 18 appended columns at 36 % of its nodes
     (measured on the default set's val split in docs: 1 copy lifts wrist recall far less than 4).
     """
 
@@ -56,7 +56,7 @@ class VoxelFeatureConfig:
     @property
     def n_features(self) -> int:
         """Distinct features per voxel."""
-        return 9 + self.n_extremities
+        return 13 + self.n_extremities
 
     @property
     def dim(self) -> int:
@@ -75,12 +75,14 @@ class VoxelFeatureConfig:
 
 
 def feature_names(config: VoxelFeatureConfig = VoxelFeatureConfig()) -> tuple[str, ...]:
-    """Names of the ``n_features`` columns (one block). Lengths are in units of the hull's height H
-    except ``height_m``; "nearest extremity" is the geodesically nearest one."""
+    """Names of the ``n_features`` columns (one block). Lengths are in units of the hull's height H,
+    except those ending in ``_m`` (metres: a hand is about as long on a short body as on a tall one);
+    "nearest extremity" is the geodesically nearest one."""
     return ("height_m", "height", "geodesic_root", "geodesic_over_straight", "axis_distance",
             "geodesic_nearest_extremity", "nearest_extremity_height", "nearest_extremity_geodesic_root",
             "height_minus_nearest_extremity",
-            *(f"geodesic_extremity_{k}_by_height" for k in range(config.n_extremities)))
+            *(f"geodesic_extremity_{k}_by_height" for k in range(config.n_extremities)),
+            "geodesic_root_m", "geodesic_nearest_extremity_m", "nearest_extremity_geodesic_root_m", "hull_height_m")
 
 
 def _graph(ijk: np.ndarray, cell: int):
@@ -163,12 +165,14 @@ def voxel_features(ijk, voxel_size: float, rows=None,
     pts = (ijk[rows] + 0.5) * vs
     zr = pts[:, 2]
     straight = np.maximum(np.linalg.norm(pts - centres[src], axis=1), unit)
+    d_near = de[np.arange(len(rows)), near]
+    near_root = d_root[ext_i[by_height]][near]
     out = np.column_stack([
         zr - zmin, (zr - zmin) / height, d_root[r_cell] / height, d_root[r_cell] / straight,
         np.hypot(*(pts - centroid)[:, :2].T) / height,
-        de[np.arange(len(rows)), near] / height, (ext_z[near] - zmin) / height,
-        d_root[ext_i[by_height]][near] / height, (zr - ext_z[near]) / height,
+        d_near / height, (ext_z[near] - zmin) / height, near_root / height, (zr - ext_z[near]) / height,
         de / height,
+        d_root[r_cell], d_near, near_root, np.full(len(rows), height),
     ])
     return out.astype(np.float32)
 

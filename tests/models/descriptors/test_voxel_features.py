@@ -35,7 +35,7 @@ def _body():
 def test_extremities_and_geodesics_on_a_known_figure():
     ijk = _body()
     f = voxel_features(ijk, VS)
-    assert f.shape == (len(ijk), 14) and f.dtype == np.float32
+    assert f.shape == (len(ijk), 18) and f.dtype == np.float32
     height = (ijk[:, 2].max() + 1 - ijk[:, 2].min()) * VS
     # the right arm's tip: the farthest point from the centre, an extremity (distance 0 to it)
     tip = np.flatnonzero(ijk[:, 0] == 41)
@@ -51,6 +51,8 @@ def test_extremities_and_geodesics_on_a_known_figure():
     assert np.all(f[top, COL["nearest_extremity_height"]] > 0.95)
     np.testing.assert_allclose(f[:, COL["height_m"]], ijk[:, 2] * VS, atol=1e-6)
     np.testing.assert_allclose(f[:, COL["height"]], ijk[:, 2] * VS / height, atol=1e-6)
+    np.testing.assert_allclose(f[:, COL["hull_height_m"]], height, atol=1e-6)
+    np.testing.assert_allclose(f[:, COL["geodesic_root_m"]], f[:, COL["geodesic_root"]] * height, rtol=1e-5)
 
 
 def test_unchanged_by_heading_translation_and_voxel_order():
@@ -82,10 +84,10 @@ def test_part_inputs_layout_and_baseline():
     np.testing.assert_array_equal(part_inputs(sc, ijk, VS, rows, None), sc)
     cfg = VoxelFeatureConfig()
     x = part_inputs(sc, ijk, VS, rows, cfg)
-    assert x.shape == (len(rows), 1600 + cfg.dim) and cfg.dim == 14 * 4
+    assert x.shape == (len(rows), 1600 + cfg.dim) and cfg.dim == 18 * 4
     np.testing.assert_array_equal(x[:, :1600], sc)
     for k in range(cfg.repeat):
-        np.testing.assert_array_equal(x[:, 1600 + 14 * k:1600 + 14 * (k + 1)], voxel_features(ijk, VS, rows))
+        np.testing.assert_array_equal(x[:, 1600 + 18 * k:1600 + 18 * (k + 1)], voxel_features(ijk, VS, rows))
     with pytest.raises(ValueError, match="shape-context rows"):
         part_inputs(sc[:-1], ijk, VS, rows, cfg)
     assert FEATURE_SETS[0] == BASELINE
@@ -94,7 +96,7 @@ def test_part_inputs_layout_and_baseline():
 def test_config_round_trip_and_validation():
     cfg = VoxelFeatureConfig(cell=3, n_extremities=4, repeat=2)
     assert VoxelFeatureConfig.from_dict(cfg.to_dict()) == cfg
-    assert cfg.n_features == 13 and cfg.dim == 26 and len(feature_names(cfg)) == 13
+    assert cfg.n_features == 17 and cfg.dim == 34 and len(feature_names(cfg)) == 17
     with pytest.raises(ValueError, match="'cell'"):
         VoxelFeatureConfig(cell=0)
     with pytest.raises(ValueError, match="unknown"):
@@ -119,4 +121,4 @@ def test_part_inputs_for_follows_the_models_recorded_settings():
         model = SimpleNamespace(voxel_features_=recorded)
         np.testing.assert_array_equal(part_inputs_for(model, sc, hull, rows),
                                       part_inputs(sc, hull.ijk, hull.size, rows, cfg))
-        assert input_width(model, 1600) == 1600 + 2 * 14
+        assert input_width(model, 1600) == 1600 + 2 * 18
