@@ -22,6 +22,7 @@ import hashlib
 import importlib
 import itertools
 import json
+import logging
 import os
 import platform
 import sys
@@ -128,7 +129,7 @@ def _keys(spec):
 
 class AotKernel:
     """One kernel of the build: its compiled variants by argument tokens; a call whose arguments match
-    none runs the numba kernel (``fallback`` counts them)."""
+    none (or that names an argument) runs the numba kernel (``fallback`` counts them)."""
 
     __slots__ = ("__name__", "_jit", "fallback", "module", "variants")
 
@@ -137,14 +138,17 @@ class AotKernel:
         self._jit = None
         self.fallback = 0
 
-    def __call__(self, *args):
-        fn = self.variants.get(tuple(map(arg_token, args)))
-        if fn is not None:
-            return fn(*args)
+    def __call__(self, *args, **kwargs):
+        if not kwargs:
+            fn = self.variants.get(tuple(map(arg_token, args)))
+            if fn is not None:
+                return fn(*args)
         self.fallback += 1
         if self._jit is None:
+            logging.getLogger(__name__).debug("%s.%s: arguments of types it was not built for, numba's kernel runs",
+                                              self.module, self.__name__)
             self._jit = getattr(importlib.import_module(self.module), self.__name__)
-        return self._jit(*args)
+        return self._jit(*args, **kwargs)
 
     def __repr__(self) -> str:
         return f"<AotKernel {self.module}.{self.__name__}: {len(self.variants)} argument types>"

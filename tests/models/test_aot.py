@@ -223,7 +223,8 @@ def test_every_built_kernel_returns_its_numba_twins_bits(body_model, monkeypatch
 
 @requires_build
 def test_a_call_of_other_types_runs_numbas_kernel():
-    """A built function does not convert its arguments: other dtypes run numba's kernel (the same result)."""
+    """A built function does not convert its arguments: other dtypes (or a named argument) run numba's
+    kernel, with the same result."""
     ns = _jit.kernels("models.hull._carve_kernels")
     mask = np.zeros((5, 7), bool)
     mask[1:3, 2:5] = True
@@ -233,6 +234,8 @@ def test_a_call_of_other_types_runs_numbas_kernel():
     assert k.fallback == before + 1
     np.testing.assert_array_equal(got, k(mask))
     assert k.fallback == before + 1 and int(got[-1, -1]) == 6
+    np.testing.assert_array_equal(k(mask=mask), got)                 # a named argument: numba's too
+    assert k.fallback == before + 2
 
 
 _ONE_FRAME = textwrap.dedent("""
