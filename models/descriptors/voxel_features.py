@@ -86,7 +86,8 @@ def feature_names(config: VoxelFeatureConfig = VoxelFeatureConfig()) -> tuple[st
 
 
 def _graph(ijk: np.ndarray, cell: int):
-    """Unique coarse cells (sorted by grid key), each voxel's cell, the 26-neighbour graph (cell units)."""
+    """Unique coarse cells (sorted by grid key), each voxel's cell, the 26-neighbour graph (cell units),
+    both directions stored: ``dijkstra(directed=True)`` then skips symmetrising it on every call."""
     from scipy import sparse
 
     c = ijk // cell
@@ -106,7 +107,8 @@ def _graph(ijk: np.ndarray, cell: int):
         rows.append(np.flatnonzero(keep))
         cols.append(nb[keep])
         w.append(np.full(len(cols[-1]), length))
-    graph = sparse.csr_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    r, c_, w_ = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    graph = sparse.csr_matrix((np.r_[w_, w_], (np.r_[r, c_], np.r_[c_, r])), shape=(n, n))
     cells = np.stack([ukey // strides[0], (ukey // strides[1]) % shape[1], ukey % shape[2]], axis=1) + lo
     return cells, inv.reshape(-1), graph
 
@@ -134,13 +136,13 @@ def voxel_features(ijk, voxel_size: float, rows=None,
     zmin = z.min()
     height = z.max() - zmin + vs
     centroid = (ijk + 0.5).mean(axis=0) * vs
-    _, comp = csgraph.connected_components(graph, directed=False)
+    _, comp = csgraph.connected_components(graph, directed=True, connection="strong")
     main = comp == np.bincount(comp).argmax()
     on = np.flatnonzero(main)
     src = int(on[np.argmin(((centres[on] - centroid) ** 2).sum(axis=1))])
 
     def geodesic(i: int) -> np.ndarray:
-        d = csgraph.dijkstra(graph, directed=False, indices=i) * unit
+        d = csgraph.dijkstra(graph, directed=True, indices=i) * unit
         d[~main] = np.linalg.norm(centres[~main] - centres[i], axis=1)
         return d
 
