@@ -175,8 +175,8 @@ def _check_classifier_takes_features() -> None:
     from models.errors import HullforgeError
     from models.estimators.part_classifier import PartClassifier
 
-    if "voxel_features" not in inspect.signature(PartClassifier).parameters:
-        raise HullforgeError("rf_params field 'features': the geodesic features need PartClassifier("
+    if "voxel_features" not in inspect.signature(PartClassifier.fit).parameters:
+        raise HullforgeError("rf_params field 'features': the geodesic features need PartClassifier.fit(X, y, "
                              "voxel_features=...) (models/estimators/part_classifier.py) to carry their config to "
                              "the runtime; expected 'shape_context' until it does")
 
@@ -195,9 +195,9 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
         extra["voxel_features"] = voxel_features.to_dict()
     if kind == "rf":
         clf = PartClassifier(kind="rf", rf_params=rf_params_for(len(X), params),
-                             descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1, **extra)
+                             descriptor_config=descriptor_config, random_state=random_state, n_jobs=-1)
         with parallel_context(backend, scheduler):
-            return clf.fit(X, y)
+            return clf.fit(X, y, **extra)
     svm_params = dict(SVM_DEFAULTS)
     svm_params.update(params or {})
     max_n = svm_params.pop("max_samples", SVM_MAX_SAMPLES)

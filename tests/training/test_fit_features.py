@@ -15,7 +15,7 @@ from training.fit import part_features, train
 
 GEODESIC = "shape_context+geodesic"
 #: whether the classifier can carry the features' config to the runtime (models/estimators/part_classifier.py)
-SUPPORTED = "voxel_features" in inspect.signature(PartClassifier).parameters
+SUPPORTED = "voxel_features" in inspect.signature(PartClassifier.fit).parameters
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +48,9 @@ def test_card_records_the_baseline_inputs(dataset, tmp_path):
 def test_geodesic_forest_is_trained_on_the_wide_rows_or_refused_in_one_line(dataset, tmp_path):
     params = {"n_estimators": 3, "features": GEODESIC}
     if not SUPPORTED:                 # refused before any data is read
-        with pytest.raises(HullforgeError, match="PartClassifier\\(voxel_features=...\\)"):
+        with pytest.raises(HullforgeError, match="PartClassifier.fit\\(X, y, voxel_features=...\\)"):
             part_features(params, "rf")
-        with pytest.raises(HullforgeError, match="PartClassifier\\(voxel_features=...\\)"):
+        with pytest.raises(HullforgeError, match="PartClassifier.fit\\(X, y, voxel_features=...\\)"):
             train(dataset, ("rf",), artifacts=tmp_path, rf_params=params, workers=1, overlap=False)
         assert not list(tmp_path.iterdir())
         return
