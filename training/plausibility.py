@@ -108,7 +108,7 @@ def mask_outside_mm(joints: np.ndarray, masks, cams) -> np.ndarray:
     the joint's depth over the focal length (so a figure in mm, comparable across views); 0 when it lands
     on one, inf behind the camera or for an empty mask. A projection off the image counts its distance to
     the image edge as well."""
-    from scipy import ndimage
+    from models.fit.refine import signed_distance
 
     J = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
     out = np.zeros((len(J), len(cams)))
@@ -127,7 +127,8 @@ def mask_outside_mm(joints: np.ndarray, masks, cams) -> np.ndarray:
         if not m.any():
             out[miss, c] = np.inf
             continue
-        px = ndimage.distance_transform_edt(~m)[vc[miss], uc[miss]] + np.hypot(u[miss] - uc[miss], v[miss] - vc[miss])
+        outside = np.maximum(-signed_distance(m), 0.0)         # scipy's distance_transform_edt(~m), exactly
+        px = outside[vc[miss], uc[miss]] + np.hypot(u[miss] - uc[miss], v[miss] - vc[miss])
         out[miss, c] = 1000.0 * px * z[miss] / (0.5 * (cam.K[0, 0] + cam.K[1, 1]))
     return out
 

@@ -51,6 +51,7 @@ import numpy as np
 
 from models.body.rotations import matrix_to_rotvec, rotvec_to_matrix
 from models.body.skeleton import BONES, mirror_name
+from models.fit.lm import levenberg_marquardt
 from models.fit.skeleton_fit import (
     _FD_STEP,
     _JOINT_REFS,
@@ -140,40 +141,6 @@ class RefineConfig:
     seed: int = 0
 
 
-def levenberg_marquardt(fun, jac, x0, iterations: int, lam: float = 1e-3, rtol: float = 1e-3):
-    """(x, cost) after at most ``iterations`` Jacobians of Levenberg-Marquardt (Marquardt's diagonal scaling)
-    on residuals ``fun(x)``; ``jac(x)`` returns (residuals, Jacobian). Stops when a step gains < rtol.
-
-    Own loop rather than scipy's ``least_squares``: its trf step takes an SVD of the (~1400 x 66)
-    Jacobian, 7 ms a step on one core, where the 66 x 66 normal equations cost microseconds."""
-    x = np.asarray(x0, dtype=np.float64).copy()
-    r = fun(x)
-    cost = 0.5 * float(r @ r)
-    for _ in range(iterations):
-        r, J = jac(x)
-        A = J.T @ J
-        g = J.T @ r
-        d = np.diag(A).copy() + 1e-9
-        for _ in range(6):
-            try:
-                step = np.linalg.solve(A + lam * np.diag(d), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            r_new = fun(x + step)
-            c_new = 0.5 * float(r_new @ r_new)
-            if c_new < cost:
-                break
-            lam *= 4.0
-        else:
-            return x, cost
-        gain = (cost - c_new) / max(cost, 1e-300)
-        x, cost, lam = x + step, c_new, max(lam / 3.0, 1e-7)
-        if gain < rtol:
-            break
-    return x, cost
-
-
 @functools.cache
 def _rk():
     from models._jit import kernels
@@ -209,6 +176,13 @@ class Views:
     image: np.ndarray       # (V, 2) the image's width, height
     pix: np.ndarray         # (V, M, 2) (u, v) coverage pixels
     n_pix: np.ndarray       # (V,)
+
+
+def signed_distance(mask) -> np.ndarray:
+    """(H, W) float64 pixels: each mask pixel's distance to the nearest background pixel, minus each
+    background pixel's distance to the nearest mask pixel: ``scipy.ndimage.distance_transform_edt`` of the
+    mask less that of its complement, to the bit, compiled (``_refine_kernels.signed_distance``)."""
+    return _rk().signed_distance(np.ascontiguousarray(mask, dtype=bool))
 
 
 def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
@@ -252,7 +226,7 @@ def prepare_views(masks, cameras, config: RefineConfig | None = None) -> Views:
     n_pix = np.zeros(V, dtype=np.int64)
     for v, m in enumerate(crops):
         h, w = m.shape
-        signed = _rk().signed_distance(np.ascontiguousarray(m))      # scipy's EDT of m less that of ~m
+        signed = signed_distance(m)
         inside = np.maximum(signed, 0.0)
         sd[v, :h, :w] = steps[v] * signed                                    # full-resolution pixels
         bd = np.argwhere(m & (inside < 1.5))

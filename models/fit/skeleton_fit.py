@@ -679,22 +679,33 @@ def fit_subject_skeleton(prior: SkeletonPrior, joints, ridge: float = 0.05) -> n
     units of sigma so noisy frames stay plausible), back-projected to a rest skeleton, and the skeletons
     averaged — because the skeleton is linear in the coefficients that is the mean coefficient vector.
     """
+    from models.fit.lm import levenberg_marquardt
+
     J = np.asarray(joints, dtype=np.float64).reshape(-1, 17, 3)
     target = skeleton_lengths(J)
     K = len(prior.sigma)
+    # the rest joints are linear in the coefficients, so each length's Jacobian is closed-form
+    a, b = np.array(LENGTH_PAIRS).T
+    flat0 = np.concatenate([prior.mean_heads, prior.mean_tails])[H36M_REFS]              # (17, 3)
+    basis = np.asarray(prior.basis)[:, H36M_REFS]                                         # (K, 17, 3)
+    D0 = flat0[a] - flat0[b]                                                               # (L, 3)
+    Db = (basis[:, a] - basis[:, b]) * np.asarray(prior.sigma, dtype=np.float64)[:, None, None]   # (K, L, 3)
 
-    def lengths(cvec):
-        h, t = prior.skeleton(cvec)
-        stack = np.concatenate([h, t])
-        return skeleton_lengths(stack[H36M_REFS])
-
-    from scipy.optimize import least_squares
+    def residuals(u, row):
+        d = D0 + np.tensordot(u, Db, axes=1)
+        n = np.linalg.norm(d, axis=-1)
+        return np.concatenate([n - row, ridge * u]), d, n
 
     coeffs = []
     for row in target:
-        def res(u, row=row):
-            return np.concatenate([lengths(u * prior.sigma) - row, ridge * u])
+        def fun(u, row=row):
+            return residuals(u, row)[0]
 
-        sol = least_squares(res, np.zeros(K), method="lm")
-        coeffs.append(sol.x * prior.sigma)
+        def jac(u, row=row):
+            r, d, n = residuals(u, row)
+            Jl = np.einsum("lc,klc->lk", d / np.maximum(n, 1e-12)[:, None], Db)
+            return r, np.concatenate([Jl, ridge * np.eye(K)])
+
+        u, _ = levenberg_marquardt(fun, jac, np.zeros(K), 100, rtol=1e-12)
+        coeffs.append(u * prior.sigma)
     return np.mean(coeffs, axis=0)

@@ -27,7 +27,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from models.body.skeleton import BONES
-from models.fit.refine import RefineConfig, Refiner, Views, levenberg_marquardt
+from models.fit.lm import levenberg_marquardt
+from models.fit.refine import RefineConfig, Refiner, Views
 from models.fit.skeleton_fit import _FD_STEP, H36M_REFS, FitConfig, FitResult, SkeletonFitter, SkeletonPrior
 
 #: Bones whose rest lengths the outputs report (metres), by a readable name.

@@ -55,9 +55,9 @@ STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift",
 
 def euler_to_matrix(angles) -> np.ndarray:
     """(3,) extrinsic xyz Euler radians (the dataset convention) -> (3, 3) body -> world rotation."""
-    from scipy.spatial.transform import Rotation
+    from models.body.rotations import euler_xyz_to_matrix
 
-    return Rotation.from_euler("xyz", np.asarray(angles, dtype=np.float64)).as_matrix()
+    return euler_xyz_to_matrix(angles)
 
 
 #: A frame's own shape fit is kept only if its stature is at most the hull's height over this: a person
