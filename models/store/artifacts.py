@@ -18,6 +18,7 @@ The root is ``$HULLFORGE_ARTIFACTS`` if set, else ``./artifacts``, unless passed
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import logging
@@ -119,15 +120,16 @@ def _pkg_version(dist: str) -> str:
 
 def library_versions() -> dict[str, str]:
     """Versions recorded in every card: python, numpy, scipy, sklearn, joblib, hullforge. From the installed
-    distributions' metadata (the same strings as each package's ``__version__``), so a load imports none of them."""
-    return {
-        "python": platform.python_version(),
-        "numpy": _pkg_version("numpy"),
-        "scipy": _pkg_version("scipy"),
-        "sklearn": _pkg_version("scikit-learn"),
-        "joblib": _pkg_version("joblib"),
-        "hullforge": _pkg_version("hullforge"),
-    }
+    distributions' metadata (the same strings as each package's ``__version__``), so a load imports none of them;
+    looked up once per process (~3 ms each)."""
+    return dict(_library_versions())
+
+
+@functools.cache
+def _library_versions() -> tuple[tuple[str, str], ...]:
+    return (("python", platform.python_version()), ("numpy", _pkg_version("numpy")),
+            ("scipy", _pkg_version("scipy")), ("sklearn", _pkg_version("scikit-learn")),
+            ("joblib", _pkg_version("joblib")), ("hullforge", _pkg_version("hullforge")))
 
 
 def _jsonable(obj: Any) -> Any:
