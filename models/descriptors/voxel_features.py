@@ -7,7 +7,10 @@ hull from its centre whatever the heading. They cannot tell left from right; the
 them still can, so the part forest sees ``[shape context | these]`` (``part_inputs``).
 
 Geodesics run over a graph of coarse cells (``cell`` voxels a side, 26-connected, edge = centre
-distance): on the default 15 mm hull, 2-voxel cells cost ~1/5 of the voxel graph's time. Extremities
+distance). On the default set (15 mm voxels, ~25K per hull, 2000 samples) 3-voxel cells take ~5 ms of
+CPU per frame, 2-voxel cells ~10 ms and the voxel graph ~60 ms; with the forest (val, predicted-yaw
+contexts, block x4) 3-voxel cells score 75.6 %, 2-voxel 75.5 %, 4-voxel 74.9 % (contexts alone 75.0 %).
+Extremities
 are chosen by farthest-point sampling on the geodesic field from the cell nearest the hull's centroid:
 first the farthest cell, then the cell farthest from the source and every extremity so far (head,
 hands, feet on a standing body). Every choice breaks ties by cell order, which sorts cells by their
@@ -43,7 +46,7 @@ class VoxelFeatureConfig:
     (measured on the default set's val split in docs: 1 copy lifts wrist recall far less than 4).
     """
 
-    cell: int = 2
+    cell: int = 3
     n_extremities: int = 5
     repeat: int = 4
 

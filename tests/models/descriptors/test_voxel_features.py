@@ -39,11 +39,12 @@ def test_extremities_and_geodesics_on_a_known_figure():
     height = (ijk[:, 2].max() + 1 - ijk[:, 2].min()) * VS
     # the right arm's tip: the farthest point from the centre, an extremity (distance 0 to it)
     tip = np.flatnonzero(ijk[:, 0] == 41)
-    assert f[tip, COL["geodesic_nearest_extremity"]].min() * height < 2 * 2 * VS
+    cell = VoxelFeatureConfig().cell * VS
+    assert f[tip, COL["geodesic_nearest_extremity"]].min() * height < 2 * cell
     # its path from the centre runs along the arm: longer than the straight line, by the detour up the torso
     g = f[tip, COL["geodesic_root"]] * height
     straight = np.linalg.norm((ijk[tip] - (ijk.mean(0) - 0.5)) * VS, axis=1)
-    assert np.all(g >= straight - 2 * 2 * VS) and np.all(g < 1.6 * straight)
+    assert np.all(g >= straight - 2 * cell) and np.all(g < 1.6 * straight)
     # the feet's voxels are nearest an extremity at the floor; the head's, one at the top
     feet = np.flatnonzero(ijk[:, 2] == 0)
     assert np.all(f[feet, COL["nearest_extremity_height"]] < 0.05)
@@ -59,8 +60,8 @@ def test_unchanged_by_heading_translation_and_voxel_order():
     ijk = _body().astype(np.int64)
     rows = np.random.default_rng(0).choice(len(ijk), 500, replace=False)
     f = voxel_features(ijk, VS, rows)
-    # a quarter turn about Z, then a shift by an odd number of voxels: cells of 2 group the same voxels
-    turned = np.stack([-ijk[:, 1] + 11, ijk[:, 0] + 6, ijk[:, 2] + 100], axis=1)
+    # a quarter turn about Z and a shift that keeps the voxels of each cell together (cells of 2 or 3)
+    turned = np.stack([-ijk[:, 1] + 11, ijk[:, 0] + 6, ijk[:, 2] + 102], axis=1)
     np.testing.assert_allclose(voxel_features(turned, VS, rows), f, atol=1e-5)
     perm = np.random.default_rng(1).permutation(len(ijk))
     np.testing.assert_array_equal(voxel_features(ijk[perm], VS, np.argsort(perm)[rows]), f)
