@@ -94,6 +94,16 @@ def pose_batch(params, rest_heads, offsets, parents, free_index):
     return G, stack, rot
 
 @njit(cache=True, inline="always")
+def _mm3(a, b):
+    """(3, 3) a @ b written out: numba's ``@`` calls BLAS, whose first use imports scipy.linalg (~0.1 s)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@njit(cache=True, inline="always")
 def _rodrigues(x, y, z):
     """``models.body.rotations.rotvec_to_matrix`` of one axis-angle (3, 3)."""
     th = math.sqrt(x * x + y * y + z * z)
@@ -102,7 +112,7 @@ def _rodrigues(x, y, z):
     else:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
     K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + a * K + b * (K @ K)
+    return np.eye(3) + a * K + b * _mm3(K, K)
 
 
 @njit(cache=True)
@@ -171,11 +181,15 @@ def aim_bones(params, slots, bones, parents_of, child_vecs, targets, rest_heads,
         G, stack, _ = pose_batch(P, rest_heads, offsets, parents, free_index)
         b = bones[q]
         gp = G[0, parents_of[q]]
-        u = gp @ child_vecs[q]
+        cv = child_vecs[q]
+        u = np.empty(3)
+        for i in range(3):
+            u[i] = gp[i, 0] * cv[0] + gp[i, 1] * cv[1] + gp[i, 2] * cv[2]
         want = targets[q] - stack[0, b]
-        if math.sqrt(want @ want) < 1e-6 or math.sqrt(u @ u) < 1e-6:
+        if math.sqrt(want[0] * want[0] + want[1] * want[1] + want[2] * want[2]) < 1e-6 \
+                or math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) < 1e-6:
             continue
-        r = matrix_rotvec(gp.T @ _align(u, want) @ gp)
+        r = matrix_rotvec(_mm3(_mm3(gp.T, _align(u, want)), gp))
         k = slots[q]
         p[6 + 3 * k], p[7 + 3 * k], p[8 + 3 * k] = r[0], r[1], r[2]
     return p
