@@ -41,6 +41,7 @@ def test_cli_parser_imports_no_numeric_library():
 @pytest.mark.parametrize("statement", [
     "import models, models.pose.estimator, models.hull.silhouettes",
     "import models.store.serialize, models.store.checks, models.estimators.forest, models.estimators.compat",
+    "import models.estimators.predictors, models.store.artifacts",
 ])
 def test_pose_api_imports_neither_scikit_learn_nor_numba(statement):
     """scikit-learn comes with a model file's classes and numba with the first kernel a frame runs, never with
