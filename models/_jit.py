@@ -94,25 +94,29 @@ def source_stamp() -> str:
     return h.hexdigest()
 
 
+_C, _F, _ALIGNED, _WRITEABLE = 0x1, 0x2, 0x100, 0x400     # numpy's array flag bits (``ndarray.flags.num``)
+_LAYOUT = {"C": _C, "F": _F, "A": 0}
+_I8, _U8, _F8, _B1 = np.dtype("<i8"), np.dtype("<u8"), np.dtype("<f8"), np.dtype("|b1")
+
+
 def arg_token(v):
     """What a build's function is compiled for, of one argument: numba's type of it up to the array's
-    writeability (an array: dtype, dimensions, layout, aligned, writeable; a scalar: its dtype; a tuple: its
-    items'). Built and called arguments are compared by these."""
+    writeability (an array: dtype, dimensions, then layout C / F / A, aligned and writeable as flag bits; a
+    scalar: its dtype; a tuple: its items'). Built and called arguments are compared by these."""
     if isinstance(v, np.ndarray):
-        f = v.flags
-        return (v.dtype.str, v.ndim, "C" if f.c_contiguous else "F" if f.f_contiguous else "A", f.aligned,
-                f.writeable)
+        n = v.flags.num                     # (constants, not the names above: this runs per argument per call)
+        return (v.dtype, v.ndim, (1 if n & 0x1 else n & 0x2) | (n & 0x500))
     t = type(v)
     if t is bool or t is np.bool_:
-        return "|b1"
+        return _B1
     if t is int:
-        return "<i8" if -(1 << 63) <= v < (1 << 63) else "<u8"
+        return _I8 if -(1 << 63) <= v < (1 << 63) else _U8
     if t is float:
-        return "<f8"
+        return _F8
     if t is tuple:
         return ("tuple", *map(arg_token, v))
     if isinstance(v, np.generic):
-        return v.dtype.str
+        return v.dtype
     return repr(t)
 
 
@@ -121,10 +125,11 @@ def _keys(spec):
     writeable array too (the kernel never writes it), a writeable one only a writeable array."""
     if spec[0] == "array":
         _, dtype, ndim, layout, aligned, readonly = spec
-        return [(dtype, ndim, layout, aligned, w) for w in ((False, True) if readonly else (True,))]
+        bits = _LAYOUT[layout] | (_ALIGNED if aligned else 0)
+        return [(np.dtype(dtype), ndim, bits | w) for w in ((0, _WRITEABLE) if readonly else (_WRITEABLE,))]
     if spec[0] == "tuple":
         return [("tuple", *k) for k in itertools.product(*map(_keys, spec[1]))]
-    return [spec[1]]
+    return [np.dtype(spec[1])]
 
 
 class AotKernel:
