@@ -6,13 +6,13 @@ this module does not import numba. The algorithms obtain a kernel module through
 
 - the ahead-of-time build (``models._aot_kernels``, one extension module made by ``python -m
   models._aot_build`` when the project is installed) when it exists and was built from the current kernel
-  sources on this kind of CPU (``aot_status``): its functions need neither numba nor a compile, so a
-  process's first frame costs what a later one does;
+  sources on this kind of CPU (``aot_status``): its functions need neither numba's import (~0.3 s CPU)
+  nor its set-up and cache loads at the first kernel (~0.3-0.5 s);
 - else the numba module itself (``cache=True``: compiled once into ``__pycache__``, loaded from there by
   later processes), as is every kernel when ``HULLFORGE_JIT=1``.
 
-A build's function takes exactly the argument types it was compiled for (``_aot_build.SIGNATURES``: what
-the call sites pass); a call with any other types (dtype, dimensions, layout, alignment, a read-only array
+A build's function takes exactly the argument types it was compiled for (``_aot_build.signatures()``:
+what the call sites pass); a call with any other types (dtype, dimensions, layout, alignment, a read-only array
 where the kernel may write) runs the numba kernel instead, so both paths give the same results.
 """
 
