@@ -82,10 +82,12 @@ EVAL_VOXELS_PER_FRAME = 400
 #: The forest's per-voxel inputs (``models.descriptors.voxel_features.FEATURE_SETS``), chosen by the "features"
 #: key of its parameters (``hullforge train --rf-params '{"features": "shape_context+geodesic"}'``, with an
 #: optional "voxel_features" dict of ``VoxelFeatureConfig`` fields). Measured on the default set's val split
-#: with the forest below (paired rows; predicted-yaw shape contexts for the pipeline figure): shape contexts
-#: alone 77.02 % stored / 75.02 % pipeline, wrist recall 12.8 / 17.6 %; with the geodesic features appended 4
-#: times 76.99 / 75.12 %, wrists 25.6 / 25.0 %, lower arms 52.8 / 47.1 -> 59.6 / 54.7 %. The paper's inputs
-#: stay the default: the appended features need the classifier to carry their config to the runtime.
+#: (this forest, the same training voxels; ``hullforge evaluate --split val --no-refine --max-turn 0``, each
+#: model with its own calibrated runtime): shape contexts alone, through the pipeline with the predicted
+#: orientation, 75.12 % of voxels, mean per-part recall 63.3 %, wrists 14.2 / 17.9 %, lower arms 52.4 / 49.0 %,
+#: joints 83.7 mm after the skeleton fit; with the geodesic features (3-voxel cells, block x4) 75.51 %, 66.9 %,
+#: wrists 24.5 / 27.7 %, lower arms 62.3 / 54.9 %, joints 78.8 mm. The paper's inputs stay the default until
+#: the part classifier carries the features' config to the runtime (``PartClassifier.fit(voxel_features=)``).
 PART_FEATURES = "shape_context"
 
 
