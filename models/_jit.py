@@ -132,6 +132,15 @@ def _keys(spec):
     return [np.dtype(spec[1])]
 
 
+class _AotNamespace(SimpleNamespace):
+    """A kernel module's built kernels and constants; a name the build lacks is the numba module's."""
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(importlib.import_module(self.__dict__["__name__"]), name)
+
+
 class AotKernel:
     """One kernel of the build: its compiled variants by argument tokens; a call whose arguments match
     none (or that names an argument) runs the numba kernel (``fallback`` counts them)."""
@@ -182,7 +191,8 @@ def load_aot(record: Path) -> tuple[dict, str]:
         return {}, f"stale build: {AOT_MODULE} is not the build {record.name} records"
     spaces = {}
     for module, entry in meta["modules"].items():
-        ns = SimpleNamespace(**{k: tuple(v) if isinstance(v, list) else v for k, v in entry["constants"].items()})
+        ns = _AotNamespace(__name__=module,
+                           **{k: tuple(v) if isinstance(v, list) else v for k, v in entry["constants"].items()})
         for name, variants in entry["kernels"].items():
             table = {}
             for v in variants:
@@ -190,7 +200,6 @@ def load_aot(record: Path) -> tuple[dict, str]:
                 for key in itertools.product(*map(_keys, v["args"])):
                     table[key] = fn
             setattr(ns, name, AotKernel(module, name, table))
-        ns.__name__ = module
         spaces[module] = ns
     return spaces, ""
 

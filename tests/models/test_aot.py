@@ -88,22 +88,24 @@ def test_the_stamp_changes_with_any_kernel_source_or_the_signatures(tmp_path, mo
     assert _jit.source_stamp() == real
 
 
-def test_every_call_site_kernel_has_a_signature():
-    """The build covers each kernel module and each kernel a call site asks ``kernels`` for."""
+def test_every_kernel_the_algorithms_call_has_a_signature():
+    """Each public kernel of a kernel module that code outside the kernel modules names is built (a name
+    the build lacks would run numba's, see the next tests)."""
     import re
+
+    from numba.core.registry import CPUDispatcher
 
     sigs = _aot_build.signatures()
     assert sorted(sigs) == sorted(_jit.KERNEL_MODULES)
-    root = shared_paths.REPO / "models"
-    used = set()
-    for src in root.rglob("*.py"):
-        text = src.read_text()
-        for var, mod in re.findall(r"(\w+) = kernels\(\"([\w.]+)\"\)", text):
-            used |= {(mod, k) for k in re.findall(rf"\b{var}\.([a-z]\w+)\(", text)}
-        used |= {(mod, k) for mod, k in re.findall(r"kernels\(\"([\w.]+)\"\)\.([a-z]\w+)", text)}
-    assert used, "no call site found"
-    missing = {(m, k) for m, k in used if k not in sigs[m]}
-    assert not missing, missing
+    callers = "\n".join(p.read_text() for p in (shared_paths.REPO / "models").rglob("*.py")
+                        if not re.fullmatch(r"_\w*kernels\.py", p.name))
+    for module in _jit.KERNEL_MODULES:
+        mod = importlib.import_module(module)
+        public = {k for k, v in vars(mod).items() if isinstance(v, CPUDispatcher) and not k.startswith("_")
+                  and v.__module__ == module}
+        called = {k for k in public if re.search(rf"\.{k}\b", callers)}
+        assert called, module
+        assert called <= set(sigs[module]), (module, called - set(sigs[module]))
 
 
 # ------------------------------------------------------------------ the build against numba (needs the build)
@@ -224,7 +226,7 @@ def test_every_built_kernel_returns_its_numba_twins_bits(body_model, monkeypatch
 @requires_build
 def test_a_call_of_other_types_runs_numbas_kernel():
     """A built function does not convert its arguments: other dtypes (or a named argument) run numba's
-    kernel, with the same result."""
+    kernel, with the same result; a kernel the build lacks is numba's."""
     ns = _jit.kernels("models.hull._carve_kernels")
     mask = np.zeros((5, 7), bool)
     mask[1:3, 2:5] = True
@@ -236,6 +238,8 @@ def test_a_call_of_other_types_runs_numbas_kernel():
     assert k.fallback == before + 1 and int(got[-1, -1]) == 6
     np.testing.assert_array_equal(k(mask=mask), got)                 # a named argument: numba's too
     assert k.fallback == before + 2
+    numba_module = importlib.import_module("models.hull._carve_kernels")
+    assert ns.cube_states is numba_module.cube_states                # not built (octree_levels calls it)
 
 
 _ONE_FRAME = textwrap.dedent("""
