@@ -581,8 +581,10 @@ class PoseEstimator:
         unknown, and the subject's update. Sets the track for the next frame."""
         s = self.settings
         t = dict(res.timings)
-        fit, centres, weights, prepared = res.track_input or (None, None, None, None)
-        final = res.fit
+        if res.track_input is None or res.fit is None:
+            raise ValueError("PoseEstimator.complete: this result is complete already (or not an estimate_hull one)")
+        fit, centres, weights, prepared = res.track_input
+        final: FitResult = res.fit
         t0 = perf_counter()
         if res.refined and s.track and self._track is not None:
             refiner = self._refiner_for(self._fitter)
