@@ -14,9 +14,11 @@ processes, with the trained models of the artifact store.
   and which of numba's kernels it loaded (``kernels``: none with the build).
 - ``import_cpu_s``: CPU time of a fresh interpreter importing each of ``IMPORTS`` alone, over a bare one
   (``python -c pass``, the ``baseline``): what each library costs a process that needs it.
-- ``sequence``: ``hullforge pose`` on ``FRAMES`` consecutive frames (``--out DIR``: per-frame JSON,
-  ``pose.npz``, ``motion.bvh``, ``sequence.json``), frames/s over the whole command and as
-  ``sequence.json`` reports it.
+- ``sequence``: ``hullforge pose`` on ``FRAMES`` consecutive frames (10 s of capture at 30 frames/s;
+  ``--out DIR``: per-frame JSON, ``pose.npz``, ``motion.bvh``, ``sequence.json``), with the default
+  ``--workers`` (the usable cores): frames/s over the whole command (``sequence_frames_per_s``, start-up
+  included), over the run as ``sequence.json`` reports it (``frames_per_s_wall_now``), and from the
+  frames' own stage timings (``reported_frames_per_s``: one process's rate).
 
 Frames: a test sequence of the dataset rendered by ``scripts/sequence_demo.py`` (pyrender, the dataset's
 rig: 4 x 320 x 240 on the CMU default). The 1-minute load average is recorded beside the numbers; the
@@ -44,7 +46,7 @@ from models.store.files import write_json_atomic
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results" / "latency.json"
 RUNS = 3
-FRAMES = 30
+FRAMES = 300
 TARGETS = {"one_frame_wall_s": 1.0, "one_frame_peak_rss_mb": 400.0, "load_s": 0.3, "first_over_later": 2.0,
            "parts_forest_file_mb": 40.0, "sequence_frames_per_s": 15.0}
 #: Libraries whose import a one-frame call pays if anything on its path imports them (``heavy_modules``).
@@ -204,7 +206,8 @@ def measure(dataset: Path, artifacts: Path, frames: int = FRAMES, runs: int = RU
         "table_from_trees_over_compact": round(inproc["table_from_trees_s"] / inproc["table_from_compact_s"], 1),
         "parts_forest_file_mb": round(model.stat().st_size / 1e6, 2),
         "sequence": {"frames": frames, "wall_s": s["wall_s"], "cpu_s": s["cpu_s"], "peak_rss_mb": s["peak_rss_mb"],
-                     "reported_frames_per_s": summary.get("frames_per_s")},
+                     "reported_frames_per_s": summary.get("frames_per_s"),
+                     "frames_per_s_wall_now": summary.get("frames_per_s_wall_now"), "workers": summary.get("workers")},
         "sequence_frames_per_s": round(frames / s["wall_s"], 2),
         "import_cpu_s": import_cpu(env),
     }
