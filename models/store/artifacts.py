@@ -19,7 +19,6 @@ The root is ``$HULLFORGE_ARTIFACTS`` if set, else ``./artifacts``, unless passed
 from __future__ import annotations
 
 import functools
-import importlib.metadata
 import json
 import logging
 import os
@@ -112,6 +111,8 @@ def resolve_root(root: str | os.PathLike | None = None) -> Path:
 
 
 def _pkg_version(dist: str) -> str:
+    import importlib.metadata
+
     try:
         return importlib.metadata.version(dist)
     except importlib.metadata.PackageNotFoundError:
@@ -440,7 +441,8 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
     instead of the scikit-learn estimators (training, ``check_estimator``); ``serialize.load`` says how.
     Raises ArtifactIntegrityError on hash mismatch, ArtifactUnsafeError for a path out of the root or a
     pin mismatch, ArtifactFormatError for a file that is not a safe model file (e.g. an old pickle);
-    warns with LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card.
+    warns with LibraryVersionWarning when numpy / scipy / scikit-learn differ from those in the card (numpy alone
+    with ``runtime`` or for plain data such as ``pose_runtime``: all they compute with).
     """
     model_path, card = locate(name, version, root, sha256=sha256)
     vdir = model_path.parent
@@ -457,10 +459,16 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
         raise ArtifactFormatError(f"{card_path}: field 'model_format' is {checks.brief(card.get('model_format'))}, "
                                   f"expected one of {list(serialize.FORMATS)}")
     recorded = card.get("libraries") or {}
-    current = library_versions()
+    if runtime or str(card.get("model_class")).startswith("builtins."):
+        # predict-only objects and plain data compute with numpy alone
+        import numpy
+
+        libs, current = ("numpy",), {"numpy": numpy.__version__}
+    else:
+        libs, current = _CHECKED_LIBS, library_versions()
     diffs = [
         f"{lib} {recorded.get(lib)} (artifact) vs {current[lib]} (running)"
-        for lib in _CHECKED_LIBS
+        for lib in libs
         if recorded.get(lib) != current[lib]
     ]
     if diffs:
@@ -488,6 +496,13 @@ def _file_format(model_path: Path) -> str:
         return json.loads(npz[serialize.STATE_MEMBER].tobytes().decode("utf-8"))["format"]
 
 
+def _same_public_class(public: str, claimed: str) -> bool:
+    """Whether a card's ``model_class``, the defining module's path (``sklearn.preprocessing._data.StandardScaler``),
+    names the trusted public path a predict-only object stands for (``sklearn.preprocessing.StandardScaler``)."""
+    return (public in serialize.TRUSTED and claimed.split(".")[0] == public.split(".")[0]
+            and claimed.rpartition(".")[2] == public.rpartition(".")[2])
+
+
 def _check_model(model: Any, card: dict, model_path: Path) -> None:
     """ArtifactFormatError unless the model's class is the card's ``model_class`` and the class and
     ``kind`` the artifact's name implies (``EXPECTED_CLASS``, ``EXPECTED_KIND``), and the card's
@@ -499,7 +514,7 @@ def _check_model(model: Any, card: dict, model_path: Path) -> None:
     if not isinstance(claimed, str) or not claimed:
         raise ArtifactFormatError(f"{card_path}: field 'model_class' is {claimed!r}, expected the dotted class of "
                                   f"the model ({got} in {model_path.name})")
-    if got != serialize.current_name(claimed):
+    if got != serialize.current_name(claimed) and not _same_public_class(got, claimed):
         raise ArtifactFormatError(f"{model_path}: holds a {got}, its card says {claimed!r} (another "
                                   "artifact's model file?); refusing it")
     for key, want in EXPECTED_CLASS.items():

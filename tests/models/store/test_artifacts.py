@@ -195,6 +195,28 @@ def test_library_version_mismatch_warns(tmp_path):
     assert model == [1, 2]
 
 
+def test_library_versions_compared_are_those_the_loaded_objects_compute_with(tmp_path):
+    """scikit-learn's version matters to its objects, not to the predict-only ones nor to plain data."""
+    from sklearn.preprocessing import StandardScaler
+
+    scaler = save(StandardScaler().fit(np.arange(6.0).reshape(3, 2)), "scaler", tmp_path)
+    plain = save({"w": 1}, "plain", tmp_path)
+    for path in (scaler, plain):
+        card = json.loads((path / "card.json").read_text())
+        card["libraries"]["sklearn"] = "0.0.1"
+        write_json_atomic(path / "card.json", card)
+    with pytest.warns(LibraryVersionWarning, match="sklearn 0.0.1"):
+        load("scaler", root=tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LibraryVersionWarning)
+        load("scaler", root=tmp_path, runtime=True)
+        load("plain", root=tmp_path)
+    card["libraries"]["numpy"] = "0.0.1"
+    write_json_atomic(plain / "card.json", card)
+    with pytest.warns(LibraryVersionWarning, match="numpy 0.0.1"):
+        load("plain", root=tmp_path, runtime=True)
+
+
 def test_recorded_library_versions_are_the_packages_own():
     """Read from the distributions' metadata (a load imports no scikit-learn for them): the same strings as each
     package's ``__version__``, so cards written before still compare equal."""
