@@ -463,7 +463,8 @@ def load(name: str, version: str | int = "latest", root: str | os.PathLike | Non
         # predict-only objects and plain data compute with numpy alone
         import numpy
 
-        libs, current = ("numpy",), {"numpy": numpy.__version__}
+        libs: tuple[str, ...] = ("numpy",)
+        current = {"numpy": numpy.__version__}
     else:
         libs, current = _CHECKED_LIBS, library_versions()
     diffs = [
