@@ -86,8 +86,9 @@ EVAL_VOXELS_PER_FRAME = 400
 #: model with its own calibrated runtime): shape contexts alone, through the pipeline with the predicted
 #: orientation, 75.12 % of voxels, mean per-part recall 63.3 %, wrists 14.2 / 17.9 %, lower arms 52.4 / 49.0 %,
 #: joints 83.7 mm after the skeleton fit; with the geodesic features (3-voxel cells, block x4) 75.51 %, 66.9 %,
-#: wrists 24.5 / 27.7 %, lower arms 62.3 / 54.9 %, joints 78.8 mm. The paper's inputs stay the default until
-#: the part classifier carries the features' config to the runtime (``PartClassifier.fit(voxel_features=)``).
+#: wrists 24.5 / 27.7 %, lower arms 62.3 / 54.9 %, joints 78.8 mm (test: 71.64 -> 73.25 %, wrists 11 -> 19-20 %,
+#: joints 78.2 -> 74.4 mm). The paper's inputs stay the default until the part classifier carries the
+#: features' config to the runtime (``PartClassifier.fit(voxel_features=)``).
 PART_FEATURES = "shape_context"
 
 
