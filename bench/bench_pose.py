@@ -160,10 +160,13 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
         zeros = np.zeros(body.n_components)
 
         if trained:
-            import copy
+            from models.store import artifacts as store
 
-            sklearn_parts = copy.copy(base.part_model)
-            sklearn_parts._forest = lambda: None  # PartClassifier without the FlatForest: scikit-learn's walk
+            # the scikit-learn PartClassifier without the FlatForest: scikit-learn's own walk (the reference)
+            sklearn_parts = store.load(base.cards["parts"]["name"], base.cards["parts"]["version"], root=artifacts)[0]
+            sklearn_parts._forest = lambda: None
+            if hasattr(sklearn_parts.estimator_, "n_jobs"):
+                sklearn_parts.estimator_.n_jobs = 1
 
         def make(reference: bool, warm: bool = False, containment: bool = True, refine: bool | None = None):
             from dataclasses import replace
