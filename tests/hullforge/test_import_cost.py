@@ -80,15 +80,18 @@ from models.pose.estimator import PoseEstimator
 est = PoseEstimator.load(artifacts_root=sys.argv[1])
 res = est.estimate(masks, cams)
 np.savez(sys.argv[2], joints=res.joints, probabilities=res.probabilities, orientation=res.orientation)
-print(sorted(m for m in sys.modules if m.split(".")[0] == "sklearn" or m.startswith("scipy.stats")))
+print(sorted(m for m in sys.modules if m.split(".")[0] == "sklearn"
+             or m.startswith(("scipy.stats", "scipy.spatial", "scipy.optimize", "scipy.ndimage"))))
 """
 
 
 @pytest.mark.skipif(not (DEFAULT_ROOT / "parts_rf").is_dir(), reason="no trained default artifacts (make train)")
 def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_do_with_it(tmp_path):
     """``PoseEstimator.load`` builds the predict-only models: neither scikit-learn nor ``scipy.stats`` (which it
-    imports) comes with loading them or a frame, and the frame's orientation, part probabilities and joints are
-    bit for bit those of the scikit-learn objects of the same files."""
+    imports) comes with loading them or a frame, nor do ``scipy.spatial``, ``scipy.optimize`` or
+    ``scipy.ndimage`` (0.1-0.2 s CPU each: the rotations, the subject's bone-length fit and the masks' distance
+    transforms are numpy or compiled), and the frame's orientation, part probabilities and joints are bit for
+    bit those of the scikit-learn objects of the same files."""
     out = tmp_path / "light.npz"
     r = subprocess.run([sys.executable, "-c", _FRAME + _ESTIMATE, str(DEFAULT_ROOT), str(out)],
                        cwd=shared_paths.REPO, capture_output=True, text=True, timeout=300)
