@@ -87,9 +87,9 @@ EVAL_VOXELS_PER_FRAME = 400
 #: orientation, 75.12 % of voxels, mean per-part recall 63.3 %, wrists 14.2 / 17.9 %, lower arms 52.4 / 49.0 %,
 #: joints 83.7 mm after the skeleton fit; with the geodesic features (3-voxel cells, block x4) 75.51 %, 66.9 %,
 #: wrists 24.5 / 27.7 %, lower arms 62.3 / 54.9 %, joints 78.8 mm (test: 71.64 -> 73.25 %, wrists 11 -> 19-20 %,
-#: joints 78.2 -> 74.4 mm). The paper's inputs stay the default until the part classifier carries the
-#: features' config to the runtime (``PartClassifier.fit(voxel_features=)``).
-PART_FEATURES = "shape_context"
+#: joints 78.2 -> 74.4 mm). The forest's default is the geodesic set; the SVMs take shape contexts only
+#: (``{"features": "shape_context"}`` gives the paper's forest, the baseline).
+PART_FEATURES = "shape_context+geodesic"
 
 
 @contextlib.contextmanager
@@ -148,7 +148,7 @@ def part_features(params: dict | None, kind: str):
     from models.errors import HullforgeError
 
     params = dict(params or {})
-    name = params.pop("features", PART_FEATURES)
+    name = params.pop("features", PART_FEATURES if kind == "rf" else BASELINE)
     given = params.pop("voxel_features", None)
     where = f"{kind}_params (--{kind}-params)"
     if name not in FEATURE_SETS:
@@ -167,21 +167,7 @@ def part_features(params: dict | None, kind: str):
         cfg = VoxelFeatureConfig.from_dict(given or {})
     except (TypeError, ValueError) as exc:
         raise HullforgeError(f"{where} field 'voxel_features': {exc}") from None
-    _check_classifier_takes_features()
     return name, cfg, params
-
-
-def _check_classifier_takes_features() -> None:
-    """Refuse (before any data is read) a feature set the part classifier cannot carry to the runtime."""
-    import inspect
-
-    from models.errors import HullforgeError
-    from models.estimators.part_classifier import PartClassifier
-
-    if "voxel_features" not in inspect.signature(PartClassifier.fit).parameters:
-        raise HullforgeError("rf_params field 'features': the geodesic features need PartClassifier.fit(X, y, "
-                             "voxel_features=...) (models/estimators/part_classifier.py) to carry their config to "
-                             "the runtime; expected 'shape_context' until it does")
 
 
 def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
@@ -194,7 +180,6 @@ def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=
 
     extra = {}
     if voxel_features is not None:
-        _check_classifier_takes_features()
         extra["voxel_features"] = voxel_features.to_dict()
     if kind == "rf":
         clf = PartClassifier(kind="rf", rf_params=rf_params_for(len(X), params),

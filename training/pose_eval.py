@@ -36,6 +36,7 @@ import numpy as np
 
 from models.body.parts import part_targets
 from models.body.rotations import yaw_matrix
+from models.descriptors.voxel_features import feature_config_of, part_inputs_for
 from models.errors import HullforgeError
 from models.fit.meanshift import fit_min_prob, mean_shift
 from models.hull.voxels import VoxelGrid
@@ -142,7 +143,8 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATIO
         pts = fr["hull"].centres()
         Rz = yaw_matrix(fr["orientation"][2])
         offsets_root.append(Rz.T @ (fr["root"] - pts.mean(axis=0)))
-        proba = part_model.predict_proba(fr["shape_context"])
+        proba = part_model.predict_proba(part_inputs_for(part_model, fr["shape_context"], fr["hull"],
+                                                         fr["sample_index"]))
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
     lo, bw = fit_min_prob([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw, min_prob=lo)[0]) @ Rz for p, q, t, Rz in frames]
@@ -324,14 +326,15 @@ def stored_part_metrics(ds, split: str, part_model, voxels_per_frame: int = EVAL
                  ds.root)
         return None
     h = load_split(ds, split, ("shape_context", "label"), max_memory=max_memory,
+                   part_features=feature_config_of(part_model),
                    rng=np.random.default_rng([seed, 1]), voxels_per_frame=voxels_per_frame)
-    return ev.part_metrics(h["label"], part_model.predict(h["shape_context"]))
+    return ev.part_metrics(h["label"], part_model.predict(h.get("part_inputs", h.get("shape_context"))))
 
 
 def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
     """The regressor's angles with the yaw chosen among hypotheses by part confidence (models.pose.yaw_hypotheses)."""
     pts = fr["hull"].centres()
-    return est.hypothesis_yaw(pts, fr["sample_index"], est.predicted_orientation(pts))[0]
+    return est.hypothesis_yaw(pts, fr["sample_index"], est.predicted_orientation(pts), fr["hull"])[0]
 
 
 def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from models.descriptors.shape_context import DescriptorConfig
+from models.descriptors.voxel_features import input_width
 from models.errors import HullforgeError
 
 __all__ = ["ModelCompatError", "check_pose_models", "runtime_descriptor_config"]
@@ -77,7 +78,7 @@ def check_pose_models(orientation: Any, orientation_card: dict, parts: Any, part
     except (TypeError, ValueError) as exc:
         raise ModelCompatError(f"{_card_path(parts_card, root)}: field 'descriptor_config': {exc}") from None
     widths = (("orientation", orientation, orientation_card, cfg.cyl_dim, "cylindrical"),
-              ("parts", parts, parts_card, cfg.sc_dim, "shape-context"))
+              ("parts", parts, parts_card, input_width(parts, cfg.sc_dim), "shape-context"))
     for role, model, card, want, what in widths:
         got_width = getattr(model, "n_features_in_", None)
         if got_width != want:

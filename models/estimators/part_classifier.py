@@ -83,8 +83,11 @@ class PartClassifier(ClassifierMixin, BaseEstimator, PartModel):
             return OneVsRestCalibratedSVM(classes=np.arange(N_PARTS), **params)
         raise ValueError(f"kind={self.kind!r}: expected 'rf' or 'svm'")
 
-    def fit(self, X, y):
-        """X: (n, 1600) shape contexts (any float dtype); y: (n,) part indices 0..30. Returns self."""
+    def fit(self, X, y, voxel_features=None):
+        """X: (n, 1600) shape contexts (any float dtype); y: (n,) part indices 0..30. Returns self.
+        voxel_features: the ``VoxelFeatureConfig`` (or its dict) of columns appended to X
+        (``models.descriptors.voxel_features.part_inputs``), kept as ``voxel_features_`` for the runtime; a fit
+        argument, not a parameter, so model files saved without it load unchanged."""
         y = np.asarray(y).astype(np.int64)
         if y.ndim != 1 or len(y) != len(X):
             raise ValueError(f"y: expected ({len(X)},) part indices, got shape {y.shape}")
@@ -96,8 +99,18 @@ class PartClassifier(ClassifierMixin, BaseEstimator, PartModel):
         elif isinstance(cfg, dict):
             cfg = DescriptorConfig.from_dict(cfg)
         X = np.asarray(X, dtype=np.float32)
-        if X.shape[1] != cfg.sc_dim:
-            raise ValueError(f"X has {X.shape[1]} features, descriptor config gives {cfg.sc_dim}")
+        from models.descriptors.voxel_features import VoxelFeatureConfig
+
+        fcfg = voxel_features
+        if isinstance(fcfg, dict):
+            fcfg = VoxelFeatureConfig.from_dict(fcfg)
+        width = cfg.sc_dim + (0 if fcfg is None else fcfg.dim)
+        if X.shape[1] != width:
+            raise ValueError(f"X has {X.shape[1]} features, descriptor config gives {width}"
+                             + ("" if fcfg is None else " with the voxel features"))
+        if fcfg is not None and self.kind != "rf":
+            raise ValueError("voxel_features: only the forest takes them (the SVMs' bound assumes shape contexts)")
+        self.voxel_features_ = None if fcfg is None else fcfg.to_dict()
         self.descriptor_config_ = cfg
         self.part_names_ = tuple(PARTS)
         self.classes_ = np.arange(N_PARTS)

@@ -450,9 +450,17 @@ class PartModel:
             diff = ", ".join(f"{k} {a[k]!r} (fitted: {b[k]!r})" for k in a if a[k] != b[k])
             raise ValueError(f"descriptor_config: {diff} differs from descriptor_config_, the one the classifier was "
                              "fitted with")
-        width = cfg.sc_dim
+        from models.descriptors.voxel_features import VoxelFeatureConfig
+
+        fcfg = getattr(self, "voxel_features_", None)       # absent in files saved before the features existed
+        if fcfg is not None:
+            fcfg = VoxelFeatureConfig.from_dict(dict(expect_type(fcfg, "voxel_features_", dict)))
+            if self.kind != "rf":
+                raise ValueError("voxel_features_: only the forest takes them")
+        width = cfg.sc_dim + (0 if fcfg is None else fcfg.dim)
         if expect_int(self.n_features_in_, "n_features_in_", 1) != width:
-            raise ValueError(f"n_features_in_: {self.n_features_in_}, the descriptor config gives {width}")
+            raise ValueError(f"n_features_in_: {self.n_features_in_}, the descriptor config gives {width}"
+                             + ("" if fcfg is None else " with the voxel features"))
         if np.asarray(expect_array(self.classes_, "classes_", (N_PARTS,), "iu")).tolist() != list(range(N_PARTS)):
             raise ValueError(f"classes_: expected 0..{N_PARTS - 1}")
         if self.part_names_ != tuple(PARTS):

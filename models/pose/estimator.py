@@ -34,6 +34,7 @@ import numpy as np
 from models.body.parts import N_PARTS
 from models.body.rotations import yaw_matrix
 from models.descriptors.shape_context import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
+from models.descriptors.voxel_features import part_inputs_for
 from models.errors import HullforgeError
 from models.fit.meanshift import DEFAULT_BANDWIDTH, mean_shift
 from models.fit.skeleton_fit import (
@@ -507,8 +508,9 @@ class PoseEstimator:
         idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
         if orientation is None and self.settings.yaw_hypotheses:
-            angles, yaw, Rz, root = self.hypothesis_yaw(pts, idx, angles)   # front/back flips of a symmetric hull
+            angles, yaw, Rz, root = self.hypothesis_yaw(pts, idx, angles, hull)   # front/back flips of a symmetric hull
         sc = shape_context(pts, idx, root, yaw, config=cfg, reference=self.reference)
+        sc = part_inputs_for(self.part_model, sc, hull, idx)       # + the geodesic features the model takes
         t["descriptors"] += perf_counter() - t0
 
         t0 = perf_counter()
@@ -518,13 +520,14 @@ class PoseEstimator:
         views = (silhouettes, cameras) if silhouettes is not None and cameras is not None else None
         return self._from_probabilities(hull, pts, idx, proba, angles, root, t, views)
 
-    def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray,
-                       angles: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray, angles: np.ndarray,
+                       hull: VoxelGrid | None = None) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
         """(angles, yaw, Rz, root) with the yaw re-chosen among hypotheses (``models.pose.yaw_hypotheses``);
         the chosen yaw is what the next frame's continuity term compares with, until :meth:`reset`."""
         from models.pose.yaw_hypotheses import resolve_yaw
 
-        angles, yaw, Rz, root = resolve_yaw(self, points, sample_index, angles, previous=self._previous_yaw)
+        angles, yaw, Rz, root = resolve_yaw(self, points, sample_index, angles, previous=self._previous_yaw,
+                                            hull=hull)
         self._previous_yaw = yaw
         return angles, yaw, Rz, root
 

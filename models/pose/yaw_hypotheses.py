@@ -43,17 +43,23 @@ def yaw_candidates(yaw: float, offsets_deg=DEFAULT_OFFSETS_DEG, flip: bool = Tru
     return np.array(out)
 
 
-def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_offset) -> np.ndarray:
-    """(K,) mean log top-part probability of the sampled voxels, shape contexts taken with each yaw."""
+def score_yaws(points, sample_index, yaws, part_model, descriptor_config, root_offset, hull=None) -> np.ndarray:
+    """(K,) mean log top-part probability of the sampled voxels, shape contexts taken with each yaw.
+    hull: the VoxelGrid of ``points``, for a classifier that also takes the (yaw-free) geodesic features."""
+    from models.descriptors.voxel_features import feature_config_of, voxel_features
+
     pts = np.asarray(points, dtype=np.float64)
     idx = np.asarray(sample_index)
     centroid = pts.mean(axis=0)
     off = np.asarray(root_offset, dtype=np.float64)
     out = np.empty(len(yaws))
+    fcfg = feature_config_of(part_model)
+    block = (None if fcfg is None or hull is None
+             else np.tile(voxel_features(hull.ijk, hull.size, idx, fcfg), fcfg.repeat))   # the same for every yaw
     for k, yaw in enumerate(yaws):
         root = centroid + yaw_matrix(float(yaw)) @ off
-        proba = np.asarray(part_model.predict_proba(shape_context(pts, idx, root, float(yaw),
-                                                                  config=descriptor_config)))
+        sc = shape_context(pts, idx, root, float(yaw), config=descriptor_config)
+        proba = np.asarray(part_model.predict_proba(sc if block is None else np.hstack([sc, block])))
         out[k] = float(np.mean(np.log(np.maximum(proba.max(axis=1), 1e-6))))
     return out
 
@@ -63,7 +69,7 @@ def _or(value, default):
 
 
 def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, continuity: float | None = None,
-                refine_deg: float | None = None, previous: float | None = None):
+                refine_deg: float | None = None, previous: float | None = None, hull=None):
     """(angles, yaw, Rz, root) with the yaw of the best hypothesis (see module docstring).
 
     estimator: anything with ``part_model``, ``descriptor_config`` and ``settings`` (a ``PoseSettings``:
@@ -81,7 +87,7 @@ def resolve_yaw(estimator, points, sample_index, angles, offsets_deg=None, conti
 
     def best_of(yaws):
         scores = score_yaws(points, sample_index, yaws, estimator.part_model, estimator.descriptor_config,
-                            rt.root_offset)
+                            rt.root_offset, hull=hull)
         if prev is not None and lam > 0:
             scores = scores - lam * np.abs(_wrap(yaws - prev))
         k = int(np.argmax(scores))
