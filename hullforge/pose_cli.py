@@ -114,7 +114,7 @@ def run_pose(masks, cams, names, out: Path, png=False, artifacts=None, orientati
     d = res.to_dict()
     d["inputs"] = {"silhouettes": names, "cameras": [c.name for c in cams]}
     d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
-    from training.plausibility import mask_containment
+    from models.pose.containment import mask_containment
 
     d["containment"] = mask_containment(res.joints, masks, cams)
     write_json_atomic(out, d)

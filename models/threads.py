@@ -1,6 +1,8 @@
 """How a pose process uses threads: one BLAS thread, parallel frames in processes.
 
-Importing this module imports no numeric library, so it can run before numpy is.
+Importing this module imports no numeric library, so it can run before numpy is. The number of BLAS
+threads can change the last bits of a frame's matrix products (the refinement's normal equations), so
+results are the same bytes for the same thread count: the pose verbs and every process of a sequence use one.
 """
 
 from __future__ import annotations

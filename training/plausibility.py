@@ -26,6 +26,7 @@ import numpy as np
 
 from models.body.skeleton import H36M_NAMES
 from models.errors import HullforgeError
+from models.pose.containment import MASK_RULE, _mm, joints_inside_masks, mask_containment, mask_outside_mm
 
 log = logging.getLogger(__name__)
 
@@ -36,10 +37,6 @@ __all__ = ["plausibility", "hull_reprojection", "joints_inside_hull", "hull_outs
 #: The containment rules, as the reports state them.
 HULL_RULE = ("strict: the joint's own cell of the hull's lattice is occupied (no neighbour slack); outside: "
              "distance (mm) to the nearest occupied cell")
-MASK_RULE = ("strict: the joint projects in front of every camera, inside its image, onto a silhouette pixel "
-             "(the pixel nearest the projection, no slack); outside: the largest over views of the distance "
-             "from the projection to the nearest silhouette pixel, in mm at the joint's depth")
-
 #: Bones of the 17-joint skeleton (H3.6M indices) by name.
 BONES = {
     "pelvis-right_hip": (0, 1), "right_thigh": (1, 2), "right_shin": (2, 3),
@@ -97,67 +94,12 @@ def hull_outside_mm(joints: np.ndarray, hull) -> np.ndarray:
     return out
 
 
-def joints_inside_masks(joints: np.ndarray, masks, cams) -> np.ndarray:
-    """(J, C) bool: the joint projects in front of camera c, inside its image, onto a silhouette pixel (the
-    pixel nearest the projection)."""
-    return mask_outside_mm(joints, masks, cams) == 0
-
-
-def mask_outside_mm(joints: np.ndarray, masks, cams) -> np.ndarray:
-    """(J, C) distance (mm) from joint j's projection in camera c to the nearest silhouette pixel, scaled by
-    the joint's depth over the focal length (so a figure in mm, comparable across views); 0 when it lands
-    on one, inf behind the camera or for an empty mask. A projection off the image counts its distance to
-    the image edge as well."""
-    from models.fit.refine import signed_distance
-
-    J = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros((len(J), len(cams)))
-    for c, (cam, m) in enumerate(zip(cams, masks, strict=True)):
-        m = np.asarray(m, dtype=bool)
-        uv, z = cam.project(J, return_depth=True)
-        front = (z > 0) & np.all(np.isfinite(uv), axis=1)
-        u = np.rint(np.where(front, uv[:, 0], 0)).astype(np.int64)
-        v = np.rint(np.where(front, uv[:, 1], 0)).astype(np.int64)
-        uc, vc = np.clip(u, 0, cam.width - 1), np.clip(v, 0, cam.height - 1)
-        on = front & (u == uc) & (v == vc) & m[vc, uc]
-        out[~front, c] = np.inf
-        miss = front & ~on
-        if not miss.any():
-            continue
-        if not m.any():
-            out[miss, c] = np.inf
-            continue
-        outside = np.maximum(-signed_distance(m), 0.0)         # scipy's distance_transform_edt(~m), exactly
-        px = outside[vc[miss], uc[miss]] + np.hypot(u[miss] - uc[miss], v[miss] - vc[miss])
-        out[miss, c] = 1000.0 * px * z[miss] / (0.5 * (cam.K[0, 0] + cam.K[1, 1]))
-    return out
-
-
-def mask_containment(joints: np.ndarray, masks, cams, names=None) -> dict:
-    """JSON-ready: the fraction of joints strictly inside every mask (:data:`MASK_RULE`), and for each joint
-    that is not, how far outside (mm, its worst view) and the views it is outside of."""
-    names = list(H36M_NAMES) if names is None else list(names)
-    d = mask_outside_mm(joints, masks, cams)
-    out = {}
-    for j in np.flatnonzero((d > 0).any(axis=1)):
-        worst = float(d[j].max())
-        out[names[j]] = {"distance_mm": _mm(worst),
-                         "views": [cams[c].name for c in np.flatnonzero(d[j] > 0)]}
-    return {"rule": MASK_RULE, "joints_inside_every_mask": round(float((d == 0).all(axis=1).mean()), 4),
-            "outside": out}
-
-
-def _mm(v) -> float | None:
-    """JSON-ready millimetres: one decimal, None for an infinite distance (behind a camera)."""
-    return round(float(v), 1) if np.isfinite(v) else None
-
-
 def annotate_sequence(out, seq, rerender: dict | None = None) -> dict:
     """Add the measures without ground truth to a sequence folder written by ``models.pose.sequence``:
-    ``containment`` (:func:`mask_containment` of the fitted joints) in every ``frames/frame_<n>.json``, and
-    with a ``rerender`` report (``datagen.preview.rerender``) each frame's silhouette IoU per view; their
-    summaries in ``sequence.json``. Recomputed from ``pose.npz`` for every frame, so a resumed run's frames
-    get them too. Returns the fields added to ``sequence.json``."""
+    ``containment`` (:func:`mask_containment` of the fitted joints) in every ``frames/frame_<n>.json`` that
+    lacks it (the run writes it with each frame), and with a ``rerender`` report (``datagen.preview.rerender``)
+    each frame's silhouette IoU per view; their summaries in ``sequence.json``. Returns the fields added to
+    ``sequence.json``."""
     import json
 
     from models.store.files import write_json_atomic
@@ -175,17 +117,22 @@ def annotate_sequence(out, seq, rerender: dict | None = None) -> dict:
         iou_rows = np.asarray(rerender["iou"], dtype=np.float64)
     inside = np.zeros((len(frames), joints.shape[1]), dtype=bool)
     for k, n in enumerate(frames):
-        c = mask_containment(joints[k], seq.read(k), cams)
-        inside[k] = [name not in c["outside"] for name in H36M_NAMES]
         path = out / "frames" / f"frame_{n:06d}.json"
         d = json.loads(path.read_text())
-        d["containment"] = c
-        d.pop("rerender_iou", None)
-        d.pop("rerender_iou_mean", None)
+        c = d.get("containment")
+        changed = not (isinstance(c, dict) and c.get("rule") == MASK_RULE and isinstance(c.get("outside"), dict))
+        if changed:             # a frame the run did not measure (written by an older version): measure it now
+            c = d["containment"] = mask_containment(joints[k], seq.read(k), cams)
+        inside[k] = [name not in c["outside"] for name in H36M_NAMES]
+        if iou_rows is not None or "rerender_iou" in d:
+            d.pop("rerender_iou", None)
+            d.pop("rerender_iou_mean", None)
+            changed = True
         if iou_rows is not None:
             d["rerender_iou"] = {cam.name: round(float(v), 4) for cam, v in zip(cams, iou_rows[k], strict=True)}
             d["rerender_iou_mean"] = round(float(iou_rows[k].mean()), 4)
-        write_json_atomic(path, d)
+        if changed:
+            write_json_atomic(path, d)
     added = {"containment": {
         "rule": MASK_RULE, "joints_inside_every_mask": round(float(inside.mean()), 4),
         "frames_with_every_joint_inside": round(float(inside.all(axis=1).mean()), 4),

@@ -294,6 +294,10 @@ class _Run:
         d["subject_skeleton"] = bool(on_subject)
         d["subject"] = est.subject_body()
         d["inputs"] = {"silhouettes": seq.names(i), "cameras": [c.name for c in seq.cameras]}
+        if masks is not None:           # the measure without ground truth, while the masks are at hand
+            from models.pose.containment import mask_containment
+
+            d["containment"] = mask_containment(res.joints, masks, seq.cameras)
         d["models"] = {k: {"name": v.get("name"), "version": v.get("version")} for k, v in est.cards.items()}
         write_json_atomic(self.out / "frames" / f"frame_{n:06d}.json", d)
         if self.on_frame is not None:
@@ -327,7 +331,7 @@ class _Run:
             refits = (_refit(est, fitter, r, None if m is None else (m, self.seq.cameras)) for _, r, m in self.buffer)
         for (i, _, masks), last in zip(self.buffer, refits, strict=True):
             if self.in_todo(i):
-                self.finalize(i, last, masks if self.on_frame is not None else None, True)
+                self.finalize(i, last, masks, True)
         if last is not None:        # the next frame tracks from what the output holds (a resumed run does too)
             est.set_track(last.fit.params if last.refined else None)
         self.buffer.clear()
@@ -335,7 +339,7 @@ class _Run:
     def accept(self, i: int, res, masks) -> None:
         """Frame ``i``'s result: finalized, or kept until the warm-up ends (then all are released)."""
         if self.subject is None:
-            self.buffer.append((i, res, masks if self.on_frame is not None or res.refined else None))
+            self.buffer.append((i, res, masks))
             if self.est.subject_coeffs is not None:                 # the warm-up just completed
                 self.subject = np.asarray(self.est.subject_coeffs, dtype=np.float64)
                 self.release(self.subject)
@@ -403,13 +407,13 @@ def _use_subject(est: PoseEstimator, subject) -> None:
         est.set_subject(subject)
 
 
-def _worker_frame(i: int, subject, carved, orientation, want_masks: bool):
+def _worker_frame(i: int, subject, carved, orientation):
     """Frame ``i`` on the body ``subject`` (None: the mean, the warm-up), up to what depends on the frames
     before it (``PoseEstimator.complete``, which the caller runs in frame order)."""
     est, seq, seed = _WORKER
     _use_subject(est, subject)
     res, masks = _pose_frame(est, seq, i, seed, carved, orientation)
-    return res, (masks if want_masks else None)
+    return res, masks
 
 
 def _worker_refit(subject, res, masks):
@@ -539,8 +543,7 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
                 # the warm-up's frames on the mean body, then (once the subject's body is known) the rest on it
                 subject = None if est.subject_coeffs is None else np.asarray(est.subject_coeffs, dtype=np.float64)
                 streamed = len(need) if subject is not None else k + est.warm_up_left()
-                stream = pool.ordered(_worker_frame, [(j, subject, carved.pop(j, None), orientation(seq.frames[j]),
-                                                       on_frame is not None or subject is None)
+                stream = pool.ordered(_worker_frame, [(j, subject, carved.pop(j, None), orientation(seq.frames[j]))
                                                       for j in need[k:streamed]])
             if i != computed + 1:
                 est.set_track(_stored_params(out, run, i - 1, chunk))

@@ -92,9 +92,16 @@ def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_
     ``scipy.ndimage`` (0.1-0.2 s CPU each: the rotations, the subject's bone-length fit and the masks' distance
     transforms are numpy or compiled), and the frame's orientation, part probabilities and joints are bit for
     bit those of the scikit-learn objects of the same files."""
+    import os
+
+    from threadpoolctl import threadpool_info
+
     out = tmp_path / "light.npz"
+    # the child's BLAS on as many threads as this process's: a thread count can change a product's last bits
+    blas = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    env = {**os.environ, **({"OPENBLAS_NUM_THREADS": str(blas[0])} if blas else {})}
     r = subprocess.run([sys.executable, "-c", _FRAME + _ESTIMATE, str(DEFAULT_ROOT), str(out)],
-                       cwd=shared_paths.REPO, capture_output=True, text=True, timeout=300)
+                       cwd=shared_paths.REPO, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout[-2000:]
 
