@@ -12,6 +12,9 @@ EXTRAS := .[blender,render,cluster,rvm,plots,dev]
 .PHONY: setup upgrade test test-fast lint body datasets train evaluate bench clean
 
 setup: $(STAMP) $(AOT_RECORD)
+	@# bytecode now, as pip does for an installed package (an editable install would compile each module at
+	@# every start where PYTHONDONTWRITEBYTECODE is set: ~0.1 s of a one-frame pose call)
+	$(BIN)/python -m compileall -q -j 0 models hullforge training datagen
 
 # Every version comes from constraints.txt (`make upgrade` rewrites it), so each install gets the same environment.
 # models/__init__.py holds the version (pyproject reads it): a new one reinstalls the metadata.

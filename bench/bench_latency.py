@@ -72,6 +72,8 @@ def loaded_kernels(modules=None) -> list[str]:
 _IN_PROCESS = r"""
 import json, resource, statistics, sys, time
 t0 = time.perf_counter()
+from models.threads import one_blas_thread
+one_blas_thread()                       # as hullforge pose runs
 from models.hull.silhouettes import read_silhouettes
 from models.pose.estimator import PoseEstimator
 t1 = time.perf_counter()

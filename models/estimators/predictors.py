@@ -502,6 +502,11 @@ class PartModel:
                 raise ValueError("estimator_.coef_: with scaler_.scale_ and calibration_, decisions on shape contexts "
                                  "(rows >= 0 summing to 1) would overflow")
 
+    def prepare(self) -> None:
+        """Build now what the first prediction would (the forest's table, ~0.05 s), so that it costs what a
+        later one does: ``PoseEstimator.load`` calls it."""
+        self._forest()
+
     def _forest(self):
         """The FlatForest of a fitted forest, or None (SVM, or leaves that are not counts: the forest's own walk)."""
         if self.kind != "rf":

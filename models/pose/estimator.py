@@ -387,6 +387,8 @@ class PoseEstimator:
 
                     warnings.warn(f"{runtime} {rcard.get('version')} was calibrated with {used}, loading {now}; "
                                   "re-run 'hullforge evaluate' to recalibrate", stacklevel=2)
+        if hasattr(part, "prepare"):
+            part.prepare()                  # the forest's table now, not at the first frame
         return cls(orient, part, SkeletonPrior.from_body(body), runtime=settings,
                    cards={"orientation": ocard, "parts": pcard}, **kwargs)
 
