@@ -329,7 +329,9 @@ class _Run:
                                                        for _, r, m in self.buffer])
         else:
             refits = (_refit(est, fitter, r, None if m is None else (m, self.seq.cameras)) for _, r, m in self.buffer)
+        body = est.subject_body()           # what the refits were estimated on (not the first pass's body)
         for (i, _, masks), last in zip(self.buffer, refits, strict=True):
+            last = replace(last, body=body)
             if self.in_todo(i):
                 self.finalize(i, last, masks, True)
         if last is not None:        # the next frame tracks from what the output holds (a resumed run does too)

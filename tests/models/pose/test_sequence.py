@@ -110,6 +110,7 @@ def test_sequence_outputs_and_bvh_agree_with_the_joints(body_model, rendered, tm
     # the body it was estimated on, in the summary and each frame's record
     assert s["subject"]["source"] == "silhouettes" and 1.2 < s["subject"]["stature_m"] < 2.3
     assert d["subject"] == s["subject"] and set(d["subject"]["bone_lengths_m"]) >= {"left_thigh", "right_shin"}
+    assert d["body"] == s["subject"]              # a warm-up frame's joints are its refit on the subject's body
     assert sorted(p.name for p in (tmp_path / "out" / "chunks").iterdir()) == [f"chunk_{k:05d}.npz" for k in range(3)]
 
 
