@@ -85,8 +85,15 @@ print(sorted(m for m in sys.modules if m.split(".")[0] == "sklearn"
 """
 
 
-@pytest.mark.skipif(not (DEFAULT_ROOT / "parts_rf").is_dir(), reason="no trained default artifacts (make train)")
-def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_do_with_it(tmp_path):
+@pytest.fixture
+def pose_models(request):
+    """The trained default artifacts when `make train` made them, else the tiny dataset's models."""
+    if (DEFAULT_ROOT / "parts_rf").is_dir():
+        return DEFAULT_ROOT
+    return request.getfixturevalue("tiny_trained").artifacts
+
+
+def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_do_with_it(tmp_path, pose_models):
     """``PoseEstimator.load`` builds the predict-only models: neither scikit-learn nor ``scipy.stats`` (which it
     imports) comes with loading them or a frame, nor do ``scipy.spatial``, ``scipy.optimize`` or
     ``scipy.ndimage`` (0.1-0.2 s CPU each: the rotations, the subject's bone-length fit and the masks' distance
@@ -100,7 +107,7 @@ def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_
     # the child's BLAS on as many threads as this process's: a thread count can change a product's last bits
     blas = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
     env = {**os.environ, **({"OPENBLAS_NUM_THREADS": str(blas[0])} if blas else {})}
-    r = subprocess.run([sys.executable, "-c", _FRAME + _ESTIMATE, str(DEFAULT_ROOT), str(out)],
+    r = subprocess.run([sys.executable, "-c", _FRAME + _ESTIMATE, str(pose_models), str(out)],
                        cwd=shared_paths.REPO, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout[-2000:]
@@ -112,9 +119,9 @@ def test_the_default_pose_models_load_and_estimate_without_scikit_learn_as_they_
 
     frame: dict = {}
     exec(_FRAME, frame)                                  # the same masks and cameras, in this process
-    light = PoseEstimator.load(artifacts_root=DEFAULT_ROOT)
-    full = PoseEstimator(artifacts.load("orientation_rvm", root=DEFAULT_ROOT)[0],
-                         artifacts.load("parts_rf", root=DEFAULT_ROOT)[0], light.prior, runtime=light.settings)
+    light = PoseEstimator.load(artifacts_root=pose_models)
+    full = PoseEstimator(artifacts.load("orientation_rvm", root=pose_models)[0],
+                         artifacts.load("parts_rf", root=pose_models)[0], light.prior, runtime=light.settings)
     assert type(full.part_model).__name__ == "PartClassifier"
     res, got = full.estimate(frame["masks"], frame["cams"]), np.load(out)
     for key in ("orientation", "probabilities", "joints"):
