@@ -80,4 +80,4 @@ bench: setup
 	$(BIN)/python -m bench.run
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info models/_aot_kernels.*.so $(AOT_RECORD)
