@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 #: ``PoseEstimator.subject_source`` values a progress record may restore.
-SUBJECT_SOURCES = ("joints", "silhouettes", "given")
+SUBJECT_SOURCES = ("joints", "silhouettes", "silhouettes of bent frames", "given")
 TIMING_NAMES = ("read",) + STAGES + ("total",)
 #: Per-frame arrays of ``pose.npz`` (leading axis: frames), with ``frames`` the frame numbers.
 ARRAYS = ("frames", "joints", "joints_before", "part_centres", "part_confidence", "orientation", "root",

@@ -123,3 +123,12 @@ def test_a_shape_taller_than_the_hull_allows_is_not_believed(prior, body_model):
     same, none, why = est._frame_shape(fit, centres, np.ones(31), prepare_views(masks, cams), fit.joints, low)
     assert none is None and same is fit
     assert why["hull_height_m"] == pytest.approx(height) and why["stature_m"] > height / UPRIGHT_RATIO
+    # a warm-up whose every frame is bent: the subject's body is the mean of those frames' own fits (the
+    # masks' evidence, which the hull cannot bound), not the joint-based estimate
+    bent = PoseEstimator(None, None, prior)
+    _, none, why = bent._frame_shape(fit, centres, np.ones(31), prepare_views(masks, cams), fit.joints, low)
+    assert none is None
+    bent._collected.append(fit.joints)
+    refused = list(bent._bent_coeffs)
+    assert len(refused) == 1 and prior.stature(refused[0]) == pytest.approx(why["stature_m"], abs=1e-4)
+    assert np.array_equal(bent.finish_subject(), refused[0]) and bent.subject_source == "silhouettes of bent frames"
