@@ -19,3 +19,12 @@ def one_blas_thread() -> None:
     instead. Takes effect only before numpy is imported: the verbs call it first (the parser imports none)."""
     for name in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(name, "1")
+
+
+def one_blas_thread_now():
+    """The same for a process whose numpy is loaded (a library caller, a forked worker): a context manager
+    (``threadpoolctl``) that holds BLAS to one thread while it is open; calling it and not closing it holds
+    it for good."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(1)

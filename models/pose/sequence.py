@@ -103,7 +103,7 @@ def resolved_orientations(est: PoseEstimator, seq: MaskSequence, fps: float, max
     def wanted(i: int) -> bool:
         return keep is not None and (keep_only is None or i in keep_only)
 
-    if pool is not None and pool.pool is not None:
+    if pool is not None:
         frames = pool.ordered(_worker_orientation, [(i, wanted(i)) for i in range(len(seq))])
     else:
         frames = (_orientation(est, seq, i, wanted(i)) for i in range(len(seq)))
@@ -324,7 +324,7 @@ class _Run:
         est = self.est
         fitter = est.fitter_for(coeffs)
         last = None
-        if self.pool is not None and self.pool.pool is not None:
+        if self.pool is not None:
             refits = self.pool.ordered(_worker_refit, [(np.asarray(coeffs, dtype=np.float64), r, m)
                                                        for _, r, m in self.buffer])
         else:
@@ -391,9 +391,9 @@ _WORKER: tuple | None = None
 
 
 def _worker_start() -> None:
-    from threadpoolctl import threadpool_limits
+    from models.threads import one_blas_thread_now
 
-    threadpool_limits(1)
+    one_blas_thread_now()
     est = _WORKER[0]
     est.deferred = True
 
@@ -426,47 +426,42 @@ def _worker_refit(subject, res, masks):
 
 
 class _Pool:
-    """Forked worker processes, or None where they cannot help (one worker, no fork, order-dependent settings)."""
+    """Forked worker processes (they inherit the loaded models) whose results come back in order."""
 
-    def __init__(self, est: PoseEstimator, seq: MaskSequence, seed: int, workers: int):
+    def __init__(self, executor, workers: int):
+        self.pool, self.workers, self.window = executor, workers, 4 * workers
+
+    @classmethod
+    def start(cls, est: PoseEstimator, seq: MaskSequence, seed: int, workers: int) -> _Pool | None:
+        """The pool, or None where it cannot help: one worker, no fork, or settings that make a frame
+        depend on the one before beyond what ``PoseEstimator.complete`` runs (warm starts, yaw continuity)."""
         import multiprocessing as mp
-
-        self.pool = None
-        ok = (workers >= 2 and "fork" in mp.get_all_start_methods() and not est.warm_start
-              and not est.settings.yaw_hypotheses)
-        if not ok:
-            return
         from concurrent.futures import ProcessPoolExecutor
 
+        if workers < 2 or "fork" not in mp.get_all_start_methods() or est.warm_start or est.settings.yaw_hypotheses:
+            return None
         global _WORKER
         _WORKER = (est, seq, int(seed))
         try:
-            self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_worker_start)
-            self.pool.submit(int, 0).result()        # fork now, while _WORKER holds this run
+            executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_worker_start)
+            executor.submit(int, 0).result()        # fork now, while _WORKER holds this run
         finally:
             _WORKER = None
-        self.window = 4 * workers
-        self.workers = workers
+        return cls(executor, workers)
 
     def ordered(self, fn, items):
         """fn(*item) for each item, in order, at most ``window`` in flight."""
         from collections import deque
+        from itertools import islice
 
         items = iter(items)
-        pending: deque = deque()
-        for it in items:
-            pending.append(self.pool.submit(fn, *it))
-            if len(pending) >= self.window:
-                break
+        pending = deque(self.pool.submit(fn, *it) for it in islice(items, self.window))
         while pending:
             yield pending.popleft().result()
-            for it in items:
-                pending.append(self.pool.submit(fn, *it))
-                break
+            pending.extend(self.pool.submit(fn, *it) for it in islice(items, 1))
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _stored_params(out: Path, run: _Run, i: int, chunk: int) -> np.ndarray | None:
@@ -502,9 +497,9 @@ def run_sequence(est: PoseEstimator, seq: MaskSequence, out, chunk: int = 25, se
     workers: worker processes (see the module docstring; 0 or 1: this process alone); the output is the
     same whatever the number.
     """
-    from threadpoolctl import threadpool_limits
+    from models.threads import one_blas_thread_now
 
-    with threadpool_limits(1):
+    with one_blas_thread_now():
         return _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, orientations,
                              max_turn_deg_s, int(workers))
 
@@ -524,8 +519,7 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
     need = run.needed()
     t_wall = perf_counter()
     carved: dict = {}                       # the pre-pass's hulls, carved once
-    pool = _Pool(est, seq, seed, workers) if workers > 1 and run.todo else None
-    pooled = pool is not None and pool.pool is not None
+    pool = _Pool.start(est, seq, seed, workers) if run.todo else None
     run.pool = pool
     n_run = 0
     n_done = sum(len(_chunk_range(k, chunk, len(seq))) for k in run.done)
@@ -541,7 +535,7 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
         bar = tqdm(total=len(seq), initial=n_done, unit="frame", desc="pose", disable=None if progress else True)
         stream, streamed = None, 0              # need[:streamed] were handed to the workers
         for k, i in enumerate(need):
-            if pooled and k == streamed:
+            if pool is not None and k == streamed:
                 # the warm-up's frames on the mean body, then (once the subject's body is known) the rest on it
                 subject = None if est.subject_coeffs is None else np.asarray(est.subject_coeffs, dtype=np.float64)
                 streamed = len(need) if subject is not None else k + est.warm_up_left()
@@ -551,7 +545,7 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
                 est.set_track(_stored_params(out, run, i - 1, chunk))
             computed = i
             n = seq.frames[i]
-            if pooled:
+            if pool is not None:
                 res, masks = next(stream)
                 res = est.complete(res)         # in frame order: the track, the shape stage, the subject
             else:
@@ -571,7 +565,7 @@ def _run_sequence(est, seq, out, chunk, seed, fps, smooth, progress, on_frame, o
     wall = perf_counter() - t_wall
     if run.todo:
         raise SequenceError(f"{out}: chunks {run.todo} were not finished")
-    used = pool.workers if pool is not None and pool.pool is not None else 1
+    used = pool.workers if pool is not None else 1
     return _finish(est, seq, out, -(-len(seq) // chunk), run.subject, fps, smooth, n_run, wall,
                    {"max_turn_deg_s": max_turn, "frames_turned_round_now": sorted(turned)}, used)
 
