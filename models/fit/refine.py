@@ -37,8 +37,9 @@ median cost).
 
 Measured: the CMU default's test split (240 frames, GT / predicted orientation, the mean body, no
 tracking, 80 + 80 coverage pixels) 67.6 / 79.3 mm after the skeleton fit -> 63.9 / 75.0 refined; the pose bench
-scene (``bench.bench_pose``: 4 x 640 x 480, mean body, true orientation) 63.7 -> 50.7 mm at 32 ms per frame
-on one core (``RefineConfig``'s docstring and ``docs/results.md`` give each setting's figures).
+scene (``bench.bench_pose``: 4 x 640 x 480, mean body, true orientation, the geodesic forest) 46.6 -> 37.4 mm
+at 28 ms per frame on one core (``RefineConfig``'s docstring and ``docs/results.md`` give each setting's
+figures).
 """
 
 from __future__ import annotations

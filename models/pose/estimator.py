@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from models.body.parts import N_PARTS
-from models.body.rotations import yaw_matrix
+from models.body.rotations import euler_xyz_to_matrix, yaw_matrix
 from models.descriptors.shape_context import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
 from models.descriptors.voxel_features import part_inputs_for
 from models.errors import HullforgeError
@@ -54,11 +54,8 @@ RUNTIME_ARTIFACT = "pose_runtime"
 STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit", "refine", "shape")
 
 
-def euler_to_matrix(angles) -> np.ndarray:
-    """(3,) extrinsic xyz Euler radians (the dataset convention) -> (3, 3) body -> world rotation."""
-    from models.body.rotations import euler_xyz_to_matrix
-
-    return euler_xyz_to_matrix(angles)
+#: (3,) extrinsic xyz Euler radians (the dataset convention) -> (3, 3) body -> world rotation.
+euler_to_matrix = euler_xyz_to_matrix
 
 
 #: A frame's own shape fit is kept only if its stature is at most the hull's height over this: a person
