@@ -33,7 +33,7 @@ def rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotations -> (..., 3) axis-angle, robust near pi: scipy's ``Rotation.from_matrix(R)
     .as_rotvec()`` algorithm (Shepperd's quaternion from the largest of the diagonal and the trace, then
-    the angle by atan2), within 1e-15; its compiled one-matrix twin is ``_kinematics_kernels.matrix_rotvec``.
+    the angle by atan2), within 1e-15; its compiled one-matrix twin is ``matrix_rotvec`` of the kinematics kernels.
     Written out because importing ``scipy.spatial`` costs a one-frame pose call ~0.2 s CPU."""
     m = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
