@@ -85,6 +85,17 @@ def euler_xyz_to_matrix(angles) -> np.ndarray:
                      [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
 
 
+def matrix_to_euler_xyz(R) -> np.ndarray:
+    """(3, 3) rotation -> (3,) extrinsic xyz Euler radians, the inverse of :func:`euler_xyz_to_matrix`
+    (``R = Rz(c) Ry(b) Rx(a)``; b in [-pi/2, pi/2], a and c in (-pi, pi]; at b = +-pi/2 only a - c or a + c
+    is defined, and a is taken as 0)."""
+    m = np.asarray(R, dtype=np.float64)
+    b = float(np.arctan2(-m[2, 0], np.hypot(m[0, 0], m[1, 0])))
+    if abs(m[2, 0]) > 1.0 - 1e-12:                       # gimbal lock: the yaw carries the whole turn
+        return np.array([0.0, b, float(np.arctan2(-m[0, 1], m[1, 1]))])
+    return np.array([float(np.arctan2(m[2, 1], m[2, 2])), b, float(np.arctan2(m[1, 0], m[0, 0]))])
+
+
 def align_rotation(a, b) -> np.ndarray:
     """(3, 3) smallest rotation taking direction a onto direction b (both (3,), any length > 0);
     for opposite directions, a half turn about an axis normal to a."""

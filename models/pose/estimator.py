@@ -49,6 +49,7 @@ from models.hull.camera import Camera
 from models.hull.carve import carve
 from models.hull.silhouettes import MaskError
 from models.hull.voxels import VoxelGrid
+from models.pose import turned as turned_mod
 
 RUNTIME_ARTIFACT = "pose_runtime"
 STAGES = ("carve", "descriptors", "orientation", "classification", "mean_shift", "fit", "refine", "shape")
@@ -88,7 +89,7 @@ _OPTIONAL = ("min_prob", "calibration_frames", "calibration_split", "calibration
              "yaw_continuity", "yaw_offsets_deg", "yaw_refine_deg")
 #: Fields ``to_dict`` writes only when they differ from the default (a stored dict without them keeps
 #: following the default).
-_UNLESS_DEFAULT = ("refine", "refine_iterations", "subject_shape", "track")
+_UNLESS_DEFAULT = ("refine", "refine_iterations", "subject_shape", "track", "turn_hypothesis")
 
 
 @dataclass(frozen=True)
@@ -110,7 +111,9 @@ class PoseSettings:
     subject's body is the mean of those frames' coefficients. track: in a sequence (the calls between two
     :meth:`PoseEstimator.reset`), the refinement also starts from the previous frame's refined pose, with a
     temporal term, and keeps the start whose result explains the frame better (``models.fit.refine``:
-    the skeleton fit's estimate re-initialises a lost track). calibration_*: where the
+    the skeleton fit's estimate re-initialises a lost track). turn_hypothesis: where the masks are given
+    and the labels unsure, also estimate the hull turned upside down and keep what explains the masks
+    (``models.pose.turned``). calibration_*: where the
     settings were learnt (information only). extra: keys this version does not read, kept so ``to_dict``
     gives them back.
 
@@ -136,6 +139,7 @@ class PoseSettings:
     refine_iterations: int = 10
     subject_shape: bool = True
     track: bool = True
+    turn_hypothesis: bool = True
     extra: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
@@ -236,7 +240,7 @@ def _coerce(rt: dict[str, Any], where: str) -> dict[str, Any]:
         out["yaw_offsets_deg"] = flat(arr("yaw_offsets_deg", None, -180.0, 180.0))
     if "yaw_refine_deg" in rt:
         out["yaw_refine_deg"] = float(arr("yaw_refine_deg", (), 0.0, 90.0))
-    for name in ("refine", "subject_shape", "track"):
+    for name in ("refine", "subject_shape", "track", "turn_hypothesis"):
         if name in rt:
             if not isinstance(rt[name], bool | np.bool_):
                 raise SettingsError(f"{where}: field '{name}': expected true or false, got {str(rt[name])[:80]}")
@@ -262,7 +266,8 @@ class PoseResult:
     timings: seconds per stage (``STAGES``). body: the body the joints were estimated on
     (``PoseEstimator.subject_body``: stature, bone lengths, source). track_input: (skeleton fit, part
     centres, weights, prepared masks) of a frame not yet completed (``PoseEstimator.deferred``), what
-    :meth:`PoseEstimator.complete` needs; None once completed; not part of ``to_dict``.
+    :meth:`PoseEstimator.complete` needs; None once completed; not part of ``to_dict``. turned: the
+    estimate is the upside-down hypothesis's (``models.pose.turned``).
     """
 
     hull: VoxelGrid
@@ -280,6 +285,7 @@ class PoseResult:
     refined: bool = False
     body: dict[str, Any] | None = None
     track_input: tuple | None = field(default=None, repr=False)
+    turned: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metres, radians, seconds)."""
@@ -292,6 +298,7 @@ class PoseResult:
             **({"joints_skeleton_fit": np.round(self.joints_fit, 5).tolist()}
                if self.refined and self.joints_fit is not None else {}),
             "refined": bool(self.refined),
+            **({"turned": True} if self.turned else {}),
             **({"refinement_cost": round(float(self.fit.stage_costs[-1]), 8)}
                if self.refined and self.fit is not None and self.fit.stage_costs else {}),
             "orientation_xyz_euler_rad": np.round(self.orientation, 5).tolist(),
@@ -495,37 +502,39 @@ class PoseEstimator:
         t = dict(timings or {})
         t.setdefault("carve", 0.0)
         pts = hull.centres()
-        cfg = self.descriptor_config
-
         t0 = perf_counter()
-        cyl = cylindrical_descriptor(pts, cfg)
-        t["descriptors"] = perf_counter() - t0
-
-        t0 = perf_counter()
-        if orientation is None:
-            angles = self._regress(cyl)
-        else:
-            angles = np.asarray(orientation, dtype=np.float64)
-        t["orientation"] = perf_counter() - t0
-        yaw = float(angles[2])
-        Rz = yaw_matrix(yaw)
-        root = pts.mean(axis=0) + Rz @ np.asarray(self.settings.root_offset, dtype=np.float64)
-
-        t0 = perf_counter()
-        idx = (sample_voxels(len(pts), cfg.n_samples, self._rng) if sample_index is None
+        idx = (sample_voxels(len(pts), self.descriptor_config.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
-        if orientation is None and self.settings.yaw_hypotheses:
-            angles, yaw, Rz, root = self.hypothesis_yaw(pts, idx, angles, hull)   # front/back flips of a symmetric hull
+        t["descriptors"] = perf_counter() - t0
+        angles, root, proba = self._labels(hull, pts, idx, orientation, t, hypotheses=True)
+        views = (silhouettes, cameras) if silhouettes is not None and cameras is not None else None
+        return self._from_probabilities(hull, pts, idx, proba, angles, root, t, views,
+                                        given=orientation is not None)
+
+    def _labels(self, hull: VoxelGrid, pts: np.ndarray, idx: np.ndarray, orientation, t: dict,
+                hypotheses: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(angles, root, part probabilities of the sampled voxels ``idx``): the orientation (the one given,
+        else the regressor's; with ``hypotheses`` and ``PoseSettings.yaw_hypotheses`` its yaw re-chosen),
+        the root and the classifier. Adds each stage's seconds to ``t``."""
+        cfg = self.descriptor_config
+        t0 = perf_counter()
+        cyl = cylindrical_descriptor(pts, cfg) if orientation is None else None
+        t["descriptors"] = t.get("descriptors", 0.0) + perf_counter() - t0
+        t0 = perf_counter()
+        angles = self._regress(cyl) if orientation is None else np.asarray(orientation, dtype=np.float64)
+        t["orientation"] = t.get("orientation", 0.0) + perf_counter() - t0
+        yaw = float(angles[2])
+        root = pts.mean(axis=0) + yaw_matrix(yaw) @ np.asarray(self.settings.root_offset, dtype=np.float64)
+        t0 = perf_counter()
+        if hypotheses and orientation is None and self.settings.yaw_hypotheses:
+            angles, yaw, _, root = self.hypothesis_yaw(pts, idx, angles, hull)   # front/back flips of a symmetric hull
         sc = shape_context(pts, idx, root, yaw, config=cfg, reference=self.reference)
         sc = part_inputs_for(self.part_model, sc, hull, idx)       # + the geodesic features the model takes
         t["descriptors"] += perf_counter() - t0
-
         t0 = perf_counter()
         proba = np.asarray(self.part_model.predict_proba(sc), dtype=np.float64)
-        t["classification"] = perf_counter() - t0
-
-        views = (silhouettes, cameras) if silhouettes is not None and cameras is not None else None
-        return self._from_probabilities(hull, pts, idx, proba, angles, root, t, views)
+        t["classification"] = t.get("classification", 0.0) + perf_counter() - t0
+        return angles, root, proba
 
     def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray, angles: np.ndarray,
                        hull: VoxelGrid | None = None) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
@@ -546,30 +555,19 @@ class PoseEstimator:
     def _regress(self, cyl) -> np.ndarray:
         return np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
 
-    def _from_probabilities(self, hull, pts, idx, proba, angles, root, t, views=None) -> PoseResult:
+    def _from_probabilities(self, hull, pts, idx, proba, angles, root, t, views=None,
+                            given: bool = False) -> PoseResult:
         """Mean-shift, the skeleton fit (with the warm start, when on) and the refinement (when on and
-        ``views`` = (masks, cameras) are given)."""
+        ``views`` = (masks, cameras) are given), with the upside-down hypothesis where the labels are unsure
+        (``models.pose.turned``; ``given``: the orientation was given, not regressed)."""
         s = self.settings
-        Rz = yaw_matrix(float(angles[2]))
         warm = self._previous if self.warm_start else None
         fitter = self._fitter
-        t0 = perf_counter()
-        modes, conf = mean_shift(pts[idx], proba, np.asarray(s.bandwidths, dtype=np.float64),
-                                 min_prob=np.asarray(0.0 if s.min_prob is None else s.min_prob, dtype=np.float64),
-                                 start=None if warm is None else warm[0], reference=self.reference)
-        centres = modes + np.asarray(s.part_offsets, dtype=np.float64) @ Rz.T
-        before = joint_estimates(centres)
-        t["mean_shift"] = perf_counter() - t0
-
-        t0 = perf_counter()
-        weights = conf / max(np.median(conf), 1e-12)
-        fit = fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles),
-                         init=None if warm is None or fitter is not self._fitter_of_previous else warm[1], hull=hull)
-        self._previous, self._fitter_of_previous = (modes, fit.params), fitter
-        t["fit"] = perf_counter() - t0
+        modes, conf, centres, before, weights, fit = self._centres_and_fit(hull, pts, idx, proba, angles, t, warm)
         t0 = perf_counter()
         final = fit
         prepared = None
+        turned = False
         if s.refine and views is not None:
             from models.fit.refine import prepare_views
 
@@ -577,11 +575,62 @@ class PoseEstimator:
             prepared = prepare_views(masks, cams, self._refine_config())     # for the refinement and the shape
             refiner = self._refiner_for(fitter)
             p, cost = refiner.solve(fit, centres, weights, prepared)          # the frame's own solve
+            if s.turn_hypothesis and turned_mod.unsure(proba) and (not given or turned_mod.upside_down(angles)):
+                alt = self._turned(hull, idx, proba, angles if given else None, refiner, prepared, p, t)
+                if alt is not None:
+                    proba, angles, root, modes, conf, centres, before, weights, fit, p, cost = alt
+                    turned = True
             final = refiner.result(fit, p, cost, fit.seconds + perf_counter() - t0)
-        t["refine"] = perf_counter() - t0
+        self._previous, self._fitter_of_previous = (modes, fit.params), fitter
+        t["refine"] = t.get("refine", 0.0) + perf_counter() - t0
         res = PoseResult(hull, idx, proba, angles, root, centres, conf, before, final.joints, final, t,
-                         joints_fit=fit.joints, refined=final is not fit, track_input=(fit, centres, weights, prepared))
+                         joints_fit=fit.joints, refined=final is not fit, track_input=(fit, centres, weights, prepared),
+                         turned=turned)
         return res if self.deferred else self.complete(res)
+
+    def _centres_and_fit(self, hull, pts, idx, proba, angles, t, warm=None):
+        """(modes, confidence, part centres, joints from the centres, fit weights, skeleton fit): mean-shift
+        and the skeleton fit of one hypothesis (``warm``: the previous frame's (modes, params))."""
+        s = self.settings
+        Rz = yaw_matrix(float(angles[2]))
+        fitter = self._fitter
+        t0 = perf_counter()
+        modes, conf = mean_shift(pts[idx], proba, np.asarray(s.bandwidths, dtype=np.float64),
+                                 min_prob=np.asarray(0.0 if s.min_prob is None else s.min_prob, dtype=np.float64),
+                                 start=None if warm is None else warm[0], reference=self.reference)
+        centres = modes + np.asarray(s.part_offsets, dtype=np.float64) @ Rz.T
+        before = joint_estimates(centres)
+        t["mean_shift"] = t.get("mean_shift", 0.0) + perf_counter() - t0
+        t0 = perf_counter()
+        weights = conf / max(np.median(conf), 1e-12)
+        fit = fitter.fit(centres, weights=weights, orientation=euler_to_matrix(angles),
+                         init=None if warm is None or fitter is not self._fitter_of_previous else warm[1], hull=hull)
+        t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
+        return modes, conf, centres, before, weights, fit
+
+    def _turned(self, hull, idx, proba, orientation, refiner, prepared, p, t):
+        """The upside-down hypothesis (``models.pose.turned``): labels, centres and fit on the hull turned
+        over, turned back and refined against the masks; its (probabilities, angles, root, modes,
+        confidence, centres, joints from the centres, weights, fit, refined params, cost) if it explains
+        the masks better with labels about as sure, else None. ``orientation``: the one given, or None."""
+        hull_t, d = turned_mod.turn_hull(hull)
+        pts_t = hull_t.centres()
+        given = None if orientation is None else turned_mod.turn_orientation(orientation)
+        angles_t, root_t, proba_t = self._labels(hull_t, pts_t, idx, given, t)
+        modes_t, conf, centres_t, before_t, weights, fit_t = self._centres_and_fit(hull_t, pts_t, idx, proba_t,
+                                                                                    angles_t, t)
+        fit = refiner.result(fit_t, turned_mod.turn_back_params(fit_t.params, d), fit_t.stage_costs[-1], fit_t.seconds)
+        fit = replace(fit, stage_costs=list(fit_t.stage_costs))
+        centres = turned_mod.turn_back_points(centres_t, d)
+        p_t, cost_t = refiner.solve(fit, centres, weights, prepared)
+        if not turned_mod.keep_turned(proba, proba_t, refiner.silhouette_cost(p, prepared),
+                                      refiner.silhouette_cost(p_t, prepared),
+                                      refiner.result(fit, p_t, cost_t, 0.0).joints):
+            return None
+        angles = np.asarray(orientation, dtype=np.float64) if orientation is not None else \
+            turned_mod.turn_orientation(angles_t)
+        return (proba_t, angles, turned_mod.turn_back_points(root_t, d), turned_mod.turn_back_points(modes_t, d),
+                conf, centres, turned_mod.turn_back_points(before_t, d), weights, fit, p_t, cost_t)
 
     def complete(self, res: PoseResult) -> PoseResult:
         """The stages of a frame that depend on the frames before it, after its own estimate ``res``

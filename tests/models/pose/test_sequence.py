@@ -232,8 +232,10 @@ def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, 
     folder, _, cams = rendered
     yaws = {}
     for turn in (120.0, 0.0):
+        # the random classifier's labels are unsure everywhere, and the upside-down hypothesis would turn
+        # some frames over (yaw -0.2 of a body turned upside down): this test is about the yaw alone
         est = PoseEstimator(_FlipsSometimes([1, 4, 6]), _LinearParts(), SkeletonPrior.from_body(body_model),
-                            runtime={"voxel_size": 0.03, "subject_frames": 4})
+                            runtime={"voxel_size": 0.03, "subject_frames": 4, "turn_hypothesis": False})
         carves, carve = [], est.carve
         est.carve = lambda *a, carve=carve, carves=carves: carves.append(1) or carve(*a)
         res = run_sequence(est, discover(folder, cams), tmp_path / f"out{turn:g}", progress=False,
@@ -246,7 +248,7 @@ def test_front_back_flips_are_resolved_along_the_sequence(body_model, rendered, 
     assert np.allclose(np.abs(yaws[0.0] - 0.2)[[1, 4, 6]], np.pi) and np.allclose(yaws[0.0][[0, 2, 3, 5, 7, 8]], 0.2)
     with pytest.raises(Exception, match="another run"):          # the setting is part of what a rerun must match
         est = PoseEstimator(_FlipsSometimes([]), _LinearParts(), SkeletonPrior.from_body(body_model),
-                            runtime={"voxel_size": 0.03, "subject_frames": 4})
+                            runtime={"voxel_size": 0.03, "subject_frames": 4, "turn_hypothesis": False})
         run_sequence(est, discover(folder, cams), tmp_path / "out0", progress=False, max_turn_deg_s=120.0)
 
 
