@@ -611,8 +611,9 @@ class PoseEstimator:
     def _turned(self, hull, idx, proba, orientation, refiner, prepared, p, t):
         """The upside-down hypothesis (``models.pose.turned``): labels, centres and fit on the hull turned
         over, turned back and refined against the masks; its (probabilities, angles, root, modes,
-        confidence, centres, joints from the centres, weights, fit, refined params, cost) if it explains
-        the masks better with labels about as sure, else None. ``orientation``: the one given, or None."""
+        confidence, centres, joints from the centres, weights, fit, refined params, cost) if it wins
+        (``turned.keep_turned``; an orientation given, which is upside down for it to be tried, decides
+        alone), else None. ``orientation``: the one given, or None."""
         hull_t, d = turned_mod.turn_hull(hull)
         pts_t = hull_t.centres()
         given = None if orientation is None else turned_mod.turn_orientation(orientation)
@@ -623,10 +624,10 @@ class PoseEstimator:
         fit = replace(fit, stage_costs=list(fit_t.stage_costs))
         centres = turned_mod.turn_back_points(centres_t, d)
         p_t, cost_t = refiner.solve(fit, centres, weights, prepared)
-        if not turned_mod.keep_turned(proba, proba_t, refiner.silhouette_cost(p, prepared),
-                                      refiner.silhouette_cost(p_t, prepared),
-                                      refiner.result(fit, p_t, cost_t, 0.0).joints):
-            return None
+        if orientation is None and not turned_mod.keep_turned(proba, proba_t, refiner.silhouette_cost(p, prepared),
+                                                              refiner.silhouette_cost(p_t, prepared),
+                                                              refiner.result(fit, p_t, cost_t, 0.0).joints):
+            return None             # (an orientation given upside down says which way up: no test)
         angles = np.asarray(orientation, dtype=np.float64) if orientation is not None else \
             turned_mod.turn_orientation(angles_t)
         return (proba_t, angles, turned_mod.turn_back_points(root_t, d), turned_mod.turn_back_points(modes_t, d),

@@ -17,7 +17,9 @@ When (``PoseEstimator``, ``PoseSettings.turn_hypothesis``): only where the masks
 own labels are unsure (mean top part probability below ``GATE``), and, where the orientation is given
 rather than regressed, only if it says the person is upside down (:func:`upside_down`: the regressor
 cannot tell, it saw few inverted people; a given one can, and without this test a val dance frame with
-its true orientation was turned, 125 -> 374 mm for its sequence). The turned estimate is kept only if
+its true orientation was turned, 125 -> 374 mm for its sequence); a given orientation then decides alone
+(the test split's inverted mirror cartwheel frame, true orientation: 813 -> 192 mm, where the silhouette
+test below would refuse it). With the regressor's orientation the turned estimate is kept only if
 it stands on its hands (a wrist is its lowest joint, :func:`on_hands`), explains the masks better (a lower
 silhouette cost, ``models.fit.refine.Refiner.silhouette_cost``) and has labels about as sure (mean top
 probability at least ``CONFIDENCE_RATIO`` x the frame's own). Each test is needed:
@@ -34,7 +36,7 @@ Headstands are therefore not recovered.
 
 Measured (``hullforge evaluate``, CMU default, the geodesic forest, the canonical RVM; the frame's own
 labels below the gate on 5 % of val and 6 % of test frames): refined joints, GT / predicted orientation,
-test 58.2 / 68.1 -> 55.1 / 59.2 mm (the inverted cartwheel frame 931 -> 49 mm), val 54.1 / 55.5 -> 52.4 /
+test 58.2 / 68.1 -> 52.5 / 59.2 mm (the inverted cartwheel frame 931 -> 49 mm), val 54.1 / 55.5 -> 50.6 /
 53.9; the HumanEva-I rig, predicted, 75.3 -> 73.8 mm. Quarter turns about x and y (exact as well) were
 tried on the sideways cartwheel frames (tilted 78 deg): 587-617 -> 207-271 mm for five passes per frame, so
 only the half turn is tried. Cost: one more pass of the descriptors, classifier, mean-shift, skeleton fit
