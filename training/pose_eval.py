@@ -266,7 +266,7 @@ class ModeEstimators:
     pred: PoseEstimator
     hyp: PoseEstimator | None = None
     seq: PoseEstimator | None = None
-    seq_orientations: list[np.ndarray] | None = None
+    seq_orientations: list[np.ndarray | None] | None = None
 
     def reset(self) -> None:
         """A new sequence: every estimator forgets its subject skeleton and previous frame."""
@@ -338,9 +338,12 @@ def hypothesis_orientation(est: PoseEstimator, fr: dict) -> np.ndarray:
 
 
 def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | None = None,
-                          max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> list[np.ndarray]:
-    """The regressor's angles of every frame (as ``est.estimate_hull`` predicts them, in ``iter_frames``
-    order) with front/back flips resolved along each (subject, sequence) (``models.pose.yaw_sequence``)."""
+                          max_turn_deg_s: float = DEFAULT_MAX_TURN_DEG_S) -> list[np.ndarray | None]:
+    """Per frame (``iter_frames`` order), the regressor's angles (as ``est.estimate_hull`` predicts them)
+    with the yaw turned round where the front/back resolution along each (subject, sequence) turns it
+    (``models.pose.yaw_sequence``), None where it does not (the estimator regresses them itself, so those
+    frames are estimated exactly like mode ``pred``'s, the upside-down hypothesis included, as
+    ``hullforge pose`` does)."""
     from models.pose.yaw_sequence import resolve_flips
 
     angles, times, keys = [], [], []
@@ -348,13 +351,14 @@ def sequence_orientations(est: PoseEstimator, ds, split: str, max_frames: int | 
         angles.append(est.predicted_orientation(fr["hull"].centres()))
         times.append(fr["time"])
         keys.append((fr["subject"], fr["sequence"]))
-    out = [a.copy() for a in angles]
+    out: list[np.ndarray | None] = [None] * len(angles)
     for key in dict.fromkeys(keys):
         sel = [i for i, k in enumerate(keys) if k == key]
         order = sorted(sel, key=lambda i: times[i])
-        yaw, _ = resolve_flips([angles[i][2] for i in order], [times[i] for i in order], max_turn_deg_s)
-        for i, y in zip(order, yaw, strict=True):
-            out[i][2] = y
+        yaw, flipped = resolve_flips([angles[i][2] for i in order], [times[i] for i in order], max_turn_deg_s)
+        for i, y, f in zip(order, yaw, flipped, strict=True):
+            if f:
+                out[i] = np.r_[angles[i][:2], y]
     return out
 
 
