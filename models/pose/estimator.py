@@ -60,8 +60,14 @@ euler_to_matrix = euler_xyz_to_matrix
 
 
 #: A frame's own shape fit is kept only if its stature is at most the hull's height over this: a person
-#: standing, walking or stepping is at least ~0.9 of their stature tall.
-UPRIGHT_RATIO = 0.85
+#: standing, walking or stepping is at least ~0.9 of their stature tall. Measured (hullforge evaluate and
+#: plausibility): at 0.85 the vendored real capture (a 1.51 m woman in a long dress, hull 1.515 m) keeps
+#: a 1.767 m body bent inside the dress (71 % of the joints inside every mask); at 0.88 it is refused and
+#: refitted standing, 1.528 m (88 %), while the CMU default's refined joints move 52.5 / 59.2 -> 53.4 /
+#: 59.7 mm on test and 50.6 / 53.9 -> 50.9 / 54.1 on val (GT / predicted orientation; stature error 61 ->
+#: 67 mm on test): people standing or walking lose a little where a knee bend shortens the hull, clothed
+#: people gain much more.
+UPRIGHT_RATIO = 0.88
 
 
 #: An estimate whose torso (pelvis -> neck) is within this many degrees of vertical stands upright.
