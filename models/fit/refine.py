@@ -21,15 +21,24 @@ Jacobian is one compiled call (``_refine_kernels.silhouette_residuals``); raster
 would cost ~100x more. In 2D rather than on the carved hull because the hull of four views carries
 phantom volume that a 3D coverage term would pull limbs into; the masks are the evidence itself. Pixel
 residuals are converted to metres at the capsule's depth, so they weigh against the part term like its
-own residuals. The proxy is not the mesh: started at the true pose it moves joints by ~1 cm (up to 3 cm).
+own residuals. The proxy is not the mesh, and on a bent body that bounds what the stage can explain:
+on the dense test sequence of ``scripts/sequence_demo.py`` (a subject bending to the floor, clean masks,
+4 x 320 x 240) the capsules of the true body at the true pose cover the masks to IoU 0.84 (the mean
+body's 0.81), and a solve started there, on the true body, ends 18 mm (joints, mean) from the truth on
+the silhouettes alone, 31 mm with that sequence's part evidence, where the re-rendered mesh explains the
+masks to IoU 0.88 / 0.86 (the true pose itself: 1.0; the true pose through the fit's free bones only:
+0.99).
 
 Part evidence keeps the skeleton fit's weight (``RefineConfig.part_weight`` = 1): at 0.3 the body
 explains the masks as well but drifts along them (predicted orientation: tiny test 75.3 vs 73.7 mm, val
-55.3 vs 54.7; the 640 x 480 bench scene 77.1 vs 75.0). Before the descent each arm bone tries +-35 / +-70
-degree rotations about its parent's lateral and forward axes and keeps the one of lowest cost
-(``RefineConfig.alternative_prior``): a fold whose missing pixels lie nearer the torso's capsule gives
-the descent nothing to follow (the synthetic folded arm of the tests stays folded without it). With a
-previous frame's pose (tracking) the descent also starts from it (``Refiner.refine``).
+55.3 vs 54.7; the 640 x 480 bench scene 77.1 vs 75.0); the arms' parts (arm segments, elbows, wrists,
+hands) alone at 0.1 free the dense sequence's misread arms (joints 47.1 vs 35.2 mm, right wrist 150 vs 61
+mm) but on val's noisy masks the parts are what holds the arms (50.5 / 54.0 vs 50.7 / 54.9 mm).
+Before the descent each arm bone tries +-35 / +-70 degree rotations about its parent's lateral and
+forward axes and keeps the one of lowest cost (``RefineConfig.alternative_prior``): a fold whose missing
+pixels lie nearer the torso's capsule gives the descent nothing to follow (the synthetic folded arm of
+the tests stays folded without it). With a previous frame's pose (tracking) the descent also starts from
+it (``Refiner.refine``).
 
 Solver: own Levenberg-Marquardt on the normal equations (``levenberg_marquardt``), at most 10
 Jacobians, most frames stopping earlier (3 / 6 / 10: bench scene 80.5 / 78.0 / 76.9 mm at about the same
@@ -124,6 +133,9 @@ class RefineConfig:
     dense 90.0 mm; 200 + 200 pixels 50.4 / 55.7, dense 81.2; with alternative_prior 0.3 49.8 / 55.9,
     dense 73.7. A coverage weight of 3 (with 200 + 200) reaches 52.6 mm on the clean dense masks but
     65.6 / 68.5 on val's noisy ones, 1.0 gives 55.7 / 57.5: the noise's holes and jitter pull limbs.
+    kappa 0.8 / 1.0 (1.0: the whole radius inside, so the shape fit does not swell the body into the
+    masks): dense 47.1 / 45.1 mm, re-render IoU 0.817 / 0.836, stature 1.77 / 1.75 m (true 1.745); the
+    whole val split (GT / predicted) 50.5 / 54.0 vs 50.8 / 54.8 mm, stature error 39 vs 50 mm.
     """
 
     part_weight: float = 1.0
