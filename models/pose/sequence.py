@@ -54,7 +54,7 @@ SUBJECT_SOURCES = ("joints", "silhouettes", "silhouettes of bent frames", "given
 TIMING_NAMES = ("read",) + STAGES + ("total",)
 #: Per-frame arrays of ``pose.npz`` (leading axis: frames), with ``frames`` the frame numbers.
 ARRAYS = ("frames", "joints", "joints_before", "part_centres", "part_confidence", "orientation", "root",
-          "rotations", "fit_root", "params", "timings", "n_voxels", "subject_skeleton")
+          "rotations", "fit_root", "params", "timings", "n_voxels", "subject_skeleton", "turned")
 
 
 class SequenceError(HullforgeError):
@@ -155,7 +155,7 @@ def _frame_record(frame: int, res, subject: bool, read_s: float) -> dict:
             "orientation": res.orientation, "root": res.root, "rotations": res.fit.rotations,
             "fit_root": res.fit.root, "params": res.fit.params,
             "timings": np.array([t.get(k, 0.0) for k in TIMING_NAMES]), "n_voxels": len(res.hull),
-            "subject_skeleton": subject}
+            "subject_skeleton": subject, "turned": bool(res.turned)}
 
 
 def _refit(est: PoseEstimator, fitter: SkeletonFitter, res, views=None):
@@ -477,7 +477,10 @@ def _read_chunk(out: Path, k: int) -> dict:
     path = out / "chunks" / f"chunk_{k:05d}.npz"
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {a: z[a] for a in ARRAYS}
+            out = {a: z[a] for a in ARRAYS if a != "turned"}
+            # a record without the field holds no frame of the upside-down hypothesis
+            out["turned"] = z["turned"] if "turned" in z.files else np.zeros(len(out["frames"]), dtype=bool)
+            return out
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise SequenceError(f"{path}: a damaged chunk of the resumable record ({type(e).__name__}: {e}); delete "
                             f"it (or the folder) and rerun to pose its frames again") from None
@@ -597,6 +600,7 @@ def _finish(est, seq, out, n_chunks, subject, fps, smooth, n_run, wall, yaw: dic
         "jitter_m_per_s2": round(jitter(arrays["joints"], fps), 6),
         "jitter_note": "mean |x[t+1] - 2 x[t] + x[t-1]| over joints and frames, times fps^2",
         "yaw_flips": yaw or {},
+        "frames_upside_down": [int(f) for f in arrays["frames"][arrays["turned"].astype(bool)]],
     }
     bvh = write_bvh(out / "motion.bvh", heads, tails, arrays["rotations"], arrays["fit_root"], fps)
     bvh_s = None

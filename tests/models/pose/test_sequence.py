@@ -103,6 +103,10 @@ def test_sequence_outputs_and_bvh_agree_with_the_joints(body_model, rendered, tm
     assert d["inputs"]["silhouettes"][0] == "C1/000100.png"
     s = json.loads((tmp_path / "out" / "sequence.json").read_text())
     assert s["frames"] == 9 and s["frames_per_s"] > 0 and s["smoothing"]["jitter_m_per_s2"] > 0
+    # the frames estimated on the hull turned upside down: the same in the summary, the NPZ and each frame
+    assert z["turned"].dtype == bool and z["turned"].shape == (9,)
+    assert s["frames_upside_down"] == z["frames"][z["turned"]].tolist()
+    assert [bool(r.get("turned", False)) for r in records] == z["turned"].tolist()
     # the smoothed motion is written beside the raw one (the filter's own test: tests/models/pose/test_smoothing.py;
     # the stand-in part model makes the raw motion jump, so how much smoothing lowers jitter is not a figure here)
     assert z["joints_smoothed"].shape == z["joints"].shape and not np.allclose(z["joints_smoothed"], z["joints"])
@@ -296,3 +300,13 @@ def test_an_interrupted_run_with_workers_resumes_to_the_same_result(body_model, 
     res = _run(body_model, rendered, tmp_path / "cut", chunk=3, workers=2)
     assert res.summary["frames_run_now"] == 3 and res.summary["workers"] == 2
     _same_outputs(tmp_path / "full", tmp_path / "cut")
+
+
+def test_a_chunk_without_the_turned_field_reads_as_none_turned(tmp_path):
+    from models.pose.sequence import ARRAYS, _read_chunk
+
+    (tmp_path / "chunks").mkdir()
+    arrays = {a: np.arange(3) for a in ARRAYS if a != "turned"}
+    np.savez(tmp_path / "chunks" / "chunk_00000.npz", **arrays)
+    got = _read_chunk(tmp_path, 0)
+    assert set(got) == set(ARRAYS) and got["turned"].tolist() == [False, False, False]
