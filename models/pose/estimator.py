@@ -624,6 +624,8 @@ class PoseEstimator:
         pts_t = hull_t.centres()
         given = None if orientation is None else turned_mod.turn_orientation(orientation)
         angles_t, root_t, proba_t = self._labels(hull_t, pts_t, idx, given, t)
+        if orientation is None and not turned_mod.sure_enough(proba, proba_t):
+            return None             # before the fit and the solve: the turned labels alone refuse it
         modes_t, conf, centres_t, before_t, weights, fit_t = self._centres_and_fit(hull_t, pts_t, idx, proba_t,
                                                                                     angles_t, t)
         fit = refiner.result(fit_t, turned_mod.turn_back_params(fit_t.params, d), fit_t.stage_costs[-1], fit_t.seconds)
