@@ -118,8 +118,8 @@ class PoseSettings:
     :meth:`PoseEstimator.reset`), the refinement also starts from the previous frame's refined pose, with a
     temporal term, and keeps the start whose result explains the frame better (``models.fit.refine``:
     the skeleton fit's estimate re-initialises a lost track). turn_hypothesis: where the masks are given
-    and the labels unsure, also estimate the hull turned upside down and keep what explains the masks
-    (``models.pose.turned``). calibration_*: where the
+    and the labels unsure, also estimate the hull turned upside down, and keep that estimate where it
+    stands on its hands and explains the masks better (``models.pose.turned``). calibration_*: where the
     settings were learnt (information only). extra: keys this version does not read, kept so ``to_dict``
     gives them back.
 
