@@ -582,7 +582,11 @@ class PoseEstimator:
             refiner = self._refiner_for(fitter)
             p, cost = refiner.solve(fit, centres, weights, prepared)          # the frame's own solve
             if s.turn_hypothesis and turned_mod.unsure(proba) and (not given or turned_mod.upside_down(angles)):
-                alt = self._turned(hull, idx, proba, angles if given else None, refiner, prepared, p, t)
+                tt: dict[str, float] = {}        # the turned pass's own stages, counted there, not in refine
+                alt = self._turned(hull, idx, proba, angles if given else None, refiner, prepared, p, tt)
+                for k, v in tt.items():
+                    t[k] = t.get(k, 0.0) + v
+                    t0 += v
                 if alt is not None:
                     proba, angles, root, modes, conf, centres, before, weights, fit, p, cost = alt
                     turned = True
@@ -619,7 +623,9 @@ class PoseEstimator:
         over, turned back and refined against the masks; its (probabilities, angles, root, modes,
         confidence, centres, joints from the centres, weights, fit, refined params, cost) if it wins
         (``turned.keep_turned``; an orientation given, which is upside down for it to be tried, decides
-        alone), else None. ``orientation``: the one given, or None."""
+        alone), else None. ``orientation``: the one given, or None; ``t`` receives its stages' seconds."""
+        from models.fit.subject_shape import fit_result
+
         hull_t, d = turned_mod.turn_hull(hull)
         pts_t = hull_t.centres()
         given = None if orientation is None else turned_mod.turn_orientation(orientation)
@@ -628,8 +634,8 @@ class PoseEstimator:
             return None             # before the fit and the solve: the turned labels alone refuse it
         modes_t, conf, centres_t, before_t, weights, fit_t = self._centres_and_fit(hull_t, pts_t, idx, proba_t,
                                                                                     angles_t, t)
-        fit = refiner.result(fit_t, turned_mod.turn_back_params(fit_t.params, d), fit_t.stage_costs[-1], fit_t.seconds)
-        fit = replace(fit, stage_costs=list(fit_t.stage_costs))
+        fit = replace(fit_result(refiner.fitter, turned_mod.turn_back_params(fit_t.params, d)),
+                      stage_costs=list(fit_t.stage_costs), seconds=fit_t.seconds)
         centres = turned_mod.turn_back_points(centres_t, d)
         p_t, cost_t = refiner.solve(fit, centres, weights, prepared)
         if orientation is None and not turned_mod.keep_turned(proba, proba_t, refiner.silhouette_cost(p, prepared),

@@ -3,6 +3,8 @@ estimated the right way up, while an upright one is left as it is."""
 
 from __future__ import annotations
 
+from time import perf_counter
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ from models.hull.carve import carve
 from models.hull.voxels import VoxelGrid
 from models.pose import estimator as estimator_mod
 from models.pose import turned
-from models.pose.estimator import PoseEstimator, PoseSettings
+from models.pose.estimator import PoseEstimator, PoseSettings, SettingsError
 from tests.models.fit.test_refine import _cameras, _masks
 
 
@@ -52,6 +54,13 @@ def test_a_pose_turned_back_is_the_turned_pose_turned_back(prior):
     np.testing.assert_allclose(euler_xyz_to_matrix(turned.turn_orientation(a)),
                                turned.HALF_TURN @ euler_xyz_to_matrix(a), atol=1e-14)
     np.testing.assert_allclose(turned.turn_orientation(turned.turn_orientation(a)), a, atol=1e-12)
+
+
+def test_the_setting_is_a_checked_bool():
+    assert PoseSettings().turn_hypothesis is True
+    assert PoseSettings.from_dict(PoseSettings(turn_hypothesis=False).to_dict()).turn_hypothesis is False
+    with pytest.raises(SettingsError, match="field 'turn_hypothesis'"):
+        PoseSettings.from_dict({"turn_hypothesis": "yes"})
 
 
 def test_upside_down():
@@ -141,8 +150,10 @@ def test_an_inverted_person_is_estimated_the_right_way_up(prior, body_model, mon
     for on in (True, False):
         est = PoseEstimator(_RegressesUpright(), _ReadsUpright(prior), prior, runtime=PoseSettings(
             voxel_size=0.02, min_prob=(0.03,) * 31, turn_hypothesis=on))     # min_prob: drop the uniform floor
+        t0 = perf_counter()
         res = est.estimate_hull(hull, orientation=np.array([np.pi, 0.0, 0.0]) if given else None,
                                 silhouettes=masks, cameras=cams)
+        assert res.timings["total"] <= perf_counter() - t0        # the turned pass's stages counted once
         out[on] = (res, np.linalg.norm(res.joints - true_joints, axis=1).mean())
     (with_turn, err_on), (without, err_off) = out[True], out[False]
     assert not without.turned and "turned" not in without.to_dict()
