@@ -51,6 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from models.body.rotations import euler_xyz_to_matrix, matrix_to_euler_xyz, matrix_to_rotvec, rotvec_to_matrix
+from models.body.skeleton import H36M_NAMES
 from models.hull.voxels import VoxelGrid
 
 __all__ = ["GATE", "CONFIDENCE_RATIO", "HALF_TURN", "turn_hull", "turn_back_points", "turn_back_params",
@@ -62,7 +63,7 @@ GATE = 0.45
 #: ... and kept only if its own labels' mean top probability is at least this fraction of the frame's.
 CONFIDENCE_RATIO = 0.85
 #: The H3.6M wrists (left, right): an upside-down person stands on their hands.
-WRISTS = (13, 16)
+WRISTS = (H36M_NAMES.index("left_wrist"), H36M_NAMES.index("right_wrist"))
 #: Half a turn about world x: (x, y, z) -> (x, -y, -z). Symmetric, orthogonal, its own inverse.
 HALF_TURN = np.diag([1.0, -1.0, -1.0])
 
