@@ -87,7 +87,7 @@ def _train(args) -> int:
     from models.estimators.calibrated_svm import OneVsRestCalibratedSVM
     from models.estimators.rvm import RVR
 
-    _check_params("--rf-params", args.rf_params, RandomForestClassifier, ("features", "voxel_features"))
+    _check_params("--rf-params", args.rf_params, RandomForestClassifier, ("features", "voxel_features", "context"))
     _check_params("--svm-params", args.svm_params, OneVsRestCalibratedSVM, ("max_samples",))
     _check_params("--rvm-params", args.rvm_params, RVR)
     if args.backend == "dask" and not args.scheduler:

@@ -90,6 +90,8 @@ EVAL_VOXELS_PER_FRAME = 400
 #: joints 78.2 -> 74.4 mm). The forest's default is the geodesic set; the SVMs take shape contexts only
 #: (``{"features": "shape_context"}`` gives the paper's forest, the baseline).
 PART_FEATURES = "shape_context+geodesic"
+#: The forest's context stage (``training.context``; ``--rf-params '{"context": false}'`` leaves it out).
+CONTEXT = True
 
 
 @contextlib.contextmanager
@@ -168,6 +170,31 @@ def part_features(params: dict | None, kind: str):
     except (TypeError, ValueError) as exc:
         raise HullforgeError(f"{where} field 'voxel_features': {exc}") from None
     return name, cfg, params
+
+
+def context_setting(params: dict | None, voxel_features):
+    """(``ContextConfig`` or None, the other parameters) from the forest's parameters: key "context" is true
+    (the default: ``CONTEXT``), false (the first stage alone, the baseline) or an object of ContextConfig
+    fields; the context stage reads the geodesic features, so it is off for shape contexts alone."""
+    from models.descriptors.part_context import ContextConfig
+    from models.errors import HullforgeError
+
+    params = dict(params or {})
+    given = params.pop("context", CONTEXT)
+    if given is False or voxel_features is None:
+        if given not in (False, CONTEXT):
+            raise HullforgeError("rf_params (--rf-params) field 'context': set, but the forest takes shape contexts "
+                                 "alone; expected it only with the geodesic features")
+        return None, params
+    if given is True:
+        return ContextConfig(), params
+    if not isinstance(given, dict):
+        raise HullforgeError(f"rf_params (--rf-params) field 'context': {given!r}, expected true, false or an "
+                             "object of ContextConfig fields")
+    try:
+        return ContextConfig.from_dict(given), params
+    except (TypeError, ValueError) as exc:
+        raise HullforgeError(f"rf_params (--rf-params) field 'context': {exc}") from None
 
 
 def fit_parts(X, y, kind: str, *, params: dict | None = None, descriptor_config=None, random_state: int = 0,
@@ -285,9 +312,11 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
     want_parts = [m for m in models if m in ("rf", "svm")]
     want_ori = [m for m in models if m in ("rvm", "linear")]
     feats = {}                       # parts model -> (feature set, VoxelFeatureConfig or None)
+    context = None
     if "rf" in want_parts:
         rf_set, rf_cfg, rf_params = part_features(rf_params, "rf")
         feats["rf"] = (rf_set, rf_cfg)
+        context, rf_params = context_setting(rf_params, rf_cfg)
     if "svm" in want_parts:
         svm_set, _, svm_params = part_features(svm_params, "svm")
         feats["svm"] = (svm_set, None)
@@ -307,8 +336,19 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
             model = _fit_one(name, tr, name in want_ori, dcfg=dcfg, seed=seed, backend=backend, scheduler=scheduler,
                              workers=workers, rf_params=rf_params, svm_params=svm_params, rvm_params=rvm_params,
                              voxel_features=feats.get(name, (None, None))[1])
+            if name == "rf" and context is not None:
+                from training.context import fit_context, score_context
+
+                def first(X, y):
+                    return fit_parts(X, y, "rf", params=rf_params, descriptor_config=dcfg, random_state=seed,
+                                     backend=backend, scheduler=scheduler, voxel_features=rf_cfg)
+
+                fit_context(ds, model, tr, config=context, seed=seed, workers=workers, fit_first=first, log=log)
             fit_s = time.perf_counter() - t1
         metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
+        if name == "rf" and context is not None:
+            metrics["context"] = {s: score_context(ds, model, s, workers) for s in ("val", "test")
+                                  if ds.n_frames(s)}
         own = feats.get(name, (None, None))[1]
         ev_out = _score_held(name in want_ori, model, held, metrics, lambda d, own=own: _part_X(d, own, dcfg))
         metrics.update(_solver_metrics(name, model, tr, name in want_ori, svm_params))
@@ -456,6 +496,7 @@ def _model_params(name: str, model, tr: dict, rf_params, svm_params) -> dict:
     params = model.get_params(deep=False)
     if name == "rf":
         params["rf_params_resolved"] = rf_params_for(len(tr["label"]), rf_params)
+        params["context"] = getattr(model, "context_config_", None)
     if name == "svm":
         params["svm_params_resolved"] = {**SVM_DEFAULTS, "max_samples": SVM_MAX_SAMPLES, **(svm_params or {})}
     return params

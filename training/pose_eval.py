@@ -143,8 +143,8 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATIO
         pts = fr["hull"].centres()
         Rz = yaw_matrix(fr["orientation"][2])
         offsets_root.append(Rz.T @ (fr["root"] - pts.mean(axis=0)))
-        proba = part_model.predict_proba(part_inputs_for(part_model, fr["shape_context"], fr["hull"],
-                                                         fr["sample_index"]))
+        proba = part_model.predict_parts(part_inputs_for(part_model, fr["shape_context"], fr["hull"],
+                                                         fr["sample_index"]), pts[fr["sample_index"]])
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
     lo, bw = fit_min_prob([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw, min_prob=lo)[0]) @ Rz for p, q, t, Rz in frames]

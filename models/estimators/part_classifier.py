@@ -61,18 +61,20 @@ class PartClassifier(ClassifierMixin, BaseEstimator, PartModel):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
-    def _class_weight_power(self):
-        """The forest's tempered-weight power when ``rf_params["class_weight"]`` is a number, else None."""
-        cw = (self.rf_params or {}).get("class_weight")
+    def _class_weight_power(self, params: dict | None = None):
+        """The forest's tempered-weight power when ``class_weight`` of ``params`` (default ``rf_params``) is a
+        number, else None."""
+        cw = ((self.rf_params if params is None else params) or {}).get("class_weight")
         return float(cw) if isinstance(cw, numbers.Real) and not isinstance(cw, bool) else None
 
-    def _make(self):
+    def _make(self, overrides: dict | None = None):
         if self.kind == "rf":
             from sklearn.ensemble import RandomForestClassifier
 
             params = dict(RF_DEFAULTS)
             params.update(self.rf_params or {})
-            if self._class_weight_power() is not None:  # applied as sample weights in _fit_forest
+            params.update(overrides or {})
+            if self._class_weight_power(params) is not None:  # applied as sample weights in _fit_forest
                 params.pop("class_weight")
             return RandomForestClassifier(random_state=self.random_state, n_jobs=self.n_jobs, **params)
         if self.kind == "svm":
@@ -126,18 +128,46 @@ class PartClassifier(ClassifierMixin, BaseEstimator, PartModel):
             if np.count_nonzero(X) < 0.5 * X.size:
                 X = sparse.csr_matrix(X)
         self.estimator_ = self._fit_forest(X, y) if self.kind == "rf" else self._make().fit(X, y)
+        self.context_ = self.context_config_ = None
         self.__dict__.pop("_flat_forest", None)
+        self.__dict__.pop("_flat_context", None)
         return self
 
-    def _fit_forest(self, X, y, batch: int = 25):
-        """The forest grown ``batch`` trees at a time (warm start) so a progress bar can follow it;
-        scikit-learn replays the random state, so the trees equal those of one single fit."""
+    def fit_context(self, F, y, config, params: dict | None = None):
+        """The context stage (``predict_parts``): a forest on ``F`` (n, config.dim) rows of
+        ``models.descriptors.part_context.context_features`` and their labels y (n,), grown as the first
+        stage is (``rf_params`` updated by ``params``). F's first-stage probabilities must come from forests
+        that did not see the frame (out of fold), or the stage learns to trust labels better than the
+        runtime's. Returns self."""
+        from models.descriptors.part_context import ContextConfig
+        from models.descriptors.voxel_features import feature_config_of
+
+        check_is_fitted(self, "estimator_")
+        if self.kind != "rf":
+            raise ValueError("fit_context: only the forest has a context stage")
+        cfg = config if isinstance(config, ContextConfig) else ContextConfig.from_dict(dict(config))
+        fcfg = feature_config_of(self)
+        F = np.asarray(F, dtype=np.float32)
+        y = np.asarray(y).astype(np.int64)
+        width = cfg.dim(N_PARTS, 0 if fcfg is None else fcfg.n_features)
+        if F.ndim != 2 or F.shape[1] != width or len(y) != len(F):
+            raise ValueError(f"fit_context: expected ({len(y)}, {width}) context rows, got {F.shape}")
+        self.context_ = self._fit_forest(F, y, overrides=params)
+        self.context_config_ = cfg.to_dict()
+        self.__dict__.pop("_flat_context", None)
+        return self
+
+    def _fit_forest(self, X, y, batch: int = 25, overrides: dict | None = None):
+        """The forest (``rf_params`` updated by ``overrides``) grown ``batch`` trees at a time (warm start) so
+        a progress bar can follow it; scikit-learn replays the random state, so the trees equal those of one
+        single fit."""
         from models.progress import progress
 
-        est = self._make()
+        est = self._make(overrides)
         n = int(est.n_estimators)
         est.set_params(warm_start=True)
-        power = self._class_weight_power()
+        params = {**(self.rf_params or {}), **(overrides or {})}
+        power = self._class_weight_power(params)
         sw = None
         if power is not None:  # what class_weight=<dict> does inside the forest, kept out of its params
             w = tempered_class_weight(y, power)

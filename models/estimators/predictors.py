@@ -428,6 +428,7 @@ class PartModel:
     def __getstate__(self):
         state = self.__dict__.copy()
         state.pop("_flat_forest", None)  # rebuilt from estimator_ on first use
+        state.pop("_flat_context", None)  # and from context_
         return state
 
     def _check_loaded(self) -> None:
@@ -469,20 +470,20 @@ class PartModel:
         if not isinstance(est, types[self.kind]):
             raise ValueError(f"estimator_: kind {self.kind!r} holds a {kinds[self.kind]}, got a "
                              f"{class_label(type(est))}")
-        if expect_int(est.n_features_in_, "estimator_.n_features_in_", 1) != width:
-            raise ValueError(f"estimator_.n_features_in_: {est.n_features_in_}, the input width is {width}")
-        cls = expect_array(est.classes_, "estimator_.classes_", (None,), "iu")
-        if len(cls) == 0 or cls.min() < 0 or cls.max() >= N_PARTS or (np.diff(cls) <= 0).any():
-            raise ValueError(f"estimator_.classes_: expected increasing part indices in 0..{N_PARTS - 1}")
+        _check_classifier(est, "estimator_", width)
+        ctx = getattr(self, "context_", None)                 # absent in files saved before the context stage
+        if ctx is not None:
+            from models.descriptors.part_context import ContextConfig
+
+            if self.kind != "rf":
+                raise ValueError("context_: only the forest has a context stage")
+            ccfg = ContextConfig.from_dict(dict(expect_type(self.context_config_, "context_config_", dict)))
+            if not isinstance(ctx, types["rf"]):
+                raise ValueError(f"context_: expected a RandomForestClassifier, got a {class_label(type(ctx))}")
+            _check_classifier(ctx, "context_", ccfg.dim(N_PARTS, 0 if fcfg is None else fcfg.n_features))
         if self.kind == "rf":
             if self.scaler_ is not None:
                 raise ValueError("scaler_: a forest is scale-invariant and takes no scaler")
-            for i, t in enumerate(est.estimators_):
-                tree = t.tree_
-                feature = tree.feature[tree.children_left != -1]
-                if tree.n_features != width or (feature.size and (feature.min() < 0 or feature.max() >= width)):
-                    raise ValueError(f"estimator_.estimators_[{i}].tree_: splits on features up to "
-                                     f"{feature.max(initial=0)} of {tree.n_features}, the input width is {width}")
         else:
             scaler = expect_type(self.scaler_, "scaler_", types["scaler"])
             if scaler.n_features_in_ != width:
@@ -503,23 +504,32 @@ class PartModel:
                                  "(rows >= 0 summing to 1) would overflow")
 
     def prepare(self) -> None:
-        """Build now what the first prediction would (the forest's table, ~0.05 s), so that it costs what a
-        later one does: ``PoseEstimator.load`` calls it."""
+        """Build now what the first prediction would (the forests' tables, ~0.05 s each), so that it costs what
+        a later one does: ``PoseEstimator.load`` calls it."""
         self._forest()
+        self._forest("context_")
 
-    def _forest(self):
-        """The FlatForest of a fitted forest, or None (SVM, or leaves that are not counts: the forest's own walk)."""
-        if self.kind != "rf":
+    def _forest(self, attr: str = "estimator_"):
+        """The FlatForest of the fitted forest ``attr`` (``estimator_``, or ``context_``), or None (SVM, no
+        context stage, or leaves that are not counts: the forest's own walk)."""
+        if self.kind != "rf" or getattr(self, attr, None) is None:
             return None
-        flat = self.__dict__.get("_flat_forest")
+        key = "_flat_forest" if attr == "estimator_" else "_flat_context"
+        flat = self.__dict__.get(key)
         if flat is None:
             from models.estimators.forest import FlatForest, LeafValuesNotCounts
 
             try:
-                flat = self._flat_forest = FlatForest.from_sklearn(self.estimator_)
+                flat = FlatForest.from_sklearn(getattr(self, attr))
             except LeafValuesNotCounts:
                 return None
+            self.__dict__[key] = flat
         return flat
+
+    @property
+    def has_context(self) -> bool:
+        """Whether the model has a context stage (``predict_parts`` runs it)."""
+        return getattr(self, "context_", None) is not None
 
     def _transform(self, X):
         X = np.asarray(X, dtype=np.float32)
@@ -528,15 +538,25 @@ class PartModel:
         return X if self.scaler_ is None else self.scaler_.transform(X).astype(np.float32)
 
     def predict_proba(self, X) -> np.ndarray:
-        """(n, 1600) -> (n, 31) float64 probabilities, columns in ``PARTS`` order, rows sum to 1."""
-        forest = self._forest()
-        X = self._transform(X)
-        p = self.estimator_.predict_proba(X) if forest is None else forest.predict_proba(X)
-        cls = np.asarray(self.estimator_.classes_).astype(np.int64)
-        out = np.zeros((len(p), N_PARTS))
-        out[:, cls] = p
-        s = out.sum(axis=1, keepdims=True)
-        return out / np.where(s > 0, s, 1.0)
+        """(n, 1600) -> (n, 31) float64 probabilities of the first stage, columns in ``PARTS`` order, rows sum
+        to 1. A frame's labels are ``predict_parts``: the context stage needs the frame's other voxels."""
+        return _parts_proba(self.estimator_, self._forest(), self._transform(X))
+
+    def predict_parts(self, X, points) -> np.ndarray:
+        """(n, 31) float64 probabilities of one frame's sampled voxels: the first stage's, then, if the model
+        has a context stage (``context_``), the context forest's on them and their means around each voxel
+        (``models.descriptors.part_context``). X: the voxels' input rows; points: (n, 3) their centres, metres."""
+        p = self.predict_proba(X)
+        if not self.has_context:
+            return p
+        from models.descriptors.part_context import ContextConfig, context_features
+        from models.descriptors.voxel_features import feature_config_of
+
+        fcfg = feature_config_of(self)
+        sc_dim = self.descriptor_config_.sc_dim
+        extra = None if fcfg is None else np.asarray(X, dtype=np.float32)[:, sc_dim: sc_dim + fcfg.n_features]
+        F = context_features(p, points, extra, ContextConfig.from_dict(dict(self.context_config_)))
+        return _parts_proba(self.context_, self._forest("context_"), F)
 
     def predict(self, X) -> np.ndarray:
         """(n,) int64 part indices (argmax of ``predict_proba``)."""
@@ -545,6 +565,33 @@ class PartModel:
     def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
         """See ``part_centres``."""
         return part_centres(points, proba, k=k)
+
+
+def _check_classifier(est, name: str, width: int) -> None:
+    """A part classifier component ``name`` reads inputs of ``width`` columns and predicts part indices."""
+    from models.store.checks import expect_array, expect_int
+
+    if expect_int(est.n_features_in_, f"{name}.n_features_in_", 1) != width:
+        raise ValueError(f"{name}.n_features_in_: {est.n_features_in_}, the input width is {width}")
+    cls = expect_array(est.classes_, f"{name}.classes_", (None,), "iu")
+    if len(cls) == 0 or cls.min() < 0 or cls.max() >= N_PARTS or (np.diff(cls) <= 0).any():
+        raise ValueError(f"{name}.classes_: expected increasing part indices in 0..{N_PARTS - 1}")
+    for i, t in enumerate(getattr(est, "estimators_", ())):
+        tree = t.tree_
+        feature = tree.feature[tree.children_left != -1]
+        if tree.n_features != width or (feature.size and (feature.min() < 0 or feature.max() >= width)):
+            raise ValueError(f"{name}.estimators_[{i}].tree_: splits on features up to "
+                             f"{feature.max(initial=0)} of {tree.n_features}, the input width is {width}")
+
+
+def _parts_proba(est, forest, X) -> np.ndarray:
+    """(n, 31) probabilities of classifier ``est`` (through its FlatForest ``forest`` unless None), rows sum to 1."""
+    p = est.predict_proba(X) if forest is None else forest.predict_proba(X)
+    cls = np.asarray(est.classes_).astype(np.int64)
+    out = np.zeros((len(p), N_PARTS))
+    out[:, cls] = p
+    s = out.sum(axis=1, keepdims=True)
+    return out / np.where(s > 0, s, 1.0)
 
 
 def part_centres(points, proba, k: int = 5) -> np.ndarray:

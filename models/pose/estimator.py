@@ -538,7 +538,7 @@ class PoseEstimator:
         sc = part_inputs_for(self.part_model, sc, hull, idx)       # + the geodesic features the model takes
         t["descriptors"] += perf_counter() - t0
         t0 = perf_counter()
-        proba = np.asarray(self.part_model.predict_proba(sc), dtype=np.float64)
+        proba = np.asarray(self.part_model.predict_parts(sc, pts[idx]), dtype=np.float64)
         t["classification"] = t.get("classification", 0.0) + perf_counter() - t0
         return angles, root, proba
 

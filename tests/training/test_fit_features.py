@@ -52,3 +52,26 @@ def test_the_default_forest_is_trained_on_the_wide_rows_and_carries_their_config
         assert card["params"]["features"]["widths"] == {"shape_context": 1600, "geodesic": dim}
         assert feature_config_of(model) == VoxelFeatureConfig()
         assert model.predict_proba(np.zeros((2, 1600 + dim), np.float32)).shape == (2, 31)
+
+
+def test_the_forest_has_a_context_stage_unless_turned_off(dataset, tmp_path):
+    from models.descriptors.part_context import ContextConfig
+    from training.fit import context_setting
+
+    out = train(dataset, ("rf",), artifacts=tmp_path / "a", rf_params={"n_estimators": 3}, workers=1, overlap=False)
+    model, card = artifacts.load("parts_rf", root=tmp_path / "a", runtime=True)
+    assert model.has_context and card["params"]["context"] == ContextConfig().to_dict()
+    scores = out["models"]["rf"]["metrics"]["context"]
+    assert set(scores) == {"val", "test"}
+    assert all(0 <= scores[s][k]["accuracy"] <= 1 for s in scores for k in ("first", "context"))
+    train(dataset, ("rf",), artifacts=tmp_path / "b", rf_params={"n_estimators": 3, "context": False}, workers=1,
+          overlap=False)
+    model, card = artifacts.load("parts_rf", root=tmp_path / "b", runtime=True)
+    assert not model.has_context and card["params"]["context"] is None
+    assert context_setting({"context": {"cell": 0.06}, "max_depth": 3}, VoxelFeatureConfig()) == \
+        (ContextConfig(cell=0.06), {"max_depth": 3})
+    for given in ({"cells": 1}, "yes"):
+        with pytest.raises(HullforgeError, match="field 'context'"):
+            context_setting({"context": given}, VoxelFeatureConfig())
+    with pytest.raises(HullforgeError, match="shape contexts alone"):
+        context_setting({"context": {"cell": 0.06}}, None)
