@@ -46,6 +46,8 @@ def signatures() -> dict:
             "shape_context_counts": [(a(f4), a(f4), a(f4), a(i8), a(f4), i8, i8, i8, a(i4), f8, a(i4, 2))],
             "counts_to_rows": [(a(u2, 2), a(i8), i8)],
             "near_minus_pi_rows": [(a(f4), a(f4), a(i8))],
+            "box_sums": [(a(i8, 2), a(f4, 2), i8, i8, i8)],
+            "trilinear_rows": [(a(f4, 4), a(f8, 2))],
         },
         "models.estimators._forest_kernels": {
             "forest_accumulate": [(a(f4, 2), a(u4), a(f4), a(u2), a(i4), a(i8), a(f8, 2), i8, i8, i8, i8, b1)],

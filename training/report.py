@@ -82,8 +82,22 @@ def write_report(results: dict, out_dir) -> Path:
             png = ev.plot_confusion(pm["confusion"], out / f"confusion_{m}.png",
                                     f"{_LABEL[m]}: test confusion (accuracy {_pct(pm['accuracy'])})")
             lines += [f"![{m} confusion]({png.name})", ""]
+        ctx = models.get("rf", {}).get("metrics", {}).get("context")
+        if ctx:
+            small = [p for p in PARTS if "Wrist" in p or "Hand" in p or "Elbow" in p]
+            lines += ["The forest's context stage (`training.context`), every sampled voxel of each frame "
+                      "(stored descriptors, the true yaw):", "",
+                      "| split, stage | accuracy | mean per-part | " + " | ".join(small) + " |",
+                      "|---|---|---|" + "---|" * len(small)]
+            for split, sc in ctx.items():
+                for stage in ("first", "context"):
+                    r = sc[stage]
+                    lines.append(f"| {split}, {'first stage' if stage == 'first' else 'with the context stage'} | "
+                                 f"{_pct(r['accuracy'])} | {_pct(r['mean_recall'])} | "
+                                 + " | ".join(_pct(r["recall"][p]) for p in small) + " |")
+            lines.append("")
         cols = [(m, s) for m in parts for s in ("val", "test")]
-        lines += ["Per-part accuracy (recall), val and test:", "",
+        lines += ["Per-part accuracy (recall), val and test (the first stage):", "",
                   "| part | " + " | ".join(f"{m} {s}" for m, s in cols) + " |", "|---|" + "---|" * len(cols)]
         for p in PARTS:
             row = [_pct((ev_all.get(m, {}).get(s) or {}).get("per_part", {}).get(p)) for m, s in cols]

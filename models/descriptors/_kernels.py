@@ -287,3 +287,65 @@ def counts_to_rows(counts, extra, den):
         for b in range(counts.shape[1]):
             out[i, b] = np.float32(counts[i, b]) / d
     return out
+
+
+@njit(cache=True)
+def box_sums(ijk, values, nx, ny, nz):
+    """(nx, ny, nz, C) float32: ``values`` (n, C) float32 summed into grid cells ``ijk`` (n, 3), then over
+    each 3 x 3 x 3 block of cells around a cell (zero beyond the grid): the context stage's box sums
+    (``models.descriptors.part_context``), in the reference's order (cells in sample order, then the
+    three axes in turn, each cell's left, own and right neighbours)."""
+    C = values.shape[1]
+    g = np.zeros((nx, ny, nz, C), dtype=np.float32)
+    for n in range(ijk.shape[0]):
+        i, j, k = ijk[n, 0], ijk[n, 1], ijk[n, 2]
+        for c in range(C):
+            g[i, j, k, c] += values[n, c]
+    h = np.empty_like(g)
+    for axis in range(3):
+        for i in range(nx):
+            for j in range(ny):
+                for k in range(nz):
+                    for c in range(C):
+                        s = g[i, j, k, c]
+                        if axis == 0:
+                            if i > 0:
+                                s += g[i - 1, j, k, c]
+                            if i < nx - 1:
+                                s += g[i + 1, j, k, c]
+                        elif axis == 1:
+                            if j > 0:
+                                s += g[i, j - 1, k, c]
+                            if j < ny - 1:
+                                s += g[i, j + 1, k, c]
+                        else:
+                            if k > 0:
+                                s += g[i, j, k - 1, c]
+                            if k < nz - 1:
+                                s += g[i, j, k + 1, c]
+                        h[i, j, k, c] = s
+        g, h = h, g
+    return g
+
+
+@njit(cache=True)
+def trilinear_rows(grid, q):
+    """(n, C) float32: ``grid`` (X, Y, Z, C) read by trilinear interpolation at ``q`` (n, 3) float64 grid
+    coordinates (cell centres at integers; every corner must lie in the grid)."""
+    C = grid.shape[3]
+    out = np.zeros((q.shape[0], C), dtype=np.float32)
+    for n in range(q.shape[0]):
+        i0, j0, k0 = int(math.floor(q[n, 0])), int(math.floor(q[n, 1])), int(math.floor(q[n, 2]))
+        fx = np.float32(q[n, 0] - i0)
+        fy = np.float32(q[n, 1] - j0)
+        fz = np.float32(q[n, 2] - k0)
+        for a in range(2):
+            wa = fx if a else np.float32(1.0) - fx
+            for b in range(2):
+                wb = fy if b else np.float32(1.0) - fy
+                for d in range(2):
+                    wd = fz if d else np.float32(1.0) - fz
+                    w = wa * wb * wd
+                    for c in range(C):
+                        out[n, c] += w * grid[i0 + a, j0 + b, k0 + d, c]
+    return out

@@ -6,16 +6,19 @@ The second stage sees the first stage's labels around each voxel (a wrist voxel 
 hand on the other), which the shape context, binned over the whole body, does not resolve.
 
 Why a grid: the probabilities of the frame's sampled voxels (``DescriptorConfig.n_samples`` of them, in
-metres) are summed into cubic cells of ``cell`` metres, box-filtered (``scipy.ndimage.uniform_filter``) with
-the sample count alongside, and read back at each voxel's cell and at cells above and below it: the mean
+metres) are summed, with the sample count alongside, into cells of a third of a box's edge, summed over 3 x 3
+x 3 cells, and read back (trilinear between cell centres) at each voxel and at points above and below it:
+the mean
 probability of each part in the box, and the box's share of the samples. Pair lists of the samples within
-15-20 cm (``scipy.spatial.cKDTree``) give the same means but cost ~10x more (~300k pairs a frame). The
+15-20 cm (``scipy.spatial.cKDTree``) give the same means but cost ~10x more (~300k pairs a frame), and
+``scipy.ndimage.uniform_filter`` of one fine grid ~4x more. The
 features depend on neither the yaw (boxes are axis-aligned, offsets are vertical) nor the order of the
 samples beyond float summation, which is fixed by the sample order.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -27,31 +30,28 @@ __all__ = ["ContextConfig", "context_features"]
 class ContextConfig:
     """Settings of the context features; they travel in a trained classifier (``context_config_``).
 
-    cell: grid cell edge, metres. sizes: box edges, in cells, whose means are read at the voxel's own cell.
-    offsets: vertical offsets, in cells, at which the first box (``sizes[0]``) is also read.
+    boxes: box edges, metres, whose means are read at each voxel; offsets: vertical offsets, metres, at
+    which the first box is also read (above: > 0). Each box is summed on a grid of a third of its edge.
     """
 
-    cell: float = 0.045
-    sizes: tuple[int, ...] = (3, 7)
-    offsets: tuple[int, ...] = (-4, -2, 2, 4)
+    boxes: tuple[float, ...] = (0.135, 0.315)
+    offsets: tuple[float, ...] = (-0.18, -0.09, 0.09, 0.18)
 
     def __post_init__(self):
-        if isinstance(self.cell, bool) or not isinstance(self.cell, int | float) or not 0.005 <= self.cell <= 0.5:
-            raise ValueError(f"ContextConfig: field 'cell' must be metres in [0.005, 0.5], got {self.cell!r}")
-        object.__setattr__(self, "sizes", tuple(self.sizes))
+        object.__setattr__(self, "boxes", tuple(self.boxes))
         object.__setattr__(self, "offsets", tuple(self.offsets))
-        if not self.sizes or any(isinstance(s, bool) or not isinstance(s, int | np.integer) or not 1 <= s <= 15
-                                 for s in self.sizes):
-            raise ValueError(f"ContextConfig: field 'sizes' must be box edges in 1..15 cells, got {self.sizes!r}")
-        if any(isinstance(o, bool) or not isinstance(o, int | np.integer) or abs(o) > 15 for o in self.offsets):
-            raise ValueError(f"ContextConfig: field 'offsets' must be integers in -15..15 cells, got {self.offsets!r}")
+        if not self.boxes or any(isinstance(b, bool) or not isinstance(b, int | float) or not 0.015 <= b <= 1.5
+                                 for b in self.boxes):
+            raise ValueError(f"ContextConfig: field 'boxes' must be edges in [0.015, 1.5] m, got {self.boxes!r}")
+        if any(isinstance(o, bool) or not isinstance(o, int | float) or abs(o) > 1.0 for o in self.offsets):
+            raise ValueError(f"ContextConfig: field 'offsets' must be metres in [-1, 1], got {self.offsets!r}")
 
     def dim(self, n_parts: int, n_extra: int) -> int:
         """Columns of ``context_features`` for ``n_parts`` probabilities and ``n_extra`` appended columns."""
-        return n_parts + (n_parts + 1) * (len(self.sizes) + len(self.offsets)) + n_extra
+        return n_parts + (n_parts + 1) * (len(self.boxes) + len(self.offsets)) + n_extra
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return {k: list(v) for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ContextConfig:
@@ -61,34 +61,78 @@ class ContextConfig:
         return cls(**d)
 
 
-def context_features(proba, points, extra=None, config: ContextConfig = ContextConfig()) -> np.ndarray:
+@functools.cache
+def _kernels():
+    from models._jit import kernels
+
+    return kernels("models.descriptors._kernels")
+
+
+def _box_reads(values, pts, edge: float, dz: tuple[float, ...], reference: bool = False) -> list[np.ndarray]:
+    """Sums of ``values`` (n, C) float32 over the box of ``edge`` metres around each point and around it
+    shifted up by each of ``dz``: the values summed into cells of edge / 3, 3 x 3 x 3 cells added, read by
+    trilinear interpolation between cell centres so each box is centred on its point. Compiled
+    (``_kernels.box_sums``, ``trilinear_rows``); ``reference``: the same in numpy (equal to float32 rounding)."""
+    cell = edge / 3.0
+    reach = max((abs(d) for d in dz), default=0.0) / cell
+    pad = np.array([3, 3, 3 + int(np.ceil(reach))])
+    q = (pts - pts.min(axis=0)) / cell + pad
+    ijk = np.floor(q).astype(np.int64)
+    shape = tuple(int(s) for s in ijk.max(axis=0) + pad + 1)
+    C = values.shape[1]
+    if reference:
+        grid = np.zeros((int(np.prod(shape)), C), dtype=np.float32)
+        np.add.at(grid, np.ravel_multi_index(ijk.T, shape), values)
+        box = grid.reshape(*shape, C)
+        for axis in range(3):                              # 3-cell sums along each axis: a 27-cell box
+            b = box.copy()
+            lo, hi = [slice(None)] * 4, [slice(None)] * 4
+            lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+            b[tuple(hi)] += box[tuple(lo)]
+            b[tuple(lo)] += box[tuple(hi)]
+            box = b
+    else:
+        box = _kernels().box_sums(ijk, np.ascontiguousarray(values, dtype=np.float32), *shape)
+    out = []
+    for d in dz:
+        c = q - 0.5
+        c[:, 2] += d / cell
+        if not reference:
+            out.append(_kernels().trilinear_rows(box, c))
+            continue
+        i0 = np.floor(c).astype(np.int64)
+        f = (c - i0).astype(np.float32)
+        acc = np.zeros((len(pts), C), dtype=np.float32)
+        for corner in np.ndindex(2, 2, 2):
+            w = np.prod(np.where(np.array(corner, dtype=bool), f, 1 - f), axis=1)
+            i = i0 + np.array(corner)
+            acc += w[:, None] * box[i[:, 0], i[:, 1], i[:, 2]]
+        out.append(acc)
+    return out
+
+
+def context_features(proba, points, extra=None, config: ContextConfig = ContextConfig(),
+                     reference: bool = False) -> np.ndarray:
     """(n, config.dim(P, E)) float32: [proba | per box: mean proba, sample share | extra] of the sampled voxels.
 
     proba: (n, P) first-stage probabilities; points: (n, 3) their centres, metres, Z up; extra: (n, E)
-    columns appended as they are (the voxels' geodesic features), or None.
+    columns appended as they are (the voxels' geodesic features), or None. The boxes: ``config.boxes[0]``
+    at the voxel and at ``config.offsets`` above it, then the other boxes at the voxel. ``reference``: the
+    numpy path of the box sums.
     """
     p = np.asarray(proba, dtype=np.float32)
     pts = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or pts.shape != (len(p), 3) or len(p) == 0:
         raise ValueError(f"context_features: expected (n, P) probabilities and (n, 3) points, got {p.shape} and "
                          f"{pts.shape}")
-    from scipy import ndimage
-
-    cfg = config
-    pad = max(max(cfg.sizes) // 2, max((abs(o) for o in cfg.offsets), default=0) + cfg.sizes[0] // 2) + 1
-    ijk = np.floor((pts - pts.min(axis=0)) / cfg.cell).astype(np.int64) + pad
-    shape = tuple(int(s) for s in ijk.max(axis=0) + pad + 1)
     n, P = p.shape
-    grid = np.zeros((int(np.prod(shape)), P + 1), dtype=np.float32)
-    np.add.at(grid, np.ravel_multi_index(ijk.T, shape), np.hstack([p, np.ones((n, 1), dtype=np.float32)]))
-    grid = grid.reshape(*shape, P + 1)
+    values = np.hstack([p, np.ones((n, 1), dtype=np.float32)])
     cols = [p]
-    for k, size in enumerate(cfg.sizes):
-        box = ndimage.uniform_filter(grid, size=(size, size, size, 1), mode="constant")
-        for dk in (0, *cfg.offsets) if k == 0 else (0,):
-            b = box[ijk[:, 0], ijk[:, 1], ijk[:, 2] + dk]
+    for k, edge in enumerate(config.boxes):
+        reads = _box_reads(values, pts, float(edge), (0.0, *config.offsets) if k == 0 else (0.0,), reference)
+        for b in reads:
             count = b[:, P:]
-            cols += [b[:, :P] / np.maximum(count, 1e-12), count * (size ** 3 / n)]
+            cols += [b[:, :P] / np.maximum(count, 1e-6), count * (27.0 / n)]
     if extra is not None:
         e = np.asarray(extra, dtype=np.float32)
         if e.ndim != 2 or len(e) != n:

@@ -68,10 +68,10 @@ def test_the_forest_has_a_context_stage_unless_turned_off(dataset, tmp_path):
           overlap=False)
     model, card = artifacts.load("parts_rf", root=tmp_path / "b", runtime=True)
     assert not model.has_context and card["params"]["context"] is None
-    assert context_setting({"context": {"cell": 0.06}, "max_depth": 3}, VoxelFeatureConfig()) == \
-        (ContextConfig(cell=0.06), {"max_depth": 3})
+    assert context_setting({"context": {"boxes": [0.1]}, "max_depth": 3}, VoxelFeatureConfig()) == \
+        (ContextConfig(boxes=(0.1,)), {"max_depth": 3})
     for given in ({"cells": 1}, "yes"):
         with pytest.raises(HullforgeError, match="field 'context'"):
             context_setting({"context": given}, VoxelFeatureConfig())
     with pytest.raises(HullforgeError, match="shape contexts alone"):
-        context_setting({"context": {"cell": 0.06}}, None)
+        context_setting({"context": {"boxes": [0.1]}}, None)

@@ -35,9 +35,9 @@ def test_context_features_means_and_shares():
     F = context_features(p, pts, None, cfg).reshape(len(pts), -1)
     blocks = F[:, N_PARTS:].reshape(len(pts), -1, N_PARTS + 1)
     low = np.argmin(pts[:, 2])
-    assert blocks[low, 1, N_PARTS] == 0                    # offsets[0] = -4 cells: nothing below the lowest
+    assert blocks[low, 1, N_PARTS] == 0                    # offsets[0] = -18 cm: nothing below the lowest
     mid = np.flatnonzero((pts[:, 2] > 0.74) & (pts[:, 2] < 0.78) & (blocks[:, 4, N_PARTS] > 0))
-    assert len(mid) > 3 and (blocks[mid, 4, 1] == 1).all()       # +4 cells up: the upper part only
+    assert len(mid) > 3 and (blocks[mid, 4, 1] == 1).all()       # 18 cm up: the upper part only
     assert (blocks[mid, 0, 0] > 0.5).all()                       # its own box: mostly the lower part
 
 
@@ -47,16 +47,18 @@ def test_context_features_translation_and_order():
     p = rng.dirichlet(np.ones(N_PARTS), len(pts))
     cfg = ContextConfig()
     F = context_features(p, pts, None, cfg)
-    np.testing.assert_array_equal(context_features(p, pts + 7 * cfg.cell, None, cfg), F)
+    np.testing.assert_allclose(context_features(p, pts + [3.0, -2.0, 0.5], None, cfg), F, rtol=1e-4, atol=1e-6)
     perm = rng.permutation(len(pts))
     np.testing.assert_allclose(context_features(p[perm], pts[perm], None, cfg), F[perm], rtol=1e-5, atol=1e-7)
 
 
 def test_context_config_checks():
-    with pytest.raises(ValueError, match="'cell'"):
-        ContextConfig(cell=0)
-    with pytest.raises(ValueError, match="'sizes'"):
-        ContextConfig(sizes=())
+    with pytest.raises(ValueError, match="'boxes'"):
+        ContextConfig(boxes=(0,))
+    with pytest.raises(ValueError, match="'boxes'"):
+        ContextConfig(boxes=())
+    with pytest.raises(ValueError, match="'offsets'"):
+        ContextConfig(offsets=(2.0,))
     with pytest.raises(ValueError, match="unknown"):
         ContextConfig.from_dict({"radius": 1})
     assert ContextConfig.from_dict(ContextConfig().to_dict()) == ContextConfig()
@@ -106,3 +108,12 @@ def test_forged_context_stage_is_refused(tmp_path):
     artifacts.save(clf, "parts_rf", tmp_path)
     with pytest.raises(ArtifactFormatError, match="context_.n_features_in_"):
         artifacts.load("parts_rf", root=tmp_path)
+
+
+def test_compiled_box_sums_equal_numpy_to_the_bit():
+    rng = np.random.default_rng(4)
+    pts = _frame(rng, 800) + [0.0, 0.0, 0.4]
+    p = rng.dirichlet(np.ones(N_PARTS), len(pts))
+    cfg = ContextConfig(boxes=(0.135, 0.2), offsets=(-0.1, 0.05, 0.18))
+    np.testing.assert_array_equal(context_features(p, pts, None, cfg),
+                                  context_features(p, pts, None, cfg, reference=True))
