@@ -53,9 +53,6 @@ class _OracleParts:
     def __init__(self):
         self.next = None
 
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, sc):
         assert self.next is not None and len(self.next) == len(sc)
         return self.next

@@ -7,11 +7,13 @@ on the others' voxels, and each train frame is labelled by the forest that did n
 sampled voxel of the frame is labelled (the context means need the runtime's sample density), and
 ``CONTEXT_VOXELS_PER_FRAME`` of them, drawn per frame from the seed, become the context forest's rows.
 
-Measured on the CMU default's val split (stored descriptors at the true yaw, all 2000 samples of each
-frame, the 40-tree geodesic forest as the first stage): accuracy 77.3 -> 78.4 %, mean per-part recall 68.0 ->
-72.1 %, wrists 23 / 28 -> 43 / 42 %, elbows 56 / 59 -> 64 / 65 % (means over 6 and 15 cm balls of the
-samples; the box grid of ``part_context`` replaced the balls for speed). 20 context trees instead of 40:
-78.1 %, wrists 44 / 41 %.
+Measured on the CMU default (``hullforge train``'s report, stored descriptors at the true yaw, every sampled
+voxel of each frame; the 40-tree geodesic forest as the first stage), first stage -> with the context stage:
+val accuracy 77.3 -> 78.4 %, mean per-part recall 68.0 -> 72.3 %, wrists 22.8 / 27.5 -> 45.1 / 45.8 %,
+elbows 56.2 / 58.8 -> 64.3 / 66.1 %; test 76.5 -> 78.3 %, 63.5 -> 67.7 %, wrists 17.0 / 19.8 -> 31.1 / 30.0 %.
+On val, means over balls of 6 and 15 cm of the samples (``scipy.spatial.cKDTree`` pairs) gave 78.4 % as
+well, and with them 20 context trees instead of 40 78.1 %, class weights n_c^-0.75 instead of the first
+stage's -0.5 76.9 % (wrists 50 / 47 %).
 """
 
 from __future__ import annotations

@@ -38,6 +38,7 @@ from models.body.parts import part_targets
 from models.body.rotations import yaw_matrix
 from models.descriptors.voxel_features import feature_config_of, part_inputs_for
 from models.errors import HullforgeError
+from models.estimators.predictors import frame_probabilities
 from models.fit.meanshift import fit_min_prob, mean_shift
 from models.hull.voxels import VoxelGrid
 from models.offline.dataset_format import FRAME_FIELDS, read, shard_cameras, unpack_masks
@@ -143,8 +144,8 @@ def calibrate(ds, part_model, split: str = "train", max_frames: int = CALIBRATIO
         pts = fr["hull"].centres()
         Rz = yaw_matrix(fr["orientation"][2])
         offsets_root.append(Rz.T @ (fr["root"] - pts.mean(axis=0)))
-        proba = part_model.predict_parts(part_inputs_for(part_model, fr["shape_context"], fr["hull"],
-                                                         fr["sample_index"]), pts[fr["sample_index"]])
+        proba = frame_probabilities(part_model, part_inputs_for(part_model, fr["shape_context"], fr["hull"],
+                                                                fr["sample_index"]), pts[fr["sample_index"]])[0]
         frames.append((pts[fr["sample_index"]], proba, part_targets(fr["heads"], fr["tails"]), Rz))
     lo, bw = fit_min_prob([(p, q, t) for p, q, t, _ in frames])
     offs = [(t - mean_shift(p, q, bw, min_prob=lo)[0]) @ Rz for p, q, t, Rz in frames]

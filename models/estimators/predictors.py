@@ -27,8 +27,8 @@ from models.body.parts import N_PARTS, PARTS
 from models.descriptors.shape_context import DescriptorConfig
 
 __all__ = ["CalibratedSVMModel", "ForestModel", "LinearModel", "OrientationModel", "PCAProjection", "PartModel",
-           "RVRModel", "Scaler", "TreeModel", "angles_to_sincos", "linear_kernel", "part_centres", "rbf_kernel",
-           "sincos_to_angles", "wrap_angle"]
+           "RVRModel", "Scaler", "TreeModel", "angles_to_sincos", "frame_probabilities", "linear_kernel",
+           "part_centres", "rbf_kernel", "sincos_to_angles", "wrap_angle"]
 
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -546,9 +546,11 @@ class PartModel:
         """(n, 31) float64 probabilities of one frame's sampled voxels: the first stage's, then, if the model
         has a context stage (``context_``), the context forest's on them and their means around each voxel
         (``models.descriptors.part_context``). X: the voxels' input rows; points: (n, 3) their centres, metres."""
-        p = self.predict_proba(X)
-        if not self.has_context:
-            return p
+        return frame_probabilities(self, X, points)[0]
+
+    def context_proba(self, first, X, points) -> np.ndarray:
+        """(n, 31) the context stage's probabilities from the first stage's ``first`` (``predict_proba(X)``)."""
+        p = np.asarray(first, dtype=np.float64)
         from models.descriptors.part_context import ContextConfig, context_features
         from models.descriptors.voxel_features import feature_config_of
 
@@ -565,6 +567,17 @@ class PartModel:
     def part_centres(self, points, proba, k: int = 5) -> np.ndarray:
         """See ``part_centres``."""
         return part_centres(points, proba, k=k)
+
+
+def frame_probabilities(part_model, X, points) -> tuple[np.ndarray, np.ndarray]:
+    """(probabilities, the first stage's) of one frame's sampled voxels: ``part_model.predict_proba(X)``,
+    then its context stage where it has one (``PartModel.context_proba``; else both are the same array).
+    The first stage's say how sure the voxels' own evidence is: the context stage, which smooths labels
+    over their neighbours, is surer of a body read the wrong way up too (``models.pose.turned``)."""
+    first = np.asarray(part_model.predict_proba(X), dtype=np.float64)
+    if not getattr(part_model, "has_context", False):
+        return first, first
+    return part_model.context_proba(first, X, points), first
 
 
 def _check_classifier(est, name: str, width: int) -> None:

@@ -36,6 +36,7 @@ from models.body.rotations import euler_xyz_to_matrix, yaw_matrix
 from models.descriptors.shape_context import DescriptorConfig, cylindrical_descriptor, sample_voxels, shape_context
 from models.descriptors.voxel_features import part_inputs_for
 from models.errors import HullforgeError
+from models.estimators.predictors import frame_probabilities
 from models.fit.meanshift import DEFAULT_BANDWIDTH, mean_shift
 from models.fit.skeleton_fit import (
     FitConfig,
@@ -512,14 +513,15 @@ class PoseEstimator:
         idx = (sample_voxels(len(pts), self.descriptor_config.n_samples, self._rng) if sample_index is None
                else np.asarray(sample_index))
         t["descriptors"] = perf_counter() - t0
-        angles, root, proba = self._labels(hull, pts, idx, orientation, t, hypotheses=True)
+        angles, root, proba, first = self._labels(hull, pts, idx, orientation, t, hypotheses=True)
         views = (silhouettes, cameras) if silhouettes is not None and cameras is not None else None
         return self._from_probabilities(hull, pts, idx, proba, angles, root, t, views,
-                                        given=orientation is not None)
+                                        given=orientation is not None, first=first)
 
     def _labels(self, hull: VoxelGrid, pts: np.ndarray, idx: np.ndarray, orientation, t: dict,
                 hypotheses: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(angles, root, part probabilities of the sampled voxels ``idx``): the orientation (the one given,
+        """(angles, root, part probabilities of the sampled voxels ``idx``, the first stage's: see
+        ``models.estimators.predictors.frame_probabilities``): the orientation (the one given,
         else the regressor's; with ``hypotheses`` and ``PoseSettings.yaw_hypotheses`` its yaw re-chosen),
         the root and the classifier. Adds each stage's seconds to ``t``."""
         cfg = self.descriptor_config
@@ -538,9 +540,9 @@ class PoseEstimator:
         sc = part_inputs_for(self.part_model, sc, hull, idx)       # + the geodesic features the model takes
         t["descriptors"] += perf_counter() - t0
         t0 = perf_counter()
-        proba = np.asarray(self.part_model.predict_parts(sc, pts[idx]), dtype=np.float64)
+        proba, first = frame_probabilities(self.part_model, sc, pts[idx])
         t["classification"] = t.get("classification", 0.0) + perf_counter() - t0
-        return angles, root, proba
+        return angles, root, proba, first
 
     def hypothesis_yaw(self, points: np.ndarray, sample_index: np.ndarray, angles: np.ndarray,
                        hull: VoxelGrid | None = None) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
@@ -562,11 +564,13 @@ class PoseEstimator:
         return np.asarray(self.orientation_model.predict(cyl[None]), dtype=np.float64)[0]
 
     def _from_probabilities(self, hull, pts, idx, proba, angles, root, t, views=None,
-                            given: bool = False) -> PoseResult:
+                            given: bool = False, first=None) -> PoseResult:
         """Mean-shift, the skeleton fit (with the warm start, when on) and the refinement (when on and
         ``views`` = (masks, cameras) are given), with the upside-down hypothesis where the labels are unsure
-        (``models.pose.turned``; ``given``: the orientation was given, not regressed)."""
+        (``models.pose.turned``; ``given``: the orientation was given, not regressed; ``first``: the first
+        stage's probabilities, which say how sure the labels are, default ``proba``)."""
         s = self.settings
+        first = proba if first is None else first
         warm = self._previous if self.warm_start else None
         fitter = self._fitter
         modes, conf, centres, before, weights, fit = self._centres_and_fit(hull, pts, idx, proba, angles, t, warm)
@@ -581,9 +585,9 @@ class PoseEstimator:
             prepared = prepare_views(masks, cams, self._refine_config())     # for the refinement and the shape
             refiner = self._refiner_for(fitter)
             p, cost = refiner.solve(fit, centres, weights, prepared)          # the frame's own solve
-            if s.turn_hypothesis and turned_mod.unsure(proba) and (not given or turned_mod.upside_down(angles)):
+            if s.turn_hypothesis and turned_mod.unsure(first) and (not given or turned_mod.upside_down(angles)):
                 tt: dict[str, float] = {}        # the turned pass's own stages, counted there, not in refine
-                alt = self._turned(hull, idx, proba, angles if given else None, refiner, prepared, p, tt)
+                alt = self._turned(hull, idx, first, angles if given else None, refiner, prepared, p, tt)
                 for k, v in tt.items():
                     t[k] = t.get(k, 0.0) + v
                     t0 += v
@@ -618,7 +622,7 @@ class PoseEstimator:
         t["fit"] = t.get("fit", 0.0) + perf_counter() - t0
         return modes, conf, centres, before, weights, fit
 
-    def _turned(self, hull, idx, proba, orientation, refiner, prepared, p, t):
+    def _turned(self, hull, idx, first, orientation, refiner, prepared, p, t):
         """The upside-down hypothesis (``models.pose.turned``): labels, centres and fit on the hull turned
         over, turned back and refined against the masks; its (probabilities, angles, root, modes,
         confidence, centres, joints from the centres, weights, fit, refined params, cost) if it wins
@@ -629,8 +633,8 @@ class PoseEstimator:
         hull_t, d = turned_mod.turn_hull(hull)
         pts_t = hull_t.centres()
         given = None if orientation is None else turned_mod.turn_orientation(orientation)
-        angles_t, root_t, proba_t = self._labels(hull_t, pts_t, idx, given, t)
-        if orientation is None and not turned_mod.sure_enough(proba, proba_t):
+        angles_t, root_t, proba_t, first_t = self._labels(hull_t, pts_t, idx, given, t)
+        if orientation is None and not turned_mod.sure_enough(first, first_t):
             return None             # before the fit and the solve: the turned labels alone refuse it
         modes_t, conf, centres_t, before_t, weights, fit_t = self._centres_and_fit(hull_t, pts_t, idx, proba_t,
                                                                                     angles_t, t)
@@ -638,7 +642,7 @@ class PoseEstimator:
                       stage_costs=list(fit_t.stage_costs), seconds=fit_t.seconds)
         centres = turned_mod.turn_back_points(centres_t, d)
         p_t, cost_t = refiner.solve(fit, centres, weights, prepared)
-        if orientation is None and not turned_mod.keep_turned(proba, proba_t, refiner.silhouette_cost(p, prepared),
+        if orientation is None and not turned_mod.keep_turned(first, first_t, refiner.silhouette_cost(p, prepared),
                                                               refiner.silhouette_cost(p_t, prepared),
                                                               refiner.result(fit, p_t, cost_t, 0.0).joints):
             return None             # (an orientation given upside down says which way up: no test)

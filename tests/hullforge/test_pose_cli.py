@@ -20,9 +20,6 @@ class _Oracle:
     descriptor_config = None
     labels = None
 
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, X):
         p = np.zeros((len(self.labels), 31))
         p[np.arange(len(self.labels)), self.labels] = 1.0

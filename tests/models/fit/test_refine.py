@@ -109,9 +109,6 @@ def test_a_right_pose_stays(prior, body_model):
 
 
 class _UniformParts:
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, sc):
         return np.full((len(sc), 31), 1.0 / 31)
 

@@ -13,9 +13,6 @@ class _Oracle:
     def __init__(self):
         self.next = None
 
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, sc):
         assert len(sc) == len(self.next)
         return self.next

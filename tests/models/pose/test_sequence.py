@@ -22,9 +22,6 @@ class _LinearParts:
 
     descriptor_config = DescriptorConfig(n_samples=150)
 
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, X):
         W = np.random.default_rng(0).normal(size=(X.shape[1], 31))
         z = X @ W

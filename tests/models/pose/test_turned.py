@@ -95,9 +95,6 @@ class _ReadsUpright:
         body = stack[0]
         self.ref = np.c_[c[:, 0] - 0.5 * (body[:, 0].max() + body[:, 0].min()), c[:, 2] - body[:, 2].min()]
 
-    def predict_parts(self, X, points):
-        return self.predict_proba(X)
-
     def predict_proba(self, x):
         d2 = ((x[:, None, :] - self.ref[None]) ** 2).sum(axis=2)
         soft = np.exp(-(d2 - d2.min(axis=1, keepdims=True)) / (2 * 0.06 ** 2))
