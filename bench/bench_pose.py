@@ -164,9 +164,10 @@ def run(artifacts=None, n_frames: int = 8, n_sequence: int = 100, write: bool = 
 
             # the scikit-learn PartClassifier without the FlatForest: scikit-learn's own walk (the reference)
             sklearn_parts = store.load(base.cards["parts"]["name"], base.cards["parts"]["version"], root=artifacts)[0]
-            sklearn_parts._forest = lambda: None
-            if hasattr(sklearn_parts.estimator_, "n_jobs"):
-                sklearn_parts.estimator_.n_jobs = 1
+            sklearn_parts._forest = lambda attr="estimator_": None
+            for est in (sklearn_parts.estimator_, getattr(sklearn_parts, "context_", None)):
+                if hasattr(est, "n_jobs"):
+                    est.n_jobs = 1
 
         def make(reference: bool, warm: bool = False, containment: bool = True, refine: bool | None = None):
             from dataclasses import replace
