@@ -12,8 +12,8 @@ voxel of each frame; the 40-tree geodesic forest as the first stage), first stag
 val accuracy 77.3 -> 78.4 %, mean per-part recall 68.0 -> 72.3 %, wrists 22.8 / 27.5 -> 45.1 / 45.8 %,
 elbows 56.2 / 58.8 -> 64.3 / 66.1 %; test 76.5 -> 78.3 %, 63.5 -> 67.7 %, wrists 17.0 / 19.8 -> 31.1 / 30.0 %.
 On val, means over balls of 6 and 15 cm of the samples (``scipy.spatial.cKDTree`` pairs) gave 78.4 % as
-well, and with them 20 context trees instead of 40 78.1 %, class weights n_c^-0.75 instead of the first
-stage's -0.5 76.9 % (wrists 50 / 47 %).
+well, and with them class weights n_c^-0.75 instead of the first stage's -0.5 76.9 % (wrists 50 / 47 %).
+The figures above are 40 context trees; ``CONTEXT_TREES`` says why the default has 20.
 """
 
 from __future__ import annotations
@@ -28,8 +28,13 @@ __all__ = ["CONTEXT_FOLDS", "CONTEXT_VOXELS_PER_FRAME", "CONTEXT_TREES", "fit_co
 
 CONTEXT_FOLDS = 2
 CONTEXT_VOXELS_PER_FRAME = 400
-#: The context forest: the first stage's parameters with these changed.
-CONTEXT_TREES = {"n_estimators": 40, "max_features": 30}
+#: The context forest: the first stage's parameters with these changed. 20 trees keep both forests within
+#: 20 ms a frame on one core (first stage ~13 ms, context features ~1.5 ms, these trees ~3.8 ms; 40 trees
+#: ~7.5 ms). Measured through the pipeline (``hullforge evaluate``, refined joints GT / predicted, parts):
+#: 40 trees val 46.4 / 51.2 mm, 76.7 %, test 46.2 / 56.8 mm, 75.2 %; 20 trees val 46.5 / 53.1 mm, 76.4 %,
+#: test 46.1 / 56.2 mm, 74.9 %. On val's stored descriptors (every sample): 40 trees 78.40 %, depth 18
+#: 78.27 %, depth 16 78.16 %, 30 trees of depth 18 78.14 %, 20 trees 78.06 %, with 60 features per node 78.11 %.
+CONTEXT_TREES = {"n_estimators": 20, "max_features": 30}
 
 
 def _group(sequence) -> str:
