@@ -148,6 +148,7 @@ def _drive(body_model):
     with its hull stage, the refinement, the capsule renderer and the hull distance."""
     from sklearn.ensemble import RandomForestClassifier
 
+    from models.descriptors.part_context import context_features
     from models.descriptors.shape_context import shape_context
     from models.estimators.forest import FlatForest
     from models.fit.meanshift import mean_shift
@@ -180,6 +181,7 @@ def _drive(body_model):
     probs = np.zeros((len(sc), 31))
     probs[:, rf.classes_] = FlatForest.from_sklearn(rf).predict_proba(sc)
     mean_shift(pts[sample], probs)
+    context_features(probs, pts[sample])
     centres = PART_MATRIX @ fitter.pose(wrong)[1][0]
     centres[[13, 14, 15, 16]] += [0.25, 0.0, 0.0]
     fit = fitter.fit(centres, hull=hull)
