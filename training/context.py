@@ -18,6 +18,7 @@ The figures above are 40 context trees; ``CONTEXT_TREES`` says why the default h
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -53,10 +54,11 @@ def _frames(ds, split: str, fcfg, workers: int):
 
 
 def fit_context(ds, clf, tr: dict, *, config=None, params: dict | None = None, seed: int = 0, workers: int = 1,
-                fit_first=None, log=print):
+                fit_first=None, log=print, parallel=None):
     """Fit ``clf``'s context stage (``PartClassifier.fit_context``) from the train split ``tr`` (``load_split``'s
     output, with ``sequence`` and ``frame_of_sample``) and every sample of its frames. ``fit_first(X, y)``
-    grows a first-stage forest as ``clf`` was grown (on a fold). Returns clf."""
+    grows a first-stage forest as ``clf`` was grown (on a fold); ``parallel()``: the context manager the
+    context forest grows in (``training.fit.parallel_context``: local or a Dask cluster). Returns clf."""
     from models.descriptors.part_context import ContextConfig, context_features
     from models.descriptors.voxel_features import feature_config_of
 
@@ -89,7 +91,9 @@ def fit_context(ds, clf, tr: dict, *, config=None, params: dict | None = None, s
         rows.append(F[np.sort(pick)])
         labels.append(lab[np.sort(pick)])
     log(f"rf context: {len(rows)} train frames labelled out of fold in {time.perf_counter() - t0:.1f} s")
-    return clf.fit_context(np.vstack(rows), np.concatenate(labels), cfg, params={**CONTEXT_TREES, **(params or {})})
+    with (parallel or contextlib.nullcontext)():
+        return clf.fit_context(np.vstack(rows), np.concatenate(labels), cfg,
+                               params={**CONTEXT_TREES, **(params or {})})
 
 
 def score_context(ds, clf, split: str, workers: int = 1) -> dict:

@@ -343,7 +343,8 @@ def _train(ds, models, *, max_memory, backend, scheduler, artifacts, voxels_per_
                     return fit_parts(X, y, "rf", params=rf_params, descriptor_config=dcfg, random_state=seed,
                                      backend=backend, scheduler=scheduler, voxel_features=rf_cfg)
 
-                fit_context(ds, model, tr, config=context, seed=seed, workers=workers, fit_first=first, log=log)
+                fit_context(ds, model, tr, config=context, seed=seed, workers=workers, fit_first=first, log=log,
+                            parallel=lambda: parallel_context(backend, scheduler))
             fit_s = time.perf_counter() - t1
         metrics = {"fit_seconds": round(fit_s, 2), "train_frames": int(len(tr["orientation"]))}
         if name == "rf" and context is not None:
