@@ -8,7 +8,8 @@ sampled voxel of the frame is labelled (the context means need the runtime's sam
 ``CONTEXT_VOXELS_PER_FRAME`` of them, drawn per frame from the seed, become the context forest's rows.
 
 Measured on the CMU default (``hullforge train``'s report, stored descriptors at the true yaw, every sampled
-voxel of each frame; the 40-tree geodesic forest as the first stage), first stage -> with the context stage:
+voxel of each frame; the 40-tree geodesic forest as the first stage; 2 folds), first stage -> with the context
+stage:
 val accuracy 77.3 -> 78.4 %, mean per-part recall 68.0 -> 72.3 %, wrists 22.8 / 27.5 -> 45.1 / 45.8 %,
 elbows 56.2 / 58.8 -> 64.3 / 66.1 %; test 76.5 -> 78.3 %, 63.5 -> 67.7 %, wrists 17.0 / 19.8 -> 31.1 / 30.0 %.
 On val, means over balls of 6 and 15 cm of the samples (``scipy.spatial.cKDTree`` pairs) gave 78.4 % as
@@ -27,7 +28,12 @@ from training.reader import iter_frames, open_dataset
 
 __all__ = ["CONTEXT_FOLDS", "CONTEXT_VOXELS_PER_FRAME", "CONTEXT_TREES", "fit_context", "score_context"]
 
-CONTEXT_FOLDS = 2
+#: Folds of the train motions. Each fold's forest is grown on the others' voxels: with more folds it is
+#: nearer the runtime's forest grown on all of them. Measured through the pipeline (refined joints, GT /
+#: predicted orientation): 2 folds val 46.5 / 53.1 mm, test 46.1 / 56.5; 5 folds val 46.3 / 48.5, test
+#: 44.9 / 55.2 (the fresh clone's built-in motions: 32.4 / 47.0 against 32.2 / 47.9 mm); stored
+#: descriptors, every sample: val 78.0 -> 78.3 %, test 78.0 -> 78.1 %. Training pays ~40 s per fold.
+CONTEXT_FOLDS = 5
 CONTEXT_VOXELS_PER_FRAME = 400
 #: The context forest: the first stage's parameters with these changed. 20 trees keep both forests within
 #: 20 ms a frame on one core (first stage ~13 ms, context features ~1.5 ms, these trees ~3.8 ms; 40 trees
