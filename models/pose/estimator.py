@@ -519,7 +519,7 @@ class PoseEstimator:
                                         given=orientation is not None, first=first)
 
     def _labels(self, hull: VoxelGrid, pts: np.ndarray, idx: np.ndarray, orientation, t: dict,
-                hypotheses: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                hypotheses: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(angles, root, part probabilities of the sampled voxels ``idx``, the first stage's: see
         ``models.estimators.predictors.frame_probabilities``): the orientation (the one given,
         else the regressor's; with ``hypotheses`` and ``PoseSettings.yaw_hypotheses`` its yaw re-chosen),
