@@ -28,8 +28,9 @@ from training.reader import iter_frames, open_dataset
 
 __all__ = ["CONTEXT_FOLDS", "CONTEXT_VOXELS_PER_FRAME", "CONTEXT_TREES", "fit_context", "score_context"]
 
-#: Folds of the train motions. Each fold's forest is grown on the others' voxels: with more folds it is
-#: nearer the runtime's forest grown on all of them. Measured through the pipeline (refined joints, GT /
+#: Folds of the train motions (at most one per motion; a single motion's frames are dealt instead). Each
+#: fold's forest is grown on the others' voxels: with more folds it is nearer the runtime's forest grown on
+#: all of them. Measured through the pipeline (refined joints, GT /
 #: predicted orientation): 2 folds val 46.5 / 53.1 mm, test 46.1 / 56.5; 5 folds val 46.3 / 48.5, test
 #: 44.9 / 55.2 (the fresh clone's built-in motions: 32.4 / 47.0 against 32.2 / 47.9 mm); stored
 #: descriptors, every sample: val 78.0 -> 78.3 %, test 78.0 -> 78.1 %. Training pays ~40 s per fold.
@@ -74,23 +75,31 @@ def fit_context(ds, clf, tr: dict, *, config=None, params: dict | None = None, s
         raise ValueError("fit_context: the context stage reads the geodesic features; the forest has none")
     groups = np.array([_group(q) for q in tr["sequence"]])
     names = np.unique(groups)
+    if len(names) < 2:                      # one motion: its frames are dealt instead
+        groups = np.arange(len(groups)).astype(str)
+        names = np.unique(groups)
+    folds = min(CONTEXT_FOLDS, len(names))
+    if folds < 2:
+        raise ValueError(f"fit_context: the train split has {len(groups)} frame(s); the out-of-fold labels need "
+                         "at least 2 (or --rf-params '{\"context\": false}')")
     order = np.random.default_rng([seed, 3]).permutation(len(names))
-    fold_of = {names[i]: k % CONTEXT_FOLDS for k, i in enumerate(order)}
-    if len(names) < CONTEXT_FOLDS:
-        raise ValueError(f"fit_context: the train split has {len(names)} motion(s); the out-of-fold labels need "
-                         f"at least {CONTEXT_FOLDS}")
-    fold = np.array([fold_of[g] for g in groups])[tr["frame_of_sample"]]
+    fold_of = {names[i]: k % folds for k, i in enumerate(order)}
+    fold_frame = np.array([fold_of[g] for g in groups])
+    fold = fold_frame[tr["frame_of_sample"]]
     X, y = tr["part_inputs"], np.asarray(tr["label"]).astype(np.int64)
     firsts = []
-    for k in range(CONTEXT_FOLDS):
+    for k in range(folds):
         t0 = time.perf_counter()
         firsts.append(fit_first(X[fold != k], y[fold != k]))
-        log(f"rf context: first-stage forest without fold {k} ({int((fold == k).sum())} voxels left out) in "
-            f"{time.perf_counter() - t0:.1f} s")
+        log(f"rf context: first-stage forest without fold {k} of {folds} ({int((fold == k).sum())} voxels left "
+            f"out) in {time.perf_counter() - t0:.1f} s")
     rows, labels = [], []
     t0 = time.perf_counter()
     for n, (seq, Xf, pts, vf, lab) in enumerate(_frames(ds, "train", fcfg, workers)):
-        first = firsts[fold_of.get(_group(seq), 0)]
+        if str(seq) != str(tr["sequence"][n]):
+            raise ValueError(f"fit_context: train frame {n} is {seq!r} here and {tr['sequence'][n]!r} in the "
+                             "training arrays (read in another order)")
+        first = firsts[fold_frame[n]]
         F = context_features(first.predict_proba(Xf), pts, vf, cfg)
         pick = np.random.default_rng([seed, 4, n]).choice(len(F), min(CONTEXT_VOXELS_PER_FRAME, len(F)),
                                                           replace=False)

@@ -30,7 +30,7 @@ __all__ = ["ContextConfig", "context_features"]
 class ContextConfig:
     """Settings of the context features; they travel in a trained classifier (``context_config_``).
 
-    boxes: box edges, metres, whose means are read at each voxel; offsets: vertical offsets, metres, at
+    boxes: box edges, metres (0.09-1.5), whose means are read at each voxel; offsets: vertical offsets, metres, at
     which the first box is also read (above: > 0). Each box is summed on a grid of a third of its edge.
     """
 
@@ -40,9 +40,11 @@ class ContextConfig:
     def __post_init__(self):
         object.__setattr__(self, "boxes", tuple(self.boxes))
         object.__setattr__(self, "offsets", tuple(self.offsets))
-        if not self.boxes or any(isinstance(b, bool) or not isinstance(b, int | float) or not 0.015 <= b <= 1.5
+        # the lower bound keeps the grid's memory bounded whatever a model file says (a 3 cm cell: a hull
+        # filling a 4 x 4 x 2.5 m carve volume is ~1.5M cells of 32 float32)
+        if not self.boxes or any(isinstance(b, bool) or not isinstance(b, int | float) or not 0.09 <= b <= 1.5
                                  for b in self.boxes):
-            raise ValueError(f"ContextConfig: field 'boxes' must be edges in [0.015, 1.5] m, got {self.boxes!r}")
+            raise ValueError(f"ContextConfig: field 'boxes' must be edges in [0.09, 1.5] m, got {self.boxes!r}")
         if any(isinstance(o, bool) or not isinstance(o, int | float) or abs(o) > 1.0 for o in self.offsets):
             raise ValueError(f"ContextConfig: field 'offsets' must be metres in [-1, 1], got {self.offsets!r}")
 

@@ -54,7 +54,7 @@ def test_context_features_translation_and_order():
 
 def test_context_config_checks():
     with pytest.raises(ValueError, match="'boxes'"):
-        ContextConfig(boxes=(0,))
+        ContextConfig(boxes=(0.01,))                       # a 3 mm grid: memory a model file must not ask for
     with pytest.raises(ValueError, match="'boxes'"):
         ContextConfig(boxes=())
     with pytest.raises(ValueError, match="'offsets'"):
