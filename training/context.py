@@ -116,12 +116,13 @@ def score_context(ds, clf, split: str, workers: int = 1) -> dict:
     the first stage alone and with the context stage."""
     from models.body.parts import N_PARTS, PARTS
     from models.descriptors.voxel_features import feature_config_of
+    from models.estimators.predictors import frame_probabilities
 
     conf = {"first": np.zeros((N_PARTS, N_PARTS)), "context": np.zeros((N_PARTS, N_PARTS))}
     for _, Xf, pts, _, lab in _frames(ds, split, feature_config_of(clf), workers):
-        p1 = clf.predict_proba(Xf)
+        p2, p1 = frame_probabilities(clf, Xf, pts)
         np.add.at(conf["first"], (lab, p1.argmax(axis=1)), 1)
-        np.add.at(conf["context"], (lab, clf.predict_parts(Xf, pts).argmax(axis=1)), 1)
+        np.add.at(conf["context"], (lab, p2.argmax(axis=1)), 1)
     out = {}
     for k, c in conf.items():
         recall = np.diag(c) / np.maximum(c.sum(axis=1), 1)
